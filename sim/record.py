@@ -1,0 +1,298 @@
+"""``uavtrack sim record``: render a scenario into one self-contained MCAP log.
+
+Rendering runs in a pool of worker processes (fork: the world, its textures and noise banks are
+shared copy-on-write). Every image draws its noise from ``default_rng([seed, camera, frame])``,
+so the output does not depend on scheduling: the same scenario and seed give the same bytes.
+Work is done in one-second blocks, the next block rendering while the current one is written,
+so memory stays flat in the duration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sim.imu import ImuModel
+from sim.render import ExternalRenderer, OnboardRenderer
+from sim.scenarios import Scenario, builtin_names, load_scenario
+from sim.world import make_background, make_ground
+from uavtrack.adapters import foxglove as fg
+from uavtrack.adapters.mcaplog import McapLogWriter
+from uavtrack.errors import ScenarioError, UavtrackError
+from uavtrack.frames import make_T
+from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
+
+IMU_RATE_HZ = 200.0
+BLOCK_S = 1.0
+SUB_EXPOSURES_BLUR = 5
+
+IMU_SCHEMA = {
+    "type": "object",
+    "title": "uavtrack.Imu",
+    "description": "IMU sample in the body frame (FLU). Specific force: +9.81 on z at rest.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"},
+        "frame_id": {"type": "string"},
+        "angular_velocity": {"type": "object", "description": "rad/s",
+                             "properties": {k: {"type": "number"} for k in "xyz"}},
+        "linear_acceleration": {"type": "object", "description": "m/s^2",
+                                "properties": {k: {"type": "number"} for k in "xyz"}},
+    },
+}
+STATE_SCHEMA = {
+    "type": "object",
+    "title": "uavtrack.TruthState",
+    "description": "Simulator truth: world-frame velocity and acceleration, body angular velocity, phase label.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"},
+        "velocity": {"type": "array", "items": {"type": "number"}},
+        "acceleration": {"type": "array", "items": {"type": "number"}},
+        "angular_velocity_body": {"type": "array", "items": {"type": "number"}},
+        "phase": {"type": "string"},
+    },
+}
+MARKERS_SCHEMA = {
+    "type": "object",
+    "title": "uavtrack.MarkerTruth",
+    "description": "Per external image: each marker's unhidden silhouette fraction and whether it is fully in frame.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"},
+        "camera": {"type": "string"},
+        "markers": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string"}, "visible_fraction": {"type": "number"}, "in_frame": {"type": "boolean"}}}},
+    },
+}
+
+
+@dataclass
+class World:
+    rig: Rig
+    scenario: Scenario
+    seed: int
+    external: list[ExternalRenderer] = field(default_factory=list)
+    onboard: OnboardRenderer | None = None
+
+
+def build_world(rig: Rig, scenario: Scenario, seed: int) -> World:
+    rng = np.random.default_rng([seed, 0xB0A2D])
+    world = World(rig, scenario, seed)
+    distractor_bgr = [tuple(int(c) for c in rig.colours[m.colour].rgb[::-1]) for m in rig.vehicle.markers]
+    for cam in rig.cameras:
+        bg = make_background(rng, cam.model.width, cam.model.height, distractor_bgr, scenario.distractor_count)
+        world.external.append(ExternalRenderer(rig, cam, bg, rng))
+    world.onboard = OnboardRenderer(rig, make_ground(rng, rig), rng)
+    return world
+
+
+def T_world_body_at(scenario: Scenario, t_s: np.ndarray) -> list[np.ndarray]:
+    s = scenario.trajectory.sample(np.asarray(t_s, float))
+    return [make_T(R, p) for R, p in zip(s.R_world_body, s.p_world_body)]
+
+
+_WORLD: World | None = None  # set in the parent before forking the pool
+
+
+def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list]:
+    """Render image ``k`` of camera ``ci`` (ci == n_external: the onboard camera) at ``t_ns``."""
+    ci, k, t_ns = task
+    w = _WORLD
+    assert w is not None
+    sc, rig = w.scenario, w.rig
+    rng = np.random.default_rng([w.seed, ci, k])
+    t = t_ns * 1e-9
+    onboard = ci == len(rig.cameras)
+    cam = rig.onboard if onboard else rig.cameras[ci]
+    if sc.motion_blur:
+        exposure = max(sc.blur_exposure_s, cam.exposure_s)
+        ts = t + (np.arange(SUB_EXPOSURES_BLUR) + 0.5) / SUB_EXPOSURES_BLUR * exposure - exposure / 2
+    else:
+        ts = np.array([t])
+    poses = T_world_body_at(sc, ts)
+    gain = sc.gain(t)
+    scale = sc.noise.pixel_scale
+    if onboard:
+        assert w.onboard is not None
+        img = w.onboard.render(poses, gain, rng, scale)
+        truth: list = []
+    else:
+        img, mt = w.external[ci].render(poses, gain, sc.blinded(cam.name, t), rng, scale)
+        truth = [(m.name, round(x.visible_fraction, 4), x.in_frame) for m, x in zip(rig.vehicle.markers, mt)]
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return ci, k, t_ns, buf.tobytes(), truth
+
+
+@dataclass
+class RecordStats:
+    path: Path
+    duration_s: float
+    frame_sets: int
+    images: int
+    wall_s: float
+    bytes: int
+
+    @property
+    def frame_sets_per_s(self) -> float:
+        return self.frame_sets / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def _frame_times(rate_hz: float, offset_s: float, duration_s: float) -> np.ndarray:
+    """Exposure-centre stamps [ns] of every frame inside [0, duration]."""
+    n = int(np.floor(duration_s * rate_hz + 1e-9)) + 1
+    t = np.round(np.arange(n) * 1e9 / rate_hz + offset_s * 1e9).astype(np.int64)
+    return t[(t >= 0) & (t <= int(duration_s * 1e9))]
+
+
+def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: int | None = None,
+           progress: bool = True) -> RecordStats:
+    """Simulate ``scenario`` on ``rig`` and write ``out`` (MCAP). Returns what was written."""
+    for e in scenario.events:
+        if e.type == "blind" and e.camera not in [c.name for c in rig.cameras]:
+            raise ScenarioError(f"{scenario.source}: events: blind camera {e.camera!r} is not in rig {rig.name!r}")
+    probe = scenario.trajectory.sample(np.linspace(0, scenario.duration, 2001))
+    if probe.p_world_body[:, 2].min() < rig.vehicle.rest_height - 1e-6:
+        raise ScenarioError(f"{scenario.source}: trajectory goes below the landed height "
+                            f"{rig.vehicle.rest_height} m of rig {rig.name!r}")
+    t_start = time.perf_counter()
+    writer = McapLogWriter(out)
+    global _WORLD
+    # One OpenCV thread per process: the pool already uses every core, and forking while
+    # OpenCV's own thread pool is alive can deadlock the children.
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        _WORLD = build_world(rig, scenario, seed)
+        n_ext = len(rig.cameras)
+        cams = [*rig.cameras, rig.onboard]
+        cam_times = [_frame_times(c.rate_hz, c.time_offset_s, scenario.duration) for c in cams]
+        _write_header(writer, rig, scenario, seed)
+        imu = ImuModel(scenario.noise, np.random.default_rng([seed, 0x1A0]))
+        n_blocks = int(np.ceil(scenario.duration / BLOCK_S + 1e-9))
+        dur_ns = int(round(scenario.duration * 1e9))
+        imu_times = np.round(np.arange(0, dur_ns + 1, 1e9 / IMU_RATE_HZ)).astype(np.int64)
+        n_workers = workers or min(2, os.cpu_count() or 1)
+        ctx = mp.get_context("fork")
+        images = 0
+        with ctx.Pool(n_workers) as pool, tqdm(total=len(cam_times[0]), unit="frame set", disable=not progress,
+                                               desc=f"record {scenario.name}", leave=False) as bar:
+            def block_tasks(b: int) -> list[tuple[int, int, int]]:
+                lo, hi = int(b * BLOCK_S * 1e9), int((b + 1) * BLOCK_S * 1e9)
+                tasks = []
+                for ci, ts in enumerate(cam_times):
+                    idx = np.nonzero((ts >= lo) & ((ts < hi) | ((b == n_blocks - 1) & (ts <= hi))))[0]
+                    tasks += [(ci, int(k), int(ts[k])) for k in idx]
+                return sorted(tasks, key=lambda x: (x[2], x[0]))
+
+            pending = pool.map_async(_render_task, block_tasks(0), chunksize=4)
+            for b in range(n_blocks):
+                results = pending.get()
+                if b + 1 < n_blocks:
+                    pending = pool.map_async(_render_task, block_tasks(b + 1), chunksize=4)
+                lo, hi = int(b * BLOCK_S * 1e9), int((b + 1) * BLOCK_S * 1e9)
+                last = b == n_blocks - 1
+                t_imu = imu_times[(imu_times >= lo) & ((imu_times < hi) | (last & (imu_times <= hi)))]
+                t_cam = np.unique(np.array([r[2] for r in results], dtype=np.int64))
+                _write_static_tf(writer, rig, lo)
+                _write_truth_block(writer, scenario, imu, t_imu, t_cam)
+                for ci, k, t_ns, jpeg, truth in results:
+                    cam = cams[ci]
+                    writer.write_proto(f"/cam/{cam.name}/image", fg.compressed_image(t_ns, cam.name, jpeg), t_ns)
+                    if k % int(round(cam.rate_hz)) == 0:
+                        writer.write_proto(f"/cam/{cam.name}/calibration",
+                                           fg.camera_calibration(t_ns, cam.name, cam.model), t_ns)
+                    if ci < n_ext:
+                        writer.write_json(f"/truth/markers/{cam.name}", {
+                            "timestamp_ns": t_ns, "camera": cam.name,
+                            "markers": [{"name": n, "visible_fraction": v, "in_frame": f} for n, v, f in truth]},
+                            t_ns, "uavtrack.MarkerTruth", MARKERS_SCHEMA)
+                    images += 1
+                bar.update(int(sum(1 for r in results if r[0] == 0)))
+        size = writer.part.stat().st_size
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        _WORLD = None
+        cv2.setNumThreads(cv_threads)
+    return RecordStats(Path(out), scenario.duration, len(cam_times[0]), images, time.perf_counter() - t_start, size)
+
+
+def _write_header(writer: McapLogWriter, rig: Rig, scenario: Scenario, seed: int) -> None:
+    from uavtrack import __version__
+
+    writer.attach("rig.toml", rig.text.encode(), "application/toml")
+    writer.attach("scenario.toml", scenario.text.encode(), "application/toml")
+    writer.metadata("uavtrack", {
+        "kind": "recording", "version": __version__, "rig": rig.name, "scenario": scenario.name,
+        "seed": str(seed), "duration_s": repr(scenario.duration),
+        "phases": ";".join(f"{a}:{b}:{n}" for a, b, n in scenario.phases),
+    })
+
+
+def _write_static_tf(writer: McapLogWriter, rig: Rig, t_ns: int) -> None:
+    """Static transforms, repeated every second so a viewer that seeks still has them."""
+    for cam in rig.cameras:
+        writer.write_proto("/tf", fg.frame_transform(t_ns, "world", cam.name, cam.T_parent_cam), t_ns)
+    writer.write_proto("/tf", fg.frame_transform(t_ns, "body", rig.onboard.name, rig.onboard.T_parent_cam), t_ns)
+
+
+def _write_truth_block(writer: McapLogWriter, scenario: Scenario, imu: ImuModel, t_imu: np.ndarray,
+                       t_cam: np.ndarray) -> None:
+    if len(t_imu):
+        s = scenario.trajectory.sample(t_imu * 1e-9)
+        gyro, accel = imu.measure(s, 1.0 / IMU_RATE_HZ)
+        for i, t in enumerate(t_imu):
+            writer.write_json("/imu", {
+                "timestamp_ns": int(t), "frame_id": "body",
+                "angular_velocity": dict(zip("xyz", map(float, gyro[i]))),
+                "linear_acceleration": dict(zip("xyz", map(float, accel[i])))}, int(t), "uavtrack.Imu", IMU_SCHEMA)
+    # truth at every IMU and camera instant, in time order
+    t_all = np.unique(np.concatenate([t_imu, t_cam]))
+    if not len(t_all):
+        return
+    s = scenario.trajectory.sample(t_all * 1e-9)
+    for i, t in enumerate(t_all):
+        T = make_T(s.R_world_body[i], s.p_world_body[i])
+        writer.write_proto("/truth/pose", fg.pose_in_frame(int(t), "world", T), int(t))
+        if i % 3 == 0 or t in t_cam:
+            writer.write_proto("/tf", fg.frame_transform(int(t), "world", "body", T), int(t))
+        writer.write_json("/truth/state", {
+            "timestamp_ns": int(t), "velocity": s.v_world[i].tolist(), "acceleration": s.a_world[i].tolist(),
+            "angular_velocity_body": s.w_body[i].tolist(), "phase": scenario.phase_at(t * 1e-9)},
+            int(t), "uavtrack.TruthState", STATE_SCHEMA)
+
+
+# -- CLI -------------------------------------------------------------------------------------------
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="simulate a scenario and write an MCAP log")
+    p.add_argument("--scenario", default="landing",
+                   help=f"built-in name ({', '.join(builtin_names())}) or path to a scenario .toml (default landing)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (default rigs/lab.toml)")
+    p.add_argument("--out", default=None, help="output .mcap (default logs/<scenario>.mcap)")
+    p.add_argument("--duration", type=float, default=None, help="override the scenario duration [s]")
+    p.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, cores))")
+    p.set_defaults(func=run_record)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, duration=args.duration)
+    rig = load_rig(args.rig)
+    out = Path(args.out) if args.out else Path("logs") / f"{scenario.name}.mcap"
+    if out.suffix != ".mcap":
+        raise UavtrackError(f"{out}: output must end in .mcap")
+    st = record(scenario, rig, args.seed, out, workers=args.workers, progress=True)
+    print(f"wrote {st.path} ({st.bytes / 2**20:.1f} MiB): {scenario.name}, {st.duration_s:g} s, "
+          f"{st.frame_sets} frame sets, {st.images} images in {st.wall_s:.1f} s "
+          f"({st.frame_sets_per_s:.1f} frame sets/s, {st.duration_s / st.wall_s:.2f}x real time)")
+    return 0

@@ -1,0 +1,294 @@
+"""Image rendering for the external rig and the onboard camera.
+
+External cameras: each marker is a sphere and the airframe an ellipsoid; every pixel of their
+bounding box is supersampled (4 x 4 rays through the distorted lens model), the rays are
+intersected exactly with the spheres and the ellipsoid (nearest hit wins, so markers are hidden
+by each other and by the body), shaded with hemispherical overhead lighting, and composited
+over the background with the sub-pixel coverage (anti-aliasing). Motion blur averages several
+renders over the exposure. Gain, saturation, read noise and JPEG follow. Blob centroids are
+therefore only as good as the rendering: nothing is added to true pixel positions.
+
+Onboard camera: every pixel's ray (through the distorted lens) meets the ground plane z = 0; the
+plane-to-image map is a homography, applied exactly to each pixel's undistorted coordinates, and
+the ground texture is sampled with trilinear mip-mapping (two pyramid levels blended) to avoid
+aliasing when high.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.world import GroundTexture
+from uavtrack.rig import Camera, Rig
+
+U8 = NDArray[np.uint8]
+SUPERSAMPLE = 4  # supersampling per axis for small markers
+
+
+@dataclass
+class MarkerTruth:
+    """Truth for one marker in one external image (for tests and detection benchmarks)."""
+
+    visible_fraction: float  # fraction of its silhouette that is not hidden (0 if out of frame)
+    in_frame: bool  # whole silhouette inside the image
+
+
+class NoiseBank:
+    """Pre-drawn Gaussian read noise, split into saturating positive and negative parts; a frame
+    takes a random window, so adding noise costs two saturating uint8 additions."""
+
+    def __init__(self, rng: np.random.Generator, shape: tuple[int, ...], sigma: float, pad: int = 64):
+        n = rng.normal(0.0, sigma, size=(shape[0] + pad, shape[1] + pad) + shape[2:]).round()
+        self.pos = np.clip(n, 0, 255).astype(np.uint8)
+        self.neg = np.clip(-n, 0, 255).astype(np.uint8)
+        self.shape = shape
+        self.pad = pad
+
+    def apply(self, img: U8, rng: np.random.Generator, scale: float = 1.0) -> U8:
+        if scale <= 0:
+            return img
+        oy, ox = rng.integers(0, self.pad, size=2)
+        h, w = self.shape[:2]
+        p, n = self.pos[oy:oy + h, ox:ox + w], self.neg[oy:oy + h, ox:ox + w]
+        if rng.integers(0, 2):
+            p, n = n, p
+        if scale != 1.0:
+            p = cv2.convertScaleAbs(p, alpha=scale)
+            n = cv2.convertScaleAbs(n, alpha=scale)
+        return cv2.subtract(cv2.add(img, p), n)
+
+
+class ExternalRenderer:
+    """Renders one external camera (BGR uint8)."""
+
+    def __init__(self, rig: Rig, cam: Camera, background: U8, rng: np.random.Generator):
+        self.rig = rig
+        self.cam = cam
+        self.model = cam.model
+        self.T_cam_world = cam.T_cam_parent
+        self.R_world_cam = cam.T_parent_cam[:3, :3]
+        self.background = background
+        grid = self.model.normalized_grid()
+        self.grid_x = np.ascontiguousarray(grid[:, :, 0])
+        self.grid_y = np.ascontiguousarray(grid[:, :, 1])
+        self.noise = NoiseBank(rng, background.shape, cam.noise_sigma)
+        v = rig.vehicle
+        self.marker_rgb = np.array([rig.colours[m.colour].rgb for m in v.markers], float)
+        self.body_rgb = v.body_rgb.astype(float)
+        self.ambient = rig.ambient
+
+    def render_radiance(self, T_world_body: NDArray) -> tuple[NDArray | None, tuple[int, int, int, int], list[MarkerTruth]]:
+        """Render the vehicle at one instant.
+
+        Returns (fg, bbox, truth): fg (h, w, 4) float32 = premultiplied RGB sum and coverage
+        over the bbox (x0, y0, x1, y1) [px, exclusive], or None when nothing is in view.
+        """
+        v = self.rig.vehicle
+        m = self.model
+        T_cam_body = self.T_cam_world @ T_world_body
+        R_cb, t_cb = T_cam_body[:3, :3], T_cam_body[:3, 3]
+        c_markers = v.marker_positions_body @ R_cb.T + t_cb  # (M, 3) in cam
+        nm = len(c_markers)
+        truth = [MarkerTruth(0.0, False) for _ in range(nm)]
+        centres = np.vstack([c_markers, t_cb])
+        radii = np.append(np.full(nm, v.marker_radius), v.body_radii.max())
+        if np.any(centres[:, 2] <= radii + 0.05):
+            return None, (0, 0, 0, 0), truth  # too close or behind: not rendered
+        uv = m.project(centres)
+        r_px = np.maximum(m.fx, m.fy) * radii / centres[:, 2] * 1.25 + 2.0
+        x0 = int(np.floor(np.min(uv[:, 0] - r_px)))
+        x1 = int(np.ceil(np.max(uv[:, 0] + r_px))) + 1
+        y0 = int(np.floor(np.min(uv[:, 1] - r_px)))
+        y1 = int(np.ceil(np.max(uv[:, 1] + r_px))) + 1
+        in_frame = [(uv[i, 0] - r_px[i] >= 0 and uv[i, 0] + r_px[i] < m.width and uv[i, 1] - r_px[i] >= 0
+                     and uv[i, 1] + r_px[i] < m.height) for i in range(nm)]
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, m.width), min(y1, m.height)
+        if x1 <= x0 or y1 <= y0:
+            return None, (0, 0, 0, 0), truth
+        w, h = x1 - x0, y1 - y0
+        # supersampling: 4 x 4 while markers are small, 2 x 2 once they span more than ~4 px radius
+        SS = SUPERSAMPLE if r_px[:nm].min() < 6.0 else 2
+        # supersample positions (pixel centres at integers); rays through the lens model
+        off = (np.arange(SS) + 0.5) / SS - 0.5
+        us = (x0 + np.arange(w)[:, None] + off[None, :]).ravel().astype(np.float32)
+        vs = (y0 + np.arange(h)[:, None] + off[None, :]).ravel().astype(np.float32)
+        mu, mv = np.meshgrid(us, vs)
+        rx = cv2.remap(self.grid_x, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ry = cv2.remap(self.grid_y, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        n_obj = nm + 1
+        # z-buffer over the supersamples: nearest depth, object id (-1: background) and shade
+        zbuf = np.full(rx.shape, np.inf, np.float32)
+        ibuf = np.full(rx.shape, -1, np.int8)
+        sbuf = np.zeros(rx.shape, np.float32)
+        R_world_cam_z = self.R_world_cam[2, :]
+        R_bc = R_cb.T
+        inv_r = 1.0 / v.body_radii
+        o_e = (R_bc @ (-t_cb)) * inv_r
+        n_sil = np.zeros(nm, int)
+        boxes = []
+        for i in range(n_obj):
+            # only the object's own sub-box of samples
+            sx0 = max(int((uv[i, 0] - r_px[i] - x0) * SS), 0)
+            sx1 = min(int(np.ceil((uv[i, 0] + r_px[i] - x0) * SS)), w * SS)
+            sy0 = max(int((uv[i, 1] - r_px[i] - y0) * SS), 0)
+            sy1 = min(int(np.ceil((uv[i, 1] + r_px[i] - y0) * SS)), h * SS)
+            boxes.append((sy0, sy1, sx0, sx1))
+            if sx1 <= sx0 or sy1 <= sy0:
+                continue
+            x = rx[sy0:sy1, sx0:sx1].astype(np.float64)
+            y = ry[sy0:sy1, sx0:sx1].astype(np.float64)
+            if i < nm:  # sphere: |lam d - c|^2 = r^2 with d = (x, y, 1)
+                c = c_markers[i]
+                dd = x * x + y * y + 1.0
+                dc = x * c[0] + y * c[1] + c[2]
+                disc = dc * dc - dd * (c @ c - v.marker_radius**2)
+                hit = disc >= 0
+                lam = (dc - np.sqrt(np.where(hit, disc, 0.0))) / dd
+                nz = ((lam * x - c[0]) * R_world_cam_z[0] + (lam * y - c[1]) * R_world_cam_z[1]
+                      + (lam - c[2]) * R_world_cam_z[2]) / v.marker_radius
+            else:  # ellipsoid: in body axes scaled to the unit sphere, ray o_e + lam d_e
+                d_e0 = (R_bc[0, 0] * x + R_bc[0, 1] * y + R_bc[0, 2]) * inv_r[0]
+                d_e1 = (R_bc[1, 0] * x + R_bc[1, 1] * y + R_bc[1, 2]) * inv_r[1]
+                d_e2 = (R_bc[2, 0] * x + R_bc[2, 1] * y + R_bc[2, 2]) * inv_r[2]
+                a = d_e0 * d_e0 + d_e1 * d_e1 + d_e2 * d_e2
+                b = d_e0 * o_e[0] + d_e1 * o_e[1] + d_e2 * o_e[2]
+                disc = b * b - a * (o_e @ o_e - 1.0)
+                hit = disc >= 0
+                lam = (-b - np.sqrt(np.where(hit, disc, 0.0))) / a
+                # normal = gradient of the ellipsoid, in body axes; its world z
+                g0 = (o_e[0] + lam * d_e0) * inv_r[0]
+                g1 = (o_e[1] + lam * d_e1) * inv_r[1]
+                g2 = (o_e[2] + lam * d_e2) * inv_r[2]
+                zr = T_world_body[2, :3]
+                nz = (g0 * zr[0] + g1 * zr[1] + g2 * zr[2]) / np.maximum(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12)
+            hit &= lam > 0
+            if i < nm:
+                n_sil[i] = int(hit.sum())
+            zb = zbuf[sy0:sy1, sx0:sx1]
+            closer = hit & (lam < zb)
+            zb[closer] = lam[closer]
+            ibuf[sy0:sy1, sx0:sx1][closer] = i
+            sbuf[sy0:sy1, sx0:sx1][closer] = (self.ambient + (1 - self.ambient) * 0.5 * (1 + nz))[closer]
+        rgb = np.vstack([self.marker_rgb, self.body_rgb, np.zeros(3)]).astype(np.float32)  # id -1 -> row n_obj
+        any_hit = ibuf >= 0
+        col = rgb[ibuf] * sbuf[..., None]  # background rows give 0 (sbuf = 0 there)
+        fg = np.concatenate([col, any_hit[..., None].astype(np.float32)], axis=-1)
+        fg = fg.reshape(h, SS, w, SS, 4).sum(axis=(1, 3)) * (1.0 / (SS * SS))
+        for i in range(nm):
+            sy0, sy1, sx0, sx1 = boxes[i]
+            vis = int((ibuf[sy0:sy1, sx0:sx1] == i).sum()) if n_sil[i] else 0
+            truth[i] = MarkerTruth(float(vis / n_sil[i]) if n_sil[i] else 0.0, bool(in_frame[i] and n_sil[i] > 0))
+        return fg.astype(np.float32), (x0, y0, x1, y1), truth
+
+    def render(self, poses: list[NDArray], gain: float, blinded: bool, rng: np.random.Generator,
+               noise_scale: float = 1.0) -> tuple[U8, list[MarkerTruth]]:
+        """Render one exposure: ``poses`` are T_world_body at sub-exposure instants (averaged: motion
+        blur); the middle one gives the marker truth."""
+        img = self.background.copy()
+        truth_mid: list[MarkerTruth] = []
+        renders = [self.render_radiance(T) for T in poses]
+        truth_mid = renders[len(renders) // 2][2]
+        boxes = [b for fg, b, _ in renders if fg is not None]
+        if boxes:
+            x0 = min(b[0] for b in boxes)
+            y0 = min(b[1] for b in boxes)
+            x1 = max(b[2] for b in boxes)
+            y1 = max(b[3] for b in boxes)
+            acc = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
+            for fg, b, _ in renders:
+                if fg is not None:
+                    acc[b[1] - y0:b[3] - y0, b[0] - x0:b[2] - x0] += fg
+            acc /= len(renders)
+            bg = img[y0:y1, x0:x1].astype(np.float32)
+            out = acc[..., 2::-1] + (1.0 - acc[..., 3:4]) * bg  # fg is RGB, image BGR
+            img[y0:y1, x0:x1] = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        if blinded:
+            img = np.full_like(img, 6)
+        elif gain != 1.0:
+            img = cv2.convertScaleAbs(img, alpha=gain)
+        img = self.noise.apply(img, rng, noise_scale)
+        if blinded:
+            truth_mid = [MarkerTruth(0.0, t.in_frame) for t in truth_mid]
+        return img, truth_mid
+
+
+class OnboardRenderer:
+    """Renders the onboard downward camera (grey uint8) over the ground texture.
+
+    Two exact stages: the ground-to-ideal-image homography (``cv2.warpPerspective`` of the
+    texture into an undistorted canvas large enough for the lens' field of view), then the fixed
+    lens distortion (``cv2.remap`` with a map computed once from the camera model).
+    """
+
+    def __init__(self, rig: Rig, ground: GroundTexture, rng: np.random.Generator):
+        self.cam = rig.onboard
+        self.model = m = rig.onboard.model
+        self.ground = ground
+        g = m.normalized_grid().astype(np.float64)  # (H, W, 2) undistorted normalised coords per pixel
+        # ideal canvas: same focal length, big enough to hold every pixel's undistorted position
+        u = m.fx * g[:, :, 0] + m.cx
+        v = m.fy * g[:, :, 1] + m.cy
+        self.pad_x = int(np.ceil(max(0.0, -u.min(), u.max() - (m.width - 1)))) + 2
+        self.pad_y = int(np.ceil(max(0.0, -v.min(), v.max() - (m.height - 1)))) + 2
+        self.canvas = (m.width + 2 * self.pad_x, m.height + 2 * self.pad_y)
+        self.K_canvas = m.K.copy()
+        self.K_canvas[0, 2] += self.pad_x
+        self.K_canvas[1, 2] += self.pad_y
+        self.map1, self.map2 = cv2.convertMaps((u + self.pad_x).astype(np.float32),
+                                               (v + self.pad_y).astype(np.float32), cv2.CV_16SC2)
+        self.noise = NoiseBank(rng, (m.height, m.width), self.cam.noise_sigma)
+        self.K_canvas_inv = np.linalg.inv(self.K_canvas)
+
+    def _sample(self, T_world_cam: NDArray, level: int) -> U8:
+        R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
+        tex = self.ground.levels[level]
+        s = self.ground.metres_per_px * 2**level
+        half = self.ground.size_m / 2
+        # normalised (x, y, 1) -> ground (X, Y, 1): rows C_x M_z - C_z M_x, C_y M_z - C_z M_y, M_z (M = R_world_cam)
+        H_ground_norm = np.vstack([C[0] * R[2] - C[2] * R[0], C[1] * R[2] - C[2] * R[1], R[2]])
+        A = np.array([[1 / s, 0, half / s - 0.5], [0, 1 / s, half / s - 0.5], [0, 0, 1]])
+        M = A @ H_ground_norm @ self.K_canvas_inv  # canvas pixel -> texture pixel
+        # keep texture coordinates near the first period (the texture repeats every n px)
+        n = tex.shape[0]
+        c = M @ np.array([self.canvas[0] / 2, self.canvas[1] / 2, 1.0])
+        if c[2] != 0:
+            shift = np.floor(c[:2] / c[2] / n) * n
+            M = np.array([[1, 0, -shift[0]], [0, 1, -shift[1]], [0, 0, 1]]) @ M
+        return cv2.warpPerspective(tex, M, self.canvas, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_WRAP)
+
+    def render_ideal(self, T_world_body: NDArray) -> U8:
+        """Undistorted canvas image of the ground for one body pose."""
+        T_world_cam = T_world_body @ self.cam.T_parent_cam
+        R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
+        w_z = R[2, 2]  # world z of the optical axis
+        if w_z > -0.2 or C[2] <= 0:  # looking at the horizon or from below the ground: a flat wall
+            return np.full((self.canvas[1], self.canvas[0]), 110, np.uint8)
+        gsd = C[2] / -w_z / self.model.fx
+        lod = np.log2(max(gsd / self.ground.metres_per_px, 1e-9))
+        nlev = len(self.ground.levels)
+        if lod <= 0:
+            return self._sample(T_world_cam, 0)
+        l0 = min(int(np.floor(lod)), nlev - 2)
+        f = float(np.clip(lod - l0, 0.0, 1.0))
+        img = self._sample(T_world_cam, l0)
+        if f > 0.01:
+            img = cv2.addWeighted(img, 1 - f, self._sample(T_world_cam, l0 + 1), f, 0)
+        return img
+
+    def render(self, poses: list[NDArray], gain: float, rng: np.random.Generator, noise_scale: float = 1.0) -> U8:
+        ideal = self.render_ideal(poses[0])
+        if len(poses) > 1:
+            acc = ideal.astype(np.float32)
+            for T in poses[1:]:
+                acc += self.render_ideal(T)
+            ideal = np.clip(acc / len(poses) + 0.5, 0, 255).astype(np.uint8)
+        img = cv2.remap(ideal, self.map1, self.map2, cv2.INTER_LINEAR)
+        if gain != 1.0:
+            img = cv2.convertScaleAbs(img, alpha=gain)
+        return self.noise.apply(img, rng, noise_scale)

@@ -1,0 +1,185 @@
+"""Scenario files: the trajectory, noise levels, flight phases and timed disturbances.
+
+A scenario is a TOML file (format documented in ``docs/scenarios.md``); the built-in ones
+live in ``sim/scenarios/NAME.toml``. ``load_scenario(name_or_path)`` validates it and
+raises :class:`ScenarioError` with one line naming file, key and problem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim.trajectory import LissajousTrajectory, Trajectory, WaypointTrajectory
+from uavtrack.config import Table, load_toml
+from uavtrack.errors import ScenarioError
+
+BUILTIN_DIR = Path(__file__).resolve().parent / "scenarios"
+PHASES = ("takeoff", "cruise", "landing", "hover", "ground")
+EVENT_TYPES = ("blind", "gain_ramp", "flicker", "distractors")
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Noise levels; the pixel noise itself is the rig's per-camera ``noise_sigma`` times ``pixel_scale``."""
+
+    pixel_scale: float = 1.0
+    gyro_sigma: float = 0.003  # [rad/s] white noise per sample
+    accel_sigma: float = 0.03  # [m/s^2] white noise per sample
+    gyro_bias_sigma: float = 0.002  # [rad/s] initial bias spread
+    accel_bias_sigma: float = 0.03  # [m/s^2] initial bias spread
+    gyro_bias_walk: float = 2e-5  # [rad/s/sqrt(s)]
+    accel_bias_walk: float = 2e-4  # [m/s^2/sqrt(s)]
+
+
+@dataclass(frozen=True)
+class Event:
+    """A timed disturbance. ``type``: blind (camera image dark), gain_ramp (exposure gain from
+    ``start`` to ``end``), flicker (gain modulated by ``amplitude`` at ``freq_hz``), distractors
+    (``count`` marker-coloured objects in each external camera's background)."""
+
+    type: str
+    t0: float
+    t1: float
+    camera: str = ""
+    start: float = 1.0
+    end: float = 1.0
+    amplitude: float = 0.0
+    freq_hz: float = 0.0
+    count: int = 0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str
+    duration: float
+    trajectory: Trajectory
+    noise: Noise
+    phases: tuple[tuple[float, float, str], ...]
+    events: tuple[Event, ...]
+    motion_blur: bool
+    blur_exposure_s: float
+    text: str = field(repr=False, default="")
+
+    def phase_at(self, t: float) -> str:
+        for t0, t1, name in self.phases:
+            if t0 <= t < t1:
+                return name
+        return ""
+
+    def gain(self, t: float) -> float:
+        """Exposure gain multiplier at time t for every camera (lighting events)."""
+        g = 1.0
+        for e in self.events:
+            if e.t0 <= t <= e.t1:
+                if e.type == "gain_ramp":
+                    s = (t - e.t0) / max(e.t1 - e.t0, 1e-9)
+                    g *= e.start + (e.end - e.start) * s
+                elif e.type == "flicker":
+                    g *= 1.0 + e.amplitude * np.sin(2 * np.pi * e.freq_hz * t)
+        return g
+
+    def blinded(self, camera: str, t: float) -> bool:
+        return any(e.type == "blind" and e.camera == camera and e.t0 <= t <= e.t1 for e in self.events)
+
+    @property
+    def distractor_count(self) -> int:
+        return sum(e.count for e in self.events if e.type == "distractors")
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.stem for p in BUILTIN_DIR.glob("*.toml"))
+
+
+def resolve(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError(f"{p}: scenario file not found")
+        return p
+    q = BUILTIN_DIR / f"{name_or_path}.toml"
+    if not q.is_file():
+        raise ScenarioError(f"unknown scenario {name_or_path!r} (built-in: {', '.join(builtin_names())}; "
+                            "or give a path to a .toml scenario file)")
+    return q
+
+
+def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
+    """Load a built-in scenario by name or a scenario file by path.
+
+    ``duration`` overrides the file's duration (trajectories are cut, or held at the end).
+    """
+    p = resolve(name_or_path)
+    data = load_toml(p, ScenarioError)
+    return parse_scenario(data, str(p), p.read_text(encoding="utf-8"), duration)
+
+
+def parse_scenario(data: dict, source: str, text: str = "", duration: float | None = None) -> Scenario:
+    root = Table(data, source, "", ScenarioError)
+    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur"})
+    dur = root.number("duration_s", positive=True, max=7200.0)
+    tr = root.table("trajectory")
+    kind = tr.string("type")
+    if kind == "waypoints":
+        tr.check_unknown({"type", "waypoints"})
+        try:
+            w = np.asarray(tr.raw("waypoints"), dtype=float)
+        except (TypeError, ValueError):
+            raise tr.fail("waypoints", "must be an array of [t, x, y, z, yaw_deg] rows") from None
+        if w.ndim != 2 or w.shape[1] != 5 or len(w) < 2:
+            raise tr.fail("waypoints", f"must be >= 2 rows of [t, x, y, z, yaw_deg], got shape {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise tr.fail("waypoints", "must be finite")
+        if np.any(np.diff(w[:, 0]) <= 0) or w[0, 0] != 0.0:
+            raise tr.fail("waypoints", "times must start at 0 and increase strictly")
+        if np.any(w[:, 3] < 0):
+            raise tr.fail("waypoints", "z must be >= 0 (above the ground)")
+        traj: Trajectory = WaypointTrajectory(w)
+    elif kind == "lissajous":
+        tr.check_unknown({"type", "centre", "amplitude", "freq_hz", "phase_deg", "yaw_deg", "yaw_amplitude_deg",
+                          "yaw_freq_hz", "ramp_s"})
+        traj = LissajousTrajectory(
+            dur, tr.array("centre", (3,)), tr.array("amplitude", (3,)), tr.array("freq_hz", (3,)),
+            tr.array("phase_deg", (3,), [0, 0, 0]), tr.number("yaw_deg", 0.0),
+            tr.number("yaw_amplitude_deg", 0.0), tr.number("yaw_freq_hz", 0.0, min=0.0),
+            tr.number("ramp_s", 2.0, positive=True))
+    else:
+        raise tr.fail("type", f"unknown trajectory type {kind!r} (waypoints, lissajous)")
+
+    nt = root.table("noise", {})
+    nt.check_unknown(set(Noise.__dataclass_fields__))
+    noise = Noise(**{k: nt.number(k, getattr(Noise, k), min=0.0) for k in Noise.__dataclass_fields__})
+
+    phases = []
+    for ph in root.tables("phases"):
+        ph.check_unknown({"t0", "t1", "name"})
+        name = ph.string("name")
+        if name not in PHASES:
+            raise ph.fail("name", f"unknown phase {name!r} ({', '.join(PHASES)})")
+        t0, t1 = ph.number("t0", min=0.0), ph.number("t1", min=0.0)
+        if t1 <= t0:
+            raise ph.fail("t1", "must be after t0")
+        phases.append((t0, t1, name))
+    events = []
+    for ev in root.tables("events"):
+        ev.check_unknown({"type", "t0", "t1", "camera", "start", "end", "amplitude", "freq_hz", "count"})
+        et = ev.string("type")
+        if et not in EVENT_TYPES:
+            raise ev.fail("type", f"unknown event type {et!r} ({', '.join(EVENT_TYPES)})")
+        events.append(Event(
+            type=et, t0=ev.number("t0", 0.0, min=0.0), t1=ev.number("t1", dur, min=0.0),
+            camera=ev.string("camera") if et == "blind" else str(ev.raw("camera", "")),
+            start=ev.number("start", 1.0, min=0.0), end=ev.number("end", 1.0, min=0.0),
+            amplitude=ev.number("amplitude", 0.0, min=0.0, max=1.0), freq_hz=ev.number("freq_hz", 0.0, min=0.0),
+            count=ev.integer("count", 0, min=0, max=100)))
+    if duration is not None:
+        if not (duration > 0 and np.isfinite(duration)):
+            raise ScenarioError(f"--duration must be > 0, got {duration}")
+        dur = float(duration)
+    return Scenario(
+        name=root.string("name"), source=source, duration=dur, trajectory=traj, noise=noise,
+        phases=tuple(phases), events=tuple(events), motion_blur=root.boolean("motion_blur", False),
+        blur_exposure_s=0.012 if root.boolean("motion_blur", False) else 0.0, text=text)

@@ -1,0 +1,81 @@
+"""Camera model: property tests and agreement with OpenCV."""
+
+import cv2
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from uavtrack.core.camera import CameraModel
+from uavtrack.rig import load_rig
+
+RIG = load_rig()
+CAMERAS = [c.model for c in (*RIG.cameras, RIG.onboard)]
+
+cam_index = st.integers(0, len(CAMERAS) - 1)
+fraction = st.floats(0.0, 1.0, allow_nan=False)
+
+
+def pixel(m: CameraModel, fu: float, fv: float) -> np.ndarray:
+    return np.array([[fu * (m.width - 1), fv * (m.height - 1)]])
+
+
+@settings(max_examples=300, deadline=None)
+@given(cam_index, fraction, fraction)
+def test_undistort_then_distort_is_identity_over_the_image(ci, fu, fv):
+    m = CAMERAS[ci]
+    uv = pixel(m, fu, fv)
+    back = m.normalized_to_pixels(m.pixels_to_normalized(uv))
+    assert np.abs(back - uv).max() < 1e-6
+
+
+@settings(max_examples=300, deadline=None)
+@given(cam_index, fraction, fraction, st.floats(0.3, 20.0))
+def test_rays_round_trip(ci, fu, fv, depth):
+    m = CAMERAS[ci]
+    uv = pixel(m, fu, fv)
+    ray = m.rays(uv)
+    assert abs(np.linalg.norm(ray) - 1) < 1e-12
+    assert np.abs(m.project(ray * depth) - uv).max() < 1e-6
+
+
+@settings(max_examples=200, deadline=None)
+@given(cam_index, st.floats(-0.6, 0.6), st.floats(-0.45, 0.45), st.floats(0.5, 30.0))
+def test_project_matches_cv2_projectPoints(ci, x, y, z):
+    m = CAMERAS[ci]
+    p = np.array([[x * z, y * z, z]])
+    ours = m.project(p)
+    theirs, _ = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), m.K, m.dist)
+    assert np.abs(ours - theirs.reshape(-1, 2)).max() < 1e-6
+
+
+@settings(max_examples=200, deadline=None)
+@given(cam_index, fraction, fraction)
+def test_undistort_matches_cv2_undistortPoints(ci, fu, fv):
+    m = CAMERAS[ci]
+    uv = pixel(m, fu, fv)
+    ours = m.undistort_pixels(uv)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+    # OpenCV 5 folds undistortPointsIter into undistortPoints(criteria=...); 4.x has both
+    undistort = getattr(cv2, "undistortPointsIter", None)
+    if undistort is not None:
+        theirs = undistort(uv.reshape(-1, 1, 2), m.K, m.dist, None, m.K, crit)
+    else:
+        theirs = cv2.undistortPoints(uv.reshape(-1, 1, 2), m.K, m.dist, R=None, P=m.K, criteria=crit)
+    theirs = theirs.reshape(-1, 2)
+    assert np.abs(ours - theirs).max() < 1e-6
+
+
+def test_behind_camera_is_nan_and_not_in_image():
+    m = CAMERAS[0]
+    uv = m.project(np.array([[0.0, 0.0, -1.0], [0.1, 0.0, 2.0]]))
+    assert np.isnan(uv[0]).all() and np.isfinite(uv[1]).all()
+    assert list(m.in_image(uv)) == [False, True]
+
+
+def test_normalized_grid_matches_pointwise_undistortion():
+    m = CAMERAS[0]
+    g = m.normalized_grid()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        u, v = int(rng.integers(0, m.width)), int(rng.integers(0, m.height))
+        assert np.abs(g[v, u] - m.pixels_to_normalized([[u, v]])[0]).max() < 1e-6

@@ -1,0 +1,244 @@
+"""MCAP adapter: a writer that always leaves a whole file under the final name, and a tolerant reader.
+
+Writer: zstd chunks of 1 MiB, chunk and data CRCs on, protobuf Foxglove schemas registered once
+per type, JSON channels with a JSON schema, raw channels (e.g. MAVLink bytes). It writes to
+``NAME.part`` and renames on :meth:`close`; :meth:`abort` removes the partial file.
+
+Reader: :func:`read_messages` validates CRCs and, when the file has no usable summary (a
+recorder that crashed), falls back to a forward scan that recovers every complete message
+(the default indexed reader yields none of them; see shared/FIELD-NOTES.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from google.protobuf.message import DecodeError, Message
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message as McapMessage, Schema
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from uavtrack import __version__
+from uavtrack.errors import LogError, UavtrackError
+
+
+class McapLogWriter:
+    """Write an MCAP log safely (``.part`` then rename). Times are integer nanoseconds."""
+
+    def __init__(self, path: str | Path, profile: str = ""):
+        self.path = Path(path)
+        self.part = self.path.with_name(self.path.name + ".part")
+        try:
+            if self.path.is_dir():
+                raise UavtrackError(f"{self.path}: is a directory, not an output file")
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.part, "wb")
+        except OSError as e:
+            raise UavtrackError(f"{self.path}: cannot write: {e.strerror or e}") from None
+        self._w = Writer(self._f, chunk_size=1024 * 1024, compression=CompressionType.ZSTD, enable_crcs=True,
+                         enable_data_crcs=True)
+        self._w.start(profile=profile, library=f"uavtrack {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._closed = False
+
+    # -- channels ---------------------------------------------------------------------------
+    def _schema_proto(self, msg_type: type[Message]) -> int:
+        name = msg_type.DESCRIPTOR.full_name
+        if name not in self._schemas:
+            fds = build_file_descriptor_set(msg_type)
+            self._schemas[name] = self._w.register_schema(name=name, encoding="protobuf",
+                                                          data=fds.SerializeToString())
+        return self._schemas[name]
+
+    def _schema_json(self, name: str, schema: dict[str, Any]) -> int:
+        key = "json:" + name
+        if key not in self._schemas:
+            self._schemas[key] = self._w.register_schema(name=name, encoding="jsonschema",
+                                                         data=json.dumps(schema).encode())
+        return self._schemas[key]
+
+    def _channel(self, topic: str, schema_id: int, encoding: str) -> int:
+        if topic not in self._channels:
+            self._channels[topic] = self._w.register_channel(topic=topic, message_encoding=encoding,
+                                                             schema_id=schema_id)
+        return self._channels[topic]
+
+    def _write(self, topic: str, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int | None) -> None:
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        self._w.add_message(channel_id=channel_id, log_time=int(log_time_ns), data=data,
+                            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                            sequence=seq)
+
+    # -- messages ---------------------------------------------------------------------------
+    def write_proto(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        cid = self._channel(topic, self._schema_proto(type(msg)), "protobuf")
+        self._write(topic, cid, msg.SerializeToString(), log_time_ns, publish_time_ns)
+
+    def write_json(self, topic: str, obj: Any, log_time_ns: int, schema_name: str, schema: dict[str, Any]) -> None:
+        cid = self._channel(topic, self._schema_json(schema_name, schema), "json")
+        self._write(topic, cid, json.dumps(obj, separators=(",", ":")).encode(), log_time_ns, None)
+
+    def write_raw(self, topic: str, data: bytes, log_time_ns: int, encoding: str) -> None:
+        """Schemaless channel (e.g. raw MAVLink 2 frames, ``encoding="mavlink2"``)."""
+        cid = self._channel(topic, 0, encoding)
+        self._write(topic, cid, data, log_time_ns, None)
+
+    def attach(self, name: str, data: bytes, media_type: str, log_time_ns: int = 0) -> None:
+        self._w.add_attachment(create_time=0, log_time=int(log_time_ns), name=name, media_type=media_type, data=data)
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
+
+    # -- lifetime ---------------------------------------------------------------------------
+    def close(self) -> Path:
+        """Finish the file (summary, index), fsync it and move it to its final name."""
+        if self._closed:
+            return self.path
+        self._closed = True
+        self._w.finish()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        os.replace(self.part, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial file; nothing is left under the final name."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._f.close()
+        finally:
+            self.part.unlink(missing_ok=True)
+
+    def __enter__(self) -> "McapLogWriter":
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LogMessage:
+    topic: str
+    schema_name: str
+    encoding: str
+    log_time_ns: int
+    data: bytes
+
+
+@dataclass
+class ReadReport:
+    """What a read recovered: message count, whether the file was complete, and the problem if not."""
+
+    messages: int = 0
+    complete: bool = True
+    problem: str = ""
+
+
+# A damaged file has been seen to raise mcap's own errors, struct.error, CRC ValueErrors, zstd/lz4
+# errors, OverflowError, protobuf DecodeError (FIELD-NOTES): they share no base class but Exception.
+_READ_ERRORS = (McapError, struct.error, ValueError, EOFError, OverflowError, DecodeError, MemoryError,
+                Exception)
+
+
+def _check_magic(path: Path) -> None:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except FileNotFoundError:
+        raise LogError(f"{path}: file not found") from None
+    except OSError as e:
+        raise LogError(f"{path}: cannot read: {e.strerror}") from None
+    if head != b"\x89MCAP0\r\n":
+        raise LogError(f"{path}: not an MCAP file (bad magic)")
+
+
+def read_messages(path: str | Path, topics: set[str] | None = None,
+                  report: ReadReport | None = None) -> Iterator[LogMessage]:
+    """Yield the messages of a log in file order, validating CRCs.
+
+    A truncated or damaged file yields every complete message before the damage; ``report``
+    (if given) says how far it got. A file that is not MCAP raises :class:`LogError`.
+    """
+    p = Path(path)
+    _check_magic(p)
+    rep = report if report is not None else ReadReport()
+    size = p.stat().st_size
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(p, "rb") as f:
+        reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
+                              record_size_limit=max(size, 1024))
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, McapMessage):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue
+                    if topics is not None and ch.topic not in topics:
+                        continue
+                    sc = schemas.get(ch.schema_id)
+                    rep.messages += 1
+                    yield LogMessage(ch.topic, sc.name if sc else "", ch.message_encoding, rec.log_time, rec.data)
+        except _READ_ERRORS as e:  # noqa: BLE001 - stop cleanly at the damage
+            rep.complete = False
+            rep.problem = f"{type(e).__name__}: {e}"[:200]
+
+
+def read_attachments(path: str | Path) -> dict[str, bytes]:
+    """Attachments by name (forward scan, so a truncated file still gives those before the cut)."""
+    p = Path(path)
+    _check_magic(p)
+    from mcap.records import Attachment
+
+    out: dict[str, bytes] = {}
+    with open(p, "rb") as f:
+        reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
+                              record_size_limit=max(p.stat().st_size, 1024))
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Attachment):
+                    out[rec.name] = rec.data
+        except _READ_ERRORS:  # noqa: BLE001
+            pass
+    return out
+
+
+def summary_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+    """{topic: (schema name, message count)} from the summary of a complete file."""
+    p = Path(path)
+    _check_magic(p)
+    with open(p, "rb") as f:
+        try:
+            s = make_reader(f).get_summary()
+        except _READ_ERRORS as e:  # noqa: BLE001
+            raise LogError(f"{p}: unreadable summary: {type(e).__name__}") from None
+    if s is None:
+        raise LogError(f"{p}: no summary (unfinished or truncated file)")
+    counts = s.statistics.channel_message_counts if s.statistics else {}
+    out = {}
+    for cid, ch in s.channels.items():
+        sc = s.schemas.get(ch.schema_id)
+        out[ch.topic] = (sc.name if sc else "", counts.get(cid, 0))
+    return out

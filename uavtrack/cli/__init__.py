@@ -1,0 +1,50 @@
+"""The ``uavtrack`` command line: one entry point, subcommands, one error handler.
+
+Subcommands from other installed packages (the simulator's ``sim`` group) are found through
+the ``uavtrack.commands`` entry-point group, so this package never imports ``sim``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib.metadata import entry_points
+from typing import Callable, Sequence
+
+from uavtrack import __version__
+from uavtrack.errors import UavtrackError
+
+Register = Callable[[argparse._SubParsersAction], None]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from uavtrack.cli import rig as rig_cmd
+
+    parser = argparse.ArgumentParser(prog="uavtrack", description="Multi-camera UAV tracking pipeline.")
+    parser.add_argument("--version", action="version", version=f"uavtrack {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    rig_cmd.register(sub)
+    for ep in sorted(entry_points(group="uavtrack.commands"), key=lambda e: e.name):
+        register: Register = ep.load()
+        register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; known errors become ``uavtrack: error: ...`` and exit code 1."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except UavtrackError as e:
+        print(f"uavtrack: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("uavtrack: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,5 @@
+import sys
+
+from uavtrack.cli import main
+
+sys.exit(main())

@@ -1,0 +1,257 @@
+"""Rig definitions: the cameras, the vehicle's markers, the landing pad (``rigs/*.toml``).
+
+``load_rig(path)`` validates everything and raises :class:`RigError` with one line naming
+the file, the key and the problem. ``rigs/README.md`` documents every key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.config import Table, load_toml
+from uavtrack.core.camera import CameraModel
+from uavtrack.errors import RigError
+from uavtrack.frames import invert_T, make_T
+
+Array = NDArray[np.float64]
+
+DEFAULT_RIG = Path(__file__).resolve().parent.parent / "rigs" / "lab.toml"
+
+
+@dataclass(frozen=True)
+class Colour:
+    """A marker colour: rendered albedo (RGB 0..255) and segmentation box in OpenCV HSV."""
+
+    name: str
+    rgb: Array  # (3,)
+    hsv_min: Array  # (3,) H in 0..179; hsv_min[0] > hsv_max[0] wraps through 0
+    hsv_max: Array  # (3,)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One camera: intrinsics plus its mounting.
+
+    For an external camera ``T_parent_cam`` is ``T_world_cam``; for the onboard camera it is
+    ``T_body_cam``.
+    """
+
+    name: str
+    model: CameraModel
+    T_parent_cam: Array  # (4, 4)
+    rate_hz: float
+    exposure_s: float
+    time_offset_s: float
+    noise_sigma: float
+    jpeg_quality: int
+
+    @property
+    def T_cam_parent(self) -> Array:
+        return invert_T(self.T_parent_cam)
+
+
+@dataclass(frozen=True)
+class Marker:
+    name: str
+    colour: str
+    p_body: Array  # (3,) marker centre in the body frame [m]
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    markers: tuple[Marker, ...]
+    marker_radius: float
+    body_radii: Array  # (3,) ellipsoid semi-axes in the body frame [m]
+    body_rgb: Array
+    rest_height: float
+    max_speed: float
+    max_accel: float
+    max_rate: float
+
+    @property
+    def marker_positions_body(self) -> Array:
+        """(M, 3) marker centres in the body frame."""
+        return np.array([m.p_body for m in self.markers])
+
+
+@dataclass(frozen=True)
+class Rig:
+    name: str
+    source: str
+    volume_min: Array
+    volume_max: Array
+    ambient: float
+    colours: dict[str, Colour]
+    cameras: tuple[Camera, ...]  # external, T_parent_cam = T_world_cam
+    onboard: Camera  # T_parent_cam = T_body_cam
+    vehicle: Vehicle
+    pad_position: Array  # (3,) world
+    pad_size: float
+    text: str = field(repr=False, default="")
+
+    def camera(self, name: str) -> Camera:
+        for c in (*self.cameras, self.onboard):
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+
+_CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "rate_hz", "exposure_s",
+                "time_offset_s", "noise_sigma", "jpeg_quality", "position", "rotation"}
+
+
+def _camera(t: Table) -> Camera:
+    t.check_unknown(_CAMERA_KEYS)
+    w = t.integer("width", min=16, max=8192)
+    h = t.integer("height", min=16, max=8192)
+    fx = t.number("fx", positive=True)
+    fy = t.number("fy", positive=True)
+    cx = t.number("cx", min=0, max=w)
+    cy = t.number("cy", min=0, max=h)
+    dist = t.array("distortion", (5,))
+    model = CameraModel.from_params(w, h, fx, fy, cx, cy, dist)
+    # the distortion must stay invertible over the image: monotone radial mapping to the corner
+    r_corner = np.hypot(max(cx, w - cx) / fx, max(cy, h - cy) / fy)
+    r = np.linspace(0, r_corner * 1.05, 200)
+    k1, k2, _, _, k3 = dist
+    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
+    if np.any(np.diff(rd) <= 0):
+        raise t.fail("distortion", "radial distortion folds over inside the image (not invertible)")
+    rate = t.number("rate_hz", 30.0, positive=True)
+    exposure = t.number("exposure_s", 0.004, positive=True)
+    if exposure >= 1.0 / rate:
+        raise t.fail("exposure_s", f"must be shorter than the frame period 1/rate_hz = {1 / rate:.4g} s")
+    return Camera(
+        name=t.string("name"),
+        model=model,
+        T_parent_cam=make_T(t.rotation("rotation"), t.array("position", (3,))),
+        rate_hz=rate,
+        exposure_s=exposure,
+        time_offset_s=t.number("time_offset_s", 0.0, min=-1.0, max=1.0),
+        noise_sigma=t.number("noise_sigma", 2.0, min=0.0, max=50.0),
+        jpeg_quality=t.integer("jpeg_quality", 90, min=10, max=100),
+    )
+
+
+def parse_rig(data: dict, source: str, text: str = "") -> Rig:
+    """Validate a parsed rig table (see ``rigs/README.md``)."""
+    root = Table(data, source, "", RigError)
+    root.check_unknown({"name", "volume", "lighting", "colours", "vehicle", "pad", "cameras", "onboard"})
+    vol = root.table("volume")
+    vmin, vmax = vol.array("min", (3,)), vol.array("max", (3,))
+    if np.any(vmax <= vmin):
+        raise vol.fail("max", "must exceed volume.min on every axis")
+    light = root.table("lighting", {})
+    ambient = light.number("ambient", 0.6, min=0.0, max=1.0)
+
+    colours: dict[str, Colour] = {}
+    ctab = root.table("colours")
+    if not ctab.data:
+        raise root.fail("colours", "needs at least one colour")
+    for cname in ctab.data:
+        c = ctab.table(cname)
+        c.check_unknown({"rgb", "hsv_min", "hsv_max"})
+        rgb = c.array("rgb", (3,))
+        lo, hi = c.array("hsv_min", (3,)), c.array("hsv_max", (3,))
+        if np.any(rgb < 0) or np.any(rgb > 255):
+            raise c.fail("rgb", "components must be in 0..255")
+        for k, a in (("hsv_min", lo), ("hsv_max", hi)):
+            if not (0 <= a[0] <= 179 and np.all((a[1:] >= 0) & (a[1:] <= 255))):
+                raise c.fail(k, "must be OpenCV HSV: H in 0..179, S and V in 0..255")
+        if np.any(lo[1:] > hi[1:]):
+            raise c.fail("hsv_min", "S and V minimum exceed hsv_max")
+        colours[cname] = Colour(cname, rgb, lo, hi)
+
+    vt = root.table("vehicle")
+    vt.check_unknown({"marker_radius", "body_radii", "body_rgb", "rest_height", "max_speed", "max_accel",
+                      "max_rate", "markers"})
+    markers = []
+    for mt in vt.tables("markers", min_count=3):
+        mt.check_unknown({"name", "colour", "position"})
+        col = mt.string("colour")
+        if col not in colours:
+            raise mt.fail("colour", f"unknown colour {col!r} (defined: {', '.join(colours)})")
+        markers.append(Marker(mt.string("name"), col, mt.array("position", (3,))))
+    names = [m.name for m in markers]
+    if len(set(names)) != len(names):
+        raise vt.fail("markers", "marker names must be unique")
+    P = np.array([m.p_body for m in markers])
+    if np.linalg.matrix_rank(P - P.mean(0), tol=1e-3) < 2:
+        raise vt.fail("markers", "marker positions are collinear: yaw would be unobservable")
+    vehicle = Vehicle(
+        markers=tuple(markers),
+        marker_radius=vt.number("marker_radius", positive=True, max=0.5),
+        body_radii=vt.array("body_radii", (3,)),
+        body_rgb=vt.array("body_rgb", (3,), default=[45, 45, 50]),
+        rest_height=vt.number("rest_height", 0.1, min=0.0, max=2.0),
+        max_speed=vt.number("max_speed", 4.0, positive=True),
+        max_accel=vt.number("max_accel", 15.0, positive=True),
+        max_rate=vt.number("max_rate", 6.0, positive=True),
+    )
+    if np.any(vehicle.body_radii <= 0):
+        raise vt.fail("body_radii", "must be > 0")
+
+    cams = [_camera(c) for c in root.tables("cameras", min_count=2)]
+    onboard = _camera(root.table("onboard"))
+    all_names = [c.name for c in cams] + [onboard.name]
+    if len(set(all_names)) != len(all_names):
+        raise root.fail("cameras", "camera names must be unique")
+    pad = root.table("pad")
+    pad.check_unknown({"position", "size"})
+    return Rig(
+        name=root.string("name"),
+        source=source,
+        volume_min=vmin,
+        volume_max=vmax,
+        ambient=ambient,
+        colours=colours,
+        cameras=tuple(cams),
+        onboard=onboard,
+        vehicle=vehicle,
+        pad_position=pad.array("position", (3,)),
+        pad_size=pad.number("size", positive=True),
+        text=text,
+    )
+
+
+def load_rig(path: str | Path | None = None) -> Rig:
+    """Load and validate a rig file (default ``rigs/lab.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_RIG
+    data = load_toml(p, RigError)
+    return parse_rig(data, str(p), p.read_text(encoding="utf-8"))
+
+
+def rig_from_text(text: str, source: str = "<embedded rig>") -> Rig:
+    """Parse a rig from its TOML text (as embedded in a log)."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise RigError(f"{source}: not valid TOML: {e}") from None
+    return parse_rig(data, source, text)
+
+
+def coverage(rig: Rig, step: float = 0.2, margin_px: float = 5.0) -> dict[str, float]:
+    """Fraction of the flight volume seen by >= 1, >= 2 and all external cameras.
+
+    A grid point counts as seen by a camera when it is in front of it and projects at least
+    ``margin_px`` inside the image. Returns ``{"ge1": f, "ge2": f, "all": f, "points": n}``.
+    """
+    axes = [np.arange(lo + step / 2, hi, step) for lo, hi in zip(rig.volume_min, rig.volume_max)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    seen = np.zeros((len(rig.cameras), len(g)), dtype=bool)
+    for i, cam in enumerate(rig.cameras):
+        uv = cam.model.project_world(cam.T_cam_parent, g)
+        seen[i] = cam.model.in_image(uv, margin_px)
+    n = seen.sum(0)
+    return {
+        "ge1": float(np.mean(n >= 1)),
+        "ge2": float(np.mean(n >= 2)),
+        "all": float(np.mean(n == len(rig.cameras))),
+        "points": int(len(g)),
+    }
