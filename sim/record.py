@@ -33,6 +33,8 @@ from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 IMU_RATE_HZ = 200.0
 BLOCK_S = 1.0
 SUB_EXPOSURES_BLUR = 5
+JPEG_SAMPLING = {"444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "422": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
+                 "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
 
 IMU_SCHEMA = {
     "type": "object",
@@ -125,7 +127,8 @@ def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list
     else:
         img, mt = w.external[ci].render(poses, gain, sc.blinded(cam.name, t), rng, scale)
         truth = [(m.name, round(x.visible_fraction, 4), x.in_frame) for m, x in zip(rig.vehicle.markers, mt)]
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality])
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_SAMPLING[cam.jpeg_sampling]])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return ci, k, t_ns, buf.tobytes(), truth

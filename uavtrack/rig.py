@@ -48,6 +48,7 @@ class Camera:
     time_offset_s: float
     noise_sigma: float
     jpeg_quality: int
+    jpeg_sampling: str  # "444" or "420" (chroma subsampling of the recorded JPEG)
 
     @property
     def T_cam_parent(self) -> Array:
@@ -101,7 +102,7 @@ class Rig:
 
 
 _CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "rate_hz", "exposure_s",
-                "time_offset_s", "noise_sigma", "jpeg_quality", "position", "rotation"}
+                "time_offset_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation"}
 
 
 def _camera(t: Table) -> Camera:
@@ -134,7 +135,15 @@ def _camera(t: Table) -> Camera:
         time_offset_s=t.number("time_offset_s", 0.0, min=-1.0, max=1.0),
         noise_sigma=t.number("noise_sigma", 2.0, min=0.0, max=50.0),
         jpeg_quality=t.integer("jpeg_quality", 90, min=10, max=100),
+        jpeg_sampling=_choice(t, "jpeg_sampling", ("444", "422", "420"), "444"),
     )
+
+
+def _choice(t: Table, key: str, options: tuple[str, ...], default: str) -> str:
+    v = t.string(key, default)
+    if v not in options:
+        raise t.fail(key, f"must be one of {', '.join(options)}, got {v!r}")
+    return v
 
 
 def parse_rig(data: dict, source: str, text: str = "") -> Rig:

@@ -1,0 +1,37 @@
+"""Shared fixtures: short recordings made once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sim.record import record
+from sim.scenarios import load_scenario
+from uavtrack.rig import load_rig
+
+
+def _record(tmp_path_factory: pytest.TempPathFactory, name: str, duration: float, seed: int = 1) -> Path:
+    out = tmp_path_factory.mktemp("logs") / f"{name}_{seed}.mcap"
+    record(load_scenario(name, duration=duration), load_rig(), seed, out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def cruise_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """4 s of the cruise scenario, seed 1."""
+    return _record(tmp_path_factory, "cruise", 4.0)
+
+
+@pytest.fixture(scope="session")
+def record_log(tmp_path_factory: pytest.TempPathFactory):
+    """Factory: record(name, duration, seed) -> path, cached per session."""
+    cache: dict[tuple, Path] = {}
+
+    def make(name: str, duration: float, seed: int = 1) -> Path:
+        key = (name, duration, seed)
+        if key not in cache:
+            cache[key] = _record(tmp_path_factory, name, duration, seed)
+        return cache[key]
+
+    return make

@@ -1,0 +1,151 @@
+"""Colour-blob detection with sub-pixel, coverage-weighted centroids.
+
+Segmentation: per marker colour, a box in OpenCV HSV (from the rig file; the V floor is low and
+S is a ratio, so it tolerates exposure changes), then connected components with area and shape
+filters.
+
+Centroid: image moments over the blob and a one-pixel fringe, weighted per pixel by the
+*coverage* alpha of the marker estimated from the pixel's colour. Each pixel is modelled as
+``p = a_s * albedo + (1 - alpha) * b`` (b: local background, median of a ring around the blob),
+so ``d = p - b = a_s * albedo - alpha * b`` is linear in (a_s, alpha) and solved by least squares
+with a 2x3 pseudo-inverse. ``a_s = alpha * shade * gain`` absorbs shading and exposure, so the
+weights are free of the bias that brightness weighting has on a shaded sphere (brighter on top);
+the moments are otherwise the classic intensity-weighted ones (Chiorboli & Vecchi, "Comments on
+'Design of fiducials for accurate registration using machine vision'", IEEE PAMI 1993).
+The centroid covariance is propagated from the per-pixel alpha noise.
+
+Everything here takes arrays and returns arrays; the only OpenCV calls are colour conversion,
+``inRange`` and connected components (image primitives, no I/O).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ColourSpec:
+    name: str
+    albedo_bgr: Array  # (3,)
+    hsv_min: Array  # (3,)
+    hsv_max: Array  # (3,)
+
+
+@dataclass(frozen=True)
+class Blob:
+    """One detected blob in distorted pixel coordinates (pixel centres at integers)."""
+
+    colour: str
+    uv: Array  # (2,) centroid [px]
+    cov: Array  # (2, 2) centroid covariance [px^2]
+    area: float  # sum of coverage weights [px]
+    n_pixels: int  # pixels in the segmentation mask
+    radius: float  # equivalent radius sqrt(area / pi) [px]
+
+
+def colour_mask(hsv: NDArray[np.uint8], c: ColourSpec) -> NDArray[np.uint8]:
+    """Binary mask (H, W) of pixels inside the colour's HSV box (hue wraps when min > max)."""
+    lo, hi = c.hsv_min.astype(np.uint8), c.hsv_max.astype(np.uint8)
+    if lo[0] <= hi[0]:
+        return cv2.inRange(hsv, lo, hi)
+    a = cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]], np.uint8))
+    b = cv2.inRange(hsv, np.array([0, lo[1], lo[2]], np.uint8), hi)
+    return cv2.bitwise_or(a, b)
+
+
+def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
+                     shade_range: tuple[float, float] = (0.2, 2.5)) -> tuple[NDArray, float]:
+    """Per-pixel coverage alpha (h, w) of a marker over a background, and the alpha noise
+    per unit pixel noise (for the covariance). Pixels whose implied shade a_s / alpha is
+    implausible (dark grey body, other colours) get weight 0."""
+    A = np.column_stack([albedo_bgr, -bg_bgr])  # (3, 2): d = A @ [a_s, alpha]
+    pinv = np.linalg.pinv(A)  # (2, 3)
+    d = patch_bgr.astype(np.float64) - bg_bgr
+    sol = d @ pinv.T  # (h, w, 2)
+    a_s, alpha = sol[..., 0], sol[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shade = a_s / alpha
+    bad = (alpha > 0.15) & ~((shade >= shade_range[0]) & (shade <= shade_range[1]))
+    w = np.clip(alpha, 0.0, 1.0)
+    w[bad] = 0.0
+    return w, float(np.linalg.norm(pinv[1]))
+
+
+def _ring_median(img: NDArray, x0: int, y0: int, x1: int, y1: int, pad: int) -> Array:
+    H, W = img.shape[:2]
+    X0, Y0, X1, Y1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, W), min(y1 + pad, H)
+    outer = img[Y0:Y1, X0:X1].reshape(-1, img.shape[2]) if img.ndim == 3 else img[Y0:Y1, X0:X1].reshape(-1, 1)
+    m = np.ones((Y1 - Y0, X1 - X0), bool)
+    m[max(y0 - Y0, 0):y1 - Y0, max(x0 - X0, 0):x1 - X0] = False
+    ring = outer[m.ravel()]
+    return np.median(ring, axis=0) if len(ring) else np.median(outer, axis=0)
+
+
+def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
+                    colour: ColourSpec, noise_sigma: float = 2.0) -> Blob | None:
+    """Coverage-weighted centroid of one blob.
+
+    ``mask_local`` (h, w) marks the blob's segmented pixels in the box starting at (X0, Y0), which
+    should extend one pixel beyond the blob on every side (for the anti-aliased fringe).
+    """
+    h, w_ = mask_local.shape
+    X1, Y1 = X0 + w_, Y0 + h
+    bg = _ring_median(img_bgr, X0, Y0, X1, Y1, 3).astype(np.float64)
+    patch = img_bgr[Y0:Y1, X0:X1]
+    support = cv2.dilate(mask_local.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    w, k = coverage_weights(patch, colour.albedo_bgr, bg)
+    w = np.where(support, w, 0.0)
+    s = float(w.sum())
+    if s < 0.5:
+        return None
+    ys, xs = np.mgrid[Y0:Y1, X0:X1]
+    u = float((w * xs).sum() / s)
+    v = float((w * ys).sum() / s)
+    # covariance: alpha noise sigma_a = k * noise_sigma per pixel, independent pixels
+    sa2 = (k * noise_sigma) ** 2
+    inside = support & (w > 0)
+    dx, dy = (xs - u)[inside], (ys - v)[inside]
+    cov = sa2 / s**2 * np.array([[dx @ dx, dx @ dy], [dx @ dy, dy @ dy]])
+    cov += np.eye(2) * 0.05**2  # floor for JPEG and model error
+    return Blob(colour.name, np.array([u, v]), cov, s, int(mask_local.sum()), float(np.sqrt(s / np.pi)))
+
+
+def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
+                 min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
+                 noise_sigma: float = 2.0) -> list[Blob]:
+    """All blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)).
+
+    Shape filter: mask area in [min_area, max_area] px, fill ratio area / bbox area >= min_fill,
+    bbox aspect <= max_aspect (a sphere images as a near-circle; tape and cables do not).
+    """
+    H, W = img_bgr.shape[:2]
+    if roi is None:
+        ox, oy, sub = 0, 0, img_bgr
+    else:
+        x0, y0, x1, y1 = max(roi[0], 0), max(roi[1], 0), min(roi[2], W), min(roi[3], H)
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            return []
+        ox, oy, sub = x0, y0, img_bgr[y0:y1, x0:x1]
+    hsv = cv2.cvtColor(sub, cv2.COLOR_BGR2HSV)
+    blobs: list[Blob] = []
+    for c in colours:
+        mask = colour_mask(hsv, c)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        for i in range(1, n):
+            bx, by, bw, bh, area = stats[i]
+            if area < min_area or area > max_area:
+                continue
+            if area / float(bw * bh) < min_fill or max(bw, bh) / max(min(bw, bh), 1) > max_aspect:
+                continue
+            X0, Y0 = max(bx - 1, 0), max(by - 1, 0)
+            X1, Y1 = min(bx + bw + 1, sub.shape[1]), min(by + bh + 1, sub.shape[0])
+            b = refine_centroid(sub, labels[Y0:Y1, X0:X1] == i, X0, Y0, c, noise_sigma)
+            if b is not None:
+                blobs.append(Blob(b.colour, b.uv + (ox, oy), b.cov, b.area, b.n_pixels, b.radius))
+    return blobs
