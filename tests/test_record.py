@@ -105,7 +105,7 @@ def _rerecord(name, duration, seed):
 
 
 def test_blinded_camera_is_dark_and_marker_truth_says_so(record_log):
-    log = record_log("occlusion", 9.0)
+    log = record_log("occlusion", 11.5)
     vis = load_marker_truth(log)
     dark = [im for im in iter_images(log, {"ext2"}) if im.t_ns >= 8.2e9]
     assert dark

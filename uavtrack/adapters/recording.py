@@ -104,3 +104,18 @@ def load_marker_truth(path: str | Path) -> dict[tuple[str, int], list[dict]]:
             j = json.loads(m.data)
             out[(j["camera"], int(j["timestamp_ns"]))] = j["markers"]
     return out
+
+
+def iter_frame_sets(path: str | Path, cameras: set[str], report: ReadReport | None = None
+                    ) -> Iterator[tuple[int, dict[str, bytes]]]:
+    """Group the images of synchronised cameras by exposure time: yields (t_ns, {camera: jpeg})."""
+    t_cur: int | None = None
+    cur: dict[str, bytes] = {}
+    for im in iter_images(path, cameras, report):
+        if t_cur is not None and im.t_ns != t_cur:
+            yield t_cur, cur
+            cur = {}
+        t_cur = im.t_ns
+        cur[im.camera] = im.jpeg
+    if t_cur is not None:
+        yield t_cur, cur

@@ -124,6 +124,14 @@ class CameraModel:
         xy = self.pixels_to_normalized(uv)
         return np.column_stack([self.fx * xy[:, 0] + self.cx, self.fy * xy[:, 1] + self.cy])
 
+    def normalized_cov(self, xy: ArrayLike, cov_px: ArrayLike) -> Array:
+        """Map pixel covariances (N, 2, 2) of observations at undistorted normalised points (N, 2)
+        to normalised coordinates, through the inverse of d(pixels)/d(normalised)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        J = self._distort_jacobian(xy) * np.array([self.fx, self.fy])[None, :, None]  # d(uv)/d(xy)
+        A = np.linalg.inv(J)
+        return np.einsum("nab,nbc,ndc->nad", A, np.asarray(cov_px, float).reshape(-1, 2, 2), A)
+
     def project(self, p_cam: ArrayLike) -> Array:
         """Project points in the camera frame (N, 3) to distorted pixels (N, 2).
 

@@ -64,11 +64,15 @@ def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     """Per-pixel coverage alpha (h, w) of a marker over a background, and the alpha noise
     per unit pixel noise (for the covariance). Pixels whose implied shade a_s / alpha is
     implausible (dark grey body, other colours) get weight 0."""
-    A = np.column_stack([albedo_bgr, -bg_bgr])  # (3, 2): d = A @ [a_s, alpha]
-    pinv = np.linalg.pinv(A)  # (2, 3)
+    a, b = albedo_bgr, -bg_bgr  # d = a_s * a + alpha * b
+    aa, ab, bb = a @ a, a @ b, b @ b
+    det = aa * bb - ab * ab
+    if det <= 1e-9 * aa * bb:  # background colour parallel to the marker's: no coverage signal
+        return np.zeros(patch_bgr.shape[:2]), np.inf
+    pinv = np.array([bb * a - ab * b, aa * b - ab * a]) / det  # (2, 3) = (A^T A)^-1 A^T
     d = patch_bgr.astype(np.float64) - bg_bgr
-    sol = d @ pinv.T  # (h, w, 2)
-    a_s, alpha = sol[..., 0], sol[..., 1]
+    a_s = d @ pinv[0]
+    alpha = d @ pinv[1]
     with np.errstate(divide="ignore", invalid="ignore"):
         shade = a_s / alpha
     bad = (alpha > 0.15) & ~((shade >= shade_range[0]) & (shade <= shade_range[1]))
@@ -77,43 +81,55 @@ def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     return w, float(np.linalg.norm(pinv[1]))
 
 
-def _ring_median(img: NDArray, x0: int, y0: int, x1: int, y1: int, pad: int) -> Array:
-    H, W = img.shape[:2]
-    X0, Y0, X1, Y1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, W), min(y1 + pad, H)
-    outer = img[Y0:Y1, X0:X1].reshape(-1, img.shape[2]) if img.ndim == 3 else img[Y0:Y1, X0:X1].reshape(-1, 1)
-    m = np.ones((Y1 - Y0, X1 - X0), bool)
-    m[max(y0 - Y0, 0):y1 - Y0, max(x0 - X0, 0):x1 - X0] = False
-    ring = outer[m.ravel()]
-    return np.median(ring, axis=0) if len(ring) else np.median(outer, axis=0)
-
-
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
-                    colour: ColourSpec, noise_sigma: float = 2.0) -> Blob | None:
+                    colour: ColourSpec, noise_sigma: float = 2.0, ring: int = 3) -> Blob | None:
     """Coverage-weighted centroid of one blob.
 
     ``mask_local`` (h, w) marks the blob's segmented pixels in the box starting at (X0, Y0), which
-    should extend one pixel beyond the blob on every side (for the anti-aliased fringe).
+    should extend one pixel beyond the blob on every side (for the anti-aliased fringe). The
+    background is the median of a ``ring``-pixel frame around that box.
     """
+    H, W = img_bgr.shape[:2]
     h, w_ = mask_local.shape
     X1, Y1 = X0 + w_, Y0 + h
-    bg = _ring_median(img_bgr, X0, Y0, X1, Y1, 3).astype(np.float64)
-    patch = img_bgr[Y0:Y1, X0:X1]
-    support = cv2.dilate(mask_local.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    w, k = coverage_weights(patch, colour.albedo_bgr, bg)
-    w = np.where(support, w, 0.0)
-    s = float(w.sum())
-    if s < 0.5:
+    oX0, oY0, oX1, oY1 = max(X0 - ring, 0), max(Y0 - ring, 0), min(X1 + ring, W), min(Y1 + ring, H)
+    outer = img_bgr[oY0:oY1, oX0:oX1]
+    iy0, ix0 = Y0 - oY0, X0 - oX0
+    parts = [outer[:iy0].reshape(-1, 3), outer[iy0 + h:].reshape(-1, 3),
+             outer[iy0:iy0 + h, :ix0].reshape(-1, 3), outer[iy0:iy0 + h, ix0 + w_:].reshape(-1, 3)]
+    ring_px = np.concatenate(parts)
+    if len(ring_px) < 4:
         return None
-    ys, xs = np.mgrid[Y0:Y1, X0:X1]
-    u = float((w * xs).sum() / s)
-    v = float((w * ys).sum() / s)
-    # covariance: alpha noise sigma_a = k * noise_sigma per pixel, independent pixels
+    bg = np.median(ring_px, axis=0).astype(np.float64)
+    patch = outer[iy0:iy0 + h, ix0:ix0 + w_]
+    support = cv2.dilate(mask_local.view(np.uint8), _K3) > 0
+    w, k = coverage_weights(patch, colour.albedo_bgr, bg)
+    w *= support
+    s = float(w.sum())
+    if s < 0.5 or not np.isfinite(k):
+        return None
+    xs = np.arange(X0, X1, dtype=np.float64)
+    ys = np.arange(Y0, Y1, dtype=np.float64)
+    wx, wy = w.sum(0), w.sum(1)
+    u = float(wx @ xs) / s
+    v = float(wy @ ys) / s
+    # covariance: alpha noise sigma_a = k * noise_sigma per pixel, independent pixels in the support
     sa2 = (k * noise_sigma) ** 2
-    inside = support & (w > 0)
-    dx, dy = (xs - u)[inside], (ys - v)[inside]
-    cov = sa2 / s**2 * np.array([[dx @ dx, dx @ dy], [dx @ dy, dy @ dy]])
-    cov += np.eye(2) * 0.05**2  # floor for JPEG and model error
+    m = (w > 0).astype(np.float64)
+    dx, dy = xs - u, ys - v
+    cxx = float(m.sum(0) @ dx**2)
+    cyy = float(m.sum(1) @ dy**2)
+    cxy = float(dy @ m @ dx)
+    cov = sa2 / s**2 * np.array([[cxx, cxy], [cxy, cyy]])
+    cov += np.eye(2) * CENTROID_FLOOR_PX**2
     return Blob(colour.name, np.array([u, v]), cov, s, int(mask_local.sum()), float(np.sqrt(s / np.pi)))
+
+
+_K3 = np.ones((3, 3), np.uint8)
+# Error the alpha-noise model does not see (JPEG, background structure under the fringe, lens):
+# the measured centroid error on the default rig is 0.06-0.07 px per axis RMS for whole markers
+# (benchmarks/rig_tracking.py, centroid_noise_px_per_axis); the floor is set a little above it.
+CENTROID_FLOOR_PX = 0.09
 
 
 def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,

@@ -1,0 +1,185 @@
+"""Benchmark: external trinocular tracking on recorded scenarios, against the truth and the CRLB.
+
+For each scenario (recorded with the default rig and seed, cached under benchmarks/out/):
+position RMSE, roll/pitch/yaw RMSE, availability on frames where >= 2 cameras see >= 3 markers,
+the Cramer-Rao lower bound on position for the observations of each frame with the measured
+centroid noise, per-scenario specials (occlusion: while blind and PnP-only; distractors: worst
+error; fov_exit: re-acquisition delay; lighting: availability), and per-frame-set time of the
+stage with ROI tracking and with full-frame search, decoding timed separately. JSON out.
+
+    python benchmarks/rig_tracking.py [--scenarios hover,cruise,...] [--duration 30] [--seed 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from sim.record import record
+from sim.scenarios import load_scenario
+from uavtrack.adapters.mcaplog import read_attachments
+from uavtrack.adapters.opencv import decode_jpeg
+from uavtrack.adapters.recording import iter_frame_sets, load_marker_truth, load_rig_from_log, load_truth
+from uavtrack.core.detect import ColourSpec, detect_blobs
+from uavtrack.core.metrics import pose_errors, summary
+from uavtrack.core.rigidfit import Observation, fisher_information
+from uavtrack.frames import transform_points
+from uavtrack.rig import load_rig
+from uavtrack.tracking import RigTracker
+
+OUT = Path(__file__).resolve().parent / "out"
+ALL = ["hover", "cruise", "landing", "occlusion", "distractors", "fov_exit", "lighting"]
+
+
+def ensure_log(name: str, duration: float | None, seed: int) -> Path:
+    OUT.mkdir(exist_ok=True)
+    p = OUT / f"{name}_{duration or 'full'}_{seed}.mcap"
+    if not p.exists():
+        record(load_scenario(name, duration=duration), load_rig(), seed, p, progress=False)
+    return p
+
+
+def run_tracker(log: Path, roi: bool):
+    rig = load_rig_from_log(log)
+    tr = RigTracker(rig, roi_tracking=roi)
+    names = {c.name for c in rig.cameras}
+    out, decode_ms = [], []
+    for t, imgs in iter_frame_sets(log, names):
+        t0 = time.perf_counter()
+        dec = {k: decode_jpeg(v) for k, v in imgs.items()}
+        decode_ms.append((time.perf_counter() - t0) * 1e3)
+        out.append(tr.process(t, dec))
+    return rig, out, decode_ms, tr.counts
+
+
+def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
+    """Measured per-axis RMS [px] of blob centroids vs projected truth (visible, unoccluded markers)."""
+    cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
+    errs = []
+    for k, (t, imgs) in enumerate(iter_frame_sets(log, {c.name for c in rig.cameras})):
+        if k % step:
+            continue
+        T = truth.T_world_body[truth.index_at(t)]
+        for name, jpeg in imgs.items():
+            cam = rig.camera(name)
+            img = decode_jpeg(jpeg)
+            uv = cam.model.project_world(cam.T_cam_parent, transform_points(T, rig.vehicle.marker_positions_body))
+            for i, mk in enumerate(rig.vehicle.markers):
+                info = vis.get((name, t), [{}] * len(rig.vehicle.markers))[i]
+                if info.get("visible_fraction", 0) < 0.999 or not info.get("in_frame"):
+                    continue
+                x, y = np.round(uv[i]).astype(int)
+                bl = detect_blobs(img, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13))
+                if bl:
+                    errs.append(min((b.uv - uv[i] for b in bl), key=np.linalg.norm))
+    e = np.array(errs)
+    return float(np.sqrt(np.mean(e**2))) if len(e) else float("nan")
+
+
+def crlb_position(rig, T: np.ndarray, seen: dict[str, list[int]], sigma_px: float) -> float:
+    """sqrt(trace) of the position block of the inverse Fisher information for these views."""
+    obs = []
+    for name, idx in seen.items():
+        if not idx:
+            continue
+        cam = rig.camera(name)
+        pw = transform_points(T, rig.vehicle.marker_positions_body[idx])
+        pc = transform_points(cam.T_cam_parent, pw)
+        xy = pc[:, :2] / pc[:, 2:3]
+        cov = cam.model.normalized_cov(xy, np.tile(np.eye(2) * sigma_px**2, (len(idx), 1, 1)))
+        obs.append(Observation(cam.T_cam_parent, np.array(idx), xy, cov))
+    try:
+        C = np.linalg.inv(fisher_information(T, rig.vehicle.marker_positions_body, obs))
+    except np.linalg.LinAlgError:
+        return float("nan")
+    return float(np.sqrt(np.trace(C[3:, 3:])))
+
+
+def evaluate(name: str, duration: float | None, seed: int, timing: bool) -> dict:
+    log = ensure_log(name, duration, seed)
+    rig, ests, decode_ms, counts = run_tracker(log, roi=True)
+    truth = load_truth(log)
+    vis = load_marker_truth(log)
+    sc = tomllib.loads(read_attachments(log)["scenario.toml"].decode())
+    blind = [(e["t0"], e["t1"]) for e in sc.get("events", []) if e.get("type") == "blind"]
+    sigma = centroid_noise(log, rig, truth, vis)
+    nm = len(rig.vehicle.markers)
+    rows = []
+    for e in ests:
+        seen = {c.name: [i for i, m in enumerate(vis.get((c.name, e.t_ns), [])) if m["visible_fraction"] > 0.5
+                         and m["in_frame"]] for c in rig.cameras}
+        n_cams3 = sum(1 for v in seen.values() if len(v) >= 3)
+        trackable = n_cams3 >= 2 or sum(len(v) >= 2 for v in seen.values()) >= 2
+        T_true = truth.T_world_body[truth.index_at(e.t_ns)]
+        rows.append((e, T_true, seen, n_cams3, trackable))
+    valid = [r for r in rows if r[0].valid]
+    errs = pose_errors(np.array([r[0].T_world_body for r in valid]), np.array([r[1] for r in valid])) if valid \
+        else {"pos": np.zeros((0, 3)), "rpy": np.zeros((0, 3)), "angle": np.zeros(0)}
+    res = {"scenario": name, "log": log.name, "frame_sets": len(rows), "centroid_noise_px_per_axis": sigma / np.sqrt(2),
+           "centroid_noise_px_rms": sigma, **summary(errs)}
+    eligible = [r for r in rows if r[3] >= 2]
+    res["availability_2cams_3markers"] = float(np.mean([r[0].valid for r in eligible])) if eligible else float("nan")
+    res["availability_all"] = float(np.mean([r[0].valid for r in rows]))
+    cr = [crlb_position(rig, r[1], {k: v for k, v in r[2].items() if k in r[0].diag.get("cameras_used", [])},
+                        sigma / np.sqrt(2)) for r in valid[::3] if r[0].mode == "6dof"]
+    cr = np.array([c for c in cr if np.isfinite(c)])
+    if len(cr):
+        res["crlb_pos_rms_m"] = float(np.sqrt(np.mean(cr**2)))
+        res["rmse_over_crlb"] = res["pos_rmse_m"] / res["crlb_pos_rms_m"]
+    res["modes"] = {m: sum(1 for r in rows if r[0].mode == m) for m in {r[0].mode for r in rows}}
+    res["counts"] = dict(counts)
+    # specials
+    if blind:
+        def in_blind(t):
+            return any(a <= t * 1e-9 <= b for a, b in blind)
+        sel = [i for i, r in enumerate(valid) if in_blind(r[0].t_ns)]
+        res["while_blind"] = summary({k: v[sel] for k, v in errs.items()})
+        sel = [i for i, r in enumerate(valid) if r[0].mode == "pnp"]
+        res["pnp_only"] = summary({k: v[sel] for k, v in errs.items()})
+    res["outputs_over_5cm"] = int(np.sum(np.linalg.norm(errs["pos"], axis=1) > 0.05))
+    # re-acquisition: from a frame that becomes trackable after >= 0.3 s not trackable, to the first valid pose
+    delays, gap_start = [], None
+    for r in rows:
+        if not r[4]:
+            gap_start = gap_start or r[0].t_ns
+            continue
+        if gap_start is not None:
+            t_back = r[0].t_ns
+            if (t_back - gap_start) * 1e-9 >= 0.3:
+                later = [x[0].t_ns for x in rows if x[0].t_ns >= t_back and x[0].valid]
+                delays.append(((later[0] - t_back) * 1e-9) if later else float("inf"))
+            gap_start = None
+    if delays:
+        res["reacquire_delay_max_s"] = float(max(delays))
+        res["reacquisitions"] = len(delays)
+    ms = np.array([e.diag.get("ms", np.nan) for e in ests])
+    res["stage_ms_roi_median"] = float(np.nanmedian(ms))
+    res["stage_ms_roi_p99"] = float(np.nanpercentile(ms, 99))
+    res["decode_ms_per_frame_set_median"] = float(np.median(decode_ms))
+    if timing:
+        _, full, _, _ = run_tracker(log, roi=False)
+        msf = np.array([e.diag.get("ms", np.nan) for e in full])
+        res["stage_ms_full_median"] = float(np.nanmedian(msf))
+        res["stage_ms_full_p99"] = float(np.nanpercentile(msf, 99))
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", default=",".join(ALL))
+    ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    results = [evaluate(n, args.duration, args.seed, timing=(n == "cruise")) for n in args.scenarios.split(",")]
+    print(json.dumps(results, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""The rig-tracking stage on simulator recordings: accuracy against the truth, robustness to bad frames."""
+
+import numpy as np
+import pytest
+
+from uavtrack.adapters.opencv import decode_jpeg
+from uavtrack.adapters.recording import iter_frame_sets, load_rig_from_log, load_truth
+from uavtrack.core.metrics import pose_errors, summary
+from uavtrack.tracking import RigTracker
+
+
+def run(log, roi=True, mangle=None):
+    rig = load_rig_from_log(log)
+    tr = RigTracker(rig, roi_tracking=roi)
+    out = []
+    for k, (t, imgs) in enumerate(iter_frame_sets(log, {c.name for c in rig.cameras})):
+        if mangle:
+            imgs = mangle(k, imgs)
+        out.append(tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()}))
+    return rig, out, tr
+
+
+def errors(log, ests):
+    truth = load_truth(log)
+    v = [e for e in ests if e.valid]
+    T_true = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in v])
+    return summary(pose_errors(np.array([e.T_world_body for e in v]), T_true)), v
+
+
+@pytest.mark.parametrize("roi", [True, False])
+def test_cruise_accuracy(cruise_log, roi):
+    _, ests, _ = run(cruise_log, roi)
+    s, valid = errors(cruise_log, ests)
+    assert len(valid) == len(ests)  # every frame set gives a pose
+    assert s["pos_rmse_m"] < 0.0015 and s["pos_max_m"] < 0.005
+    assert max(s["roll_rmse_deg"], s["pitch_rmse_deg"], s["yaw_rmse_deg"]) < 0.3
+    assert all(e.mode == "6dof" for e in ests)
+    # the covariance is honest: position NEES near 3 (not overconfident by more than 2x)
+    truth = load_truth(cruise_log)
+    nees = [d @ np.linalg.solve(e.cov[3:, 3:], d) for e in valid
+            for d in [e.T_world_body[:3, 3] - truth.T_world_body[truth.index_at(e.t_ns)][:3, 3]]]
+    assert np.mean(nees) < 6.0
+
+
+def test_distractors_are_rejected(record_log):
+    log = record_log("distractors", 5.0)
+    _, ests, _ = run(log, roi=False)  # full-frame search sees every distractor
+    s, valid = errors(log, ests)
+    assert len(valid) >= 0.99 * len(ests)
+    assert s["pos_max_m"] < 0.05 and s["pos_rmse_m"] < 0.002
+
+
+def test_single_camera_pnp_while_two_are_blind(record_log):
+    log = record_log("occlusion", 11.5)
+    _, ests, _ = run(log)
+    s, valid = errors(log, [e for e in ests if 10.1e9 <= e.t_ns <= 10.9e9])
+    assert s["n"] >= 20  # one camera left: still a pose on nearly every frame
+    modes = {e.mode for e in ests if 10.1e9 <= e.t_ns <= 10.9e9 and e.valid}
+    assert modes == {"pnp"}
+    # one camera at ~6 m: depth is weak (predicted sigma ~3 cm); what matters is that the
+    # covariance says so, so that fusion weighs it right
+    assert s["pos_rmse_m"] < 0.1
+    truth = load_truth(log)
+    win = [e for e in ests if 10.1e9 <= e.t_ns <= 10.9e9 and e.valid]
+    nees = [d @ np.linalg.solve(e.cov[3:, 3:], d) for e in win
+            for d in [e.T_world_body[:3, 3] - truth.T_world_body[truth.index_at(e.t_ns)][:3, 3]]]
+    assert np.mean(nees) < 8.0
+    s_all, _ = errors(log, [e for e in ests if 8.0e9 <= e.t_ns <= 10.0e9])  # one camera blind
+    assert s_all["pos_rmse_m"] < 0.01
+
+
+def test_corrupt_missing_and_empty_frames_are_skipped_and_counted(cruise_log):
+    def mangle(k, imgs):
+        imgs = dict(imgs)
+        if k % 10 == 3:
+            imgs["ext1"] = imgs["ext1"][: len(imgs["ext1"]) // 3]  # truncated JPEG
+        if k % 10 == 5:
+            imgs.pop("ext2")  # missing camera
+        if k % 10 == 7:
+            imgs["ext3"] = b""  # empty frame
+        if k % 10 == 9:
+            imgs["ext1"] = bytes(len(imgs["ext1"]))  # garbage
+        return imgs
+
+    _, ests, tr = run(cruise_log, mangle=mangle)
+    assert tr.counts["missing_or_corrupt_image"] >= 4 * len(ests) // 10 - 1
+    s, valid = errors(cruise_log, ests)
+    assert len(valid) == len(ests) and s["pos_rmse_m"] < 0.003

@@ -1,0 +1,105 @@
+"""Triangulation, rigid fits and pose refinement: against OpenCV, closed forms and synthetic truth."""
+
+import cv2
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from uavtrack.core.rigidfit import Observation, fisher_information, kabsch, refine_pose, yaw_fit
+from uavtrack.core.triangulate import triangulate, triangulate_linear
+from uavtrack.frames import R_from_rpy, make_T, rotation_angle, so3_exp, transform_points
+from uavtrack.rig import load_rig
+
+RIG = load_rig()
+T_CW = np.array([c.T_cam_parent for c in RIG.cameras])
+X_BODY = RIG.vehicle.marker_positions_body
+
+
+def project_norm(T_cam_world, p):
+    pc = transform_points(T_cam_world, p)
+    return pc[:, :2] / pc[:, 2:3]
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-2.5, 2.5), st.floats(-2.5, 2.5), st.floats(0.2, 2.8))
+def test_triangulation_exact_and_matches_cv2(x, y, z):
+    p = np.array([x, y, z])
+    xy = np.array([project_norm(T, p[None])[0] for T in T_CW])
+    lin = triangulate_linear(T_CW, xy)
+    ref, _, _ = triangulate(T_CW, xy, np.tile(np.eye(2) * 1e-8, (3, 1, 1)))
+    assert np.allclose(lin, p, atol=1e-9) and np.allclose(ref, p, atol=1e-9)
+    h = cv2.triangulatePoints(T_CW[0, :3], T_CW[1, :3], xy[0].reshape(2, 1), xy[1].reshape(2, 1))
+    assert np.allclose((h[:3] / h[3]).ravel(), triangulate_linear(T_CW[:2], xy[:2]), atol=1e-7)
+
+
+def test_triangulation_covariance_is_consistent():
+    rng = np.random.default_rng(0)
+    p = np.array([0.4, -0.3, 1.2])
+    sig = 1e-4
+    errs, covs = [], []
+    for _ in range(400):
+        xy = np.array([project_norm(T, p[None])[0] for T in T_CW]) + rng.normal(0, sig, (3, 2))
+        q, C, _ = triangulate(T_CW, xy, np.tile(np.eye(2) * sig**2, (3, 1, 1)))
+        errs.append(q - p)
+        covs.append(C)
+    e = np.array(errs)
+    nees = np.mean([d @ np.linalg.solve(C, d) for d, C in zip(e, covs)])
+    assert 2.5 < nees < 3.5  # chi-square with 3 dof
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3, 3), st.floats(-2, 2), st.floats(-2, 2), st.floats(0, 3))
+def test_kabsch_recovers_any_rigid_motion(a, b, c, tx, ty, tz):
+    R = so3_exp([a, b, c])
+    Y = X_BODY @ R.T + [tx, ty, tz]
+    R2, t2 = kabsch(X_BODY, Y)
+    assert np.allclose(R2, R, atol=1e-9) and np.allclose(t2, [tx, ty, tz], atol=1e-9)
+    assert np.linalg.det(R2) > 0
+
+
+def test_kabsch_never_returns_a_reflection():
+    Y = X_BODY * [1, -1, 1]  # mirror image
+    R, _ = kabsch(X_BODY, Y)
+    assert abs(np.linalg.det(R) - 1) < 1e-9
+
+
+def test_yaw_fit_two_markers():
+    R = R_from_rpy(0, 0, 0.7)
+    Y = X_BODY[:2] @ R.T + [0.5, -0.2, 1.1]
+    psi, p = yaw_fit(X_BODY[:2], Y)
+    assert abs(psi - 0.7) < 1e-12 and np.allclose(p, [0.5, -0.2, 1.1])
+
+
+def _observations(T, sigma_n, rng, cams=range(3)):
+    obs = []
+    pw = transform_points(T, X_BODY)
+    for ci in cams:
+        xy = project_norm(T_CW[ci], pw) + rng.normal(0, sigma_n, (len(X_BODY), 2))
+        obs.append(Observation(T_CW[ci], np.arange(len(X_BODY)), xy, np.tile(np.eye(2) * sigma_n**2, (len(X_BODY), 1, 1))))
+    return obs
+
+
+def test_refine_pose_reaches_the_cramer_rao_bound():
+    """Monte Carlo: the refinement is efficient (error covariance ~ inverse Fisher information)."""
+    rng = np.random.default_rng(1)
+    T = make_T(R_from_rpy(0.05, -0.1, 1.0), [0.3, 0.2, 1.4])
+    sigma_n = 0.1 / 460
+    pos_err, crlb = [], None
+    for _ in range(300):
+        obs = _observations(T, sigma_n, rng)
+        T0 = make_T(so3_exp([0.02, -0.01, 0.03]) @ T[:3, :3], T[:3, 3] + [0.01, -0.02, 0.01])
+        Te, cov, _ = refine_pose(T0, X_BODY, obs)
+        pos_err.append(Te[:3, 3] - T[:3, 3])
+        if crlb is None:
+            crlb = np.linalg.inv(fisher_information(T, X_BODY, obs))
+    rmse = np.sqrt(np.mean(np.sum(np.array(pos_err) ** 2, axis=1)))
+    bound = np.sqrt(np.trace(crlb[3:, 3:]))
+    assert 0.85 < rmse / bound < 1.15
+
+
+def test_refine_pose_single_camera_is_pnp():
+    rng = np.random.default_rng(2)
+    T = make_T(R_from_rpy(0.0, 0.1, -0.5), [0.0, 0.5, 1.0])
+    obs = _observations(T, 1e-6, rng, cams=[1])
+    Te, _, _ = refine_pose(make_T(so3_exp([0.05, 0, 0]) @ T[:3, :3], T[:3, 3] + 0.03), X_BODY, obs)
+    assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-4 and rotation_angle(Te[:3, :3].T @ T[:3, :3]) < 1e-3

@@ -1,0 +1,121 @@
+"""Vehicle pose from markers: rigid-body fits and a reprojection-error pose refinement.
+
+* :func:`kabsch` -- 6-DoF fit of body points X to world points Y by SVD, maximising
+  trace(R^T sum Y_i X_i^T) with det R = +1 (Umeyama, "Least-squares estimation of transformation
+  parameters between two point patterns", IEEE PAMI 1991, eq. 39-41; no scale).
+* :func:`yaw_fit` -- planar fit (rotation about the vertical plus translation) as linear least
+  squares in (cos psi, sin psi, t_x, t_y), the classic trinocular landing method; needs >= 2 markers.
+* :func:`refine_pose` -- Gauss-Newton on the whitened normalised reprojection error of every
+  marker observation in every camera (multi-view bundle adjustment of the 6 pose parameters with
+  the marker geometry known; with one camera it is PnP refinement). Its normal matrix at the
+  truth is the Fisher information, so ``inv(H)`` is the Cramer-Rao bound for these observations.
+
+Pose perturbation convention (documented in docs/frames.md): ``T_world_body <- (exp(dtheta), dp) o T``,
+i.e. ``R <- exp([dtheta]x) R`` and ``p <- p + dp``, with dtheta and dp in the world frame; covariances
+are 6x6 over ``[dtheta, dp]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.core.triangulate import projection_jacobian
+from uavtrack.frames import make_T, so3_exp
+
+Array = NDArray[np.float64]
+
+
+def kabsch(X_body: Array, Y_world: Array, weights: Array | None = None) -> tuple[Array, Array]:
+    """``R_world_body`` (3, 3) and ``p_world_body`` (3,) minimising sum w_i |R X_i + p - Y_i|^2.
+
+    X_body, Y_world : (N, 3) with N >= 3 non-collinear points.
+    """
+    w = np.ones(len(X_body)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    mx = w @ X_body
+    my = w @ Y_world
+    S = (Y_world - my).T @ ((X_body - mx) * w[:, None])  # sum w Y X^T (centred)
+    U, _, Vt = np.linalg.svd(S)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return R, my - R @ mx
+
+
+def yaw_fit(X_body: Array, Y_world: Array, R_tilt: Array | None = None) -> tuple[float, Array]:
+    """Yaw [rad] and position (3,) from >= 2 markers, assuming the tilt ``R_tilt`` (default level).
+
+    Model: Y_i = Rz(psi) R_tilt X_i + p. Linear in (c, s, p_x, p_y); p_z is the mean height offset.
+    """
+    Xt = X_body @ (np.eye(3) if R_tilt is None else R_tilt).T
+    n = len(Xt)
+    A = np.zeros((2 * n, 4))
+    A[0::2] = np.column_stack([Xt[:, 0], -Xt[:, 1], np.ones(n), np.zeros(n)])
+    A[1::2] = np.column_stack([Xt[:, 1], Xt[:, 0], np.zeros(n), np.ones(n)])
+    b = Y_world[:, :2].ravel()
+    (c, s, px, py), *_ = np.linalg.lstsq(A, b, rcond=None)
+    psi = float(np.arctan2(s, c))
+    pz = float(np.mean(Y_world[:, 2] - Xt[:, 2]))
+    return psi, np.array([px, py, pz])
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Markers seen by one camera: indices into the body marker list, normalised observations and covariances."""
+
+    T_cam_world: Array  # (4, 4)
+    marker_idx: NDArray[np.int_]  # (K,)
+    xy: Array  # (K, 2) undistorted normalised
+    cov: Array  # (K, 2, 2) in normalised units
+
+
+def skew_stack(v: Array) -> Array:
+    """Cross-product matrices (N, 3, 3) of vectors (N, 3)."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return S
+
+
+def _residuals_jacobian(R: Array, p: Array, X_body: Array, obs: list[Observation]) -> tuple[Array, Array]:
+    """Whitened residuals (M,) and Jacobian (M, 6) over [dtheta, dp] (world)."""
+    rs, Js = [], []
+    for o in obs:
+        Xw_rel = X_body[o.marker_idx] @ R.T  # R X (world, relative to the body origin)
+        Rc, tc = o.T_cam_world[:3, :3], o.T_cam_world[:3, 3]
+        pc = (Xw_rel + p) @ Rc.T + tc
+        r = pc[:, :2] / pc[:, 2:3] - o.xy  # (K, 2)
+        Jp = projection_jacobian(pc)  # (K, 2, 3)
+        Jw = np.concatenate([np.einsum("ij,kjl->kil", Rc, -skew_stack(Xw_rel)),
+                             np.broadcast_to(Rc, (len(pc), 3, 3))], axis=2)  # (K, 3, 6)
+        J = np.einsum("kab,kbc->kac", Jp, Jw)  # (K, 2, 6)
+        L = np.linalg.cholesky(np.linalg.inv(o.cov))  # W = L L^T; whiten with L^T
+        rs.append(np.einsum("kba,kb->ka", L, r).ravel())
+        Js.append(np.einsum("kba,kbc->kac", L, J).reshape(-1, 6))
+    return np.concatenate(rs), np.vstack(Js)
+
+
+def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iterations: int = 8
+                ) -> tuple[Array, Array, float]:
+    """Gauss-Newton pose refinement. Returns (T_world_body, cov 6x6 over [dtheta, dp], chi2)."""
+    R, p = T_world_body[:3, :3].copy(), T_world_body[:3, 3].copy()
+    for _ in range(iterations):
+        r, J = _residuals_jacobian(R, p, X_body, obs)
+        H = J.T @ J
+        step = np.linalg.lstsq(H, -J.T @ r, rcond=None)[0]
+        R = so3_exp(step[:3]) @ R
+        p = p + step[3:]
+        if np.linalg.norm(step) < 1e-9:
+            break
+    r, J = _residuals_jacobian(R, p, X_body, obs)
+    H = J.T @ J
+    cov = np.linalg.pinv(H)
+    return make_T(R, p), cov, float(r @ r)
+
+
+def fisher_information(T_world_body: Array, X_body: Array, obs: list[Observation]) -> Array:
+    """Fisher information (6, 6) of the pose for these observations (at the given pose)."""
+    _, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, obs)
+    return J.T @ J

@@ -1,0 +1,78 @@
+"""Multi-view triangulation of points from undistorted, normalised observations.
+
+Linear step: for every view i with extrinsics ``T_cam_world = [R | t]`` and normalised
+observation (x, y), the projection constraints are linear in the world point L:
+
+    (x r3 - r1) . L = t1 - x t3,    (y r3 - r2) . L = t2 - y t3
+
+(r_k rows of R), stacked into ``A L = b`` and solved by (weighted) linear least squares
+(Hartley & Zisserman, *Multiple View Geometry*, 2nd ed., sec. 12.2, inhomogeneous form).
+Nonlinear step: Gauss-Newton on the whitened normalised reprojection error, whose final
+normal matrix gives the point covariance (H&Z sec. 5.2.3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+def projection_jacobian(p_cam: Array) -> Array:
+    """d(x/z, y/z)/d(p_cam) for points (N, 3) -> (N, 2, 3)."""
+    x, y, z = p_cam[:, 0], p_cam[:, 1], p_cam[:, 2]
+    J = np.zeros((len(p_cam), 2, 3))
+    J[:, 0, 0] = 1 / z
+    J[:, 0, 2] = -x / z**2
+    J[:, 1, 1] = 1 / z
+    J[:, 1, 2] = -y / z**2
+    return J
+
+
+def triangulate_linear(T_cam_world: Array, xy: Array, weights: Array | None = None) -> Array:
+    """Linear least-squares point (3,) from V >= 2 views.
+
+    T_cam_world : (V, 4, 4) extrinsics; xy : (V, 2) normalised observations; weights : (V,) optional.
+    """
+    R = T_cam_world[:, :3, :3]
+    t = T_cam_world[:, :3, 3]
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    A = np.concatenate([x * R[:, 2] - R[:, 0], y * R[:, 2] - R[:, 1]], axis=0)
+    b = np.concatenate([t[:, 0] - x[:, 0] * t[:, 2], t[:, 1] - y[:, 0] * t[:, 2]])
+    if weights is not None:
+        w = np.sqrt(np.concatenate([weights, weights]))
+        A, b = A * w[:, None], b * w
+    L, *_ = np.linalg.lstsq(A, b, rcond=None)
+    return L
+
+
+def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 5) -> tuple[Array, Array, Array]:
+    """Refined point, its covariance and the whitened residuals.
+
+    T_cam_world : (V, 4, 4); xy : (V, 2) normalised observations; cov_xy : (V, 2, 2) their
+    covariances (normalised units). Returns (p_world (3,), cov (3, 3), residuals (V, 2)
+    normalised, unwhitened).
+    """
+    W = np.linalg.inv(cov_xy)  # (V, 2, 2)
+    L = triangulate_linear(T_cam_world, xy, 1.0 / np.trace(cov_xy, axis1=1, axis2=2))
+    R = T_cam_world[:, :3, :3]
+    t = T_cam_world[:, :3, 3]
+    H = np.eye(3)
+    for _ in range(iterations):
+        pc = np.einsum("vij,j->vi", R, L) + t
+        if np.any(pc[:, 2] <= 1e-6):
+            break
+        r = pc[:, :2] / pc[:, 2:3] - xy
+        J = np.einsum("vab,vbc->vac", projection_jacobian(pc), R)  # (V, 2, 3)
+        H = np.einsum("vai,vab,vbj->ij", J, W, J)
+        g = np.einsum("vai,vab,vb->i", J, W, r)
+        step = np.linalg.solve(H, -g)
+        L = L + step
+        if np.linalg.norm(step) < 1e-10:
+            break
+    pc = np.einsum("vij,j->vi", R, L) + t
+    res = pc[:, :2] / pc[:, 2:3] - xy
+    J = np.einsum("vab,vbc->vac", projection_jacobian(pc), R)
+    H = np.einsum("vai,vab,vbj->ij", J, W, J)
+    return L, np.linalg.inv(H), res

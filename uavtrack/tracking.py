@@ -1,0 +1,354 @@
+"""External-rig tracking stage: images of one frame set in, a pose with covariance and diagnostics out.
+
+Per camera: blob detection (ROI around the markers predicted from the last pose, falling back
+to a full-frame search when a marker is missing), undistortion of the centroids. Across cameras:
+per marker, the combination of one candidate per camera (distractors give several) with the most
+views and the lowest reprojection error wins, the rest are rejected. Then the pose: Kabsch on
+>= 3 triangulated markers, the planar yaw fit on 2, PnP on the best single view when no marker
+is seen twice; all followed by the multi-view reprojection refinement (``core.rigidfit``), and
+gates on reprojection error, rigid-body consistency and the vehicle's dynamics limits.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.adapters import opencv as cvad
+from uavtrack.core.detect import Blob, ColourSpec, detect_blobs
+from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, yaw_fit
+from uavtrack.core.triangulate import triangulate
+from uavtrack.errors import RigError
+from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, transform_points
+from uavtrack.model import PoseEstimate
+from uavtrack.rig import Rig
+
+REPROJ_GATE_PX = 1.5  # a view's reprojection error above this rejects the candidate / pose
+RIGID_GATE_M = 0.012  # triangulated marker farther than this from the fitted body: outlier
+LOST_AFTER_S = 0.5  # drop the prediction (re-initialise) after this long without a pose
+MAX_CANDIDATES = 5  # per colour and camera, nearest to the prediction first
+PNP_COV_INFLATION = 4.0  # see _solve
+
+
+@dataclass
+class _Cand:
+    cam: int
+    blob: Blob
+    xy: NDArray  # (2,) normalised
+    cov: NDArray  # (2, 2) normalised
+
+
+class RigTracker:
+    """Stateful tracker over frame sets. ``process`` never raises on bad frames."""
+
+    def __init__(self, rig: Rig, roi_tracking: bool = True, roi_margin_px: float = 18.0):
+        self.rig = rig
+        self.cams = list(rig.cameras)
+        self.T_cam_world = np.array([c.T_cam_parent for c in self.cams])
+        self.X_body = rig.vehicle.marker_positions_body
+        self.markers = rig.vehicle.markers
+        cols = [m.colour for m in self.markers]
+        if len(set(cols)) != len(cols):
+            raise RigError(f"{rig.source}: vehicle.markers: the tracker needs one colour per marker")
+        self.colours = [ColourSpec(m.colour, rig.colours[m.colour].rgb[::-1].astype(float),
+                                   rig.colours[m.colour].hsv_min, rig.colours[m.colour].hsv_max)
+                        for m in self.markers]
+        self.roi_tracking = roi_tracking
+        self.roi_margin = roi_margin_px
+        self.max_speed = rig.vehicle.max_speed
+        self.max_rate = rig.vehicle.max_rate
+        self.last: PoseEstimate | None = None
+        self.velocity = np.zeros(3)
+        self.counts: Counter[str] = Counter()
+
+    # -- prediction -------------------------------------------------------------------------
+    def predict(self, t_ns: int) -> NDArray | None:
+        if self.last is None:
+            return None
+        dt = (t_ns - self.last.t_ns) * 1e-9
+        if dt > LOST_AFTER_S or dt < 0:
+            return None
+        T = self.last.T_world_body.copy()
+        T[:3, 3] += self.velocity * dt
+        return T
+
+    # -- per camera ---------------------------------------------------------------------------
+    def _detect(self, ci: int, img: NDArray, T_pred: NDArray | None) -> tuple[list[list[_Cand]], str]:
+        cam = self.cams[ci]
+        m = cam.model
+        roi = None
+        mode = "full"
+        if self.roi_tracking and T_pred is not None:
+            uv = m.project_world(cam.T_cam_parent, transform_points(T_pred, self.X_body))
+            ok = np.all(np.isfinite(uv), axis=1)
+            if ok.any():
+                depth = transform_points(cam.T_cam_parent @ T_pred, np.zeros((1, 3)))[0, 2]
+                r = m.fx * self.rig.vehicle.marker_radius / max(depth, 0.3)
+                mg = self.roi_margin + 2 * r
+                roi = (int(uv[ok, 0].min() - mg), int(uv[ok, 1].min() - mg),
+                       int(uv[ok, 0].max() + mg) + 1, int(uv[ok, 1].max() + mg) + 1)
+                mode = "roi"
+        blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma)
+        found = {b.colour for b in blobs}
+        if roi is not None and len(found) < len(self.colours):
+            # a marker is missing from the ROI: look at the whole frame once
+            in_view = self._expected_in_view(ci, T_pred)
+            if any(c.name not in found for c, v in zip(self.colours, in_view) if v):
+                blobs = detect_blobs(img, self.colours, roi=None, noise_sigma=cam.noise_sigma)
+                mode = "full"
+        per_marker: list[list[_Cand]] = [[] for _ in self.markers]
+        if blobs:
+            uv = np.array([b.uv for b in blobs])
+            xy = m.pixels_to_normalized(uv)
+            cov_px = np.array([b.cov for b in blobs])
+            if T_pred is not None:
+                # a blob smaller than the marker's expected disc is partly hidden (by the airframe or
+                # another marker) and its centroid is pulled away from the centre: trust it less
+                depth = transform_points(cam.T_cam_parent @ T_pred, self.X_body)[:, 2]
+                area_exp = {c.name: np.pi * (m.fx * self.rig.vehicle.marker_radius / max(d, 0.3)) ** 2
+                            for c, d in zip(self.colours, depth)}
+                ratio = np.array([b.area / area_exp[b.colour] for b in blobs])
+                cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
+            cov = m.normalized_cov(xy, cov_px)
+            for k, b in enumerate(blobs):
+                for mi, c in enumerate(self.colours):
+                    if b.colour == c.name:
+                        per_marker[mi].append(_Cand(ci, b, xy[k], cov[k]))
+        if T_pred is not None:
+            uvp = m.project_world(cam.T_cam_parent, transform_points(T_pred, self.X_body))
+            for mi, lst in enumerate(per_marker):
+                if np.all(np.isfinite(uvp[mi])):
+                    lst.sort(key=lambda c: float(np.linalg.norm(c.blob.uv - uvp[mi])))
+        for mi in range(len(per_marker)):
+            per_marker[mi] = per_marker[mi][:MAX_CANDIDATES]
+        return per_marker, mode
+
+    def _expected_in_view(self, ci: int, T_pred: NDArray | None) -> list[bool]:
+        if T_pred is None:
+            return [True] * len(self.markers)
+        cam = self.cams[ci]
+        uv = cam.model.project_world(cam.T_cam_parent, transform_points(T_pred, self.X_body))
+        return list(cam.model.in_image(uv, 2.0))
+
+    # -- correspondence -------------------------------------------------------------------------
+    def _best_marker(self, cands_per_cam: list[list[_Cand]], p_pred: NDArray | None
+                     ) -> tuple[list[_Cand], NDArray | None, NDArray | None]:
+        """Best consistent set of views of one marker: (views, p_world, cov) or ([], None, None)."""
+        # more views always win: try the combinations with the most views first and stop at the
+        # first view count that has a consistent one (usually the first combination tried)
+        avail = [ci for ci, c in enumerate(cands_per_cam) if c]
+        best: tuple[float, list[_Cand], NDArray | None, NDArray | None] = (np.inf, [], None, None)
+        for n_views in range(len(avail), 1, -1):
+            for cams in itertools.combinations(avail, n_views):
+                for views in itertools.product(*(cands_per_cam[ci] for ci in cams)):
+                    err, p, pcov = self._check_views(list(views), p_pred)
+                    if err < best[0]:
+                        best = (err, list(views), p, pcov)
+            if best[2] is not None:
+                break
+        _, best_set, best_p, best_cov = best
+        return best_set, best_p, best_cov
+
+    def _check_views(self, views: list[_Cand], p_pred: NDArray | None) -> tuple[float, NDArray | None, NDArray | None]:
+        """Triangulate one marker from these views: (max reprojection error px, point, cov), or inf."""
+        T = self.T_cam_world[[v.cam for v in views]]
+        try:
+            p, pcov, res = triangulate(T, np.array([v.xy for v in views]), np.array([v.cov for v in views]))
+        except np.linalg.LinAlgError:
+            return np.inf, None, None
+        f = np.array([[self.cams[v.cam].model.fx, self.cams[v.cam].model.fy] for v in views])
+        err = float(np.sqrt(((res * f) ** 2).sum(1)).max())
+        if err > REPROJ_GATE_PX or (p_pred is not None and np.linalg.norm(p - p_pred) > 0.5):
+            return np.inf, None, None
+        return err, p, pcov
+
+    # -- the stage --------------------------------------------------------------------------------
+    def process(self, t_ns: int, images: dict[str, NDArray | None]) -> PoseEstimate:
+        """Estimate the body pose from one synchronised frame set (decoded images by camera name)."""
+        t0 = time.perf_counter()
+        T_pred = self.predict(t_ns)
+        n_m = len(self.markers)
+        cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
+        diag: dict = {"cameras": [], "search": {}, "missing_images": []}
+        for ci, cam in enumerate(self.cams):
+            img = images.get(cam.name)
+            if img is None or img.ndim != 3 or img.shape[:2] != (cam.model.height, cam.model.width):
+                diag["missing_images"].append(cam.name)
+                self.counts["missing_or_corrupt_image"] += 1
+                continue
+            per_marker, mode = self._detect(ci, img, T_pred)
+            diag["search"][cam.name] = mode
+            for mi in range(n_m):
+                cands[mi][ci] = per_marker[mi]
+        # correspondence and triangulation, marker by marker
+        p_pred = transform_points(T_pred, self.X_body) if T_pred is not None else None
+        tri_idx, tri_p, used = [], [], {}
+        for mi in range(n_m):
+            views, p, _ = self._best_marker(cands[mi], None if p_pred is None else p_pred[mi])
+            if p is not None:
+                tri_idx.append(mi)
+                tri_p.append(p)
+                used[mi] = views
+        # single-view observations: nearest candidate to the prediction (or the only one)
+        for mi in range(n_m):
+            if mi in used:
+                continue
+            singles = [c[0] for c in cands[mi] if len(c) == 1 or (c and T_pred is not None)]
+            if singles:
+                used[mi] = singles[:1] if len(tri_idx) >= 3 else singles
+        est = self._solve(t_ns, tri_idx, np.array(tri_p) if tri_p else np.zeros((0, 3)), used, T_pred)
+        est.diag.update(diag)
+        est.diag["ms"] = (time.perf_counter() - t0) * 1e3
+        self._accept(est)
+        return est
+
+    def _solve(self, t_ns: int, tri_idx: list[int], tri_p: NDArray, used: dict[int, list[_Cand]],
+               T_pred: NDArray | None) -> PoseEstimate:
+        T0 = None
+        mode = "lost"
+        idx = list(tri_idx)
+        P = tri_p
+        if len(idx) >= 3:
+            R, p = kabsch(self.X_body[idx], P)
+            res = np.linalg.norm(self.X_body[idx] @ R.T + p - P, axis=1)
+            while res.max() > RIGID_GATE_M and len(idx) > 3:
+                k = int(np.argmax(res))
+                used.pop(idx[k], None)
+                idx.pop(k)
+                P = np.delete(P, k, axis=0)
+                R, p = kabsch(self.X_body[idx], P)
+                res = np.linalg.norm(self.X_body[idx] @ R.T + p - P, axis=1)
+            if res.max() <= RIGID_GATE_M:
+                T0, mode = make_T(R, p), "6dof"
+        if T0 is None and len(idx) == 2:
+            tilt = np.eye(3)
+            if T_pred is not None:
+                r, pch, _ = rpy_from_R(T_pred[:3, :3])
+                tilt = R_from_rpy(r, pch, 0.0)
+            psi, p = yaw_fit(self.X_body[idx], P, tilt)
+            T0, mode = make_T(R_from_rpy(0, 0, psi) @ tilt, p), "yaw"
+        if T0 is None:
+            T0, mode = self._pnp(used, T_pred)
+        if T0 is None:
+            self.counts["lost"] += 1
+            return PoseEstimate(t_ns, "rig", False, mode="lost", diag={"markers": 0})
+        obs = self._observations(used)
+        n_obs = sum(len(o.marker_idx) for o in obs)
+        cams_used = sorted({self.cams[c.cam].name for v in used.values() for c in v})
+        try:
+            T, cov, chi2 = refine_pose(T0, self.X_body, obs)
+        except np.linalg.LinAlgError:
+            self.counts["singular_refinement"] += 1
+            return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
+        # drop observations that the refined pose does not explain (distractors seen once), refit
+        bad = [(mi, c) for mi, c, e in self._obs_errors_px(T, used) if e > REPROJ_GATE_PX]
+        if bad and n_obs - len(bad) >= 3:
+            for mi, c in bad:
+                used[mi] = [x for x in used[mi] if x is not c]
+                if not used[mi]:
+                    used.pop(mi)
+            self.counts["dropped_observations"] += len(bad)
+            obs = self._observations(used)
+            try:
+                T, cov, chi2 = refine_pose(T, self.X_body, obs)
+            except np.linalg.LinAlgError:
+                self.counts["singular_refinement"] += 1
+                return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
+            cams_used = sorted({self.cams[c.cam].name for v in used.values() for c in v})
+            n_obs = sum(len(o.marker_idx) for o in obs)
+        rms_px = self._reproj_rms_px(T, used)
+        if mode == "yaw" and len(cams_used) < 2:
+            cov = cov + np.diag([1.0, 1.0, 0, 0, 0, 0])  # roll/pitch unobservable from 2 markers
+        if mode in ("6dof", "yaw") and len(idx) < 3 and len(cams_used) == 1:
+            mode = "pnp"
+        if mode == "pnp":
+            # single-view depth is dominated by centroid bias that the white-noise model misses:
+            # measured errors are ~2x the predicted sigma at 6 m (occlusion scenario), so variance x4
+            cov = cov * PNP_COV_INFLATION
+        diag = {"markers": len(used), "triangulated": len(idx), "cameras_used": cams_used,
+                "observations": n_obs, "reproj_rms_px": rms_px, "chi2": chi2}
+        if not np.all(np.isfinite(T)) or not np.all(np.isfinite(cov)) or rms_px > REPROJ_GATE_PX:
+            self.counts["rejected_reprojection"] += 1
+            return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason="reprojection"))
+        if self.last is not None and self.last.valid:
+            dt = (t_ns - self.last.t_ns) * 1e-9
+            if 0 < dt <= LOST_AFTER_S:
+                speed = np.linalg.norm(T[:3, 3] - self.last.T_world_body[:3, 3]) / dt
+                rate = rotation_angle(T[:3, :3] @ self.last.T_world_body[:3, :3].T) / dt
+                if speed > self.max_speed * 1.5 or rate > self.max_rate * 1.5:
+                    self.counts["rejected_dynamics"] += 1
+                    return PoseEstimate(t_ns, "rig", False, T, cov, "rejected",
+                                        dict(diag, reason=f"dynamics: {speed:.1f} m/s, {rate:.1f} rad/s"))
+        return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
+
+    def _pnp(self, used: dict[int, list[_Cand]], T_pred: NDArray | None) -> tuple[NDArray | None, str]:
+        by_cam: dict[int, list[tuple[int, _Cand]]] = {}
+        for mi, views in used.items():
+            for c in views:
+                by_cam.setdefault(c.cam, []).append((mi, c))
+        best = None
+        for ci, lst in by_cam.items():
+            if len(lst) >= 3 and (best is None or len(lst) > len(by_cam[best])):
+                best = ci
+        if best is None:
+            return None, "lost"
+        lst = by_cam[best]
+        X = self.X_body[[mi for mi, _ in lst]]
+        xy = np.array([c.xy for _, c in lst])
+        T_world_cam = invert_T(self.T_cam_world[best])
+        sols = []
+        if len(lst) >= 4:
+            r = cvad.pnp_ransac(X, xy)
+            if r is not None:
+                sols = [r]
+        else:
+            sols = cvad.p3p(X, xy)
+        if not sols:
+            return None, "lost"
+        Ts = [T_world_cam @ make_T(R, t) for R, t in sols]
+        if T_pred is not None and len(Ts) > 1:
+            Ts.sort(key=lambda T: np.linalg.norm(T[:3, 3] - T_pred[:3, 3]) + rotation_angle(T[:3, :3] @ T_pred[:3, :3].T))
+        elif len(Ts) > 1:
+            Ts.sort(key=lambda T: -T[2, 2])  # no prior: the most upright solution
+        # keep only the best camera's observations for a single-view fit
+        for mi in list(used):
+            used[mi] = [c for c in used[mi] if c.cam == best]
+            if not used[mi]:
+                used.pop(mi)
+        return Ts[0], "pnp"
+
+    def _observations(self, used: dict[int, list[_Cand]]) -> list[Observation]:
+        per_cam: dict[int, list[tuple[int, _Cand]]] = {}
+        for mi, views in used.items():
+            for c in views:
+                per_cam.setdefault(c.cam, []).append((mi, c))
+        return [Observation(self.T_cam_world[ci], np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
+                            np.array([c.cov for _, c in lst])) for ci, lst in sorted(per_cam.items())]
+
+    def _obs_errors_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> list[tuple[int, _Cand, float]]:
+        """Reprojection error [px] of every used observation under pose T (one projection per camera)."""
+        pw = transform_points(T, self.X_body)
+        uv = {ci: cam.model.project_world(cam.T_cam_parent, pw) for ci, cam in enumerate(self.cams)
+              if any(c.cam == ci for v in used.values() for c in v)}
+        return [(mi, c, float(np.linalg.norm(uv[c.cam][mi] - c.blob.uv))) for mi, v in used.items() for c in v]
+
+    def _reproj_rms_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> float:
+        errs = [e for _, _, e in self._obs_errors_px(T, used)]
+        return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
+
+    def _accept(self, est: PoseEstimate) -> None:
+        if not est.valid:
+            return
+        if self.last is not None and self.last.valid:
+            dt = (est.t_ns - self.last.t_ns) * 1e-9
+            if 0 < dt <= LOST_AFTER_S:
+                v = (est.T_world_body[:3, 3] - self.last.T_world_body[:3, 3]) / dt
+                self.velocity = 0.5 * self.velocity + 0.5 * v
+            else:
+                self.velocity = np.zeros(3)
+        self.last = est
