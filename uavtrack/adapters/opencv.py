@@ -51,3 +51,47 @@ def p3p(X_body: NDArray, xy: NDArray) -> list[tuple[NDArray, NDArray]]:
     except cv2.error:
         return []
     return [(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs, tvecs)]
+
+
+def detect_corners(grey: NDArray[np.uint8], max_corners: int, min_distance: float,
+                   mask: NDArray[np.uint8] | None = None) -> NDArray[np.float32]:
+    """Shi-Tomasi corners (N, 2) float32, refined to sub-pixel."""
+    pts = cv2.goodFeaturesToTrack(grey, maxCorners=max_corners, qualityLevel=0.01, minDistance=min_distance,
+                                  mask=mask, blockSize=7)
+    if pts is None:
+        return np.zeros((0, 2), np.float32)
+    cv2.cornerSubPix(grey, pts, (4, 4), (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01))
+    return pts.reshape(-1, 2)
+
+
+def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.float32],
+              fb_threshold: float = 0.5) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Pyramidal Lucas-Kanade (Bouguet) from prev to cur with a forward-backward check.
+
+    Returns the tracked points (N, 2) and a mask (N,) of tracks that survived both directions
+    within ``fb_threshold`` px.
+    """
+    if len(pts) == 0:
+        return pts, np.zeros(0, bool)
+    lk = dict(winSize=(15, 15), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    p0 = pts.reshape(-1, 1, 2).astype(np.float32)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
+    p0r, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **lk)
+    fb = np.linalg.norm((p0 - p0r).reshape(-1, 2), axis=1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_threshold)
+    return p1.reshape(-1, 2), ok
+
+
+def find_homography(x1: NDArray, x2: NDArray, threshold: float) -> tuple[NDArray | None, NDArray[np.bool_]]:
+    """Robust homography x2 ~ H x1 on normalised points (USAC MAGSAC++, LM-refined on the inliers);
+    ``threshold`` in the points' units. Returns (H or None, inlier mask)."""
+    if len(x1) < 8:
+        return None, np.zeros(len(x1), bool)
+    try:
+        H, mask = cv2.findHomography(x1.astype(np.float64), x2.astype(np.float64), cv2.USAC_MAGSAC, threshold,
+                                     maxIters=500, confidence=0.999)
+    except cv2.error:
+        return None, np.zeros(len(x1), bool)
+    if H is None or mask is None:
+        return None, np.zeros(len(x1), bool)
+    return H, mask.ravel().astype(bool)

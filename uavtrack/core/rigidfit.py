@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.core.triangulate import projection_jacobian
-from uavtrack.frames import make_T, so3_exp
+from uavtrack.frames import make_T, skew_stack, so3_exp
 
 Array = NDArray[np.float64]
 
@@ -69,14 +69,6 @@ class Observation:
     marker_idx: NDArray[np.int_]  # (K,)
     xy: Array  # (K, 2) undistorted normalised
     cov: Array  # (K, 2, 2) in normalised units
-
-
-def skew_stack(v: Array) -> Array:
-    """Cross-product matrices (N, 3, 3) of vectors (N, 3)."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return S
 
 
 def _residuals_jacobian(R: Array, p: Array, X_body: Array, obs: list[Observation]) -> tuple[Array, Array]:

@@ -1,0 +1,75 @@
+"""Homography decomposition (ours vs OpenCV), solution selection and plane-fixed refinement."""
+
+import cv2
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from uavtrack.core.homography import (decompose, homography_from_motion, normalize, refine_planar_pose,
+                                      relative_pose_information, select)
+from uavtrack.frames import rotation_angle, so3_exp
+
+small = st.floats(-0.2, 0.2)
+
+
+def _case(wx, wy, wz, tx, ty, tz, nx, ny, rng_seed=0):
+    R = so3_exp([wx, wy, wz])
+    n = np.array([nx, ny, 1.0])
+    n /= np.linalg.norm(n)
+    t = np.array([tx, ty, tz])
+    x1 = np.random.default_rng(rng_seed).uniform(-0.6, 0.6, (60, 2))
+    return R, t, n, x1
+
+
+@settings(max_examples=150, deadline=None)
+@given(small, small, small, small, small, st.floats(-0.1, 0.1), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3),
+       st.floats(0.2, 5.0))
+def test_decomposition_matches_opencv_and_contains_the_truth(wx, wy, wz, tx, ty, tz, nx, ny, scale):
+    R, t, n, x1 = _case(wx, wy, wz, tx, ty, tz, nx, ny)
+    if np.linalg.norm(t) < 1e-3:
+        return
+    H = normalize(homography_from_motion(R, t, n) * scale, x1)
+    ours = decompose(H)
+    k, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+    assert len(ours) == 4
+    # OpenCV's decomposition (Malis & Vargas) returns NaN in some non-degenerate cases, e.g.
+    # t = (0, 0.195, 0) with n tilted 14 deg about y: compare only where it gives an answer
+    finite = k == 4 and all(np.all(np.isfinite(a)) for a in (*Rs, *ts, *ns))
+    for s in ours if finite else []:  # every one of our solutions is one of OpenCV's
+        assert min(np.abs(s.R - Rc).max() + np.abs(s.t_over_d - tc.ravel()).max() + np.abs(s.n - nc.ravel()).max()
+                   for Rc, tc, nc in zip(Rs, ts, ns)) < 1e-6
+    best = select(ours, x1, n_prior=n)
+    assert best is not None
+    assert rotation_angle(best.R.T @ R) < 1e-6 and np.allclose(best.t_over_d, t, atol=1e-6)
+    assert np.allclose(best.n, n, atol=1e-6)
+
+
+def test_visibility_rejects_solutions_behind_the_camera():
+    R, t, n, x1 = _case(0.01, 0.02, 0.1, 0.1, 0.05, 0.02, 0.0, 0.0)
+    sols = decompose(normalize(homography_from_motion(R, t, n), x1))
+    X1 = np.column_stack([x1, np.ones(len(x1))])
+    front = [s for s in sols if np.all(X1 @ s.n > 0)]
+    assert 1 <= len(front) <= 2  # the sign-flipped twins of each pair are behind the camera
+    assert any(np.allclose(s.n, n, atol=1e-9) for s in front)
+
+
+def test_plane_fixed_refinement_recovers_the_motion_and_its_information():
+    rng = np.random.default_rng(3)
+    R, t, n, x1 = _case(0.02, -0.01, 0.05, 0.08, -0.03, 0.01, 0.05, -0.02)
+    d = 1.7
+    X1 = np.column_stack([x1, np.ones(len(x1))]) * (d / (np.column_stack([x1, np.ones(len(x1))]) @ n))[:, None]
+    X2 = X1 @ R.T + t * d
+    x2 = X2[:, :2] / X2[:, 2:3]
+    R0, t0 = so3_exp([0.01, 0.01, -0.01]) @ R, t * d + 0.01
+    R_, t_, rms = refine_planar_pose(x1, x2, R0, t0, n, d)
+    assert rotation_angle(R_.T @ R) < 1e-9 and np.allclose(t_, t * d, atol=1e-9) and rms < 1e-12
+    # Monte Carlo: error covariance matches the inverse information
+    sig = 2e-4
+    errs = []
+    for _ in range(200):
+        x2n = x2 + rng.normal(0, sig, x2.shape)
+        R_, t_, _ = refine_planar_pose(x1, x2n, R, t * d, n, d)
+        errs.append(-R_.T @ t_ - (-R.T @ t * d))
+    C = np.linalg.inv(relative_pose_information(x1, x2, R, t * d, n, d, sig))
+    ratio = np.mean(np.sum(np.array(errs) ** 2, axis=1)) / np.trace(C[3:, 3:])
+    assert 0.75 < ratio < 1.3

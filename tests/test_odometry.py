@@ -1,0 +1,68 @@
+"""Homography odometry on simulator recordings, and its behaviour on bad frames."""
+
+import numpy as np
+
+from uavtrack.adapters.recording import load_rig_from_log, load_truth
+from uavtrack.core.metrics import mape, pose_errors
+from uavtrack.odometry import HomographyOdometry
+from uavtrack.pipeline import run_log
+
+
+def odometry_errors(log, keyframes=True):
+    truth = load_truth(log)
+    res = run_log(log, keyframes=keyframes, initial_pose=(int(truth.t_ns[0]), truth.T_world_body[0]))
+    od = res.odometry_estimates
+    Tt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in od])
+    E = pose_errors(np.array([e.T_world_body for e in od]), Tt)
+    path = np.sum(np.linalg.norm(np.diff(Tt[:, :3, 3], axis=0), axis=1))
+    return res, E, Tt, path
+
+
+def test_cruise_odometry_alone_is_accurate(cruise_log):
+    res, E, Tt, path = odometry_errors(cruise_log)
+    od = res.odometry_estimates
+    assert np.mean([e.valid for e in od]) > 0.97
+    assert all(np.all(np.isfinite(e.T_world_body)) for e in od)
+    assert np.all(mape(E["pos"], Tt[:, :3, 3]) < 1.0)
+    assert np.all(np.sqrt(np.mean(E["rpy"] ** 2, axis=0)) < 0.2)
+    assert np.linalg.norm(E["pos"][-1]) / path < 0.005
+    # the scale came from the pipeline's own (rig) estimate
+    srcs = {m.diag["height_source"] for m in res.motions}
+    assert srcs <= {"rig", "odometry"} and "rig" in srcs
+
+
+def test_keyframes_reduce_drift(record_log):
+    log = record_log("cruise", 12.0)
+    _, E_kf, _, path = odometry_errors(log, keyframes=True)
+    _, E_f2f, _, _ = odometry_errors(log, keyframes=False)
+    # drift accrues per keyframe instead of per frame: the end-point error and the attitude error are smaller
+    assert np.linalg.norm(E_kf["pos"][-1]) < 0.5 * np.linalg.norm(E_f2f["pos"][-1])
+    assert np.sqrt(np.mean(E_kf["angle"] ** 2)) < np.sqrt(np.mean(E_f2f["angle"] ** 2))
+    assert np.linalg.norm(E_kf["pos"][-1]) / path < 0.002
+
+
+def test_bad_frames_give_no_motion_and_the_chain_resumes(cruise_log):
+    rig = load_rig_from_log(cruise_log)
+    truth = load_truth(cruise_log)
+    od = HomographyOdometry(rig)
+    od.reset(0, truth.T_world_body[0])
+    from uavtrack.adapters.opencv import decode_jpeg
+    from uavtrack.adapters.recording import iter_images
+
+    frames = [(im.t_ns, decode_jpeg(im.jpeg, grey=True)) for im in iter_images(cruise_log, {"down"})][:60]
+    outs = []
+    for k, (t, img) in enumerate(frames):
+        if k == 20:
+            img = np.full_like(img, 128)  # textureless
+        elif k == 30:
+            img = None  # corrupt JPEG (decode failed)
+        elif k == 40:
+            continue  # dropped frame
+        ref = truth.T_world_body[truth.index_at(t)]
+        outs.append(od.process(t, img, ref))
+    modes = [e.mode for e, _ in outs]
+    assert modes[20] == "no_motion" and modes[30] == "bad_frame"
+    assert all(m is None for m in (outs[20][1], outs[30][1]))
+    assert modes[-1] == "homography"  # resumed
+    assert all(np.all(np.isfinite(e.T_world_body)) for e, _ in outs)
+    assert od.counts["bad_frame"] == 1 and od.counts["no_motion"] >= 1

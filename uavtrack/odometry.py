@@ -1,0 +1,224 @@
+"""Onboard homography odometry stage: downward images in, relative motion and integrated pose out.
+
+Per frame: KLT-track corners from the previous frame (forward-backward checked), keeping for
+each track its position in the current *keyframe*; undistort the points (never the image);
+robust homography keyframe -> current (MAGSAC++); refuse poor fits (too few inliers, low inlier
+ratio, degenerate spread); decompose H = R + (t/d) n^T (``core.homography``) and pick the
+solution by visibility, the flat-terrain prior and temporal consistency; metric scale from the
+keyframe camera's height above the ground, taken from the pipeline's estimate (the rig or the
+fused pose: the caller says which, and it is reported); chain
+``T_world_cam = T_world_cam_kf @ T_kf_cur``. A new keyframe is taken when the tracks thin out
+or the fit degrades, so drift accrues per keyframe rather than per frame (``keyframes=False``
+gives plain frame-to-frame odometry, for comparison).
+
+The ground is the plane z = 0 of the world (flat-terrain assumption).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.adapters import opencv as cvad
+from uavtrack.core import homography as hg
+from uavtrack.frames import invert_T, make_T, so3_exp
+from uavtrack.model import PoseEstimate
+from uavtrack.rig import Rig
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class RelativeMotion:
+    """Motion of the body between two instants, for fusion as a between-pose measurement.
+
+    ``T_b0_b1`` is the pose of the body at ``t1_ns`` in the body frame at ``t0_ns``; ``cov`` is
+    6x6 over [dtheta, dp] in frame b0 (left perturbation, docs/frames.md).
+    """
+
+    t0_ns: int
+    t1_ns: int
+    T_b0_b1: Array
+    cov: Array
+    diag: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Keyframe:
+    t_ns: int
+    T_world_cam: Array
+    height: float  # camera height above the ground at the keyframe [m]
+    height_source: str
+    pts_kf: NDArray[np.float32]  # (N, 2) distorted px in the keyframe
+    pts_prev: NDArray[np.float32]  # (N, 2) in the previous frame
+
+
+class HomographyOdometry:
+    """Stateful odometry; :meth:`reset` sets the known initial pose. Never raises on bad frames."""
+
+    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 250, min_tracks: int = 60,
+                 min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15):
+        self.cam = rig.onboard
+        self.model = rig.onboard.model
+        self.T_body_cam = rig.onboard.T_parent_cam
+        self.T_cam_body = invert_T(self.T_body_cam)
+        self.keyframes = keyframes
+        self.max_features = max_features
+        self.min_tracks = min_tracks
+        self.min_inliers = min_inliers
+        self.min_inlier_ratio = min_inlier_ratio
+        self.min_spread = min_spread  # inlier spread (std of normalised coords) below this: degenerate
+        self.kf: _Keyframe | None = None
+        self.prev_img: NDArray[np.uint8] | None = None
+        self.T_world_cam: Array | None = None
+        self.t_last: int | None = None
+        self.t_prev_over_d: Array | None = None
+        self.counts: Counter[str] = Counter()
+
+    def reset(self, t_ns: int, T_world_body: Array) -> None:
+        """Start from a known pose (the keyframe is taken at the next frame)."""
+        self.T_world_cam = T_world_body @ self.T_body_cam
+        self.kf = None
+        self.prev_img = None
+        self.t_last = t_ns
+
+    @property
+    def initialised(self) -> bool:
+        return self.T_world_cam is not None
+
+    def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str) -> None:
+        assert self.T_world_cam is not None
+        pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45))
+        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, pts.copy(), pts.copy())
+        self.prev_img = img
+        self.t_prev_over_d = None
+        self.counts["keyframes"] += 1
+
+    def process(self, t_ns: int, img: NDArray[np.uint8] | None, T_world_body_ref: Array | None,
+                ref_source: str = "rig") -> tuple[PoseEstimate, RelativeMotion | None]:
+        """One onboard frame. ``T_world_body_ref``: the pipeline's current pose estimate (for the
+        height that scales the motion); None when there is none (the odometry's own height is used,
+        reported as ``height_source = odometry``)."""
+        t0 = time.perf_counter()
+        if self.T_world_cam is None:
+            return PoseEstimate(t_ns, "odometry", False, mode="uninitialised"), None
+        if img is None or img.ndim != 2 or img.shape != (self.model.height, self.model.width):
+            self.counts["bad_frame"] += 1
+            return self._pose(t_ns, False, "bad_frame", t0), None
+        if T_world_body_ref is not None and np.all(np.isfinite(T_world_body_ref)):
+            height = float((T_world_body_ref @ self.T_body_cam)[2, 3])
+            source = ref_source
+        else:
+            height = float(self.T_world_cam[2, 3])
+            source = "odometry"
+        if self.kf is None or self.prev_img is None:
+            self._new_keyframe(t_ns, img, height, source)
+            return self._pose(t_ns, True, "keyframe", t0), None
+        kf = self.kf
+        p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev)
+        kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
+        self.prev_img = img
+        n_tracks = len(kf.pts_kf)
+        motion = self._motion(kf, n_tracks)
+        if motion is None:
+            # no motion for this step; restart from here with the last pose (the gap is a diagnostic)
+            self.counts["no_motion"] += 1
+            self._new_keyframe(t_ns, img, height, source)
+            return self._pose(t_ns, False, "no_motion", t0, {"tracks": n_tracks}), None
+        R21, t21, cov_c, diag = motion
+        T_c2_c1 = make_T(R21, t21)
+        T_kf_cur = invert_T(T_c2_c1)
+        self.T_world_cam = kf.T_world_cam @ T_kf_cur
+        rel = RelativeMotion(kf.t_ns, t_ns, self.T_body_cam @ T_kf_cur @ self.T_cam_body,
+                             self._cov_to_body(T_kf_cur, cov_c), dict(diag, height_source=kf.height_source))
+        # keyframe management
+        if (not self.keyframes or n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
+                or diag["spread"] < 1.5 * self.min_spread):
+            self._new_keyframe(t_ns, img, height, source)
+        est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
+        est.cov = self._pose_cov(rel)
+        return est, rel
+
+    def _motion(self, kf: _Keyframe, n_tracks: int):
+        if n_tracks < self.min_inliers:
+            return None
+        x1 = self.model.pixels_to_normalized(kf.pts_kf)
+        x2 = self.model.pixels_to_normalized(kf.pts_prev)
+        thr = 1.0 / self.model.fx  # 1 px
+        H, inl = cvad.find_homography(x1, x2, thr)
+        n_in = int(inl.sum())
+        if H is None or n_in < self.min_inliers or n_in / n_tracks < self.min_inlier_ratio:
+            return None
+        spread = float(np.sqrt(np.mean(np.var(x1[inl], axis=0))))
+        if spread < self.min_spread:
+            return None
+        Hn = hg.normalize(H, x1[inl])
+        n_prior = kf.T_world_cam[:3, :3].T @ np.array([0.0, 0.0, -1.0])  # world down, seen from the keyframe camera
+        sol = hg.select(hg.decompose(Hn), x1[inl], n_prior, self.t_prev_over_d)
+        if sol is None:
+            return None
+        # a near-zero translation leaves the normal undetermined: then only the rotation matters
+        if sol.n @ n_prior < np.cos(np.radians(25)) and np.linalg.norm(sol.t_over_d) > 0.01:
+            return None
+        d = max(kf.height, 0.02)
+        # refine over 6 DoF with the plane fixed by the flat-terrain prior (n_prior, d)
+        R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_prior, d)
+        if not (np.all(np.isfinite(R21)) and np.all(np.isfinite(t21))):
+            return None
+        self.t_prev_over_d = t21 / d
+        sigma = max(rms, 0.05 / self.model.fx)
+        info = hg.relative_pose_information(x1[inl], x2[inl], R21, t21, n_prior, d, sigma)
+        try:
+            cov = np.linalg.inv(info + np.eye(6) * 1e-12)
+        except np.linalg.LinAlgError:
+            return None
+        # the height's own uncertainty (1 cm) scales the translation
+        s_rel = 0.01 / max(d, 0.05)
+        p12 = -R21.T @ t21
+        cov[3:, 3:] += np.outer(p12, p12) * s_rel**2
+        diag = {"tracks": n_tracks, "inliers": n_in, "inlier_ratio": n_in / n_tracks, "spread": spread,
+                "residual_px": sigma * self.model.fx, "normal_angle_deg": float(np.degrees(np.arccos(
+                    np.clip(sol.n @ n_prior, -1, 1)))), "h_residual_px": float(self._h_residual(Hn, x1[inl], x2[inl]))}
+        return R21, t21, cov, diag
+
+    def _h_residual(self, Hn: Array, x1: Array, x2: Array) -> float:
+        pr = np.column_stack([x1, np.ones(len(x1))]) @ Hn.T
+        return float(np.sqrt(np.mean((pr[:, :2] / pr[:, 2:3] - x2) ** 2)) * self.model.fx)
+
+    def _cov_to_body(self, T_kf_cur: Array, cov_c: Array) -> Array:
+        """Covariance of T_b0_b1 = A T_c0_c1 A^-1 (A = T_body_cam) from that of T_c0_c1, numerically."""
+        A, Ai = self.T_body_cam, self.T_cam_body
+        base = A @ T_kf_cur @ Ai
+        J = np.zeros((6, 6))
+        h = 1e-6
+        for k in range(6):
+            dlt = np.zeros(6)
+            dlt[k] = h
+            Tc = make_T(so3_exp(dlt[:3]) @ T_kf_cur[:3, :3], T_kf_cur[:3, 3] + dlt[3:])
+            Tb = A @ Tc @ Ai
+            dR = Tb[:3, :3] @ base[:3, :3].T
+            J[:3, k] = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2 * h)
+            J[3:, k] = (Tb[:3, 3] - base[:3, 3]) / h
+        return J @ cov_c @ J.T
+
+    def _pose_cov(self, rel: RelativeMotion) -> Array:
+        """World-frame covariance of the integrated pose: the keyframe's is not tracked (it grows
+        without bound); report the latest step's, rotated into the world, as a lower bound."""
+        assert self.kf is not None
+        R = (self.T_world_cam @ self.T_cam_body)[:3, :3]
+        Rk = R @ rel.T_b0_b1[:3, :3].T
+        G = np.zeros((6, 6))
+        G[:3, :3] = Rk
+        G[3:, 3:] = Rk
+        return G @ rel.cov @ G.T
+
+    def _pose(self, t_ns: int, valid: bool, mode: str, t0: float, diag: dict | None = None) -> PoseEstimate:
+        assert self.T_world_cam is not None
+        T = self.T_world_cam @ self.T_cam_body
+        d = dict(diag or {})
+        d["ms"] = (time.perf_counter() - t0) * 1e3
+        return PoseEstimate(t_ns, "odometry", valid and bool(np.all(np.isfinite(T))), T, np.eye(6) * 1e-4, mode, d)

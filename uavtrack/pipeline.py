@@ -1,0 +1,121 @@
+"""The pipeline over a recorded log: rig tracking and homography odometry, in time order.
+
+``run_log(path)`` is the API function (tests and benchmarks call it); the replay daemon will wrap
+it. Images are decoded here (timed apart from the stages). The odometry's scale comes from the
+rig estimate extrapolated to the onboard exposure time with the tracker's velocity; while the rig
+has no pose, from the odometry's own height (reported per step as ``height_source``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from uavtrack.adapters.mcaplog import ReadReport
+from uavtrack.adapters.opencv import decode_jpeg
+from uavtrack.adapters.recording import iter_images, load_rig_from_log
+from uavtrack.model import PoseEstimate
+from uavtrack.odometry import HomographyOdometry, RelativeMotion
+from uavtrack.rig import Rig
+from uavtrack.tracking import LOST_AFTER_S, RigTracker
+
+
+@dataclass
+class PipelineOutput:
+    rig: PoseEstimate | None = None
+    odometry: PoseEstimate | None = None
+    motion: RelativeMotion | None = None
+
+
+@dataclass
+class RunResult:
+    rig_estimates: list[PoseEstimate] = field(default_factory=list)
+    odometry_estimates: list[PoseEstimate] = field(default_factory=list)
+    motions: list[RelativeMotion] = field(default_factory=list)
+    decode_ms: list[float] = field(default_factory=list)
+    report: ReadReport = field(default_factory=ReadReport)
+    counts: dict = field(default_factory=dict)
+
+
+class Pipeline:
+    """Feeds decoded images to the stages; external frame sets are grouped by exposure time."""
+
+    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True):
+        self.rig = rig
+        self.tracker = RigTracker(rig, roi_tracking=roi_tracking)
+        self.odometry = HomographyOdometry(rig, keyframes=keyframes)
+        self.ext_names = {c.name for c in rig.cameras}
+        self._pending_t: int | None = None
+        self._pending: dict = {}
+        self.initial_pose: tuple[int, np.ndarray] | None = None  # known initial pose for the odometry
+
+    def reference_pose(self, t_ns: int) -> np.ndarray | None:
+        """The rig's latest pose extrapolated to t_ns with the tracker's velocity (None if stale)."""
+        last = self.tracker.last
+        if last is None or not last.valid:
+            return None
+        dt = (t_ns - last.t_ns) * 1e-9
+        if abs(dt) > LOST_AFTER_S:
+            return None
+        T = last.T_world_body.copy()
+        T[:3, 3] += self.tracker.velocity * dt
+        return T
+
+    def flush(self) -> PipelineOutput:
+        out = PipelineOutput()
+        if self._pending_t is not None:
+            out.rig = self.tracker.process(self._pending_t, self._pending)
+            self._pending_t, self._pending = None, {}
+        return out
+
+    def on_image(self, camera: str, t_ns: int, img: np.ndarray | None) -> PipelineOutput:
+        out = PipelineOutput()
+        if camera in self.ext_names:
+            if self._pending_t is not None and t_ns != self._pending_t:
+                out = self.flush()
+            self._pending_t = t_ns
+            self._pending[camera] = img
+            if len(self._pending) == len(self.ext_names):
+                out = self.flush()
+            return out
+        if camera == self.rig.onboard.name:
+            if self._pending_t is not None and self._pending_t <= t_ns:
+                out = self.flush()
+            if not self.odometry.initialised:
+                if self.initial_pose is not None:
+                    self.odometry.reset(*self.initial_pose)
+                elif out.rig is not None and out.rig.valid:
+                    self.odometry.reset(out.rig.t_ns, out.rig.T_world_body)
+                elif self.tracker.last is not None:
+                    self.odometry.reset(self.tracker.last.t_ns, self.tracker.last.T_world_body)
+            out.odometry, out.motion = self.odometry.process(t_ns, img, self.reference_pose(t_ns), "rig")
+        return out
+
+
+def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
+            initial_pose: tuple[int, np.ndarray] | None = None) -> RunResult:
+    """Run rig tracking and odometry over a recording and collect every estimate."""
+    rig = load_rig_from_log(path)
+    pipe = Pipeline(rig, roi_tracking, keyframes)
+    pipe.initial_pose = initial_pose
+    res = RunResult()
+    for im in iter_images(path, None, res.report):
+        t0 = time.perf_counter()
+        img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
+        res.decode_ms.append((time.perf_counter() - t0) * 1e3)
+        _collect(res, pipe.on_image(im.camera, im.t_ns, img))
+    _collect(res, pipe.flush())
+    res.counts = {"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry.counts)}
+    return res
+
+
+def _collect(res: RunResult, out: PipelineOutput) -> None:
+    if out.rig is not None:
+        res.rig_estimates.append(out.rig)
+    if out.odometry is not None:
+        res.odometry_estimates.append(out.odometry)
+    if out.motion is not None:
+        res.motions.append(out.motion)
