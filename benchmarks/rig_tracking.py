@@ -138,8 +138,9 @@ def evaluate(name: str, duration: float | None, seed: int, timing: bool) -> dict
     if blind:
         def in_blind(t):
             return any(a <= t * 1e-9 <= b for a, b in blind)
-        sel = [i for i, r in enumerate(valid) if in_blind(r[0].t_ns)]
-        res["while_blind"] = summary({k: v[sel] for k, v in errs.items()})
+        # one camera blind, two still see the vehicle (the figure of the issue); PnP-only apart
+        sel = [i for i, r in enumerate(valid) if in_blind(r[0].t_ns) and r[0].mode != "pnp"]
+        res["while_one_camera_blind"] = summary({k: v[sel] for k, v in errs.items()})
         sel = [i for i, r in enumerate(valid) if r[0].mode == "pnp"]
         res["pnp_only"] = summary({k: v[sel] for k, v in errs.items()})
     res["outputs_over_5cm"] = int(np.sum(np.linalg.norm(errs["pos"], axis=1) > 0.05))

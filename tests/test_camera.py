@@ -79,3 +79,13 @@ def test_normalized_grid_matches_pointwise_undistortion():
     for _ in range(20):
         u, v = int(rng.integers(0, m.width)), int(rng.integers(0, m.height))
         assert np.abs(g[v, u] - m.pixels_to_normalized([[u, v]])[0]).max() < 1e-6
+
+
+def test_grid_lookup_matches_newton_undistortion():
+    m = CAMERAS[0]
+    g = m.normalized_grid()
+    rng = np.random.default_rng(5)
+    uv = np.column_stack([rng.uniform(0, m.width - 1, 500), rng.uniform(0, m.height - 1, 500)])
+    uv = np.vstack([uv, [[-3.0, 10.0], [m.width + 2.0, 5.0]]])  # outside: Newton fallback
+    err = m.normalized_to_pixels(m.lookup_normalized(g, uv)) - uv
+    assert np.abs(err).max() < 1e-3  # float32 grid, bilinear: far below the centroid noise

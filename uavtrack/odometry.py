@@ -60,7 +60,7 @@ class _Keyframe:
 class HomographyOdometry:
     """Stateful odometry; :meth:`reset` sets the known initial pose. Never raises on bad frames."""
 
-    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 250, min_tracks: int = 60,
+    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 180, min_tracks: int = 60,
                  min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15):
         self.cam = rig.onboard
         self.model = rig.onboard.model
@@ -74,6 +74,7 @@ class HomographyOdometry:
         self.min_spread = min_spread  # inlier spread (std of normalised coords) below this: degenerate
         self.kf: _Keyframe | None = None
         self.prev_img: NDArray[np.uint8] | None = None
+        self.grid = self.model.normalized_grid()
         self.T_world_cam: Array | None = None
         self.t_last: int | None = None
         self.t_prev_over_d: Array | None = None
@@ -90,11 +91,11 @@ class HomographyOdometry:
     def initialised(self) -> bool:
         return self.T_world_cam is not None
 
-    def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str) -> None:
+    def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], pyr: NDArray[np.uint8], height: float, source: str) -> None:
         assert self.T_world_cam is not None
         pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45))
         self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, pts.copy(), pts.copy())
-        self.prev_img = img
+        self.prev_img = pyr
         self.t_prev_over_d = None
         self.counts["keyframes"] += 1
 
@@ -115,19 +116,20 @@ class HomographyOdometry:
         else:
             height = float(self.T_world_cam[2, 3])
             source = "odometry"
+        pyr = img
         if self.kf is None or self.prev_img is None:
-            self._new_keyframe(t_ns, img, height, source)
+            self._new_keyframe(t_ns, img, pyr, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
         kf = self.kf
-        p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev)
+        p1, ok = cvad.track_klt(self.prev_img, pyr, kf.pts_prev)
         kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
-        self.prev_img = img
+        self.prev_img = pyr
         n_tracks = len(kf.pts_kf)
         motion = self._motion(kf, n_tracks)
         if motion is None:
             # no motion for this step; restart from here with the last pose (the gap is a diagnostic)
             self.counts["no_motion"] += 1
-            self._new_keyframe(t_ns, img, height, source)
+            self._new_keyframe(t_ns, img, pyr, height, source)
             return self._pose(t_ns, False, "no_motion", t0, {"tracks": n_tracks}), None
         R21, t21, cov_c, diag = motion
         T_c2_c1 = make_T(R21, t21)
@@ -138,7 +140,7 @@ class HomographyOdometry:
         # keyframe management
         if (not self.keyframes or n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
                 or diag["spread"] < 1.5 * self.min_spread):
-            self._new_keyframe(t_ns, img, height, source)
+            self._new_keyframe(t_ns, img, pyr, height, source)
         est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
         est.cov = self._pose_cov(rel)
         return est, rel
@@ -146,8 +148,8 @@ class HomographyOdometry:
     def _motion(self, kf: _Keyframe, n_tracks: int):
         if n_tracks < self.min_inliers:
             return None
-        x1 = self.model.pixels_to_normalized(kf.pts_kf)
-        x2 = self.model.pixels_to_normalized(kf.pts_prev)
+        x1 = self.model.lookup_normalized(self.grid, kf.pts_kf)
+        x2 = self.model.lookup_normalized(self.grid, kf.pts_prev)
         thr = 1.0 / self.model.fx  # 1 px
         H, inl = cvad.find_homography(x1, x2, thr)
         n_in = int(inl.sum())

@@ -62,6 +62,7 @@ class RigTracker:
         self.roi_margin = roi_margin_px
         self.max_speed = rig.vehicle.max_speed
         self.max_rate = rig.vehicle.max_rate
+        self.grids = [c.model.normalized_grid() for c in self.cams]  # undistortion lookup per camera
         self.last: PoseEstimate | None = None
         self.velocity = np.zeros(3)
         self.counts: Counter[str] = Counter()
@@ -104,7 +105,7 @@ class RigTracker:
         per_marker: list[list[_Cand]] = [[] for _ in self.markers]
         if blobs:
             uv = np.array([b.uv for b in blobs])
-            xy = m.pixels_to_normalized(uv)
+            xy = m.lookup_normalized(self.grids[ci], uv)
             cov_px = np.array([b.cov for b in blobs])
             if T_pred is not None:
                 # a blob smaller than the marker's expected disc is partly hidden (by the airframe or

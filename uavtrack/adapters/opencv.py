@@ -64,6 +64,10 @@ def detect_corners(grey: NDArray[np.uint8], max_corners: int, min_distance: floa
     return pts.reshape(-1, 2)
 
 
+KLT_WIN = (15, 15)
+KLT_LEVELS = 3
+
+
 def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.float32],
               fb_threshold: float = 0.5) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Pyramidal Lucas-Kanade (Bouguet) from prev to cur with a forward-backward check.
@@ -73,7 +77,7 @@ def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.f
     """
     if len(pts) == 0:
         return pts, np.zeros(0, bool)
-    lk = dict(winSize=(15, 15), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    lk = dict(winSize=KLT_WIN, maxLevel=KLT_LEVELS, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
     p0 = pts.reshape(-1, 1, 2).astype(np.float32)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
     p0r, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **lk)

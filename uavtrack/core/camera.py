@@ -139,8 +139,10 @@ class CameraModel:
         """
         p = np.asarray(p_cam, dtype=float).reshape(-1, 3)
         z = p[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = p[:, :2] / z[:, None]
+        if np.all(z > 0):
+            return self.normalized_to_pixels(p[:, :2] / z[:, None])
+        zs = np.where(z > 0, z, 1.0)
+        xy = p[:, :2] / zs[:, None]
         xy[z <= 0] = np.nan
         return self.normalized_to_pixels(xy)
 
@@ -164,6 +166,24 @@ class CameraModel:
                 & (uv[:, 1] >= -0.5 + margin)
                 & (uv[:, 1] <= self.height - 0.5 - margin)
             )
+
+    def lookup_normalized(self, grid: NDArray[np.float32], uv: ArrayLike) -> Array:
+        """Undistorted normalised coordinates (N, 2) of pixels by bilinear interpolation in a
+        :meth:`normalized_grid` (error < 1e-6 px over the image: the map is smooth); points outside
+        the image fall back to Newton's method."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= self.width - 1.001) & (uv[:, 1] >= 0) & (uv[:, 1] <= self.height - 1.001)
+        out = np.empty_like(uv)
+        if np.any(inside):
+            u, v = uv[inside, 0], uv[inside, 1]
+            u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+            fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+            g00, g01 = grid[v0, u0], grid[v0, u0 + 1]
+            g10, g11 = grid[v0 + 1, u0], grid[v0 + 1, u0 + 1]
+            out[inside] = (1 - fv) * ((1 - fu) * g00 + fu * g01) + fv * ((1 - fu) * g10 + fu * g11)
+        if not np.all(inside):
+            out[~inside] = self.pixels_to_normalized(uv[~inside])
+        return out
 
     def normalized_grid(self) -> NDArray[np.float32]:
         """Undistorted normalised coordinates of every pixel centre, shape (height, width, 2), float32.

@@ -73,9 +73,8 @@ def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     d = patch_bgr.astype(np.float64) - bg_bgr
     a_s = d @ pinv[0]
     alpha = d @ pinv[1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        shade = a_s / alpha
-    bad = (alpha > 0.15) & ~((shade >= shade_range[0]) & (shade <= shade_range[1]))
+    # implied shade a_s / alpha outside the plausible range, written without a division
+    bad = (alpha > 0.15) & ((a_s < shade_range[0] * alpha) | (a_s > shade_range[1] * alpha))
     w = np.clip(alpha, 0.0, 1.0)
     w[bad] = 0.0
     return w, float(np.linalg.norm(pinv[1]))

@@ -71,10 +71,17 @@ class Observation:
     cov: Array  # (K, 2, 2) in normalised units
 
 
-def _residuals_jacobian(R: Array, p: Array, X_body: Array, obs: list[Observation]) -> tuple[Array, Array]:
+def _whiteners(obs: list[Observation]) -> list[Array]:
+    """Per observation L^T with W = inv(cov) = L L^T, (K, 2, 2)."""
+    return [np.transpose(np.linalg.cholesky(np.linalg.inv(o.cov)), (0, 2, 1)) for o in obs]
+
+
+def _residuals_jacobian(R: Array, p: Array, X_body: Array, obs: list[Observation],
+                        whiten: list[Array] | None = None) -> tuple[Array, Array]:
     """Whitened residuals (M,) and Jacobian (M, 6) over [dtheta, dp] (world)."""
     rs, Js = [], []
-    for o in obs:
+    whiten = whiten if whiten is not None else _whiteners(obs)
+    for o, Lt in zip(obs, whiten):
         Xw_rel = X_body[o.marker_idx] @ R.T  # R X (world, relative to the body origin)
         Rc, tc = o.T_cam_world[:3, :3], o.T_cam_world[:3, 3]
         pc = (Xw_rel + p) @ Rc.T + tc
@@ -83,9 +90,8 @@ def _residuals_jacobian(R: Array, p: Array, X_body: Array, obs: list[Observation
         Jw = np.concatenate([np.einsum("ij,kjl->kil", Rc, -skew_stack(Xw_rel)),
                              np.broadcast_to(Rc, (len(pc), 3, 3))], axis=2)  # (K, 3, 6)
         J = np.einsum("kab,kbc->kac", Jp, Jw)  # (K, 2, 6)
-        L = np.linalg.cholesky(np.linalg.inv(o.cov))  # W = L L^T; whiten with L^T
-        rs.append(np.einsum("kba,kb->ka", L, r).ravel())
-        Js.append(np.einsum("kba,kbc->kac", L, J).reshape(-1, 6))
+        rs.append(np.einsum("kab,kb->ka", Lt, r).ravel())
+        Js.append(np.einsum("kab,kbc->kac", Lt, J).reshape(-1, 6))
     return np.concatenate(rs), np.vstack(Js)
 
 
@@ -93,15 +99,16 @@ def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iter
                 ) -> tuple[Array, Array, float]:
     """Gauss-Newton pose refinement. Returns (T_world_body, cov 6x6 over [dtheta, dp], chi2)."""
     R, p = T_world_body[:3, :3].copy(), T_world_body[:3, 3].copy()
+    Wt = _whiteners(obs)
     for _ in range(iterations):
-        r, J = _residuals_jacobian(R, p, X_body, obs)
+        r, J = _residuals_jacobian(R, p, X_body, obs, Wt)
         H = J.T @ J
         step = np.linalg.lstsq(H, -J.T @ r, rcond=None)[0]
         R = so3_exp(step[:3]) @ R
         p = p + step[3:]
-        if np.linalg.norm(step) < 1e-9:
+        if np.linalg.norm(step) < 1e-8:
             break
-    r, J = _residuals_jacobian(R, p, X_body, obs)
+    r, J = _residuals_jacobian(R, p, X_body, obs, Wt)
     H = J.T @ J
     cov = np.linalg.pinv(H)
     return make_T(R, p), cov, float(r @ r)

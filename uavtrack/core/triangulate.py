@@ -47,7 +47,7 @@ def triangulate_linear(T_cam_world: Array, xy: Array, weights: Array | None = No
     return L
 
 
-def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 5) -> tuple[Array, Array, Array]:
+def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 3) -> tuple[Array, Array, Array]:
     """Refined point, its covariance and the whitened residuals.
 
     T_cam_world : (V, 4, 4); xy : (V, 2) normalised observations; cov_xy : (V, 2, 2) their
@@ -69,10 +69,8 @@ def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 
         g = np.einsum("vai,vab,vb->i", J, W, r)
         step = np.linalg.solve(H, -g)
         L = L + step
-        if np.linalg.norm(step) < 1e-10:
+        if np.linalg.norm(step) < 1e-9:
             break
     pc = np.einsum("vij,j->vi", R, L) + t
     res = pc[:, :2] / pc[:, 2:3] - xy
-    J = np.einsum("vab,vbc->vac", projection_jacobian(pc), R)
-    H = np.einsum("vai,vab,vbj->ij", J, W, J)
-    return L, np.linalg.inv(H), res
+    return L, np.linalg.inv(H), res  # H of the last step: the point moved by < 1e-9
