@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from uavtrack.core.rigidfit import Observation, fisher_information, kabsch, refine_pose, yaw_fit
-from uavtrack.core.triangulate import triangulate, triangulate_linear
+from uavtrack.core.triangulate import triangulate, triangulate_linear, triangulate_many
 from uavtrack.frames import R_from_rpy, make_T, rotation_angle, so3_exp, transform_points
 from uavtrack.rig import load_rig
 
@@ -103,3 +103,17 @@ def test_refine_pose_single_camera_is_pnp():
     obs = _observations(T, 1e-6, rng, cams=[1])
     Te, _, _ = refine_pose(make_T(so3_exp([0.05, 0, 0]) @ T[:3, :3], T[:3, 3] + 0.03), X_BODY, obs)
     assert np.linalg.norm(Te[:3, 3] - T[:3, 3]) < 1e-4 and rotation_angle(Te[:3, :3].T @ T[:3, :3]) < 1e-3
+
+
+def test_batched_triangulation_equals_one_by_one():
+    rng = np.random.default_rng(4)
+    P = rng.uniform([-2, -2, 0.3], [2, 2, 2.5], (6, 3))
+    xy = np.stack([np.array([project_norm(T, p[None])[0] for T in T_CW]) for p in P]) + rng.normal(0, 2e-4, (6, 3, 2))
+    cov = np.tile(np.eye(2) * 4e-8, (6, 3, 1, 1)) * rng.uniform(0.5, 2, (6, 3, 1, 1))
+    present = np.ones((6, 3), bool)
+    present[1, 0] = present[4, 2] = False
+    Pb, Cb, Rb = triangulate_many(T_CW, xy, cov, present)
+    for m in range(6):
+        v = present[m]
+        p, C, r = triangulate(T_CW[v], xy[m, v], cov[m, v])
+        assert np.allclose(Pb[m], p, atol=1e-9) and np.allclose(Cb[m], C, rtol=1e-6) and np.allclose(Rb[m, v], r, atol=1e-12)

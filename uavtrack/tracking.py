@@ -20,9 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.adapters import opencv as cvad
-from uavtrack.core.detect import Blob, ColourSpec, detect_blobs
+from uavtrack.core.detect import Blob, ColourSpec, detect_blobs, detect_blobs_coarse_to_fine
 from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, yaw_fit
-from uavtrack.core.triangulate import triangulate
+from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
 from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, transform_points
 from uavtrack.model import PoseEstimate
@@ -58,6 +58,8 @@ class RigTracker:
         self.colours = [ColourSpec(m.colour, rig.colours[m.colour].rgb[::-1].astype(float),
                                    rig.colours[m.colour].hsv_min, rig.colours[m.colour].hsv_max)
                         for m in self.markers]
+        self.colour_index = {c.name: i for i, c in enumerate(self.colours)}
+        self.f_xy = np.array([[c.model.fx, c.model.fy] for c in self.cams])
         self.roi_tracking = roi_tracking
         self.roi_margin = roi_margin_px
         self.max_speed = rig.vehicle.max_speed
@@ -84,57 +86,51 @@ class RigTracker:
         m = cam.model
         roi = None
         mode = "full"
-        if self.roi_tracking and T_pred is not None:
-            uv = m.project_world(cam.T_cam_parent, transform_points(T_pred, self.X_body))
-            ok = np.all(np.isfinite(uv), axis=1)
+        uvp = depth = None
+        if T_pred is not None:  # the prediction, projected once
+            pc = transform_points(cam.T_cam_parent @ T_pred, self.X_body)
+            depth = np.maximum(pc[:, 2], 0.3)
+            uvp = m.project(pc)
+        if self.roi_tracking and uvp is not None:
+            ok = np.all(np.isfinite(uvp), axis=1)
             if ok.any():
-                depth = transform_points(cam.T_cam_parent @ T_pred, np.zeros((1, 3)))[0, 2]
-                r = m.fx * self.rig.vehicle.marker_radius / max(depth, 0.3)
-                mg = self.roi_margin + 2 * r
-                roi = (int(uv[ok, 0].min() - mg), int(uv[ok, 1].min() - mg),
-                       int(uv[ok, 0].max() + mg) + 1, int(uv[ok, 1].max() + mg) + 1)
+                mg = self.roi_margin + 2 * m.fx * self.rig.vehicle.marker_radius / depth.min()
+                roi = (int(uvp[ok, 0].min() - mg), int(uvp[ok, 1].min() - mg),
+                       int(uvp[ok, 0].max() + mg) + 1, int(uvp[ok, 1].max() + mg) + 1)
                 mode = "roi"
-        blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma)
-        found = {b.colour for b in blobs}
-        if roi is not None and len(found) < len(self.colours):
-            # a marker is missing from the ROI: look at the whole frame once
-            in_view = self._expected_in_view(ci, T_pred)
-            if any(c.name not in found for c, v in zip(self.colours, in_view) if v):
-                blobs = detect_blobs(img, self.colours, roi=None, noise_sigma=cam.noise_sigma)
-                mode = "full"
+        if roi is None:
+            blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
+        else:
+            blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma)
+            found = {b.colour for b in blobs}
+            if len(found) < len(self.colours):
+                # a marker expected in view is missing from the ROI: look at the whole frame once
+                in_view = m.in_image(uvp, 2.0)
+                if any(c.name not in found for c, v in zip(self.colours, in_view) if v):
+                    blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
+                    mode = "full"
         per_marker: list[list[_Cand]] = [[] for _ in self.markers]
-        if blobs:
-            uv = np.array([b.uv for b in blobs])
-            xy = m.lookup_normalized(self.grids[ci], uv)
-            cov_px = np.array([b.cov for b in blobs])
-            if T_pred is not None:
-                # a blob smaller than the marker's expected disc is partly hidden (by the airframe or
-                # another marker) and its centroid is pulled away from the centre: trust it less
-                depth = transform_points(cam.T_cam_parent @ T_pred, self.X_body)[:, 2]
-                area_exp = {c.name: np.pi * (m.fx * self.rig.vehicle.marker_radius / max(d, 0.3)) ** 2
-                            for c, d in zip(self.colours, depth)}
-                ratio = np.array([b.area / area_exp[b.colour] for b in blobs])
-                cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
-            cov = m.normalized_cov(xy, cov_px)
-            for k, b in enumerate(blobs):
-                for mi, c in enumerate(self.colours):
-                    if b.colour == c.name:
-                        per_marker[mi].append(_Cand(ci, b, xy[k], cov[k]))
-        if T_pred is not None:
-            uvp = m.project_world(cam.T_cam_parent, transform_points(T_pred, self.X_body))
-            for mi, lst in enumerate(per_marker):
-                if np.all(np.isfinite(uvp[mi])):
+        if not blobs:
+            return per_marker, mode
+        uv = np.array([b.uv for b in blobs])
+        xy = m.lookup_normalized(self.grids[ci], uv)
+        cov_px = np.array([b.cov for b in blobs])
+        col_idx = np.array([self.colour_index[b.colour] for b in blobs])
+        if depth is not None:
+            # a blob smaller than the marker's expected disc is partly hidden (by the airframe or
+            # another marker) and its centroid is pulled away from the centre: trust it less
+            area_exp = np.pi * (m.fx * self.rig.vehicle.marker_radius / depth[col_idx]) ** 2
+            ratio = np.array([b.area for b in blobs]) / area_exp
+            cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
+        cov = m.normalized_cov(xy, cov_px)
+        for k, b in enumerate(blobs):
+            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k]))
+        for mi, lst in enumerate(per_marker):
+            if len(lst) > 1:
+                if uvp is not None and np.all(np.isfinite(uvp[mi])):
                     lst.sort(key=lambda c: float(np.linalg.norm(c.blob.uv - uvp[mi])))
-        for mi in range(len(per_marker)):
-            per_marker[mi] = per_marker[mi][:MAX_CANDIDATES]
+                per_marker[mi] = lst[:MAX_CANDIDATES]
         return per_marker, mode
-
-    def _expected_in_view(self, ci: int, T_pred: NDArray | None) -> list[bool]:
-        if T_pred is None:
-            return [True] * len(self.markers)
-        cam = self.cams[ci]
-        uv = cam.model.project_world(cam.T_cam_parent, transform_points(T_pred, self.X_body))
-        return list(cam.model.in_image(uv, 2.0))
 
     # -- correspondence -------------------------------------------------------------------------
     def _best_marker(self, cands_per_cam: list[list[_Cand]], p_pred: NDArray | None
@@ -154,6 +150,36 @@ class RigTracker:
                 break
         _, best_set, best_p, best_cov = best
         return best_set, best_p, best_cov
+
+    def _triangulate_unambiguous(self, cands: list[list[list[_Cand]]], p_pred: NDArray | None
+                                 ) -> dict[int, tuple[list[_Cand], NDArray]]:
+        """Batched triangulation of the markers that have at most one candidate per camera (the usual
+        case); markers that fail the gates here go through the full hypothesis search."""
+        n_m, n_c = len(cands), len(self.cams)
+        idx = [mi for mi in range(n_m) if all(len(c) <= 1 for c in cands[mi]) and sum(len(c) for c in cands[mi]) >= 2]
+        if not idx:
+            return {}
+        xy = np.zeros((len(idx), n_c, 2))
+        cov = np.tile(np.eye(2), (len(idx), n_c, 1, 1))
+        present = np.zeros((len(idx), n_c), bool)
+        for r, mi in enumerate(idx):
+            for ci in range(n_c):
+                if cands[mi][ci]:
+                    c = cands[mi][ci][0]
+                    xy[r, ci], cov[r, ci], present[r, ci] = c.xy, c.cov, True
+        try:
+            P, _, res = triangulate_many(self.T_cam_world, xy, cov, present)
+        except np.linalg.LinAlgError:
+            return {}
+        err_px = np.linalg.norm(res * self.f_xy[None], axis=2)  # (M, V)
+        out = {}
+        for r, mi in enumerate(idx):
+            if err_px[r].max() > REPROJ_GATE_PX or not np.all(np.isfinite(P[r])):
+                continue
+            if p_pred is not None and np.linalg.norm(P[r] - p_pred[mi]) > 0.5:
+                continue
+            out[mi] = ([cands[mi][ci][0] for ci in range(n_c) if present[r, ci]], P[r])
+        return out
 
     def _check_views(self, views: list[_Cand], p_pred: NDArray | None) -> tuple[float, NDArray | None, NDArray | None]:
         """Triangulate one marker from these views: (max reprojection error px, point, cov), or inf."""
@@ -189,8 +215,12 @@ class RigTracker:
         # correspondence and triangulation, marker by marker
         p_pred = transform_points(T_pred, self.X_body) if T_pred is not None else None
         tri_idx, tri_p, used = [], [], {}
+        fast = self._triangulate_unambiguous(cands, p_pred)
         for mi in range(n_m):
-            views, p, _ = self._best_marker(cands[mi], None if p_pred is None else p_pred[mi])
+            if mi in fast:
+                views, p = fast[mi]
+            else:
+                views, p, _ = self._best_marker(cands[mi], None if p_pred is None else p_pred[mi])
             if p is not None:
                 tri_idx.append(mi)
                 tri_p.append(p)
@@ -247,7 +277,8 @@ class RigTracker:
             self.counts["singular_refinement"] += 1
             return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
         # drop observations that the refined pose does not explain (distractors seen once), refit
-        bad = [(mi, c) for mi, c, e in self._obs_errors_px(T, used) if e > REPROJ_GATE_PX]
+        errs = self._obs_errors_px(T, used)
+        bad = [(mi, c) for mi, c, e in errs if e > REPROJ_GATE_PX]
         if bad and n_obs - len(bad) >= 3:
             for mi, c in bad:
                 used[mi] = [x for x in used[mi] if x is not c]
@@ -262,7 +293,8 @@ class RigTracker:
                 return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
             cams_used = sorted({self.cams[c.cam].name for v in used.values() for c in v})
             n_obs = sum(len(o.marker_idx) for o in obs)
-        rms_px = self._reproj_rms_px(T, used)
+            errs = self._obs_errors_px(T, used)
+        rms_px = float(np.sqrt(np.mean([e * e for _, _, e in errs]))) if errs else float("nan")
         if mode == "yaw" and len(cams_used) < 2:
             cov = cov + np.diag([1.0, 1.0, 0, 0, 0, 0])  # roll/pitch unobservable from 2 markers
         if mode in ("6dof", "yaw") and len(idx) < 3 and len(cams_used) == 1:
@@ -337,10 +369,6 @@ class RigTracker:
         uv = {ci: cam.model.project_world(cam.T_cam_parent, pw) for ci, cam in enumerate(self.cams)
               if any(c.cam == ci for v in used.values() for c in v)}
         return [(mi, c, float(np.linalg.norm(uv[c.cam][mi] - c.blob.uv))) for mi, v in used.items() for c in v]
-
-    def _reproj_rms_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> float:
-        errs = [e for _, _, e in self._obs_errors_px(T, used)]
-        return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
 
     def _accept(self, est: PoseEstimate) -> None:
         if not est.valid:

@@ -70,14 +70,14 @@ def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     if det <= 1e-9 * aa * bb:  # background colour parallel to the marker's: no coverage signal
         return np.zeros(patch_bgr.shape[:2]), np.inf
     pinv = np.array([bb * a - ab * b, aa * b - ab * a]) / det  # (2, 3) = (A^T A)^-1 A^T
-    d = patch_bgr.astype(np.float64) - bg_bgr
+    d = patch_bgr - bg_bgr  # float64 by promotion
     a_s = d @ pinv[0]
     alpha = d @ pinv[1]
     # implied shade a_s / alpha outside the plausible range, written without a division
     bad = (alpha > 0.15) & ((a_s < shade_range[0] * alpha) | (a_s > shade_range[1] * alpha))
     w = np.clip(alpha, 0.0, 1.0)
     w[bad] = 0.0
-    return w, float(np.linalg.norm(pinv[1]))
+    return w, float(np.sqrt(pinv[1] @ pinv[1]))
 
 
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
@@ -94,14 +94,14 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     oX0, oY0, oX1, oY1 = max(X0 - ring, 0), max(Y0 - ring, 0), min(X1 + ring, W), min(Y1 + ring, H)
     outer = img_bgr[oY0:oY1, oX0:oX1]
     iy0, ix0 = Y0 - oY0, X0 - oX0
-    parts = [outer[:iy0].reshape(-1, 3), outer[iy0 + h:].reshape(-1, 3),
-             outer[iy0:iy0 + h, :ix0].reshape(-1, 3), outer[iy0:iy0 + h, ix0 + w_:].reshape(-1, 3)]
-    ring_px = np.concatenate(parts)
+    frame = np.ones(outer.shape[:2], bool)
+    frame[iy0:iy0 + h, ix0:ix0 + w_] = False
+    ring_px = outer[frame]
     if len(ring_px) < 4:
         return None
-    bg = np.median(ring_px, axis=0).astype(np.float64)
+    bg = np.median(ring_px, axis=0)
     patch = outer[iy0:iy0 + h, ix0:ix0 + w_]
-    support = cv2.dilate(mask_local.view(np.uint8), _K3) > 0
+    support = cv2.dilate(mask_local.view(np.uint8), _K3)
     w, k = coverage_weights(patch, colour.albedo_bgr, bg)
     w *= support
     s = float(w.sum())
@@ -109,19 +109,16 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
         return None
     xs = np.arange(X0, X1, dtype=np.float64)
     ys = np.arange(Y0, Y1, dtype=np.float64)
-    wx, wy = w.sum(0), w.sum(1)
-    u = float(wx @ xs) / s
-    v = float(wy @ ys) / s
+    u = float(w.sum(0) @ xs) / s
+    v = float(w.sum(1) @ ys) / s
     # covariance: alpha noise sigma_a = k * noise_sigma per pixel, independent pixels in the support
-    sa2 = (k * noise_sigma) ** 2
     m = (w > 0).astype(np.float64)
     dx, dy = xs - u, ys - v
-    cxx = float(m.sum(0) @ dx**2)
-    cyy = float(m.sum(1) @ dy**2)
+    c = (k * noise_sigma / s) ** 2
     cxy = float(dy @ m @ dx)
-    cov = sa2 / s**2 * np.array([[cxx, cxy], [cxy, cyy]])
-    cov += np.eye(2) * CENTROID_FLOOR_PX**2
-    return Blob(colour.name, np.array([u, v]), cov, s, int(mask_local.sum()), float(np.sqrt(s / np.pi)))
+    cov = np.array([[c * float(m.sum(0) @ (dx * dx)) + FLOOR2, c * cxy],
+                    [c * cxy, c * float(m.sum(1) @ (dy * dy)) + FLOOR2]])
+    return Blob(colour.name, np.array([u, v]), cov, s, int(np.count_nonzero(mask_local)), float(np.sqrt(s / np.pi)))
 
 
 _K3 = np.ones((3, 3), np.uint8)
@@ -129,6 +126,7 @@ _K3 = np.ones((3, 3), np.uint8)
 # the measured centroid error on the default rig is 0.06-0.07 px per axis RMS for whole markers
 # (benchmarks/rig_tracking.py, centroid_noise_px_per_axis); the floor is set a little above it.
 CENTROID_FLOOR_PX = 0.09
+FLOOR2 = CENTROID_FLOOR_PX**2
 
 
 def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
@@ -149,18 +147,63 @@ def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tup
         ox, oy, sub = x0, y0, img_bgr[y0:y1, x0:x1]
     hsv = cv2.cvtColor(sub, cv2.COLOR_BGR2HSV)
     blobs: list[Blob] = []
-    for c in colours:
-        mask = colour_mask(hsv, c)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        for i in range(1, n):
-            bx, by, bw, bh, area = stats[i]
-            if area < min_area or area > max_area:
-                continue
-            if area / float(bw * bh) < min_fill or max(bw, bh) / max(min(bw, bh), 1) > max_aspect:
-                continue
-            X0, Y0 = max(bx - 1, 0), max(by - 1, 0)
-            X1, Y1 = min(bx + bw + 1, sub.shape[1]), min(by + bh + 1, sub.shape[0])
-            b = refine_centroid(sub, labels[Y0:Y1, X0:X1] == i, X0, Y0, c, noise_sigma)
+    # one labelling for all colours: the colour boxes are disjoint, so a class image
+    # (0 = none, i + 1 = colour i) separates them; components are split by class below
+    cls = np.zeros(hsv.shape[:2], np.uint8)
+    for i, c in enumerate(colours):
+        cls[colour_mask(hsv, c) > 0] = i + 1
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((cls > 0).view(np.uint8), connectivity=8)
+    def shape_ok(area: int, bw: int, bh: int) -> bool:
+        return (min_area <= area <= max_area and area / float(bw * bh) >= min_fill
+                and max(bw, bh) / max(min(bw, bh), 1) <= max_aspect)
+
+    for j in range(1, n):
+        bx, by, bw, bh, area = stats[j]
+        if area < min_area or area > max_area * len(colours):
+            continue
+        X0, Y0 = max(bx - 1, 0), max(by - 1, 0)
+        X1, Y1 = min(bx + bw + 1, sub.shape[1]), min(by + bh + 1, sub.shape[0])
+        comp = labels[Y0:Y1, X0:X1] == j
+        cl = cls[Y0:Y1, X0:X1]
+        ids = np.bincount(cl[comp], minlength=len(colours) + 1)[1:]
+        single = np.count_nonzero(ids) == 1
+        for i in np.nonzero(ids)[0]:  # usually one colour per component
+            if single:
+                m = comp
+                if not shape_ok(int(area), int(bw), int(bh)):
+                    continue
+            else:  # touching blobs of different colours: judge each colour's part on its own
+                m = comp & (cl == i + 1)
+                ys, xs = np.nonzero(m)
+                if not shape_ok(len(xs), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1):
+                    continue
+            b = refine_centroid(sub, m, X0, Y0, colours[i], noise_sigma)
             if b is not None:
                 blobs.append(Blob(b.colour, b.uv + (ox, oy), b.cov, b.area, b.n_pixels, b.radius))
     return blobs
+
+
+def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], noise_sigma: float = 2.0,
+                                pad: int = 5, **kw) -> list[Blob]:
+    """Full-frame search at half resolution, then :func:`detect_blobs` at full resolution only in
+    boxes around the candidates (about 4x less work than a full-resolution search)."""
+    small = cv2.resize(img_bgr, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+    out: list[Blob] = []
+    for c in colours:
+        # a looser saturation floor at half resolution: small blobs are diluted by the averaging
+        loose = ColourSpec(c.name, c.albedo_bgr, c.hsv_min * np.array([1.0, 0.7, 0.7]), c.hsv_max)
+        mask = colour_mask(hsv, loose)
+        n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        for i in range(1, n):
+            bx, by, bw, bh, area = stats[i]
+            if area > kw.get("max_area", 2500) // 4 + 4:
+                continue
+            roi = (2 * bx - pad, 2 * by - pad, 2 * (bx + bw) + pad, 2 * (by + bh) + pad)
+            out += detect_blobs(img_bgr, [c], roi=roi, noise_sigma=noise_sigma, **kw)
+    # boxes of neighbouring candidates can overlap: keep one blob per location
+    uniq: list[Blob] = []
+    for b in out:
+        if not any(u.colour == b.colour and np.linalg.norm(u.uv - b.uv) < 1.0 for u in uniq):
+            uniq.append(b)
+    return uniq

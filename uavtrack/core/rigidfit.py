@@ -71,44 +71,44 @@ class Observation:
     cov: Array  # (K, 2, 2) in normalised units
 
 
-def _whiteners(obs: list[Observation]) -> list[Array]:
-    """Per observation L^T with W = inv(cov) = L L^T, (K, 2, 2)."""
-    return [np.transpose(np.linalg.cholesky(np.linalg.inv(o.cov)), (0, 2, 1)) for o in obs]
+def _stack(obs: list[Observation]) -> tuple[Array, Array, NDArray[np.int_], Array, Array]:
+    """All observations as arrays: R_cam_world (K, 3, 3), t (K, 3), marker index (K,), xy (K, 2),
+    whitening L^T (K, 2, 2) with inv(cov) = L L^T."""
+    Rc = np.concatenate([np.broadcast_to(o.T_cam_world[:3, :3], (len(o.marker_idx), 3, 3)) for o in obs])
+    tc = np.concatenate([np.broadcast_to(o.T_cam_world[:3, 3], (len(o.marker_idx), 3)) for o in obs])
+    mi = np.concatenate([o.marker_idx for o in obs])
+    xy = np.concatenate([o.xy for o in obs])
+    Lt = np.transpose(np.linalg.cholesky(np.linalg.inv(np.concatenate([o.cov for o in obs]))), (0, 2, 1))
+    return Rc, tc, mi, xy, Lt
 
 
-def _residuals_jacobian(R: Array, p: Array, X_body: Array, obs: list[Observation],
-                        whiten: list[Array] | None = None) -> tuple[Array, Array]:
-    """Whitened residuals (M,) and Jacobian (M, 6) over [dtheta, dp] (world)."""
-    rs, Js = [], []
-    whiten = whiten if whiten is not None else _whiteners(obs)
-    for o, Lt in zip(obs, whiten):
-        Xw_rel = X_body[o.marker_idx] @ R.T  # R X (world, relative to the body origin)
-        Rc, tc = o.T_cam_world[:3, :3], o.T_cam_world[:3, 3]
-        pc = (Xw_rel + p) @ Rc.T + tc
-        r = pc[:, :2] / pc[:, 2:3] - o.xy  # (K, 2)
-        Jp = projection_jacobian(pc)  # (K, 2, 3)
-        Jw = np.concatenate([np.einsum("ij,kjl->kil", Rc, -skew_stack(Xw_rel)),
-                             np.broadcast_to(Rc, (len(pc), 3, 3))], axis=2)  # (K, 3, 6)
-        J = np.einsum("kab,kbc->kac", Jp, Jw)  # (K, 2, 6)
-        rs.append(np.einsum("kab,kb->ka", Lt, r).ravel())
-        Js.append(np.einsum("kab,kbc->kac", Lt, J).reshape(-1, 6))
-    return np.concatenate(rs), np.vstack(Js)
+def _residuals_jacobian(R: Array, p: Array, X_body: Array, st: tuple) -> tuple[Array, Array]:
+    """Whitened residuals (2K,) and Jacobian (2K, 6) over [dtheta, dp] (world)."""
+    Rc, tc, mi, xy, Lt = st
+    Xw_rel = X_body[mi] @ R.T  # R X (world, relative to the body origin)
+    pc = np.einsum("kij,kj->ki", Rc, Xw_rel + p) + tc
+    r = pc[:, :2] / pc[:, 2:3] - xy
+    Jp = projection_jacobian(pc)  # (K, 2, 3)
+    JpR = np.einsum("kab,kbc->kac", Jp, Rc)  # d r / d p_world (K, 2, 3)
+    Jth = -np.einsum("kac,kcd->kad", JpR, skew_stack(Xw_rel))
+    J = np.concatenate([Jth, JpR], axis=2)  # (K, 2, 6)
+    return np.einsum("kab,kb->ka", Lt, r).ravel(), np.einsum("kab,kbc->kac", Lt, J).reshape(-1, 6)
 
 
 def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iterations: int = 8
                 ) -> tuple[Array, Array, float]:
     """Gauss-Newton pose refinement. Returns (T_world_body, cov 6x6 over [dtheta, dp], chi2)."""
     R, p = T_world_body[:3, :3].copy(), T_world_body[:3, 3].copy()
-    Wt = _whiteners(obs)
+    st = _stack(obs)
     for _ in range(iterations):
-        r, J = _residuals_jacobian(R, p, X_body, obs, Wt)
+        r, J = _residuals_jacobian(R, p, X_body, st)
         H = J.T @ J
         step = np.linalg.lstsq(H, -J.T @ r, rcond=None)[0]
         R = so3_exp(step[:3]) @ R
         p = p + step[3:]
-        if np.linalg.norm(step) < 1e-8:
+        if np.linalg.norm(step) < 1e-7:  # 0.1 um / 0.1 urad: far below the noise
             break
-    r, J = _residuals_jacobian(R, p, X_body, obs, Wt)
+    r, J = _residuals_jacobian(R, p, X_body, st)
     H = J.T @ J
     cov = np.linalg.pinv(H)
     return make_T(R, p), cov, float(r @ r)
@@ -116,5 +116,5 @@ def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iter
 
 def fisher_information(T_world_body: Array, X_body: Array, obs: list[Observation]) -> Array:
     """Fisher information (6, 6) of the pose for these observations (at the given pose)."""
-    _, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, obs)
+    _, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, _stack(obs))
     return J.T @ J

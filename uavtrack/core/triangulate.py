@@ -47,7 +47,7 @@ def triangulate_linear(T_cam_world: Array, xy: Array, weights: Array | None = No
     return L
 
 
-def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 3) -> tuple[Array, Array, Array]:
+def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 2) -> tuple[Array, Array, Array]:
     """Refined point, its covariance and the whitened residuals.
 
     T_cam_world : (V, 4, 4); xy : (V, 2) normalised observations; cov_xy : (V, 2, 2) their
@@ -74,3 +74,44 @@ def triangulate(T_cam_world: Array, xy: Array, cov_xy: Array, iterations: int = 
     pc = np.einsum("vij,j->vi", R, L) + t
     res = pc[:, :2] / pc[:, 2:3] - xy
     return L, np.linalg.inv(H), res  # H of the last step: the point moved by < 1e-9
+
+
+def triangulate_many(T_cam_world: Array, xy: Array, cov_xy: Array, present: NDArray[np.bool_],
+                     iterations: int = 2) -> tuple[Array, Array, Array]:
+    """:func:`triangulate` for M points at once over the same V cameras.
+
+    xy : (M, V, 2), cov_xy : (M, V, 2, 2), present : (M, V) which views exist (each point needs
+    >= 2). Returns points (M, 3), covariances (M, 3, 3), residuals (M, V, 2) (0 where absent).
+    """
+    R = T_cam_world[:, :3, :3]  # (V, 3, 3)
+    t = T_cam_world[:, :3, 3]  # (V, 3)
+    pres = present.astype(float)
+    cov_safe = np.where(present[..., None, None], cov_xy, np.eye(2))
+    W = np.linalg.inv(cov_safe) * pres[..., None, None]  # (M, V, 2, 2)
+    # linear step: rows (x r3 - r1), (y r3 - r2) per view, weighted by 1 / trace(cov)
+    x, y = xy[..., 0:1], xy[..., 1:2]  # (M, V, 1)
+    A1 = x * R[None, :, 2] - R[None, :, 0]
+    A2 = y * R[None, :, 2] - R[None, :, 1]
+    b1 = t[None, :, 0] - x[..., 0] * t[None, :, 2]
+    b2 = t[None, :, 1] - y[..., 0] * t[None, :, 2]
+    wl = pres / np.trace(cov_safe, axis1=2, axis2=3)  # (M, V)
+    AtA = np.einsum("mv,mvi,mvj->mij", wl, A1, A1) + np.einsum("mv,mvi,mvj->mij", wl, A2, A2)
+    Atb = np.einsum("mv,mvi,mv->mi", wl, A1, b1) + np.einsum("mv,mvi,mv->mi", wl, A2, b2)
+    L = np.linalg.solve(AtA, Atb[..., None])[..., 0]  # (M, 3)
+    H = AtA
+    for _ in range(iterations):
+        pc = np.einsum("vij,mj->mvi", R, L) + t[None]  # (M, V, 3)
+        z = np.where(np.abs(pc[..., 2]) > 1e-9, pc[..., 2], 1e-9)
+        r = (pc[..., :2] / z[..., None] - xy) * pres[..., None]
+        J = np.zeros(pc.shape[:2] + (2, 3))
+        J[..., 0, 0] = 1 / z
+        J[..., 0, 2] = -pc[..., 0] / z**2
+        J[..., 1, 1] = 1 / z
+        J[..., 1, 2] = -pc[..., 1] / z**2
+        J = np.einsum("mvab,vbc->mvac", J, R)
+        H = np.einsum("mvai,mvab,mvbj->mij", J, W, J)
+        g = np.einsum("mvai,mvab,mvb->mi", J, W, r)
+        L = L + np.linalg.solve(H, -g[..., None])[..., 0]
+    pc = np.einsum("vij,mj->mvi", R, L) + t[None]
+    res = (pc[..., :2] / pc[..., 2:3] - xy) * pres[..., None]
+    return L, np.linalg.inv(H), res
