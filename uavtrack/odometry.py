@@ -60,7 +60,7 @@ class _Keyframe:
 class HomographyOdometry:
     """Stateful odometry; :meth:`reset` sets the known initial pose. Never raises on bad frames."""
 
-    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 180, min_tracks: int = 60,
+    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 140, min_tracks: int = 60,
                  min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15):
         self.cam = rig.onboard
         self.model = rig.onboard.model
