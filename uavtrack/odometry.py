@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from uavtrack.adapters import opencv as cvad
 from uavtrack.core import homography as hg
-from uavtrack.frames import invert_T, make_T, so3_exp
+from uavtrack.frames import invert_T, make_T, skew
 from uavtrack.model import PoseEstimate
 from uavtrack.rig import Rig
 
@@ -60,7 +60,7 @@ class _Keyframe:
 class HomographyOdometry:
     """Stateful odometry; :meth:`reset` sets the known initial pose. Never raises on bad frames."""
 
-    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 140, min_tracks: int = 60,
+    def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 180, min_tracks: int = 60,
                  min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15):
         self.cam = rig.onboard
         self.model = rig.onboard.model
@@ -192,19 +192,17 @@ class HomographyOdometry:
         return float(np.sqrt(np.mean((pr[:, :2] / pr[:, 2:3] - x2) ** 2)) * self.model.fx)
 
     def _cov_to_body(self, T_kf_cur: Array, cov_c: Array) -> Array:
-        """Covariance of T_b0_b1 = A T_c0_c1 A^-1 (A = T_body_cam) from that of T_c0_c1, numerically."""
-        A, Ai = self.T_body_cam, self.T_cam_body
-        base = A @ T_kf_cur @ Ai
+        """Covariance of T_b0_b1 = A T_c0_c1 A^-1 (A = T_body_cam) from that of T_c0_c1.
+
+        With R_c <- exp(dth) R_c, p_c <- p_c + dp: dth_b = R_bc dth and
+        dp_b = [R_b t_bc]x R_bc dth + R_bc dp (R_b = R_b0_b1, t_bc the camera's lever arm).
+        """
+        R_bc, t_bc = self.T_body_cam[:3, :3], self.T_body_cam[:3, 3]
+        R_b = R_bc @ T_kf_cur[:3, :3] @ R_bc.T
         J = np.zeros((6, 6))
-        h = 1e-6
-        for k in range(6):
-            dlt = np.zeros(6)
-            dlt[k] = h
-            Tc = make_T(so3_exp(dlt[:3]) @ T_kf_cur[:3, :3], T_kf_cur[:3, 3] + dlt[3:])
-            Tb = A @ Tc @ Ai
-            dR = Tb[:3, :3] @ base[:3, :3].T
-            J[:3, k] = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2 * h)
-            J[3:, k] = (Tb[:3, 3] - base[:3, 3]) / h
+        J[:3, :3] = R_bc
+        J[3:, :3] = skew(R_b @ t_bc) @ R_bc
+        J[3:, 3:] = R_bc
         return J @ cov_c @ J.T
 
     def _pose_cov(self, rel: RelativeMotion) -> Array:

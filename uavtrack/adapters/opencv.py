@@ -64,7 +64,7 @@ def detect_corners(grey: NDArray[np.uint8], max_corners: int, min_distance: floa
     return pts.reshape(-1, 2)
 
 
-KLT_WIN = (13, 13)
+KLT_WIN = (15, 15)
 KLT_LEVELS = 3
 
 
