@@ -20,6 +20,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -78,6 +79,9 @@ class HomographyOdometry:
         self.T_world_cam: Array | None = None
         self.t_last: int | None = None
         self.t_prev_over_d: Array | None = None
+        self.t_prev_good = 0
+        self.h_prev_good: tuple[float, str] = (0.0, "odometry")
+        self.fail_streak = 0
         self.counts: Counter[str] = Counter()
 
     def reset(self, t_ns: int, T_world_body: Array) -> None:
@@ -91,11 +95,13 @@ class HomographyOdometry:
     def initialised(self) -> bool:
         return self.T_world_cam is not None
 
-    def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], pyr: NDArray[np.uint8], height: float, source: str) -> None:
+    def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str) -> None:
         assert self.T_world_cam is not None
         pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45))
         self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, pts.copy(), pts.copy())
-        self.prev_img = pyr
+        self.prev_img = img
+        self.h_prev_good = (height, source)
+        self.t_prev_good = t_ns
         self.t_prev_over_d = None
         self.counts["keyframes"] += 1
 
@@ -116,21 +122,36 @@ class HomographyOdometry:
         else:
             height = float(self.T_world_cam[2, 3])
             source = "odometry"
-        pyr = img
         if self.kf is None or self.prev_img is None:
-            self._new_keyframe(t_ns, img, pyr, height, source)
+            self._new_keyframe(t_ns, img, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
-        kf = self.kf
-        p1, ok = cvad.track_klt(self.prev_img, pyr, kf.pts_prev)
-        kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
-        self.prev_img = pyr
-        n_tracks = len(kf.pts_kf)
-        motion = self._motion(kf, n_tracks)
+        # global exposure compensation (KLT assumes brightness constancy): bring this frame to the
+        # previous frame's mean level; the chain of compensated frames keeps one level
+        m_prev, m_cur = float(cv2.mean(self.prev_img)[0]), float(cv2.mean(img)[0])
+        if m_cur > 1.0 and abs(m_prev / m_cur - 1.0) > 0.03:  # an exposure change, not new scenery
+            img = cv2.convertScaleAbs(img, alpha=m_prev / m_cur)
+        motion, n_tracks, p1, ok = self._track_and_fit(img)
+        if motion is None and self.kf.t_ns != self.t_prev_good:
+            # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
+            # and try once more from there, so no motion is lost
+            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
+            motion, n_tracks, p1, ok = self._track_and_fit(img)
         if motion is None:
-            # no motion for this step; restart from here with the last pose (the gap is a diagnostic)
+            # no motion for this frame: skip it (the next frame is tracked from the last good one);
+            # after 5 frames in a row, restart from here with the last pose (a gap in the chain)
             self.counts["no_motion"] += 1
-            self._new_keyframe(t_ns, img, pyr, height, source)
+            self.fail_streak += 1
+            if self.fail_streak > 5:
+                self.counts["chain_restarts"] += 1
+                self._new_keyframe(t_ns, img, height, source)
+                self.fail_streak = 0
             return self._pose(t_ns, False, "no_motion", t0, {"tracks": n_tracks}), None
+        kf = self.kf
+        kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
+        self.prev_img = img
+        self.t_prev_good = t_ns
+        self.h_prev_good = (height, source)
+        self.fail_streak = 0
         R21, t21, cov_c, diag = motion
         T_c2_c1 = make_T(R21, t21)
         T_kf_cur = invert_T(T_c2_c1)
@@ -140,16 +161,24 @@ class HomographyOdometry:
         # keyframe management
         if (not self.keyframes or n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
                 or diag["spread"] < 1.5 * self.min_spread):
-            self._new_keyframe(t_ns, img, pyr, height, source)
+            self._new_keyframe(t_ns, img, height, source)
         est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
         est.cov = self._pose_cov(rel)
         return est, rel
 
-    def _motion(self, kf: _Keyframe, n_tracks: int):
+    def _track_and_fit(self, img: NDArray[np.uint8]):
+        """KLT from the last good frame to img, then the keyframe -> img motion (or None)."""
+        kf = self.kf
+        assert kf is not None and self.prev_img is not None
+        p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev)
+        n = int(ok.sum())
+        return self._motion(kf, kf.pts_kf[ok], p1[ok], n), n, p1, ok
+
+    def _motion(self, kf: _Keyframe, pts_kf: NDArray, pts_cur: NDArray, n_tracks: int):
         if n_tracks < self.min_inliers:
             return None
-        x1 = self.model.lookup_normalized(self.grid, kf.pts_kf)
-        x2 = self.model.lookup_normalized(self.grid, kf.pts_prev)
+        x1 = self.model.lookup_normalized(self.grid, pts_kf)
+        x2 = self.model.lookup_normalized(self.grid, pts_cur)
         thr = 1.0 / self.model.fx  # 1 px
         H, inl = cvad.find_homography(x1, x2, thr)
         n_in = int(inl.sum())
