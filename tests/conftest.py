@@ -5,6 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# property tests draw from a fixed seed: CI runs are reproducible
+settings.register_profile("uavtrack", derandomize=True, deadline=None)
+settings.load_profile("uavtrack")
 
 from sim.record import record
 from sim.scenarios import load_scenario
