@@ -244,10 +244,14 @@ class OnboardRenderer:
         self.noise = NoiseBank(rng, (m.height, m.width), self.cam.noise_sigma)
         self.K_canvas_inv = np.linalg.inv(self.K_canvas)
 
-    def _sample(self, T_world_cam: NDArray, level: int) -> U8:
+    def _sample(self, T_world_cam: NDArray, level: int, detail: bool = False) -> U8:
         R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        tex = self.ground.levels[level]
-        s = self.ground.metres_per_px * 2**level
+        if detail:
+            tex = self.ground.detail[level]
+            s = self.ground.detail_size_m / self.ground.detail[0].shape[0] * 2**level
+        else:
+            tex = self.ground.levels[level]
+            s = self.ground.metres_per_px * 2**level
         half = self.ground.size_m / 2
         # normalised (x, y, 1) -> ground (X, Y, 1): rows C_x M_z - C_z M_x, C_y M_z - C_z M_y, M_z (M = R_world_cam)
         H_ground_norm = np.vstack([C[0] * R[2] - C[2] * R[0], C[1] * R[2] - C[2] * R[1], R[2]])
@@ -273,7 +277,15 @@ class OnboardRenderer:
         lod = np.log2(max(gsd / self.ground.metres_per_px, 1e-9))
         nlev = len(self.ground.levels)
         if lod <= 0:
-            return self._sample(T_world_cam, 0)
+            img = self._sample(T_world_cam, 0)
+            # below the base texture's resolution: modulate with the fine grain, at its own level of detail
+            wgt = float(np.clip(-lod / 1.5, 0.0, 1.0)) * 0.45
+            if self.ground.detail and wgt > 0.02:
+                s_d = self.ground.detail_size_m / self.ground.detail[0].shape[0]
+                ld = int(np.clip(np.round(np.log2(max(gsd / s_d, 1.0))), 0, len(self.ground.detail) - 1))
+                g = self._sample(T_world_cam, ld, detail=True).astype(np.float32) - 128.0
+                img = np.clip(img * (1.0 + wgt * g / 128.0), 0, 255).astype(np.uint8)
+            return img
         l0 = min(int(np.floor(lod)), nlev - 2)
         f = float(np.clip(lod - l0, 0.0, 1.0))
         img = self._sample(T_world_cam, l0)

@@ -4,7 +4,7 @@ cluttered background. Everything is generated from the seed, so a seed is a worl
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -26,6 +26,8 @@ class GroundTexture:
 
     levels: list[U8]
     size_m: float
+    detail: list[U8] = field(default_factory=list)  # fine-grain tile pyramid (level 0: 0.1 mm pixels)
+    detail_size_m: float = 0.1024  # period of the detail tile
 
     @property
     def metres_per_px(self) -> float:
@@ -91,7 +93,24 @@ def make_ground(rng: np.random.Generator, rig: Rig, size_px: int = 8192, size_m:
     levels = [img]
     while levels[-1].shape[0] > 512:
         levels.append(cv2.pyrDown(levels[-1]))
-    return GroundTexture(levels=levels, size_m=size_m)
+    return GroundTexture(levels=levels, size_m=size_m, detail=make_detail(rng))
+
+
+def make_detail(rng: np.random.Generator, size_px: int = 1024) -> list[U8]:
+    """Fine grain of the ground surface (0.3-3 mm structure on 0.1 mm pixels), a periodic tile with
+    its pyramid; blended in where the camera is low enough to resolve below the base texture's
+    1 mm pixels (real ground has detail at every scale; a magnified base texture would not)."""
+    acc = rng.standard_normal((16, 16), dtype=np.float32) * 10.0
+    k = 4
+    while acc.shape[0] < size_px:
+        acc = cv2.pyrUp(acc)
+        k += 1
+        acc += rng.standard_normal(acc.shape, dtype=np.float32) * (40.0 if k in (7, 8, 9) else 12.0)
+    img = np.clip(128 + acc * 1.2, 0, 255).astype(np.uint8)
+    pyr = [img]
+    while pyr[-1].shape[0] > 64:
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    return pyr
 
 
 def make_background(rng: np.random.Generator, width: int, height: int, distractors: list[tuple[int, int, int]],

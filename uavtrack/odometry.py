@@ -26,11 +26,12 @@ from numpy.typing import NDArray
 
 from uavtrack.adapters import opencv as cvad
 from uavtrack.core import homography as hg
-from uavtrack.frames import invert_T, make_T, skew
+from uavtrack.frames import invert_T, make_T, skew, so3_exp, so3_log
 from uavtrack.model import PoseEstimate
 from uavtrack.rig import Rig
 
 Array = NDArray[np.float64]
+PRIOR_TAU_S = 0.5  # time constant of the pull of the prior's attitude toward the reference [s]
 
 
 @dataclass
@@ -54,6 +55,7 @@ class _Keyframe:
     T_world_cam: Array
     height: float  # camera height above the ground at the keyframe [m]
     height_source: str
+    R_world_cam_prior: Array  # attitude used for the flat-terrain prior at the keyframe
     pts_kf: NDArray[np.float32]  # (N, 2) distorted px in the keyframe
     pts_prev: NDArray[np.float32]  # (N, 2) in the previous frame
 
@@ -62,12 +64,22 @@ class HomographyOdometry:
     """Stateful odometry; :meth:`reset` sets the known initial pose. Never raises on bad frames."""
 
     def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 180, min_tracks: int = 60,
-                 min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15):
+                 min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15,
+                 normal_prior: str = "reference"):
         self.cam = rig.onboard
         self.model = rig.onboard.model
         self.T_body_cam = rig.onboard.T_parent_cam
         self.T_cam_body = invert_T(self.T_body_cam)
         self.keyframes = keyframes
+        # the flat-terrain prior's vertical: from the pipeline's attitude estimate ("reference", as the
+        # height is) or from the odometry's own integrated attitude ("self"). With "self", an attitude
+        # error tilts the assumed plane, and translation along the normal turns that tilt into more
+        # rotation error (positive feedback, measured: roll grows to ~2 deg over a 0.2 -> 0.9 m climb)
+        if normal_prior not in ("reference", "self"):
+            raise ValueError("normal_prior must be 'reference' or 'self'")
+        self.normal_prior = normal_prior
+        self.R_ref: Array | None = None
+        self.R_corr = np.eye(3)  # correction of our attitude toward the reference (flat-terrain prior)
         self.max_features = max_features
         self.min_tracks = min_tracks
         self.min_inliers = min_inliers
@@ -98,7 +110,10 @@ class HomographyOdometry:
     def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str) -> None:
         assert self.T_world_cam is not None
         pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45))
-        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, pts.copy(), pts.copy())
+        R_prior = self.T_world_cam[:3, :3]
+        if self.normal_prior == "reference":
+            R_prior = self.R_corr @ R_prior
+        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, R_prior.copy(), pts.copy(), pts.copy())
         self.prev_img = img
         self.h_prev_good = (height, source)
         self.t_prev_good = t_ns
@@ -117,11 +132,21 @@ class HomographyOdometry:
             self.counts["bad_frame"] += 1
             return self._pose(t_ns, False, "bad_frame", t0), None
         if T_world_body_ref is not None and np.all(np.isfinite(T_world_body_ref)):
-            height = float((T_world_body_ref @ self.T_body_cam)[2, 3])
+            T_ref_cam = T_world_body_ref @ self.T_body_cam
+            height = float(T_ref_cam[2, 3])
             source = ref_source
+            self.R_ref = T_ref_cam[:3, :3]
+            if self.normal_prior == "reference":
+                # complementary filter: our own attitude, pulled toward the reference with time
+                # constant PRIOR_TAU_S (averages the reference's per-frame noise, removes our drift)
+                dt = 1.0 / self.cam.rate_hz
+                R_mine = self.R_corr @ self.T_world_cam[:3, :3]
+                err = so3_log(self.R_ref @ R_mine.T)
+                self.R_corr = so3_exp(min(dt / PRIOR_TAU_S, 1.0) * err) @ self.R_corr
         else:
             height = float(self.T_world_cam[2, 3])
             source = "odometry"
+            self.R_ref = None
         if self.kf is None or self.prev_img is None:
             self._new_keyframe(t_ns, img, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
@@ -134,7 +159,7 @@ class HomographyOdometry:
         if motion is None and self.kf.t_ns != self.t_prev_good:
             # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
             # and try once more from there, so no motion is lost
-            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
+            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)  # (R_ref: this frame's)
             motion, n_tracks, p1, ok = self._track_and_fit(img)
         if motion is None:
             # no motion for this frame: skip it (the next frame is tracked from the last good one);
@@ -157,7 +182,9 @@ class HomographyOdometry:
         T_kf_cur = invert_T(T_c2_c1)
         self.T_world_cam = kf.T_world_cam @ T_kf_cur
         rel = RelativeMotion(kf.t_ns, t_ns, self.T_body_cam @ T_kf_cur @ self.T_cam_body,
-                             self._cov_to_body(T_kf_cur, cov_c), dict(diag, height_source=kf.height_source))
+                             self._cov_to_body(T_kf_cur, cov_c),
+                             dict(diag, height_source=kf.height_source, normal_prior=self.normal_prior
+                                  if self.R_ref is not None else "self"))
         # keyframe management
         if (not self.keyframes or n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
                 or diag["spread"] < 1.5 * self.min_spread):
@@ -188,7 +215,7 @@ class HomographyOdometry:
         if spread < self.min_spread:
             return None
         Hn = hg.normalize(H, x1[inl])
-        n_prior = kf.T_world_cam[:3, :3].T @ np.array([0.0, 0.0, -1.0])  # world down, seen from the keyframe camera
+        n_prior = kf.R_world_cam_prior.T @ np.array([0.0, 0.0, -1.0])  # world down, seen from the keyframe camera
         sol = hg.select(hg.decompose(Hn), x1[inl], n_prior, self.t_prev_over_d)
         if sol is None:
             return None
@@ -197,12 +224,13 @@ class HomographyOdometry:
             return None
         d = max(kf.height, 0.02)
         # refine over 6 DoF with the plane fixed by the flat-terrain prior (n_prior, d)
-        R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_prior, d)
+        n_fit = n_prior
+        R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_fit, d)
         if not (np.all(np.isfinite(R21)) and np.all(np.isfinite(t21))):
             return None
         self.t_prev_over_d = t21 / d
         sigma = max(rms, 0.05 / self.model.fx)
-        info = hg.relative_pose_information(x1[inl], x2[inl], R21, t21, n_prior, d, sigma)
+        info = hg.relative_pose_information(x1[inl], x2[inl], R21, t21, n_fit, d, sigma)
         try:
             cov = np.linalg.inv(info + np.eye(6) * 1e-12)
         except np.linalg.LinAlgError:

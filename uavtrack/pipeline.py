@@ -43,10 +43,10 @@ class RunResult:
 class Pipeline:
     """Feeds decoded images to the stages; external frame sets are grouped by exposure time."""
 
-    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True):
+    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "reference"):
         self.rig = rig
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking)
-        self.odometry = HomographyOdometry(rig, keyframes=keyframes)
+        self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
         self.ext_names = {c.name for c in rig.cameras}
         self._pending_t: int | None = None
         self._pending: dict = {}
@@ -96,10 +96,10 @@ class Pipeline:
 
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
-            initial_pose: tuple[int, np.ndarray] | None = None) -> RunResult:
+            initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "reference") -> RunResult:
     """Run rig tracking and odometry over a recording and collect every estimate."""
     rig = load_rig_from_log(path)
-    pipe = Pipeline(rig, roi_tracking, keyframes)
+    pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior)
     pipe.initial_pose = initial_pose
     res = RunResult()
     for im in iter_images(path, None, res.report):
