@@ -86,3 +86,26 @@ def test_corrupt_missing_and_empty_frames_are_skipped_and_counted(cruise_log):
     assert tr.counts["missing_or_corrupt_image"] >= 4 * len(ests) // 10 - 1
     s, valid = errors(cruise_log, ests)
     assert len(valid) == len(ests) and s["pos_rmse_m"] < 0.003
+
+
+def test_nan_calibration_disables_the_camera_until_a_valid_one_arrives(cruise_log):
+    from uavtrack.core.camera import CameraModel
+
+    rig = load_rig_from_log(cruise_log)
+    tr = RigTracker(rig)
+    good = rig.cameras[1].model
+    bad = CameraModel.from_params(good.width, good.height, float("nan"), good.fy, good.cx, good.cy, good.dist)
+    ests = []
+    for k, (t, imgs) in enumerate(iter_frame_sets(cruise_log, {c.name for c in rig.cameras})):
+        if k == 10:
+            assert not tr.set_calibration("ext2", bad)
+        if k == 20:
+            assert tr.set_calibration("ext2", good)
+        e = tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()})
+        ests.append(e)
+        if 10 <= k < 20:
+            assert "ext2" not in e.diag.get("cameras_used", [])
+        if k == 25:
+            assert "ext2" in e.diag.get("cameras_used", [])
+    assert tr.counts["bad_calibration"] == 10 and tr.counts["bad_calibration_message"] == 1
+    assert all(e.valid for e in ests)

@@ -14,12 +14,13 @@ from __future__ import annotations
 import itertools
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.adapters import opencv as cvad
+from uavtrack.core.camera import CameraModel
 from uavtrack.core.detect import Blob, ColourSpec, detect_blobs, detect_blobs_coarse_to_fine
 from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, yaw_fit
 from uavtrack.core.triangulate import triangulate, triangulate_many
@@ -65,9 +66,34 @@ class RigTracker:
         self.max_speed = rig.vehicle.max_speed
         self.max_rate = rig.vehicle.max_rate
         self.grids = [c.model.normalized_grid() for c in self.cams]  # undistortion lookup per camera
+        self.disabled: set[str] = set()  # cameras whose current calibration is unusable
         self.last: PoseEstimate | None = None
         self.velocity = np.zeros(3)
         self.counts: Counter[str] = Counter()
+
+    # -- calibration updates ------------------------------------------------------------------
+    def set_calibration(self, camera: str, model: CameraModel) -> bool:
+        """Replace one external camera's intrinsics (e.g. from a log's calibration topic).
+
+        A calibration with NaN/inf or non-positive focal lengths disables the camera (its frames
+        are skipped and counted as ``bad_calibration``) until a valid one arrives. Returns whether
+        the new calibration was accepted.
+        """
+        ci = next((i for i, c in enumerate(self.cams) if c.name == camera), None)
+        if ci is None:
+            return False
+        ok = (np.all(np.isfinite(model.K)) and np.all(np.isfinite(model.dist)) and model.fx > 0 and model.fy > 0
+              and (model.width, model.height) == (self.cams[ci].model.width, self.cams[ci].model.height))
+        if not ok:
+            self.disabled.add(camera)
+            self.counts["bad_calibration_message"] += 1
+            return False
+        self.disabled.discard(camera)
+        if not (np.array_equal(model.K, self.cams[ci].model.K) and np.array_equal(model.dist, self.cams[ci].model.dist)):
+            self.cams[ci] = replace(self.cams[ci], model=model)
+            self.grids[ci] = model.normalized_grid()
+            self.f_xy[ci] = (model.fx, model.fy)
+        return True
 
     # -- prediction -------------------------------------------------------------------------
     def predict(self, t_ns: int) -> NDArray | None:
@@ -203,6 +229,10 @@ class RigTracker:
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
         diag: dict = {"cameras": [], "search": {}, "missing_images": []}
         for ci, cam in enumerate(self.cams):
+            if cam.name in self.disabled:
+                diag["missing_images"].append(cam.name)
+                self.counts["bad_calibration"] += 1
+                continue
             img = images.get(cam.name)
             if img is None or img.ndim != 3 or img.shape[:2] != (cam.model.height, cam.model.width):
                 diag["missing_images"].append(cam.name)
