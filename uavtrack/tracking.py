@@ -127,7 +127,9 @@ class RigTracker:
         if roi is None:
             blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
         else:
-            blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma)
+            # the predicted marker size sets the smallest blob worth refining (a quarter of the disc)
+            area_min = int(max(3, 0.25 * np.pi * (m.fx * self.rig.vehicle.marker_radius / depth.max()) ** 2))
+            blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma, min_area=area_min)
             found = {b.colour for b in blobs}
             if len(found) < len(self.colours):
                 # a marker expected in view is missing from the ROI: look at the whole frame once

@@ -99,7 +99,8 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     ring_px = outer[frame]
     if len(ring_px) < 4:
         return None
-    bg = np.median(ring_px, axis=0)
+    k = len(ring_px) // 2
+    bg = np.partition(ring_px, k, axis=0)[k].astype(np.float64)  # per-channel (upper) median
     patch = outer[iy0:iy0 + h, ix0:ix0 + w_]
     support = cv2.dilate(mask_local.view(np.uint8), _K3)
     w, k = coverage_weights(patch, colour.albedo_bgr, bg)

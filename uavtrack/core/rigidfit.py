@@ -103,14 +103,17 @@ def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iter
     for _ in range(iterations):
         r, J = _residuals_jacobian(R, p, X_body, st)
         H = J.T @ J
-        step = np.linalg.lstsq(H, -J.T @ r, rcond=None)[0]
+        try:
+            step = np.linalg.solve(H, -J.T @ r)
+        except np.linalg.LinAlgError:  # rank-deficient (e.g. 2 markers in one view): least squares
+            step = np.linalg.lstsq(H, -J.T @ r, rcond=None)[0]
         R = so3_exp(step[:3]) @ R
         p = p + step[3:]
-        if np.linalg.norm(step) < 1e-7:  # 0.1 um / 0.1 urad: far below the noise
+        if np.linalg.norm(step) < 1e-6:  # 1 um / 1 urad: far below the noise (0.5 mm, 2 mrad)
             break
     r, J = _residuals_jacobian(R, p, X_body, st)
     H = J.T @ J
-    cov = np.linalg.pinv(H)
+    cov = np.linalg.inv(H) if np.linalg.cond(H) < 1e12 else np.linalg.pinv(H)
     return make_T(R, p), cov, float(r @ r)
 
 
