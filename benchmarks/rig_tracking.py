@@ -19,6 +19,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from sim.record import record
@@ -177,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
+    cv2.setNumThreads(1)  # the speed figures are for one core
     results = [evaluate(n, args.duration, args.seed, timing=(n == "cruise")) for n in args.scenarios.split(",")]
     print(json.dumps(results, indent=1, default=float))
     return 0

@@ -159,7 +159,7 @@ class HomographyOdometry:
         if motion is None and self.kf.t_ns != self.t_prev_good:
             # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
             # and try once more from there, so no motion is lost
-            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)  # (R_ref: this frame's)
+            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
             motion, n_tracks, p1, ok = self._track_and_fit(img)
         if motion is None:
             # no motion for this frame: skip it (the next frame is tracked from the last good one);

@@ -34,6 +34,7 @@ RIGID_GATE_M = 0.012  # triangulated marker farther than this from the fitted bo
 LOST_AFTER_S = 0.5  # drop the prediction (re-initialise) after this long without a pose
 MAX_CANDIDATES = 5  # per colour and camera, nearest to the prediction first
 PNP_COV_INFLATION = 4.0  # see _solve
+MISSING_FRAMES_FULL = 6  # ROI mode: full-frame search after a marker is missing this many frames
 
 
 @dataclass
@@ -67,6 +68,7 @@ class RigTracker:
         self.max_rate = rig.vehicle.max_rate
         self.grids = [c.model.normalized_grid() for c in self.cams]  # undistortion lookup per camera
         self.disabled: set[str] = set()  # cameras whose current calibration is unusable
+        self.miss_streak = [0] * len(self.cams)  # frames in a row with an expected marker missing
         self.last: PoseEstimate | None = None
         self.velocity = np.zeros(3)
         self.counts: Counter[str] = Counter()
@@ -114,7 +116,7 @@ class RigTracker:
         mode = "full"
         uvp = depth = None
         if T_pred is not None:  # the prediction, projected once
-            pc = transform_points(cam.T_cam_parent @ T_pred, self.X_body)
+            pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
             depth = np.maximum(pc[:, 2], 0.3)
             uvp = m.project(pc)
         if self.roi_tracking and uvp is not None:
@@ -131,12 +133,18 @@ class RigTracker:
             area_min = int(max(3, 0.25 * np.pi * (m.fx * self.rig.vehicle.marker_radius / depth.max()) ** 2))
             blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma, min_area=area_min)
             found = {b.colour for b in blobs}
-            if len(found) < len(self.colours):
-                # a marker expected in view is missing from the ROI: look at the whole frame once
-                in_view = m.in_image(uvp, 2.0)
-                if any(c.name not in found for c, v in zip(self.colours, in_view) if v):
+            in_view = m.in_image(uvp, 2.0) if len(found) < len(self.colours) else None
+            if in_view is not None and any(c.name not in found for c, v in zip(self.colours, in_view) if v):
+                # a marker expected in view is missing from the ROI. Briefly hidden markers (behind the
+                # airframe or another marker) are the usual reason and a full search would not find
+                # them; once one stays missing for MISSING_FRAMES_FULL frames, search the whole frame
+                self.miss_streak[ci] += 1
+                if self.miss_streak[ci] >= MISSING_FRAMES_FULL:
                     blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
                     mode = "full"
+                    self.miss_streak[ci] = 0
+            else:
+                self.miss_streak[ci] = 0
         per_marker: list[list[_Cand]] = [[] for _ in self.markers]
         if not blobs:
             return per_marker, mode
