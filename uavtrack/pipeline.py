@@ -14,9 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from uavtrack.adapters.mcaplog import ReadReport
+import json
+
+from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.adapters.recording import iter_images, load_rig_from_log
+from uavtrack.adapters.recording import image_from_message, load_rig_from_log
+from uavtrack.fusion import PoseEkf
 from uavtrack.model import PoseEstimate
 from uavtrack.odometry import HomographyOdometry, RelativeMotion
 from uavtrack.rig import Rig
@@ -35,6 +38,7 @@ class RunResult:
     rig_estimates: list[PoseEstimate] = field(default_factory=list)
     odometry_estimates: list[PoseEstimate] = field(default_factory=list)
     motions: list[RelativeMotion] = field(default_factory=list)
+    fused_estimates: list[PoseEstimate] = field(default_factory=list)
     decode_ms: list[float] = field(default_factory=list)
     report: ReadReport = field(default_factory=ReadReport)
     counts: dict = field(default_factory=dict)
@@ -96,25 +100,44 @@ class Pipeline:
 
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
-            initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "reference") -> RunResult:
-    """Run rig tracking and odometry over a recording and collect every estimate."""
+            initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "reference",
+            fusion: bool = False) -> RunResult:
+    """Run rig tracking and odometry (and, with ``fusion``, the EKF over IMU + rig) over a
+    recording and collect every estimate."""
     rig = load_rig_from_log(path)
     pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior)
     pipe.initial_pose = initial_pose
+    ekf = PoseEkf() if fusion else None
     res = RunResult()
-    for im in iter_images(path, None, res.report):
+    topics = None if fusion else {f"/cam/{c.name}/image" for c in (*rig.cameras, rig.onboard)}
+    for m in read_messages(path, topics, res.report):
+        if m.topic == "/imu":
+            if ekf is not None:
+                j = json.loads(m.data)
+                w, a = j["angular_velocity"], j["linear_acceleration"]
+                ekf.add_imu(m.log_time_ns, [w["x"], w["y"], w["z"]], [a["x"], a["y"], a["z"]])
+            continue
+        im = image_from_message(m)
+        if im is None:
+            continue
         t0 = time.perf_counter()
         img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
         res.decode_ms.append((time.perf_counter() - t0) * 1e3)
-        _collect(res, pipe.on_image(im.camera, im.t_ns, img))
-    _collect(res, pipe.flush())
+        _collect(res, pipe.on_image(im.camera, im.t_ns, img), ekf)
+    _collect(res, pipe.flush(), ekf)
     res.counts = {"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry.counts)}
+    if ekf is not None:
+        res.counts["fusion"] = dict(ekf.counts)
     return res
 
 
-def _collect(res: RunResult, out: PipelineOutput) -> None:
+def _collect(res: RunResult, out: PipelineOutput, ekf: PoseEkf | None = None) -> None:
     if out.rig is not None:
         res.rig_estimates.append(out.rig)
+        if ekf is not None:
+            if out.rig.valid:
+                ekf.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov)
+            res.fused_estimates.append(ekf.estimate(out.rig.t_ns))
     if out.odometry is not None:
         res.odometry_estimates.append(out.odometry)
     if out.motion is not None:
