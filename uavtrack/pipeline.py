@@ -1,4 +1,4 @@
-"""The pipeline over a recorded log: rig tracking and homography odometry, in time order.
+"""The pipeline over a recorded log: rig tracking, homography odometry and (optionally) the EKF, in time order.
 
 ``run_log(path)`` is the API function (tests and benchmarks call it); the replay daemon will wrap
 it. Images are decoded here (timed apart from the stages). The odometry's scale comes from the
@@ -8,13 +8,12 @@ has no pose, from the odometry's own height (reported per step as ``height_sourc
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-import json
 
 from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
