@@ -112,33 +112,32 @@ class RigTracker:
     def _detect(self, ci: int, img: NDArray, T_pred: NDArray | None) -> tuple[list[list[_Cand]], str]:
         cam = self.cams[ci]
         m = cam.model
+        roi = None
         mode = "full"
         uvp = depth = None
         if T_pred is not None:  # the prediction, projected once
             pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
             depth = np.maximum(pc[:, 2], 0.3)
             uvp = m.project(pc)
-        blobs: list[Blob] = []
-        if self.roi_tracking and uvp is not None and np.all(np.isfinite(uvp)):
-            # one small window per marker around its predicted position, segmenting only its colour
-            mode = "roi"
-            r_px = m.fx * self.rig.vehicle.marker_radius / depth
-            half = np.maximum(self.roi_margin * 0.5 + 2.5 * r_px, 8.0)
-            area_min = np.maximum(3, 0.25 * np.pi * r_px**2).astype(int)
-            in_view = m.in_image(uvp, 2.0)
-            missing = False
-            for mi, c in enumerate(self.colours):
-                if not in_view[mi]:
-                    continue
-                u, v, h = uvp[mi, 0], uvp[mi, 1], half[mi]
-                found = detect_blobs(img, [c], roi=(int(u - h), int(v - h), int(u + h) + 1, int(v + h) + 1),
-                                     noise_sigma=cam.noise_sigma, min_area=int(area_min[mi]))
-                blobs += found
-                missing |= not found
-            if missing:
-                # a marker expected in view is missing from its window. Briefly hidden markers (behind
-                # the airframe or another marker) are the usual reason and a full search would not
-                # find them; once one stays missing for MISSING_FRAMES_FULL frames, search the frame
+        if self.roi_tracking and uvp is not None:
+            ok = np.all(np.isfinite(uvp), axis=1)
+            if ok.any():
+                mg = self.roi_margin + 2 * m.fx * self.rig.vehicle.marker_radius / depth.min()
+                roi = (int(uvp[ok, 0].min() - mg), int(uvp[ok, 1].min() - mg),
+                       int(uvp[ok, 0].max() + mg) + 1, int(uvp[ok, 1].max() + mg) + 1)
+                mode = "roi"
+        if roi is None:
+            blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
+        else:
+            # the predicted marker size sets the smallest blob worth refining (a quarter of the disc)
+            area_min = int(max(3, 0.25 * np.pi * (m.fx * self.rig.vehicle.marker_radius / depth.max()) ** 2))
+            blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma, min_area=area_min)
+            found = {b.colour for b in blobs}
+            in_view = m.in_image(uvp, 2.0) if len(found) < len(self.colours) else None
+            if in_view is not None and any(c.name not in found for c, v in zip(self.colours, in_view) if v):
+                # a marker expected in view is missing from the ROI. Briefly hidden markers (behind the
+                # airframe or another marker) are the usual reason and a full search would not find
+                # them; once one stays missing for MISSING_FRAMES_FULL frames, search the whole frame
                 self.miss_streak[ci] += 1
                 if self.miss_streak[ci] >= MISSING_FRAMES_FULL:
                     blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
@@ -146,8 +145,6 @@ class RigTracker:
                     self.miss_streak[ci] = 0
             else:
                 self.miss_streak[ci] = 0
-        else:
-            blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
         per_marker: list[list[_Cand]] = [[] for _ in self.markers]
         if not blobs:
             return per_marker, mode
