@@ -110,7 +110,6 @@ def evaluate(name: str, duration: float | None, seed: int, timing: bool) -> dict
     sc = tomllib.loads(read_attachments(log)["scenario.toml"].decode())
     blind = [(e["t0"], e["t1"]) for e in sc.get("events", []) if e.get("type") == "blind"]
     sigma = centroid_noise(log, rig, truth, vis)
-    nm = len(rig.vehicle.markers)
     rows = []
     for e in ests:
         seen = {c.name: [i for i, m in enumerate(vis.get((c.name, e.t_ns), [])) if m["visible_fraction"] > 0.5
