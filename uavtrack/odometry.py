@@ -80,6 +80,7 @@ class HomographyOdometry:
         self.normal_prior = normal_prior
         self.R_ref: Array | None = None
         self.R_corr = np.eye(3)  # correction of our attitude toward the reference (flat-terrain prior)
+        self.last_cov = np.zeros((6, 6))  # covariance reported with the pose (see _pose_cov)
         self.max_features = max_features
         self.min_tracks = min_tracks
         self.min_inliers = min_inliers
@@ -99,6 +100,7 @@ class HomographyOdometry:
     def reset(self, t_ns: int, T_world_body: Array) -> None:
         """Start from a known pose (the keyframe is taken at the next frame)."""
         self.T_world_cam = T_world_body @ self.T_body_cam
+        self.last_cov = np.zeros((6, 6))  # the initial pose is given as known
         self.kf = None
         self.prev_img = None
         self.t_last = t_ns
@@ -189,8 +191,8 @@ class HomographyOdometry:
         if (not self.keyframes or n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
                 or diag["spread"] < 1.5 * self.min_spread):
             self._new_keyframe(t_ns, img, height, source)
+        self.last_cov = self._pose_cov(rel)
         est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
-        est.cov = self._pose_cov(rel)
         return est, rel
 
     def _track_and_fit(self, img: NDArray[np.uint8]):
@@ -264,8 +266,8 @@ class HomographyOdometry:
 
     def _pose_cov(self, rel: RelativeMotion) -> Array:
         """World-frame covariance of the integrated pose: the keyframe's is not tracked (it grows
-        without bound); report the latest step's, rotated into the world, as a lower bound."""
-        assert self.kf is not None
+        without bound); report the latest step's, rotated into the world, as a lower bound. Frames
+        without a motion step repeat the last one."""
         R = (self.T_world_cam @ self.T_cam_body)[:3, :3]
         Rk = R @ rel.T_b0_b1[:3, :3].T
         G = np.zeros((6, 6))
@@ -278,4 +280,4 @@ class HomographyOdometry:
         T = self.T_world_cam @ self.T_cam_body
         d = dict(diag or {})
         d["ms"] = (time.perf_counter() - t0) * 1e3
-        return PoseEstimate(t_ns, "odometry", valid and bool(np.all(np.isfinite(T))), T, np.eye(6) * 1e-4, mode, d)
+        return PoseEstimate(t_ns, "odometry", valid and bool(np.all(np.isfinite(T))), T, self.last_cov.copy(), mode, d)

@@ -2,8 +2,8 @@
 
 ``run_log(path)`` is the API function (tests and benchmarks call it); the replay daemon will wrap
 it. Images are decoded here (timed apart from the stages). The odometry's scale comes from the
-rig estimate extrapolated to the onboard exposure time with the tracker's velocity; while the rig
-has no pose, from the odometry's own height (reported per step as ``height_source``).
+rig estimate extrapolated to the onboard exposure time with the tracker's velocity
+(``RigTracker.predict``); while the rig has no pose, from the odometry's own height (reported per step as ``height_source``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from uavtrack.fusion import PoseEkf
 from uavtrack.model import PoseEstimate
 from uavtrack.odometry import HomographyOdometry, RelativeMotion
 from uavtrack.rig import Rig
-from uavtrack.tracking import LOST_AFTER_S, RigTracker
+from uavtrack.tracking import RigTracker
 
 
 @dataclass
@@ -55,18 +55,6 @@ class Pipeline:
         self._pending: dict = {}
         self.initial_pose: tuple[int, np.ndarray] | None = None  # known initial pose for the odometry
 
-    def reference_pose(self, t_ns: int) -> np.ndarray | None:
-        """The rig's latest pose extrapolated to t_ns with the tracker's velocity (None if stale)."""
-        last = self.tracker.last
-        if last is None or not last.valid:
-            return None
-        dt = (t_ns - last.t_ns) * 1e-9
-        if abs(dt) > LOST_AFTER_S:
-            return None
-        T = last.T_world_body.copy()
-        T[:3, 3] += self.tracker.velocity * dt
-        return T
-
     def flush(self) -> PipelineOutput:
         out = PipelineOutput()
         if self._pending_t is not None:
@@ -94,7 +82,7 @@ class Pipeline:
                     self.odometry.reset(out.rig.t_ns, out.rig.T_world_body)
                 elif self.tracker.last is not None:
                     self.odometry.reset(self.tracker.last.t_ns, self.tracker.last.T_world_body)
-            out.odometry, out.motion = self.odometry.process(t_ns, img, self.reference_pose(t_ns), "rig")
+            out.odometry, out.motion = self.odometry.process(t_ns, img, self.tracker.predict(t_ns), "rig")
         return out
 
 

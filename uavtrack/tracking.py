@@ -33,6 +33,7 @@ REPROJ_GATE_PX = 1.5  # a view's reprojection error above this rejects the candi
 RIGID_GATE_M = 0.012  # triangulated marker farther than this from the fitted body: outlier
 LOST_AFTER_S = 0.5  # drop the prediction (re-initialise) after this long without a pose
 MAX_CANDIDATES = 5  # per colour and camera, nearest to the prediction first
+PRED_GATE_M = 0.5  # a triangulated marker farther than this from its prediction is rejected
 PNP_COV_INFLATION = 4.0  # see _solve
 MISSING_FRAMES_FULL = 6  # ROI mode: full-frame search after a marker is missing this many frames
 
@@ -170,22 +171,21 @@ class RigTracker:
 
     # -- correspondence -------------------------------------------------------------------------
     def _best_marker(self, cands_per_cam: list[list[_Cand]], p_pred: NDArray | None
-                     ) -> tuple[list[_Cand], NDArray | None, NDArray | None]:
-        """Best consistent set of views of one marker: (views, p_world, cov) or ([], None, None)."""
+                     ) -> tuple[list[_Cand], NDArray | None]:
+        """Best consistent set of views of one marker: (views, p_world) or ([], None)."""
         # more views always win: try the combinations with the most views first and stop at the
         # first view count that has a consistent one (usually the first combination tried)
         avail = [ci for ci, c in enumerate(cands_per_cam) if c]
-        best: tuple[float, list[_Cand], NDArray | None, NDArray | None] = (np.inf, [], None, None)
+        best: tuple[float, list[_Cand], NDArray | None] = (np.inf, [], None)
         for n_views in range(len(avail), 1, -1):
             for cams in itertools.combinations(avail, n_views):
                 for views in itertools.product(*(cands_per_cam[ci] for ci in cams)):
-                    err, p, pcov = self._check_views(list(views), p_pred)
+                    err, p = self._check_views(list(views), p_pred)
                     if err < best[0]:
-                        best = (err, list(views), p, pcov)
+                        best = (err, list(views), p)
             if best[2] is not None:
                 break
-        _, best_set, best_p, best_cov = best
-        return best_set, best_p, best_cov
+        return best[1], best[2]
 
     def _triangulate_unambiguous(self, cands: list[list[list[_Cand]]], p_pred: NDArray | None
                                  ) -> dict[int, tuple[list[_Cand], NDArray]]:
@@ -210,25 +210,28 @@ class RigTracker:
         err_px = np.linalg.norm(res * self.f_xy[None], axis=2)  # (M, V)
         out = {}
         for r, mi in enumerate(idx):
-            if err_px[r].max() > REPROJ_GATE_PX or not np.all(np.isfinite(P[r])):
-                continue
-            if p_pred is not None and np.linalg.norm(P[r] - p_pred[mi]) > 0.5:
+            if not self._passes_gates(float(err_px[r].max()), P[r], None if p_pred is None else p_pred[mi]):
                 continue
             out[mi] = ([cands[mi][ci][0] for ci in range(n_c) if present[r, ci]], P[r])
         return out
 
-    def _check_views(self, views: list[_Cand], p_pred: NDArray | None) -> tuple[float, NDArray | None, NDArray | None]:
-        """Triangulate one marker from these views: (max reprojection error px, point, cov), or inf."""
+    def _check_views(self, views: list[_Cand], p_pred: NDArray | None) -> tuple[float, NDArray | None]:
+        """Triangulate one marker from these views: (max reprojection error px, point), or (inf, None)."""
         T = self.T_cam_world[[v.cam for v in views]]
         try:
-            p, pcov, res = triangulate(T, np.array([v.xy for v in views]), np.array([v.cov for v in views]))
+            p, _, res = triangulate(T, np.array([v.xy for v in views]), np.array([v.cov for v in views]))
         except np.linalg.LinAlgError:
-            return np.inf, None, None
-        f = np.array([[self.cams[v.cam].model.fx, self.cams[v.cam].model.fy] for v in views])
+            return np.inf, None
+        f = self.f_xy[[v.cam for v in views]]
         err = float(np.sqrt(((res * f) ** 2).sum(1)).max())
-        if err > REPROJ_GATE_PX or (p_pred is not None and np.linalg.norm(p - p_pred) > 0.5):
-            return np.inf, None, None
-        return err, p, pcov
+        return (err, p) if self._passes_gates(err, p, p_pred) else (np.inf, None)
+
+    @staticmethod
+    def _passes_gates(err_px: float, p: NDArray, p_pred: NDArray | None) -> bool:
+        """Reprojection gate, and the prediction gate when there is a prediction."""
+        if err_px > REPROJ_GATE_PX or not np.all(np.isfinite(p)):
+            return False
+        return p_pred is None or float(np.linalg.norm(p - p_pred)) <= PRED_GATE_M
 
     # -- the stage --------------------------------------------------------------------------------
     def process(self, t_ns: int, images: dict[str, NDArray | None]) -> PoseEstimate:
@@ -237,7 +240,7 @@ class RigTracker:
         T_pred = self.predict(t_ns)
         n_m = len(self.markers)
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
-        diag: dict = {"cameras": [], "search": {}, "missing_images": []}
+        diag: dict = {"search": {}, "missing_images": []}
         for ci, cam in enumerate(self.cams):
             if cam.name in self.disabled:
                 diag["missing_images"].append(cam.name)
@@ -260,7 +263,7 @@ class RigTracker:
             if mi in fast:
                 views, p = fast[mi]
             else:
-                views, p, _ = self._best_marker(cands[mi], None if p_pred is None else p_pred[mi])
+                views, p = self._best_marker(cands[mi], None if p_pred is None else p_pred[mi])
             if p is not None:
                 tri_idx.append(mi)
                 tri_p.append(p)
