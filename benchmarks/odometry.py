@@ -6,7 +6,8 @@ drift as % of distance travelled (end point, and the worst |error| / distance so
 the same with frame-to-frame odometry (no keyframes) to show what keyframes buy; per-frame
 time of the stage on one OpenCV thread, decoding excluded. JSON out.
 
-    python benchmarks/odometry.py [--scenarios takeoff,cruise,landing,aggressive,lighting] [--duration S]
+    python -m benchmarks.odometry [--scenarios takeoff,cruise,landing,aggressive,lighting] [--duration S]
+                                  [--normal-prior reference|self]
 """
 
 from __future__ import annotations
@@ -27,9 +28,10 @@ PUBLISHED = {"takeoff": {"mape_xyz_pct": [13.74, 3.32, 7.26], "rmse_rpy_deg": [2
              "landing": {"mape_xyz_pct": [8.12, 15.44, 3.70], "rmse_rpy_deg": [8.4, 1.5, 5.0]}}
 
 
-def evaluate(log, keyframes: bool) -> dict:
+def evaluate(log, keyframes: bool, normal_prior: str = "reference") -> dict:
     truth = load_truth(log)
-    res = run_log(log, keyframes=keyframes, initial_pose=(int(truth.t_ns[0]), truth.T_world_body[0]))
+    res = run_log(log, keyframes=keyframes, initial_pose=(int(truth.t_ns[0]), truth.T_world_body[0]),
+                  normal_prior=normal_prior)
     od = res.odometry_estimates
     idx = [truth.index_at(e.t_ns) for e in od]
     Tt = truth.T_world_body[idx]
@@ -60,13 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default="takeoff,cruise,landing,aggressive,lighting")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--normal-prior", default="reference", choices=["reference", "self"],
+                    help="vertical of the flat-terrain prior: the rig attitude (filtered) or the odometry's own")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the figure is for one core
     results = []
     for name in args.scenarios.split(","):
         log = ensure_log(name, args.duration, args.seed)
-        r = {"scenario": name, "keyframes": evaluate(log, True)}
-        f2f = evaluate(log, False)
+        r = {"scenario": name, "normal_prior": args.normal_prior, "keyframes": evaluate(log, True, args.normal_prior)}
+        f2f = evaluate(log, False, args.normal_prior)
         r["frame_to_frame"] = {k: f2f[k] for k in ("end_drift_pct", "max_drift_pct_after_1m", "pos_rmse_m",
                                                   "angle_rmse_deg", "mape_xyz_pct", "rmse_rpy_deg", "stage_ms_median")}
         results.append(r)
