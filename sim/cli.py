@@ -6,9 +6,10 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="the simulated world: record scenarios")
+    p = sub.add_parser("sim", help="the simulated world: record scenarios, run the mock autopilot")
     ss = p.add_subparsers(dest="sim_command", metavar="ACTION")
     ss.required = True
-    from sim import record
+    from sim import autopilot, record
 
     record.register(ss)
+    autopilot.register(ss)

@@ -10,7 +10,14 @@ nothing as long as the IMU is buffered ahead (a replayed log interleaves them up
 A measurement older than the filter's time is rejected explicitly and counted (``late``).
 Gating: Mahalanobis distance of the 6-D pose residual against the chi-square 99.9 % bound.
 
-Not yet here (issue 5): the odometry's between-pose update, the gtsam back end.
+Odometry: each relative motion ``T_b0_b1`` (keyframe b0 -> current frame b1) is a between-pose
+measurement through **stochastic cloning** (Roumeliotis & Burdick, ICRA 2002): the pose error at
+the keyframe time is cloned into the state (15 + 6 = 21-D) when the odometry takes a keyframe,
+and each motion is a residual between the clone and the current pose. The odometry is fused only
+while the rig is lost (no accepted rig pose for ``odom_gap_s``): when the rig is there, the
+odometry's metric scale *is* the rig's height, so fusing both would count the rig twice; during
+an outage the scale comes from the fused height at the keyframe, fixed for that keyframe's
+motions, so the odometry's own scale never compounds within a keyframe.
 """
 
 from __future__ import annotations
@@ -23,11 +30,14 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from uavtrack.core import eskf
-from uavtrack.frames import make_T
+from uavtrack.frames import make_T, skew, so3_exp, so3_log
 from uavtrack.model import PoseEstimate
 
 Array = NDArray[np.float64]
 CHI2_6_999 = 22.458  # chi-square, 6 dof, 99.9 %
+DIM_AUG = eskf.DIM + 6  # error state + cloned [dtheta, dp] at the odometry keyframe
+POSE_ = np.r_[6:9, 0:3]  # [dtheta, dp] inside the error state
+CL_ = slice(15, 21)
 
 
 @dataclass(frozen=True)
@@ -41,6 +51,9 @@ class EkfConfig:
     # slowly), so a filter that treats them as white averages them too optimistically. Inflating
     # their covariance by the effective correlation length (in frames) restores consistency.
     rig_cov_inflation: float = 1.0
+    # successive keyframe->frame motions share their keyframe's tracks; inflation for that correlation
+    odom_cov_inflation: float = 4.0
+    odom_gap_s: float = 0.1  # fuse the odometry when the last rig update is older than this
 
 
 class PoseEkf:
@@ -49,7 +62,10 @@ class PoseEkf:
 
     def __init__(self, config: EkfConfig | None = None):
         self.cfg = config or EkfConfig()
-        self.kf = KalmanFilter(dim_x=eskf.DIM, dim_z=6)
+        self.kf = KalmanFilter(dim_x=DIM_AUG, dim_z=6)
+        self.kf.P = np.zeros((DIM_AUG, DIM_AUG))
+        self.clone: tuple[int, Array, Array] | None = None  # (t_ns, R_world_body, p_world) at the keyframe
+        self.last_rig_ns: int | None = None
         self.x: eskf.Nominal | None = None
         self.t_ns: int | None = None
         self.imu: deque[tuple[int, Array, Array]] = deque()
@@ -87,9 +103,11 @@ class PoseEkf:
 
     def _step(self, gyro: Array, accel: Array, dt: float) -> None:
         assert self.x is not None
-        F, Q = eskf.transition(self.x, accel, dt, self.cfg.imu_noise)
+        F15, Q15 = eskf.transition(self.x, accel, dt, self.cfg.imu_noise)
+        F, Q = np.eye(DIM_AUG), np.zeros((DIM_AUG, DIM_AUG))
+        F[:15, :15], Q[:15, :15] = F15, Q15
         self.x = eskf.propagate(self.x, gyro, accel, dt)
-        self.kf.x = np.zeros((eskf.DIM, 1))
+        self.kf.x = np.zeros((DIM_AUG, 1))
         self.kf.predict(F=F, Q=Q)
 
     def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
@@ -110,24 +128,88 @@ class PoseEkf:
             self.counts["late"] += 1
             return "late"
         self._propagate_to(t_ns)
-        r, H = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
-        cov = cov * self.cfg.rig_cov_inflation
-        S = H @ self.kf.P @ H.T + cov
-        d2 = float(r @ np.linalg.solve(S, r))
-        if d2 > self.cfg.gate_chi2:
-            self.counts["gated"] += 1
+        r, H15 = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
+        H = np.zeros((6, DIM_AUG))
+        H[:, :15] = H15
+        res = self._update(r, H, cov * self.cfg.rig_cov_inflation, "")
+        if res == "ok":
+            self.last_rig_ns = t_ns
+        return res
+
+    def _update(self, r: Array, H: Array, R: Array, prefix: str) -> str:
+        S = H @ self.kf.P @ H.T + R
+        try:
+            d2 = float(r @ np.linalg.solve(S, r))
+        except np.linalg.LinAlgError:
+            self.counts[prefix + "singular"] += 1
+            return "invalid"
+        if not np.isfinite(d2) or d2 > self.cfg.gate_chi2:
+            self.counts[prefix + "gated"] += 1
             return "gated"
-        self.kf.x = np.zeros((eskf.DIM, 1))
-        self.kf.update(r.reshape(6, 1), R=cov, H=H)
-        self.x = eskf.inject(self.x, self.kf.x.ravel())
-        self.kf.x = np.zeros((eskf.DIM, 1))
-        self.counts["updates"] += 1
+        self.kf.x = np.zeros((DIM_AUG, 1))
+        self.kf.update(r.reshape(6, 1), R=R, H=H)
+        dx = self.kf.x.ravel()
+        self.x = eskf.inject(self.x, dx[:15])
+        if self.clone is not None:
+            t_c, R_c, p_c = self.clone
+            self.clone = (t_c, so3_exp(dx[15:18]) @ R_c, p_c + dx[18:21])
+        self.kf.x = np.zeros((DIM_AUG, 1))
+        self.counts[prefix + "updates"] += 1
         return "ok"
+
+    # -- odometry (stochastic cloning) ----------------------------------------------------------
+    def clone_at(self, t_ns: int) -> bool:
+        """Clone the pose at ``t_ns`` (an odometry keyframe's time): propagate there and copy the
+        pose error block and its cross-covariances into the clone slot."""
+        if self.x is None or self.t_ns is None or t_ns < self.t_ns:
+            self.counts["clone_late"] += 1
+            self.clone = None
+            return False
+        self._propagate_to(t_ns)
+        P = self.kf.P
+        P[CL_, :] = 0.0
+        P[:, CL_] = 0.0
+        P[CL_, :15] = P[POSE_, :15]
+        P[:15, CL_] = P[:15, POSE_]
+        P[CL_, CL_] = P[np.ix_(POSE_, POSE_)]
+        self.kf.P = P
+        self.clone = (t_ns, self.x.R.copy(), self.x.p.copy())
+        return True
+
+    def update_relative(self, t0_ns: int, t1_ns: int, T_b0_b1: Array, cov_b0: Array) -> str:
+        """Between-pose measurement of the body at t1 in the body frame at t0 (cov over [dtheta, dp]
+        in b0). Needs a clone at t0 (:meth:`clone_at`). Returns 'ok', 'rig' (rig present: not fused),
+        'no_clone', 'late', 'gated' or 'invalid'."""
+        if not (np.all(np.isfinite(T_b0_b1)) and np.all(np.isfinite(cov_b0))):
+            self.counts["odom_invalid"] += 1
+            return "invalid"
+        if self.x is None or self.clone is None or self.clone[0] != t0_ns:
+            self.counts["odom_no_clone"] += 1
+            return "no_clone"
+        if t1_ns < self.t_ns:
+            self.counts["odom_late"] += 1
+            return "late"
+        self._propagate_to(t1_ns)
+        if self.last_rig_ns is not None and (t1_ns - self.last_rig_ns) * 1e-9 < self.cfg.odom_gap_s:
+            self.counts["odom_rig_present"] += 1
+            return "rig"
+        _, R_c, p_c = self.clone
+        Rct = R_c.T
+        R_rel = Rct @ self.x.R
+        p_rel = Rct @ (self.x.p - p_c)
+        r = np.concatenate([so3_log(T_b0_b1[:3, :3] @ R_rel.T), T_b0_b1[:3, 3] - p_rel])
+        H = np.zeros((6, DIM_AUG))
+        H[0:3, eskf.TH_] = Rct
+        H[0:3, 15:18] = -Rct
+        H[3:6, eskf.P_] = Rct
+        H[3:6, 18:21] = -Rct
+        H[3:6, 15:18] = Rct @ skew(self.x.p - p_c)
+        return self._update(r, H, np.asarray(cov_b0, float) * self.cfg.odom_cov_inflation, "odom_")
 
     def _init(self, t_ns: int, T: Array, cov: Array) -> None:
         c = self.cfg
         self.x = eskf.Nominal(T[:3, 3].copy(), np.zeros(3), T[:3, :3].copy(), np.zeros(3), np.zeros(3))
-        P = np.zeros((eskf.DIM, eskf.DIM))
+        P = np.zeros((DIM_AUG, DIM_AUG))
         P[eskf.TH_, eskf.TH_] = cov[:3, :3]
         P[eskf.P_, eskf.P_] = cov[3:, 3:]
         P[eskf.TH_, eskf.P_] = cov[:3, 3:]
@@ -136,8 +218,9 @@ class PoseEkf:
         P[eskf.BA_, eskf.BA_] = np.eye(3) * c.init_accel_bias_sigma**2
         P[eskf.BG_, eskf.BG_] = np.eye(3) * c.init_gyro_bias_sigma**2
         self.kf.P = P
-        self.kf.x = np.zeros((eskf.DIM, 1))
+        self.kf.x = np.zeros((DIM_AUG, 1))
         self.t_ns = t_ns
+        self.last_rig_ns = t_ns
         # IMU samples before the first pose are of no use
         while self.imu and self.imu[0][0] <= t_ns:
             self.last_imu = self.imu.popleft()[1:]
@@ -150,8 +233,7 @@ class PoseEkf:
         if t_ns > self.t_ns:
             self._propagate_to(t_ns)
         P = self.kf.P
-        idx = np.r_[6:9, 0:3]
-        cov = P[np.ix_(idx, idx)]
+        cov = P[np.ix_(POSE_, POSE_)]
         return PoseEstimate(t_ns, "fused", True, make_T(self.x.R, self.x.p), cov, "ekf",
                             {"velocity": self.x.v.tolist(), "velocity_cov": P[eskf.V_, eskf.V_].tolist(),
                              "accel_bias": self.x.b_a.tolist(), "gyro_bias": self.x.b_g.tolist()})

@@ -1,0 +1,257 @@
+"""The mock autopilot: interop with pymavlink's mavutil (not our code), command semantics,
+failsafes, signing, fuzzing; and the PBVS companion flying it in lockstep."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+
+from sim.autopilot import MockAutopilot  # noqa: E402
+from uavtrack.adapters.mavlink import MavEndpoint, UdpTransport, mav, memory_pair  # noqa: E402
+from uavtrack.bridge import MavlinkBridge  # noqa: E402
+from uavtrack.companion import Companion  # noqa: E402
+from uavtrack.core.servo import PbvsController  # noqa: E402
+from uavtrack.frames import make_T  # noqa: E402
+from uavtrack.model import PoseEstimate  # noqa: E402
+
+DT = 1 / 200
+
+
+def _drain(c: "mavutil.mavfile", want: str, timeout: float, cond=lambda m: True):
+    end = time.time() + timeout
+    while time.time() < end:
+        m = c.recv_match(type=want, blocking=True, timeout=0.2)
+        if m is not None and cond(m):
+            return m
+    return None
+
+
+def test_mavutil_client_flies_it_over_udp() -> None:
+    """A standard client (pymavlink mavutil) connects, reads telemetry, arms, takes off,
+    switches to offboard, flies a velocity setpoint, lands; the autopilot disarms."""
+    tr = UdpTransport(("127.0.0.1", 0), [])
+    ap = MockAutopilot(tr, rng=np.random.default_rng(0), params={"MIS_TAKEOFF_ALT": 1.0, "MPC_LAND_SPEED": 1.0,
+                                                                 "COM_DISARM_LAND": 0.5})
+    stop = threading.Event()
+    th = threading.Thread(target=ap.serve, args=(stop,), kwargs={"duration": 30.0}, daemon=True)
+    th.start()
+    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{tr.address[1]}", source_system=255)
+    try:
+        c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        hb = c.wait_heartbeat(timeout=3)
+        assert hb is not None and hb.autopilot == mav.MAV_AUTOPILOT_PX4 and hb.type == mav.MAV_TYPE_QUADROTOR
+        assert _drain(c, "EXTENDED_SYS_STATE", 3).landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+        c.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
+        assert _drain(c, "PARAM_VALUE", 2).param_value == pytest.approx(1.0)
+        time.sleep(1.0)  # arming is refused until the estimator is ready (1 s)
+        c.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert _drain(c, "COMMAND_ACK", 2).result == mav.MAV_RESULT_ACCEPTED
+        c.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, float("nan"), 0, 0, 1.0)
+        assert _drain(c, "COMMAND_ACK", 2).result == mav.MAV_RESULT_ACCEPTED
+        lp = _drain(c, "LOCAL_POSITION_NED", 6, lambda m: m.z < -1.0)
+        assert lp is not None, "did not climb to the take-off height"
+        for _ in range(10):  # stream, then request offboard (PX4 semantics)
+            c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x5C7, 0, 0, 0, 0.5, 0, 0,
+                                                     0, 0, 0, 0, 0)
+            time.sleep(0.05)
+        c.set_mode_px4("OFFBOARD", None, None)
+        assert _drain(c, "COMMAND_ACK", 2).result == mav.MAV_RESULT_ACCEPTED
+        x0, moved, hb = lp.x, False, None
+        for _ in range(60):
+            c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x5C7, 0, 0, 0, 0.5, 0, 0,
+                                                     0, 0, 0, 0, 0)
+            m = c.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT"], blocking=True, timeout=0.05)
+            if m is not None and m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1:
+                hb = m
+            moved = moved or (m is not None and m.get_type() == "LOCAL_POSITION_NED" and m.x > x0 + 0.3)
+        assert hb is not None and hb.custom_mode == 393216  # OFFBOARD, as MAVSDK requires
+        assert moved  # flew north
+        c.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_LAND, 0, 0, 0, 0, float("nan"), 0, 0, 0)
+        assert _drain(c, "COMMAND_ACK", 2).result == mav.MAV_RESULT_ACCEPTED
+        assert _drain(c, "EXTENDED_SYS_STATE", 8, lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND)
+        assert _drain(c, "HEARTBEAT", 4, lambda m: m.get_srcSystem() == 1 and
+                      not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED) is not None
+    finally:
+        stop.set()
+        th.join(5)
+        c.close()
+        ap.close()
+    assert any(e.kind == "landed" for e in ap.events)
+
+
+class Lockstep:
+    """Autopilot and a raw client endpoint in memory, on a simulated clock."""
+
+    def __init__(self, **kw):
+        a, b = memory_pair()
+        self.ap = MockAutopilot(a, rng=np.random.default_rng(2), **kw)
+        self.cl = MavEndpoint(b, 255, 0)
+        self.msgs: list = []
+
+    def run(self, seconds: float, each=None) -> None:
+        for _ in range(int(round(seconds / DT))):
+            if each is not None:
+                each()
+            self.ap.step(DT)
+            self.msgs += self.cl.poll()
+
+    def command(self, cmd: int, *params: float) -> int:
+        p = (list(params) + [float("nan")] * 7)[:7]
+        self.cl.send(self.cl.mav.command_long_encode(1, 1, cmd, 0, *p))
+        self.msgs = []
+        self.run(0.02)
+        acks = [m for m in self.msgs if m.get_type() == "COMMAND_ACK" and m.command == cmd]
+        assert len(acks) == 1 and acks[0].target_system == 255
+        return acks[0].result
+
+    def velocity(self, vx_ned: float = 0.0, vz_ned: float = 0.0) -> None:
+        self.cl.send(self.cl.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0x5C7, 0, 0, 0, vx_ned, 0, vz_ned,
+                                                                       0, 0, 0, 0, 0))
+
+
+def test_commands_out_of_order_get_the_right_ack() -> None:
+    s = Lockstep()
+    assert s.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # not ready
+    assert any(m.get_type() == "STATUSTEXT" and "not ready" in m.text for m in s.msgs)
+    s.run(1.0)
+    assert s.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_DENIED  # land while disarmed
+    assert s.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mav.MAV_RESULT_DENIED
+    assert s.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint stream
+    assert s.command(31337) == mav.MAV_RESULT_UNSUPPORTED
+    assert s.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert s.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == mav.MAV_RESULT_ACCEPTED
+    assert any(m.get_type() == "AUTOPILOT_VERSION" for m in s.msgs)
+
+
+def test_offboard_loss_failsafe_holds_then_lands() -> None:
+    s = Lockstep(params={"UT_FS_LAND_T": 2.0})
+    s.run(1.0)
+    assert s.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    s.run(0.5, lambda: s.velocity(vz_ned=-0.8))
+    assert s.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    s.run(2.0, lambda: s.velocity(vz_ned=-0.8))
+    z_air = s.ap.state.p_world[2]
+    assert z_air > 1.0 and s.ap.mode == "offboard"
+    s.run(1.1)  # link lost: PX4 keeps the last setpoint for COM_OF_LOSS_T, then holds
+    assert s.ap.mode == "hold"
+    z_hold = s.ap.state.p_world[2]
+    s.run(1.5)
+    assert s.ap.mode == "hold" and abs(s.ap.state.p_world[2] - z_hold) < 0.3 and z_hold > z_air
+    s.run(8.0)
+    kinds = [e.text for e in s.ap.events]
+    assert "failsafe: offboard lost, hold" in kinds and "failsafe: landing" in kinds
+    assert s.ap.state.on_ground and not s.ap.armed
+
+
+def test_geofence_and_vision_reporting() -> None:
+    s = Lockstep(params={"GF_MAX_VER_DIST": 1.5})
+    s.run(1.0)
+    s.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    s.run(0.3, lambda: s.velocity(vz_ned=-1.5))
+    s.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+    s.run(3.0, lambda: s.velocity(vz_ned=-1.5))
+    assert s.ap.mode == "hold" and any(e.kind == "geofence" for e in s.ap.events)
+    assert s.ap.state.p_world[2] < 1.8
+    # external vision: fused, and SYS_STATUS reports the vision sensor healthy
+    st_before = [m for m in s.msgs if m.get_type() == "SYS_STATUS"][-1]
+    assert not st_before.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+
+    def vision() -> None:
+        p = s.ap.state.p_world
+        s.cl.send(s.cl.mav.vision_position_estimate_encode(0, p[1], p[0], -p[2], 0, 0, 0, [0.0] * 21, 0))
+
+    s.msgs = []
+    s.run(2.0, vision)
+    st_after = [m for m in s.msgs if m.get_type() == "SYS_STATUS"][-1]
+    assert st_after.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    assert np.linalg.norm(s.ap.p_est - s.ap.state.p_world) < 0.01
+
+
+def test_fuzzed_datagrams_do_not_stop_it() -> None:
+    rng = np.random.default_rng(11)
+    s = Lockstep()
+    s.run(1.0)
+    good = s.cl.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(s.cl.mav)
+    other = s.cl.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0x5C7, 0, 0, 0, 1e30, float("nan"), 0,
+                                                           0, 0, 0, 0, 0).pack(s.cl.mav)
+    for i in range(2000):
+        k = i % 3
+        if k == 0:
+            d = rng.integers(0, 256, rng.integers(1, 280)).astype(np.uint8).tobytes()
+        else:
+            b = bytearray(good if k == 1 else other)
+            for _ in range(rng.integers(1, 4)):
+                b[rng.integers(0, len(b))] = rng.integers(0, 256)
+            d = bytes(b[: rng.integers(1, len(b) + 1)])
+        s.cl.transport.send(d)
+        if i % 50 == 0:
+            s.run(DT)
+    s.run(0.1)
+    c = s.ap.ep.counts
+    assert c["bad_data"] + c["bad_crc"] + c["truncated"] + c["unknown_id"] > 1000
+    assert s.ap.counts["setpoint_nan"] >= 0
+    s.ap.arm(False, force=True)
+    assert s.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED  # still answering
+
+
+def _truth_flight(start: tuple[float, float, float], seconds: float, setup=None):
+    a, b = memory_pair()
+    ap = MockAutopilot(a, rng=np.random.default_rng(5), start_world=start, rest_height=0.1)
+    ctl = PbvsController(np.zeros(3), 0.1)
+    comp = Companion(MavlinkBridge(b), ctl)
+    t, k, log = 0.0, 0, []
+    while t < seconds and ctl.state != "done":
+        ap.step(DT)
+        t += DT
+        k += 1
+        if k % 7 == 0:  # ~30 Hz estimates
+            s = ap.state
+            tn = int(round(t * 1e9))
+            if setup is not None:
+                setup(ctl, tn, s)
+            est = PoseEstimate(tn, "truth", True, make_T(s.R_world_body(), s.p_world), np.eye(6) * 1e-6, "6dof")
+            comp.step(t, est)
+            log.append((t, *s.p_world, *s.v_world, s.on_ground, ctl.state))
+    return ap, ctl, log
+
+
+@pytest.mark.parametrize("start", [(1.5, -1.0, 0.1), (-2.0, 1.5, 1.8)])
+def test_companion_lands_on_the_pad(start: tuple[float, float, float]) -> None:
+    def go(ctl, tn, s):
+        if ctl.state == "idle" and tn > 1.2e9:
+            ctl.start_landing(tn, airborne=not s.on_ground)
+
+    ap, ctl, log = _truth_flight(start, 60.0, go)
+    assert ctl.state == "done" and not ap.armed
+    touch = next(i for i in range(1, len(log)) if log[i][7] and not log[i - 1][7] and log[i - 1][8] != "takeoff")
+    assert np.hypot(log[touch][1], log[touch][2]) < 0.01
+    assert abs(log[touch - 1][6]) <= 0.3  # vertical speed at touchdown
+    assert log[touch - 1][8] == "final"  # no ground contact before the final descent
+
+
+def test_height_control_step() -> None:
+    def go(ctl, tn, s):
+        if ctl.state == "idle" and tn > 1.2e9:
+            ctl.command_height(tn, 1.0)
+        if ctl.mission == "height" and ctl.height_ref == 1.0 and tn > 8e9:
+            ctl.command_height(tn, 2.0)
+
+    ap, ctl, log = _truth_flight((0.0, 0.0, 0.1), 16.0, go)
+    L = np.array([r[:7] for r in log], float)
+    t_step = next(e[0] for e in ctl.events if e[1] == "height->height") * 1e-9 if any(
+        e[1] == "height->height" for e in ctl.events) else 8.0
+    after = L[L[:, 0] >= t_step]
+    z = after[:, 3]
+    overshoot = (z.max() - 2.0) / 1.0
+    settled = after[np.abs(z - 2.0) > 0.02][:, 0]
+    t_settle = (settled.max() if len(settled) else t_step) - t_step
+    assert overshoot <= 0.05, overshoot
+    assert t_settle <= 3.0, t_settle
+    assert abs(z[-1] - 2.0) <= 0.01

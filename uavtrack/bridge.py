@@ -1,0 +1,219 @@
+"""The MAVLink bridge: the companion computer's side of the link to the autopilot.
+
+Over any :class:`uavtrack.adapters.mavlink.Transport` (UDP in flight, in-memory in tests) it
+sends a companion HEARTBEAT at 1 Hz, velocity setpoints (SET_POSITION_TARGET_LOCAL_NED,
+velocity + yaw rate, type_mask 0x5C7), the external-vision pose (VISION_POSITION_ESTIMATE with
+its covariance), and commands (arm, disarm, offboard/guided mode, land) with COMMAND_ACK
+handling and retries (3 attempts, 0.5 s apart, what MAVSDK does). It tracks the autopilot's
+HEARTBEAT (mode, armed), EXTENDED_SYS_STATE (landed), LOCAL_POSITION_NED and STATUSTEXT.
+
+Frames: callers pass world-frame (ENU, z up) quantities; the conversion to NED is in
+``adapters.mavlink`` only. The autopilot's local origin is the world origin.
+Time: :meth:`MavlinkBridge.tick` takes ``now`` in seconds (simulated or wall clock).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.adapters import mavlink as ml
+from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
+from uavtrack.frames import rpy_from_R
+
+Array = NDArray[np.float64]
+PX4_OFFBOARD = (1, 6, 0)  # DO_SET_MODE params: base (custom enabled), main mode, sub mode
+APM_GUIDED = (1, 4, 0)
+ACK_TIMEOUT_S = 0.5
+RETRIES = 3
+RESEND_AFTER_S = 1.2  # a command answered this recently is not sent again
+
+
+@dataclass
+class PendingCommand:
+    command: int
+    params: list[float]
+    name: str
+    sent_at: float
+    attempts: int = 1
+
+
+@dataclass
+class AutopilotView:
+    """What the bridge knows of the autopilot."""
+
+    seen: bool = False
+    last_heartbeat: float | None = None
+    autopilot: int = 0
+    custom_mode: int = 0
+    armed: bool = False
+    landed_state: int = 0
+    p_world: Array | None = None
+    v_world: Array | None = None
+    statustext: list[tuple[float, str]] = field(default_factory=list)
+
+    @property
+    def offboard(self) -> bool:
+        if self.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            return self.custom_mode == 4
+        return (self.custom_mode >> 16) & 0xFF == 6
+
+    @property
+    def landed(self) -> bool:
+        return self.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+
+
+class MavlinkBridge:
+    """Companion-side MAVLink link (system ``sysid``, component 191 = onboard computer)."""
+
+    def __init__(self, transport: Transport, sysid: int = 1, compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER,
+                 target: tuple[int, int] = (1, 1), signing: SigningConfig | None = None,
+                 tlog: str | Path | None = None, clock: Callable[[], float] | None = None,
+                 setpoint_rate_hz: float = 30.0, vision_rate_hz: float = 30.0):
+        self.ep = MavEndpoint(transport, sysid, compid, signing, tlog, clock)
+        self.target = target
+        self.ap = AutopilotView()
+        self.pending: dict[int, PendingCommand] = {}
+        self.results: list[tuple[float, str, int]] = []  # (time, command name, MAV_RESULT or -1 timeout)
+        self.counts: Counter[str] = Counter()
+        self.next_heartbeat = -1.0
+        self.now = 0.0
+        self.setpoint_period = 1.0 / setpoint_rate_hz
+        self.vision_period = 1.0 / vision_rate_hz
+        self.last_setpoint_t = -1e9
+        self.last_vision_t = -1e9
+        self.sent_log: list[tuple[float, str]] = []
+        self.last_answer: dict[int, float] = {}
+
+    # -- inbound ---------------------------------------------------------------------------------
+    def _handle(self, m: Any) -> None:
+        t = m.get_type()
+        if m.get_srcSystem() != self.target[0] or m.get_srcComponent() != self.target[1]:
+            self.counts["other_source"] += 1
+            return
+        if t == "HEARTBEAT":
+            self.ap.seen = True
+            self.ap.last_heartbeat = self.now
+            self.ap.autopilot = m.autopilot
+            self.ap.custom_mode = m.custom_mode
+            self.ap.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif t == "COMMAND_ACK":
+            p = self.pending.get(m.command)
+            if p is None:
+                self.counts["unexpected_ack"] += 1
+                return
+            if m.result == mav.MAV_RESULT_IN_PROGRESS:
+                return
+            del self.pending[m.command]
+            self.results.append((self.now, p.name, int(m.result)))
+            self.last_answer[m.command] = self.now
+        elif t == "EXTENDED_SYS_STATE":
+            self.ap.landed_state = m.landed_state
+        elif t == "LOCAL_POSITION_NED":
+            self.ap.p_world = ml.world_from_ned([m.x, m.y, m.z])
+            self.ap.v_world = ml.world_from_ned([m.vx, m.vy, m.vz])
+        elif t == "STATUSTEXT":
+            txt = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+            self.ap.statustext.append((self.now, txt.rstrip("\x00")))
+
+    def tick(self, now: float) -> None:
+        """Receive, retry unanswered commands, send the heartbeat when due."""
+        self.now = now
+        for m in self.ep.poll():
+            self._handle(m)
+        for cmd, p in list(self.pending.items()):
+            if now - p.sent_at >= ACK_TIMEOUT_S:
+                if p.attempts >= RETRIES:
+                    del self.pending[cmd]
+                    self.results.append((now, p.name, -1))
+                    self.counts["command_timeout"] += 1
+                else:
+                    p.attempts += 1
+                    p.sent_at = now
+                    self._send_command(p.command, p.params, confirmation=p.attempts - 1)
+        if now >= self.next_heartbeat:
+            self.ep.send(self.ep.mav.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, mav.MAV_STATE_ACTIVE))
+            self.next_heartbeat = now + 1.0
+
+    # -- commands --------------------------------------------------------------------------------
+    def _send_command(self, command: int, params: list[float], confirmation: int = 0) -> None:
+        self.ep.send(self.ep.mav.command_long_encode(self.target[0], self.target[1], command, confirmation, *params))
+
+    def command(self, command: int, params: list[float], name: str) -> bool:
+        """Send a COMMAND_LONG unless the same one is awaiting its ACK. Returns True if sent."""
+        if command in self.pending:
+            return False
+        last = self.last_answer.get(command)
+        if last is not None and self.now - last < RESEND_AFTER_S:  # let the next HEARTBEAT show the effect
+            return False
+        params = (list(params) + [float("nan")] * 7)[:7]
+        self.pending[command] = PendingCommand(command, params, name, self.now)
+        self._send_command(command, params)
+        self.sent_log.append((self.now, name))
+        return True
+
+    def arm(self) -> bool:
+        return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0], "arm")
+
+    def disarm(self) -> bool:
+        return self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 0.0], "disarm")
+
+    def set_offboard(self) -> bool:
+        mode = APM_GUIDED if self.ap.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA else PX4_OFFBOARD
+        return self.command(mav.MAV_CMD_DO_SET_MODE, [float(x) for x in mode], "offboard")
+
+    def land(self) -> bool:
+        return self.command(mav.MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"), float("nan")], "land")
+
+    def last_result(self, name: str) -> int | None:
+        for t, n, r in reversed(self.results):
+            if n == name:
+                return r
+        return None
+
+    # -- streams ---------------------------------------------------------------------------------
+    def send_velocity(self, v_world: Array, yaw_rate_world: float, force: bool = False) -> bool:
+        """Velocity + yaw-rate setpoint in LOCAL_NED (rate-limited to ``setpoint_rate_hz`` unless ``force``)."""
+        if not force and self.now - self.last_setpoint_t < self.setpoint_period - 1e-6:
+            return False
+        v = ml.ned_from_world(v_world)
+        if not np.all(np.isfinite(v)) or not np.isfinite(yaw_rate_world):
+            self.counts["setpoint_nan_refused"] += 1
+            return False
+        self.ep.send(self.ep.mav.set_position_target_local_ned_encode(
+            int(self.now * 1e3) & 0xFFFFFFFF, self.target[0], self.target[1], mav.MAV_FRAME_LOCAL_NED, 0x5C7,
+            0.0, 0.0, 0.0, float(v[0]), float(v[1]), float(v[2]), 0.0, 0.0, 0.0, 0.0, float(-yaw_rate_world)))
+        self.last_setpoint_t = self.now
+        self.counts["setpoints"] += 1
+        return True
+
+    def send_vision(self, t_ns: int, T_world_body: Array, cov: Array, force: bool = False) -> bool:
+        """VISION_POSITION_ESTIMATE: NED position, FRD-in-NED Euler angles, 6x6 covariance
+        (x, y, z, roll, pitch, yaw order, upper-right triangle)."""
+        if not force and self.now - self.last_vision_t < self.vision_period - 1e-6:
+            return False
+        if not np.all(np.isfinite(T_world_body)):
+            return False
+        p = ml.ned_from_world(T_world_body[:3, 3])
+        r, pi, y = rpy_from_R(ml.R_ned_frd_from_world_body(T_world_body[:3, :3]))
+        c = np.asarray(cov, float)
+        # ours is [dtheta, dp] in world axes; MAVLink's is [x, y, z, roll, pitch, yaw] in NED
+        P6 = np.zeros((6, 6))
+        P6[:3, :3] = ml.cov_ned_from_world(c[3:, 3:])
+        P6[3:, 3:] = ml.cov_ned_from_world(c[:3, :3])  # small-angle: rotation vector ~ Euler angles
+        P6[:3, 3:] = ml.cov_ned_from_world(c[3:, :3])
+        P6[3:, :3] = P6[:3, 3:].T
+        self.ep.send(self.ep.mav.vision_position_estimate_encode(t_ns // 1000, *map(float, p), float(r), float(pi),
+                                                                 float(y), ml.urt21(P6), 0))
+        self.last_vision_t = self.now
+        self.counts["vision"] += 1
+        return True
+
+    def close(self) -> None:
+        self.ep.close()

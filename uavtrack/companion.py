@@ -1,0 +1,52 @@
+"""The companion loop: fused estimate -> PBVS controller -> MAVLink bridge (arming, mode, setpoints, vision).
+
+One :meth:`Companion.step` per estimate (each external frame set, 30 Hz): the controller's command
+is streamed as a velocity setpoint (always, so the autopilot may enter offboard), the estimate is
+sent as external vision, and the controller's requests become commands: ``fly`` arms and then
+switches to offboard/guided, ``disarm`` disarms after touchdown. Used by ``uavtrack fly`` (closed
+loop) and ``uavtrack replay`` (open loop on a recorded log).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uavtrack.bridge import MavlinkBridge
+from uavtrack.core.servo import PbvsController, ServoCommand
+from uavtrack.model import PoseEstimate
+
+
+class Companion:
+    def __init__(self, bridge: MavlinkBridge, controller: PbvsController, send_vision: bool = True):
+        self.bridge = bridge
+        self.ctl = controller
+        self.send_vision = send_vision
+
+    def step(self, now: float, est: PoseEstimate | None) -> ServoCommand:
+        """``now`` [s] on the bridge's clock; ``est`` the current fused (or rig) estimate."""
+        br, ctl = self.bridge, self.ctl
+        br.tick(now)
+        t_ns = est.t_ns if est is not None else int(now * 1e9)
+        landed = br.ap.landed and ctl.state in ("final", "touchdown")
+        if est is None:
+            cmd = ctl.update(t_ns, None, None, False, landed)
+        else:
+            cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed)
+        br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True)
+        if self.send_vision and est is not None and est.valid:
+            br.send_vision(est.t_ns, est.T_world_body, est.cov)
+        if cmd.request == "fly" and br.ap.seen:
+            if not br.ap.armed:
+                br.arm()
+            elif not br.ap.offboard:
+                br.set_offboard()
+        elif cmd.request == "disarm" and br.ap.armed:
+            br.disarm()
+        if ctl.state == "touchdown" and br.ap.seen and not br.ap.armed:
+            ctl.disarmed(t_ns)
+        return cmd
+
+
+def setpoint_world(cmd: ServoCommand) -> np.ndarray:
+    """The commanded world velocity and yaw rate as one (4,) array (for logs)."""
+    return np.array([*cmd.v_world, cmd.yaw_rate])

@@ -1,0 +1,236 @@
+"""Position-based visual servoing (PBVS) for landing, and height control (pure math, no clock).
+
+PBVS (Chaumette & Hutchinson, "Visual servo control I", IEEE RAM 2006, sec. IV): the task error
+is the pose of the body relative to the desired pose, expressed in Cartesian space,
+``e = (p - p*, yaw - yaw*)``; an exponential decrease ``de/dt = -lambda e`` gives the velocity
+command ``v = -lambda e``. Here it is saturated per axis, rate-limited (``accel_max``) so the
+setpoint is smooth, and wrapped in the landing state machine:
+
+    idle -> takeoff -> approach -> align -> descend -> final -> touchdown -> done
+                \\________________ hold (estimate lost / too uncertain) _______/
+    height: hold a commanded height (its own mode, entered with :meth:`PbvsController.command_height`)
+
+The descent speed shrinks with height, ``v_z = -clip(k_h (h - h_final), v_final, v_descent)``,
+so the vehicle arrives at the final-descent height slowly; the final descent is at ``v_final``.
+Inputs are in the world frame (docs/frames.md); commands are world-frame velocity [m/s] and yaw
+rate about world z [rad/s]. Times are integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.frames import rpy_from_R
+
+Array = NDArray[np.float64]
+STATES = ("idle", "takeoff", "approach", "align", "descend", "final", "touchdown", "done", "hold", "height")
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    gain_xy: float = 0.9  # lambda for x, y [1/s]
+    gain_z: float = 1.2  # lambda for height [1/s]
+    gain_yaw: float = 1.0  # [1/s]
+    v_max_xy: float = 0.8  # [m/s]
+    v_max_up: float = 1.0
+    v_descent: float = 0.4  # fastest descent [m/s]
+    v_final: float = 0.12  # final-descent speed [m/s]
+    k_height: float = 0.5  # descent speed per metre above the final height [1/s]
+    yaw_rate_max: float = 0.6  # [rad/s]
+    accel_max: float = 2.0  # setpoint rate limit [m/s^2]
+    takeoff_height: float = 1.2  # above the pad [m]
+    approach_height: float = 1.0  # above the pad [m]
+    final_height: float = 0.08  # start of the final descent, above touchdown height [m]
+    align_tol_xy: float = 0.015  # [m]
+    align_tol_yaw: float = np.radians(2.0)
+    align_speed_tol: float = 0.05  # [m/s]
+    align_time_s: float = 1.0
+    descent_tol_xy: float = 0.05  # leave the descent for align if x, y drift past this [m]
+    pos_sigma_max: float = 0.03  # hold when the estimate's position sigma exceeds this [m]
+    lost_timeout_s: float = 0.15  # hold after this long without a valid estimate
+    resume_time_s: float = 0.5  # good estimates needed before resuming
+    touchdown_height: float = 0.015  # within this of the landed height counts as touched down [m]
+    touchdown_time_s: float = 0.3
+
+
+@dataclass
+class ServoCommand:
+    t_ns: int
+    state: str
+    v_world: Array  # (3,) [m/s]
+    yaw_rate: float  # about world z [rad/s]
+    request: str | None = None  # "fly" (armed, in offboard) or "disarm", for the companion
+    error: Array = field(default_factory=lambda: np.full(4, np.nan))  # (ex, ey, ez, eyaw) [m, rad]
+
+
+def pbvs_velocity(p_world: Array, yaw: float, p_goal: Array, yaw_goal: float, cfg: ServoConfig) -> tuple[Array, float, Array]:
+    """``v = -lambda e`` per axis with saturation. Returns (v_world (3,), yaw_rate, e (4,))."""
+    e = np.asarray(p_world, float) - np.asarray(p_goal, float)
+    eyaw = (yaw - yaw_goal + np.pi) % (2 * np.pi) - np.pi
+    v = np.array([-cfg.gain_xy * e[0], -cfg.gain_xy * e[1], -cfg.gain_z * e[2]])
+    sxy = np.hypot(v[0], v[1])
+    if sxy > cfg.v_max_xy:
+        v[:2] *= cfg.v_max_xy / sxy
+    v[2] = np.clip(v[2], -cfg.v_descent, cfg.v_max_up)
+    w = float(np.clip(-cfg.gain_yaw * eyaw, -cfg.yaw_rate_max, cfg.yaw_rate_max))
+    return v, w, np.array([*e, eyaw])
+
+
+def rate_limit(v_prev: Array, v_new: Array, dt: float, accel_max: float) -> Array:
+    """Move ``v_prev`` towards ``v_new`` by at most ``accel_max * dt`` (vector norm)."""
+    d = np.asarray(v_new, float) - v_prev
+    n = np.linalg.norm(d)
+    lim = accel_max * max(dt, 0.0)
+    return v_prev + (d if n <= lim or n == 0 else d * lim / n)
+
+
+class PbvsController:
+    """The landing state machine. Call :meth:`update` at every estimate (>= 20 Hz).
+
+    ``pad_world`` (3,) is the pad centre, ``pad_yaw`` the desired yaw, ``landed_height`` the body
+    height above the pad when resting on it (the rig's ``rest_height``).
+    """
+
+    def __init__(self, pad_world: Array, landed_height: float, pad_yaw: float = 0.0, cfg: ServoConfig | None = None):
+        self.cfg = cfg or ServoConfig()
+        self.pad = np.asarray(pad_world, float)
+        self.pad_yaw = pad_yaw
+        self.landed_height = landed_height
+        self.state = "idle"
+        self.resume_state: str | None = None
+        self.v = np.zeros(3)
+        self.t_ns: int | None = None
+        self.t_valid: int | None = None
+        self.good_since: int | None = None
+        self.since: int | None = None  # entry time of a timed condition (align, touchdown)
+        self.height_ref: float | None = None
+        self.hold_xy: Array | None = None
+        self.events: list[tuple[int, str]] = []
+        self.mission = "land"
+
+    def start_landing(self, t_ns: int, airborne: bool) -> None:
+        self._go(t_ns, "approach" if airborne else "takeoff")
+
+    def command_height(self, t_ns: int, z_world: float, xy_world: Array | None = None) -> None:
+        """Enter height control: hold world height ``z_world`` (x, y held where given, else current)."""
+        self.height_ref = float(z_world)
+        self.hold_xy = None if xy_world is None else np.asarray(xy_world, float)[:2]
+        self.mission = "height"
+        self._go(t_ns, "height")
+
+    def _go(self, t_ns: int, state: str) -> None:
+        if state != self.state:
+            self.events.append((t_ns, f"{self.state}->{state}"))
+        self.state = state
+        self.since = None
+
+    def update(self, t_ns: int, T_world_body: Array | None, cov: Array | None, valid: bool,
+               landed: bool = False) -> ServoCommand:
+        """One control step from the current estimate (world frame; ``cov`` 6x6 over [dtheta, dp])."""
+        c = self.cfg
+        dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
+        self.t_ns = t_ns
+        ok = bool(valid and T_world_body is not None and np.all(np.isfinite(T_world_body)))
+        if ok and cov is not None:
+            sig = np.sqrt(max(float(np.max(np.diag(np.asarray(cov))[3:])), 0.0))
+            ok = np.isfinite(sig) and sig <= c.pos_sigma_max
+        if ok:
+            self.t_valid = t_ns
+            self.good_since = self.good_since if self.good_since is not None else t_ns
+        else:
+            self.good_since = None
+        request = None
+        v_goal, w, err = np.zeros(3), 0.0, np.full(4, np.nan)
+        flying = self.state in ("takeoff", "approach", "align", "descend", "final", "height")
+        if flying and (self.t_valid is None or (t_ns - self.t_valid) * 1e-9 > c.lost_timeout_s):
+            self.resume_state = self.state
+            self._go(t_ns, "hold")
+        if self.state == "hold":
+            if self.good_since is not None and (t_ns - self.good_since) * 1e-9 >= c.resume_time_s:
+                # resume from the approach point when the descent was interrupted, else where we were
+                self._go(t_ns, "align" if self.resume_state in ("descend", "final") else (self.resume_state or "approach"))
+            else:
+                self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
+                return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err)
+        if not ok or T_world_body is None:
+            self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
+            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err)
+        p = T_world_body[:3, 3]
+        yaw = float(rpy_from_R(T_world_body[:3, :3])[2])
+        h = p[2] - self.pad[2]  # height of the body centre above the pad
+        h_land = self.landed_height
+        if self.state == "idle":
+            request = None
+        elif self.state == "takeoff":
+            goal = np.array([p[0], p[1], self.pad[2] + c.takeoff_height]) if self.hold_xy is None else \
+                np.array([*self.hold_xy, self.pad[2] + c.takeoff_height])
+            if self.hold_xy is None:
+                self.hold_xy = p[:2].copy()
+            v_goal, w, err = pbvs_velocity(p, yaw, goal, yaw, c)
+            if h >= c.takeoff_height - 0.05:
+                self.hold_xy = None
+                self._go(t_ns, "approach")
+        elif self.state == "approach":
+            goal = self.pad + np.array([0.0, 0.0, c.approach_height])
+            v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
+            if np.hypot(*err[:2]) < 0.1 and abs(err[2]) < 0.1:
+                self._go(t_ns, "align")
+        elif self.state == "align":
+            goal = np.array([self.pad[0], self.pad[1], max(p[2], self.pad[2] + h_land + c.final_height + 0.1)]) \
+                if self.resume_state else self.pad + np.array([0.0, 0.0, c.approach_height])
+            v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
+            aligned = np.hypot(*err[:2]) < c.align_tol_xy and abs(err[3]) < c.align_tol_yaw and \
+                np.linalg.norm(self.v) < c.align_speed_tol + c.gain_z * 0.1
+            if aligned:
+                self.since = self.since if self.since is not None else t_ns
+                if (t_ns - self.since) * 1e-9 >= c.align_time_s:
+                    self.resume_state = None
+                    self._go(t_ns, "descend")
+            else:
+                self.since = None
+        elif self.state == "descend":
+            goal = np.array([self.pad[0], self.pad[1], p[2]])
+            v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
+            above = h - (h_land + c.final_height)
+            v_goal[2] = -float(np.clip(c.k_height * above, c.v_final, c.v_descent))
+            if np.hypot(*err[:2]) > c.descent_tol_xy:
+                self._go(t_ns, "align")
+                self.resume_state = "descend"
+            elif above <= 0.0:
+                self._go(t_ns, "final")
+        elif self.state == "final":
+            goal = np.array([self.pad[0], self.pad[1], p[2]])
+            v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
+            v_goal[2] = -c.v_final
+            if landed or h - h_land <= c.touchdown_height:
+                self.since = self.since if self.since is not None else t_ns
+                if landed or (t_ns - self.since) * 1e-9 >= c.touchdown_time_s:
+                    self._go(t_ns, "touchdown")
+            else:
+                self.since = None
+        elif self.state == "touchdown":
+            v_goal = np.array([0.0, 0.0, -c.v_final])  # keep pressing down until disarmed
+            request = "disarm"
+            self.v = v_goal
+            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, request, err)
+        elif self.state == "height":
+            if self.hold_xy is None:
+                self.hold_xy = p[:2].copy()
+            assert self.height_ref is not None
+            goal = np.array([*self.hold_xy, self.height_ref])
+            v_goal, w, err = pbvs_velocity(p, yaw, goal, yaw, c)
+            v_goal[2] = float(np.clip(-c.gain_z * err[2], -c.v_max_up, c.v_max_up))
+        elif self.state == "done":
+            return ServoCommand(t_ns, self.state, np.zeros(3), 0.0, None, err)
+        if self.state in ("takeoff", "approach", "align", "descend", "final", "height"):
+            request = "fly"
+        self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
+        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err)
+
+    def disarmed(self, t_ns: int) -> None:
+        """The autopilot reports disarmed: the landing is done (from touchdown) or aborted."""
+        if self.state == "touchdown":
+            self._go(t_ns, "done")
