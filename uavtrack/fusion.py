@@ -14,7 +14,8 @@ Odometry: each relative motion ``T_b0_b1`` (keyframe b0 -> current frame b1) is 
 measurement through **stochastic cloning** (Roumeliotis & Burdick, ICRA 2002): the pose error at
 the keyframe time is cloned into the state (15 + 6 = 21-D) when the odometry takes a keyframe,
 and each motion is a residual between the clone and the current pose. The odometry is fused only
-while the rig is lost (no accepted rig pose for ``odom_gap_s``): when the rig is there, the
+while the rig is lost or imprecise (no accepted rig pose with position sigma <= ``precise_rig_sigma``
+for ``odom_gap_s``; a one-camera PnP pose is ~5 cm): when the rig is there, the
 odometry's metric scale *is* the rig's height, so fusing both would count the rig twice; during
 an outage the scale comes from the fused height at the keyframe, fixed for that keyframe's
 motions, so the odometry's own scale never compounds within a keyframe.
@@ -52,8 +53,9 @@ class EkfConfig:
     # their covariance by the effective correlation length (in frames) restores consistency.
     rig_cov_inflation: float = 1.0
     # successive keyframe->frame motions share their keyframe's tracks; inflation for that correlation
-    odom_cov_inflation: float = 4.0
-    odom_gap_s: float = 0.1  # fuse the odometry when the last rig update is older than this
+    odom_cov_inflation: float = 10.0
+    odom_gap_s: float = 0.1  # fuse the odometry when the last precise rig update is older than this
+    precise_rig_sigma: float = 0.005  # [m] a rig pose this precise (multi-view) makes the odometry redundant
 
 
 class PoseEkf:
@@ -66,6 +68,8 @@ class PoseEkf:
         self.kf.P = np.zeros((DIM_AUG, DIM_AUG))
         self.clone: tuple[int, Array, Array] | None = None  # (t_ns, R_world_body, p_world) at the keyframe
         self.last_rig_ns: int | None = None
+        self.last_odom_ns: int | None = None
+        self.last_precise_rig_ns: int | None = None
         self.x: eskf.Nominal | None = None
         self.t_ns: int | None = None
         self.imu: deque[tuple[int, Array, Array]] = deque()
@@ -134,6 +138,8 @@ class PoseEkf:
         res = self._update(r, H, cov * self.cfg.rig_cov_inflation, "")
         if res == "ok":
             self.last_rig_ns = t_ns
+            if np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:
+                self.last_precise_rig_ns = t_ns
         return res
 
     def _update(self, r: Array, H: Array, R: Array, prefix: str) -> str:
@@ -155,6 +161,8 @@ class PoseEkf:
             self.clone = (t_c, so3_exp(dx[15:18]) @ R_c, p_c + dx[18:21])
         self.kf.x = np.zeros((DIM_AUG, 1))
         self.counts[prefix + "updates"] += 1
+        if prefix == "odom_":
+            self.last_odom_ns = self.t_ns
         return "ok"
 
     # -- odometry (stochastic cloning) ----------------------------------------------------------
@@ -190,7 +198,7 @@ class PoseEkf:
             self.counts["odom_late"] += 1
             return "late"
         self._propagate_to(t1_ns)
-        if self.last_rig_ns is not None and (t1_ns - self.last_rig_ns) * 1e-9 < self.cfg.odom_gap_s:
+        if self.last_precise_rig_ns is not None and (t1_ns - self.last_precise_rig_ns) * 1e-9 < self.cfg.odom_gap_s:
             self.counts["odom_rig_present"] += 1
             return "rig"
         _, R_c, p_c = self.clone
@@ -220,12 +228,20 @@ class PoseEkf:
         self.kf.P = P
         self.kf.x = np.zeros((DIM_AUG, 1))
         self.t_ns = t_ns
-        self.last_rig_ns = t_ns
+        self.last_rig_ns = self.last_precise_rig_ns = t_ns
         # IMU samples before the first pose are of no use
         while self.imu and self.imu[0][0] <= t_ns:
             self.last_imu = self.imu.popleft()[1:]
 
     # -- output -----------------------------------------------------------------------------
+    def sources(self, t_ns: int, window_s: float = 0.1) -> list[str]:
+        """Which inputs corrected the state within ``window_s`` before ``t_ns`` (the IMU always)."""
+        out = ["imu"]
+        for name, t in (("rig", self.last_rig_ns), ("odometry", self.last_odom_ns)):
+            if t is not None and (t_ns - t) * 1e-9 <= window_s:
+                out.append(name)
+        return out
+
     def estimate(self, t_ns: int) -> PoseEstimate:
         """The fused pose at t_ns (propagated with the buffered IMU); invalid before initialisation."""
         if self.x is None:
@@ -235,5 +251,5 @@ class PoseEkf:
         P = self.kf.P
         cov = P[np.ix_(POSE_, POSE_)]
         return PoseEstimate(t_ns, "fused", True, make_T(self.x.R, self.x.p), cov, "ekf",
-                            {"velocity": self.x.v.tolist(), "velocity_cov": P[eskf.V_, eskf.V_].tolist(),
+                            {"sources": self.sources(t_ns), "velocity": self.x.v.tolist(), "velocity_cov": P[eskf.V_, eskf.V_].tolist(),
                              "accel_bias": self.x.b_a.tolist(), "gyro_bias": self.x.b_g.tolist()})

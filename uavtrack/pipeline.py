@@ -1,4 +1,4 @@
-"""The pipeline over a recorded log: rig tracking, homography odometry and (optionally) the EKF, in time order.
+"""The pipeline over a recorded log: rig tracking, homography odometry and (optionally) fusion, in time order.
 
 ``run_log(path)`` is the API function (tests and benchmarks call it); the replay daemon will wrap
 it. Images are decoded here (timed apart from the stages). The odometry's scale comes from the
@@ -19,6 +19,7 @@ from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.recording import image_from_message, load_rig_from_log
 from uavtrack.fusion import PoseEkf
+from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
 from uavtrack.odometry import HomographyOdometry, RelativeMotion
 from uavtrack.rig import Rig
@@ -30,6 +31,8 @@ class PipelineOutput:
     rig: PoseEstimate | None = None
     odometry: PoseEstimate | None = None
     motion: RelativeMotion | None = None
+    fused: PoseEstimate | None = None
+    timing: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -43,23 +46,55 @@ class RunResult:
     counts: dict = field(default_factory=dict)
 
 
-class Pipeline:
-    """Feeds decoded images to the stages; external frame sets are grouped by exposure time."""
+def make_fusion(name: str | None) -> PoseEkf | None:
+    """``ekf`` (filterpy), ``graph`` (gtsam) or None."""
+    if name is None or name == "none":
+        return None
+    if name == "ekf":
+        return PoseEkf()
+    if name == "graph":
+        from uavtrack.graph import PoseGraph
 
-    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "reference"):
+        return PoseGraph()  # type: ignore[return-value]
+    raise UavtrackError(f"unknown fusion back end {name!r} (ekf, graph)")
+
+
+class Pipeline:
+    """Feeds decoded images and IMU samples to the stages; external frame sets are grouped by
+    exposure time. With a fusion back end, a fused estimate is produced at every frame set, the
+    odometry's motions are fused (by the back end's rules) and, while the rig has no pose, the
+    fused estimate is the odometry's height reference."""
+
+    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "reference",
+                 fusion: str | None = None):
         self.rig = rig
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking)
         self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
+        self.fusion = make_fusion(fusion)
         self.ext_names = {c.name for c in rig.cameras}
         self._pending_t: int | None = None
         self._pending: dict = {}
         self.initial_pose: tuple[int, np.ndarray] | None = None  # known initial pose for the odometry
 
+    def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+        if self.fusion is not None:
+            self.fusion.add_imu(t_ns, gyro, accel)
+
     def flush(self) -> PipelineOutput:
         out = PipelineOutput()
         if self._pending_t is not None:
-            out.rig = self.tracker.process(self._pending_t, self._pending)
+            t = self._pending_t
+            t0 = time.perf_counter()
+            out.rig = self.tracker.process(t, self._pending)
+            t1 = time.perf_counter()
+            out.timing["rig_ms"] = (t1 - t0) * 1e3
             self._pending_t, self._pending = None, {}
+            if self.fusion is not None:
+                if out.rig.valid:
+                    status = self.fusion.update_pose(t, out.rig.T_world_body, out.rig.cov)
+                    out.rig.diag["fusion"] = status
+                out.fused = self.fusion.estimate(t)
+                out.timing["fusion_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
     def on_image(self, camera: str, t_ns: int, img: np.ndarray | None) -> PipelineOutput:
@@ -82,27 +117,47 @@ class Pipeline:
                     self.odometry.reset(out.rig.t_ns, out.rig.T_world_body)
                 elif self.tracker.last is not None:
                     self.odometry.reset(self.tracker.last.t_ns, self.tracker.last.T_world_body)
-            out.odometry, out.motion = self.odometry.process(t_ns, img, self.tracker.predict(t_ns), "rig")
+            t0 = time.perf_counter()
+            ref, src = self.tracker.predict(t_ns), "rig"
+            if ref is None and self.fusion is not None:
+                f = self.fusion.estimate(t_ns)
+                ref, src = (f.T_world_body, "fused") if f.valid else (None, "rig")
+            kf_before = self.odometry.kf.t_ns if self.odometry.kf is not None else None
+            out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src)
+            t1 = time.perf_counter()
+            out.timing["odometry_ms"] = (t1 - t0) * 1e3
+            if self.fusion is not None:
+                if out.motion is not None:
+                    out.motion.diag["fusion"] = self.fusion.update_relative(
+                        out.motion.t0_ns, out.motion.t1_ns, out.motion.T_b0_b1, out.motion.cov)
+                kf_now = self.odometry.kf.t_ns if self.odometry.kf is not None else None
+                if kf_now is not None and kf_now != kf_before:
+                    self.fusion.clone_at(kf_now)
+                out.timing["fusion_odom_ms"] = (time.perf_counter() - t1) * 1e3
         return out
+
+
+def imu_from_message(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """(gyro, accel) from a ``/imu`` JSON message (body FLU, rad/s and m/s^2)."""
+    j = json.loads(data)
+    w, a = j["angular_velocity"], j["linear_acceleration"]
+    return np.array([w["x"], w["y"], w["z"]], float), np.array([a["x"], a["y"], a["z"]], float)
 
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
             initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "reference",
-            fusion: bool = False) -> RunResult:
-    """Run rig tracking and odometry (and, with ``fusion``, the EKF over IMU + rig) over a
-    recording and collect every estimate."""
+            fusion: bool | str | None = False) -> RunResult:
+    """Run rig tracking and odometry (and, with ``fusion`` = "ekf"/"graph" or True for the EKF,
+    the fusion back end over IMU, rig and odometry) over a recording and collect every estimate."""
     rig = load_rig_from_log(path)
-    pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior)
+    fusion_name = "ekf" if fusion is True else (fusion or None)
+    pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior, fusion=fusion_name)
     pipe.initial_pose = initial_pose
-    ekf = PoseEkf() if fusion else None
     res = RunResult()
-    topics = None if fusion else {f"/cam/{c.name}/image" for c in (*rig.cameras, rig.onboard)}
+    topics = None if fusion_name else {f"/cam/{c.name}/image" for c in (*rig.cameras, rig.onboard)}
     for m in read_messages(path, topics, res.report):
         if m.topic == "/imu":
-            if ekf is not None:
-                j = json.loads(m.data)
-                w, a = j["angular_velocity"], j["linear_acceleration"]
-                ekf.add_imu(m.log_time_ns, [w["x"], w["y"], w["z"]], [a["x"], a["y"], a["z"]])
+            pipe.on_imu(m.log_time_ns, *imu_from_message(m.data))
             continue
         im = image_from_message(m)
         if im is None:
@@ -110,21 +165,19 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
         t0 = time.perf_counter()
         img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
         res.decode_ms.append((time.perf_counter() - t0) * 1e3)
-        _collect(res, pipe.on_image(im.camera, im.t_ns, img), ekf)
-    _collect(res, pipe.flush(), ekf)
+        _collect(res, pipe.on_image(im.camera, im.t_ns, img))
+    _collect(res, pipe.flush())
     res.counts = {"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry.counts)}
-    if ekf is not None:
-        res.counts["fusion"] = dict(ekf.counts)
+    if pipe.fusion is not None:
+        res.counts["fusion"] = dict(pipe.fusion.counts)
     return res
 
 
-def _collect(res: RunResult, out: PipelineOutput, ekf: PoseEkf | None = None) -> None:
+def _collect(res: RunResult, out: PipelineOutput) -> None:
     if out.rig is not None:
         res.rig_estimates.append(out.rig)
-        if ekf is not None:
-            if out.rig.valid:
-                ekf.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov)
-            res.fused_estimates.append(ekf.estimate(out.rig.t_ns))
+    if out.fused is not None:
+        res.fused_estimates.append(out.fused)
     if out.odometry is not None:
         res.odometry_estimates.append(out.odometry)
     if out.motion is not None:
