@@ -31,7 +31,7 @@ import argparse
 import math
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -130,7 +130,8 @@ class MockAutopilot:
         self.next_send: dict[int, float] = {k: now for k in self.intervals}
         self.counts: Counter[str] = Counter()
         self.events: list[Event] = []
-        self._pending_acks: list[tuple[float, Any]] = []
+        self.snapshot: tuple[float, VehicleState] = (self.now, self.state)
+        self.history: deque[tuple[float, VehicleState]] = deque(maxlen=5000)
 
     # -- mode helpers -----------------------------------------------------------------------------
     def custom_mode(self, mode: str | None = None) -> int:
@@ -444,6 +445,8 @@ class MockAutopilot:
         else:
             self.landed_since = None
         self._telemetry()
+        self.snapshot = (self.now, self.state)  # one assignment: a consistent pair for other threads
+        self.history.append(self.snapshot)  # every step's state, for an IMU sampled by another thread
 
     # -- telemetry --------------------------------------------------------------------------------
     def landed_state(self) -> int:

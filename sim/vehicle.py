@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from uavtrack.frames import R_from_rpy
+from uavtrack.frames import R_from_rpy, so3_log
 
 Array = NDArray[np.float64]
 G = 9.81
@@ -39,6 +39,22 @@ class DynamicsLimits:
     tau_yaw: float = 0.3  # [s]
 
 
+def _cross(a: Array, b: Array) -> Array:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _flat_attitude(a_world: Array, yaw: float) -> Array:
+    """R_world_body with body z along the specific force and body x in the yaw's vertical plane."""
+    f = a_world + np.array([0.0, 0.0, G])
+    z = f / max(float(np.sqrt(f @ f)), 1e-6)
+    y = _cross(z, np.array([np.cos(yaw), np.sin(yaw), 0.0]))
+    n = float(np.sqrt(y @ y))
+    if n < 1e-6:
+        return R_from_rpy(0.0, 0.0, yaw)
+    y /= n
+    return np.column_stack([_cross(y, z), y, z])
+
+
 @dataclass
 class VehicleState:
     p_world: Array = field(default_factory=lambda: np.zeros(3))
@@ -47,20 +63,19 @@ class VehicleState:
     yaw: float = 0.0  # world yaw [rad]
     yaw_rate: float = 0.0
     on_ground: bool = True
+    w: Array | None = None  # body angular velocity (FLU) over the last step [rad/s]
 
     def R_world_body(self) -> Array:
-        """Attitude from the specific force (thrust direction) and the yaw (flatness)."""
-        f = self.a_world + np.array([0.0, 0.0, G])
-        z = f / max(np.linalg.norm(f), 1e-6)
-        xc = np.array([np.cos(self.yaw), np.sin(self.yaw), 0.0])
-        y = np.cross(z, xc)
-        if np.linalg.norm(y) < 1e-6:
-            return R_from_rpy(0.0, 0.0, self.yaw)
-        y /= np.linalg.norm(y)
-        return np.column_stack([np.cross(y, z), y, z])
+        """Attitude from the specific force (thrust direction) and the yaw (flatness); cached."""
+        R = self.__dict__.get("_R")
+        if R is None:
+            R = self.__dict__["_R"] = _flat_attitude(self.a_world, self.yaw)
+        return R
 
     def w_body(self) -> Array:
-        """Body angular velocity (FLU) [rad/s], yaw rate only (tilt rates are small and neglected)."""
+        """Body angular velocity (FLU) [rad/s]: the attitude change over the last step."""
+        if self.w is not None:
+            return self.w
         return self.R_world_body().T @ np.array([0.0, 0.0, self.yaw_rate])
 
     def specific_force_body(self) -> Array:
@@ -115,4 +130,6 @@ def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float |
         on_ground = False
     if on_ground and (not armed or a[2] <= 0):
         v, a = np.zeros(3), np.zeros(3)
-    return VehicleState(p, v, a, yaw, rate, on_ground)
+    new = VehicleState(p, v, a, yaw, rate, on_ground)
+    new.w = so3_log(s.R_world_body().T @ new.R_world_body()) / dt if dt > 0 else np.zeros(3)
+    return new

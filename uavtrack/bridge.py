@@ -180,7 +180,7 @@ class MavlinkBridge:
     # -- streams ---------------------------------------------------------------------------------
     def send_velocity(self, v_world: Array, yaw_rate_world: float, force: bool = False) -> bool:
         """Velocity + yaw-rate setpoint in LOCAL_NED (rate-limited to ``setpoint_rate_hz`` unless ``force``)."""
-        if not force and self.now - self.last_setpoint_t < self.setpoint_period - 1e-6:
+        if not force and self.now - self.last_setpoint_t < 0.5 * self.setpoint_period:
             return False
         v = ml.ned_from_world(v_world)
         if not np.all(np.isfinite(v)) or not np.isfinite(yaw_rate_world):
@@ -196,7 +196,7 @@ class MavlinkBridge:
     def send_vision(self, t_ns: int, T_world_body: Array, cov: Array, force: bool = False) -> bool:
         """VISION_POSITION_ESTIMATE: NED position, FRD-in-NED Euler angles, 6x6 covariance
         (x, y, z, roll, pitch, yaw order, upper-right triangle)."""
-        if not force and self.now - self.last_vision_t < self.vision_period - 1e-6:
+        if not force and self.now - self.last_vision_t < 0.5 * self.vision_period:
             return False
         if not np.all(np.isfinite(T_world_body)):
             return False

@@ -31,7 +31,9 @@ class Companion:
         if est is None:
             cmd = ctl.update(t_ns, None, None, False, landed)
         else:
-            cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed)
+            srcs = est.diag.get("sources")
+            external = srcs is None or "rig" in srcs  # a rig-only estimate is external by definition
+            cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed, external)
         br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True)
         if self.send_vision and est is not None and est.valid:
             br.send_vision(est.t_ns, est.T_world_body, est.cov)

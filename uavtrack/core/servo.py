@@ -108,6 +108,7 @@ class PbvsController:
         self.since: int | None = None  # entry time of a timed condition (align, touchdown)
         self.height_ref: float | None = None
         self.hold_xy: Array | None = None
+        self.hold_p: Array | None = None
         self.events: list[tuple[int, str]] = []
         self.mission = "land"
 
@@ -128,8 +129,11 @@ class PbvsController:
         self.since = None
 
     def update(self, t_ns: int, T_world_body: Array | None, cov: Array | None, valid: bool,
-               landed: bool = False) -> ServoCommand:
-        """One control step from the current estimate (world frame; ``cov`` 6x6 over [dtheta, dp])."""
+               landed: bool = False, external: bool = True) -> ServoCommand:
+        """One control step from the current estimate (world frame; ``cov`` 6x6 over [dtheta, dp]).
+
+        ``external``: the estimate is anchored by the external rig now; without it (odometry + IMU
+        only) the controller holds position on the estimate and resumes when the rig is back."""
         c = self.cfg
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
         self.t_ns = t_ns
@@ -137,7 +141,7 @@ class PbvsController:
         if ok and cov is not None:
             sig = np.sqrt(max(float(np.max(np.diag(np.asarray(cov))[3:])), 0.0))
             ok = np.isfinite(sig) and sig <= c.pos_sigma_max
-        if ok:
+        if ok and external:
             self.t_valid = t_ns
             self.good_since = self.good_since if self.good_since is not None else t_ns
         else:
@@ -148,12 +152,16 @@ class PbvsController:
         if flying and (self.t_valid is None or (t_ns - self.t_valid) * 1e-9 > c.lost_timeout_s):
             self.resume_state = self.state
             self._go(t_ns, "hold")
+            self.hold_p = T_world_body[:3, 3].copy() if ok and T_world_body is not None else None
         if self.state == "hold":
             if self.good_since is not None and (t_ns - self.good_since) * 1e-9 >= c.resume_time_s:
                 # resume from the approach point when the descent was interrupted, else where we were
                 self._go(t_ns, "align" if self.resume_state in ("descend", "final") else (self.resume_state or "approach"))
             else:
-                self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
+                goal = np.zeros(3)
+                if ok and T_world_body is not None and self.hold_p is not None:  # hold on odometry + IMU
+                    goal, w, err = pbvs_velocity(T_world_body[:3, 3], 0.0, self.hold_p, 0.0, c)
+                self.v = rate_limit(self.v, goal, dt, c.accel_max)
                 return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err)
         if not ok or T_world_body is None:
             self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)

@@ -1,0 +1,364 @@
+"""``uavtrack fly``: the closed loop. Rendering -> pipeline -> PBVS -> MAVLink/UDP -> mock autopilot -> dynamics.
+
+Lockstep (default): one simulated clock at 1 kHz. Each tick the autopilot steps (it reads the
+bridge's datagrams, flies its dynamics, sends telemetry); IMU samples are made at 200 Hz from the
+vehicle state; each camera renders at its frame times (rounded to the tick) from the vehicle's true
+pose; the pipeline gets the camera's raw frame (the log stores it as JPEG, as a recording does);
+every external frame set gives a fused estimate, the companion turns it into a setpoint and sends
+it over UDP on loopback. Deterministic for a seed. ``realtime=True`` runs the autopilot in its own
+thread on the wall clock and the loop paced to it, and measures the latency from image capture to
+the setpoint leaving the socket.
+
+The output log has the recording's topics (images, calibration, /tf, truth, /imu) plus the run
+topics of ``uavtrack.outlog`` (estimates, commands, timing, events, MAVLink in and out), and a
+.tlog of the bridge's traffic next to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sim.autopilot import MockAutopilot
+from sim.imu import ImuModel
+from sim.record import IMU_SCHEMA, JPEG_SAMPLING, MARKERS_SCHEMA, STATE_SCHEMA, _write_static_tf, build_world
+from sim.scenarios import Scenario, builtin_names, load_scenario
+from sim.trajectory import TruthSample
+from uavtrack import __version__
+from uavtrack.adapters import foxglove as fg
+from uavtrack.adapters.mavlink import UdpTransport
+from uavtrack.adapters.mcaplog import McapLogWriter
+from uavtrack.bridge import MavlinkBridge
+from uavtrack.companion import Companion
+from uavtrack.core.servo import PbvsController
+from uavtrack.errors import UavtrackError
+from uavtrack.frames import make_T, rpy_from_R
+from uavtrack.outlog import RunLogWriter
+from uavtrack.pipeline import Pipeline
+from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
+
+TICK_NS = 1_000_000  # 1 kHz simulation clock
+IMU_EVERY = 5  # 200 Hz
+START_AT_NS = 1_500_000_000  # the mission starts once the autopilot's estimator is ready
+PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
+                  "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover"}
+
+
+@dataclass
+class FlightResult:
+    path: Path
+    sim_s: float
+    wall_s: float
+    frame_sets: int
+    touchdown: dict | None
+    early_contact: bool
+    final_state: str
+    events: list[tuple[float, str, str]] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    setpoint_gaps_s: list[float] = field(default_factory=list)
+    height_log: list[tuple[float, float]] = field(default_factory=list)
+
+
+def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str = "ekf", mission: str = "land",
+        start: tuple[float, float, float] | None = None, height_steps: list[tuple[float, float]] | None = None,
+        blind: list[tuple[str, float, float]] | None = None, kill_bridge_at: float | None = None,
+        realtime: bool = False, duration: float | None = None, progress: bool = True,
+        flavour: str = "px4") -> FlightResult:
+    """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``)."""
+    out = Path(out)
+    blind = list(blind or [])
+    cam_names = [c.name for c in rig.cameras]
+    for cam, _, _ in blind:
+        if cam != "all" and cam not in cam_names:
+            raise UavtrackError(f"--blind: camera {cam!r} is not in rig {rig.name!r} ({', '.join(cam_names)})")
+    dur = duration if duration is not None else scenario.duration
+    s0 = scenario.trajectory.sample(np.array([0.0]))
+    p0 = np.array(start if start is not None else s0.p_world_body[0], float)
+    yaw0 = float(rpy_from_R(s0.R_world_body[0])[2])
+    rest = rig.vehicle.rest_height + float(rig.pad_position[2])
+    world = build_world(rig, scenario, seed)
+    imu = ImuModel(scenario.noise, np.random.default_rng([seed, 0x1A0]))
+    # MAVLink over UDP on loopback: the autopilot on an ephemeral port, the bridge talking to it
+    ap_tr = UdpTransport(("127.0.0.1", 0), [])
+    ap = MockAutopilot(ap_tr, flavour=flavour, rng=np.random.default_rng([seed, 0xA9]), start_world=tuple(p0),
+                       start_yaw=yaw0, rest_height=rest)
+    br_tr = UdpTransport(("127.0.0.1", 0), [ap_tr.address], learn_peers=False)
+    tlog = out.with_suffix(".tlog")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    clock_ns = [0]
+    wall0 = time.perf_counter()
+    now_s = (lambda: time.perf_counter() - wall0) if realtime else (lambda: clock_ns[0] * 1e-9)
+    bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s)
+    ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0)
+    comp = Companion(bridge, ctl)
+    pipe = Pipeline(rig, fusion=fusion)
+    writer = McapLogWriter(out)
+    run = RunLogWriter(writer)
+    bridge.ep.tap = lambda d, data, msgs: run.mavlink(_t_ns(), d, data, msgs)
+
+    def _t_ns() -> int:
+        return int(now_s() * 1e9) if realtime else clock_ns[0]
+
+    cams = [*rig.cameras, rig.onboard]
+    period_ns = [int(round(1e9 / c.rate_hz)) for c in cams]
+    offset_ns = [int(round(c.time_offset_s * 1e9)) for c in cams]
+    next_frame = [o for o in offset_ns]
+    frame_k = [0] * len(cams)
+    ap_events_seen = 0
+    res = FlightResult(out, 0.0, 0.0, 0, None, False, "idle")
+    prev_on_ground = ap.state.on_ground
+    airborne_once = not prev_on_ground
+    last_v = np.zeros(3)
+    last_sp_t: float | None = None
+    steps = list(height_steps or [(0.0, float(p0[2]) + 1.0)])
+    stop = threading.Event()
+    ap_thread = None
+    if realtime:
+        ap_thread = threading.Thread(target=ap.serve, args=(stop,), kwargs={"rate_hz": 1000.0}, daemon=True)
+        ap_thread.start()
+    try:
+        writer.attach("rig.toml", rig.text.encode(), "application/toml")
+        writer.attach("scenario.toml", scenario.text.encode(), "application/toml")
+        writer.metadata("uavtrack", {"kind": "flight", "version": __version__, "rig": rig.name,
+                                     "scenario": scenario.name, "seed": str(seed), "mission": mission,
+                                     "fusion": fusion, "realtime": str(realtime), "duration_s": repr(dur),
+                                     "pad": ",".join(map(str, rig.pad_position))})
+        n_ticks = int(round(dur * 1e9 / TICK_NS))
+        bar = tqdm(total=n_ticks // (1_000_000_000 // TICK_NS), unit="sim s", disable=not progress,
+                   desc=f"fly {scenario.name}", leave=False)
+        done_at: int | None = None
+        k = 0
+        last_t = -1
+        next_imu = 0
+        next_tf = 0
+        while True:
+            if realtime:  # the autopilot thread owns the dynamics; stamp with the state's own time
+                t_ap, st = ap.snapshot
+                t_ns = int(round((t_ap - ap.t0) * 1e9))
+                if t_ns <= last_t:
+                    time.sleep(0.0003)
+                    continue
+            else:
+                t_ns = k * TICK_NS
+                clock_ns[0] = t_ns
+                if k > 0:
+                    ap.step(TICK_NS * 1e-9)
+                else:
+                    ap.history.append(ap.snapshot)
+                st = ap.state
+            if t_ns > n_ticks * TICK_NS:
+                break
+            last_t = t_ns
+            T_true = make_T(st.R_world_body(), st.p_world)
+            t_s = t_ns * 1e-9
+            if t_ns >= next_tf:
+                next_tf += 1_000_000_000
+                bar.update(1)
+                _write_static_tf(writer, rig, t_ns)
+            # IMU and truth at 200 Hz from every dynamics step (the autopilot may run in its own thread)
+            while ap.history:
+                t_h, st_h = ap.history.popleft()
+                th_ns = int(round((t_h - ap.t0) * 1e9))
+                if th_ns < next_imu:
+                    continue
+                next_imu = th_ns - th_ns % (IMU_EVERY * TICK_NS) + IMU_EVERY * TICK_NS
+                T_h = make_T(st_h.R_world_body(), st_h.p_world)
+                ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None], st_h.a_world[None],
+                                 T_h[None, :3, :3], st_h.w_body()[None])
+                gyro, accel = imu.measure(ts, IMU_EVERY * TICK_NS * 1e-9)
+                writer.write_json("/imu", {"timestamp_ns": th_ns, "frame_id": "body",
+                                           "angular_velocity": dict(zip("xyz", map(float, gyro[0]))),
+                                           "linear_acceleration": dict(zip("xyz", map(float, accel[0])))},
+                                  th_ns, "uavtrack.Imu", IMU_SCHEMA)
+                pipe.on_imu(th_ns, gyro[0], accel[0])
+                writer.write_proto("/truth/pose", fg.pose_in_frame(th_ns, "world", T_h), th_ns)
+                writer.write_json("/truth/state", {"timestamp_ns": th_ns, "velocity": st_h.v_world.tolist(),
+                                                   "acceleration": st_h.a_world.tolist(),
+                                                   "angular_velocity_body": st_h.w_body().tolist(),
+                                                   "phase": PHASE_OF_STATE.get(ctl.state, "")},
+                                  th_ns, "uavtrack.TruthState", STATE_SCHEMA)
+            # ground contact bookkeeping (truth)
+            if st.on_ground and not prev_on_ground and airborne_once:
+                td = {"t_s": t_s, "xy_error_m": float(np.hypot(*(st.p_world[:2] - rig.pad_position[:2]))),
+                      "vz_m_s": float(last_v[2]), "state": ctl.state}
+                if ctl.state not in ("final", "touchdown", "done"):
+                    res.early_contact = True
+                if res.touchdown is None or ctl.state in ("final", "touchdown"):
+                    res.touchdown = td
+            if not st.on_ground:
+                airborne_once = True
+            prev_on_ground, last_v = st.on_ground, st.v_world.copy()
+            # cameras due at this tick
+            for ci, cam in enumerate(cams):
+                if next_frame[ci] > t_ns + TICK_NS // 2:
+                    continue
+                next_frame[ci] += period_ns[ci]
+                frame_k[ci] += 1
+                onboard = ci == len(rig.cameras)
+                rng = np.random.default_rng([seed, ci, frame_k[ci]])
+                if onboard:
+                    img = world.onboard.render([T_true], scenario.gain(t_s), rng, scenario.noise.pixel_scale)
+                    feed = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                    mt = None
+                else:
+                    blinded = scenario.blinded(cam.name, t_s) or any(
+                        c in ("all", cam.name) and a <= t_s <= b for c, a, b in blind)
+                    img, mt = world.external[ci].render([T_true], scenario.gain(t_s), blinded, rng,
+                                                        scenario.noise.pixel_scale)
+                    feed = img
+                t_cap = time.perf_counter()  # the frame exists from here on
+                o = pipe.on_image(cam.name, t_ns, feed)
+                if o.fused is not None or (o.rig is not None and pipe.fusion is None):
+                    est = o.fused if o.fused is not None else o.rig
+                    if t_ns >= START_AT_NS and ctl.state == "idle":
+                        if mission == "land":
+                            ctl.start_landing(t_ns, airborne=not st.on_ground)
+                        else:
+                            ctl.command_height(t_ns, steps[0][1])
+                    if mission == "height":
+                        for t_step, z in steps:
+                            if t_s >= t_step and ctl.height_ref != z and t_s - t_step < 0.05:
+                                ctl.command_height(t_ns, z)
+                    if kill_bridge_at is None or t_s < kill_bridge_at:
+                        cmd = comp.step(now_s(), est)
+                        if realtime:
+                            res.latency_ms.append((time.perf_counter() - t_cap) * 1e3)
+                        now = now_s()
+                        if last_sp_t is not None:
+                            res.setpoint_gaps_s.append(now - last_sp_t)
+                        last_sp_t = now
+                        run.command(cmd)
+                    elif not any(e[1] == "link" for e in res.events):
+                        res.events.append((t_s, "link", "bridge killed"))
+                        run.event(t_ns, "link", "bridge killed")
+                    res.height_log.append((t_s, float(st.p_world[2])))
+                    res.frame_sets += 1
+                    for src in (o.rig, o.fused):
+                        if src is not None:
+                            run.estimate(src, np.array(src.diag["velocity"]) if "velocity" in src.diag else None,
+                                         src.diag.get("sources"))
+                    run.timing(t_ns, o.timing)
+                if o.odometry is not None:
+                    run.estimate(o.odometry)
+                # the log stores the frame as a recording does (off the control path)
+                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality,
+                                                     cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_SAMPLING[cam.jpeg_sampling]])
+                writer.write_proto(f"/cam/{cam.name}/image", fg.compressed_image(t_ns, cam.name, buf.tobytes()), t_ns)
+                if frame_k[ci] % int(round(cam.rate_hz)) == 1:
+                    writer.write_proto(f"/cam/{cam.name}/calibration", fg.camera_calibration(t_ns, cam.name, cam.model), t_ns)
+                if mt is not None:
+                    writer.write_json(f"/truth/markers/{cam.name}", {
+                        "timestamp_ns": t_ns, "camera": cam.name,
+                        "markers": [{"name": m.name, "visible_fraction": round(x.visible_fraction, 4),
+                                     "in_frame": x.in_frame} for m, x in zip(rig.vehicle.markers, mt)]},
+                        t_ns, "uavtrack.MarkerTruth", MARKERS_SCHEMA)
+                if not onboard and ci == 0:
+                    writer.write_proto("/tf", fg.frame_transform(t_ns, "world", "body", T_true), t_ns)
+            for t_ev, kind, text in ((e.t, e.kind, e.text) for e in ap.events[ap_events_seen:]):
+                res.events.append((t_ev - ap.t0, "autopilot", text))
+                run.event(t_ns, "autopilot:" + kind, text)
+            ap_events_seen = len(ap.events)
+            for t_ev, text in ctl.events[len([e for e in res.events if e[1] == "controller"]):]:
+                res.events.append((t_ev * 1e-9, "controller", text))
+                run.event(t_ev, "controller", text)
+            if mission == "land" and ctl.state == "done" and done_at is None:
+                done_at = t_ns
+            if done_at is not None and t_ns - done_at > 1_000_000_000:
+                break
+            k += 1
+        bar.close()
+        res.sim_s = t_ns * 1e-9
+        res.final_state = ctl.state
+        writer.metadata("uavtrack.flight", {"touchdown": repr(res.touchdown), "final_state": ctl.state,
+                                            "early_contact": str(res.early_contact)})
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        stop.set()
+        if ap_thread is not None:
+            ap_thread.join(2)
+        bridge.close()
+        ap.close()
+    res.wall_s = time.perf_counter() - wall0
+    return res
+
+
+# -- CLI -------------------------------------------------------------------------------------------
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fly", help="closed loop: simulator -> pipeline -> PBVS -> MAVLink -> mock autopilot")
+    p.add_argument("--scenario", default="landing",
+                   help=f"start pose, events and noise from this scenario ({', '.join(builtin_names())} or a .toml)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rig", default=str(DEFAULT_RIG))
+    p.add_argument("--out", default="runs/fly.mcap")
+    p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
+    p.add_argument("--mission", choices=("land", "height"), default="land")
+    p.add_argument("--start", default=None, help="start position X,Y,Z in the world [m] (default: the scenario's)")
+    p.add_argument("--height", action="append", default=None, metavar="T:Z",
+                   help="height mission: at T s command height Z m (repeatable; default 1 m above the start)")
+    p.add_argument("--blind", action="append", default=None, metavar="CAM:T0:T1",
+                   help="blind an external camera (or 'all') from T0 to T1 s (repeatable)")
+    p.add_argument("--kill-bridge-at", type=float, default=None, help="stop the companion's MAVLink at T s")
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--realtime", action="store_true", help="run on the wall clock (autopilot in its own thread)")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    p.set_defaults(func=run_fly)
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != n or not all(np.isfinite(v)):
+        raise UavtrackError(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    return v
+
+
+def run_fly(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, duration=args.duration)
+    rig = load_rig(args.rig)
+    out = Path(args.out)
+    if out.suffix != ".mcap":
+        raise UavtrackError(f"{out}: output must end in .mcap")
+    start = tuple(_floats(args.start, 3, "--start")) if args.start else None
+    blind = []
+    for b in args.blind or []:
+        parts = b.split(":")
+        if len(parts) != 3:
+            raise UavtrackError(f"--blind: expected CAM:T0:T1, got {b!r}")
+        t0, t1 = _floats(f"{parts[1]},{parts[2]}", 2, "--blind")
+        blind.append((parts[0], t0, t1))
+    steps = None
+    if args.height:
+        steps = []
+        for h in args.height:
+            t, z = _floats(h.replace(":", ","), 2, "--height")
+            steps.append((t, z))
+    r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,  # type: ignore[arg-type]
+            height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
+            flavour=args.flavour)
+    print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}: {r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
+          f"{r.frame_sets} frame sets, final state {r.final_state}")
+    if r.touchdown:
+        td = r.touchdown
+        print(f"touchdown at {td['t_s']:.2f} s: {td['xy_error_m'] * 100:.2f} cm from the pad centre, "
+              f"vertical speed {abs(td['vz_m_s']):.2f} m/s" + (" (ground contact before the final descent!)"
+                                                                  if r.early_contact else ""))
+    if r.latency_ms:
+        lat = np.array(r.latency_ms)
+        print(f"latency image -> setpoint: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; "
+              f"setpoint rate min {1 / max(r.setpoint_gaps_s):.1f} Hz")
+    for t, kind, text in r.events:
+        if kind != "controller" or "hold" in text:
+            print(f"  {t:7.2f} s  {kind}: {text}")
+    return 0
