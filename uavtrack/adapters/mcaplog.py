@@ -94,6 +94,19 @@ class McapLogWriter:
         cid = self._channel(topic, 0, encoding)
         self._write(topic, cid, data, log_time_ns, None)
 
+    def write_copy(self, m: "LogMessage") -> None:
+        """Copy a message read from another log, with its schema, unchanged."""
+        if m.topic not in self._channels:
+            sid = 0
+            if m.schema_name:
+                key = f"copy:{m.schema_encoding}:{m.schema_name}"
+                if key not in self._schemas:
+                    self._schemas[key] = self._w.register_schema(name=m.schema_name, encoding=m.schema_encoding,
+                                                                 data=m.schema_data)
+                sid = self._schemas[key]
+            self._channel(m.topic, sid, m.encoding)
+        self._write(m.topic, self._channels[m.topic], m.data, m.log_time_ns, None)
+
     def attach(self, name: str, data: bytes, media_type: str, log_time_ns: int = 0) -> None:
         self._w.add_attachment(create_time=0, log_time=int(log_time_ns), name=name, media_type=media_type, data=data)
 
@@ -141,6 +154,8 @@ class LogMessage:
     encoding: str
     log_time_ns: int
     data: bytes
+    schema_encoding: str = ""
+    schema_data: bytes = b""
 
 
 @dataclass
@@ -200,7 +215,8 @@ def read_messages(path: str | Path, topics: set[str] | None = None,
                         continue
                     sc = schemas.get(ch.schema_id)
                     rep.messages += 1
-                    yield LogMessage(ch.topic, sc.name if sc else "", ch.message_encoding, rec.log_time, rec.data)
+                    yield LogMessage(ch.topic, sc.name if sc else "", ch.message_encoding, rec.log_time, rec.data,
+                                     sc.encoding if sc else "", sc.data if sc else b"")
         except _READ_ERRORS as e:  # noqa: BLE001 - stop cleanly at the damage
             rep.complete = False
             rep.problem = f"{type(e).__name__}: {e}"[:200]
@@ -223,6 +239,46 @@ def read_attachments(path: str | Path) -> dict[str, bytes]:
         except _READ_ERRORS:  # noqa: BLE001
             pass
     return out
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """Metadata records by name (forward scan; a truncated file gives those before the cut)."""
+    p = Path(path)
+    _check_magic(p)
+    from mcap.records import Metadata
+
+    out: dict[str, dict[str, str]] = {}
+    if is_complete(p):  # a finished file indexes its metadata: no need to scan the chunks
+        try:
+            with open(p, "rb") as f:
+                for rec in make_reader(f).iter_metadata():
+                    out.setdefault(rec.name, {}).update(rec.metadata)
+            return out
+        except _READ_ERRORS:  # noqa: BLE001 - fall back to the forward scan
+            out = {}
+    with open(p, "rb") as f:
+        reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
+                              record_size_limit=max(p.stat().st_size, 1024))
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Metadata):
+                    out.setdefault(rec.name, {}).update(rec.metadata)
+        except _READ_ERRORS:  # noqa: BLE001
+            pass
+    return out
+
+
+def is_complete(path: str | Path) -> bool:
+    """True if the file ends with the MCAP footer magic (a finished write)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 16:
+                return False
+            f.seek(-8, os.SEEK_END)
+            return f.read(8) == b"\x89MCAP0\r\n"
+    except OSError:
+        return False
 
 
 def summary_topics(path: str | Path) -> dict[str, tuple[str, int]]:

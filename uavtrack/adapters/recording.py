@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+from google.protobuf.message import DecodeError
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from numpy.typing import NDArray
@@ -89,10 +90,15 @@ def iter_images(path: str | Path, cameras: set[str] | None = None,
 
 
 def image_from_message(m: LogMessage) -> ImageMsg | None:
+    """The image in a ``/cam/<camera>/image`` message; an undecodable message gives an empty payload
+    (the decoder then reports a corrupt frame); other topics give None."""
     if not (m.topic.startswith("/cam/") and m.topic.endswith("/image")):
         return None
     ci = CompressedImage()
-    ci.ParseFromString(m.data)
+    try:
+        ci.ParseFromString(m.data)
+    except DecodeError:
+        return ImageMsg(m.topic.split("/")[2], m.log_time_ns, b"")
     return ImageMsg(m.topic.split("/")[2], m.log_time_ns, ci.data)
 
 

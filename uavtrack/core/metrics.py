@@ -54,3 +54,64 @@ def summary(errs: dict[str, Array]) -> dict[str, float]:
         for i, ax in enumerate(("roll", "pitch", "yaw")):
             out[f"{ax}_rmse_deg"] = float(rmse(r[:, i]))
     return out
+
+
+# -- trajectory metrics with evo's definitions (Sturm et al., "A benchmark for the evaluation of
+# RGB-D SLAM systems", IROS 2012, eq. 1-2; as evo_ape / evo_rpe compute them) -------------------
+def stats(e: Array) -> dict[str, float]:
+    """evo's statistics of an error array: rmse, mean, median, std (population), min, max, sse."""
+    e = np.asarray(e, float)
+    if e.size == 0:
+        return {k: float("nan") for k in ("rmse", "mean", "median", "std", "min", "max", "sse")}
+    return {"rmse": float(np.sqrt(np.mean(e**2))), "mean": float(np.mean(e)), "median": float(np.median(e)),
+            "std": float(np.std(e)), "min": float(np.min(e)), "max": float(np.max(e)), "sse": float(np.sum(e**2))}
+
+
+def ape_translation(T_est: Array, T_ref: Array) -> Array:
+    """APE, translation part, no alignment: ``|| trans(T_ref^-1 T_est) ||`` per pose (N,) [m]."""
+    d = T_est[:, :3, 3] - T_ref[:, :3, 3]
+    return np.linalg.norm(np.einsum("nji,nj->ni", T_ref[:, :3, :3], d), axis=1)
+
+
+def pairs_by_index(n: int, delta: int) -> list[tuple[int, int]]:
+    """Consecutive pairs ``delta`` poses apart (evo ``filter_pairs_by_index``, all_pairs=False)."""
+    ids = np.arange(0, n, delta, dtype=int)
+    return [(int(i), int(j)) for i, j in zip(ids, ids[1:])]
+
+
+def pairs_by_path(positions: Array, delta: float) -> list[tuple[int, int]]:
+    """Consecutive pairs ``delta`` metres of travelled path apart (evo ``filter_pairs_by_path``)."""
+    if len(positions) == 0:
+        return []
+    ids, path = [0], 0.0
+    for i in range(1, len(positions)):
+        path += float(np.linalg.norm(positions[i] - positions[i - 1]))
+        if path >= delta:
+            ids.append(i)
+            path = 0.0
+    return [(i, j) for i, j in zip(ids, ids[1:])]
+
+
+def rpe_translation(T_est: Array, T_ref: Array, pairs: list[tuple[int, int]]) -> Array:
+    """RPE, translation part: ``|| trans((Q_i^-1 Q_j)^-1 (P_i^-1 P_j)) ||`` per pair [m]."""
+    out = np.empty(len(pairs))
+    for k, (i, j) in enumerate(pairs):
+        Q = np.linalg.inv(T_ref[i]) @ T_ref[j]
+        P = np.linalg.inv(T_est[i]) @ T_est[j]
+        out[k] = np.linalg.norm((np.linalg.inv(Q) @ P)[:3, 3])
+    return out
+
+
+def nees(T_est: Array, T_ref: Array, cov: Array) -> tuple[Array, Array]:
+    """Normalised estimation error squared of the rotation and position parts (3 dof each) per pose,
+    with errors as the left perturbations of docs/frames.md (truth = exp(dtheta) estimate)."""
+    rot, pos = np.empty(len(T_est)), np.empty(len(T_est))
+    for k in range(len(T_est)):
+        dth = so3_log(T_ref[k, :3, :3] @ T_est[k, :3, :3].T)
+        dp = T_ref[k, :3, 3] - T_est[k, :3, 3]
+        try:
+            rot[k] = dth @ np.linalg.solve(cov[k, :3, :3], dth)
+            pos[k] = dp @ np.linalg.solve(cov[k, 3:, 3:], dp)
+        except np.linalg.LinAlgError:
+            rot[k] = pos[k] = np.nan
+    return rot, pos

@@ -1,0 +1,128 @@
+"""The replay daemon: damaged logs, clean stops, the watch loop, MAVLink out to the mock autopilot."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.autopilot import MockAutopilot
+from uavtrack.adapters.mavlink import UdpTransport
+from uavtrack.adapters.mcaplog import is_complete, read_messages, read_metadata, summary_topics
+from uavtrack.replay import ReplayOptions, finished, replay, watch
+
+
+def test_truncated_log_recovers_complete_messages(cruise_log: Path, tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    data = cruise_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(rng.integers(len(data) // 3, 2 * len(data) // 3))])
+    out = tmp_path / "out.mcap"
+    r = replay(cut, out, ReplayOptions(progress=False))
+    assert not r.read.complete and any("end of file" in m for m in r.missing)
+    assert r.frame_sets > 20
+    assert is_complete(out) and "/estimate/fused/pose" in summary_topics(out)
+
+
+def test_bit_flips_in_images_do_not_stop_it(cruise_log: Path, tmp_path: Path) -> None:
+    """Corrupt JPEG payloads (CRCs recomputed, so the reader passes them) are dropped frames, not crashes."""
+    from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments
+
+    rng = np.random.default_rng(8)
+    bad = tmp_path / "flipped.mcap"
+    w = McapLogWriter(bad)
+    for name, d in read_attachments(cruise_log).items():
+        w.attach(name, d, "application/toml")
+    n_bad = 0
+    for m in read_messages(cruise_log):
+        if m.topic.endswith("/image") and rng.random() < 0.2:
+            b = bytearray(m.data)
+            for _ in range(20):
+                b[int(rng.integers(60, len(b)))] = int(rng.integers(0, 256))
+            m = type(m)(m.topic, m.schema_name, m.encoding, m.log_time_ns, bytes(b[: len(b) // 2]),
+                        m.schema_encoding, m.schema_data)
+            n_bad += 1
+        w.write_copy(m)
+    w.close()
+    r = replay(bad, tmp_path / "o.mcap", ReplayOptions(progress=False))
+    assert n_bad > 10 and r.frame_sets > 100 and is_complete(tmp_path / "o.mcap")
+
+
+def test_stop_leaves_a_valid_partial_output(cruise_log: Path, tmp_path: Path) -> None:
+    stop = threading.Event()
+    out = tmp_path / "o.mcap"
+    r = replay(cruise_log, out, ReplayOptions(progress=False), stop,
+               on_progress=lambda t: stop.set() if t > 1.5 else None)
+    assert r.interrupted and 30 < r.frame_sets < 100
+    assert is_complete(out) and read_metadata(out)["uavtrack.replay"]["interrupted"] == "True"
+    assert not finished(out)
+
+
+def test_watch_processes_new_logs_once_and_redoes_interrupted(cruise_log: Path, tmp_path: Path) -> None:
+    src, dst = tmp_path / "logs", tmp_path / "runs"
+    src.mkdir()
+    shutil.copy(cruise_log, src / "a.mcap")
+    (src / "b.mcap").write_bytes(cruise_log.read_bytes()[:5000])  # still being written: no footer
+    stop = threading.Event()
+    msgs: list[str] = []
+    t = threading.Thread(target=watch, args=(src, dst, ReplayOptions(progress=False), stop),
+                         kwargs={"status": msgs.append, "settle_s": 0.0, "poll_s": 0.05})
+    t.start()
+    for _ in range(400):
+        if finished(dst / "a.mcap"):
+            break
+        stop.wait(0.05)
+    stop.set()
+    t.join(30)
+    assert finished(dst / "a.mcap") and not (dst / "b.mcap").exists()
+    assert any("being written" in m for m in msgs)
+    # a restarted daemon does not redo a finished output
+    mtime = (dst / "a.mcap").stat().st_mtime_ns
+    res = watch(src, dst, ReplayOptions(progress=False), threading.Event(), status=msgs.append, settle_s=0.0,
+                once=True, poll_s=0.01)
+    assert res == [] and (dst / "a.mcap").stat().st_mtime_ns == mtime
+
+
+def test_replay_sends_mavlink_to_the_mock_autopilot(cruise_log: Path, tmp_path: Path) -> None:
+    tr = UdpTransport(("127.0.0.1", 0), [])
+    ap = MockAutopilot(tr, rng=np.random.default_rng(0))
+    stop = threading.Event()
+    th = threading.Thread(target=ap.serve, args=(stop,), daemon=True)
+    th.start()
+    try:
+        out = tmp_path / "o.mcap"
+        replay(cruise_log, out, ReplayOptions(mavlink=f"udpout:127.0.0.1:{tr.address[1]}", rate=2.0, progress=False))
+    finally:
+        stop.set()
+        th.join(5)
+        ap.close()
+    assert ap.counts["rx_VISION_POSITION_ESTIMATE"] > 30 and ap.counts["rx_SET_POSITION_TARGET_LOCAL_NED"] > 30
+    assert ap.vision_count > 30
+    topics = summary_topics(out)
+    assert "/mavlink/HEARTBEAT" in topics  # the autopilot's heartbeats came back and were logged
+    tlog = out.with_suffix(".tlog").read_bytes()
+    assert len(tlog) > 1000
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(out.with_suffix(".tlog")))
+    types = set()
+    while (m := mlog.recv_match()) is not None:
+        types.add(m.get_type())
+    assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "VISION_POSITION_ESTIMATE"} <= types
+
+
+def test_watch_redoes_an_interrupted_output(cruise_log: Path, tmp_path: Path) -> None:
+    src, dst = tmp_path / "logs", tmp_path / "runs"
+    src.mkdir()
+    dst.mkdir()
+    shutil.copy(cruise_log, src / "c.mcap")
+    stop = threading.Event()
+    replay(src / "c.mcap", dst / "c.mcap", ReplayOptions(progress=False), stop,
+           on_progress=lambda t: stop.set() if t > 0.5 else None)
+    assert not finished(dst / "c.mcap")
+    res = watch(src, dst, ReplayOptions(progress=False), threading.Event(), status=lambda s: None, settle_s=0.0,
+                once=True)
+    assert len(res) == 1 and not res[0].interrupted and finished(dst / "c.mcap")

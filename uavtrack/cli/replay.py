@@ -1,0 +1,82 @@
+"""``uavtrack replay``: one log, or ``--watch`` a directory as a daemon."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+from tqdm import tqdm
+
+from uavtrack.errors import UavtrackError
+from uavtrack.replay import ReplayOptions, replay, validate_log, watch
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="run the full pipeline over a recorded log (or watch a directory)")
+    p.add_argument("input", nargs="?", help="input .mcap")
+    p.add_argument("--out", help="output .mcap (default runs/<input name>)")
+    p.add_argument("--watch", metavar="DIR", help="daemon: process every new finished log in DIR")
+    p.add_argument("--out-dir", default="runs", help="with --watch: where outputs go (default runs/)")
+    p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
+    p.add_argument("--rate", default="max", help="1.0 = the recorded rate, 2.0 = twice as fast, max = as fast as possible")
+    p.add_argument("--mavlink", default=None, metavar="udpout:HOST:PORT",
+                   help="send the bridge's MAVLink (setpoints, vision, commands) to this endpoint")
+    p.add_argument("--mission", choices=("land", "height"), default="land", help="what the PBVS controller flies")
+    p.set_defaults(func=run_replay)
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum, frame):  # noqa: ANN001
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    if args.rate == "max":
+        rate = None
+    else:
+        try:
+            rate = float(args.rate)
+        except ValueError:
+            raise UavtrackError(f"--rate: expected a number or 'max', got {args.rate!r}") from None
+        if not rate > 0:
+            raise UavtrackError("--rate must be > 0")
+    opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission)
+    stop = _stop_on_signals()
+    if args.watch:
+        if args.input:
+            raise UavtrackError("give either an input log or --watch DIR, not both")
+        watch(args.watch, args.out_dir, opts, stop, status=lambda s: print(s, flush=True))
+        return 0
+    if not args.input:
+        raise UavtrackError("no input log (or --watch DIR)")
+    inp = Path(args.input)
+    out = Path(args.out) if args.out else Path("runs") / inp.name
+    if out.suffix != ".mcap":
+        raise UavtrackError(f"{out}: output must end in .mcap")
+    _, meta, missing = validate_log(inp)
+    for m in missing:
+        print(f"uavtrack: warning: {inp}: missing {m}")
+    total = float(meta["duration_s"]) if "duration_s" in meta else None
+    with tqdm(total=total, unit="log s", desc=f"replay {inp.name}", leave=False,
+              bar_format="{l_bar}{bar}| {n:.1f}/{total_fmt} s [{elapsed}<{remaining}, {rate_fmt}]") as bar:
+        def progress(t: float) -> None:
+            bar.update(t - bar.n)
+
+        r = replay(inp, out, opts, stop, progress)
+    state = "interrupted, partial output is valid" if r.interrupted else "done"
+    print(f"wrote {out} and {out.with_suffix('.tlog')} ({state}): {r.frame_sets} frame sets, {r.log_s:.1f} s of log "
+          f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")
+    if not r.read.complete:
+        print(f"uavtrack: warning: {inp}: read stopped at damage ({r.read.problem}); "
+              f"{r.read.messages} complete messages recovered")
+    return 0

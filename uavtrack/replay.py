@@ -1,0 +1,282 @@
+"""The replay daemon: a recorded log through the full pipeline (rig, odometry, fusion, PBVS, MAVLink).
+
+``replay(in, out)`` is the API function; ``watch(dir, out_dir)`` the daemon loop. A log is
+validated first (MCAP magic, embedded rig, cameras present); a truncated log is read up to the
+damage (every complete message), and what was missing is reported. The output (written to
+``OUT.part`` and renamed when finished, so a finished name is always a whole file) holds what the
+report needs from the input (truth, calibration, transforms, attachments, metadata) plus the run
+topics (``uavtrack.outlog``); the bridge's MAVLink traffic also goes to ``OUT.tlog``.
+
+PBVS runs on the fused estimate in open loop (the recorded vehicle does not obey it): its commands
+are what the controller would have sent, and they go to ``mavlink`` (an autopilot endpoint) when
+given, otherwise to an in-memory sink. A stop request (SIGINT/SIGTERM in the CLI) ends the run at
+the next message and finishes the output with everything processed so far.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from uavtrack import __version__
+from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint
+from uavtrack.adapters.mcaplog import (McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
+                                       read_metadata)
+from uavtrack.adapters.opencv import decode_jpeg
+from uavtrack.adapters.recording import image_from_message
+from uavtrack.bridge import MavlinkBridge
+from uavtrack.companion import Companion
+from uavtrack.core.servo import PbvsController
+from uavtrack.errors import LogError, RigError, UavtrackError
+from uavtrack.outlog import RunLogWriter
+from uavtrack.pipeline import Pipeline, imu_from_message
+from uavtrack.rig import Rig, rig_from_text
+
+COPIED_PREFIXES = ("/truth/", "/tf")
+START_AT_NS = 1_500_000_000
+
+
+@dataclass
+class ReplayOptions:
+    fusion: str = "ekf"
+    rate: float | None = None  # None: as fast as possible; 1.0: the recorded rate
+    mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
+    mission: str = "land"
+    progress: bool = True
+
+
+@dataclass
+class ReplayResult:
+    out: Path
+    frame_sets: int = 0
+    log_s: float = 0.0
+    wall_s: float = 0.0
+    interrupted: bool = False
+    read: ReadReport = field(default_factory=ReadReport)
+    missing: list[str] = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+
+    @property
+    def speed(self) -> float:
+        return self.log_s / self.wall_s if self.wall_s > 0 else float("nan")
+
+
+def validate_log(path: str | Path) -> tuple[Rig, dict[str, str], list[str]]:
+    """Check a log is usable before running: returns (rig, recording metadata, what is missing).
+    Raises :class:`LogError` (one line) for an unusable log."""
+    p = Path(path)
+    att = read_attachments(p)  # raises LogError for a missing file or bad magic
+    if "rig.toml" not in att:
+        raise LogError(f"{p}: no embedded rig (attachment rig.toml): not a uavtrack recording")
+    try:
+        rig = rig_from_text(att["rig.toml"].decode(errors="replace"), f"{p}:rig.toml")
+    except RigError as e:
+        raise LogError(f"{p}: embedded rig is invalid: {e}") from None
+    meta = read_metadata(p).get("uavtrack", {})
+    missing = []
+    seen: set[str] = set()
+    want = {f"/cam/{c.name}/image" for c in (*rig.cameras, rig.onboard)} | {"/truth/pose", "/imu"}
+    for m in read_messages(p):  # one pass over the first seconds tells which topics exist
+        seen.add(m.topic)
+        if want <= seen or m.log_time_ns > 2_000_000_000:
+            break
+    for t in sorted(want - seen):
+        missing.append(t)
+    if not any(t.startswith("/cam/") and t in seen for t in want):
+        raise LogError(f"{p}: no camera images in the first 2 s: nothing to track")
+    if not is_complete(p):
+        missing.append("end of file (truncated or still being written: complete messages are recovered)")
+    return rig, meta, missing
+
+
+def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None = None,
+           stop: threading.Event | None = None, on_progress: Callable[[float], None] | None = None) -> ReplayResult:
+    """Run the pipeline over ``in_path`` and write ``out_path``. ``stop`` ends it early (cleanly)."""
+    o = opts or ReplayOptions()
+    inp, out = Path(in_path), Path(out_path)
+    if inp.resolve() == out.resolve():
+        raise UavtrackError(f"{out}: output would overwrite the input")
+    rig, meta, missing = validate_log(inp)
+    res = ReplayResult(out, missing=missing)
+    pipe = Pipeline(rig, fusion=o.fusion)
+    if o.mavlink:
+        try:
+            host, port = parse_endpoint(o.mavlink)
+            transport = UdpTransport(("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0),
+                                     [(host, port)], learn_peers=False)
+        except (ValueError, OSError) as e:
+            raise UavtrackError(f"--mavlink: {e}") from None
+        sink = None
+    else:
+        transport, sink = memory_pair()
+    wall0 = time.perf_counter()
+    t_log0: int | None = None
+    clock = [0.0]
+    writer = McapLogWriter(out)
+    bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0])
+    ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height)
+    comp = Companion(bridge, ctl)
+    run = RunLogWriter(writer)
+    t_now = [0]
+    bridge.ep.tap = lambda d, data, msgs: run.mavlink(t_now[0], d, data, msgs)
+    n_ctl_events = 0
+    decode_ms: dict[str, float] = {}
+    try:
+        for name, data in read_attachments(inp).items():
+            writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")
+        writer.metadata("uavtrack.input", {**meta, "path": str(inp)})
+        writer.metadata("uavtrack", {"kind": "replay", "version": __version__, "fusion": o.fusion,
+                                     "input": inp.name, "phases": meta.get("phases", ""),
+                                     "scenario": meta.get("scenario", ""), "rig": rig.name})
+        for m in read_messages(inp, None, res.read):
+            if stop is not None and stop.is_set():
+                res.interrupted = True
+                break
+            t = m.log_time_ns
+            if t_log0 is None:
+                t_log0 = t
+            if o.rate:
+                ahead = (t - t_log0) * 1e-9 / o.rate - (time.perf_counter() - wall0)
+                if ahead > 0:
+                    time.sleep(min(ahead, 0.5))
+            clock[0] = t * 1e-9
+            t_now[0] = t
+            res.log_s = max(res.log_s, (t - t_log0) * 1e-9)
+            if m.topic.startswith(COPIED_PREFIXES) or m.topic.endswith("/calibration"):
+                writer.write_copy(m)
+                continue
+            if m.topic == "/imu":
+                try:
+                    pipe.on_imu(t, *imu_from_message(m.data))
+                except (ValueError, KeyError, TypeError):
+                    res.counts["imu_bad"] = res.counts.get("imu_bad", 0) + 1
+                continue
+            im = image_from_message(m)
+            if im is None:
+                continue
+            t0 = time.perf_counter()
+            img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
+            decode_ms[im.camera] = (time.perf_counter() - t0) * 1e3
+            if img is None:
+                res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
+            out_ = pipe.on_image(im.camera, im.t_ns, img)
+            _emit(out_, run, comp, ctl, o, res, decode_ms)
+            if on_progress is not None and out_.rig is not None:
+                on_progress(res.log_s)
+            for t_ev, text in ctl.events[n_ctl_events:]:
+                run.event(t_ev, "controller", text)
+            n_ctl_events = len(ctl.events)
+        if not res.interrupted:
+            _emit(pipe.flush(), run, comp, ctl, o, res, decode_ms)
+        res.counts.update({"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry.counts),
+                           "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
+                           "mavlink": dict(bridge.ep.counts)})
+        res.wall_s = time.perf_counter() - wall0
+        writer.metadata("uavtrack.replay", {
+            "frame_sets": str(res.frame_sets), "log_s": f"{res.log_s:.3f}", "wall_s": f"{res.wall_s:.3f}",
+            "interrupted": str(res.interrupted), "read_complete": str(res.read.complete),
+            "read_problem": res.read.problem, "missing": "; ".join(res.missing)})
+        writer.close()
+    except BaseException:
+        # an unexpected failure must not leave a half file under the final name
+        writer.abort()
+        raise
+    finally:
+        bridge.close()
+        if sink is not None:
+            sink.close()
+    return res
+
+
+def _emit(out, run: RunLogWriter, comp: Companion, ctl: PbvsController, o: ReplayOptions, res: ReplayResult,
+          decode_ms: dict[str, float]) -> None:
+    if out.odometry is not None:
+        run.estimate(out.odometry)
+    if out.rig is None:
+        decode_ms.update({k: v for k, v in out.timing.items()})  # odometry stage: reported with the next frame set
+        return
+    res.frame_sets += 1
+    t = out.rig.t_ns
+    run.estimate(out.rig)
+    est = out.fused if out.fused is not None else out.rig
+    if out.fused is not None:
+        run.estimate(out.fused, np.array(out.fused.diag["velocity"]) if "velocity" in out.fused.diag else None,
+                     out.fused.diag.get("sources"))
+    t0 = time.perf_counter()
+    if ctl.state == "idle" and t >= START_AT_NS:
+        if o.mission == "land":
+            ctl.start_landing(t, airborne=True)
+        else:
+            ctl.command_height(t, float(est.T_world_body[2, 3]))
+    cmd = comp.step(t * 1e-9, est)
+    run.command(cmd)
+    timing = dict(out.timing)
+    timing["control_ms"] = (time.perf_counter() - t0) * 1e3
+    for k in [k for k in decode_ms if k.endswith("_ms")]:
+        timing[k] = decode_ms.pop(k)
+    timing["decode_ms"] = float(sum(decode_ms.values()))
+    decode_ms.clear()
+    run.timing(t, timing)
+
+
+# -- the watch daemon -----------------------------------------------------------------------------
+def finished(out: Path) -> bool:
+    """An output is finished when it is a whole file whose replay was not interrupted."""
+    if not out.exists() or not is_complete(out):
+        return False
+    try:
+        return read_metadata(out).get("uavtrack.replay", {}).get("interrupted") == "False"
+    except LogError:
+        return False
+
+def ready(path: Path, settle_s: float = 1.0) -> bool:
+    """A log is ready once it is complete (footer magic) and its size has not changed for ``settle_s``."""
+    try:
+        st = path.stat()
+    except OSError:
+        return False
+    return is_complete(path) and time.time() - st.st_mtime >= settle_s
+
+
+def watch(in_dir: str | Path, out_dir: str | Path, opts: ReplayOptions, stop: threading.Event,
+          poll_s: float = 0.5, status: Callable[[str], None] = print, settle_s: float = 1.0,
+          once: bool = False) -> list[ReplayResult]:
+    """Process each finished ``*.mcap`` in ``in_dir`` once into ``out_dir/<name>.mcap``. An output that
+    exists under its final name and was not interrupted is done; an interrupted one is redone.
+    ``once``: a single pass (for tests and cron-style use)."""
+    src, dst = Path(in_dir), Path(out_dir)
+    if not src.is_dir():
+        raise UavtrackError(f"{src}: not a directory")
+    dst.mkdir(parents=True, exist_ok=True)
+    results: list[ReplayResult] = []
+    failed: set[str] = set()
+    while not stop.is_set():
+        todo = sorted(p for p in src.glob("*.mcap") if not finished(dst / p.name) and p.name not in failed)
+        waiting = [p for p in todo if not ready(p, settle_s)]
+        todo = [p for p in todo if p not in waiting]
+        for p in todo:
+            if stop.is_set():
+                break
+            status(f"replay {p.name} -> {dst / p.name}")
+            try:
+                r = replay(p, dst / p.name, opts, stop)
+            except UavtrackError as e:
+                status(f"skip {p.name}: {e}")
+                failed.add(p.name)
+                continue
+            results.append(r)
+            if r.interrupted:
+                status(f"interrupted {p.name}: partial output kept (valid MCAP), it will be redone")
+            else:
+                status(f"done {p.name}: {r.frame_sets} frame sets, {r.log_s:.1f} s of log in {r.wall_s:.1f} s "
+                       f"({r.speed:.2f}x)" + (f"; missing: {', '.join(r.missing)}" if r.missing else ""))
+        if once:
+            break
+        status(f"watching {src} ({len(waiting)} being written, {len(failed)} unusable)")
+        stop.wait(poll_s)
+    return results

@@ -1,0 +1,446 @@
+"""The accuracy report over a run log (``uavtrack replay`` or ``uavtrack fly`` output); docs/metrics.md.
+
+``load_run(path)`` reads truth and estimates; ``compute(run)`` returns the metrics as a nested
+dict (the JSON output); ``table(metrics)`` is the terminal view; ``write_html`` the page with
+plots; ``export_tum`` the TUM files (estimate, and the truth associated to it) that evo reads.
+
+Association: each estimate is paired with the truth at its own stamp: the truth sample with the
+same stamp when there is one (recordings stamp truth at every camera time), otherwise the truth
+interpolated between its two neighbours (linear position, geodesic rotation) when both are within
+``MAX_GAP_NS``; estimates without truth around them are not scored (and counted).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.adapters.foxglove import T_from_pose_in_frame
+from uavtrack.adapters.mcaplog import ReadReport, read_attachments, read_messages, read_metadata
+from uavtrack.core import metrics as M
+from uavtrack.errors import LogError
+from uavtrack.frames import quat_xyzw_from_R, so3_exp, so3_log
+
+Array = NDArray[np.float64]
+MAX_GAP_NS = 20_000_000
+MAPE_FLOOR_M = 0.1
+# The published trinocular / homography odometry figures (odometry alone, 1-minute flights), quoted by issue 3.
+PUBLISHED = {
+    "takeoff": {"mape_x_pct": 13.74, "mape_y_pct": 3.32, "mape_z_pct": 7.26,
+                "roll_rmse_deg": 2.8, "pitch_rmse_deg": 1.5, "yaw_rmse_deg": 1.7},
+    "landing": {"mape_x_pct": 8.12, "mape_y_pct": 15.44, "mape_z_pct": 3.70,
+                "roll_rmse_deg": 8.4, "pitch_rmse_deg": 1.5, "yaw_rmse_deg": 5.0},
+}
+SOURCES = ("rig", "odometry", "fused")
+
+
+@dataclass
+class Track:
+    t_ns: NDArray[np.int64]
+    T: Array  # (N, 4, 4)
+    cov: Array | None = None  # (N, 6, 6)
+    frames: int = 0  # estimates produced, valid or not
+    invalid_t_ns: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+@dataclass
+class Run:
+    path: Path
+    meta: dict[str, dict[str, str]]
+    truth: Track | None
+    truth_phase: list[str]
+    truth_vz: Array
+    sources: dict[str, Track]
+    timing: dict[str, list[float]]
+    events: list[tuple[int, str, str]]
+    rest_height: float | None
+    pad_xy: Array | None
+    read: ReadReport
+    problems: list[str] = field(default_factory=list)
+
+
+def load_run(path: str | Path) -> Run:
+    """Read a run log. Raises LogError only when nothing usable is in it."""
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+    p = Path(path)
+    meta = read_metadata(p)  # raises LogError for a missing / non-MCAP file
+    rep = ReadReport()
+    tt, TT, vz, ph = [], [], {}, {}
+    poses: dict[str, dict[int, Array]] = {s: {} for s in SOURCES}
+    states: dict[str, list[tuple[int, bool, list | None]]] = {s: [] for s in SOURCES}
+    timing: dict[str, list[float]] = {}
+    events: list[tuple[int, str, str]] = []
+    for m in read_messages(p, None, rep):
+        t = m.log_time_ns
+        if m.topic == "/truth/pose":
+            tt.append(t)
+            TT.append(T_from_pose_in_frame(PoseInFrame.FromString(m.data)))
+        elif m.topic == "/truth/state":
+            j = json.loads(m.data)
+            vz[t] = j["velocity"][2]
+            ph[t] = j.get("phase", "")
+        elif m.topic.startswith("/estimate/"):
+            parts = m.topic.split("/")
+            if len(parts) != 4 or parts[2] not in SOURCES:
+                continue
+            if parts[3] == "pose":
+                poses[parts[2]][t] = T_from_pose_in_frame(PoseInFrame.FromString(m.data))
+            elif parts[3] == "state":
+                j = json.loads(m.data)
+                states[parts[2]].append((t, bool(j.get("valid")), j.get("covariance")))
+        elif m.topic == "/timing":
+            for k, v in json.loads(m.data).items():
+                if k != "timestamp_ns" and isinstance(v, (int, float)):
+                    timing.setdefault(k, []).append(float(v))
+        elif m.topic == "/events":
+            j = json.loads(m.data)
+            events.append((t, j.get("kind", ""), j.get("text", "")))
+    problems = []
+    if not rep.complete:
+        problems.append(f"log damaged or truncated ({rep.problem}); {rep.messages} complete messages used")
+    truth = None
+    if tt:
+        o = np.argsort(tt, kind="stable")
+        t_arr = np.asarray(tt, np.int64)[o]
+        truth = Track(t_arr, np.asarray(TT)[o], frames=len(t_arr))
+        phase = [ph.get(int(x), "") for x in t_arr]
+        vz_arr = np.array([vz.get(int(x), np.nan) for x in t_arr])
+    else:
+        phase, vz_arr = [], np.zeros(0)
+        problems.append("no /truth/pose: accuracy cannot be computed (availability and timing only)")
+    sources = {}
+    for s in SOURCES:
+        st = sorted(states[s], key=lambda x: x[0])
+        if not st and not poses[s]:
+            continue
+        valid = [(t, c) for t, v, c in st if v and t in poses[s]] if st else [(t, None) for t in sorted(poses[s])]
+        t_v = np.array([t for t, _ in valid], np.int64)
+        T_v = np.array([poses[s][int(t)] for t in t_v]) if len(t_v) else np.zeros((0, 4, 4))
+        covs = [c for _, c in valid]
+        # the odometry's covariance is that of its last step, not of the integrated pose: no NEES for it
+        cov = np.array([np.reshape(c, (6, 6)) for c in covs], float) if s != "odometry" and covs and all(
+            c is not None and len(c) == 36 for c in covs) else None
+        inv = np.array([t for t, v, _ in st if not v], np.int64)
+        sources[s] = Track(t_v, T_v, cov, frames=len(st) if st else len(t_v), invalid_t_ns=inv)
+    rest = pad = None
+    att = read_attachments(p)
+    if "rig.toml" in att:
+        try:
+            from uavtrack.rig import rig_from_text
+
+            rig = rig_from_text(att["rig.toml"].decode(errors="replace"), f"{p}:rig.toml")
+            rest, pad = rig.vehicle.rest_height + float(rig.pad_position[2]), np.asarray(rig.pad_position[:2], float)
+        except LogError:
+            pass
+        except Exception as e:  # noqa: BLE001 - a bad embedded rig loses the landing metrics only
+            problems.append(f"embedded rig unreadable ({type(e).__name__}): no landing metrics")
+    if not sources and truth is None:
+        raise LogError(f"{p}: no estimates and no truth: nothing to report (is this a run log?)")
+    if not sources:
+        problems.append("no /estimate/* topics: this looks like a recording; run `uavtrack replay` on it first")
+    return Run(p, meta, truth, phase, vz_arr, sources, timing, events, rest, pad, rep, problems)
+
+
+def truth_at(truth: Track, t_ns: Array) -> tuple[Array, NDArray[np.bool_]]:
+    """Truth poses at the stamps ``t_ns`` (exact sample or interpolation); mask of those available."""
+    t = truth.t_ns
+    i = np.searchsorted(t, t_ns)
+    out = np.zeros((len(t_ns), 4, 4))
+    ok = np.zeros(len(t_ns), bool)
+    for k, (ti, ii) in enumerate(zip(t_ns, i)):
+        if ii < len(t) and t[ii] == ti:
+            out[k], ok[k] = truth.T[ii], True
+        elif 0 < ii < len(t) and t[ii] - t[ii - 1] <= MAX_GAP_NS:
+            a = (ti - t[ii - 1]) / (t[ii] - t[ii - 1])
+            A, B = truth.T[ii - 1], truth.T[ii]
+            T = np.eye(4)
+            T[:3, :3] = A[:3, :3] @ so3_exp(a * so3_log(A[:3, :3].T @ B[:3, :3]))
+            T[:3, 3] = (1 - a) * A[:3, 3] + a * B[:3, 3]
+            out[k], ok[k] = T, True
+    return out, ok
+
+
+def _phase_at(run: Run, t_ns: Array) -> list[str]:
+    if run.truth is None:
+        return [""] * len(t_ns)
+    i = np.clip(np.searchsorted(run.truth.t_ns, t_ns, side="right") - 1, 0, len(run.truth.t_ns) - 1)
+    return [run.truth_phase[j] for j in i]
+
+
+def _block(E: dict[str, Array], T_est: Array, T_ref: Array, cov: Array | None) -> dict:
+    p, r = E["pos"], E["rpy"]
+    b: dict = {"n": int(len(p))}
+    if not len(p):
+        return b
+    b["pos_rmse_m"] = float(np.sqrt(np.mean(np.sum(p**2, axis=1))))
+    for i, ax in enumerate("xyz"):
+        b[f"pos_rmse_{ax}_m"] = float(M.rmse(p[:, i]))
+        b[f"pos_mean_{ax}_m"] = float(np.mean(p[:, i]))
+        b[f"pos_max_{ax}_m"] = float(np.max(np.abs(p[:, i])))
+    mp = M.mape(p, T_ref[:, :3, 3], MAPE_FLOOR_M)
+    for i, ax in enumerate("xyz"):
+        b[f"mape_{ax}_pct"] = float(mp[i])
+    for i, ax in enumerate(("roll", "pitch", "yaw")):
+        b[f"{ax}_rmse_deg"] = float(M.rmse(r[:, i]))
+    b["ate"] = M.stats(M.ape_translation(T_est, T_ref))
+    if cov is not None:
+        nr, npos = M.nees(T_est, T_ref, cov)
+        b["nees_rot"] = float(np.nanmean(nr))
+        b["nees_pos"] = float(np.nanmean(npos))
+    return b
+
+
+def compute(run: Run) -> dict:
+    """All metrics (see docs/metrics.md for definitions)."""
+    out: dict = {"log": str(run.path), "kind": run.meta.get("uavtrack", {}).get("kind", ""),
+                 "scenario": run.meta.get("uavtrack", {}).get("scenario", ""),
+                 "association": f"truth at the estimate stamp (exact, or interpolated across <= {MAX_GAP_NS / 1e6:g} ms)",
+                 "mape_floor_m": MAPE_FLOOR_M, "published": PUBLISHED, "problems": list(run.problems), "sources": {}}
+    for name, tr in run.sources.items():
+        s: dict = {"frames": tr.frames, "valid": int(len(tr.t_ns)),
+                   "availability_pct": 100.0 * len(tr.t_ns) / tr.frames if tr.frames else float("nan")}
+        if run.truth is not None and len(tr.t_ns):
+            T_ref, ok = truth_at(run.truth, tr.t_ns)
+            s["unscored"] = int((~ok).sum())
+            T_est, T_ref, t_ok = tr.T[ok], T_ref[ok], tr.t_ns[ok]
+            cov = tr.cov[ok] if tr.cov is not None else None
+            E = M.pose_errors(T_est, T_ref)
+            phases = np.array(_phase_at(run, t_ok))
+            s["phases"] = {"all": _block(E, T_est, T_ref, cov)}
+            for ph in sorted(set(phases) - {""}):
+                sel = phases == ph
+                s["phases"][ph] = _block({k: v[sel] for k, v in E.items()}, T_est[sel], T_ref[sel],
+                                         cov[sel] if cov is not None else None)
+            dt = np.median(np.diff(t_ok)) * 1e-9 if len(t_ok) > 2 else float("nan")
+            n_per_s = max(int(round(1.0 / dt)), 1) if np.isfinite(dt) and dt > 0 else 1
+            s["rpe_per_s"] = {**M.stats(M.rpe_translation(T_est, T_ref, M.pairs_by_index(len(T_est), n_per_s))),
+                              "delta_frames": n_per_s}
+            s["rpe_per_m"] = M.stats(M.rpe_translation(T_est, T_ref, M.pairs_by_path(T_est[:, :3, 3], 1.0)))
+            travelled = float(np.sum(np.linalg.norm(np.diff(T_ref[:, :3, 3], axis=0), axis=1)))
+            s["travelled_m"] = travelled
+            if len(E["pos"]):
+                s["end_drift_pct"] = float(100 * np.linalg.norm(E["pos"][-1]) / travelled) if travelled > 0 else None
+        out["sources"][name] = s
+    out["latency_ms"] = {k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
+                         for k, v in sorted(run.timing.items()) if v}
+    out["landing"] = _landing(run)
+    out["events"] = [{"t_s": t * 1e-9, "kind": k, "text": x} for t, k, x in run.events
+                     if not x.startswith("EKF: ")][:200]
+    return out
+
+
+def _landing(run: Run) -> dict | None:
+    """Touchdown from the truth: the first sample at the landed height after a descent through
+    5 cm above it; error from the pad centre and the vertical speed just before."""
+    tr = run.truth
+    if tr is None or run.rest_height is None or len(tr.t_ns) < 3:
+        return None
+    z = tr.T[:, 2, 3]
+    above = z > run.rest_height + 0.05
+    on = z <= run.rest_height + 0.002
+    for i in range(1, len(z)):
+        if on[i] and above[:i].any():
+            j = max(i - 1, 0)
+            vz = float(run.truth_vz[j]) if np.isfinite(run.truth_vz[j]) else float(
+                (z[i] - z[i - 2]) / ((tr.t_ns[i] - tr.t_ns[i - 2]) * 1e-9))
+            xy = tr.T[i, :2, 3] - (run.pad_xy if run.pad_xy is not None else 0.0)
+            return {"t_s": float(tr.t_ns[i] * 1e-9), "xy_error_m": float(np.hypot(*xy)),
+                    "vertical_speed_m_s": abs(vz)}
+    return None
+
+
+def flatten(metrics: dict) -> dict[str, float]:
+    """Scalar metrics as ``source.phase.metric`` (and ``source.rpe_per_m.rmse``, ``landing.xy_error_m``,
+    ``latency.<stage>.p99``): the names ``--fail-above`` takes."""
+    flat: dict[str, float] = {}
+    for s, d in metrics["sources"].items():
+        flat[f"{s}.availability_pct"] = d["availability_pct"]
+        for ph, b in d.get("phases", {}).items():
+            for k, v in b.items():
+                if isinstance(v, (int, float)):
+                    flat[f"{s}.{ph}.{k}"] = float(v)
+                elif isinstance(v, dict):
+                    for k2, v2 in v.items():
+                        flat[f"{s}.{ph}.{k}_{k2}"] = float(v2)
+        for key in ("rpe_per_s", "rpe_per_m"):
+            if key in d:
+                flat[f"{s}.{key}.rmse"] = d[key]["rmse"]
+        if d.get("end_drift_pct") is not None:
+            flat[f"{s}.end_drift_pct"] = d["end_drift_pct"]
+    for k, v in metrics.get("latency_ms", {}).items():
+        flat[f"latency.{k}.p50"], flat[f"latency.{k}.p99"] = v["p50"], v["p99"]
+    if metrics.get("landing"):
+        for k, v in metrics["landing"].items():
+            flat[f"landing.{k}"] = v
+    return flat
+
+
+def table(metrics: dict) -> str:
+    """The terminal summary."""
+    lines = [f"uavtrack report: {metrics['log']}  ({metrics['kind'] or 'log'}"
+             + (f", scenario {metrics['scenario']}" if metrics["scenario"] else "") + ")"]
+    for p in metrics["problems"]:
+        lines.append(f"  note: {p}")
+    hdr = (f"{'source':9} {'phase':8} {'n':>5} {'avail%':>7} {'pos mm':>8} {'x mm':>7} {'y mm':>7} {'z mm':>7} "
+           f"{'MAPE x/y/z %':>18} {'roll/pitch/yaw deg':>20} {'NEES r/p':>11}")
+    lines += ["", hdr, "-" * len(hdr)]
+    for s, d in metrics["sources"].items():
+        for ph, b in d.get("phases", {"all": {"n": 0}}).items():
+            if not b.get("n"):
+                lines.append(f"{s:9} {ph:8} {0:>5} {d['availability_pct']:7.1f}  (no scored estimates)")
+                continue
+            nees = f"{b['nees_rot']:5.1f}/{b['nees_pos']:<5.1f}" if "nees_rot" in b else "-"
+            lines.append(
+                f"{s:9} {ph:8} {b['n']:>5} {d['availability_pct']:7.1f} {b['pos_rmse_m'] * 1e3:8.2f} "
+                f"{b['pos_rmse_x_m'] * 1e3:7.2f} {b['pos_rmse_y_m'] * 1e3:7.2f} {b['pos_rmse_z_m'] * 1e3:7.2f} "
+                f"{b['mape_x_pct']:6.2f}/{b['mape_y_pct']:5.2f}/{b['mape_z_pct']:5.2f} "
+                f"{b['roll_rmse_deg']:6.3f}/{b['pitch_rmse_deg']:6.3f}/{b['yaw_rmse_deg']:6.3f} {nees:>11}")
+        if "rpe_per_m" in d:
+            lines.append(f"{'':9} RPE {d['rpe_per_m']['rmse'] * 1e3:.2f} mm per m, {d['rpe_per_s']['rmse'] * 1e3:.2f} mm per s;"
+                         f" ATE {d['phases']['all']['ate']['rmse'] * 1e3:.2f} mm")
+    lines.append("")
+    lines.append("published (odometry alone): " + "; ".join(
+        f"{ph} MAPE {v['mape_x_pct']}/{v['mape_y_pct']}/{v['mape_z_pct']} %, RMSE {v['roll_rmse_deg']}/"
+        f"{v['pitch_rmse_deg']}/{v['yaw_rmse_deg']} deg" for ph, v in PUBLISHED.items()))
+    if metrics.get("landing"):
+        ld = metrics["landing"]
+        lines.append(f"touchdown at {ld['t_s']:.2f} s: {ld['xy_error_m'] * 100:.2f} cm from the pad centre, "
+                     f"vertical speed {ld['vertical_speed_m_s']:.2f} m/s")
+    if metrics.get("latency_ms"):
+        lines.append("stage time p50/p99 ms: " + ", ".join(
+            f"{k.removesuffix('_ms')} {v['p50']:.2f}/{v['p99']:.2f}" for k, v in metrics["latency_ms"].items()))
+    return "\n".join(lines)
+
+
+def check_bounds(metrics: dict, bounds: dict[str, float]) -> list[str]:
+    """Names of every metric over its bound (an unknown metric name is reported as such)."""
+    flat = flatten(metrics)
+    bad = []
+    for k, lim in bounds.items():
+        if k not in flat:
+            bad.append(f"{k}: not computed for this log")
+        elif not flat[k] <= lim:
+            bad.append(f"{k} = {flat[k]:.6g} > {lim:g}")
+    return bad
+
+
+def export_tum(run: Run, out_dir: str | Path) -> list[Path]:
+    """``<source>.tum`` (the estimate) and ``<source>_truth.tum`` (the truth associated to each of its
+    poses), TUM format (t x y z qx qy qz qw, seconds)."""
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, tr in run.sources.items():
+        if not len(tr.t_ns):
+            continue
+        T_est, t_ns = tr.T, tr.t_ns
+        T_ref = None
+        if run.truth is not None:
+            T_ref, ok = truth_at(run.truth, t_ns)
+            T_est, t_ns, T_ref = T_est[ok], t_ns[ok], T_ref[ok]
+        for suffix, Ts in (("", T_est), ("_truth", T_ref)):
+            if Ts is None:
+                continue
+            path = d / f"{name}{suffix}.tum"
+            with open(path, "w") as f:
+                for t, T in zip(t_ns, Ts):
+                    q = quat_xyzw_from_R(T[:3, :3])
+                    f.write(f"{t * 1e-9:.9f} {T[0, 3]:.12f} {T[1, 3]:.12f} {T[2, 3]:.12f} "
+                            f"{q[0]:.12f} {q[1]:.12f} {q[2]:.12f} {q[3]:.12f}\n")
+            written.append(path)
+    return written
+
+
+# -- plots and HTML ---------------------------------------------------------------------------------
+def plots(run: Run) -> dict[str, bytes]:
+    """PNG plots: trajectories (top, side), per-axis error vs time (phases shaded, outages marked),
+    error histograms."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pngs: dict[str, bytes] = {}
+
+    def save(fig, name: str) -> None:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+        plt.close(fig)
+        pngs[name] = buf.getvalue()
+
+    colours = {"rig": "tab:blue", "odometry": "tab:orange", "fused": "tab:green"}
+    fig, ax = plt.subplots(1, 2, figsize=(12, 5))
+    if run.truth is not None:
+        ax[0].plot(run.truth.T[:, 0, 3], run.truth.T[:, 1, 3], "k-", lw=2, label="truth")
+        ax[1].plot(run.truth.t_ns * 1e-9, run.truth.T[:, 2, 3], "k-", lw=2, label="truth")
+    for s, tr in run.sources.items():
+        ax[0].plot(tr.T[:, 0, 3], tr.T[:, 1, 3], ".", ms=2, color=colours.get(s), label=s)
+        ax[1].plot(tr.t_ns * 1e-9, tr.T[:, 2, 3], ".", ms=2, color=colours.get(s), label=s)
+    ax[0].set(xlabel="x [m]", ylabel="y [m]", title="top view", aspect="equal")
+    ax[1].set(xlabel="t [s]", ylabel="z [m]", title="side view (height)")
+    for a in ax:
+        a.legend(loc="best", fontsize=8)
+        a.grid(alpha=0.3)
+    save(fig, "trajectory")
+    if run.truth is None:
+        return pngs
+    fig, axes = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
+    errs: dict[str, Array] = {}
+    for s, tr in run.sources.items():
+        if not len(tr.t_ns):
+            continue
+        T_ref, ok = truth_at(run.truth, tr.t_ns)
+        e = (tr.T[ok, :3, 3] - T_ref[ok, :3, 3]) * 1e3
+        errs[s] = e
+        for i in range(3):
+            axes[i].plot(tr.t_ns[ok] * 1e-9, e[:, i], lw=0.8, color=colours.get(s), label=s)
+    # phases shaded, rig outages marked
+    ph = run.truth_phase
+    t = run.truth.t_ns * 1e-9
+    shades = {"takeoff": "#fde0c5", "cruise": "#e0ecf8", "landing": "#e2f5e1", "hover": "#f3e5f5", "ground": "#eeeeee"}
+    start = 0
+    for i in range(1, len(ph) + 1):
+        if i == len(ph) or ph[i] != ph[start]:
+            for a in axes:
+                a.axvspan(t[start], t[i - 1], color=shades.get(ph[start], "white"), alpha=0.5, lw=0)
+            start = i
+    rig = run.sources.get("rig")
+    if rig is not None and len(rig.invalid_t_ns):
+        for a in axes:
+            a.plot(rig.invalid_t_ns * 1e-9, np.zeros(len(rig.invalid_t_ns)), "r|", ms=8, label="rig lost")
+    for i, ax_name in enumerate("xyz"):
+        axes[i].set_ylabel(f"{ax_name} error [mm]")
+        axes[i].grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[2].set_xlabel("t [s] (shaded: flight phases)")
+    save(fig, "errors")
+    fig, axes = plt.subplots(1, max(len(errs), 1), figsize=(4 * max(len(errs), 1), 3.5))
+    axes = np.atleast_1d(axes)
+    for a, (s, e) in zip(axes, errs.items()):
+        n = np.linalg.norm(e, axis=1)
+        a.hist(n, bins=50, color=colours.get(s))
+        a.set(title=f"{s}: |position error|", xlabel="mm")
+    save(fig, "histograms")
+    return pngs
+
+
+def write_html(metrics: dict, run: Run, path: str | Path) -> Path:
+    import html
+
+    p = Path(path)
+    imgs = "".join(f'<h2>{html.escape(k)}</h2><img src="data:image/png;base64,{base64.b64encode(v).decode()}">'
+                   for k, v in plots(run).items())
+    page = (f"<!doctype html><meta charset='utf-8'><title>uavtrack report</title>"
+            f"<style>body{{font-family:sans-serif;max-width:1300px;margin:auto}}pre{{font-size:12px}}</style>"
+            f"<h1>uavtrack report</h1><pre>{html.escape(table(metrics))}</pre>{imgs}"
+            f"<h2>metrics (JSON)</h2><pre>{html.escape(json.dumps(metrics, indent=1, default=str))}</pre>")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(page)
+    return p
