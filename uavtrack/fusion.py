@@ -56,6 +56,7 @@ class EkfConfig:
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1  # fuse the odometry when the last precise rig update is older than this
     precise_rig_sigma: float = 0.005  # [m] a rig pose this precise (multi-view) makes the odometry redundant
+    reanchor_after: int = 15  # consecutive gated precise rig poses before the pose restarts on the rig
 
 
 class PoseEkf:
@@ -70,6 +71,7 @@ class PoseEkf:
         self.last_rig_ns: int | None = None
         self.last_odom_ns: int | None = None
         self.last_precise_rig_ns: int | None = None
+        self.gated_streak = 0
         self.x: eskf.Nominal | None = None
         self.t_ns: int | None = None
         self.imu: deque[tuple[int, Array, Array]] = deque()
@@ -136,6 +138,23 @@ class PoseEkf:
         H = np.zeros((6, DIM_AUG))
         H[:, :15] = H15
         res = self._update(r, H, cov * self.cfg.rig_cov_inflation, "")
+        precise = np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma
+        if res == "gated" and precise:
+            self.gated_streak += 1
+            if self.gated_streak >= self.cfg.reanchor_after:
+                # the rig has disagreed, consistently and precisely: restart the pose on it, keep the
+                # velocity and biases (velocity uncertainty inflated)
+                self.counts["reanchored"] += 1
+                self.gated_streak = 0
+                v, b_a, b_g, Pv, Pb = self.x.v, self.x.b_a, self.x.b_g, self.kf.P[3:6, 3:6].copy(), self.kf.P[9:15, 9:15].copy()
+                self._init(t_ns, T_world_body, cov)
+                self.x.v, self.x.b_a, self.x.b_g = v, b_a, b_g
+                self.kf.P[3:6, 3:6] = Pv + np.eye(3) * 0.1**2
+                self.kf.P[9:15, 9:15] = Pb
+                self.clone = None
+                return "reanchored"
+        elif res == "ok":
+            self.gated_streak = 0
         if res == "ok":
             self.last_rig_ns = t_ns
             if np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:

@@ -53,7 +53,7 @@ def make_fusion(name: str | None) -> PoseEkf | None:
     if name == "ekf":
         return PoseEkf()
     if name == "graph":
-        from uavtrack.graph import PoseGraph
+        from uavtrack.adapters.gtsam_backend import PoseGraph
 
         return PoseGraph()  # type: ignore[return-value]
     raise UavtrackError(f"unknown fusion back end {name!r} (ekf, graph)")

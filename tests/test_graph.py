@@ -1,0 +1,159 @@
+"""The two fusion back ends: gtsam fixed-lag smoother vs the filterpy EKF, on synthetic data with a
+known truth (fast, no rendering) and on a rendered log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from sim.imu import ImuModel
+from sim.scenarios import load_scenario
+from uavtrack.adapters.gtsam_backend import PoseGraph, cov_gtsam_from_world, cov_world_from_gtsam
+from uavtrack.frames import R_from_rpy, make_T, so3_exp, so3_log
+from uavtrack.fusion import PoseEkf
+from uavtrack.pipeline import run_log
+
+
+@given(st.floats(-3, 3), st.floats(-1.2, 1.2), st.floats(-3, 3))
+def test_covariance_conversion_round_trip(a: float, b: float, c: float) -> None:
+    R = R_from_rpy(a, b, c)
+    A = np.random.default_rng(0).normal(size=(6, 6))
+    C = A @ A.T
+    G = cov_gtsam_from_world(C, R)
+    assert np.allclose(cov_world_from_gtsam(G, R), C)
+    # a world rotation error dtheta is the body-frame error R^T dtheta
+    w = np.array([0.01, -0.02, 0.03])
+    assert np.isclose(w @ np.linalg.inv(C[:3, :3]) @ w, (R.T @ w) @ np.linalg.inv(G[:3, :3]) @ (R.T @ w))
+
+
+def synthetic(seconds: float, rng: np.random.Generator, sigma_p: float = 1e-3, sigma_r: float = 2e-3):
+    """IMU at 200 Hz and noisy rig poses at 30 Hz along the cruise trajectory (white noise with the
+    stated covariance, so a consistent back end has NEES ~ 3 per part)."""
+    sc = load_scenario("cruise", duration=seconds)
+    t_imu = np.arange(0, seconds, 0.005)
+    s = sc.trajectory.sample(t_imu)
+    gyro, accel = ImuModel(sc.noise, rng).measure(s, 0.005)
+    t_cam = np.arange(0, seconds, 1 / 30)
+    c = sc.trajectory.sample(t_cam)
+    cov = np.diag([sigma_r**2] * 3 + [sigma_p**2] * 3)
+    meas = []
+    for i, t in enumerate(t_cam):
+        R = so3_exp(rng.normal(0, sigma_r, 3)) @ c.R_world_body[i]
+        p = c.p_world_body[i] + rng.normal(0, sigma_p, 3)
+        meas.append((int(round(t * 1e9)), make_T(R, p), make_T(c.R_world_body[i], c.p_world_body[i])))
+    return [(int(round(t * 1e9)), gyro[i], accel[i]) for i, t in enumerate(t_imu)], meas, cov
+
+
+def run_backend(fu, imu, meas, cov):
+    out, j = [], 0
+    for t, T, Tt in meas:
+        while j < len(imu) and imu[j][0] <= t + 40_000_000:  # IMU buffered ahead, as in a log
+            fu.add_imu(*imu[j])
+            j += 1
+        fu.update_pose(t, T, cov)
+        out.append((fu.estimate(t), Tt))
+    return out
+
+
+def nees(res):
+    r, p = [], []
+    for e, Tt in res:
+        dth = so3_log(Tt[:3, :3] @ e.T_world_body[:3, :3].T)
+        dp = Tt[:3, 3] - e.T_world_body[:3, 3]
+        r.append(dth @ np.linalg.solve(e.cov[:3, :3], dth))
+        p.append(dp @ np.linalg.solve(e.cov[3:, 3:], dp))
+    return float(np.mean(r)), float(np.mean(p))
+
+
+@pytest.fixture(scope="module")
+def both():
+    rng = np.random.default_rng(21)
+    imu, meas, cov = synthetic(20.0, rng)
+    return run_backend(PoseEkf(), imu, meas, cov)[60:], run_backend(PoseGraph(), imu, meas, cov)[60:], meas
+
+
+def test_backends_agree_within_their_covariances(both) -> None:
+    ekf, graph, _ = both
+    d2 = []
+    for (a, _), (b, _) in zip(ekf, graph):
+        d = np.r_[so3_log(b.T_world_body[:3, :3] @ a.T_world_body[:3, :3].T), b.T_world_body[:3, 3] - a.T_world_body[:3, 3]]
+        d2.append(d @ np.linalg.solve(a.cov + b.cov, d))
+    assert np.mean(d2) < 6.0 and np.percentile(d2, 99) < 22.5  # chi-square 6 dof: mean 6, 99.9 % 22.5
+
+
+def test_both_beat_the_rig_and_are_consistent(both) -> None:
+    ekf, graph, meas = both
+    rig = np.array([np.linalg.norm(T[:3, 3] - Tt[:3, 3]) for _, T, Tt in meas[60:]])
+    for res in (ekf, graph):
+        e = np.array([np.linalg.norm(x.T_world_body[:3, 3] - Tt[:3, 3]) for x, Tt in res])
+        assert np.sqrt(np.mean(e**2)) < 0.8 * np.sqrt(np.mean(rig**2))
+        r, p = nees(res)
+        assert 1.0 < r < 6.0 and 1.0 < p < 6.0, (r, p)  # white rig noise: consistent (3 expected)
+
+
+def test_graph_memory_is_bounded_by_the_lag() -> None:
+    rng = np.random.default_rng(5)
+    imu, meas, cov = synthetic(12.0, rng)
+    g = PoseGraph()
+    sizes = []
+    j = 0
+    for i, (t, T, _) in enumerate(meas):
+        while j < len(imu) and imu[j][0] <= t:
+            g.add_imu(*imu[j])
+            j += 1
+        g.update_pose(t, T, cov)
+        if i % 30 == 0:
+            sizes.append(g.smoother.getFactors().nrFactors())
+    assert max(sizes[4:]) <= 1.3 * min(sizes[4:])  # flat after the window fills
+    assert len(g.node_t) <= 40
+
+
+def test_bad_measurements_are_rejected_with_a_diagnostic() -> None:
+    rng = np.random.default_rng(9)
+    imu, meas, cov = synthetic(3.0, rng)
+    for fu in (PoseEkf(), PoseGraph()):
+        run_backend(fu, imu, meas[:60], cov)
+        t, T, _ = meas[60]
+        bad = T.copy()
+        bad[0, 3] = np.nan
+        assert fu.update_pose(t, bad, cov) == "invalid"
+        assert fu.update_pose(t, T, np.zeros((6, 6))) == "invalid"  # singular covariance
+        far = T.copy()
+        far[:3, 3] += 0.5
+        assert fu.update_pose(t, far, cov) == "gated"
+        assert fu.update_pose(meas[10][0], T, cov) == "late"  # out of order
+        assert fu.counts["invalid"] == 2 and fu.counts["gated"] >= 1 and fu.counts["late"] == 1
+
+
+def test_graph_resets_after_a_solver_failure() -> None:
+    rng = np.random.default_rng(3)
+    imu, meas, cov = synthetic(4.0, rng)
+    g = PoseGraph()
+    run_backend(g, imu, meas[:60], cov)
+    class Failing:  # the smoother, except that its next update fails as an indeterminate system does
+        def __init__(self, inner):
+            self.inner = inner
+
+        def update(self, *a, **k):
+            raise RuntimeError("Indeterminant linear system detected")
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+    g.smoother = Failing(g.smoother)
+    res = run_backend(g, imu, meas[60:62], cov)
+    assert g.counts["graph_reset"] == 1
+    out = run_backend(g, imu, meas[62:], cov)
+    e = np.array([np.linalg.norm(x.T_world_body[:3, 3] - Tt[:3, 3]) for x, Tt in out[10:]])
+    assert res and e.max() < 0.005  # carried on from the last good state
+
+
+def test_graph_on_a_rendered_log_matches_the_ekf(cruise_log: Path) -> None:
+    a = run_log(cruise_log, fusion="ekf").fused_estimates
+    b = run_log(cruise_log, fusion="graph").fused_estimates
+    assert len(a) == len(b) > 100
+    diff = [np.linalg.norm(x.T_world_body[:3, 3] - y.T_world_body[:3, 3]) for x, y in zip(a[30:], b[30:])]
+    assert np.max(diff) < 0.002

@@ -1,0 +1,395 @@
+"""Fusion, factor-graph back end (gtsam): an incremental fixed-lag smoother over IMU, rig and odometry.
+
+Same interface and output records as :class:`uavtrack.fusion.PoseEkf` (``add_imu``, ``update_pose``,
+``clone_at``, ``update_relative``, ``estimate``), so the pipeline takes either (``--fusion graph``).
+
+Graph (Forster et al., "On-manifold preintegration for real-time visual-inertial odometry",
+T-RO 2017; gtsam's ``CombinedImuFactor``): a node (pose X, velocity V, bias B) at every rig frame
+and at every odometry keyframe/frame that is fused; consecutive nodes are joined by a
+CombinedImuFactor over the IMU samples between them (bias random walk inside); a rig pose is a
+``PriorFactorPose3`` with a **Huber** robust noise model built from its covariance; an odometry
+motion is a ``BetweenFactorPose3`` from the keyframe's node (same robust model, same fusion rule as
+the EKF: only while the rig is lost or imprecise). ``IncrementalFixedLagSmoother`` (iSAM2 inside)
+marginalises everything older than ``lag_s``: memory and time per update are bounded, whatever
+the length of the log.
+
+Gating: before a prior or between factor is added, its Mahalanobis distance against the
+IMU-predicted state (covariance: the last node's marginal plus the preintegration's) is checked
+against the chi-square 99.9 % bound; NaN / non-positive-definite covariances are refused. An
+``IndeterminantLinearSystemException`` (or any gtsam failure) resets the smoother from the last
+good state, with a diagnostic count.
+
+Covariances: ours are over [dtheta, dp] as left perturbations in the world frame; gtsam's Pose3
+tangent is [omega, v] on the right, in the body frame: ``omega = R^T dtheta``, ``v = R^T dp``
+(:func:`cov_gtsam_from_world`, :func:`cov_world_from_gtsam`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+from numpy.typing import NDArray
+
+from uavtrack.frames import make_T, so3_log
+from uavtrack.fusion import CHI2_6_999
+from uavtrack.model import PoseEstimate
+
+Array = NDArray[np.float64]
+
+
+def _blk(R: Array) -> Array:
+    J = np.zeros((6, 6))
+    J[:3, :3] = R
+    J[3:, 3:] = R
+    return J
+
+
+def cov_gtsam_from_world(cov: Array, R_world_body: Array) -> Array:
+    """6x6 [dtheta, dp] (world, left) -> gtsam Pose3 tangent [omega, v] (body, right)."""
+    J = _blk(np.asarray(R_world_body).T)
+    return J @ np.asarray(cov) @ J.T
+
+
+def cov_world_from_gtsam(cov: Array, R_world_body: Array) -> Array:
+    J = _blk(np.asarray(R_world_body))
+    return J @ np.asarray(cov) @ J.T
+
+
+def pose3(T: Array) -> "gtsam.Pose3":
+    return gtsam.Pose3(gtsam.Rot3(np.asarray(T[:3, :3], float)), np.asarray(T[:3, 3], float))
+
+
+def T_of(p: "gtsam.Pose3") -> Array:
+    return make_T(p.rotation().matrix(), p.translation())
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    lag_s: float = 1.0
+    accel_sigma: float = 3e-3  # continuous-time densities, as the EKF's ImuNoise
+    gyro_sigma: float = 3e-4
+    accel_walk: float = 3e-4
+    gyro_walk: float = 3e-5
+    init_velocity_sigma: float = 0.5
+    init_accel_bias_sigma: float = 0.1
+    init_gyro_bias_sigma: float = 0.01
+    huber_k: float = 1.345
+    gate_chi2: float = CHI2_6_999
+    rig_cov_inflation: float = 1.0
+    odom_cov_inflation: float = 10.0
+    odom_gap_s: float = 0.1
+    precise_rig_sigma: float = 0.005
+    reanchor_after: int = 15  # consecutive gated precise rig poses before restarting on the rig
+
+
+class PoseGraph:
+    """Fixed-lag smoother over IMU + rig priors + odometry betweens (see module docstring)."""
+
+    def __init__(self, config: GraphConfig | None = None):
+        self.cfg = c = config or GraphConfig()
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(9.80665)
+        p.setAccelerometerCovariance(np.eye(3) * c.accel_sigma**2)
+        p.setGyroscopeCovariance(np.eye(3) * c.gyro_sigma**2)
+        p.setIntegrationCovariance(np.eye(3) * 1e-10)
+        p.setBiasAccCovariance(np.eye(3) * c.accel_walk**2)
+        p.setBiasOmegaCovariance(np.eye(3) * c.gyro_walk**2)
+        self.params = p
+        self.imu: deque[tuple[int, Array, Array]] = deque()
+        self.counts: Counter[str] = Counter()
+        self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self.k = -1  # latest node index
+        self.node_t: dict[int, int] = {}  # node -> t_ns
+        self.t_ns: int | None = None  # time of the latest node
+        self.nav: gtsam.NavState | None = None
+        self.bias = gtsam.imuBias.ConstantBias()
+        self.P_pose: Array = np.eye(6)  # marginal of the latest pose, gtsam tangent
+        self.P_vel: Array = np.eye(3)
+        self.last_imu: tuple[Array, Array] | None = None
+        self.clone_k: int | None = None
+        # nodes of the current keyframe's span with their measured T_kf_node (and its covariance):
+        # a motion is tied to the most recent of them still inside the smoother's window
+        self.kf_meas: dict[int, tuple[Array, Array]] = {}
+        self.clone_t: int | None = None
+        self.last_rig_ns: int | None = None
+        self.last_precise_rig_ns: int | None = None
+        self.last_odom_ns: int | None = None
+        self.x = None  # for symmetry with PoseEkf (initialised flag)
+        self.gated_streak = 0
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def add_imu(self, t_ns: int, gyro: Array, accel: Array) -> None:
+        g, a = np.asarray(gyro, float), np.asarray(accel, float)
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+            self.counts["imu_nan"] += 1
+            return
+        if self.imu and t_ns <= self.imu[-1][0]:
+            self.counts["imu_out_of_order"] += 1
+            return
+        self.imu.append((t_ns, g, a))
+
+    def _preintegrate(self, t_ns: int) -> "gtsam.PreintegratedCombinedMeasurements":
+        """IMU from the latest node's time to t_ns (consumed from the buffer)."""
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias)
+        t = self.t_ns
+        assert t is not None
+        while self.imu and self.imu[0][0] <= t_ns:
+            ts, g, a = self.imu.popleft()
+            if ts <= t:
+                self.last_imu = (g, a)
+                continue
+            if self.last_imu is not None:
+                gm, am = 0.5 * (g + self.last_imu[0]), 0.5 * (a + self.last_imu[1])
+            else:
+                gm, am = g, a
+            pim.integrateMeasurement(am, gm, (ts - t) * 1e-9)
+            t = ts
+            self.last_imu = (g, a)
+        if t_ns > t and self.last_imu is not None:
+            pim.integrateMeasurement(self.last_imu[1], self.last_imu[0], (t_ns - t) * 1e-9)
+        return pim
+
+    def _valid_cov(self, cov: Array) -> bool:
+        if not np.all(np.isfinite(cov)):
+            return False
+        try:
+            np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError:
+            return False
+        return True
+
+    def _robust(self, cov_g: Array) -> "gtsam.noiseModel.Base":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                              gtsam.noiseModel.Gaussian.Covariance(cov_g))
+
+    def _init(self, t_ns: int, T: Array, cov: Array, v: Array | None = None, P_v: Array | None = None) -> None:
+        c = self.cfg
+        v0 = np.zeros(3) if v is None else np.asarray(v, float)
+        v_noise = (gtsam.noiseModel.Isotropic.Sigma(3, c.init_velocity_sigma) if P_v is None
+                   else gtsam.noiseModel.Gaussian.Covariance(np.asarray(P_v) + np.eye(3) * 1e-8))
+        params = gtsam.ISAM2Params()
+        self.smoother = gtsam.IncrementalFixedLagSmoother(c.lag_s, params)
+        self.k = 0
+        self.t_ns = t_ns
+        self.node_t = {0: t_ns}
+        P = cov_gtsam_from_world(cov, T[:3, :3])
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose3(X(0), pose3(T), gtsam.noiseModel.Gaussian.Covariance(P)))
+        graph.add(gtsam.PriorFactorVector(V(0), v0, v_noise))
+        graph.add(gtsam.PriorFactorConstantBias(B(0), self.bias, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[[c.init_accel_bias_sigma] * 3, [c.init_gyro_bias_sigma] * 3])))
+        vals = gtsam.Values()
+        vals.insert(X(0), pose3(T))
+        vals.insert(V(0), v0)
+        vals.insert(B(0), self.bias)
+        if not self._update(graph, vals, {X(0): t_ns, V(0): t_ns, B(0): t_ns}):
+            self.smoother, self.x = None, None  # start again at the next rig pose
+            return
+        self.x = True
+        while self.imu and self.imu[0][0] <= t_ns:
+            self.last_imu = self.imu.popleft()[1:]
+
+    def _update(self, graph, vals, stamps: dict[int, int]) -> bool:
+        assert self.smoother is not None
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key, t in stamps.items():
+            ts.insert((key, t * 1e-9))
+        try:
+            self.smoother.update(graph, vals, ts)
+            est = self.smoother.calculateEstimate()
+            pose = est.atPose3(X(self.k))
+            vel = est.atVector(V(self.k))
+            self.bias = est.atConstantBias(B(self.k))
+            self.nav = gtsam.NavState(pose, vel)
+            self.P_pose = self.smoother.marginalCovariance(X(self.k))
+            self.P_vel = self.smoother.marginalCovariance(V(self.k))
+        except RuntimeError as e:  # IndeterminantLinearSystemException and friends
+            self.counts["graph_reset"] += 1
+            self.counts[f"graph_error:{type(e).__name__}"] += 1
+            return False
+        return True
+
+    def _reset(self, nav: "gtsam.NavState", t_ns: int, P_pose: Array) -> None:
+        """Restart the smoother from the last good state carried to ``t_ns`` (pose with its
+        marginal, velocity, bias)."""
+        T = T_of(nav.pose())
+        cov = cov_world_from_gtsam(P_pose + np.eye(6) * 1e-10, T[:3, :3])
+        v = np.asarray(nav.velocity())
+        self.clone_k = self.clone_t = None
+        self.kf_meas = {}
+        self._init(t_ns, T, cov, v, np.asarray(self.P_vel) + np.eye(3) * 1e-4)
+
+    def _new_node(self, t_ns: int) -> tuple[int, "gtsam.PreintegratedCombinedMeasurements", gtsam.NavState]:
+        pim = self._preintegrate(t_ns)
+        assert self.nav is not None
+        pred = pim.predict(self.nav, self.bias)
+        return self.k + 1, pim, pred
+
+    def _add_node(self, t_ns: int, pim, pred: gtsam.NavState, extra: list) -> bool:
+        k = self.k + 1
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+        for f in extra:
+            graph.add(f)
+        vals = gtsam.Values()
+        vals.insert(X(k), pred.pose())
+        vals.insert(V(k), pred.velocity())
+        vals.insert(B(k), self.bias)
+        P_prev = self.P_pose + pim.preintMeasCov()[:6, :6]
+        self.k = k
+        self.t_ns = t_ns
+        self.node_t[k] = t_ns
+        ok = self._update(graph, vals, {X(k): t_ns, V(k): t_ns, B(k): t_ns})
+        if not ok:
+            self._reset(pred, t_ns, P_prev)
+        for old in [n for n in self.node_t if self.node_t[n] < t_ns - self.cfg.lag_s * 1e9 * 0.9]:
+            del self.node_t[old]
+        return ok
+
+    def _gate(self, r: Array, S: Array, prefix: str) -> bool:
+        try:
+            d2 = float(r @ np.linalg.solve(S, r))
+        except np.linalg.LinAlgError:
+            self.counts[prefix + "singular"] += 1
+            return False
+        if not np.isfinite(d2) or d2 > self.cfg.gate_chi2:
+            self.counts[prefix + "gated"] += 1
+            return False
+        return True
+
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
+        T, cov = np.asarray(T_world_body, float), np.asarray(cov, float)
+        if not (np.all(np.isfinite(T)) and self._valid_cov(cov)):
+            self.counts["invalid"] += 1
+            return "invalid"
+        if self.smoother is None:
+            self._init(t_ns, T, cov)
+            self.last_rig_ns = self.last_precise_rig_ns = t_ns
+            return "init"
+        if t_ns <= self.t_ns:  # type: ignore[operator]
+            self.counts["late"] += 1
+            return "late"
+        k, pim, pred = self._new_node(t_ns)
+        cov_g = cov_gtsam_from_world(cov * self.cfg.rig_cov_inflation, T[:3, :3])
+        # innovation in the predicted pose's tangent
+        r = gtsam.Pose3.Logmap(pred.pose().between(pose3(T)))
+        S = self.P_pose + pim.preintMeasCov()[:6, :6] + cov_g
+        extra = []
+        status = "gated"
+        if self._gate(r, S, ""):
+            extra.append(gtsam.PriorFactorPose3(X(k), pose3(T), self._robust(cov_g)))
+            status = "ok"
+            self.gated_streak = 0
+        elif np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:
+            self.gated_streak += 1
+            if self.gated_streak >= self.cfg.reanchor_after:
+                # the rig has disagreed, consistently and precisely, for reanchor_after frames: we are
+                # the one that is wrong. Restart on the rig pose, keeping velocity and biases.
+                self.counts["reanchored"] += 1
+                self.gated_streak = 0
+                self.t_ns = t_ns
+                v = np.asarray(pred.velocity())
+                P_v = np.asarray(self.P_vel) + np.eye(3) * 0.1**2
+                self.clone_k = self.clone_t = None
+                self.kf_meas = {}
+                self._init(t_ns, T, cov, v, P_v)
+                self.last_rig_ns = self.last_precise_rig_ns = t_ns
+                return "reanchored"
+        if not self._add_node(t_ns, pim, pred, extra):
+            return "reset"
+        if status == "ok":
+            self.counts["updates"] += 1
+            self.last_rig_ns = t_ns
+            if np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:
+                self.last_precise_rig_ns = t_ns
+        return status
+
+    def clone_at(self, t_ns: int) -> bool:
+        """Make a node at an odometry keyframe time (the anchor of its between factors)."""
+        if self.smoother is None or self.t_ns is None or t_ns < self.t_ns:
+            self.counts["clone_late"] += 1
+            self.clone_k = None
+            return False
+        if t_ns > self.t_ns:
+            _, pim, pred = self._new_node(t_ns)
+            if not self._add_node(t_ns, pim, pred, []):
+                return False
+        self.clone_k, self.clone_t = self.k, t_ns
+        self.kf_meas = {self.k: (np.eye(4), np.zeros((6, 6)))}
+        return True
+
+    def update_relative(self, t0_ns: int, t1_ns: int, T_b0_b1: Array, cov_b0: Array) -> str:
+        T_rel, cov = np.asarray(T_b0_b1, float), np.asarray(cov_b0, float)
+        if not (np.all(np.isfinite(T_rel)) and self._valid_cov(cov)):
+            self.counts["odom_invalid"] += 1
+            return "invalid"
+        anchors = [n for n in self.kf_meas if n in self.node_t]
+        if self.smoother is None or self.clone_k is None or self.clone_t != t0_ns or not anchors:
+            self.counts["odom_no_clone"] += 1
+            return "no_clone"
+        if t1_ns <= self.t_ns:  # type: ignore[operator]
+            self.counts["odom_late"] += 1
+            return "late"
+        if self.last_precise_rig_ns is not None and (t1_ns - self.last_precise_rig_ns) * 1e-9 < self.cfg.odom_gap_s:
+            self.counts["odom_rig_present"] += 1
+            return "rig"
+        a = max(anchors)  # the keyframe's own node while it is in the window, else the latest fused one
+        T_kf_a, _ = self.kf_meas[a]
+        T_a_1 = np.linalg.inv(T_kf_a) @ T_rel  # motion from the anchor to now
+        R_a = T_kf_a[:3, :3].T  # our covariance is in b0 axes: rotate it into the anchor's
+        cov_a = _blk(R_a) @ cov @ _blk(R_a).T
+        k, pim, pred = self._new_node(t1_ns)
+        cov_g = cov_gtsam_from_world(cov_a * self.cfg.odom_cov_inflation, T_a_1[:3, :3])
+        est = self.smoother.calculateEstimate()
+        T0 = est.atPose3(X(a))
+        r = gtsam.Pose3.Logmap(T0.between(pred.pose()).between(pose3(T_a_1)))
+        S = self.P_pose + self.smoother.marginalCovariance(X(a)) + pim.preintMeasCov()[:6, :6] + cov_g
+        extra = []
+        status = "gated"
+        if self._gate(r, S, "odom_"):
+            extra.append(gtsam.BetweenFactorPose3(X(a), X(k), pose3(T_a_1), self._robust(cov_g)))
+            status = "ok"
+        if not self._add_node(t1_ns, pim, pred, extra):
+            return "reset"
+        if status == "ok":
+            self.kf_meas[k] = (T_rel, cov)
+            self.counts["odom_updates"] += 1
+            self.last_odom_ns = t1_ns
+        return status
+
+    # -- output ---------------------------------------------------------------------------------
+    def sources(self, t_ns: int, window_s: float = 0.1) -> list[str]:
+        out = ["imu"]
+        for name, t in (("rig", self.last_rig_ns), ("odometry", self.last_odom_ns)):
+            if t is not None and (t_ns - t) * 1e-9 <= window_s:
+                out.append(name)
+        return out
+
+    def estimate(self, t_ns: int) -> PoseEstimate:
+        """The smoothed pose at the latest node, predicted with the buffered IMU to ``t_ns``."""
+        if self.smoother is None or self.nav is None or self.t_ns is None:
+            return PoseEstimate(t_ns, "fused", False, mode="uninitialised")
+        nav, P = self.nav, self.P_pose
+        if t_ns > self.t_ns:
+            pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias)
+            t, last = self.t_ns, self.last_imu
+            for ts, g, a in self.imu:
+                if ts > t_ns:
+                    break
+                if ts > t:
+                    pim.integrateMeasurement(a, g, (ts - t) * 1e-9)
+                    t, last = ts, (g, a)
+            if t_ns > t and last is not None:
+                pim.integrateMeasurement(last[1], last[0], (t_ns - t) * 1e-9)
+            nav = pim.predict(nav, self.bias)
+            P = P + pim.preintMeasCov()[:6, :6]
+        T = T_of(nav.pose())
+        cov = cov_world_from_gtsam(P, T[:3, :3])
+        ba, bg = self.bias.accelerometer(), self.bias.gyroscope()
+        return PoseEstimate(t_ns, "fused", True, T, cov, "graph",
+                            {"sources": self.sources(t_ns), "velocity": np.asarray(nav.velocity()).tolist(),
+                             "velocity_cov": np.asarray(self.P_vel).tolist(),
+                             "accel_bias": np.asarray(ba).tolist(), "gyro_bias": np.asarray(bg).tolist()})
