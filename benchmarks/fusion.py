@@ -1,10 +1,14 @@
-"""Benchmark: the EKF (IMU + rig poses) against the rig alone, and the consistency of both.
+"""Benchmark: the fusion back ends (EKF, graph) against the rig alone, odometry alone and rig-with-hold.
 
-Per scenario: position and attitude RMSE of rig and fused poses, fused velocity RMSE, NEES of the
-rotation and position parts (3 dof each; 3 is consistent), and the mean rig error (bias), for each
-rig covariance inflation factor given. JSON out.
+Per scenario and back end: fused position / attitude / velocity RMSE, NEES (rotation and position,
+3 dof each), availability, the largest fused error during outages (frames whose rig pose is lost
+or imprecise: position sigma > 5 mm, i.e. one-camera PnP; and the scenario's blind windows), and
+the time per fusion update (one camera frame: rig update + estimate). Plus the graph's time per
+frame at the start and end of a 10-minute synthetic run (IMU + rig poses, no rendering) to show
+it is flat. JSON out.
 
-    python -m benchmarks.fusion [--scenarios cruise,hover] [--inflation 1,10] [--duration S]
+    python -m benchmarks.fusion [--scenarios hover,cruise,landing,occlusion,fov_exit] [--backends ekf,graph]
+                                [--long-s 600]
 """
 
 from __future__ import annotations
@@ -12,62 +16,121 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 import numpy as np
 
-import uavtrack.pipeline as pipeline
 from benchmarks.rig_tracking import ensure_log
+from sim.scenarios import load_scenario
 from uavtrack.adapters.recording import load_truth
-from uavtrack.core.metrics import pose_errors, summary
-from uavtrack.frames import so3_log
-from uavtrack.fusion import EkfConfig, PoseEkf
+from uavtrack.core.metrics import nees, pose_errors, summary
+from uavtrack.pipeline import run_log
+
+PRECISE_SIGMA = 0.005
 
 
-def nees(ests, truth) -> tuple[float, float]:
-    rot, pos = [], []
-    for e in ests:
-        T = truth.T_world_body[truth.index_at(e.t_ns)]
-        dth = so3_log(T[:3, :3] @ e.T_world_body[:3, :3].T)
-        dp = T[:3, 3] - e.T_world_body[:3, 3]
-        rot.append(dth @ np.linalg.solve(e.cov[:3, :3], dth))
-        pos.append(dp @ np.linalg.solve(e.cov[3:, 3:], dp))
-    return float(np.mean(rot)), float(np.mean(pos))
+def _rmse_pos(T, Tt) -> float:
+    return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - Tt[:, :3, 3]) ** 2, axis=1)))) if len(T) else float("nan")
 
 
-def evaluate(log, inflation: float) -> dict:
+def evaluate(name: str, log, backend: str) -> dict:
     truth = load_truth(log)
-    original = pipeline.PoseEkf
-    pipeline.PoseEkf = lambda: PoseEkf(EkfConfig(rig_cov_inflation=inflation))  # type: ignore[assignment]
-    try:
-        res = pipeline.run_log(log, fusion=True)
-    finally:
-        pipeline.PoseEkf = original
-    out = {"rig_cov_inflation": inflation, "counts": res.counts.get("fusion", {})}
-    for name, ests in (("rig", res.rig_estimates), ("fused", res.fused_estimates)):
-        v = [e for e in ests if e.valid][30:]  # after the first second (filter start-up)
-        Tt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in v])
-        E = pose_errors(np.array([e.T_world_body for e in v]), Tt)
-        r, p = nees(v, truth)
-        out[name] = {**summary(E), "nees_rot": r, "nees_pos": p, "mean_rpy_deg": E["rpy"].mean(0).tolist(),
-                     "mean_pos_m": E["pos"].mean(0).tolist()}
-        if name == "fused":
-            vel = np.array([e.diag["velocity"] for e in v])
-            vt = np.array([truth.velocity[truth.index_at(e.t_ns)] for e in v])
-            out[name]["vel_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((vel - vt) ** 2, axis=1))))
+    sc = load_scenario(name)
+    res = run_log(log, fusion=backend)
+    skip = 30  # the first second (filter start-up)
+    rig = res.rig_estimates[skip:]
+    fused = res.fused_estimates[skip:]
+    Tt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in fused])
+    Tf = np.array([e.T_world_body for e in fused])
+    E = pose_errors(Tf, Tt)
+    out: dict = {"scenario": name, "backend": backend, "frames": len(fused), "counts": res.counts.get("fusion", {})}
+    out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
+    out["fused"] = summary(E)
+    cov = np.array([e.cov for e in fused])
+    nr, npos = nees(Tf, Tt, cov)
+    out["fused"]["nees_rot"], out["fused"]["nees_pos"] = float(np.nanmean(nr)), float(np.nanmean(npos))
+    vel = np.array([e.diag["velocity"] for e in fused])
+    vt = np.array([truth.velocity[truth.index_at(e.t_ns)] for e in fused])
+    out["fused"]["vel_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((vel - vt) ** 2, axis=1))))
+    # rig alone (valid frames) and rig with hold (last valid pose held through losses)
+    rv = [e for e in rig if e.valid]
+    out["rig_only_rmse_m"] = _rmse_pos(np.array([e.T_world_body for e in rv]),
+                                       np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in rv]))
+    held, last = [], None
+    for e in rig:
+        if e.valid:
+            last = e.T_world_body
+        held.append(last if last is not None else np.full((4, 4), np.nan))
+    Th = np.array(held)
+    Trt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in rig])
+    ok = np.isfinite(Th[:, 0, 3])
+    out["rig_hold_rmse_m"] = _rmse_pos(Th[ok], Trt[ok])
+    od = [e for e in res.odometry_estimates if e.valid][skip:]
+    out["odometry_rmse_m"] = _rmse_pos(np.array([e.T_world_body for e in od]),
+                                       np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in od]))
+    # outages
+    err = np.linalg.norm(E["pos"], axis=1)
+    imprecise = np.array([(not r.valid) or np.sqrt(np.max(np.diag(r.cov)[3:])) > PRECISE_SIGMA for r in rig])
+    blind = np.array([any(ev.type == "blind" and ev.t0 <= e.t_ns * 1e-9 <= ev.t1 for ev in sc.events) for e in fused])
+    out["outage"] = {
+        "rig_imprecise_frames": int(imprecise.sum()),
+        "fused_max_err_rig_imprecise_m": float(err[imprecise].max()) if imprecise.any() else None,
+        "rig_max_err_rig_imprecise_m": float(np.max(np.linalg.norm(
+            np.array([r.T_world_body[:3, 3] for r, m in zip(rig, imprecise) if m and r.valid]) -
+            np.array([truth.T_world_body[truth.index_at(r.t_ns)][:3, 3] for r, m in zip(rig, imprecise) if m and r.valid]),
+            axis=1))) if any(m and r.valid for r, m in zip(rig, imprecise)) else None,
+        "blind_frames": int(blind.sum()),
+        "fused_max_err_blind_m": float(err[blind].max()) if blind.any() else None,
+    }
+    ms = np.array(res.fusion_ms) if res.fusion_ms else np.array([np.nan])
+    out["update_ms"] = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99))}
     return out
+
+
+def long_run(seconds: float, backend: str) -> dict:
+    """Per-update time over a long synthetic run (first and last minute), one core."""
+    sys.path.insert(0, "tests")
+    from test_graph import synthetic  # the same generator the tests use
+
+    from uavtrack.adapters.gtsam_backend import PoseGraph
+    from uavtrack.fusion import PoseEkf
+
+    imu, meas, cov = synthetic(seconds, np.random.default_rng(1))
+    fu = PoseGraph() if backend == "graph" else PoseEkf()
+    times, j = [], 0
+    for t, T, _ in meas:
+        while j < len(imu) and imu[j][0] <= t:
+            fu.add_imu(*imu[j])
+            j += 1
+        t0 = time.perf_counter()
+        fu.update_pose(t, T, cov)
+        fu.estimate(t)
+        times.append((time.perf_counter() - t0) * 1e3)
+    a, b = np.array(times[30:1830]), np.array(times[-1800:])
+    return {"backend": backend, "seconds": seconds, "updates": len(times),
+            "first_minute_ms": {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))},
+            "last_minute_ms": {"median": float(np.median(b)), "p99": float(np.percentile(b, 99))}}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenarios", default="cruise,hover")
-    ap.add_argument("--inflation", default="1,10")
-    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--scenarios", default="hover,cruise,landing,occlusion,fov_exit")
+    ap.add_argument("--backends", default="ekf,graph")
+    ap.add_argument("--long-s", type=float, default=600.0)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
-    results = []
+    import cv2
+
+    cv2.setNumThreads(1)
+    results: dict = {"scenarios": [], "long": []}
     for name in args.scenarios.split(","):
-        log = ensure_log(name, args.duration, args.seed)
-        results.append({"scenario": name, "runs": [evaluate(log, float(k)) for k in args.inflation.split(",")]})
+        log = ensure_log(name, None, args.seed)
+        for b in args.backends.split(","):
+            results["scenarios"].append(evaluate(name, log, b))
+            print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
+    if args.long_s > 0:
+        for b in args.backends.split(","):
+            results["long"].append(long_run(args.long_s, b))
     print(json.dumps(results, indent=1))
     return 0
 

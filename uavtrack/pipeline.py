@@ -42,6 +42,7 @@ class RunResult:
     motions: list[RelativeMotion] = field(default_factory=list)
     fused_estimates: list[PoseEstimate] = field(default_factory=list)
     decode_ms: list[float] = field(default_factory=list)
+    fusion_ms: list[float] = field(default_factory=list)  # per frame set: rig update + estimate
     report: ReadReport = field(default_factory=ReadReport)
     counts: dict = field(default_factory=dict)
 
@@ -178,6 +179,8 @@ def _collect(res: RunResult, out: PipelineOutput) -> None:
         res.rig_estimates.append(out.rig)
     if out.fused is not None:
         res.fused_estimates.append(out.fused)
+        if "fusion_ms" in out.timing:
+            res.fusion_ms.append(out.timing["fusion_ms"])
     if out.odometry is not None:
         res.odometry_estimates.append(out.odometry)
     if out.motion is not None:

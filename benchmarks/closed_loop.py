@@ -1,0 +1,97 @@
+"""Benchmark: the closed loop (``uavtrack fly``) against the issue's figures. JSON out.
+
+- landings from ``--starts`` seeded start positions over the volume: touchdown error (p95, max),
+  vertical speed at touchdown, ground contact before the final descent;
+- one external camera blinded for the whole descent;
+- all external cameras blind for 3 s during the descent (hold on odometry + IMU, resume, land);
+- link loss (the companion stops sending at 8 s): the autopilot's failsafe holds, then lands;
+- height control: a 1 m step (1.0 -> 2.0 m), settling time to 2 %, overshoot, steady-state error;
+- real time (``--realtime``): latency from image to setpoint leaving the socket, setpoint rate.
+
+    python -m benchmarks.closed_loop [--starts 10] [--seed 1] [--no-realtime]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from sim.fly import fly
+from sim.scenarios import load_scenario
+from uavtrack.rig import DEFAULT_RIG, load_rig
+
+
+def _land(rig, sc, seed, out, **kw) -> dict:
+    r = fly(sc, rig, seed, out, progress=False, **kw)
+    td = r.touchdown or {}
+    return {"start": kw.get("start"), "final_state": r.final_state, "touchdown": td, "early_contact": r.early_contact,
+            "sim_s": r.sim_s, "wall_s": r.wall_s,
+            "events": [(round(t, 2), k, x) for t, k, x in r.events if "vision" not in x][:40],
+            "latency_ms": {"p50": float(np.percentile(r.latency_ms, 50)), "p99": float(np.percentile(r.latency_ms, 99))}
+            if r.latency_ms else None,
+            "setpoint_rate_min_hz": float(1 / max(r.setpoint_gaps_s)) if r.setpoint_gaps_s else None,
+            "height_log": r.height_log}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--starts", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-realtime", action="store_true")
+    args = ap.parse_args(argv)
+    rig = load_rig(DEFAULT_RIG)
+    sc = load_scenario("landing", duration=45.0)
+    rng = np.random.default_rng(args.seed)
+    tmp = Path(tempfile.mkdtemp(prefix="uavtrack_cl_"))
+    res: dict = {"landings": []}
+    for i in range(args.starts):
+        start = (float(rng.uniform(-2.0, 2.0)), float(rng.uniform(-2.0, 2.0)), float(rng.uniform(0.8, 2.2)))
+        r = _land(rig, sc, args.seed + i, tmp / f"land{i}.mcap", start=start)
+        r.pop("height_log")
+        res["landings"].append(r)
+        print(json.dumps({k: r[k] for k in ("start", "final_state", "touchdown", "early_contact")}), file=sys.stderr)
+    td = [r["touchdown"] for r in res["landings"] if r["touchdown"]]
+    err = np.array([t["xy_error_m"] for t in td])
+    vz = np.array([abs(t["vz_m_s"]) for t in td])
+    res["landing_summary"] = {
+        "landed": len(td), "of": args.starts,
+        "done": sum(r["final_state"] == "done" for r in res["landings"]),
+        "xy_error_p95_m": float(np.percentile(err, 95)) if len(err) else None,
+        "xy_error_max_m": float(err.max()) if len(err) else None,
+        "vz_max_m_s": float(vz.max()) if len(vz) else None,
+        "early_contacts": sum(r["early_contact"] for r in res["landings"])}
+    # descent under stress, from the landing scenario's start
+    r = _land(rig, sc, args.seed, tmp / "blind1.mcap", blind=[("ext2", 8.0, 45.0)])
+    r.pop("height_log")
+    res["one_camera_blind_descent"] = r
+    r = _land(rig, sc, args.seed, tmp / "outage.mcap", blind=[("all", 8.0, 11.0)])
+    r.pop("height_log")
+    res["all_blind_3s_descent"] = r
+    r = _land(rig, sc, args.seed, tmp / "link.mcap", kill_bridge_at=8.0, duration=25.0)
+    r.pop("height_log")
+    res["link_loss"] = r
+    # height step
+    r = fly(load_scenario("hover", duration=14.0), rig, args.seed, tmp / "height.mcap", mission="height",
+            start=(0.0, 0.0, 1.0), height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False)
+    h = np.array(r.height_log)
+    after = h[h[:, 0] >= 6.0]
+    z = after[:, 1]
+    outside = after[np.abs(z - 2.0) > 0.02, 0]
+    res["height_step"] = {"from_m": 1.0, "to_m": 2.0, "overshoot_pct": float(100 * max(z.max() - 2.0, 0) / 1.0),
+                          "settle_2pct_s": float((outside.max() if len(outside) else 6.0) - 6.0),
+                          "steady_state_error_m": float(abs(np.mean(z[-30:]) - 2.0))}
+    if not args.no_realtime:
+        r = _land(rig, sc, args.seed, tmp / "realtime.mcap", realtime=True, duration=20.0)
+        r.pop("height_log")
+        res["realtime"] = r
+    print(json.dumps(res, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
