@@ -21,7 +21,7 @@ def test_fused_beats_or_matches_the_rig_and_gives_velocity(cruise_log):
         Tt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in ests])
         return summary(pose_errors(np.array([e.T_world_body for e in ests]), Tt))
 
-    s_rig, s_fused = rmse(rig), rmse(fused)
+    s_rig, s_fused = rmse(rig[30:]), rmse(fused[30:])  # after the first second (start-up), as the benchmark
     assert s_fused["pos_rmse_m"] <= 1.05 * s_rig["pos_rmse_m"]
     assert max(s_fused["roll_rmse_deg"], s_fused["pitch_rmse_deg"], s_fused["yaw_rmse_deg"]) < 0.3
     vel = np.array([e.diag["velocity"] for e in fused[30:]])

@@ -11,9 +11,9 @@ from hypothesis import given, strategies as st
 
 from sim.imu import ImuModel
 from sim.scenarios import load_scenario
-from uavtrack.adapters.gtsam_backend import PoseGraph, cov_gtsam_from_world, cov_world_from_gtsam
+from uavtrack.adapters.gtsam_backend import GraphConfig, PoseGraph, cov_gtsam_from_world, cov_world_from_gtsam
 from uavtrack.frames import R_from_rpy, make_T, so3_exp, so3_log
-from uavtrack.fusion import PoseEkf
+from uavtrack.fusion import EkfConfig, PoseEkf
 from uavtrack.pipeline import run_log
 
 
@@ -72,7 +72,10 @@ def nees(res):
 def both():
     rng = np.random.default_rng(21)
     imu, meas, cov = synthetic(20.0, rng)
-    return run_backend(PoseEkf(), imu, meas, cov)[60:], run_backend(PoseGraph(), imu, meas, cov)[60:], meas
+    # white synthetic noise: no inflation (the defaults model the rendered rig's correlated errors)
+    return (run_backend(PoseEkf(EkfConfig(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)), imu, meas, cov)[60:],
+            run_backend(PoseGraph(GraphConfig(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)), imu, meas, cov)[60:],
+            meas)
 
 
 def test_backends_agree_within_their_covariances(both) -> None:

@@ -51,12 +51,24 @@ class EkfConfig:
     # Rig errors are correlated over many frames (the background under each marker changes
     # slowly), so a filter that treats them as white averages them too optimistically. Inflating
     # their covariance by the effective correlation length (in frames) restores consistency.
-    rig_cov_inflation: float = 1.0
+    # Defaults chosen on hover / cruise / landing (benchmarks/fusion.py, docs in README): the rig's
+    # attitude errors stay correlated for seconds (a marker's background and blur change slowly),
+    # its position errors for a few frames; these factors make the fused NEES ~3 per part.
+    rig_cov_inflation: float = 5.0
+    rig_cov_inflation_rot: float | None = 100.0  # the rotation block's own factor (None: as the position's)
     # successive keyframe->frame motions share their keyframe's tracks; inflation for that correlation
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1  # fuse the odometry when the last precise rig update is older than this
     precise_rig_sigma: float = 0.005  # [m] a rig pose this precise (multi-view) makes the odometry redundant
     reanchor_after: int = 15  # consecutive gated precise rig poses before the pose restarts on the rig
+
+
+def inflate(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
+    """Scale a [dtheta, dp] covariance: rotation block by ``k_rot`` (default ``k_pos``), position by
+    ``k_pos``, cross terms by their geometric mean (the correlation is kept)."""
+    kr = k_pos if k_rot is None else k_rot
+    d = np.sqrt(np.r_[[kr] * 3, [k_pos] * 3])
+    return np.asarray(cov) * np.outer(d, d)
 
 
 class PoseEkf:
@@ -137,7 +149,7 @@ class PoseEkf:
         r, H15 = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
         H = np.zeros((6, DIM_AUG))
         H[:, :15] = H15
-        res = self._update(r, H, cov * self.cfg.rig_cov_inflation, "")
+        res = self._update(r, H, inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot), "")
         precise = np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma
         if res == "gated" and precise:
             self.gated_streak += 1

@@ -15,17 +15,18 @@ the next message and finishes the output with everything processed so far.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
 from uavtrack import __version__
 from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint
-from uavtrack.adapters.mcaplog import (McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
+from uavtrack.adapters.mcaplog import (LogMessage, McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
                                        read_metadata)
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.recording import image_from_message
@@ -133,7 +134,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.metadata("uavtrack", {"kind": "replay", "version": __version__, "fusion": o.fusion,
                                      "input": inp.name, "phases": meta.get("phases", ""),
                                      "scenario": meta.get("scenario", ""), "rig": rig.name})
-        for m in read_messages(inp, None, res.read):
+        for m, img, dec_ms in _prefetch(inp, res.read, rig.onboard.name, stop):
             if stop is not None and stop.is_set():
                 res.interrupted = True
                 break
@@ -159,9 +160,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             im = image_from_message(m)
             if im is None:
                 continue
-            t0 = time.perf_counter()
-            img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
-            decode_ms[im.camera] = (time.perf_counter() - t0) * 1e3
+            decode_ms[im.camera] = dec_ms
             if img is None:
                 res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
             out_ = pipe.on_image(im.camera, im.t_ns, img)
@@ -191,6 +190,50 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         if sink is not None:
             sink.close()
     return res
+
+
+def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Event | None,
+              depth: int = 48) -> "Iterator[tuple[LogMessage, np.ndarray | None, float]]":
+    """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
+    messages ahead of the pipeline; yields (message, decoded image or None, decode ms)."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    quit_ = threading.Event()
+
+    def work() -> None:
+        try:
+            for m in read_messages(path, None, report):
+                if quit_.is_set():
+                    break
+                img, ms = None, 0.0
+                im = image_from_message(m)
+                if im is not None:
+                    t0 = time.perf_counter()
+                    img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
+                    ms = (time.perf_counter() - t0) * 1e3
+                while not quit_.is_set():
+                    try:
+                        q.put((m, img, ms), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            q.put(e)
+        q.put(done)
+
+    th = threading.Thread(target=work, name="uavtrack-prefetch", daemon=True)
+    th.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                break
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        quit_.set()
+        th.join(2)
 
 
 def _emit(out, run: RunLogWriter, comp: Companion, ctl: PbvsController, o: ReplayOptions, res: ReplayResult,

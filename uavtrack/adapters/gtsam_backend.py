@@ -35,7 +35,7 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T, so3_log
-from uavtrack.fusion import CHI2_6_999
+from uavtrack.fusion import CHI2_6_999, inflate
 from uavtrack.model import PoseEstimate
 
 Array = NDArray[np.float64]
@@ -79,7 +79,8 @@ class GraphConfig:
     init_gyro_bias_sigma: float = 0.01
     huber_k: float = 1.345
     gate_chi2: float = CHI2_6_999
-    rig_cov_inflation: float = 1.0
+    rig_cov_inflation: float = 5.0  # as EkfConfig (see there)
+    rig_cov_inflation_rot: float | None = 100.0
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1
     precise_rig_sigma: float = 0.005
@@ -273,7 +274,7 @@ class PoseGraph:
             self.counts["late"] += 1
             return "late"
         k, pim, pred = self._new_node(t_ns)
-        cov_g = cov_gtsam_from_world(cov * self.cfg.rig_cov_inflation, T[:3, :3])
+        cov_g = cov_gtsam_from_world(inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot), T[:3, :3])
         # innovation in the predicted pose's tangent
         r = gtsam.Pose3.Logmap(pred.pose().between(pose3(T)))
         S = self.P_pose + pim.preintMeasCov()[:6, :6] + cov_g

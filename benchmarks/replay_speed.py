@@ -1,0 +1,66 @@
+"""Benchmark: replay speed (``--rate max``, full pipeline, decoding included), peak RSS against log
+length, and the report's time on the output. Each replay runs in its own process so its peak RSS
+is its own. JSON out.
+
+    python -m benchmarks.replay_speed [--durations 60,600] [--backends ekf,graph] [--scenario landing]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchmarks.rig_tracking import OUT, ensure_log
+
+CHILD = r"""
+import json, resource, sys, time
+from uavtrack.replay import ReplayOptions, replay
+t0 = time.perf_counter()
+r = replay(sys.argv[1], sys.argv[2], ReplayOptions(fusion=sys.argv[3], progress=False))
+print(json.dumps({"frame_sets": r.frame_sets, "log_s": r.log_s, "wall_s": r.wall_s, "speed_x": r.speed,
+                  "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+CHILD_REPORT = r"""
+import json, resource, sys, time
+from uavtrack.report import compute, load_run, table
+t0 = time.perf_counter()
+m = compute(load_run(sys.argv[1]))
+table(m)
+print(json.dumps({"report_s": time.perf_counter() - t0,
+                  "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--durations", default="60,600")
+    ap.add_argument("--backends", default="ekf,graph")
+    ap.add_argument("--scenario", default="cruise")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    results = []
+    for d in [float(x) for x in args.durations.split(",")]:
+        name = args.scenario  # cruise (Lissajous) runs for any length
+        log = ensure_log(name, d, args.seed)
+        for b in args.backends.split(","):
+            out = OUT / f"replay_{name}_{d:g}_{b}.mcap"
+            t0 = time.perf_counter()
+            p = subprocess.run([sys.executable, "-c", CHILD, str(log), str(out), b], capture_output=True, text=True)
+            if p.returncode != 0:
+                raise SystemExit(p.stderr[-2000:])
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            q = subprocess.run([sys.executable, "-c", CHILD_REPORT, str(out)], capture_output=True, text=True)
+            rep = json.loads(q.stdout.strip().splitlines()[-1]) if q.returncode == 0 else {"error": q.stderr[-500:]}
+            results.append({"scenario": name, "duration_s": d, "backend": b, **r, "report": rep,
+                            "process_wall_s": time.perf_counter() - t0, "log_mib": Path(log).stat().st_size / 2**20})
+            print(json.dumps(results[-1]), file=sys.stderr)
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
