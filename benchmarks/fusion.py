@@ -97,17 +97,25 @@ def long_run(seconds: float, backend: str) -> dict:
 
     imu, meas, cov = synthetic(seconds, np.random.default_rng(1))
     fu = PoseGraph() if backend == "graph" else PoseEkf()
-    times, j = [], 0
+    times, prop, upd, j = [], [], [], 0
     for t, T, _ in meas:
         while j < len(imu) and imu[j][0] <= t:
             fu.add_imu(*imu[j])
             j += 1
         t0 = time.perf_counter()
+        if backend == "ekf" and fu.x is not None:
+            fu._propagate_to(t)  # the IMU steps since the last frame, timed apart from the update
+        t1 = time.perf_counter()
         fu.update_pose(t, T, cov)
+        t2 = time.perf_counter()
         fu.estimate(t)
         times.append((time.perf_counter() - t0) * 1e3)
+        prop.append((t1 - t0) * 1e3)
+        upd.append((t2 - t1) * 1e3)
     a, b = np.array(times[30:1830]), np.array(times[-1800:])
     return {"backend": backend, "seconds": seconds, "updates": len(times),
+            "measurement_update_ms": {"median": float(np.median(upd)), "p99": float(np.percentile(upd, 99))},
+            "imu_propagation_per_frame_ms": {"median": float(np.median(prop))} if backend == "ekf" else None,
             "first_minute_ms": {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))},
             "last_minute_ms": {"median": float(np.median(b)), "p99": float(np.percentile(b, 99))}}
 
@@ -123,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cv2.setNumThreads(1)
     results: dict = {"scenarios": [], "long": []}
-    for name in args.scenarios.split(","):
+    for name in [s for s in args.scenarios.split(",") if s]:
         log = ensure_log(name, None, args.seed)
         for b in args.backends.split(","):
             results["scenarios"].append(evaluate(name, log, b))

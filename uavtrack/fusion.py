@@ -79,6 +79,7 @@ class PoseEkf:
         self.cfg = config or EkfConfig()
         self.kf = KalmanFilter(dim_x=DIM_AUG, dim_z=6)
         self.kf.P = np.zeros((DIM_AUG, DIM_AUG))
+        self._F, self._Q = np.eye(DIM_AUG), np.zeros((DIM_AUG, DIM_AUG))
         self.clone: tuple[int, Array, Array] | None = None  # (t_ns, R_world_body, p_world) at the keyframe
         self.last_rig_ns: int | None = None
         self.last_odom_ns: int | None = None
@@ -122,7 +123,7 @@ class PoseEkf:
     def _step(self, gyro: Array, accel: Array, dt: float) -> None:
         assert self.x is not None
         F15, Q15 = eskf.transition(self.x, accel, dt, self.cfg.imu_noise)
-        F, Q = np.eye(DIM_AUG), np.zeros((DIM_AUG, DIM_AUG))
+        F, Q = self._F, self._Q  # the clone block stays identity / zero
         F[:15, :15], Q[:15, :15] = F15, Q15
         self.x = eskf.propagate(self.x, gyro, accel, dt)
         self.kf.x = np.zeros((DIM_AUG, 1))

@@ -59,15 +59,14 @@ def transition(x: Nominal, accel: Array, dt: float, noise: ImuNoise) -> tuple[Ar
     """Error-state transition F (15, 15) and process noise Q (15, 15) for one IMU step (Sola eq. 269-271,
     global attitude error)."""
     F = np.eye(DIM)
-    F[P_, V_] = np.eye(3) * dt
+    F[0, 3] = F[1, 4] = F[2, 5] = dt
     F[V_, TH_] = -skew(x.R @ (accel - x.b_a)) * dt
     F[V_, BA_] = -x.R * dt
     F[TH_, BG_] = -x.R * dt
+    q = np.repeat([noise.accel**2, noise.gyro**2, noise.accel_walk**2, noise.gyro_walk**2], 3) * dt
     Q = np.zeros((DIM, DIM))
-    Q[V_, V_] = np.eye(3) * noise.accel**2 * dt
-    Q[TH_, TH_] = np.eye(3) * noise.gyro**2 * dt
-    Q[BA_, BA_] = np.eye(3) * noise.accel_walk**2 * dt
-    Q[BG_, BG_] = np.eye(3) * noise.gyro_walk**2 * dt
+    idx = np.arange(3, 15)
+    Q[idx, idx] = q
     return F, Q
 
 
