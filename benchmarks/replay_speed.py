@@ -16,22 +16,23 @@ from pathlib import Path
 
 from benchmarks.rig_tracking import OUT, ensure_log
 
-CHILD = r"""
-import json, resource, sys, time
+# peak RSS from /proc (VmHWM starts afresh at exec; ru_maxrss would carry the parent's high-water mark)
+HWM = "def hwm():\n    return int([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]) / 1024\n"
+CHILD = HWM + r"""
+import json, sys, time
 from uavtrack.replay import ReplayOptions, replay
 t0 = time.perf_counter()
 r = replay(sys.argv[1], sys.argv[2], ReplayOptions(fusion=sys.argv[3], progress=False))
 print(json.dumps({"frame_sets": r.frame_sets, "log_s": r.log_s, "wall_s": r.wall_s, "speed_x": r.speed,
-                  "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "peak_rss_mib": hwm()}))
 """
-CHILD_REPORT = r"""
-import json, resource, sys, time
+CHILD_REPORT = HWM + r"""
+import json, sys, time
 from uavtrack.report import compute, load_run, table
 t0 = time.perf_counter()
 m = compute(load_run(sys.argv[1]))
 table(m)
-print(json.dumps({"report_s": time.perf_counter() - t0,
-                  "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print(json.dumps({"report_s": time.perf_counter() - t0, "peak_rss_mib": hwm()}))
 """
 
 

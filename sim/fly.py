@@ -6,7 +6,7 @@ vehicle state; each camera renders at its frame times (rounded to the tick) from
 pose; the pipeline gets the camera's raw frame (the log stores it as JPEG, as a recording does);
 every external frame set gives a fused estimate, the companion turns it into a setpoint and sends
 it over UDP on loopback. Deterministic for a seed. ``realtime=True`` runs the autopilot in its own
-thread on the wall clock and the loop paced to it, and measures the latency from image capture to
+process on the wall clock and the loop paced to it, and measures the latency from image capture to
 the setpoint leaving the socket.
 
 The output log has the recording's topics (images, calibration, /tf, truth, /imu) plus the run
@@ -17,8 +17,8 @@ topics of ``uavtrack.outlog`` (estimates, commands, timing, events, MAVLink in a
 from __future__ import annotations
 
 import argparse
-import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from sim.autopilot import MockAutopilot
+from sim.autopilot import MockAutopilot, ProcessAutopilot
 from sim.imu import ImuModel
 from sim.record import IMU_SCHEMA, JPEG_SAMPLING, MARKERS_SCHEMA, STATE_SCHEMA, _write_static_tf, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
@@ -101,7 +101,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     pipe = Pipeline(rig, fusion=fusion)
     writer = McapLogWriter(out)
     run = RunLogWriter(writer)
-    bridge.ep.tap = lambda d, data, msgs: run.mavlink(_t_ns(), d, data, msgs)
+    mav_pending: deque = deque()  # traffic to log; the streaming thread may add to it (the writer is ours)
+    bridge.ep.tap = lambda d, data, msgs: mav_pending.append((_t_ns(), d, data, msgs))
 
     def _t_ns() -> int:
         return int(now_s() * 1e9) if realtime else clock_ns[0]
@@ -116,13 +117,10 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     prev_on_ground = ap.state.on_ground
     airborne_once = not prev_on_ground
     last_v = np.zeros(3)
-    last_sp_t: float | None = None
     steps = list(height_steps or [(0.0, float(p0[2]) + 1.0)])
-    stop = threading.Event()
-    ap_thread = None
-    if realtime:
-        ap_thread = threading.Thread(target=ap.serve, args=(stop,), kwargs={"rate_hz": 1000.0}, daemon=True)
-        ap_thread.start()
+    if realtime:  # the autopilot in its own process, as a SITL is: it does not compete for our GIL
+        ap = ProcessAutopilot(ap)  # type: ignore[assignment]
+        bridge.start_stream(0.04)
     try:
         writer.attach("rig.toml", rig.text.encode(), "application/toml")
         writer.attach("scenario.toml", scenario.text.encode(), "application/toml")
@@ -139,7 +137,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         next_imu = 0
         next_tf = 0
         while True:
-            if realtime:  # the autopilot thread owns the dynamics; stamp with the state's own time
+            if realtime:  # the autopilot process owns the dynamics; stamp with the state's own time
                 t_ap, st = ap.snapshot
                 t_ns = int(round((t_ap - ap.t0) * 1e9))
                 if t_ns <= last_t:
@@ -162,7 +160,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 next_tf += 1_000_000_000
                 bar.update(1)
                 _write_static_tf(writer, rig, t_ns)
-            # IMU and truth at 200 Hz from every dynamics step (the autopilot may run in its own thread)
+            # IMU and truth at 200 Hz from every dynamics step (the autopilot may run in its own process)
             while ap.history:
                 t_h, st_h = ap.history.popleft()
                 th_ns = int(round((t_h - ap.t0) * 1e9))
@@ -230,10 +228,6 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                         cmd = comp.step(now_s(), est)
                         if realtime:
                             res.latency_ms.append((time.perf_counter() - t_cap) * 1e3)
-                        now = now_s()
-                        if last_sp_t is not None:
-                            res.setpoint_gaps_s.append(now - last_sp_t)
-                        last_sp_t = now
                         run.command(cmd)
                     elif not any(e[1] == "link" for e in res.events):
                         res.events.append((t_s, "link", "bridge killed"))
@@ -261,6 +255,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                         t_ns, "uavtrack.MarkerTruth", MARKERS_SCHEMA)
                 if not onboard and ci == 0:
                     writer.write_proto("/tf", fg.frame_transform(t_ns, "world", "body", T_true), t_ns)
+            while mav_pending:
+                run.mavlink(*mav_pending.popleft())
             for t_ev, kind, text in ((e.t, e.kind, e.text) for e in ap.events[ap_events_seen:]):
                 res.events.append((t_ev - ap.t0, "autopilot", text))
                 run.event(t_ns, "autopilot:" + kind, text)
@@ -274,6 +270,10 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 break
             k += 1
         bar.close()
+        while mav_pending:
+            run.mavlink(*mav_pending.popleft())
+        sent = np.array(bridge.setpoint_sent_at)
+        res.setpoint_gaps_s = np.diff(sent[sent >= START_AT_NS * 1e-9]).tolist() if len(sent) > 2 else []
         res.sim_s = t_ns * 1e-9
         res.final_state = ctl.state
         writer.metadata("uavtrack.flight", {"touchdown": repr(res.touchdown), "final_state": ctl.state,
@@ -283,9 +283,6 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         writer.abort()
         raise
     finally:
-        stop.set()
-        if ap_thread is not None:
-            ap_thread.join(2)
         bridge.close()
         ap.close()
     res.wall_s = time.perf_counter() - wall0
@@ -309,7 +306,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="blind an external camera (or 'all') from T0 to T1 s (repeatable)")
     p.add_argument("--kill-bridge-at", type=float, default=None, help="stop the companion's MAVLink at T s")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
-    p.add_argument("--realtime", action="store_true", help="run on the wall clock (autopilot in its own thread)")
+    p.add_argument("--realtime", action="store_true", help="run on the wall clock (the autopilot in its own process)")
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
     p.set_defaults(func=run_fly)
 

@@ -14,6 +14,7 @@ Time: :meth:`MavlinkBridge.tick` takes ``now`` in seconds (simulated or wall clo
 
 from __future__ import annotations
 
+import threading
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +89,9 @@ class MavlinkBridge:
         self.last_setpoint_t = -1e9
         self.last_vision_t = -1e9
         self.sent_log: list[tuple[float, str]] = []
+        self.setpoint_sent_at: list[float] = []  # clock time of every velocity setpoint sent
+        self._last_sp_msg: Any = None
+        self._stream_stop: threading.Event | None = None
         self.last_answer: dict[int, float] = {}
 
     # -- inbound ---------------------------------------------------------------------------------
@@ -186,10 +190,13 @@ class MavlinkBridge:
         if not np.all(np.isfinite(v)) or not np.isfinite(yaw_rate_world):
             self.counts["setpoint_nan_refused"] += 1
             return False
-        self.ep.send(self.ep.mav.set_position_target_local_ned_encode(
+        msg = self.ep.mav.set_position_target_local_ned_encode(
             int(self.now * 1e3) & 0xFFFFFFFF, self.target[0], self.target[1], mav.MAV_FRAME_LOCAL_NED, 0x5C7,
-            0.0, 0.0, 0.0, float(v[0]), float(v[1]), float(v[2]), 0.0, 0.0, 0.0, 0.0, float(-yaw_rate_world)))
+            0.0, 0.0, 0.0, float(v[0]), float(v[1]), float(v[2]), 0.0, 0.0, 0.0, 0.0, float(-yaw_rate_world))
+        self.ep.send(msg)
+        self._last_sp_msg = msg
         self.last_setpoint_t = self.now
+        self.setpoint_sent_at.append(self.ep.clock())
         self.counts["setpoints"] += 1
         return True
 
@@ -215,5 +222,23 @@ class MavlinkBridge:
         self.counts["vision"] += 1
         return True
 
+    def start_stream(self, max_gap_s: float = 0.04) -> None:
+        """Real time: a thread that repeats the last setpoint whenever none has gone out for
+        ``max_gap_s`` (what MAVSDK's offboard plugin does), so a slow frame never starves the
+        autopilot's offboard watchdog. Fresh setpoints still go out as soon as they are computed."""
+        stop = self._stream_stop = threading.Event()
+
+        def run() -> None:
+            while not stop.wait(max_gap_s / 4):
+                msg, sent = self._last_sp_msg, self.setpoint_sent_at
+                if msg is not None and sent and self.ep.clock() - sent[-1] >= max_gap_s:
+                    self.ep.send(msg)
+                    sent.append(self.ep.clock())
+                    self.counts["setpoints_repeated"] += 1
+
+        threading.Thread(target=run, name="uavtrack-setpoints", daemon=True).start()
+
     def close(self) -> None:
+        if self._stream_stop is not None:
+            self._stream_stop.set()
         self.ep.close()

@@ -63,6 +63,18 @@ class EkfConfig:
     reanchor_after: int = 15  # consecutive gated precise rig poses before the pose restarts on the rig
 
 
+def buffer_imu(buf: deque, counts: Counter, t_ns: int, gyro: Array, accel: Array) -> None:
+    """Append an IMU sample to a back end's buffer; NaN and out-of-order samples are counted, not kept."""
+    g, a = np.asarray(gyro, float), np.asarray(accel, float)
+    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+        counts["imu_nan"] += 1
+        return
+    if buf and t_ns <= buf[-1][0]:
+        counts["imu_out_of_order"] += 1
+        return
+    buf.append((t_ns, g, a))
+
+
 def inflate(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
     """Scale a [dtheta, dp] covariance: rotation block by ``k_rot`` (default ``k_pos``), position by
     ``k_pos``, cross terms by their geometric mean (the correlation is kept)."""
@@ -93,14 +105,7 @@ class PoseEkf:
 
     # -- inputs -----------------------------------------------------------------------------
     def add_imu(self, t_ns: int, gyro: Array, accel: Array) -> None:
-        g, a = np.asarray(gyro, float), np.asarray(accel, float)
-        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
-            self.counts["imu_nan"] += 1
-            return
-        if self.imu and t_ns <= self.imu[-1][0]:
-            self.counts["imu_out_of_order"] += 1
-            return
-        self.imu.append((t_ns, g, a))
+        buffer_imu(self.imu, self.counts, t_ns, gyro, accel)
 
     def _propagate_to(self, t_ns: int) -> None:
         assert self.x is not None and self.t_ns is not None

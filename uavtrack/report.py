@@ -77,7 +77,9 @@ def load_run(path: str | Path) -> Run:
     states: dict[str, list[tuple[int, bool, list | None]]] = {s: [] for s in SOURCES}
     timing: dict[str, list[float]] = {}
     events: list[tuple[int, str, str]] = []
-    for m in read_messages(p, None, rep):
+    wanted = {"/truth/pose", "/truth/state", "/timing", "/events"} | {
+        f"/estimate/{s}/{k}" for s in SOURCES for k in ("pose", "state")}
+    for m in read_messages(p, wanted, rep):
         t = m.log_time_ns
         if m.topic == "/truth/pose":
             tt.append(t)

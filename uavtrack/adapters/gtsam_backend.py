@@ -35,7 +35,7 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T, so3_log
-from uavtrack.fusion import CHI2_6_999, inflate
+from uavtrack.fusion import CHI2_6_999, buffer_imu, inflate
 from uavtrack.model import PoseEstimate
 
 Array = NDArray[np.float64]
@@ -123,14 +123,7 @@ class PoseGraph:
 
     # -- inputs ---------------------------------------------------------------------------------
     def add_imu(self, t_ns: int, gyro: Array, accel: Array) -> None:
-        g, a = np.asarray(gyro, float), np.asarray(accel, float)
-        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
-            self.counts["imu_nan"] += 1
-            return
-        if self.imu and t_ns <= self.imu[-1][0]:
-            self.counts["imu_out_of_order"] += 1
-            return
-        self.imu.append((t_ns, g, a))
+        buffer_imu(self.imu, self.counts, t_ns, gyro, accel)
 
     def _preintegrate(self, t_ns: int) -> "gtsam.PreintegratedCombinedMeasurements":
         """IMU from the latest node's time to t_ns (consumed from the buffer)."""

@@ -238,6 +238,7 @@ class MavEndpoint:
         # tap(direction, packet bytes, decoded messages): lets a caller log the traffic (e.g. into MCAP)
         self.tap: Callable[[str, bytes, list[Any]], None] | None = None
         self._frame_signed = False
+        self._lock = threading.Lock()
         self.signing = signing
         if signing is not None:
             s = self.mav.signing
@@ -269,11 +270,12 @@ class MavEndpoint:
             self._tlog.write(struct.pack(">Q", int(self.clock() * 1e6)) + data)
 
     def send(self, msg: Any) -> bytes:
-        data = msg.pack(self.mav)
-        self.transport.send(data)
-        self._log(data)
-        if self.tap is not None:
-            self.tap("out", data, [msg])
+        with self._lock:  # a streaming thread may send too: sequence numbers and signing stay ordered
+            data = msg.pack(self.mav)
+            self.transport.send(data)
+            self._log(data)
+            if self.tap is not None:
+                self.tap("out", data, [msg])
         self.counts["sent"] += 1
         return data
 
