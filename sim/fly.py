@@ -120,7 +120,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     steps = list(height_steps or [(0.0, float(p0[2]) + 1.0)])
     if realtime:  # the autopilot in its own process, as a SITL is: it does not compete for our GIL
         ap = ProcessAutopilot(ap)  # type: ignore[assignment]
-        bridge.start_stream(0.04)
+        bridge.start_stream(0.036)  # a frame period (33 ms) plus a little: repeats only after a late frame
     try:
         writer.attach("rig.toml", rig.text.encode(), "application/toml")
         writer.attach("scenario.toml", scenario.text.encode(), "application/toml")

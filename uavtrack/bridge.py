@@ -229,7 +229,7 @@ class MavlinkBridge:
         stop = self._stream_stop = threading.Event()
 
         def run() -> None:
-            while not stop.wait(max_gap_s / 4):
+            while not stop.wait(min(0.004, max_gap_s / 4)):
                 msg, sent = self._last_sp_msg, self.setpoint_sent_at
                 if msg is not None and sent and self.ep.clock() - sent[-1] >= max_gap_s:
                     self.ep.send(msg)
