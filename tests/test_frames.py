@@ -49,3 +49,15 @@ def test_look_at_points_the_optical_axis():
     R = F.look_at([0, 0, 3], [0, 0, 0], up=[0, 1, 0])
     assert F.is_rotation(R)
     assert np.allclose(R[:, 2], [0, 0, -1])
+
+
+def test_batch_pose_conversion_matches_the_scalar_one() -> None:
+    import numpy as np
+
+    from uavtrack.frames import R_from_quat_xyzw, T_from_pq_batch, make_T
+
+    rng = np.random.default_rng(12)
+    q = rng.normal(size=(50, 4))
+    p = rng.normal(size=(50, 3))
+    T = T_from_pq_batch(p, q)
+    assert np.allclose(T, np.array([make_T(R_from_quat_xyzw(qi), pi) for qi, pi in zip(q, p)]), atol=1e-12)

@@ -126,3 +126,12 @@ def test_watch_redoes_an_interrupted_output(cruise_log: Path, tmp_path: Path) ->
     res = watch(src, dst, ReplayOptions(progress=False), threading.Event(), status=lambda s: None, settle_s=0.0,
                 once=True)
     assert len(res) == 1 and not res[0].interrupted and finished(dst / "c.mcap")
+
+
+def test_fast_reader_returns_what_the_stream_reader_does(cruise_log: Path) -> None:
+    from uavtrack.adapters.mcaplog import read_messages_fast
+
+    topics = {"/truth/pose", "/imu", "/cam/ext2/image"}
+    slow = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages(cruise_log, topics)]
+    fast = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages_fast(cruise_log, topics)]
+    assert len(slow) > 1000 and fast == slow

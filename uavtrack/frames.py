@@ -118,6 +118,27 @@ def R_from_quat_xyzw(q: ArrayLike) -> Array:
     )
 
 
+def T_from_pq_batch(p: ArrayLike, q: ArrayLike) -> Array:
+    """Transforms (N, 4, 4) from positions (N, 3) and quaternions (N, 4) (x, y, z, w; normalised
+    here): the vectorised :func:`R_from_quat_xyzw` + :func:`make_T`."""
+    q = np.asarray(q, float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    T = np.zeros((len(q), 4, 4))
+    T[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    T[:, 0, 1] = 2 * (x * y - z * w)
+    T[:, 0, 2] = 2 * (x * z + y * w)
+    T[:, 1, 0] = 2 * (x * y + z * w)
+    T[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    T[:, 1, 2] = 2 * (y * z - x * w)
+    T[:, 2, 0] = 2 * (x * z - y * w)
+    T[:, 2, 1] = 2 * (y * z + x * w)
+    T[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    T[:, :3, 3] = np.asarray(p, float)
+    T[:, 3, 3] = 1.0
+    return T
+
+
 def so3_exp(w: ArrayLike) -> Array:
     """Rotation (3, 3) = exp([w]x) for a rotation vector w (3,) [rad] (Rodrigues)."""
     w = np.asarray(w, dtype=float)

@@ -21,11 +21,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from uavtrack.adapters.foxglove import T_from_pose_in_frame
-from uavtrack.adapters.mcaplog import ReadReport, read_attachments, read_messages, read_metadata
+from uavtrack.adapters.mcaplog import ReadReport, read_attachments, read_messages_fast, read_metadata
 from uavtrack.core import metrics as M
 from uavtrack.errors import LogError
-from uavtrack.frames import quat_xyzw_from_R, so3_exp, so3_log
+from uavtrack.frames import T_from_pq_batch, quat_xyzw_from_R, so3_exp, so3_log
 
 Array = NDArray[np.float64]
 MAX_GAP_NS = 20_000_000
@@ -73,17 +72,17 @@ def load_run(path: str | Path) -> Run:
     meta = read_metadata(p)  # raises LogError for a missing / non-MCAP file
     rep = ReadReport()
     tt, TT, vz, ph = [], [], {}, {}
-    poses: dict[str, dict[int, Array]] = {s: {} for s in SOURCES}
+    poses: dict[str, dict[int, tuple]] = {s: {} for s in SOURCES}  # t -> (p, q), converted in one batch
     states: dict[str, list[tuple[int, bool, list | None]]] = {s: [] for s in SOURCES}
     timing: dict[str, list[float]] = {}
     events: list[tuple[int, str, str]] = []
     wanted = {"/truth/pose", "/truth/state", "/timing", "/events"} | {
         f"/estimate/{s}/{k}" for s in SOURCES for k in ("pose", "state")}
-    for m in read_messages(p, wanted, rep):
+    for m in read_messages_fast(p, wanted, rep):
         t = m.log_time_ns
         if m.topic == "/truth/pose":
             tt.append(t)
-            TT.append(T_from_pose_in_frame(PoseInFrame.FromString(m.data)))
+            TT.append(_pq(PoseInFrame.FromString(m.data)))
         elif m.topic == "/truth/state":
             j = json.loads(m.data)
             vz[t] = j["velocity"][2]
@@ -93,7 +92,7 @@ def load_run(path: str | Path) -> Run:
             if len(parts) != 4 or parts[2] not in SOURCES:
                 continue
             if parts[3] == "pose":
-                poses[parts[2]][t] = T_from_pose_in_frame(PoseInFrame.FromString(m.data))
+                poses[parts[2]][t] = _pq(PoseInFrame.FromString(m.data))
             elif parts[3] == "state":
                 j = json.loads(m.data)
                 states[parts[2]].append((t, bool(j.get("valid")), j.get("covariance")))
@@ -111,7 +110,8 @@ def load_run(path: str | Path) -> Run:
     if tt:
         o = np.argsort(tt, kind="stable")
         t_arr = np.asarray(tt, np.int64)[o]
-        truth = Track(t_arr, np.asarray(TT)[o], frames=len(t_arr))
+        pq = np.asarray(TT)[o]
+        truth = Track(t_arr, T_from_pq_batch(pq[:, :3], pq[:, 3:]), frames=len(t_arr))
         phase = [ph.get(int(x), "") for x in t_arr]
         vz_arr = np.array([vz.get(int(x), np.nan) for x in t_arr])
     else:
@@ -124,7 +124,11 @@ def load_run(path: str | Path) -> Run:
             continue
         valid = [(t, c) for t, v, c in st if v and t in poses[s]] if st else [(t, None) for t in sorted(poses[s])]
         t_v = np.array([t for t, _ in valid], np.int64)
-        T_v = np.array([poses[s][int(t)] for t in t_v]) if len(t_v) else np.zeros((0, 4, 4))
+        if len(t_v):
+            pq = np.array([poses[s][int(t)] for t in t_v])
+            T_v = T_from_pq_batch(pq[:, :3], pq[:, 3:])
+        else:
+            T_v = np.zeros((0, 4, 4))
         covs = [c for _, c in valid]
         # the odometry's covariance is that of its last step, not of the integrated pose: no NEES for it
         cov = np.array([np.reshape(c, (6, 6)) for c in covs], float) if s != "odometry" and covs and all(
@@ -148,6 +152,11 @@ def load_run(path: str | Path) -> Run:
     if not sources:
         problems.append("no /estimate/* topics: this looks like a recording; run `uavtrack replay` on it first")
     return Run(p, meta, truth, phase, vz_arr, sources, timing, events, rest, pad, rep, problems)
+
+
+def _pq(m) -> tuple:  # noqa: ANN001 - a foxglove.PoseInFrame
+    p, o = m.pose.position, m.pose.orientation
+    return (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
 
 
 def truth_at(truth: Track, t_ns: Array) -> tuple[Array, NDArray[np.bool_]]:

@@ -222,13 +222,95 @@ def read_messages(path: str | Path, topics: set[str] | None = None,
             rep.problem = f"{type(e).__name__}: {e}"[:200]
 
 
+def read_messages_fast(path: str | Path, topics: set[str], report: ReadReport | None = None) -> Iterator[LogMessage]:
+    """The messages on ``topics`` of a *complete* file, in file order, fast: only the chunks that
+    hold those channels (from the summary's chunk index) are read, CRC-checked and decompressed, and
+    their records are walked with ``struct`` instead of mcap's per-record objects (~10x faster for a
+    reader that wants a few topics of a big log). Falls back to :func:`read_messages` for a file
+    without a usable summary."""
+    import zlib
+
+    import zstandard
+
+    p = Path(path)
+    _check_magic(p)
+    if not is_complete(p):
+        yield from read_messages(p, topics, report)
+        return
+    rep = report if report is not None else ReadReport()
+    with open(p, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except _READ_ERRORS:  # noqa: BLE001
+            summary = None
+        if summary is None or not summary.chunk_indexes:
+            yield from read_messages(p, topics, report)
+            return
+        wanted = {cid: ch for cid, ch in summary.channels.items() if ch.topic in topics}
+        info = {cid: (ch.topic, summary.schemas[ch.schema_id] if ch.schema_id in summary.schemas else None,
+                      ch.message_encoding) for cid, ch in wanted.items()}
+        dctx = zstandard.ZstdDecompressor()
+        unpack_q, unpack_h = struct.Struct("<Q").unpack_from, struct.Struct("<H").unpack_from
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            if not wanted.keys() & ci.message_index_offsets.keys():
+                continue
+            f.seek(ci.chunk_start_offset)
+            rec = f.read(ci.chunk_length)
+            try:
+                # chunk: opcode, length, start, end, uncompressed size, crc, compression, records
+                o = 9 + 16
+                size = unpack_q(rec, o)[0]
+                crc = struct.unpack_from("<I", rec, o + 8)[0]
+                n = struct.unpack_from("<I", rec, o + 12)[0]
+                comp = rec[o + 16:o + 16 + n].decode()
+                o = o + 16 + n
+                ln = unpack_q(rec, o)[0]
+                payload = rec[o + 8:o + 8 + ln]
+                if comp == "zstd":
+                    data = dctx.decompress(payload, max_output_size=size)
+                elif comp == "":
+                    data = payload
+                else:
+                    import lz4.frame
+
+                    data = lz4.frame.decompress(payload)
+                if crc and zlib.crc32(data) != crc:
+                    raise ValueError("chunk CRC mismatch")
+            except (struct.error, ValueError, zstandard.ZstdError, UnicodeDecodeError) as e:
+                rep.complete = False
+                rep.problem = f"{type(e).__name__}: {e}"[:200]
+                return
+            pos, end = 0, len(data)
+            while pos + 9 <= end:
+                op = data[pos]
+                rl = unpack_q(data, pos + 1)[0]
+                if op == 0x05:
+                    cid = unpack_h(data, pos + 9)[0]
+                    if cid in info:
+                        topic, sc, enc = info[cid]
+                        rep.messages += 1
+                        yield LogMessage(topic, sc.name if sc else "", enc, unpack_q(data, pos + 15)[0],
+                                         bytes(data[pos + 31:pos + 9 + rl]), sc.encoding if sc else "",
+                                         sc.data if sc else b"")
+                pos += 9 + rl
+
+
 def read_attachments(path: str | Path) -> dict[str, bytes]:
-    """Attachments by name (forward scan, so a truncated file still gives those before the cut)."""
+    """Attachments by name: from the index of a complete file, else by a forward scan (so a
+    truncated file still gives those before the cut)."""
     p = Path(path)
     _check_magic(p)
     from mcap.records import Attachment
 
     out: dict[str, bytes] = {}
+    if is_complete(p):
+        try:
+            with open(p, "rb") as f:
+                for a in make_reader(f).iter_attachments():
+                    out[a.name] = a.data
+            return out
+        except _READ_ERRORS:  # noqa: BLE001 - fall back to the forward scan
+            out = {}
     with open(p, "rb") as f:
         reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
                               record_size_limit=max(p.stat().st_size, 1024))
