@@ -477,8 +477,10 @@ class MockAutopilot:
         elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
             sensors = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
                        mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE |
-                       mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_AHRS)
+                       mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_AHRS | mav.MAV_SYS_STATUS_GEOFENCE)
             health = sensors if self.vision_used else sensors & ~mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+            if self._outside_fence(self.p_est):  # ground stations show the fence bit as breach / OK
+                health &= ~mav.MAV_SYS_STATUS_GEOFENCE
             drop = sum(self.ep.counts[k] for k in ("bad_data", "bad_crc", "unknown_id", "rejected_signature"))
             self.ep.send(e.sys_status_encode(sensors, sensors, health, 200, 12600, -1, 100, min(drop, 65535), 0, 0, 0, 0, 0))
         elif mid == mav.MAVLINK_MSG_ID_ATTITUDE:
