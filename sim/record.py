@@ -102,6 +102,21 @@ def T_world_body_at(scenario: Scenario, t_s: np.ndarray) -> list[np.ndarray]:
 _WORLD: World | None = None  # set in the parent before forking the pool
 
 
+def _os_threads() -> int:
+    """OS threads of this process (Linux /proc; 1 where unknown)."""
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return 1
+
+
+def _init_worker(rig: Rig, scenario: Scenario, seed: int) -> None:
+    """Spawned render worker: one OpenCV thread, and the world built here (same seed, same world)."""
+    global _WORLD
+    cv2.setNumThreads(1)
+    _WORLD = build_world(rig, scenario, seed)
+
+
 def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list]:
     """Render image ``k`` of camera ``ci`` (ci == n_external: the onboard camera) at ``t_ns``."""
     ci, k, t_ns = task
@@ -173,7 +188,12 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        _WORLD = build_world(rig, scenario, seed)
+        # fork shares the world copy-on-write, but forking a process with other OS threads alive
+        # (gtsam's TBB pool, MAVSDK, a server thread) can deadlock a child on a lock one of them held:
+        # then spawn fresh workers that build the same (seeded) world themselves
+        use_fork = _os_threads() == 1
+        if use_fork:
+            _WORLD = build_world(rig, scenario, seed)
         n_ext = len(rig.cameras)
         cams = [*rig.cameras, rig.onboard]
         cam_times = [_frame_times(c.rate_hz, c.time_offset_s, scenario.duration) for c in cams]
@@ -183,9 +203,10 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         dur_ns = int(round(scenario.duration * 1e9))
         imu_times = np.round(np.arange(0, dur_ns + 1, 1e9 / IMU_RATE_HZ)).astype(np.int64)
         n_workers = workers or min(2, os.cpu_count() or 1)
-        ctx = mp.get_context("fork")
+        ctx = mp.get_context("fork" if use_fork else "spawn")
+        pool_args = {} if use_fork else {"initializer": _init_worker, "initargs": (rig, scenario, seed)}
         images = 0
-        with ctx.Pool(n_workers) as pool, tqdm(total=len(cam_times[0]), unit="frame set", disable=not progress,
+        with ctx.Pool(n_workers, **pool_args) as pool, tqdm(total=len(cam_times[0]), unit="frame set", disable=not progress,
                                                desc=f"record {scenario.name}", leave=False) as bar:
             def block_tasks(b: int) -> list[tuple[int, int, int]]:
                 lo, hi = int(b * BLOCK_S * 1e9), int((b + 1) * BLOCK_S * 1e9)

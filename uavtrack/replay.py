@@ -4,8 +4,8 @@
 validated first (MCAP magic, embedded rig, cameras present); a truncated log is read up to the
 damage (every complete message), and what was missing is reported. The output (written to
 ``OUT.part`` and renamed when finished, so a finished name is always a whole file) holds what the
-report needs from the input (truth, calibration, transforms, attachments, metadata) plus the run
-topics (``uavtrack.outlog``); the bridge's MAVLink traffic also goes to ``OUT.tlog``.
+report needs from the input (truth, calibration, transforms, attachments, metadata), the images
+and the IMU (so the output opens on its own in Foxglove), plus the run topics (``uavtrack.outlog``); the bridge's MAVLink traffic also goes to ``OUT.tlog``.
 
 PBVS runs on the fused estimate in open loop (the recorded vehicle does not obey it): its commands
 are what the controller would have sent, and they go to ``mavlink`` (an autopilot endpoint) when
@@ -151,6 +151,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             if m.topic.startswith(COPIED_PREFIXES) or m.topic.endswith("/calibration"):
                 writer.write_copy(m)
                 continue
+            if m.topic == "/imu" or m.topic.endswith("/image"):
+                writer.write_copy(m)  # the output is self-contained: images and IMU open beside the estimates
             if m.topic == "/imu":
                 try:
                     pipe.on_imu(t, *imu_from_message(m.data))
