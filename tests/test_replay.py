@@ -135,3 +135,20 @@ def test_fast_reader_returns_what_the_stream_reader_does(cruise_log: Path) -> No
     slow = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages(cruise_log, topics)]
     fast = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages_fast(cruise_log, topics)]
     assert len(slow) > 1000 and fast == slow
+
+
+def test_output_keeps_every_image_in_chunks_of_their_own(cruise_log: Path, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    out = tmp_path / "o.mcap"
+    replay(cruise_log, out, ReplayOptions(progress=False))
+    n_in = sum(1 for m in read_messages(cruise_log) if m.topic.endswith("/image"))
+    n_out = sum(1 for m in read_messages(out) if m.topic.endswith("/image"))
+    assert n_in == n_out > 400
+    with open(out, "rb") as f:
+        s = make_reader(f).get_summary()
+    image_ids = {cid for cid, ch in s.channels.items() if ch.topic.endswith("/image")}
+    truth_ids = {cid for cid, ch in s.channels.items() if ch.topic == "/truth/pose"}
+    mixed = [ci for ci in s.chunk_indexes if ci.message_index_offsets.keys() & image_ids
+             and ci.message_index_offsets.keys() & truth_ids]
+    assert not mixed  # the report can skip every image chunk

@@ -151,8 +151,12 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             if m.topic.startswith(COPIED_PREFIXES) or m.topic.endswith("/calibration"):
                 writer.write_copy(m)
                 continue
-            if m.topic == "/imu" or m.topic.endswith("/image"):
-                writer.write_copy(m)  # the output is self-contained: images and IMU open beside the estimates
+            # the output is self-contained: images and IMU open beside the estimates; images go into
+            # chunks of their own so that the report reads the small topics without them
+            if m.topic.endswith("/image"):
+                writer.write_bulk_copy(m)
+            elif m.topic == "/imu":
+                writer.write_copy(m)
             if m.topic == "/imu":
                 try:
                     pipe.on_imu(t, *imu_from_message(m.data))

@@ -49,6 +49,8 @@ class McapLogWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
+        self._bulk: list = []
+        self._bulk_bytes = 0
         self._closed = False
 
     # -- channels ---------------------------------------------------------------------------
@@ -94,6 +96,23 @@ class McapLogWriter:
         cid = self._channel(topic, 0, encoding)
         self._write(topic, cid, data, log_time_ns, None)
 
+    def write_bulk_copy(self, m: "LogMessage", batch_bytes: int = 1 << 20) -> None:
+        """Copy a bulky message (an image) so that it lands in chunks of its own, batched up to
+        ``batch_bytes``: readers that want only the small topics then skip those chunks entirely."""
+        self._bulk.append(m)
+        self._bulk_bytes += len(m.data)
+        if self._bulk_bytes >= batch_bytes:
+            self._flush_bulk()
+
+    def _flush_bulk(self) -> None:
+        if not self._bulk:
+            return
+        self._w.flush()  # close the chunk of small messages in progress
+        for b in self._bulk:
+            self.write_copy(b)
+        self._w.flush()
+        self._bulk, self._bulk_bytes = [], 0
+
     def write_copy(self, m: "LogMessage") -> None:
         """Copy a message read from another log, with its schema, unchanged."""
         if m.topic not in self._channels:
@@ -118,6 +137,7 @@ class McapLogWriter:
         """Finish the file (summary, index), fsync it and move it to its final name."""
         if self._closed:
             return self.path
+        self._flush_bulk()
         self._closed = True
         self._w.finish()
         self._f.flush()
