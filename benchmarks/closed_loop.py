@@ -9,6 +9,7 @@
 - real time (``--realtime``): latency from image to setpoint leaving the socket, setpoint rate.
 
     python -m benchmarks.closed_loop [--starts 10] [--seed 1] [--no-realtime]
+    python -m benchmarks.closed_loop --only-realtime 2      # the real-time figures alone, on a quiet machine
 """
 
 from __future__ import annotations
@@ -43,9 +44,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--starts", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-realtime", action="store_true")
+    ap.add_argument("--only-realtime", type=int, default=0, metavar="N",
+                    help="only N real-time landings (run it on a quiet machine: it measures latency)")
     args = ap.parse_args(argv)
     rig = load_rig(DEFAULT_RIG)
     sc = load_scenario("landing", duration=45.0)
+    if args.only_realtime:
+        tmp = Path(tempfile.mkdtemp(prefix="uavtrack_rt_"))
+        runs = []
+        for i in range(args.only_realtime):
+            r = _land(rig, sc, args.seed, tmp / f"realtime{i}.mcap", realtime=True, duration=20.0)
+            r.pop("height_log")
+            runs.append(r)
+        print(json.dumps({"realtime": runs}, indent=1, default=str))
+        return 0
     rng = np.random.default_rng(args.seed)
     tmp = Path(tempfile.mkdtemp(prefix="uavtrack_cl_"))
     res: dict = {"landings": []}

@@ -167,11 +167,8 @@ class MockAutopilot:
             return mav.MAV_RESULT_ACCEPTED, ""
         if mode == "offboard" and not self._setpoint_fresh():
             return mav.MAV_RESULT_TEMPORARILY_REJECTED, "offboard rejected: no setpoint stream"
-        if mode == "offboard" and not self.armed and self.flavour == "ardupilot":
-            pass
-        if mode == "land" and (not self.armed or self.state.on_ground):
-            if not self.armed:
-                return mav.MAV_RESULT_DENIED, "land rejected: disarmed"
+        if mode == "land" and not self.armed:
+            return mav.MAV_RESULT_DENIED, "land rejected: disarmed"
         if mode == "takeoff":
             if not self.armed:
                 return mav.MAV_RESULT_DENIED, "takeoff rejected: disarmed"

@@ -88,7 +88,6 @@ class MavlinkBridge:
         self.vision_period = 1.0 / vision_rate_hz
         self.last_setpoint_t = -1e9
         self.last_vision_t = -1e9
-        self.sent_log: list[tuple[float, str]] = []
         self.setpoint_sent_at: list[float] = []  # clock time of every velocity setpoint sent
         self._last_sp_msg: Any = None
         self._stream_stop: threading.Event | None = None
@@ -159,7 +158,6 @@ class MavlinkBridge:
         params = (list(params) + [float("nan")] * 7)[:7]
         self.pending[command] = PendingCommand(command, params, name, self.now)
         self._send_command(command, params)
-        self.sent_log.append((self.now, name))
         return True
 
     def arm(self) -> bool:

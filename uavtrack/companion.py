@@ -9,8 +9,6 @@ loop) and ``uavtrack replay`` (open loop on a recorded log).
 
 from __future__ import annotations
 
-import numpy as np
-
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.core.servo import PbvsController, ServoCommand
 from uavtrack.model import PoseEstimate
@@ -48,7 +46,3 @@ class Companion:
             ctl.disarmed(t_ns)
         return cmd
 
-
-def setpoint_world(cmd: ServoCommand) -> np.ndarray:
-    """The commanded world velocity and yaw rate as one (4,) array (for logs)."""
-    return np.array([*cmd.v_world, cmd.yaw_rate])

@@ -75,6 +75,20 @@ def buffer_imu(buf: deque, counts: Counter, t_ns: int, gyro: Array, accel: Array
     buf.append((t_ns, g, a))
 
 
+def recent_sources(t_ns: int, last_rig_ns: int | None, last_odom_ns: int | None, window_s: float = 0.1) -> list[str]:
+    """Which inputs corrected a back end's state within ``window_s`` before ``t_ns`` (the IMU always)."""
+    out = ["imu"]
+    for name, t in (("rig", last_rig_ns), ("odometry", last_odom_ns)):
+        if t is not None and (t_ns - t) * 1e-9 <= window_s:
+            out.append(name)
+    return out
+
+
+def is_precise(cov: Array, sigma_max: float) -> bool:
+    """A pose covariance ([dtheta, dp]) whose worst position sigma is within ``sigma_max`` [m]."""
+    return bool(np.sqrt(np.max(np.diag(cov)[3:])) <= sigma_max)
+
+
 def inflate(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
     """Scale a [dtheta, dp] covariance: rotation block by ``k_rot`` (default ``k_pos``), position by
     ``k_pos``, cross terms by their geometric mean (the correlation is kept)."""
@@ -156,7 +170,7 @@ class PoseEkf:
         H = np.zeros((6, DIM_AUG))
         H[:, :15] = H15
         res = self._update(r, H, inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot), "")
-        precise = np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma
+        precise = is_precise(cov, self.cfg.precise_rig_sigma)
         if res == "gated" and precise:
             self.gated_streak += 1
             if self.gated_streak >= self.cfg.reanchor_after:
@@ -175,7 +189,7 @@ class PoseEkf:
             self.gated_streak = 0
         if res == "ok":
             self.last_rig_ns = t_ns
-            if np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:
+            if is_precise(cov, self.cfg.precise_rig_sigma):
                 self.last_precise_rig_ns = t_ns
         return res
 
@@ -272,12 +286,7 @@ class PoseEkf:
 
     # -- output -----------------------------------------------------------------------------
     def sources(self, t_ns: int, window_s: float = 0.1) -> list[str]:
-        """Which inputs corrected the state within ``window_s`` before ``t_ns`` (the IMU always)."""
-        out = ["imu"]
-        for name, t in (("rig", self.last_rig_ns), ("odometry", self.last_odom_ns)):
-            if t is not None and (t_ns - t) * 1e-9 <= window_s:
-                out.append(name)
-        return out
+        return recent_sources(t_ns, self.last_rig_ns, self.last_odom_ns, window_s)
 
     def estimate(self, t_ns: int) -> PoseEstimate:
         """The fused pose at t_ns (propagated with the buffered IMU); invalid before initialisation."""

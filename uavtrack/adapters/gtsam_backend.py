@@ -35,7 +35,7 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T, so3_log
-from uavtrack.fusion import CHI2_6_999, buffer_imu, inflate
+from uavtrack.fusion import CHI2_6_999, buffer_imu, inflate, is_precise, recent_sources
 from uavtrack.model import PoseEstimate
 
 Array = NDArray[np.float64]
@@ -277,7 +277,7 @@ class PoseGraph:
             extra.append(gtsam.PriorFactorPose3(X(k), pose3(T), self._robust(cov_g)))
             status = "ok"
             self.gated_streak = 0
-        elif np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:
+        elif is_precise(cov, self.cfg.precise_rig_sigma):
             self.gated_streak += 1
             if self.gated_streak >= self.cfg.reanchor_after:
                 # the rig has disagreed, consistently and precisely, for reanchor_after frames: we are
@@ -297,7 +297,7 @@ class PoseGraph:
         if status == "ok":
             self.counts["updates"] += 1
             self.last_rig_ns = t_ns
-            if np.sqrt(np.max(np.diag(cov)[3:])) <= self.cfg.precise_rig_sigma:
+            if is_precise(cov, self.cfg.precise_rig_sigma):
                 self.last_precise_rig_ns = t_ns
         return status
 
@@ -356,11 +356,7 @@ class PoseGraph:
 
     # -- output ---------------------------------------------------------------------------------
     def sources(self, t_ns: int, window_s: float = 0.1) -> list[str]:
-        out = ["imu"]
-        for name, t in (("rig", self.last_rig_ns), ("odometry", self.last_odom_ns)):
-            if t is not None and (t_ns - t) * 1e-9 <= window_s:
-                out.append(name)
-        return out
+        return recent_sources(t_ns, self.last_rig_ns, self.last_odom_ns, window_s)
 
     def estimate(self, t_ns: int) -> PoseEstimate:
         """The smoothed pose at the latest node, predicted with the buffered IMU to ``t_ns``."""

@@ -315,58 +315,43 @@ def read_messages_fast(path: str | Path, topics: set[str], report: ReadReport | 
                 pos += 9 + rl
 
 
-def read_attachments(path: str | Path) -> dict[str, bytes]:
-    """Attachments by name: from the index of a complete file, else by a forward scan (so a
-    truncated file still gives those before the cut)."""
-    p = Path(path)
+def _read_extras(p: Path, record_type: type, indexed) -> list:  # noqa: ANN001
+    """Attachment or metadata records: from the index of a complete file (``indexed(reader)``),
+    else by a forward scan, so a truncated file still gives those before the cut."""
     _check_magic(p)
-    from mcap.records import Attachment
-
-    out: dict[str, bytes] = {}
     if is_complete(p):
         try:
             with open(p, "rb") as f:
-                for a in make_reader(f).iter_attachments():
-                    out[a.name] = a.data
-            return out
+                return list(indexed(make_reader(f)))
         except _READ_ERRORS:  # noqa: BLE001 - fall back to the forward scan
-            out = {}
+            pass
+    out = []
     with open(p, "rb") as f:
         reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
                               record_size_limit=max(p.stat().st_size, 1024))
         try:
             for rec in reader.records:
-                if isinstance(rec, Attachment):
-                    out[rec.name] = rec.data
-        except _READ_ERRORS:  # noqa: BLE001
+                if isinstance(rec, record_type):
+                    out.append(rec)
+        except _READ_ERRORS:  # noqa: BLE001 - keep what came before the damage
             pass
     return out
 
 
+def read_attachments(path: str | Path) -> dict[str, bytes]:
+    """Attachments by name (see :func:`_read_extras`)."""
+    from mcap.records import Attachment
+
+    return {a.name: a.data for a in _read_extras(Path(path), Attachment, lambda r: r.iter_attachments())}
+
+
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    """Metadata records by name (forward scan; a truncated file gives those before the cut)."""
-    p = Path(path)
-    _check_magic(p)
+    """Metadata records by name (see :func:`_read_extras`)."""
     from mcap.records import Metadata
 
     out: dict[str, dict[str, str]] = {}
-    if is_complete(p):  # a finished file indexes its metadata: no need to scan the chunks
-        try:
-            with open(p, "rb") as f:
-                for rec in make_reader(f).iter_metadata():
-                    out.setdefault(rec.name, {}).update(rec.metadata)
-            return out
-        except _READ_ERRORS:  # noqa: BLE001 - fall back to the forward scan
-            out = {}
-    with open(p, "rb") as f:
-        reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
-                              record_size_limit=max(p.stat().st_size, 1024))
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Metadata):
-                    out.setdefault(rec.name, {}).update(rec.metadata)
-        except _READ_ERRORS:  # noqa: BLE001
-            pass
+    for rec in _read_extras(Path(path), Metadata, lambda r: r.iter_metadata()):
+        out.setdefault(rec.name, {}).update(rec.metadata)
     return out
 
 
