@@ -28,7 +28,7 @@ PUBLISHED = {"takeoff": {"mape_xyz_pct": [13.74, 3.32, 7.26], "rmse_rpy_deg": [2
              "landing": {"mape_xyz_pct": [8.12, 15.44, 3.70], "rmse_rpy_deg": [8.4, 1.5, 5.0]}}
 
 
-def evaluate(log, keyframes: bool, normal_prior: str = "reference") -> dict:
+def evaluate(log, keyframes: bool, normal_prior: str = "level") -> dict:
     truth = load_truth(log)
     res = run_log(log, keyframes=keyframes, initial_pose=(int(truth.t_ns[0]), truth.T_world_body[0]),
                   normal_prior=normal_prior)
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default="takeoff,cruise,landing,aggressive,lighting")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--normal-prior", default="reference", choices=["reference", "self"],
+    ap.add_argument("--normal-prior", default="level", choices=["level", "reference", "self"],
                     help="vertical of the flat-terrain prior: the rig attitude (filtered) or the odometry's own")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the figure is for one core

@@ -255,7 +255,12 @@ class OnboardRenderer:
         half = self.ground.size_m / 2
         # normalised (x, y, 1) -> ground (X, Y, 1): rows C_x M_z - C_z M_x, C_y M_z - C_z M_y, M_z (M = R_world_cam)
         H_ground_norm = np.vstack([C[0] * R[2] - C[2] * R[0], C[1] * R[2] - C[2] * R[1], R[2]])
-        A = np.array([[1 / s, 0, half / s - 0.5], [0, 1 / s, half / s - 0.5], [0, 0, 1]])
+        # texture pixel of a ground point: level-0 pixel j is centred at (j + 0.5) s0, and pyrDown centres
+        # level-l pixel i on level-0 pixel 2^l i, i.e. at (2^l i + 0.5) s0 (not at (i + 0.5) s_l: that
+        # would shift each level by (2^l - 1) / 2 texels, and the ground would slide as the camera
+        # climbs through the levels of detail)
+        off = half / s - 0.5 / 2**level
+        A = np.array([[1 / s, 0, off], [0, 1 / s, off], [0, 0, 1]])
         M = A @ H_ground_norm @ self.K_canvas_inv  # canvas pixel -> texture pixel
         # keep texture coordinates near the first period (the texture repeats every n px)
         n = tex.shape[0]

@@ -78,3 +78,28 @@ def test_plane_fixed_refinement_recovers_the_motion_and_its_information():
     C = np.linalg.inv(relative_pose_information(x1, x2, R, t * d, n, d, sig))
     ratio = np.mean(np.sum(np.array(errs) ** 2, axis=1)) / np.trace(C[3:, 3:])
     assert 0.75 < ratio < 1.3
+
+
+def test_robust_homography_on_normalised_points_keeps_the_inliers():
+    """MAGSAC++ on raw normalised coordinates (1 px = 1/420) returned wrong models with few inliers;
+    the adapter scales the points so the threshold is one unit. Reference: the true homography."""
+    from uavtrack.adapters.opencv import find_homography
+
+    rng = np.random.default_rng(7)
+    fx = 420.0
+    worst = 1.0
+    for trial in range(20):
+        R = so3_exp(rng.normal(0, 0.03, 3))
+        H = R + np.outer(rng.normal(0, 0.05, 3), [0.0, 0.0, 1.0])
+        x1 = rng.uniform(-0.7, 0.7, (140, 2))
+        p = np.column_stack([x1, np.ones(140)]) @ H.T
+        x2 = p[:, :2] / p[:, 2:] + rng.normal(0, 0.25 / fx, (140, 2))
+        out = rng.random(140) < 0.1
+        x2[out] += rng.uniform(-20, 20, (out.sum(), 2)) / fx
+        Hf, inl = find_homography(x1, x2, 1.0 / fx)
+        assert Hf is not None
+        pf = np.column_stack([x1, np.ones(140)]) @ Hf.T
+        err = np.linalg.norm(pf[:, :2] / pf[:, 2:] - p[:, :2] / p[:, 2:], axis=1) * fx
+        assert np.median(err[~out]) < 0.2  # px, against the noise-free transfer
+        worst = min(worst, float(np.mean(inl[~out])))
+    assert worst > 0.9

@@ -91,3 +91,36 @@ def test_body_covariance_matches_finite_differences(cruise_log):
         J[3:, k] = (Tb[:3, 3] - base[:3, 3]) / h
     C = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 2e-6, 3e-6])
     assert np.allclose(od._cov_to_body(T, C), J @ C @ J.T, rtol=1e-4, atol=1e-12)
+
+
+def test_levelled_keyframes_take_tilt_from_the_prior_and_keep_heading(record_log):
+    """normal_prior="level": at each keyframe the odometry's vertical is the flat-terrain prior's
+    (the reference attitude, filtered), while the heading stays the chain's: the correction is a
+    rotation about a horizontal axis. Against the truth, tilt and heading stay small."""
+    from uavtrack.adapters.mcaplog import read_messages
+    from uavtrack.adapters.opencv import decode_jpeg
+    from uavtrack.adapters.recording import image_from_message
+
+    log = record_log("cruise", 12.0)
+    truth = load_truth(log)
+    rig = load_rig_from_log(log)
+    od = HomographyOdometry(rig, normal_prior="level")
+    checked, errs = 0, []
+    for m in read_messages(log, {"/cam/down/image"}):
+        im = image_from_message(m)
+        T_ref = truth.T_world_body[truth.index_at(im.t_ns)]
+        if not od.initialised:
+            od.reset(im.t_ns, T_ref)
+        n_kf = od.counts["keyframes"]
+        before = od.T_world_cam
+        est, _ = od.process(im.t_ns, decode_jpeg(im.jpeg, grey=True), T_ref)
+        if od.counts["keyframes"] > n_kf and before is not None:
+            up_kf = od.kf.T_world_cam[2, :3]  # world up in the keyframe camera
+            up_prior = od.kf.R_world_cam_prior[2, :]
+            assert np.allclose(up_kf, up_prior, atol=1e-9)
+            checked += 1
+        if est.valid:
+            errs.append(pose_errors(est.T_world_body[None], T_ref[None])["rpy"][0])
+    assert checked >= 2
+    rmse = np.sqrt(np.mean(np.array(errs) ** 2, axis=0))
+    assert np.all(rmse[:2] < 0.15) and rmse[2] < 0.3

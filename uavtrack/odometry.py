@@ -1,15 +1,21 @@
 """Onboard homography odometry stage: downward images in, relative motion and integrated pose out.
 
-Per frame: KLT-track corners from the previous frame (forward-backward checked), keeping for
-each track its position in the current *keyframe*; undistort the points (never the image);
-robust homography keyframe -> current (MAGSAC++); refuse poor fits (too few inliers, low inlier
-ratio, degenerate spread); decompose H = R + (t/d) n^T (``core.homography``) and pick the
-solution by visibility, the flat-terrain prior and temporal consistency; metric scale from the
-keyframe camera's height above the ground, taken from the pipeline's estimate (the rig or the
-fused pose: the caller says which, and it is reported); chain
-``T_world_cam = T_world_cam_kf @ T_kf_cur``. A new keyframe is taken when the tracks thin out
-or the fit degrades, so drift accrues per keyframe rather than per frame (``keyframes=False``
-gives plain frame-to-frame odometry, for comparison).
+Per frame: KLT-track corners from the previous frame (forward-backward checked), starting at a
+constant-velocity prediction of the image motion (a shallow pyramid then suffices; the full
+pyramid from zero motion is the fallback), keeping for each track its position in the current
+*keyframe*; every few frames, re-align the tracks on the keyframe image through the current warp
+(so the per-step KLT errors, biased under zoom, do not pile up along the chain); undistort the
+points (never the image); robust homography keyframe -> current (MAGSAC++); refuse poor fits
+(too few inliers, low inlier ratio, degenerate spread); decompose H = R + (t/d) n^T
+(``core.homography``, Ma et al., *An Invitation to 3-D Vision*, sec. 5.3.3) and pick the solution
+by visibility, the flat-terrain prior and temporal consistency; refine the 6-DoF motion with the
+plane fixed; metric scale from the keyframe camera's height above the ground, taken from the
+pipeline's estimate (the rig or the fused pose: the caller says which, and it is reported); chain
+``T_world_cam = T_world_cam_kf @ T_kf_cur``. A new keyframe is taken when the tracks thin out or
+the fit degrades, so drift accrues per keyframe rather than per frame (``keyframes=False`` gives
+plain frame-to-frame odometry, for comparison). With ``normal_prior="level"`` (default) each
+keyframe's roll and pitch are taken from the reference attitude's vertical, as inertially aided
+VO takes them from gravity; heading and position are the homographies' own.
 
 The ground is the plane z = 0 of the world (flat-terrain assumption).
 """
@@ -31,6 +37,8 @@ from uavtrack.model import PoseEstimate
 from uavtrack.rig import Rig
 
 Array = NDArray[np.float64]
+REALIGN_EVERY = 3  # frames between re-alignments of the tracks on the keyframe (see _realign)
+PREDICTED_LEVELS = 1  # KLT pyramid levels above full resolution when the search starts at a prediction
 PRIOR_TAU_S = 0.5  # time constant of the pull of the prior's attitude toward the reference [s]
 
 
@@ -58,6 +66,7 @@ class _Keyframe:
     R_world_cam_prior: Array  # attitude used for the flat-terrain prior at the keyframe
     pts_kf: NDArray[np.float32]  # (N, 2) distorted px in the keyframe
     pts_prev: NDArray[np.float32]  # (N, 2) in the previous frame
+    img: NDArray[np.uint8] | None = None  # the keyframe image (tracks are re-aligned on it)
 
 
 class HomographyOdometry:
@@ -65,7 +74,7 @@ class HomographyOdometry:
 
     def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 180, min_tracks: int = 60,
                  min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15,
-                 normal_prior: str = "reference"):
+                 normal_prior: str = "level"):
         self.cam = rig.onboard
         self.model = rig.onboard.model
         self.T_body_cam = rig.onboard.T_parent_cam
@@ -74,9 +83,12 @@ class HomographyOdometry:
         # the flat-terrain prior's vertical: from the pipeline's attitude estimate ("reference", as the
         # height is) or from the odometry's own integrated attitude ("self"). With "self", an attitude
         # error tilts the assumed plane, and translation along the normal turns that tilt into more
-        # rotation error (positive feedback, measured: roll grows to ~2 deg over a 0.2 -> 0.9 m climb)
-        if normal_prior not in ("reference", "self"):
-            raise ValueError("normal_prior must be 'reference' or 'self'")
+        # rotation error (positive feedback, measured: roll grows to ~2 deg over a 0.2 -> 0.9 m climb).
+        # "level" (default) also takes each keyframe's roll and pitch from that vertical, as inertial
+        # VO takes them from gravity: heading and position stay the homographies' own, but a tilt error
+        # no longer persists and turns every later translation (measured: 2-4 deg on `aggressive`).
+        if normal_prior not in ("level", "reference", "self"):
+            raise ValueError("normal_prior must be 'level', 'reference' or 'self'")
         self.normal_prior = normal_prior
         self.R_ref: Array | None = None
         self.R_corr = np.eye(3)  # correction of our attitude toward the reference (flat-terrain prior)
@@ -95,6 +107,12 @@ class HomographyOdometry:
         self.t_prev_good = 0
         self.h_prev_good: tuple[float, str] = (0.0, "odometry")
         self.fail_streak = 0
+        self.last_reject = ""
+        # constant-velocity prediction of the image motion (pixels, previous -> current frame), the
+        # KLT search's starting point: large motions then need no coarse pyramid levels
+        self.H_step: Array | None = None
+        self.frames_since_good = 1
+        self.frames_since_realign = 0
         self.counts: Counter[str] = Counter()
 
     def reset(self, t_ns: int, T_world_body: Array) -> None:
@@ -103,6 +121,7 @@ class HomographyOdometry:
         self.last_cov = np.zeros((6, 6))  # the initial pose is given as known
         self.kf = None
         self.prev_img = None
+        self.H_step = None
         self.t_last = t_ns
 
     @property
@@ -113,9 +132,19 @@ class HomographyOdometry:
         assert self.T_world_cam is not None
         pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45))
         R_prior = self.T_world_cam[:3, :3]
-        if self.normal_prior == "reference":
+        if self.normal_prior != "self":
             R_prior = self.R_corr @ R_prior
-        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, R_prior.copy(), pts.copy(), pts.copy())
+            if self.normal_prior == "level" and self.R_ref is not None:
+                # keyframe tilt from the prior's vertical, heading kept: the smallest rotation (in the
+                # camera frame) taking our world-up direction onto the prior's
+                up_mine, up_prior = self.T_world_cam[2, :3], R_prior[2, :]
+                axis = np.cross(up_mine, up_prior)
+                ang = np.arctan2(np.linalg.norm(axis), float(up_mine @ up_prior))
+                Q = so3_exp(axis / max(np.linalg.norm(axis), 1e-15) * ang)
+                self.T_world_cam = self.T_world_cam.copy()
+                self.T_world_cam[:3, :3] = self.T_world_cam[:3, :3] @ Q.T
+                self.R_corr = R_prior @ self.T_world_cam[:3, :3].T
+        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, R_prior.copy(), pts.copy(), pts.copy(), img)
         self.prev_img = img
         self.h_prev_good = (height, source)
         self.t_prev_good = t_ns
@@ -138,7 +167,7 @@ class HomographyOdometry:
             height = float(T_ref_cam[2, 3])
             source = ref_source
             self.R_ref = T_ref_cam[:3, :3]
-            if self.normal_prior == "reference":
+            if self.normal_prior != "self":
                 # complementary filter: our own attitude, pulled toward the reference with time
                 # constant PRIOR_TAU_S (averages the reference's per-frame noise, removes our drift)
                 dt = 1.0 / self.cam.rate_hz
@@ -152,34 +181,57 @@ class HomographyOdometry:
         if self.kf is None or self.prev_img is None:
             self._new_keyframe(t_ns, img, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
-        # global exposure compensation (KLT assumes brightness constancy): bring this frame to the
-        # previous frame's mean level; the chain of compensated frames keeps one level
-        m_prev, m_cur = float(cv2.mean(self.prev_img)[0]), float(cv2.mean(img)[0])
-        if m_cur > 1.0 and abs(m_prev / m_cur - 1.0) > 0.03:  # an exposure change, not new scenery
-            img = cv2.convertScaleAbs(img, alpha=m_prev / m_cur)
+        # global exposure compensation (KLT assumes brightness constancy), only when tracking the
+        # raw frame fails: a copy of this frame brought to the previous frame's mean level. Not by
+        # default, since the mean also changes with the scenery under fast motion (measured on
+        # `aggressive`: compensating every > 3 % change quadruples the KLT errors), and the raw
+        # frame is kept as the next "previous" (chained copies drift until they saturate)
         motion, n_tracks, p1, ok = self._track_and_fit(img)
+        if motion is None:
+            motion, n_tracks, p1, ok = self._retry_compensated(img) or (motion, n_tracks, p1, ok)
         if motion is None and self.kf.t_ns != self.t_prev_good:
             # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
             # and try once more from there, so no motion is lost
             self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
             motion, n_tracks, p1, ok = self._track_and_fit(img)
+            if motion is None:
+                motion, n_tracks, p1, ok = self._retry_compensated(img) or (motion, n_tracks, p1, ok)
         if motion is None:
             # no motion for this frame: skip it (the next frame is tracked from the last good one);
             # after 5 frames in a row, restart from here with the last pose (a gap in the chain)
             self.counts["no_motion"] += 1
             self.fail_streak += 1
+            self.frames_since_good += 1
             if self.fail_streak > 5:
                 self.counts["chain_restarts"] += 1
                 self._new_keyframe(t_ns, img, height, source)
                 self.fail_streak = 0
-            return self._pose(t_ns, False, "no_motion", t0, {"tracks": n_tracks}), None
+                self.frames_since_good = 1
+            return self._pose(t_ns, False, "no_motion", t0, {"tracks": n_tracks, "reason": self.last_reject}), None
+        if self.keyframes and self.kf.t_ns != self.t_prev_good and self._degraded(n_tracks, motion[3]):
+            # the keyframe's tracks are thinning or the fit is degrading: measure this frame from
+            # the last good frame instead (a fresh keyframe there, one step away) rather than keep
+            # a degraded fit and hand it on to the next keyframe
+            saved = (self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d)
+            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
+            retry = self._track_and_fit(img)
+            if retry[0] is not None:
+                motion, n_tracks, p1, ok = retry
+                self.counts["early_keyframes"] += 1
+            else:
+                self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d = saved
         kf = self.kf
+        prev_pts = kf.pts_prev
         kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
         self.prev_img = img
         self.t_prev_good = t_ns
         self.h_prev_good = (height, source)
         self.fail_streak = 0
         R21, t21, cov_c, diag = motion
+        inl = np.flatnonzero(ok)[diag.pop("inlier_mask")]
+        if self.frames_since_good == 1:  # the step's image motion, from the homography's inliers
+            self.H_step = cvad.fit_homography_lsq(prev_pts[inl], p1[inl])
+        self.frames_since_good = 1
         T_c2_c1 = make_T(R21, t21)
         T_kf_cur = invert_T(T_c2_c1)
         self.T_world_cam = kf.T_world_cam @ T_kf_cur
@@ -188,63 +240,121 @@ class HomographyOdometry:
                              dict(diag, height_source=kf.height_source, normal_prior=self.normal_prior
                                   if self.R_ref is not None else "self"))
         # keyframe management
-        if (not self.keyframes or n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
-                or diag["spread"] < 1.5 * self.min_spread):
+        if not self.keyframes or self._degraded(n_tracks, diag):
             self._new_keyframe(t_ns, img, height, source)
         self.last_cov = self._pose_cov(rel)
         est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
         return est, rel
 
+    def _degraded(self, n_tracks: int, diag: dict) -> bool:
+        """The keyframe's tracks are thinning out or the fit is degrading: time for a new keyframe."""
+        return (n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
+                or diag["spread"] < 1.5 * self.min_spread)
+
+    def _retry_compensated(self, img: NDArray[np.uint8]):
+        assert self.prev_img is not None
+        m_prev, m_cur = float(cv2.mean(self.prev_img)[0]), float(cv2.mean(img)[0])
+        if m_cur <= 1.0 or abs(m_prev / m_cur - 1.0) < 0.03:
+            return None
+        self.counts["exposure_compensated"] += 1
+        return self._track_and_fit(cv2.convertScaleAbs(img, alpha=m_prev / m_cur))
+
     def _track_and_fit(self, img: NDArray[np.uint8]):
-        """KLT from the last good frame to img, then the keyframe -> img motion (or None)."""
+        """KLT from the last good frame to img, then the keyframe -> img motion (or None).
+
+        First from the constant-velocity prediction on a shallow pyramid; if that gives too few
+        tracks or no motion, again from zero motion on the full pyramid."""
         kf = self.kf
         assert kf is not None and self.prev_img is not None
+        if self.H_step is not None:
+            H = np.linalg.matrix_power(self.H_step, self.frames_since_good)
+            p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev, guess=cvad.apply_homography(H, kf.pts_prev),
+                                    levels=PREDICTED_LEVELS)
+            n = int(ok.sum())
+            self.counts["predicted_tracking"] += 1
+            if n >= self.min_tracks:
+                p1 = self._realign(img, p1, ok)
+                motion = self._motion(kf, kf.pts_kf[ok], p1[ok], n)
+                if motion is not None:
+                    return motion, n, p1, ok
         p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev)
         n = int(ok.sum())
+        self.counts["full_search"] += 1
+        p1 = self._realign(img, p1, ok)
         return self._motion(kf, kf.pts_kf[ok], p1[ok], n), n, p1, ok
+
+    def _realign(self, img: NDArray[np.uint8], p1: NDArray[np.float32], ok: NDArray[np.bool_]) -> NDArray[np.float32]:
+        """Re-align the chained tracks on the keyframe image through the current warp.
+
+        A chain of translational KLT steps adds each step's error, and under a zoom (climb,
+        descent) that error is a bias, so it grows linearly. Here this frame is warped into the
+        keyframe by the tracks' homography (pixels, least squares), each keyframe point is
+        aligned on it at full resolution from its own position, and the result mapped back: the
+        patches then match in scale and rotation, and the error no longer accumulates."""
+        kf = self.kf
+        self.frames_since_realign += 1
+        if (kf.img is None or kf.img is self.prev_img or ok.sum() < self.min_inliers
+                or self.frames_since_realign < REALIGN_EVERY):
+            return p1
+        self.frames_since_realign = 0
+        idx = np.flatnonzero(ok)
+        H = cvad.fit_homography_lsq(kf.pts_kf[idx], p1[idx])
+        if H is None:
+            return p1
+        q, st = cvad.align_through_warp(kf.img, img, kf.pts_kf[idx], H)
+        good = st & (np.linalg.norm(q - p1[idx], axis=1) < 1.5)
+        out = p1.copy()
+        out[idx[good]] = q[good]
+        self.counts["realigned_tracks"] += int(good.sum())
+        return out
 
     def _motion(self, kf: _Keyframe, pts_kf: NDArray, pts_cur: NDArray, n_tracks: int):
         if n_tracks < self.min_inliers:
-            return None
+            return self._reject("few_tracks")
         x1 = self.model.lookup_normalized(self.grid, pts_kf)
         x2 = self.model.lookup_normalized(self.grid, pts_cur)
         thr = 1.0 / self.model.fx  # 1 px
         H, inl = cvad.find_homography(x1, x2, thr)
         n_in = int(inl.sum())
         if H is None or n_in < self.min_inliers or n_in / n_tracks < self.min_inlier_ratio:
-            return None
+            return self._reject("few_inliers")
         spread = float(np.sqrt(np.mean(np.var(x1[inl], axis=0))))
         if spread < self.min_spread:
-            return None
+            return self._reject("degenerate_spread")
         Hn = hg.normalize(H, x1[inl])
         n_prior = kf.R_world_cam_prior.T @ np.array([0.0, 0.0, -1.0])  # world down, seen from the keyframe camera
         sol = hg.select(hg.decompose(Hn), x1[inl], n_prior, self.t_prev_over_d)
         if sol is None:
-            return None
+            return self._reject("no_valid_decomposition")
         # a near-zero translation leaves the normal undetermined: then only the rotation matters
         if sol.n @ n_prior < np.cos(np.radians(25)) and np.linalg.norm(sol.t_over_d) > 0.01:
-            return None
+            return self._reject("normal_off_prior")
         d = max(kf.height, 0.02)
         # refine over 6 DoF with the plane fixed by the flat-terrain prior (n_prior, d)
         n_fit = n_prior
         R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_fit, d)
         if not (np.all(np.isfinite(R21)) and np.all(np.isfinite(t21))):
-            return None
+            return self._reject("non_finite")
         self.t_prev_over_d = t21 / d
         sigma = max(rms, 0.05 / self.model.fx)
         info = hg.relative_pose_information(x1[inl], x2[inl], R21, t21, n_fit, d, sigma)
         try:
             cov = np.linalg.inv(info + np.eye(6) * 1e-12)
         except np.linalg.LinAlgError:
-            return None
+            return self._reject("singular_information")
         # the height's own uncertainty (1 cm) scales the translation
         s_rel = 0.01 / max(d, 0.05)
         p12 = -R21.T @ t21
         cov[3:, 3:] += np.outer(p12, p12) * s_rel**2
-        diag = {"tracks": n_tracks, "inliers": n_in, "inlier_ratio": n_in / n_tracks, "spread": spread,
+        diag = {"inlier_mask": inl, "tracks": n_tracks, "inliers": n_in, "inlier_ratio": n_in / n_tracks, "spread": spread,
                 "residual_px": sigma * self.model.fx, "normal_angle_deg": float(np.degrees(np.arccos(
                     np.clip(sol.n @ n_prior, -1, 1)))), "h_residual_px": float(self._h_residual(Hn, x1[inl], x2[inl]))}
         return R21, t21, cov, diag
+
+    def _reject(self, why: str) -> None:
+        self.counts[f"reject_{why}"] += 1
+        self.last_reject = why
+        return None
 
     def _h_residual(self, Hn: Array, x1: Array, x2: Array) -> float:
         pr = np.column_stack([x1, np.ones(len(x1))]) @ Hn.T

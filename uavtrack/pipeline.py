@@ -66,7 +66,7 @@ class Pipeline:
     odometry's motions are fused (by the back end's rules) and, while the rig has no pose, the
     fused estimate is the odometry's height reference."""
 
-    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "reference",
+    def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "level",
                  fusion: str | None = None):
         self.rig = rig
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking)
@@ -146,7 +146,7 @@ def imu_from_message(data: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
-            initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "reference",
+            initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "level",
             fusion: bool | str | None = False) -> RunResult:
     """Run rig tracking and odometry (and, with ``fusion`` = "ekf"/"graph" or True for the EKF,
     the fusion back end over IMU, rig and odometry) over a recording and collect every estimate."""

@@ -68,34 +68,86 @@ KLT_WIN = (15, 15)
 KLT_LEVELS = 3
 
 
-def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.float32],
-              fb_threshold: float = 0.5) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.float32], fb_threshold: float = 0.5,
+              guess: NDArray[np.float32] | None = None, levels: int = KLT_LEVELS
+              ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Pyramidal Lucas-Kanade (Bouguet) from prev to cur with a forward-backward check.
 
+    ``guess`` (N, 2): predicted positions in cur; the search starts there, so a good prediction
+    needs fewer pyramid ``levels`` (each level costs a full-image pyramid and gradient build).
+    The backward track starts from the original points and runs on the full-resolution level
+    only: a wrong forward track still fails the check, since the backward search converges on
+    the prev-image position that matches the forward result, not on the start point.
     Returns the tracked points (N, 2) and a mask (N,) of tracks that survived both directions
     within ``fb_threshold`` px.
     """
     if len(pts) == 0:
         return pts, np.zeros(0, bool)
-    lk = dict(winSize=KLT_WIN, maxLevel=KLT_LEVELS, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     p0 = pts.reshape(-1, 1, 2).astype(np.float32)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
-    p0r, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **lk)
+    if guess is not None:
+        p1 = guess.reshape(-1, 1, 2).astype(np.float32).copy()
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=KLT_WIN, maxLevel=levels, criteria=crit,
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    else:
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=KLT_WIN, maxLevel=levels, criteria=crit)
+    p0r, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=KLT_WIN, maxLevel=0, criteria=crit,
+                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     fb = np.linalg.norm((p0 - p0r).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_threshold)
     return p1.reshape(-1, 2), ok
 
 
+def align_through_warp(ref: NDArray[np.uint8], cur: NDArray[np.uint8], pts_ref: NDArray[np.float32],
+                       H: NDArray) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Positions in cur of ``pts_ref`` (N, 2), by Lucas-Kanade of ref against cur warped into ref's
+    frame by H (ref -> cur, pixels), starting at the points themselves (full resolution only),
+    mapped back through H. Returns the positions and the status mask."""
+    if len(pts_ref) == 0:
+        return pts_ref, np.zeros(0, bool)
+    h, w = ref.shape[:2]
+    warped = cv2.warpPerspective(cur, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_REPLICATE)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    p0 = pts_ref.reshape(-1, 1, 2).astype(np.float32)
+    q, st, _ = cv2.calcOpticalFlowPyrLK(ref, warped, p0, p0.copy(), winSize=KLT_WIN, maxLevel=0, criteria=crit,
+                                        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    return apply_homography(H, q.reshape(-1, 2)), st.ravel() == 1
+
+
+def fit_homography_lsq(p0: NDArray, p1: NDArray) -> NDArray | None:
+    """Least-squares homography p1 ~ H p0 (pixels, no outlier rejection: for prediction only)."""
+    if len(p0) < 8:
+        return None
+    try:
+        H, _ = cv2.findHomography(p0.astype(np.float64), p1.astype(np.float64), 0)
+    except cv2.error:
+        return None
+    return H if H is not None and np.all(np.isfinite(H)) else None
+
+
+def apply_homography(H: NDArray, pts: NDArray) -> NDArray[np.float32]:
+    """Points (N, 2) mapped by H (3, 3)."""
+    return cv2.perspectiveTransform(pts.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2).astype(np.float32)
+
+
 def find_homography(x1: NDArray, x2: NDArray, threshold: float) -> tuple[NDArray | None, NDArray[np.bool_]]:
     """Robust homography x2 ~ H x1 on normalised points (USAC MAGSAC++, LM-refined on the inliers);
-    ``threshold`` in the points' units. Returns (H or None, inlier mask)."""
+    ``threshold`` in the points' units. Returns (H or None, inlier mask).
+
+    The points are scaled so the threshold is 1 unit before OpenCV sees them: MAGSAC++ on raw
+    normalised coordinates (threshold ~2e-3) returns wrong models on well-conditioned data (measured
+    on blurred frames: 20 of 133 inliers at 2.5 px median residual, where RANSAC and MAGSAC++ in
+    pixel units keep 130 at 0.23 px)."""
     if len(x1) < 8:
         return None, np.zeros(len(x1), bool)
+    s = 1.0 / threshold
     try:
-        H, mask = cv2.findHomography(x1.astype(np.float64), x2.astype(np.float64), cv2.USAC_MAGSAC, threshold,
-                                     maxIters=500, confidence=0.999)
+        Hs, mask = cv2.findHomography(x1.astype(np.float64) * s, x2.astype(np.float64) * s, cv2.USAC_MAGSAC, 1.0,
+                                      maxIters=500, confidence=0.999)
     except cv2.error:
         return None, np.zeros(len(x1), bool)
-    if H is None or mask is None:
+    if Hs is None or mask is None:
         return None, np.zeros(len(x1), bool)
+    H = np.diag([1.0 / s, 1.0 / s, 1.0]) @ Hs @ np.diag([s, s, 1.0])
     return H, mask.ravel().astype(bool)

@@ -140,7 +140,7 @@ def refine_planar_pose(x1: Array, x2: Array, R21: Array, t21: Array, n: Array, d
         step = np.linalg.lstsq(Jf.T @ Jf, -Jf.T @ r.ravel(), rcond=None)[0]
         R12 = so3_exp(step[:3]) @ R12
         p12 = p12 + step[3:]
-        if np.linalg.norm(step) < 1e-12:
+        if np.linalg.norm(step) < 1e-9:  # rad / m: far below any noise
             break
     r, _ = _planar_residuals(x1, x2, R12, p12, n, d)
     return R12.T, -R12.T @ p12, float(np.sqrt(np.mean(r**2)))
