@@ -103,3 +103,24 @@ def test_robust_homography_on_normalised_points_keeps_the_inliers():
         assert np.median(err[~out]) < 0.2  # px, against the noise-free transfer
         worst = min(worst, float(np.mean(inl[~out])))
     assert worst > 0.9
+
+
+def test_tilt_prior_pins_the_tilt_and_leaves_the_heading_to_the_points():
+    """With the plane normal in camera 2 given (and tight), the refined motion's tilt follows it
+    even from biased points, while its heading (rotation about the normal) stays the points'."""
+    rng = np.random.default_rng(5)
+    R, t, n, x1 = _case(0.01, -0.02, 0.3, 0.05, 0.02, -0.1, 0.0, 0.0)
+    d = 1.2
+    X1h = np.column_stack([x1, np.ones(len(x1))])
+    X2 = (X1h * (d / (X1h @ n))[:, None]) @ R.T + t * d
+    x2 = X2[:, :2] / X2[:, 2:3] + rng.normal(0, 3e-4, (len(x1), 2))
+    n2 = R @ n
+    # a prior tilted by 0.2 deg about the camera x axis: the result tilts with it
+    n2_biased = so3_exp([np.radians(0.2), 0.0, 0.0]) @ n2
+    R_f, _, _ = refine_planar_pose(x1, x2, R, t * d, n, d)
+    R_p, _, _ = refine_planar_pose(x1, x2, R, t * d, n, d, n2_prior=n2_biased, sigma_px=3e-4,
+                                   sigma_tilt=np.radians(0.001))
+    tilt = lambda Rm: np.degrees(np.arccos(np.clip((Rm @ n) @ n2_biased, -1, 1)))
+    assert tilt(R_p) < 0.005 < tilt(R_f)
+    yaw = lambda Rm: np.degrees(np.arctan2(Rm[1, 0], Rm[0, 0]))
+    assert abs(yaw(R_p) - yaw(R)) < 0.05 and abs(yaw(R_f) - yaw(R)) < 0.05

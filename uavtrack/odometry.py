@@ -9,13 +9,14 @@ points (never the image); robust homography keyframe -> current (MAGSAC++); refu
 (too few inliers, low inlier ratio, degenerate spread); decompose H = R + (t/d) n^T
 (``core.homography``, Ma et al., *An Invitation to 3-D Vision*, sec. 5.3.3) and pick the solution
 by visibility, the flat-terrain prior and temporal consistency; refine the 6-DoF motion with the
-plane fixed; metric scale from the keyframe camera's height above the ground, taken from the
+plane fixed and a tight prior on its tilt from the reference attitude's vertical; metric scale from the keyframe camera's height above the ground, taken from the
 pipeline's estimate (the rig or the fused pose: the caller says which, and it is reported); chain
 ``T_world_cam = T_world_cam_kf @ T_kf_cur``. A new keyframe is taken when the tracks thin out or
 the fit degrades, so drift accrues per keyframe rather than per frame (``keyframes=False`` gives
 plain frame-to-frame odometry, for comparison). With ``normal_prior="level"`` (default) each
 keyframe's roll and pitch are taken from the reference attitude's vertical, as inertially aided
-VO takes them from gravity; heading and position are the homographies' own.
+VO takes them from gravity (with the tilt prior, the output roll and pitch are essentially the
+reference's); heading and position are the homographies' own.
 
 The ground is the plane z = 0 of the world (flat-terrain assumption).
 """
@@ -39,7 +40,12 @@ from uavtrack.rig import Rig
 Array = NDArray[np.float64]
 REALIGN_EVERY = 3  # frames between re-alignments of the tracks on the keyframe (see _realign)
 PREDICTED_LEVELS = 1  # KLT pyramid levels above full resolution when the search starts at a prediction
-PRIOR_TAU_S = 0.5  # time constant of the pull of the prior's attitude toward the reference [s]
+# tilt prior of each motion (deg): the reference attitude's vertical in the current camera. Tight,
+# because the points alone leave a small rotation and a translation of d times that angle nearly
+# interchangeable (measured with a perfect vertical on `takeoff`: drift 0.45 % without, 0.07 % with
+# a 0.01 deg prior); 0.05 deg balances that against the rig's own attitude noise (~0.1 deg)
+TILT_PRIOR_SIGMA = 0.05
+PRIOR_TAU_S = 2.0  # time constant of the pull of the prior's attitude toward the reference [s]
 
 
 @dataclass
@@ -332,7 +338,12 @@ class HomographyOdometry:
         d = max(kf.height, 0.02)
         # refine over 6 DoF with the plane fixed by the flat-terrain prior (n_prior, d)
         n_fit = n_prior
-        R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_fit, d)
+        n2_prior, sig_t = None, np.inf
+        if self.R_ref is not None and self.normal_prior != "self" and TILT_PRIOR_SIGMA > 0:
+            n2_prior = self.R_ref.T @ np.array([0.0, 0.0, -1.0])  # world down in this camera, from the reference
+            sig_t = np.radians(TILT_PRIOR_SIGMA)
+        R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_fit, d,
+                                              n2_prior=n2_prior, sigma_px=0.15 / self.model.fx, sigma_tilt=sig_t)
         if not (np.all(np.isfinite(R21)) and np.all(np.isfinite(t21))):
             return self._reject("non_finite")
         self.t_prev_over_d = t21 / d

@@ -54,9 +54,11 @@ def p3p(X_body: NDArray, xy: NDArray) -> list[tuple[NDArray, NDArray]]:
 
 
 def detect_corners(grey: NDArray[np.uint8], max_corners: int, min_distance: float,
-                   mask: NDArray[np.uint8] | None = None) -> NDArray[np.float32]:
-    """Shi-Tomasi corners (N, 2) float32, refined to sub-pixel."""
-    pts = cv2.goodFeaturesToTrack(grey, maxCorners=max_corners, qualityLevel=0.01, minDistance=min_distance,
+                   mask: NDArray[np.uint8] | None = None, quality: float = 0.002) -> NDArray[np.float32]:
+    """Shi-Tomasi corners (N, 2) float32, refined to sub-pixel. ``quality``: the smallest corner
+    response kept, relative to the strongest; low, so that a few strong corners (the landing pad's
+    letter) do not suppress the faint texture around them."""
+    pts = cv2.goodFeaturesToTrack(grey, maxCorners=max_corners, qualityLevel=quality, minDistance=min_distance,
                                   mask=mask, blockSize=7)
     if pts is None:
         return np.zeros((0, 2), np.float32)

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.core.triangulate import projection_jacobian
-from uavtrack.frames import skew_stack, so3_exp
+from uavtrack.frames import skew, skew_stack, so3_exp
 
 Array = NDArray[np.float64]
 
@@ -128,16 +128,31 @@ def _planar_residuals(x1: Array, x2: Array, R12: Array, p12: Array, n: Array, d:
 
 
 def refine_planar_pose(x1: Array, x2: Array, R21: Array, t21: Array, n: Array, d: float,
-                       iterations: int = 6) -> tuple[Array, Array, float]:
+                       iterations: int = 6, n2_prior: Array | None = None, sigma_px: float = 1.0,
+                       sigma_tilt: float = np.inf) -> tuple[Array, Array, float]:
     """Refine the motion (X2 = R21 X1 + t21) over its 6 DoF with the plane (n, d) held fixed, by
     Gauss-Newton on the transfer error of the correspondences. Fixing the plane removes the two
     degrees of freedom of H that trade off against rotation (plane tilt vs rotation ambiguity of
-    small-baseline homographies). Returns (R21, t21, residual RMS per axis)."""
+    small-baseline homographies). Returns (R21, t21, residual RMS per axis).
+
+    ``n2_prior`` (3,): the plane normal expected in camera 2 (the vertical of an attitude
+    estimate), weighted with ``sigma_tilt`` [rad] against the points' ``sigma_px`` (normalised
+    units): a prior on the tilt of the motion, which otherwise trades off against translation
+    (a small rotation and a translation d * angle move the image alike), as in inertially aided
+    homography odometry."""
     R12, p12 = R21.T.copy(), -R21.T @ t21
+    use_prior = n2_prior is not None and np.isfinite(sigma_tilt)
     for _ in range(iterations):
         r, J = _planar_residuals(x1, x2, R12, p12, n, d)
-        Jf = J.reshape(-1, 6)
-        step = np.linalg.lstsq(Jf.T @ Jf, -Jf.T @ r.ravel(), rcond=None)[0]
+        Jf = J.reshape(-1, 6) / sigma_px
+        rf = r.ravel() / sigma_px
+        if use_prior:
+            # n2 = R12^T n; with R12 <- exp(dth) R12: d n2 / d dth = R12^T [n]x
+            Jt = np.zeros((3, 6))
+            Jt[:, :3] = R12.T @ skew(n) / sigma_tilt
+            rt = (R12.T @ n - n2_prior) / sigma_tilt
+            Jf, rf = np.vstack([Jf, Jt]), np.concatenate([rf, rt])
+        step = np.linalg.lstsq(Jf.T @ Jf, -Jf.T @ rf, rcond=None)[0]
         R12 = so3_exp(step[:3]) @ R12
         p12 = p12 + step[3:]
         if np.linalg.norm(step) < 1e-9:  # rad / m: far below any noise
