@@ -152,3 +152,31 @@ def test_output_keeps_every_image_in_chunks_of_their_own(cruise_log: Path, tmp_p
     mixed = [ci for ci in s.chunk_indexes if ci.message_index_offsets.keys() & image_ids
              and ci.message_index_offsets.keys() & truth_ids]
     assert not mixed  # the report can skip every image chunk
+
+
+def _untimed(data: bytes):
+    """A JSON record without its wall-clock fields (``ms``, ``*_ms``)."""
+    import json
+
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if not (k == "ms" or k.endswith("_ms"))}
+        if isinstance(x, list):
+            return [strip(v) for v in x]
+        return x
+
+    return strip(json.loads(data))
+
+
+def test_rig_worker_process_gives_the_sequential_run(cruise_log: Path, tmp_path: Path) -> None:
+    """Tracking the external frame sets in a worker process changes the speed, not the run: every
+    estimate, command and event matches the one-process replay, message for message."""
+    outs = {}
+    for w in (False, True):
+        out = tmp_path / f"w{int(w)}.mcap"
+        r = replay(cruise_log, out, ReplayOptions(progress=False, rig_worker=w))
+        outs[w] = [(m.topic, m.log_time_ns, _untimed(m.data) if m.encoding == "json" else m.data)
+                   for m in read_messages(out) if m.topic.startswith(("/estimate/", "/control/", "/events"))]
+        assert r.frame_sets > 100
+    assert len(outs[True]) == len(outs[False]) > 300
+    assert outs[True] == outs[False]

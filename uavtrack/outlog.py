@@ -57,7 +57,9 @@ def _clean(x: Any) -> Any:
     if isinstance(x, (np.floating, np.integer)):
         return _clean(x.item())
     if isinstance(x, np.ndarray):
-        return [_clean(v) for v in x.tolist()]
+        if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
+            return [_clean(v) for v in x.tolist()]
+        return x.tolist()  # plain Python numbers, nested as the array is
     if isinstance(x, (list, tuple)):
         return [_clean(v) for v in x]
     if isinstance(x, dict):

@@ -87,16 +87,28 @@ class Pipeline:
             t = self._pending_t
             t0 = time.perf_counter()
             out.rig = self.tracker.process(t, self._pending)
-            t1 = time.perf_counter()
-            out.timing["rig_ms"] = (t1 - t0) * 1e3
+            out.timing["rig_ms"] = (time.perf_counter() - t0) * 1e3
             self._pending_t, self._pending = None, {}
-            if self.fusion is not None:
-                if out.rig.valid:
-                    status = self.fusion.update_pose(t, out.rig.T_world_body, out.rig.cov)
-                    out.rig.diag["fusion"] = status
-                out.fused = self.fusion.estimate(t)
-                out.timing["fusion_ms"] = (time.perf_counter() - t1) * 1e3
+            self._fuse_rig(out)
         return out
+
+    def on_rig_result(self, est: PoseEstimate, last: PoseEstimate | None, velocity: np.ndarray,
+                      rig_ms: float) -> PipelineOutput:
+        """A frame set tracked elsewhere (``uavtrack.rigworker``): the tracker's state is taken over
+        for prediction, then the estimate goes on as from :meth:`flush`."""
+        self.tracker.last, self.tracker.velocity = last, velocity
+        out = PipelineOutput(rig=est, timing={"rig_ms": rig_ms})
+        self._fuse_rig(out)
+        return out
+
+    def _fuse_rig(self, out: PipelineOutput) -> None:
+        if self.fusion is None or out.rig is None:
+            return
+        t1 = time.perf_counter()
+        if out.rig.valid:
+            out.rig.diag["fusion"] = self.fusion.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov)
+        out.fused = self.fusion.estimate(out.rig.t_ns)
+        out.timing["fusion_ms"] = (time.perf_counter() - t1) * 1e3
 
     def on_image(self, camera: str, t_ns: int, img: np.ndarray | None) -> PipelineOutput:
         out = PipelineOutput()

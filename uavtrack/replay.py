@@ -37,6 +37,7 @@ from uavtrack.errors import LogError, RigError, UavtrackError
 from uavtrack.outlog import RunLogWriter
 from uavtrack.pipeline import Pipeline, imu_from_message
 from uavtrack.rig import Rig, rig_from_text
+from uavtrack.rigworker import RigWorker
 
 COPIED_PREFIXES = ("/truth/", "/tf")
 START_AT_NS = 1_500_000_000
@@ -49,6 +50,7 @@ class ReplayOptions:
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
     mission: str = "land"
     progress: bool = True
+    rig_worker: bool = True  # track the external frame sets in a second process (uavtrack.rigworker)
 
 
 @dataclass
@@ -105,6 +107,9 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     rig, meta, missing = validate_log(inp)
     res = ReplayResult(out, missing=missing)
     pipe = Pipeline(rig, fusion=o.fusion)
+    ext_names = {c.name for c in rig.cameras}
+    # started first: it forks only while this process is still single-threaded
+    worker = RigWorker(read_attachments(inp)["rig.toml"].decode(errors="replace")) if o.rig_worker else None
     if o.mavlink:
         try:
             host, port = parse_endpoint(o.mavlink)
@@ -134,10 +139,23 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.metadata("uavtrack", {"kind": "replay", "version": __version__, "fusion": o.fusion,
                                      "input": inp.name, "phases": meta.get("phases", ""),
                                      "scenario": meta.get("scenario", ""), "rig": rig.name})
-        for m, img, dec_ms in _prefetch(inp, res.read, rig.onboard.name, stop):
+        for m, img, dec_ms in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, worker):
             if stop is not None and stop.is_set():
                 res.interrupted = True
                 break
+            if m is None:  # a frame set the worker has tracked: its result, in log order
+                r = worker.result()
+                decode_ms.update(r.decode_ms)
+                if r.corrupt:
+                    res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + len(r.corrupt)
+                out_ = pipe.on_rig_result(r.est, r.last, r.velocity, r.rig_ms)
+                _emit(out_, run, comp, ctl, o, res, decode_ms)
+                if on_progress is not None:
+                    on_progress(res.log_s)
+                for t_ev, text in ctl.events[n_ctl_events:]:
+                    run.event(t_ev, "controller", text)
+                n_ctl_events = len(ctl.events)
+                continue
             t = m.log_time_ns
             if t_log0 is None:
                 t_log0 = t
@@ -164,7 +182,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                     res.counts["imu_bad"] = res.counts.get("imu_bad", 0) + 1
                 continue
             im = image_from_message(m)
-            if im is None:
+            if im is None or (worker is not None and im.camera in ext_names):
                 continue
             decode_ms[im.camera] = dec_ms
             if img is None:
@@ -178,7 +196,9 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             n_ctl_events = len(ctl.events)
         if not res.interrupted:
             _emit(pipe.flush(), run, comp, ctl, o, res, decode_ms)
-        res.counts.update({"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry.counts),
+        rig_counts = worker.close() if worker is not None else dict(pipe.tracker.counts)
+        worker = None
+        res.counts.update({"rig": rig_counts, "odometry": dict(pipe.odometry.counts),
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
         res.wall_s = time.perf_counter() - wall0
@@ -192,6 +212,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.abort()
         raise
     finally:
+        if worker is not None:
+            worker.close(timeout=1.0)
         bridge.close()
         if sink is not None:
             sink.close()
@@ -199,30 +221,63 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
 
 
 def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Event | None,
-              depth: int = 48) -> "Iterator[tuple[LogMessage, np.ndarray | None, float]]":
+              ext_names: set[str] | None = None, worker: RigWorker | None = None,
+              depth: int = 400) -> "Iterator[tuple[LogMessage | None, np.ndarray | None, float]]":
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
-    messages ahead of the pipeline; yields (message, decoded image or None, decode ms)."""
+    messages ahead of the pipeline; yields (message, decoded image or None, decode ms).
+
+    With a ``worker``, external images are not decoded here: each complete frame set goes to the
+    worker as soon as it is read, and a marker ``(None, None, t_ns)`` takes its place in the
+    stream where the sequential pipeline would have tracked it (:meth:`Pipeline.on_image`'s
+    grouping: all cameras in, a newer external stamp, or an onboard image at or after it)."""
     q: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
     quit_ = threading.Event()
+    n_ext = len(ext_names or ())
+
+    def put(item) -> None:
+        while not quit_.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
 
     def work() -> None:
+        pend_t: int | None = None
+        pend: dict[str, bytes] = {}
+
+        def flush() -> None:
+            nonlocal pend_t, pend
+            if pend_t is not None:
+                worker.submit(pend_t, pend)
+                put((None, None, pend_t))
+                pend_t, pend = None, {}
+
         try:
             for m in read_messages(path, None, report):
                 if quit_.is_set():
                     break
                 img, ms = None, 0.0
                 im = image_from_message(m)
+                if im is not None and worker is not None and im.camera in ext_names:
+                    if pend_t is not None and im.t_ns != pend_t:
+                        flush()
+                    pend_t = im.t_ns
+                    pend[im.camera] = im.jpeg
+                    put((m, None, 0.0))
+                    if len(pend) == n_ext:
+                        flush()
+                    continue
                 if im is not None:
+                    if worker is not None and im.camera == onboard and pend_t is not None and pend_t <= im.t_ns:
+                        flush()
                     t0 = time.perf_counter()
                     img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
                     ms = (time.perf_counter() - t0) * 1e3
-                while not quit_.is_set():
-                    try:
-                        q.put((m, img, ms), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
+                put((m, img, ms))
+            if worker is not None and not quit_.is_set():
+                flush()
         except BaseException as e:  # noqa: BLE001 - handed to the consumer
             q.put(e)
         q.put(done)

@@ -108,9 +108,20 @@ class McapLogWriter:
         if not self._bulk:
             return
         self._w.flush()  # close the chunk of small messages in progress
-        for b in self._bulk:
-            self.write_copy(b)
-        self._w.flush()
+        # JPEG does not compress: the image chunks are stored uncompressed (zstd cost ~0.4 ms per
+        # frame set for ~1 % of size). The python mcap Writer has no per-chunk option; its
+        # compression attribute is switched for these chunks only
+        attr = "_Writer__compression"
+        saved = getattr(self._w, attr, None)
+        if saved is not None:
+            setattr(self._w, attr, CompressionType.NONE)
+        try:
+            for b in self._bulk:
+                self.write_copy(b)
+            self._w.flush()
+        finally:
+            if saved is not None:
+                setattr(self._w, attr, saved)
         self._bulk, self._bulk_bytes = [], 0
 
     def write_copy(self, m: "LogMessage") -> None:

@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mavlink", default=None, metavar="udpout:HOST:PORT",
                    help="send the bridge's MAVLink (setpoints, vision, commands) to this endpoint")
     p.add_argument("--mission", choices=("land", "height"), default="land", help="what the PBVS controller flies")
+    p.add_argument("--one-process", action="store_true",
+                   help="track the external cameras in this process (default: in a worker process, in parallel)")
     p.set_defaults(func=run_replay)
 
 
@@ -50,7 +52,8 @@ def run_replay(args: argparse.Namespace) -> int:
             raise UavtrackError(f"--rate: expected a number or 'max', got {args.rate!r}") from None
         if not rate > 0:
             raise UavtrackError("--rate must be > 0")
-    opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission)
+    opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
+                         rig_worker=not args.one_process)
     stop = _stop_on_signals()
     if args.watch:
         if args.input:
