@@ -23,8 +23,9 @@ import json, sys, time
 from uavtrack.replay import ReplayOptions, replay
 t0 = time.perf_counter()
 r = replay(sys.argv[1], sys.argv[2], ReplayOptions(fusion=sys.argv[3], progress=False))
+w = r.counts.get("rig", {}).get("worker_peak_rss_mib", 0.0)
 print(json.dumps({"frame_sets": r.frame_sets, "log_s": r.log_s, "wall_s": r.wall_s, "speed_x": r.speed,
-                  "peak_rss_mib": hwm()}))
+                  "peak_rss_mib": hwm() + w, "main_peak_rss_mib": hwm(), "worker_peak_rss_mib": w}))
 """
 CHILD_REPORT = HWM + r"""
 import json, sys, time

@@ -7,7 +7,8 @@ results in order (:meth:`RigWorker.result`), so the run is the same as the seque
 tracker depends on nothing the main process computes). Two cores: one for each side.
 
 The worker is forked when the calling process has a single OS thread (cheap, nothing to import),
-otherwise spawned (forking a threaded process is unsafe).
+otherwise spawned (forking a threaded process is unsafe; numpy's BLAS usually has started threads
+by then, so spawning, ~1 s of imports, is the common case).
 """
 
 from __future__ import annotations
@@ -76,7 +77,13 @@ def _serve(rig_text: str, roi_tracking: bool, inq: mp.Queue, outq: mp.Queue) -> 
             est = tracker.process(t_ns, imgs)
             outq.put(RigResult(t_ns, est, tracker.last, tracker.velocity.copy(), dec, bad,
                                (time.perf_counter() - t1) * 1e3))
-        outq.put(("counts", dict(tracker.counts)))
+        counts: dict = dict(tracker.counts)
+        try:  # the worker's own peak memory (Linux), for the replay's figures
+            with open("/proc/self/status") as f:
+                counts["worker_peak_rss_mib"] = next(int(x.split()[1]) for x in f if x.startswith("VmHWM")) / 1024
+        except (OSError, StopIteration, ValueError):
+            pass
+        outq.put(("counts", counts))
     except BaseException as e:  # noqa: BLE001 - reported to the parent
         outq.put(("error", f"{type(e).__name__}: {e}"))
 
