@@ -55,6 +55,7 @@ def test_bad_frames_give_no_motion_and_the_chain_resumes(cruise_log):
 
     frames = [(im.t_ns, decode_jpeg(im.jpeg, grey=True)) for im in iter_images(cruise_log, {"down"})][:60]
     outs = []
+    taken_at_own_time: set[int] = set()
     for k, (t, img) in enumerate(frames):
         if k == 20:
             img = np.full_like(img, 128)  # textureless
@@ -64,6 +65,13 @@ def test_bad_frames_give_no_motion_and_the_chain_resumes(cruise_log):
             continue  # dropped frame
         ref = truth.T_world_body[truth.index_at(t)]
         outs.append(od.process(t, img, ref))
+        if od.kf.t_ns == t:
+            taken_at_own_time.add(t)
+        # after a frame with a motion, the keyframe is one that was taken at its own frame's time,
+        # never one re-anchored on an earlier frame: the fusion clones the pose when a keyframe is
+        # taken and cannot clone an instant older than the filter
+        if outs[-1][1] is not None:
+            assert od.kf.t_ns in taken_at_own_time
     modes = [e.mode for e, _ in outs]
     assert modes[20] == "no_motion" and modes[30] == "bad_frame"
     assert all(m is None for m in (outs[20][1], outs[30][1]))

@@ -114,6 +114,7 @@ class HomographyOdometry:
         self.h_prev_good: tuple[float, str] = (0.0, "odometry")
         self.fail_streak = 0
         self.last_reject = ""
+        self.kf_in_past = False  # the keyframe was re-anchored on an earlier frame (see process)
         # constant-velocity prediction of the image motion (pixels, previous -> current frame), the
         # KLT search's starting point: large motions then need no coarse pyramid levels
         self.H_step: Array | None = None
@@ -195,6 +196,9 @@ class HomographyOdometry:
         motion, n_tracks, p1, ok = self._track_and_fit(img)
         if motion is None:
             motion, n_tracks, p1, ok = self._retry_compensated(img) or (motion, n_tracks, p1, ok)
+        # measured from a keyframe re-anchored at the last good frame: this frame then becomes the
+        # keyframe, so that keyframes are never in the past for the fusion (its clone is taken at
+        # the keyframe's time, which must not be older than the filter)
         if motion is None and self.kf.t_ns != self.t_prev_good:
             # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
             # and try once more from there, so no motion is lost
@@ -202,6 +206,7 @@ class HomographyOdometry:
             motion, n_tracks, p1, ok = self._track_and_fit(img)
             if motion is None:
                 motion, n_tracks, p1, ok = self._retry_compensated(img) or (motion, n_tracks, p1, ok)
+            self.kf_in_past = True
         if motion is None:
             # no motion for this frame: skip it (the next frame is tracked from the last good one);
             # after 5 frames in a row, restart from here with the last pose (a gap in the chain)
@@ -224,6 +229,7 @@ class HomographyOdometry:
             if retry[0] is not None:
                 motion, n_tracks, p1, ok = retry
                 self.counts["early_keyframes"] += 1
+                self.kf_in_past = True
             else:
                 self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d = saved
         kf = self.kf
@@ -246,8 +252,9 @@ class HomographyOdometry:
                              dict(diag, height_source=kf.height_source, normal_prior=self.normal_prior
                                   if self.R_ref is not None else "self"))
         # keyframe management
-        if not self.keyframes or self._degraded(n_tracks, diag):
+        if not self.keyframes or self.kf_in_past or self._degraded(n_tracks, diag):
             self._new_keyframe(t_ns, img, height, source)
+            self.kf_in_past = False
         self.last_cov = self._pose_cov(rel)
         est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
         return est, rel
