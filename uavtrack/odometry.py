@@ -73,6 +73,7 @@ class _Keyframe:
     pts_kf: NDArray[np.float32]  # (N, 2) distorted px in the keyframe
     pts_prev: NDArray[np.float32]  # (N, 2) in the previous frame
     img: NDArray[np.uint8] | None = None  # the keyframe image (tracks are re-aligned on it)
+    height_sigma: float = 0.0  # the reference height's standard deviation at the keyframe [m]
 
 
 class HomographyOdometry:
@@ -97,6 +98,7 @@ class HomographyOdometry:
             raise ValueError("normal_prior must be 'level', 'reference' or 'self'")
         self.normal_prior = normal_prior
         self.R_ref: Array | None = None
+        self.ref_height_sigma = 0.0
         self.R_corr = np.eye(3)  # correction of our attitude toward the reference (flat-terrain prior)
         self.last_cov = np.zeros((6, 6))  # covariance reported with the pose (see _pose_cov)
         self.max_features = max_features
@@ -151,7 +153,7 @@ class HomographyOdometry:
                 self.T_world_cam = self.T_world_cam.copy()
                 self.T_world_cam[:3, :3] = self.T_world_cam[:3, :3] @ Q.T
                 self.R_corr = R_prior @ self.T_world_cam[:3, :3].T
-        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, R_prior.copy(), pts.copy(), pts.copy(), img)
+        self.kf = _Keyframe(t_ns, self.T_world_cam.copy(), height, source, R_prior.copy(), pts.copy(), pts.copy(), img, self.ref_height_sigma)
         self.prev_img = img
         self.h_prev_good = (height, source)
         self.t_prev_good = t_ns
@@ -159,10 +161,15 @@ class HomographyOdometry:
         self.counts["keyframes"] += 1
 
     def process(self, t_ns: int, img: NDArray[np.uint8] | None, T_world_body_ref: Array | None,
-                ref_source: str = "rig") -> tuple[PoseEstimate, RelativeMotion | None]:
+                ref_source: str = "rig", ref_vertical_ok: bool = True, ref_height_sigma: float = 0.0
+                ) -> tuple[PoseEstimate, RelativeMotion | None]:
         """One onboard frame. ``T_world_body_ref``: the pipeline's current pose estimate (for the
-        height that scales the motion); None when there is none (the odometry's own height is used,
-        reported as ``height_source = odometry``)."""
+        height that scales the motion, and the vertical); None when there is none (the odometry's own
+        height is used, reported as ``height_source = odometry``). ``ref_vertical_ok=False``: the
+        reference's attitude is poor (a one-camera PnP pose: 0.4-0.7 deg): then neither the tilt prior
+        nor the levelling uses it, and the odometry's tilt is its own until the reference is good.
+        ``ref_height_sigma`` [m]: the reference height's standard deviation (scales the motions'
+        translation covariance; at least 1 cm is assumed)."""
         t0 = time.perf_counter()
         if self.T_world_cam is None:
             return PoseEstimate(t_ns, "odometry", False, mode="uninitialised"), None
@@ -173,8 +180,9 @@ class HomographyOdometry:
             T_ref_cam = T_world_body_ref @ self.T_body_cam
             height = float(T_ref_cam[2, 3])
             source = ref_source
-            self.R_ref = T_ref_cam[:3, :3]
-            if self.normal_prior != "self":
+            self.R_ref = T_ref_cam[:3, :3] if ref_vertical_ok else None
+            self.ref_height_sigma = float(ref_height_sigma) if np.isfinite(ref_height_sigma) else 1.0
+            if self.normal_prior != "self" and ref_vertical_ok:
                 # complementary filter: our own attitude, pulled toward the reference with time
                 # constant PRIOR_TAU_S (averages the reference's per-frame noise, removes our drift)
                 dt = 1.0 / self.cam.rate_hz
@@ -360,8 +368,9 @@ class HomographyOdometry:
             cov = np.linalg.inv(info + np.eye(6) * 1e-12)
         except np.linalg.LinAlgError:
             return self._reject("singular_information")
-        # the height's own uncertainty (1 cm) scales the translation
-        s_rel = 0.01 / max(d, 0.05)
+        # the keyframe height's uncertainty scales the translation: 1 cm, or the reference's own
+        # (a one-camera PnP height is good to a few cm only)
+        s_rel = max(0.01, kf.height_sigma) / max(d, 0.05)
         p12 = -R21.T @ t21
         cov[3:, 3:] += np.outer(p12, p12) * s_rel**2
         diag = {"inlier_mask": inl, "tracks": n_tracks, "inliers": n_in, "inlier_ratio": n_in / n_tracks, "spread": spread,

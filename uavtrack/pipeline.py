@@ -132,11 +132,16 @@ class Pipeline:
                     self.odometry.reset(self.tracker.last.t_ns, self.tracker.last.T_world_body)
             t0 = time.perf_counter()
             ref, src = self.tracker.predict(t_ns), "rig"
+            last = self.tracker.last
+            sig_z = float(np.sqrt(max(last.cov[5, 5], 0.0))) if ref is not None and last is not None else 0.0
             if ref is None and self.fusion is not None:
                 f = self.fusion.estimate(t_ns)
                 ref, src = (f.T_world_body, "fused") if f.valid else (None, "rig")
+                sig_z = float(np.sqrt(max(f.cov[5, 5], 0.0))) if f.valid else 0.0
             kf_before = self.odometry.kf.t_ns if self.odometry.kf is not None else None
-            out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src)
+            # the vertical of a one-camera (PnP / yaw-fit) rig pose is poor: height only, then
+            vertical_ok = src != "rig" or (last is not None and last.valid and last.mode == "6dof")
+            out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src, vertical_ok, sig_z)
             t1 = time.perf_counter()
             out.timing["odometry_ms"] = (t1 - t0) * 1e3
             if self.fusion is not None:
