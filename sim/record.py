@@ -28,6 +28,7 @@ from uavtrack.adapters import foxglove as fg
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.errors import ScenarioError, UavtrackError
 from uavtrack.frames import make_T
+from uavtrack.procs import os_threads
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 
 IMU_RATE_HZ = 200.0
@@ -100,14 +101,6 @@ def T_world_body_at(scenario: Scenario, t_s: np.ndarray) -> list[np.ndarray]:
 
 
 _WORLD: World | None = None  # set in the parent before forking the pool
-
-
-def _os_threads() -> int:
-    """OS threads of this process (Linux /proc; 1 where unknown)."""
-    try:
-        return len(os.listdir("/proc/self/task"))
-    except OSError:
-        return 1
 
 
 def _init_worker(rig: Rig, scenario: Scenario, seed: int) -> None:
@@ -191,7 +184,7 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         # fork shares the world copy-on-write, but forking a process with other OS threads alive
         # (gtsam's TBB pool, MAVSDK, a server thread) can deadlock a child on a lock one of them held:
         # then spawn fresh workers that build the same (seeded) world themselves
-        use_fork = _os_threads() == 1
+        use_fork = os_threads() == 1
         if use_fork:
             _WORLD = build_world(rig, scenario, seed)
         n_ext = len(rig.cameras)

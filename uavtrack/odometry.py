@@ -196,25 +196,11 @@ class HomographyOdometry:
         if self.kf is None or self.prev_img is None:
             self._new_keyframe(t_ns, img, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
-        # global exposure compensation (KLT assumes brightness constancy), only when tracking the
-        # raw frame fails: a copy of this frame brought to the previous frame's mean level. Not by
-        # default, since the mean also changes with the scenery under fast motion (measured on
-        # `aggressive`: compensating every > 3 % change quadruples the KLT errors), and the raw
-        # frame is kept as the next "previous" (chained copies drift until they saturate)
-        motion, n_tracks, p1, ok = self._track_and_fit(img)
-        if motion is None:
-            motion, n_tracks, p1, ok = self._retry_compensated(img) or (motion, n_tracks, p1, ok)
-        # measured from a keyframe re-anchored at the last good frame: this frame then becomes the
-        # keyframe, so that keyframes are never in the past for the fusion (its clone is taken at
-        # the keyframe's time, which must not be older than the filter)
+        motion, n_tracks, p1, ok = self._fit_with_retry(img)
         if motion is None and self.kf.t_ns != self.t_prev_good:
             # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
             # and try once more from there, so no motion is lost
-            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
-            motion, n_tracks, p1, ok = self._track_and_fit(img)
-            if motion is None:
-                motion, n_tracks, p1, ok = self._retry_compensated(img) or (motion, n_tracks, p1, ok)
-            self.kf_in_past = True
+            motion, n_tracks, p1, ok = self._reanchor_and_fit(img, compensate=True)
         if motion is None:
             # no motion for this frame: skip it (the next frame is tracked from the last good one);
             # after 5 frames in a row, restart from here with the last pose (a gap in the chain)
@@ -231,15 +217,13 @@ class HomographyOdometry:
             # the keyframe's tracks are thinning or the fit is degrading: measure this frame from
             # the last good frame instead (a fresh keyframe there, one step away) rather than keep
             # a degraded fit and hand it on to the next keyframe
-            saved = (self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d)
-            self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
-            retry = self._track_and_fit(img)
+            saved = (self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d, self.kf_in_past)
+            retry = self._reanchor_and_fit(img, compensate=False)
             if retry[0] is not None:
                 motion, n_tracks, p1, ok = retry
                 self.counts["early_keyframes"] += 1
-                self.kf_in_past = True
             else:
-                self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d = saved
+                self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d, self.kf_in_past = saved
         kf = self.kf
         prev_pts = kf.pts_prev
         kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
@@ -271,6 +255,25 @@ class HomographyOdometry:
         """The keyframe's tracks are thinning out or the fit is degrading: time for a new keyframe."""
         return (n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
                 or diag["spread"] < 1.5 * self.min_spread)
+
+    def _fit_with_retry(self, img: NDArray[np.uint8]):
+        """:meth:`_track_and_fit`, and once more on an exposure-compensated copy if that fails.
+
+        Compensation (KLT assumes brightness constancy) is only a retry: the mean level also
+        changes with the scenery under fast motion (measured on `aggressive`: compensating every
+        > 3 % change made the tracks much worse), and the raw frame stays the next "previous"
+        (chained compensated copies drift until they saturate)."""
+        res = self._track_and_fit(img)
+        return res if res[0] is not None else (self._retry_compensated(img) or res)
+
+    def _reanchor_and_fit(self, img: NDArray[np.uint8], compensate: bool):
+        """A new keyframe at the last good frame, then this frame measured from it. The keyframe
+        is then in the past: the frame measured from it becomes the next keyframe (see process),
+        so that the fusion, which clones the pose when a keyframe is taken and cannot clone an
+        instant older than the filter, never sees a keyframe in the past."""
+        self._new_keyframe(self.t_prev_good, self.prev_img, *self.h_prev_good)
+        self.kf_in_past = True
+        return self._fit_with_retry(img) if compensate else self._track_and_fit(img)
 
     def _retry_compensated(self, img: NDArray[np.uint8]):
         assert self.prev_img is not None

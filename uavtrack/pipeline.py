@@ -60,6 +60,40 @@ def make_fusion(name: str | None) -> PoseEkf | None:
     raise UavtrackError(f"unknown fusion back end {name!r} (ekf, graph)")
 
 
+class FrameSetGrouper:
+    """External images grouped into frame sets by exposure stamp, in log order. A set is complete
+    when every camera is in, when a newer stamp arrives, or when an onboard image stamped at or
+    after it arrives (the odometry then sees that set's rig pose). One rule for :class:`Pipeline`
+    and for the replay's reader, which hands the sets to a worker process
+    (``uavtrack.rigworker``) and must cut them where the pipeline would."""
+
+    def __init__(self, names: set[str]):
+        self.names = set(names)
+        self.t_ns: int | None = None
+        self.items: dict = {}
+
+    def add(self, camera: str, t_ns: int, item) -> list[tuple[int, dict]]:
+        """One external image; returns the sets it completes (in order)."""
+        done = self.flush() if self.t_ns is not None and t_ns != self.t_ns else []
+        self.t_ns = t_ns
+        self.items[camera] = item
+        if len(self.items) == len(self.names):
+            done += self.flush()
+        return done
+
+    def before_onboard(self, t_ns: int) -> list[tuple[int, dict]]:
+        """An onboard image at ``t_ns`` arrives: the pending set if it is not later."""
+        return self.flush() if self.t_ns is not None and self.t_ns <= t_ns else []
+
+    def flush(self) -> list[tuple[int, dict]]:
+        """The pending set, if any."""
+        if self.t_ns is None:
+            return []
+        done = [(self.t_ns, self.items)]
+        self.t_ns, self.items = None, {}
+        return done
+
+
 class Pipeline:
     """Feeds decoded images and IMU samples to the stages; external frame sets are grouped by
     exposure time. With a fusion back end, a fused estimate is produced at every frame set, the
@@ -73,8 +107,7 @@ class Pipeline:
         self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
         self.fusion = make_fusion(fusion)
         self.ext_names = {c.name for c in rig.cameras}
-        self._pending_t: int | None = None
-        self._pending: dict = {}
+        self.sets = FrameSetGrouper(self.ext_names)
         self.initial_pose: tuple[int, np.ndarray] | None = None  # known initial pose for the odometry
 
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
@@ -82,13 +115,17 @@ class Pipeline:
             self.fusion.add_imu(t_ns, gyro, accel)
 
     def flush(self) -> PipelineOutput:
+        """Track the pending frame set, if any (at the end of a log)."""
+        return self._track(self.sets.flush())
+
+    def _track(self, sets: list[tuple[int, dict]]) -> PipelineOutput:
+        """Track completed frame sets in order; the output is the last one's."""
         out = PipelineOutput()
-        if self._pending_t is not None:
-            t = self._pending_t
+        for t, images in sets:
+            out = PipelineOutput()
             t0 = time.perf_counter()
-            out.rig = self.tracker.process(t, self._pending)
+            out.rig = self.tracker.process(t, images)
             out.timing["rig_ms"] = (time.perf_counter() - t0) * 1e3
-            self._pending_t, self._pending = None, {}
             self._fuse_rig(out)
         return out
 
@@ -113,16 +150,9 @@ class Pipeline:
     def on_image(self, camera: str, t_ns: int, img: np.ndarray | None) -> PipelineOutput:
         out = PipelineOutput()
         if camera in self.ext_names:
-            if self._pending_t is not None and t_ns != self._pending_t:
-                out = self.flush()
-            self._pending_t = t_ns
-            self._pending[camera] = img
-            if len(self._pending) == len(self.ext_names):
-                out = self.flush()
-            return out
+            return self._track(self.sets.add(camera, t_ns, img))
         if camera == self.rig.onboard.name:
-            if self._pending_t is not None and self._pending_t <= t_ns:
-                out = self.flush()
+            out = self._track(self.sets.before_onboard(t_ns))
             if not self.odometry.initialised:
                 if self.initial_pose is not None:
                     self.odometry.reset(*self.initial_pose)

@@ -35,7 +35,7 @@ from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, RigError, UavtrackError
 from uavtrack.outlog import RunLogWriter
-from uavtrack.pipeline import Pipeline, imu_from_message
+from uavtrack.pipeline import FrameSetGrouper, Pipeline, imu_from_message
 from uavtrack.rig import Rig, rig_from_text
 from uavtrack.rigworker import RigWorker
 
@@ -109,7 +109,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     pipe = Pipeline(rig, fusion=o.fusion)
     ext_names = {c.name for c in rig.cameras}
     # started first: it forks only while this process is still single-threaded
-    worker = RigWorker(read_attachments(inp)["rig.toml"].decode(errors="replace")) if o.rig_worker else None
+    worker = RigWorker(rig.text) if o.rig_worker else None
     if o.mavlink:
         try:
             host, port = parse_endpoint(o.mavlink)
@@ -132,6 +132,15 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     bridge.ep.tap = lambda d, data, msgs: run.mavlink(t_now[0], d, data, msgs)
     n_ctl_events = 0
     decode_ms: dict[str, float] = {}
+
+    def _handle(out_, n_events: int) -> int:
+        """Emit one pipeline output, report progress, log the controller's new events."""
+        _emit(out_, run, comp, ctl, o, res, decode_ms)
+        if on_progress is not None and out_.rig is not None:
+            on_progress(res.log_s)
+        for t_ev, text in ctl.events[n_events:]:
+            run.event(t_ev, "controller", text)
+        return len(ctl.events)
     try:
         for name, data in read_attachments(inp).items():
             writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")
@@ -148,13 +157,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                 decode_ms.update(r.decode_ms)
                 if r.corrupt:
                     res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + len(r.corrupt)
-                out_ = pipe.on_rig_result(r.est, r.last, r.velocity, r.rig_ms)
-                _emit(out_, run, comp, ctl, o, res, decode_ms)
-                if on_progress is not None:
-                    on_progress(res.log_s)
-                for t_ev, text in ctl.events[n_ctl_events:]:
-                    run.event(t_ev, "controller", text)
-                n_ctl_events = len(ctl.events)
+                n_ctl_events = _handle(pipe.on_rig_result(r.est, r.last, r.velocity, r.rig_ms), n_ctl_events)
                 continue
             t = m.log_time_ns
             if t_log0 is None:
@@ -187,13 +190,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             decode_ms[im.camera] = dec_ms
             if img is None:
                 res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
-            out_ = pipe.on_image(im.camera, im.t_ns, img)
-            _emit(out_, run, comp, ctl, o, res, decode_ms)
-            if on_progress is not None and out_.rig is not None:
-                on_progress(res.log_s)
-            for t_ev, text in ctl.events[n_ctl_events:]:
-                run.event(t_ev, "controller", text)
-            n_ctl_events = len(ctl.events)
+            n_ctl_events = _handle(pipe.on_image(im.camera, im.t_ns, img), n_ctl_events)
         if not res.interrupted:
             _emit(pipe.flush(), run, comp, ctl, o, res, decode_ms)
         rig_counts = worker.close() if worker is not None else dict(pipe.tracker.counts)
@@ -228,12 +225,11 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
 
     With a ``worker``, external images are not decoded here: each complete frame set goes to the
     worker as soon as it is read, and a marker ``(None, None, t_ns)`` takes its place in the
-    stream where the sequential pipeline would have tracked it (:meth:`Pipeline.on_image`'s
-    grouping: all cameras in, a newer external stamp, or an onboard image at or after it)."""
+    stream where the sequential pipeline would have tracked it (the same :class:`FrameSetGrouper`
+    rule: all cameras in, a newer external stamp, or an onboard image at or after it)."""
     q: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
     quit_ = threading.Event()
-    n_ext = len(ext_names or ())
 
     def put(item) -> None:
         while not quit_.is_set():
@@ -244,15 +240,12 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                 continue
 
     def work() -> None:
-        pend_t: int | None = None
-        pend: dict[str, bytes] = {}
+        sets = FrameSetGrouper(ext_names or set())
 
-        def flush() -> None:
-            nonlocal pend_t, pend
-            if pend_t is not None:
-                worker.submit(pend_t, pend)
-                put((None, None, pend_t))
-                pend_t, pend = None, {}
+        def hand_over(sets_done: list[tuple[int, dict]]) -> None:
+            for t, jpegs in sets_done:
+                worker.submit(t, jpegs)
+                put((None, None, t))
 
         try:
             for m in read_messages(path, None, report):
@@ -260,24 +253,22 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                     break
                 img, ms = None, 0.0
                 im = image_from_message(m)
-                if im is not None and worker is not None and im.camera in ext_names:
-                    if pend_t is not None and im.t_ns != pend_t:
-                        flush()
-                    pend_t = im.t_ns
-                    pend[im.camera] = im.jpeg
+                if im is not None and worker is not None and im.camera in sets.names:
+                    completed = sets.add(im.camera, im.t_ns, im.jpeg)
+                    # a newer stamp closes the pending set before this image; a complete set after it
+                    hand_over([c for c in completed if c[0] != im.t_ns])
                     put((m, None, 0.0))
-                    if len(pend) == n_ext:
-                        flush()
+                    hand_over([c for c in completed if c[0] == im.t_ns])
                     continue
                 if im is not None:
-                    if worker is not None and im.camera == onboard and pend_t is not None and pend_t <= im.t_ns:
-                        flush()
+                    if worker is not None and im.camera == onboard:
+                        hand_over(sets.before_onboard(im.t_ns))
                     t0 = time.perf_counter()
                     img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
                     ms = (time.perf_counter() - t0) * 1e3
                 put((m, img, ms))
             if worker is not None and not quit_.is_set():
-                flush()
+                hand_over(sets.flush())
         except BaseException as e:  # noqa: BLE001 - handed to the consumer
             q.put(e)
         q.put(done)

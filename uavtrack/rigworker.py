@@ -14,7 +14,6 @@ by then, so spawning, ~1 s of imports, is the common case).
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import queue
 import time
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ import numpy as np
 
 from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
+from uavtrack.procs import os_threads
 
 RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds; this long means the worker is gone
 
@@ -36,13 +36,6 @@ class RigResult:
     decode_ms: dict[str, float] = field(default_factory=dict)
     corrupt: list[str] = field(default_factory=list)
     rig_ms: float = 0.0
-
-
-def _os_threads() -> int:
-    try:
-        return len(os.listdir("/proc/self/task"))
-    except OSError:
-        return 1
 
 
 def _serve(rig_text: str, roi_tracking: bool, inq: mp.Queue, outq: mp.Queue) -> None:  # pragma: no cover - child
@@ -93,7 +86,7 @@ class RigWorker:
     the same order, :meth:`close` at the end (returns the tracker's counters)."""
 
     def __init__(self, rig_text: str, roi_tracking: bool = True):
-        ctx = mp.get_context("fork" if _os_threads() == 1 else "spawn")
+        ctx = mp.get_context("fork" if os_threads() == 1 else "spawn")
         self._in: mp.Queue = ctx.Queue()
         self._out: mp.Queue = ctx.Queue()
         self._proc = ctx.Process(target=_serve, args=(rig_text, roi_tracking, self._in, self._out),

@@ -68,6 +68,7 @@ def detect_corners(grey: NDArray[np.uint8], max_corners: int, min_distance: floa
 
 KLT_WIN = (15, 15)
 KLT_LEVELS = 3
+KLT_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 
 
 def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.float32], fb_threshold: float = 0.5,
@@ -85,15 +86,14 @@ def track_klt(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: NDArray[np.f
     """
     if len(pts) == 0:
         return pts, np.zeros(0, bool)
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     p0 = pts.reshape(-1, 1, 2).astype(np.float32)
     if guess is not None:
         p1 = guess.reshape(-1, 1, 2).astype(np.float32).copy()
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=KLT_WIN, maxLevel=levels, criteria=crit,
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=KLT_WIN, maxLevel=levels, criteria=KLT_CRITERIA,
                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     else:
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=KLT_WIN, maxLevel=levels, criteria=crit)
-    p0r, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=KLT_WIN, maxLevel=0, criteria=crit,
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=KLT_WIN, maxLevel=levels, criteria=KLT_CRITERIA)
+    p0r, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=KLT_WIN, maxLevel=0, criteria=KLT_CRITERIA,
                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     fb = np.linalg.norm((p0 - p0r).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_threshold)
@@ -110,9 +110,8 @@ def align_through_warp(ref: NDArray[np.uint8], cur: NDArray[np.uint8], pts_ref: 
     h, w = ref.shape[:2]
     warped = cv2.warpPerspective(cur, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_REPLICATE)
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     p0 = pts_ref.reshape(-1, 1, 2).astype(np.float32)
-    q, st, _ = cv2.calcOpticalFlowPyrLK(ref, warped, p0, p0.copy(), winSize=KLT_WIN, maxLevel=0, criteria=crit,
+    q, st, _ = cv2.calcOpticalFlowPyrLK(ref, warped, p0, p0.copy(), winSize=KLT_WIN, maxLevel=0, criteria=KLT_CRITERIA,
                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     return apply_homography(H, q.reshape(-1, 2)), st.ravel() == 1
 
