@@ -42,8 +42,9 @@ REALIGN_EVERY = 3  # frames between re-alignments of the tracks on the keyframe 
 PREDICTED_LEVELS = 1  # KLT pyramid levels above full resolution when the search starts at a prediction
 # tilt prior of each motion (deg): the reference attitude's vertical in the current camera. Tight,
 # because the points alone leave a small rotation and a translation of d times that angle nearly
-# interchangeable (measured with a perfect vertical on `takeoff`: drift 0.45 % without, 0.07 % with
-# a 0.01 deg prior); 0.05 deg balances that against the rig's own attitude noise (~0.1 deg)
+# interchangeable (`python -m benchmarks.odometry_checks --only tilt_prior`, `takeoff` with the true
+# vertical: drift 1.43 % without, 0.16 % at 0.05 deg, 0.08 % at 0.01 deg); 0.05 deg balances that
+# against the rig's own attitude noise (~0.1 deg)
 TILT_PRIOR_SIGMA = 0.05
 PRIOR_TAU_S = 2.0  # time constant of the pull of the prior's attitude toward the reference [s]
 
@@ -93,7 +94,7 @@ class HomographyOdometry:
         # rotation error (positive feedback, measured: roll grows to ~2 deg over a 0.2 -> 0.9 m climb).
         # "level" (default) also takes each keyframe's roll and pitch from that vertical, as inertial
         # VO takes them from gravity: heading and position stay the homographies' own, but a tilt error
-        # no longer persists and turns every later translation (measured: 2-4 deg on `aggressive`).
+        # no longer persists and turns every later translation.
         if normal_prior not in ("level", "reference", "self"):
             raise ValueError("normal_prior must be 'level', 'reference' or 'self'")
         self.normal_prior = normal_prior
@@ -260,8 +261,7 @@ class HomographyOdometry:
         """:meth:`_track_and_fit`, and once more on an exposure-compensated copy if that fails.
 
         Compensation (KLT assumes brightness constancy) is only a retry: the mean level also
-        changes with the scenery under fast motion (measured on `aggressive`: compensating every
-        > 3 % change made the tracks much worse), and the raw frame stays the next "previous"
+        changes with the scenery under fast motion, and the raw frame stays the next "previous"
         (chained compensated copies drift until they saturate)."""
         res = self._track_and_fit(img)
         return res if res[0] is not None else (self._retry_compensated(img) or res)

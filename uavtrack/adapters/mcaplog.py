@@ -108,8 +108,8 @@ class McapLogWriter:
         if not self._bulk:
             return
         self._w.flush()  # close the chunk of small messages in progress
-        # JPEG does not compress: the image chunks are stored uncompressed (zstd cost ~0.4 ms per
-        # frame set for ~1 % of size). The python mcap Writer has no per-chunk option; its
+        # JPEG does not compress: the image chunks are stored uncompressed (zstd on them is time for
+        # almost no size). The python mcap Writer has no per-chunk option; its
         # compression attribute is switched for these chunks only
         attr = "_Writer__compression"
         saved = getattr(self._w, attr, None)

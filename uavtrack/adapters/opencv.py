@@ -137,9 +137,9 @@ def find_homography(x1: NDArray, x2: NDArray, threshold: float) -> tuple[NDArray
     ``threshold`` in the points' units. Returns (H or None, inlier mask).
 
     The points are scaled so the threshold is 1 unit before OpenCV sees them: MAGSAC++ on raw
-    normalised coordinates (threshold ~2e-3) returns wrong models on well-conditioned data (measured
-    on blurred frames: 20 of 133 inliers at 2.5 px median residual, where RANSAC and MAGSAC++ in
-    pixel units keep 130 at 0.23 px)."""
+    normalised coordinates (threshold ~2e-3) returns wrong models on well-conditioned data
+    (`python -m benchmarks.odometry_checks --only magsac`, blurred `aggressive` frames: 45-105 of
+    125-131 inliers at 0.5-1.3 px median residual, where the scaled points keep 123-130 at 0.23 px)."""
     if len(x1) < 8:
         return None, np.zeros(len(x1), bool)
     s = 1.0 / threshold
