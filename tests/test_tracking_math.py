@@ -5,7 +5,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uavtrack.core.rigidfit import Observation, fisher_information, kabsch, refine_pose, yaw_fit
+from uavtrack.core.detect import ColourSpec, Segments, refine_centroid, refine_segments, segment_blobs
+from uavtrack.core.rigidfit import Observation, fisher_information, kabsch, refine_pose, whitening_2x2, yaw_fit
 from uavtrack.core.triangulate import triangulate, triangulate_linear, triangulate_many
 from uavtrack.frames import R_from_rpy, make_T, rotation_angle, so3_exp, transform_points
 from uavtrack.rig import load_rig
@@ -117,3 +118,54 @@ def test_batched_triangulation_equals_one_by_one():
         v = present[m]
         p, C, r = triangulate(T_CW[v], xy[m, v], cov[m, v])
         assert np.allclose(Pb[m], p, atol=1e-9) and np.allclose(Cb[m], C, rtol=1e-6) and np.allclose(Rb[m, v], r, atol=1e-12)
+
+
+def _blob_image(rng: np.random.Generator, h: int, w: int, colours: list[ColourSpec], n: int) -> np.ndarray:
+    """Anti-aliased discs of the given colours on a noisy grey-brown texture, some cut by the border."""
+    img = np.clip(rng.normal(70, 12, (h, w, 3)), 0, 255).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (3, 3), 0.8)
+    for k in range(n):
+        c = colours[k % len(colours)]
+        x, y = (rng.uniform(-2, w + 2), rng.uniform(-2, h + 2)) if k % 3 == 0 else (rng.uniform(8, w - 8), rng.uniform(8, h - 8))
+        r = rng.uniform(2.0, 6.0)
+        s = 16  # sub-pixel position through the shift argument
+        cv2.circle(img, (int(x * s), int(y * s)), int(r * s), tuple(float(v) * rng.uniform(0.6, 1.0) for v in c.albedo_bgr),
+                   -1, cv2.LINE_AA, shift=4)
+    return img
+
+
+def test_batched_centroids_equal_one_by_one():
+    """refine_segments (all candidates of several regions in one batch) gives what refine_centroid
+    gives blob by blob: same blobs, same centroids and covariances, including blobs cut by the
+    image border and by the searched region's edge."""
+    rng = np.random.default_rng(7)
+    cols = [ColourSpec(n, np.array(bgr, float), np.array(lo), np.array(hi)) for n, bgr, lo, hi in [
+        ("red", (40, 40, 220), (170, 90, 40), (8, 255, 255)), ("green", (60, 200, 60), (45, 90, 40), (75, 255, 255)),
+        ("blue", (220, 90, 40), (100, 90, 40), (125, 255, 255))]]
+    n_blobs = 0
+    for trial in range(6):
+        imgs = [_blob_image(rng, 120, 160, cols, 14) for _ in range(3)]
+        rois = [None, (20, 10, 130, 100), (-5, 30, 90, 140)]
+        segs = [segment_blobs(im, cols, roi=roi, noise_sigma=1.5 + k) for k, (im, roi) in enumerate(zip(imgs, rois))]
+        assert all(sg is not None for sg in segs)
+        got = refine_segments(segs)
+        for sg, blobs in zip(segs, got):
+            ref = [refine_centroid(sg.sub, m, X0, Y0, c, sg.noise_sigma) for m, (X0, Y0), c in zip(sg.masks, sg.corners, sg.colours)]
+            ref = [b for b in ref if b is not None]
+            assert len(blobs) == len(ref)
+            for a, b in zip(blobs, ref):
+                assert a.colour == b.colour and a.n_pixels == b.n_pixels
+                assert np.allclose(a.uv, b.uv + sg.offset, rtol=0, atol=1e-9)
+                assert np.allclose(a.cov, b.cov, rtol=1e-9, atol=0) and np.isclose(a.area, b.area, rtol=1e-12)
+            n_blobs += len(blobs)
+    assert n_blobs > 100
+    assert refine_segments([]) == [] and refine_segments([Segments(imgs[0], (0, 0), [], [], [], 2.0)]) == [[]]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1e-9, 1e2), st.floats(1e-9, 1e2), st.floats(-0.99, 0.99))
+def test_closed_form_whitening_is_the_information_cholesky(sx, sy, rho):
+    cov = np.array([[[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]]])
+    Lt = whitening_2x2(cov)[0]
+    L = np.linalg.cholesky(np.linalg.inv(cov[0]))
+    assert np.allclose(Lt, L.T, rtol=1e-7, atol=0)

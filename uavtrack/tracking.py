@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 
 from uavtrack.adapters import opencv as cvad
 from uavtrack.core.camera import CameraModel
-from uavtrack.core.detect import Blob, ColourSpec, detect_blobs, detect_blobs_coarse_to_fine
+from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments,
+                                  segment_blobs)
 from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, yaw_fit
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
@@ -44,6 +45,18 @@ class _Cand:
     blob: Blob
     xy: NDArray  # (2,) normalised
     cov: NDArray  # (2, 2) normalised
+
+
+@dataclass
+class _Search:
+    """One camera's search: its mode, the projected prediction (or None) and either the ROI's
+    unrefined candidates (``segments``, None when the ROI is empty) or the full search's blobs."""
+
+    mode: str  # "roi" | "full"
+    uvp: NDArray | None  # (M, 2) predicted marker pixels
+    depth: NDArray | None  # (M,) predicted marker depths [m]
+    segments: Segments | None
+    blobs: list[Blob] | None
 
 
 class RigTracker:
@@ -110,11 +123,11 @@ class RigTracker:
         return T
 
     # -- per camera ---------------------------------------------------------------------------
-    def _detect(self, ci: int, img: NDArray, T_pred: NDArray | None) -> tuple[list[list[_Cand]], str]:
+    def _search(self, ci: int, img: NDArray, T_pred: NDArray | None) -> _Search:
+        """Where to look in camera ci: the ROI's candidate blobs (unrefined), or the full-frame
+        search's blobs when there is no prediction."""
         cam = self.cams[ci]
         m = cam.model
-        roi = None
-        mode = "full"
         uvp = depth = None
         if T_pred is not None:  # the prediction, projected once
             pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
@@ -126,13 +139,18 @@ class RigTracker:
                 mg = self.roi_margin + 2 * m.fx * self.rig.vehicle.marker_radius / depth.min()
                 roi = (int(uvp[ok, 0].min() - mg), int(uvp[ok, 1].min() - mg),
                        int(uvp[ok, 0].max() + mg) + 1, int(uvp[ok, 1].max() + mg) + 1)
-                mode = "roi"
-        if roi is None:
-            blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
-        else:
-            # the predicted marker size sets the smallest blob worth refining (a quarter of the disc)
-            area_min = int(max(3, 0.25 * np.pi * (m.fx * self.rig.vehicle.marker_radius / depth.max()) ** 2))
-            blobs = detect_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma, min_area=area_min)
+                # the predicted marker size sets the smallest blob worth refining (a quarter of the disc)
+                area_min = int(max(3, 0.25 * np.pi * (m.fx * self.rig.vehicle.marker_radius / depth.max()) ** 2))
+                seg = segment_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma, min_area=area_min)
+                return _Search("roi", uvp, depth, seg, None)
+        return _Search("full", uvp, depth, None, detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma))
+
+    def _candidates(self, ci: int, img: NDArray, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
+        """Candidates per marker in camera ci from its refined blobs, and the search mode used."""
+        cam = self.cams[ci]
+        m = cam.model
+        uvp, depth, mode = sr.uvp, sr.depth, sr.mode
+        if mode == "roi":
             found = {b.colour for b in blobs}
             in_view = m.in_image(uvp, 2.0) if len(found) < len(self.colours) else None
             if in_view is not None and any(c.name not in found for c, v in zip(self.colours, in_view) if v):
@@ -241,6 +259,7 @@ class RigTracker:
         n_m = len(self.markers)
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
         diag: dict = {"search": {}, "missing_images": []}
+        searches: dict[int, tuple[NDArray, _Search]] = {}
         for ci, cam in enumerate(self.cams):
             if cam.name in self.disabled:
                 diag["missing_images"].append(cam.name)
@@ -251,8 +270,14 @@ class RigTracker:
                 diag["missing_images"].append(cam.name)
                 self.counts["missing_or_corrupt_image"] += 1
                 continue
-            per_marker, mode = self._detect(ci, img, T_pred)
-            diag["search"][cam.name] = mode
+            searches[ci] = (img, self._search(ci, img, T_pred))
+        # the ROI candidates of all cameras refined in one batch
+        roi_ci = [ci for ci, (_, sr) in searches.items() if sr.segments is not None]
+        refined = dict(zip(roi_ci, refine_segments([searches[ci][1].segments for ci in roi_ci])))
+        for ci, (img, sr) in searches.items():
+            blobs = refined.get(ci, []) if sr.mode == "roi" else sr.blobs
+            per_marker, mode = self._candidates(ci, img, sr, blobs)
+            diag["search"][self.cams[ci].name] = mode
             for mi in range(n_m):
                 cands[mi][ci] = per_marker[mi]
         # correspondence and triangulation, marker by marker
@@ -408,10 +433,19 @@ class RigTracker:
 
     def _obs_errors_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> list[tuple[int, _Cand, float]]:
         """Reprojection error [px] of every used observation under pose T (one projection per camera)."""
+        flat = [(mi, c) for mi, v in used.items() for c in v]
+        if not flat:
+            return []
         pw = transform_points(T, self.X_body)
-        uv = {ci: cam.model.project_world(cam.T_cam_parent, pw) for ci, cam in enumerate(self.cams)
-              if any(c.cam == ci for v in used.values() for c in v)}
-        return [(mi, c, float(np.linalg.norm(uv[c.cam][mi] - c.blob.uv))) for mi, v in used.items() for c in v]
+        cam_of = np.array([c.cam for _, c in flat])
+        mi_of = np.array([mi for mi, _ in flat])
+        uv = np.empty((len(flat), 2))
+        for ci in np.unique(cam_of):
+            sel = cam_of == ci
+            cam = self.cams[ci]
+            uv[sel] = cam.model.project_world(cam.T_cam_parent, pw[mi_of[sel]])
+        e = np.linalg.norm(uv - np.array([c.blob.uv for _, c in flat]), axis=1)
+        return [(mi, c, float(x)) for (mi, c), x in zip(flat, e)]
 
     def _accept(self, est: PoseEstimate) -> None:
         if not est.valid:

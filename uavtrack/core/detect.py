@@ -14,8 +14,14 @@ the moments are otherwise the classic intensity-weighted ones (Chiorboli & Vecch
 'Design of fiducials for accurate registration using machine vision'", IEEE PAMI 1993).
 The centroid covariance is propagated from the per-pixel alpha noise.
 
+Two steps: :func:`segment_blobs` finds the candidates of one region, :func:`refine_segments`
+computes the centroids of any number of regions' candidates in one array batch (the tracker
+refines all three cameras' ROIs together: per-call overhead, not arithmetic, dominates at a few
+blobs per camera). :func:`refine_centroid` is the same computation for one blob, kept as the
+readable reference the batch is tested against.
+
 Everything here takes arrays and returns arrays; the only OpenCV calls are colour conversion,
-``inRange`` and connected components (image primitives, no I/O).
+``inRange``, connected components and a 3x3 dilation (image primitives, no I/O).
 """
 
 from __future__ import annotations
@@ -49,6 +55,9 @@ class Blob:
     radius: float  # equivalent radius sqrt(area / pi) [px]
 
 
+SHADE_RANGE = (0.2, 2.5)  # plausible implied shade a_s / alpha of a marker pixel
+
+
 def colour_mask(hsv: NDArray[np.uint8], c: ColourSpec) -> NDArray[np.uint8]:
     """Binary mask (H, W) of pixels inside the colour's HSV box (hue wraps when min > max)."""
     lo, hi = c.hsv_min.astype(np.uint8), c.hsv_max.astype(np.uint8)
@@ -60,7 +69,7 @@ def colour_mask(hsv: NDArray[np.uint8], c: ColourSpec) -> NDArray[np.uint8]:
 
 
 def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
-                     shade_range: tuple[float, float] = (0.2, 2.5)) -> tuple[NDArray, float]:
+                     shade_range: tuple[float, float] = SHADE_RANGE) -> tuple[NDArray, float]:
     """Per-pixel coverage alpha (h, w) of a marker over a background, and the alpha noise
     per unit pixel noise (for the covariance). Pixels whose implied shade a_s / alpha is
     implausible (dark grey body, other colours) get weight 0."""
@@ -122,6 +131,119 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     return Blob(colour.name, np.array([u, v]), cov, s, int(np.count_nonzero(mask_local)), float(np.sqrt(s / np.pi)))
 
 
+def _rowdot(x: Array, y: Array) -> Array:
+    """Row-wise dot products (n,) of (n, 3) arrays, rounded as ``x[i] @ y[i]`` is."""
+    return np.matmul(x[:, None, :], y[:, :, None])[:, 0, 0]
+
+
+@dataclass
+class Segments:
+    """Candidate blobs of one searched region, before refinement (see :func:`segment_blobs`)."""
+
+    sub: NDArray[np.uint8]  # (h, w, 3) the searched region of the image
+    offset: tuple[int, int]  # the region's top-left corner in the image (x, y) [px]
+    masks: list[NDArray[np.bool_]]  # per blob (h_i, w_i): its segmented pixels in its box
+    corners: list[tuple[int, int]]  # per blob: its box's top-left corner (X0, Y0) in ``sub``
+    colours: list[ColourSpec]  # per blob
+    noise_sigma: float  # image noise [grey levels]
+
+
+def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
+    """:func:`refine_centroid` for every candidate of several regions at once (same arithmetic).
+
+    All boxes are padded to the largest one and the regions, each framed by ``ring`` pixels marked
+    invalid, are stacked into one canvas, so the ring median, the fringe dilation, the coverage
+    weights and the moments are array operations over the stack (n, h, w) instead of one Python
+    call per blob. Returns, per region, its refined blobs in image coordinates (rejected ones left
+    out).
+    """
+    n = sum(len(sg.masks) for sg in segs)
+    if n == 0:
+        return [[] for _ in segs]
+    masks = [m for sg in segs for m in sg.masks]
+    colours = [c for sg in segs for c in sg.colours]
+    seg_of = np.repeat(np.arange(len(segs)), [len(sg.masks) for sg in segs])
+    hs = np.array([m.shape[0] for m in masks])
+    ws = np.array([m.shape[1] for m in masks])
+    hm, wm = int(hs.max()), int(ws.max())
+    r = ring
+    hb, wb = hm + 2 * r, wm + 2 * r
+    # one canvas: each region with r invalid pixels before it and room for the largest box after
+    heights = [sg.sub.shape[0] + r + hb for sg in segs]
+    row0 = np.concatenate([[0], np.cumsum(heights)[:-1]])
+    pad = np.zeros((int(sum(heights)), max(sg.sub.shape[1] for sg in segs) + r + wb, 3), np.uint8)
+    valid = np.zeros(pad.shape[:2], bool)
+    for k, sg in enumerate(segs):
+        h, w = sg.sub.shape[:2]
+        pad[row0[k] + r:row0[k] + r + h, r:r + w] = sg.sub
+        valid[row0[k] + r:row0[k] + r + h, r:r + w] = True
+    X0 = np.array([c[0] for sg in segs for c in sg.corners])
+    Y0 = np.array([c[1] for sg in segs for c in sg.corners])
+    noise = np.array([sg.noise_sigma for sg in segs])[seg_of]
+    rows = (row0[seg_of][:, None] + Y0[:, None] + np.arange(hb))[:, :, None]  # (n, hb, 1)
+    cols = (X0[:, None] + np.arange(wb))[:, None, :]  # (n, 1, wb)
+    outer = pad[rows, cols]  # (n, hb, wb, 3); the outer box of blob i starts at (X0 - r, Y0 - r)
+    yy = np.arange(hb)[None, :, None]
+    xx = np.arange(wb)[None, None, :]
+    in_outer = (yy < (hs + 2 * r)[:, None, None]) & (xx < (ws + 2 * r)[:, None, None]) & valid[rows, cols]
+    in_box = (yy >= r) & (xx >= r) & (yy < (hs + r)[:, None, None]) & (xx < (ws + r)[:, None, None])
+    ring_m = in_outer & ~in_box  # (n, hb, wb)
+    cnt = ring_m.sum((1, 2))
+    # per-channel rank-(cnt // 2) element of the ring (the upper median), as np.partition takes it
+    vals = np.where(ring_m[..., None], outer.astype(np.int16), np.int16(1024)).reshape(n, -1, 3)
+    vals.sort(axis=1)
+    bg = vals[np.arange(n), np.minimum(cnt // 2, vals.shape[1] - 1)].astype(np.float64)  # (n, 3)
+    patch = outer[:, r:r + hm, r:r + wm]  # (n, hm, wm, 3)
+    box = in_box[:, r:r + hm, r:r + wm]
+    m = np.zeros((n, hm + 2, wm + 2), bool)
+    for i, mk in enumerate(masks):
+        m[i, 1:1 + mk.shape[0], 1:1 + mk.shape[1]] = mk
+    support = np.zeros((n, hm, wm), bool)  # 3x3 dilation inside the box (cv2.dilate's border)
+    for dy in range(3):
+        for dx in range(3):
+            support |= m[:, dy:dy + hm, dx:dx + wm]
+    support &= box
+    # coverage weights (coverage_weights, per blob)
+    a = np.array([c.albedo_bgr for c in colours], np.float64)  # (n, 3)
+    b = -bg
+    aa, ab, bb = _rowdot(a, a), _rowdot(a, b), _rowdot(b, b)
+    det = aa * bb - ab * ab
+    ok = det > 1e-9 * aa * bb
+    det_s = np.where(ok, det, 1.0)
+    p0 = (bb[:, None] * a - ab[:, None] * b) / det_s[:, None]
+    p1 = (aa[:, None] * b - ab[:, None] * a) / det_s[:, None]
+    d = patch - bg[:, None, None, :]
+    # matmul, as in coverage_weights: the shade gate compares quantised values that can tie exactly,
+    # so the batch rounds the same way as the one-blob function
+    a_s = np.matmul(d.reshape(n, -1, 3), p0[:, :, None]).reshape(n, hm, wm)
+    alpha = np.matmul(d.reshape(n, -1, 3), p1[:, :, None]).reshape(n, hm, wm)
+    bad = (alpha > 0.15) & ((a_s < SHADE_RANGE[0] * alpha) | (a_s > SHADE_RANGE[1] * alpha))
+    w = np.clip(alpha, 0.0, 1.0)
+    w[bad | ~support] = 0.0
+    k = np.sqrt(_rowdot(p1, p1))
+    s = w.sum((1, 2))
+    keep = ok & (s >= 0.5) & (cnt >= 4)
+    s_ = np.where(keep, s, 1.0)
+    xs = X0[:, None] + np.arange(wm)[None, :].astype(np.float64)  # (n, wm)
+    ys = Y0[:, None] + np.arange(hm)[None, :].astype(np.float64)
+    u = (w.sum(1) * xs).sum(1) / s_
+    v = (w.sum(2) * ys).sum(1) / s_
+    mm = (w > 0).astype(np.float64)
+    dx_ = xs - u[:, None]
+    dy_ = ys - v[:, None]
+    c = (k * noise / s_) ** 2
+    cxy = np.einsum("nh,nhw,nw->n", dy_, mm, dx_)
+    cxx = (mm.sum(1) * dx_ * dx_).sum(1)
+    cyy = (mm.sum(2) * dy_ * dy_).sum(1)
+    out: list[list[Blob]] = [[] for _ in segs]
+    for i in np.nonzero(keep)[0]:
+        ox, oy = segs[seg_of[i]].offset
+        cov = np.array([[c[i] * cxx[i] + FLOOR2, c[i] * cxy[i]], [c[i] * cxy[i], c[i] * cyy[i] + FLOOR2]])
+        out[seg_of[i]].append(Blob(colours[i].name, np.array([u[i] + ox, v[i] + oy]), cov, float(s[i]),
+                                   int(np.count_nonzero(masks[i])), float(np.sqrt(s[i] / np.pi))))
+    return out
+
+
 _K3 = np.ones((3, 3), np.uint8)
 # Error the alpha-noise model does not see (JPEG, background structure under the fringe, lens):
 # the measured centroid error on the default rig is 0.06-0.07 px per axis RMS for whole markers
@@ -133,7 +255,17 @@ FLOOR2 = CENTROID_FLOOR_PX**2
 def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
                  min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
                  noise_sigma: float = 2.0) -> list[Blob]:
-    """All blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)).
+    """All blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)):
+    :func:`segment_blobs` then :func:`refine_segments`."""
+    seg = segment_blobs(img_bgr, colours, roi, min_area, max_area, min_fill, max_aspect, noise_sigma)
+    return refine_segments([seg])[0] if seg is not None else []
+
+
+def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
+                  min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
+                  noise_sigma: float = 2.0) -> Segments | None:
+    """Candidate blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)),
+    None when the region is empty.
 
     Shape filter: mask area in [min_area, max_area] px, fill ratio area / bbox area >= min_fill,
     bbox aspect <= max_aspect (a sphere images as a near-circle; tape and cables do not).
@@ -144,10 +276,9 @@ def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tup
     else:
         x0, y0, x1, y1 = max(roi[0], 0), max(roi[1], 0), min(roi[2], W), min(roi[3], H)
         if x1 - x0 < 3 or y1 - y0 < 3:
-            return []
+            return None
         ox, oy, sub = x0, y0, img_bgr[y0:y1, x0:x1]
     hsv = cv2.cvtColor(sub, cv2.COLOR_BGR2HSV)
-    blobs: list[Blob] = []
     # one labelling for all colours: the colour boxes are disjoint, so a class image
     # (0 = none, i + 1 = colour i) separates them; components are split by class below
     cls = np.zeros(hsv.shape[:2], np.uint8)
@@ -158,6 +289,9 @@ def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tup
         return (min_area <= area <= max_area and area / float(bw * bh) >= min_fill
                 and max(bw, bh) / max(min(bw, bh), 1) <= max_aspect)
 
+    todo_m: list[NDArray[np.bool_]] = []
+    todo_xy: list[tuple[int, int]] = []
+    todo_c: list[ColourSpec] = []
     for j in range(1, n):
         bx, by, bw, bh, area = stats[j]
         if area < min_area or area > max_area * len(colours):
@@ -178,19 +312,20 @@ def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tup
                 ys, xs = np.nonzero(m)
                 if not shape_ok(len(xs), int(np.ptp(xs)) + 1, int(np.ptp(ys)) + 1):
                     continue
-            b = refine_centroid(sub, m, X0, Y0, colours[i], noise_sigma)
-            if b is not None:
-                blobs.append(Blob(b.colour, b.uv + (ox, oy), b.cov, b.area, b.n_pixels, b.radius))
-    return blobs
+            todo_m.append(m)
+            todo_xy.append((int(X0), int(Y0)))
+            todo_c.append(colours[i])
+    return Segments(sub, (ox, oy), todo_m, todo_xy, todo_c, noise_sigma)
 
 
 def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], noise_sigma: float = 2.0,
                                 pad: int = 5, **kw) -> list[Blob]:
-    """Full-frame search at half resolution, then :func:`detect_blobs` at full resolution only in
-    boxes around the candidates (about 4x less work than a full-resolution search)."""
+    """Full-frame search at half resolution, then :func:`segment_blobs` at full resolution only in
+    boxes around the candidates (about 4x less work than a full-resolution search), all refined in
+    one :func:`refine_segments` batch."""
     small = cv2.resize(img_bgr, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
     hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
-    out: list[Blob] = []
+    segs: list[Segments] = []
     for c in colours:
         # a looser saturation floor at half resolution: small blobs are diluted by the averaging
         loose = ColourSpec(c.name, c.albedo_bgr, c.hsv_min * np.array([1.0, 0.7, 0.7]), c.hsv_max)
@@ -201,7 +336,10 @@ def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[Colour
             if area > kw.get("max_area", 2500) // 4 + 4:
                 continue
             roi = (2 * bx - pad, 2 * by - pad, 2 * (bx + bw) + pad, 2 * (by + bh) + pad)
-            out += detect_blobs(img_bgr, [c], roi=roi, noise_sigma=noise_sigma, **kw)
+            sg = segment_blobs(img_bgr, [c], roi=roi, noise_sigma=noise_sigma, **kw)
+            if sg is not None and sg.masks:
+                segs.append(sg)
+    out = [b for blobs in refine_segments(segs) for b in blobs]
     # boxes of neighbouring candidates can overlap: keep one blob per location
     uniq: list[Blob] = []
     for b in out:

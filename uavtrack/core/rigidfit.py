@@ -78,8 +78,23 @@ def _stack(obs: list[Observation]) -> tuple[Array, Array, NDArray[np.int_], Arra
     tc = np.concatenate([np.broadcast_to(o.T_cam_world[:3, 3], (len(o.marker_idx), 3)) for o in obs])
     mi = np.concatenate([o.marker_idx for o in obs])
     xy = np.concatenate([o.xy for o in obs])
-    Lt = np.transpose(np.linalg.cholesky(np.linalg.inv(np.concatenate([o.cov for o in obs]))), (0, 2, 1))
-    return Rc, tc, mi, xy, Lt
+    return Rc, tc, mi, xy, whitening_2x2(np.concatenate([o.cov for o in obs]))
+
+
+def whitening_2x2(cov: Array) -> Array:
+    """Upper-triangular ``L^T`` (K, 2, 2) with inv(cov) = L L^T (Cholesky of the information), in
+    closed form for symmetric positive definite 2x2 covariances (K, 2, 2)."""
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    det = a * c - b * b
+    if not np.all((a > 0) & (det > 0)):
+        raise np.linalg.LinAlgError("covariance not positive definite")
+    # inv(cov) = [[c, -b], [-b, a]] / det = [[l11, 0], [l21, l22]] [[l11, l21], [0, l22]]
+    l11 = np.sqrt(c / det)
+    l21 = -b / det / l11
+    l22 = np.sqrt(a / det - l21 * l21)
+    Lt = np.zeros((len(cov), 2, 2))
+    Lt[:, 0, 0], Lt[:, 0, 1], Lt[:, 1, 1] = l11, l21, l22
+    return Lt
 
 
 def _residuals_jacobian(R: Array, p: Array, X_body: Array, st: tuple) -> tuple[Array, Array]:
@@ -112,8 +127,11 @@ def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iter
         if np.linalg.norm(step) < 1e-6:  # 1 um / 1 urad: far below the noise (0.5 mm, 2 mrad)
             break
     r, J = _residuals_jacobian(R, p, X_body, st)
-    H = J.T @ J
-    cov = np.linalg.inv(H) if np.linalg.cond(H) < 1e12 else np.linalg.pinv(H)
+    # the covariance from one symmetric eigendecomposition (H is symmetric positive semi-definite):
+    # the inverse when well conditioned, the pseudo-inverse otherwise
+    ev, V = np.linalg.eigh(J.T @ J)
+    inv_ev = np.where(ev > ev[-1] * 1e-12, 1.0 / np.where(ev > 0, ev, 1.0), 0.0) if ev[-1] > 0 else np.zeros(6)
+    cov = (V * inv_ev) @ V.T
     return make_T(R, p), cov, float(r @ r)
 
 
