@@ -7,7 +7,11 @@ the same with frame-to-frame odometry (no keyframes) to show what keyframes buy;
 time of the stage on one OpenCV thread, decoding excluded. JSON out.
 
     python -m benchmarks.odometry [--scenarios takeoff,cruise,landing,aggressive,lighting] [--duration S]
-                                  [--normal-prior reference|self]
+                                  [--normal-prior reference|self] [--vertical rig|fused]
+
+``--vertical fused``: the tilt prior and the levelling take the vertical from an EKF over the IMU
+and the rig poses (the fusion without the odometry's motions, so the odometry is still measured on
+its own), with the tighter prior of a gyro-propagated reference; the height is the rig's either way.
 """
 
 from __future__ import annotations
@@ -28,10 +32,12 @@ PUBLISHED = {"takeoff": {"mape_xyz_pct": [13.74, 3.32, 7.26], "rmse_rpy_deg": [2
              "landing": {"mape_xyz_pct": [8.12, 15.44, 3.70], "rmse_rpy_deg": [8.4, 1.5, 5.0]}}
 
 
-def evaluate(log, keyframes: bool, normal_prior: str = "level") -> dict:
+def evaluate(log, keyframes: bool, normal_prior: str = "level", vertical: str = "rig") -> dict:
     truth = load_truth(log)
+    fused = vertical == "fused"
     res = run_log(log, keyframes=keyframes, initial_pose=(int(truth.t_ns[0]), truth.T_world_body[0]),
-                  normal_prior=normal_prior)
+                  normal_prior=normal_prior, fusion="ekf" if fused else None,
+                  odometry_vertical=vertical, fuse_odometry=not fused)
     od = res.odometry_estimates
     idx = [truth.index_at(e.t_ns) for e in od]
     Tt = truth.T_world_body[idx]
@@ -64,13 +70,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--normal-prior", default="level", choices=["level", "reference", "self"],
                     help="vertical of the flat-terrain prior: the rig attitude (filtered) or the odometry's own")
+    ap.add_argument("--vertical", default="rig", choices=["rig", "fused"],
+                    help="the reference attitude: the rig's, or an IMU + rig EKF's (see above)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the figure is for one core
     results = []
     for name in args.scenarios.split(","):
         log = ensure_log(name, args.duration, args.seed)
-        r = {"scenario": name, "normal_prior": args.normal_prior, "keyframes": evaluate(log, True, args.normal_prior)}
-        f2f = evaluate(log, False, args.normal_prior)
+        r = {"scenario": name, "normal_prior": args.normal_prior, "vertical": args.vertical,
+             "keyframes": evaluate(log, True, args.normal_prior, args.vertical)}
+        f2f = evaluate(log, False, args.normal_prior, args.vertical)
         r["frame_to_frame"] = {k: f2f[k] for k in ("end_drift_pct", "max_drift_pct_after_1m", "pos_rmse_m",
                                                   "angle_rmse_deg", "mape_xyz_pct", "rmse_rpy_deg", "stage_ms_median")}
         results.append(r)

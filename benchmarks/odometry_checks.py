@@ -81,23 +81,20 @@ def tilt_prior() -> list[dict]:
     rig, truth = load_rig_from_log(log), load_truth(log)
     frames = [(im.t_ns, cvad.decode_jpeg(im.jpeg, grey=True)) for im in iter_images(log, {"down"})]
     out = []
-    default = odo.TILT_PRIOR_SIGMA
-    for sigma in (0.0, default, 0.01):
-        odo.TILT_PRIOR_SIGMA = sigma
+    for sigma in (0.0, odo.TILT_PRIOR_SIGMA, odo.FUSED_TILT_PRIOR_SIGMA):
         od = odo.HomographyOdometry(rig)
         est, tru = [], []
         for t, img in frames:
             T = truth.T_world_body[truth.index_at(t)]
             if not od.initialised:
                 od.reset(t, T)
-            est.append(od.process(t, img, T)[0].T_world_body)
+            est.append(od.process(t, img, T, ref_tilt_sigma_deg=sigma)[0].T_world_body)
             tru.append(T)
         E = pose_errors(np.array(est), np.array(tru))
         p = np.array(tru)[:, :3, 3]
         dist = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
         out.append({"tilt_prior_sigma_deg": sigma or None, "end_drift_pct": float(100 * np.linalg.norm(E["pos"][-1]) / dist),
                     "mape_xyz_pct": mape(E["pos"], p).tolist(), "rmse_rpy_deg": np.sqrt(np.mean(E["rpy"] ** 2, 0)).tolist()})
-    odo.TILT_PRIOR_SIGMA = default
     return out
 
 

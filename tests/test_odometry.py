@@ -132,3 +132,36 @@ def test_levelled_keyframes_take_tilt_from_the_prior_and_keep_heading(record_log
     assert checked >= 2
     rmse = np.sqrt(np.mean(np.array(errs) ** 2, axis=0))
     assert np.all(rmse[:2] < 0.15) and rmse[2] < 0.3
+
+
+def test_fused_vertical_pins_the_odometry_tilt_to_the_imu_rig_attitude(record_log):
+    """odometry_vertical="fused", fuse_odometry=False: the fusion runs over the IMU and the rig only
+    (no odometry update reaches it), and the odometry's roll and pitch follow the fused attitude (its
+    tight prior) while its heading and position stay the homographies'."""
+    import pytest
+
+    log = record_log("cruise", 12.0)
+    rig = load_rig_from_log(log)
+    from uavtrack.pipeline import Pipeline
+
+    with pytest.raises(ValueError):
+        Pipeline(rig, odometry_vertical="fused")
+    truth = load_truth(log)
+    res = run_log(log, initial_pose=(int(truth.t_ns[0]), truth.T_world_body[0]), fusion="ekf",
+                  odometry_vertical="fused", fuse_odometry=False)
+    assert not any(k.startswith("odom") for k in res.counts["fusion"])
+    fused = {e.t_ns: e for e in res.fused_estimates if e.valid}
+    od = [e for e in res.odometry_estimates if e.valid and e.mode == "homography"]
+    assert len(od) > 300
+    # the fused estimate at the frame set just before each onboard frame (same exposure grid); the
+    # odometry starts from the true pose and is levelled toward the fused vertical with a 2 s time
+    # constant, so the comparison starts after 5 s
+    times = np.array(sorted(fused))
+    diffs, errs = [], []
+    for e in od[150:]:
+        f = fused[times[np.searchsorted(times, e.t_ns, side="right") - 1]]
+        diffs.append(pose_errors(e.T_world_body[None], f.T_world_body[None])["rpy"][0][:2])
+        errs.append(pose_errors(e.T_world_body[None], truth.T_world_body[truth.index_at(e.t_ns)][None])["rpy"][0])
+    assert np.sqrt(np.mean(np.array(diffs) ** 2)) < 0.03  # deg
+    rmse = np.sqrt(np.mean(np.array(errs) ** 2, axis=0))
+    assert np.all(rmse[:2] < 0.15) and rmse[2] < 0.3

@@ -108,32 +108,32 @@ def quat_xyzw_from_R(R: ArrayLike) -> Array:
 
 def R_from_quat_xyzw(q: ArrayLike) -> Array:
     """Rotation matrix (3, 3) from a quaternion (x, y, z, w) (normalised first)."""
-    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return R_from_quat_xyzw_batch(np.asarray(q, dtype=float)[None])[0]
+
+
+def R_from_quat_xyzw_batch(q: ArrayLike) -> Array:
+    """Rotation matrices (N, 3, 3) from quaternions (N, 4) (x, y, z, w; normalised first)."""
+    q = np.asarray(q, float)
+    x, y, z, w = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def T_from_pq_batch(p: ArrayLike, q: ArrayLike) -> Array:
     """Transforms (N, 4, 4) from positions (N, 3) and quaternions (N, 4) (x, y, z, w; normalised
-    here): the vectorised :func:`R_from_quat_xyzw` + :func:`make_T`."""
-    q = np.asarray(q, float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    T = np.zeros((len(q), 4, 4))
-    T[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    T[:, 0, 1] = 2 * (x * y - z * w)
-    T[:, 0, 2] = 2 * (x * z + y * w)
-    T[:, 1, 0] = 2 * (x * y + z * w)
-    T[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    T[:, 1, 2] = 2 * (y * z - x * w)
-    T[:, 2, 0] = 2 * (x * z - y * w)
-    T[:, 2, 1] = 2 * (y * z + x * w)
-    T[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    here): :func:`R_from_quat_xyzw_batch` + :func:`make_T`, vectorised."""
+    R = R_from_quat_xyzw_batch(q)
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3] = R
     T[:, :3, 3] = np.asarray(p, float)
     T[:, 3, 3] = 1.0
     return T

@@ -44,8 +44,10 @@ PREDICTED_LEVELS = 1  # KLT pyramid levels above full resolution when the search
 # because the points alone leave a small rotation and a translation of d times that angle nearly
 # interchangeable (`python -m benchmarks.odometry_checks --only tilt_prior`, `takeoff` with the true
 # vertical: drift 1.43 % without, 0.16 % at 0.05 deg, 0.08 % at 0.01 deg); 0.05 deg balances that
-# against the rig's own attitude noise (~0.1 deg)
+# against the rig's own attitude noise (~0.1 deg). A reference propagated with a gyro (the fused
+# estimate) changes by ~0.004 deg of bias per 33 ms frame: FUSED_TILT_PRIOR_SIGMA for that one
 TILT_PRIOR_SIGMA = 0.05
+FUSED_TILT_PRIOR_SIGMA = 0.01
 PRIOR_TAU_S = 2.0  # time constant of the pull of the prior's attitude toward the reference [s]
 
 
@@ -100,6 +102,7 @@ class HomographyOdometry:
         self.normal_prior = normal_prior
         self.R_ref: Array | None = None
         self.ref_height_sigma = 0.0
+        self.ref_tilt_sigma = TILT_PRIOR_SIGMA
         self.R_corr = np.eye(3)  # correction of our attitude toward the reference (flat-terrain prior)
         self.last_cov = np.zeros((6, 6))  # covariance reported with the pose (see _pose_cov)
         self.max_features = max_features
@@ -162,15 +165,16 @@ class HomographyOdometry:
         self.counts["keyframes"] += 1
 
     def process(self, t_ns: int, img: NDArray[np.uint8] | None, T_world_body_ref: Array | None,
-                ref_source: str = "rig", ref_vertical_ok: bool = True, ref_height_sigma: float = 0.0
-                ) -> tuple[PoseEstimate, RelativeMotion | None]:
+                ref_source: str = "rig", ref_vertical_ok: bool = True, ref_height_sigma: float = 0.0,
+                ref_tilt_sigma_deg: float | None = None) -> tuple[PoseEstimate, RelativeMotion | None]:
         """One onboard frame. ``T_world_body_ref``: the pipeline's current pose estimate (for the
         height that scales the motion, and the vertical); None when there is none (the odometry's own
         height is used, reported as ``height_source = odometry``). ``ref_vertical_ok=False``: the
         reference's attitude is poor (a one-camera PnP pose: 0.4-0.7 deg): then neither the tilt prior
         nor the levelling uses it, and the odometry's tilt is its own until the reference is good.
         ``ref_height_sigma`` [m]: the reference height's standard deviation (scales the motions'
-        translation covariance; at least 1 cm is assumed)."""
+        translation covariance; at least 1 cm is assumed). ``ref_tilt_sigma_deg``: the tilt prior's
+        standard deviation for this reference (default ``TILT_PRIOR_SIGMA``, set for the rig)."""
         t0 = time.perf_counter()
         if self.T_world_cam is None:
             return PoseEstimate(t_ns, "odometry", False, mode="uninitialised"), None
@@ -183,6 +187,7 @@ class HomographyOdometry:
             source = ref_source
             self.R_ref = T_ref_cam[:3, :3] if ref_vertical_ok else None
             self.ref_height_sigma = float(ref_height_sigma) if np.isfinite(ref_height_sigma) else 1.0
+            self.ref_tilt_sigma = TILT_PRIOR_SIGMA if ref_tilt_sigma_deg is None else float(ref_tilt_sigma_deg)
             if self.normal_prior != "self" and ref_vertical_ok:
                 # complementary filter: our own attitude, pulled toward the reference with time
                 # constant PRIOR_TAU_S (averages the reference's per-frame noise, removes our drift)
@@ -357,9 +362,9 @@ class HomographyOdometry:
         # refine over 6 DoF with the plane fixed by the flat-terrain prior (n_prior, d)
         n_fit = n_prior
         n2_prior, sig_t = None, np.inf
-        if self.R_ref is not None and self.normal_prior != "self" and TILT_PRIOR_SIGMA > 0:
+        if self.R_ref is not None and self.normal_prior != "self" and self.ref_tilt_sigma > 0:
             n2_prior = self.R_ref.T @ np.array([0.0, 0.0, -1.0])  # world down in this camera, from the reference
-            sig_t = np.radians(TILT_PRIOR_SIGMA)
+            sig_t = np.radians(self.ref_tilt_sigma)
         R21, t21, rms = hg.refine_planar_pose(x1[inl], x2[inl], sol.R, sol.t_over_d * d, n_fit, d,
                                               n2_prior=n2_prior, sigma_px=0.15 / self.model.fx, sigma_tilt=sig_t)
         if not (np.all(np.isfinite(R21)) and np.all(np.isfinite(t21))):

@@ -21,7 +21,7 @@ from uavtrack.adapters.recording import image_from_message, load_rig_from_log
 from uavtrack.fusion import PoseEkf
 from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
-from uavtrack.odometry import HomographyOdometry, RelativeMotion
+from uavtrack.odometry import FUSED_TILT_PRIOR_SIGMA, TILT_PRIOR_SIGMA, HomographyOdometry, RelativeMotion
 from uavtrack.rig import Rig
 from uavtrack.tracking import RigTracker
 
@@ -101,7 +101,18 @@ class Pipeline:
     fused estimate is the odometry's height reference."""
 
     def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "level",
-                 fusion: str | None = None):
+                 fusion: str | None = None, odometry_vertical: str = "rig", fuse_odometry: bool = True):
+        """``odometry_vertical``: where the odometry's tilt prior and levelling take the vertical from:
+        "rig" (the rig's pose, default) or "fused" (the fusion's attitude, IMU-propagated, once it is
+        initialised; the height still comes from the rig while it has a pose). ``fuse_odometry=False``
+        keeps the odometry's motions out of the fusion (the odometry is then measured on its own
+        with an IMU + rig attitude, as ``benchmarks/odometry.py --vertical fused`` does)."""
+        if odometry_vertical not in ("rig", "fused"):
+            raise ValueError("odometry_vertical must be 'rig' or 'fused'")
+        if odometry_vertical == "fused" and fusion is None:
+            raise ValueError("odometry_vertical='fused' needs a fusion back end")
+        self.odometry_vertical = odometry_vertical
+        self.fuse_odometry = fuse_odometry
         self.rig = rig
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking)
         self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
@@ -171,10 +182,18 @@ class Pipeline:
             kf_before = self.odometry.kf.t_ns if self.odometry.kf is not None else None
             # the vertical of a one-camera (PnP / yaw-fit) rig pose is poor: height only, then
             vertical_ok = src != "rig" or (last is not None and last.valid and last.mode == "6dof")
-            out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src, vertical_ok, sig_z)
+            tilt_sigma = TILT_PRIOR_SIGMA
+            if self.odometry_vertical == "fused" and ref is not None:
+                f = self.fusion.estimate(t_ns) if src == "rig" else None
+                if f is not None and f.valid:  # the rig's height (src stays "rig"), the fusion's attitude
+                    ref = ref.copy()
+                    ref[:3, :3] = f.T_world_body[:3, :3]
+                if src == "fused" or (f is not None and f.valid):
+                    vertical_ok, tilt_sigma = True, FUSED_TILT_PRIOR_SIGMA
+            out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma)
             t1 = time.perf_counter()
             out.timing["odometry_ms"] = (t1 - t0) * 1e3
-            if self.fusion is not None:
+            if self.fusion is not None and self.fuse_odometry:
                 if out.motion is not None:
                     out.motion.diag["fusion"] = self.fusion.update_relative(
                         out.motion.t0_ns, out.motion.t1_ns, out.motion.T_b0_b1, out.motion.cov)
@@ -194,12 +213,14 @@ def imu_from_message(data: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
             initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "level",
-            fusion: bool | str | None = False) -> RunResult:
+            fusion: bool | str | None = False, odometry_vertical: str = "rig", fuse_odometry: bool = True) -> RunResult:
     """Run rig tracking and odometry (and, with ``fusion`` = "ekf"/"graph" or True for the EKF,
-    the fusion back end over IMU, rig and odometry) over a recording and collect every estimate."""
+    the fusion back end over IMU, rig and odometry) over a recording and collect every estimate.
+    ``odometry_vertical``, ``fuse_odometry``: as for :class:`Pipeline`."""
     rig = load_rig_from_log(path)
     fusion_name = "ekf" if fusion is True else (fusion or None)
-    pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior, fusion=fusion_name)
+    pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior, fusion=fusion_name,
+                    odometry_vertical=odometry_vertical, fuse_odometry=fuse_odometry)
     pipe.initial_pose = initial_pose
     res = RunResult()
     topics = None if fusion_name else {f"/cam/{c.name}/image" for c in (*rig.cameras, rig.onboard)}
