@@ -33,10 +33,10 @@ def _rmse_pos(T, Tt) -> float:
     return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - Tt[:, :3, 3]) ** 2, axis=1)))) if len(T) else float("nan")
 
 
-def evaluate(name: str, log, backend: str) -> dict:
+def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig") -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
-    res = run_log(log, fusion=backend)
+    res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical)
     skip = 30  # the first second (filter start-up)
     rig = res.rig_estimates[skip:]
     fused = res.fused_estimates[skip:]
@@ -126,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backends", default="ekf,graph")
     ap.add_argument("--long-s", type=float, default=600.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--odometry-vertical", default="rig", choices=["rig", "fused"],
+                    help="the odometry's vertical: the rig's, or the fusion's own attitude (see Pipeline)")
     args = ap.parse_args(argv)
     import cv2
 
@@ -134,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in [s for s in args.scenarios.split(",") if s]:
         log = ensure_log(name, None, args.seed)
         for b in args.backends.split(","):
-            results["scenarios"].append(evaluate(name, log, b))
+            results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical))
             print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):

@@ -1,4 +1,5 @@
-"""Benchmark: homography odometry alone (initial pose known, scale from the rig estimate).
+"""Benchmark: homography odometry alone (initial pose known, scale from the rig estimate, vertical
+from an IMU + rig EKF).
 
 Per scenario and flight phase (labels from the scenario): MAPE x, y, z (floor 0.1 m, see
 docs/metrics.md) and RMSE roll, pitch, yaw, beside the published trinocular/homography figures;
@@ -7,11 +8,12 @@ the same with frame-to-frame odometry (no keyframes) to show what keyframes buy;
 time of the stage on one OpenCV thread, decoding excluded. JSON out.
 
     python -m benchmarks.odometry [--scenarios takeoff,cruise,landing,aggressive,lighting] [--duration S]
-                                  [--normal-prior reference|self] [--vertical rig|fused]
+                                  [--normal-prior reference|self] [--vertical fused|rig]
 
-``--vertical fused``: the tilt prior and the levelling take the vertical from an EKF over the IMU
-and the rig poses (the fusion without the odometry's motions, so the odometry is still measured on
-its own), with the tighter prior of a gyro-propagated reference; the height is the rig's either way.
+``--vertical fused`` (default): the tilt prior and the levelling take the vertical from an EKF over
+the IMU and the rig poses (the fusion without the odometry's motions, so the odometry is still
+measured on its own), with the tighter prior of a gyro-propagated reference, as the issue's "current
+attitude estimate"; ``--vertical rig``: from the rig's poses. The height is the rig's either way.
 """
 
 from __future__ import annotations
@@ -70,8 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--normal-prior", default="level", choices=["level", "reference", "self"],
                     help="vertical of the flat-terrain prior: the rig attitude (filtered) or the odometry's own")
-    ap.add_argument("--vertical", default="rig", choices=["rig", "fused"],
-                    help="the reference attitude: the rig's, or an IMU + rig EKF's (see above)")
+    ap.add_argument("--vertical", default="fused", choices=["rig", "fused"],
+                    help="the reference attitude: an IMU + rig EKF's (default, see above) or the rig's")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the figure is for one core
     results = []

@@ -86,6 +86,13 @@ def test_grid_lookup_matches_newton_undistortion():
     g = m.normalized_grid()
     rng = np.random.default_rng(5)
     uv = np.column_stack([rng.uniform(0, m.width - 1, 500), rng.uniform(0, m.height - 1, 500)])
-    uv = np.vstack([uv, [[-3.0, 10.0], [m.width + 2.0, 5.0]]])  # outside: Newton fallback
-    err = m.normalized_to_pixels(m.lookup_normalized(g, uv)) - uv
-    assert np.abs(err).max() < 1e-3  # float32 grid, bilinear: far below the centroid noise
+    # the band between the outer pixel centres and the image edge (extrapolated from the outer cells)
+    band = np.column_stack([rng.uniform(-0.5, 0.0, 50), rng.uniform(-0.5, m.height - 0.5, 50)])
+    band = np.vstack([band, np.column_stack([rng.uniform(m.width - 1, m.width - 0.5, 50), rng.uniform(-0.5, m.height - 0.5, 50)]),
+                      np.column_stack([rng.uniform(-0.5, m.width - 0.5, 50), rng.uniform(m.height - 1, m.height - 0.5, 50)]),
+                      [[-0.5, -0.5], [m.width - 0.5, m.height - 0.5]]])
+    uv = np.vstack([uv, band, [[-3.0, 10.0], [m.width + 2.0, 5.0]]])  # outside: Newton fallback
+    for cam in (m, RIG.onboard.model):
+        grid = g if cam is m else cam.normalized_grid()
+        err = cam.normalized_to_pixels(cam.lookup_normalized(grid, uv)) - uv
+        assert np.abs(err).max() < 1e-3  # float32 grid, bilinear: far below the centroid noise

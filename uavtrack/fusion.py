@@ -159,8 +159,11 @@ class PoseEkf:
         except np.linalg.LinAlgError:
             self.counts["invalid"] += 1
             return "invalid"
+        # a rig pose starts (or restarts) the filter with the weight any rig pose gets (inflated
+        # covariance): with its raw covariance the first pose would outweigh ~100 later ones
+        cov_in = inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot)
         if self.x is None:
-            self._init(t_ns, T_world_body, cov)
+            self._init(t_ns, T_world_body, cov_in)
             return "init"
         if t_ns < self.t_ns:
             self.counts["late"] += 1
@@ -169,7 +172,7 @@ class PoseEkf:
         r, H15 = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
         H = np.zeros((6, DIM_AUG))
         H[:, :15] = H15
-        res = self._update(r, H, inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot), "")
+        res = self._update(r, H, cov_in, "")
         precise = is_precise(cov, self.cfg.precise_rig_sigma)
         if res == "gated" and precise:
             self.gated_streak += 1
@@ -179,7 +182,7 @@ class PoseEkf:
                 self.counts["reanchored"] += 1
                 self.gated_streak = 0
                 v, b_a, b_g, Pv, Pb = self.x.v, self.x.b_a, self.x.b_g, self.kf.P[3:6, 3:6].copy(), self.kf.P[9:15, 9:15].copy()
-                self._init(t_ns, T_world_body, cov)
+                self._init(t_ns, T_world_body, cov_in)
                 self.x.v, self.x.b_a, self.x.b_g = v, b_a, b_g
                 self.kf.P[3:6, 3:6] = Pv + np.eye(3) * 0.1**2
                 self.kf.P[9:15, 9:15] = Pb

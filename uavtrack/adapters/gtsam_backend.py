@@ -259,15 +259,18 @@ class PoseGraph:
         if not (np.all(np.isfinite(T)) and self._valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
+        # a rig pose starts (or restarts) the graph with the weight any rig pose gets (inflated
+        # covariance): with its raw covariance the first pose would outweigh ~100 later ones
+        cov_in = inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot)
         if self.smoother is None:
-            self._init(t_ns, T, cov)
+            self._init(t_ns, T, cov_in)
             self.last_rig_ns = self.last_precise_rig_ns = t_ns
             return "init"
         if t_ns <= self.t_ns:  # type: ignore[operator]
             self.counts["late"] += 1
             return "late"
         k, pim, pred = self._new_node(t_ns)
-        cov_g = cov_gtsam_from_world(inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot), T[:3, :3])
+        cov_g = cov_gtsam_from_world(cov_in, T[:3, :3])
         # innovation in the predicted pose's tangent
         r = gtsam.Pose3.Logmap(pred.pose().between(pose3(T)))
         S = self.P_pose + pim.preintMeasCov()[:6, :6] + cov_g
@@ -289,7 +292,7 @@ class PoseGraph:
                 P_v = np.asarray(self.P_vel) + np.eye(3) * 0.1**2
                 self.clone_k = self.clone_t = None
                 self.kf_meas = {}
-                self._init(t_ns, T, cov, v, P_v)
+                self._init(t_ns, T, cov_in, v, P_v)
                 self.last_rig_ns = self.last_precise_rig_ns = t_ns
                 return "reanchored"
         if not self._add_node(t_ns, pim, pred, extra):

@@ -169,14 +169,16 @@ class CameraModel:
 
     def lookup_normalized(self, grid: NDArray[np.float32], uv: ArrayLike) -> Array:
         """Undistorted normalised coordinates (N, 2) of pixels by bilinear interpolation in a
-        :meth:`normalized_grid` (error < 1e-6 px over the image: the map is smooth); points outside
-        the image fall back to Newton's method."""
+        :meth:`normalized_grid` (the map is smooth: below 1e-3 px of the float32 grid's rounding),
+        extrapolated from the outermost cells over the half pixel between the outer pixel centres and
+        the image edge; points outside the image fall back to Newton's method."""
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= self.width - 1.001) & (uv[:, 1] >= 0) & (uv[:, 1] <= self.height - 1.001)
+        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= self.height - 0.5)
         out = np.empty_like(uv)
         if np.any(inside):
             u, v = uv[inside, 0], uv[inside, 1]
-            u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+            u0 = np.clip(np.floor(u).astype(int), 0, self.width - 2)
+            v0 = np.clip(np.floor(v).astype(int), 0, self.height - 2)
             fu, fv = (u - u0)[:, None], (v - v0)[:, None]
             g00, g01 = grid[v0, u0], grid[v0, u0 + 1]
             g10, g11 = grid[v0 + 1, u0], grid[v0 + 1, u0 + 1]
