@@ -160,3 +160,25 @@ def test_graph_on_a_rendered_log_matches_the_ekf(cruise_log: Path) -> None:
     assert len(a) == len(b) > 100
     diff = [np.linalg.norm(x.T_world_body[:3, 3] - y.T_world_body[:3, 3]) for x, y in zip(a[30:], b[30:])]
     assert np.max(diff) < 0.002
+
+
+def test_a_poor_first_pose_does_not_outweigh_the_next_ones() -> None:
+    """Both back ends start from the first rig pose with the weight every later rig pose gets: a
+    first pose 0.5 deg off in heading (covariance 0.1 deg, as the rig states; heading, so that
+    gravity does not reveal the error) is corrected within five true poses with the same
+    covariance, and the error stays within 3 sigma of the stated covariance throughout. Started
+    from the raw covariance while later poses enter inflated, the first pose weighed as much as
+    ~100 later ones: 0.46 deg left after five poses, at 3.5 sigma."""
+    cov = np.diag([np.radians(0.1) ** 2] * 3 + [1e-6] * 3)
+    T_true = make_T(np.eye(3), [0.0, 0.0, 1.0])
+    T_first = make_T(R_from_rpy(0.0, 0.0, np.radians(0.5)), [0.0, 0.0, 1.0])
+    for fu in (PoseEkf(), PoseGraph()):
+        for k in range(0, 220):  # 1.1 s of IMU at rest, level: specific force +g up
+            fu.add_imu(k * 5_000_000, np.zeros(3), np.array([0.0, 0.0, 9.80665]))
+        assert fu.update_pose(0, T_first, cov) == "init"
+        for k in range(1, 6):
+            assert fu.update_pose(k * 33_333_333, T_true, cov) == "ok"
+            e = fu.estimate(k * 33_333_333)
+            err = np.linalg.norm(so3_log(e.T_world_body[:3, :3] @ T_true[:3, :3].T))
+            assert err < 3 * np.sqrt(e.cov[2, 2]), (type(fu).__name__, k)
+        assert np.degrees(err) < 0.15, (type(fu).__name__, np.degrees(err))
