@@ -184,11 +184,14 @@ class Pipeline:
             vertical_ok = src != "rig" or (last is not None and last.valid and last.mode == "6dof")
             tilt_sigma = TILT_PRIOR_SIGMA
             if self.odometry_vertical == "fused" and ref is not None:
-                f = self.fusion.estimate(t_ns) if src == "rig" else None
-                if f is not None and f.valid:  # the rig's height (src stays "rig"), the fusion's attitude
-                    ref = ref.copy()
-                    ref[:3, :3] = f.T_world_body[:3, :3]
-                if src == "fused" or (f is not None and f.valid):
+                fused_attitude = src == "fused"
+                if src == "rig":  # the rig's height (src stays "rig"), the fusion's attitude
+                    f = self.fusion.estimate(t_ns)
+                    if f.valid:
+                        ref = ref.copy()
+                        ref[:3, :3] = f.T_world_body[:3, :3]
+                        fused_attitude = True
+                if fused_attitude:
                     vertical_ok, tilt_sigma = True, FUSED_TILT_PRIOR_SIGMA
             out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma)
             t1 = time.perf_counter()

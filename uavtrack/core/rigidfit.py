@@ -129,9 +129,9 @@ def refine_pose(T_world_body: Array, X_body: Array, obs: list[Observation], iter
     r, J = _residuals_jacobian(R, p, X_body, st)
     # the covariance from one symmetric eigendecomposition (H is symmetric positive semi-definite):
     # the inverse when well conditioned, the pseudo-inverse otherwise
-    ev, V = np.linalg.eigh(J.T @ J)
-    inv_ev = np.where(ev > ev[-1] * 1e-12, 1.0 / np.where(ev > 0, ev, 1.0), 0.0) if ev[-1] > 0 else np.zeros(6)
-    cov = (V * inv_ev) @ V.T
+    ev, V = np.linalg.eigh(J.T @ J)  # ascending
+    keep = ev > max(ev[-1], 0.0) * 1e-12
+    cov = (V * np.divide(1.0, ev, out=np.zeros_like(ev), where=keep)) @ V.T
     return make_T(R, p), cov, float(r @ r)
 
 
