@@ -22,9 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sim.record import record
+from sim.record import RECORDING_FORMAT, record
 from sim.scenarios import load_scenario
-from uavtrack.adapters.mcaplog import read_attachments
+from uavtrack.adapters.mcaplog import read_attachments, read_metadata
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.recording import iter_frame_sets, load_marker_truth, load_rig_from_log, load_truth
 from uavtrack.core.detect import ColourSpec, detect_blobs
@@ -41,6 +41,9 @@ ALL = ["hover", "cruise", "landing", "occlusion", "distractors", "fov_exit", "li
 def ensure_log(name: str, duration: float | None, seed: int) -> Path:
     OUT.mkdir(exist_ok=True)
     p = OUT / f"{name}_{duration or 'full'}_{seed}.mcap"
+    # a log cached by an older recorder (another image encoding) is recorded again
+    if p.exists() and read_metadata(p).get("uavtrack", {}).get("format") != RECORDING_FORMAT:
+        p.unlink()
     if not p.exists():
         record(load_scenario(name, duration=duration), load_rig(), seed, p, progress=False)
     return p

@@ -28,12 +28,13 @@ from tqdm import tqdm
 
 from sim.autopilot import MockAutopilot, ProcessAutopilot
 from sim.imu import ImuModel
-from sim.record import IMU_SCHEMA, JPEG_SAMPLING, MARKERS_SCHEMA, STATE_SCHEMA, _write_static_tf, build_world
+from sim.record import IMU_SCHEMA, MARKERS_SCHEMA, STATE_SCHEMA, _write_static_tf, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
 from uavtrack import __version__
 from uavtrack.adapters import foxglove as fg
 from uavtrack.adapters.mavlink import UdpTransport
+from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
@@ -242,9 +243,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 if o.odometry is not None:
                     run.estimate(o.odometry)
                 # the log stores the frame as a recording does (off the control path)
-                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality,
-                                                     cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_SAMPLING[cam.jpeg_sampling]])
-                writer.write_proto(f"/cam/{cam.name}/image", fg.compressed_image(t_ns, cam.name, buf.tobytes()), t_ns)
+                jpeg = encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling)
+                writer.write_proto(f"/cam/{cam.name}/image", fg.compressed_image(t_ns, cam.name, jpeg), t_ns)
                 if frame_k[ci] % int(round(cam.rate_hz)) == 1:
                     writer.write_proto(f"/cam/{cam.name}/calibration", fg.camera_calibration(t_ns, cam.name, cam.model), t_ns)
                 if mt is not None:

@@ -25,6 +25,7 @@ from sim.render import ExternalRenderer, OnboardRenderer
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.world import make_background, make_ground
 from uavtrack.adapters import foxglove as fg
+from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.errors import ScenarioError, UavtrackError
 from uavtrack.frames import make_T
@@ -34,8 +35,6 @@ from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 IMU_RATE_HZ = 200.0
 BLOCK_S = 1.0
 SUB_EXPOSURES_BLUR = 5
-JPEG_SAMPLING = {"444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "422": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
-                 "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
 
 IMU_SCHEMA = {
     "type": "object",
@@ -135,11 +134,8 @@ def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list
     else:
         img, mt = w.external[ci].render(poses, gain, sc.blinded(cam.name, t), rng, scale)
         truth = [(m.name, round(x.visible_fraction, 4), x.in_frame) for m, x in zip(rig.vehicle.markers, mt)]
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality,
-                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_SAMPLING[cam.jpeg_sampling]])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return ci, k, t_ns, buf.tobytes(), truth
+    # one restart interval per MCU row: the tracker can decode the rows it searches on their own
+    return ci, k, t_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling), truth
 
 
 @dataclass
@@ -250,10 +246,14 @@ def _write_header(writer: McapLogWriter, rig: Rig, scenario: Scenario, seed: int
     writer.attach("rig.toml", rig.text.encode(), "application/toml")
     writer.attach("scenario.toml", scenario.text.encode(), "application/toml")
     writer.metadata("uavtrack", {
-        "kind": "recording", "version": __version__, "rig": rig.name, "scenario": scenario.name,
+        "kind": "recording", "version": __version__, "format": RECORDING_FORMAT, "rig": rig.name,
+        "scenario": scenario.name,
         "seed": str(seed), "duration_s": repr(scenario.duration),
         "phases": ";".join(f"{a}:{b}:{n}" for a, b, n in scenario.phases),
     })
+
+
+RECORDING_FORMAT = "2"  # 2: external JPEGs with one restart interval per MCU row (row-band decodable)
 
 
 def _write_static_tf(writer: McapLogWriter, rig: Rig, t_ns: int) -> None:

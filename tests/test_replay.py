@@ -168,13 +168,13 @@ def _untimed(data: bytes):
     return strip(json.loads(data))
 
 
-def test_rig_worker_process_gives_the_sequential_run(cruise_log: Path, tmp_path: Path) -> None:
-    """Tracking the external frame sets in a worker process changes the speed, not the run: every
+def test_worker_processes_give_the_sequential_run(cruise_log: Path, tmp_path: Path) -> None:
+    """Tracking and odometry in worker processes change the speed, not the run: every
     estimate, command and event matches the one-process replay, message for message."""
     outs = {}
     for w in (False, True):
         out = tmp_path / f"w{int(w)}.mcap"
-        r = replay(cruise_log, out, ReplayOptions(progress=False, rig_worker=w))
+        r = replay(cruise_log, out, ReplayOptions(progress=False, workers=w))
         outs[w] = [(m.topic, m.log_time_ns, _untimed(m.data) if m.encoding == "json" else m.data)
                    for m in read_messages(out) if m.topic.startswith(("/estimate/", "/control/", "/events"))]
         assert r.frame_sets > 100

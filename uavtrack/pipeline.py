@@ -12,18 +12,21 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.recording import image_from_message, load_rig_from_log
-from uavtrack.fusion import PoseEkf
 from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
 from uavtrack.odometry import FUSED_TILT_PRIOR_SIGMA, TILT_PRIOR_SIGMA, HomographyOdometry, RelativeMotion
 from uavtrack.rig import Rig
-from uavtrack.tracking import RigTracker
+from uavtrack.tracking import RigTracker, predict_pose
+
+if TYPE_CHECKING:
+    from uavtrack.fusion import PoseEkf
 
 
 @dataclass
@@ -47,11 +50,14 @@ class RunResult:
     counts: dict = field(default_factory=dict)
 
 
-def make_fusion(name: str | None) -> PoseEkf | None:
-    """``ekf`` (filterpy), ``graph`` (gtsam) or None."""
+def make_fusion(name: str | None) -> "PoseEkf | None":
+    """``ekf`` (filterpy), ``graph`` (gtsam) or None (imported here: the odometry worker, which
+    imports this module, needs neither)."""
     if name is None or name == "none":
         return None
     if name == "ekf":
+        from uavtrack.fusion import PoseEkf
+
         return PoseEkf()
     if name == "graph":
         from uavtrack.adapters.gtsam_backend import PoseGraph
@@ -65,7 +71,7 @@ class FrameSetGrouper:
     when every camera is in, when a newer stamp arrives, or when an onboard image stamped at or
     after it arrives (the odometry then sees that set's rig pose). One rule for :class:`Pipeline`
     and for the replay's reader, which hands the sets to a worker process
-    (``uavtrack.rigworker``) and must cut them where the pipeline would."""
+    (``uavtrack.workers``) and must cut them where the pipeline would."""
 
     def __init__(self, names: set[str]):
         self.names = set(names)
@@ -115,7 +121,8 @@ class Pipeline:
         self.fuse_odometry = fuse_odometry
         self.rig = rig
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking)
-        self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
+        self.odometry_stage = OdometryStage(rig, keyframes, normal_prior, odometry_vertical)
+        self.odometry = self.odometry_stage.odometry
         self.fusion = make_fusion(fusion)
         self.ext_names = {c.name for c in rig.cameras}
         self.sets = FrameSetGrouper(self.ext_names)
@@ -142,7 +149,7 @@ class Pipeline:
 
     def on_rig_result(self, est: PoseEstimate, last: PoseEstimate | None, velocity: np.ndarray,
                       rig_ms: float) -> PipelineOutput:
-        """A frame set tracked elsewhere (``uavtrack.rigworker``): the tracker's state is taken over
+        """A frame set tracked elsewhere (``uavtrack.workers``): the tracker's state is taken over
         for prediction, then the estimate goes on as from :meth:`flush`."""
         self.tracker.last, self.tracker.velocity = last, velocity
         out = PipelineOutput(rig=est, timing={"rig_ms": rig_ms})
@@ -164,47 +171,102 @@ class Pipeline:
             return self._track(self.sets.add(camera, t_ns, img))
         if camera == self.rig.onboard.name:
             out = self._track(self.sets.before_onboard(t_ns))
-            if not self.odometry.initialised:
-                if self.initial_pose is not None:
-                    self.odometry.reset(*self.initial_pose)
-                elif out.rig is not None and out.rig.valid:
-                    self.odometry.reset(out.rig.t_ns, out.rig.T_world_body)
-                elif self.tracker.last is not None:
-                    self.odometry.reset(self.tracker.last.t_ns, self.tracker.last.T_world_body)
-            t0 = time.perf_counter()
-            ref, src = self.tracker.predict(t_ns), "rig"
-            last = self.tracker.last
-            sig_z = float(np.sqrt(max(last.cov[5, 5], 0.0))) if ref is not None and last is not None else 0.0
-            if ref is None and self.fusion is not None:
-                f = self.fusion.estimate(t_ns)
-                ref, src = (f.T_world_body, "fused") if f.valid else (None, "rig")
-                sig_z = float(np.sqrt(max(f.cov[5, 5], 0.0))) if f.valid else 0.0
-            kf_before = self.odometry.kf.t_ns if self.odometry.kf is not None else None
-            # the vertical of a one-camera (PnP / yaw-fit) rig pose is poor: height only, then
-            vertical_ok = src != "rig" or (last is not None and last.valid and last.mode == "6dof")
-            tilt_sigma = TILT_PRIOR_SIGMA
-            if self.odometry_vertical == "fused" and ref is not None:
-                fused_attitude = src == "fused"
-                if src == "rig":  # the rig's height (src stays "rig"), the fusion's attitude
-                    f = self.fusion.estimate(t_ns)
-                    if f.valid:
-                        ref = ref.copy()
-                        ref[:3, :3] = f.T_world_body[:3, :3]
-                        fused_attitude = True
-                if fused_attitude:
-                    vertical_ok, tilt_sigma = True, FUSED_TILT_PRIOR_SIGMA
-            out.odometry, out.motion = self.odometry.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma)
-            t1 = time.perf_counter()
-            out.timing["odometry_ms"] = (t1 - t0) * 1e3
-            if self.fusion is not None and self.fuse_odometry:
-                if out.motion is not None:
-                    out.motion.diag["fusion"] = self.fusion.update_relative(
-                        out.motion.t0_ns, out.motion.t1_ns, out.motion.T_b0_b1, out.motion.cov)
-                kf_now = self.odometry.kf.t_ns if self.odometry.kf is not None else None
-                if kf_now is not None and kf_now != kf_before:
-                    self.fusion.clone_at(kf_now)
-                out.timing["fusion_odom_ms"] = (time.perf_counter() - t1) * 1e3
+            fused = self.fusion.estimate if self.fusion is not None else None
+            step = self.odometry_stage.step(t_ns, img, self.tracker.last, self.tracker.velocity, fused,
+                                            out.rig, self.initial_pose)
+            out.odometry, out.motion = step.odometry, step.motion
+            out.timing["odometry_ms"] = step.ms
+            self.fuse_odometry_step(out, step)
         return out
+
+    def on_odometry_result(self, step: "OdometryStep") -> PipelineOutput:
+        """An onboard frame's odometry step run elsewhere (``uavtrack.workers``): fused here as
+        :meth:`on_image` would."""
+        out = PipelineOutput(odometry=step.odometry, motion=step.motion, timing={"odometry_ms": step.ms})
+        self.fuse_odometry_step(out, step)
+        return out
+
+    def needs_fused_for_odometry(self, t_ns: int) -> bool:
+        """Whether the odometry of the onboard frame at ``t_ns`` reads the fused estimate (see
+        :meth:`OdometryStage.needs_fused`), with the rig state as it is now."""
+        return self.odometry_stage.needs_fused(t_ns, self.tracker.last, self.tracker.velocity,
+                                               self.fusion is not None)
+
+    def fuse_odometry_step(self, out: PipelineOutput, step: "OdometryStep") -> None:
+        """The fusion's side of an odometry step (here or from ``uavtrack.workers``): the motion
+        as a relative-pose factor, and a clone at a new keyframe."""
+        if self.fusion is None or not self.fuse_odometry:
+            return
+        t1 = time.perf_counter()
+        if out.motion is not None:
+            out.motion.diag["fusion"] = self.fusion.update_relative(
+                out.motion.t0_ns, out.motion.t1_ns, out.motion.T_b0_b1, out.motion.cov)
+        if step.kf_now is not None and step.kf_now != step.kf_before:
+            self.fusion.clone_at(step.kf_now)
+        out.timing["fusion_odom_ms"] = (time.perf_counter() - t1) * 1e3
+
+
+@dataclass
+class OdometryStep:
+    odometry: PoseEstimate | None
+    motion: RelativeMotion | None
+    kf_before: int | None  # the odometry's keyframe stamp before and after the step [ns]
+    kf_now: int | None
+    ms: float
+
+
+class OdometryStage:
+    """The homography odometry with its references, as one step per onboard frame: the scale and
+    the vertical from the rig's pose extrapolated to the frame (``tracking.predict_pose``), or,
+    while the rig is lost, from the fused estimate. It reads the rig's state and the fusion only
+    through its arguments, so it can run in another process (``uavtrack.workers``) given the
+    same inputs in the same order."""
+
+    def __init__(self, rig: Rig, keyframes: bool = True, normal_prior: str = "level", vertical: str = "rig"):
+        self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
+        self.vertical = vertical
+
+    def needs_fused(self, t_ns: int, last: PoseEstimate | None, velocity: np.ndarray, has_fusion: bool) -> bool:
+        """Whether :meth:`step` at ``t_ns`` calls ``fused`` (once): when there is a fusion and the
+        rig's prediction is missing, or the vertical is the fusion's."""
+        return has_fusion and (self.vertical == "fused" or predict_pose(last, velocity, t_ns) is None)
+
+    def step(self, t_ns: int, img: np.ndarray | None, last: PoseEstimate | None, velocity: np.ndarray,
+             fused: Callable[[int], PoseEstimate] | None, rig_now: PoseEstimate | None = None,
+             initial_pose: tuple[int, np.ndarray] | None = None) -> OdometryStep:
+        """One onboard frame (grey image, None if it did not decode). ``last``, ``velocity``: the rig
+        tracker's state; ``fused(t)``: the fusion's estimate at t (None without a fusion);
+        ``rig_now``: the rig pose tracked just before this frame, if any; ``initial_pose``: a known
+        (t_ns, T_world_body) to start from."""
+        odo = self.odometry
+        if not odo.initialised:
+            if initial_pose is not None:
+                odo.reset(*initial_pose)
+            elif rig_now is not None and rig_now.valid:
+                odo.reset(rig_now.t_ns, rig_now.T_world_body)
+            elif last is not None:
+                odo.reset(last.t_ns, last.T_world_body)
+        t0 = time.perf_counter()
+        ref, src = predict_pose(last, velocity, t_ns), "rig"
+        sig_z = float(np.sqrt(max(last.cov[5, 5], 0.0))) if ref is not None and last is not None else 0.0
+        f = None
+        if fused is not None and (ref is None or self.vertical == "fused"):
+            f = fused(t_ns)  # once: needs_fused() says when
+        if ref is None and f is not None:
+            ref, src = (f.T_world_body, "fused") if f.valid else (None, "rig")
+            sig_z = float(np.sqrt(max(f.cov[5, 5], 0.0))) if f.valid else 0.0
+        kf_before = odo.kf.t_ns if odo.kf is not None else None
+        # the vertical of a one-camera (PnP / yaw-fit) rig pose is poor: height only, then
+        vertical_ok = src != "rig" or (last is not None and last.valid and last.mode == "6dof")
+        tilt_sigma = TILT_PRIOR_SIGMA
+        if self.vertical == "fused" and ref is not None and f is not None and f.valid:
+            if src == "rig":  # the rig's height (src stays "rig"), the fusion's attitude
+                ref = ref.copy()
+                ref[:3, :3] = f.T_world_body[:3, :3]
+            vertical_ok, tilt_sigma = True, FUSED_TILT_PRIOR_SIGMA
+        est, motion = odo.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma)
+        return OdometryStep(est, motion, kf_before, odo.kf.t_ns if odo.kf is not None else None,
+                            (time.perf_counter() - t0) * 1e3)
 
 
 def imu_from_message(data: bytes) -> tuple[np.ndarray, np.ndarray]:

@@ -37,7 +37,7 @@ from uavtrack.errors import LogError, RigError, UavtrackError
 from uavtrack.outlog import RunLogWriter
 from uavtrack.pipeline import FrameSetGrouper, Pipeline, imu_from_message
 from uavtrack.rig import Rig, rig_from_text
-from uavtrack.rigworker import RigWorker
+from uavtrack.workers import OdometryResult, TrackingWorkers
 
 COPIED_PREFIXES = ("/truth/", "/tf")
 START_AT_NS = 1_500_000_000
@@ -50,7 +50,7 @@ class ReplayOptions:
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
     mission: str = "land"
     progress: bool = True
-    rig_worker: bool = True  # track the external frame sets in a second process (uavtrack.rigworker)
+    workers: bool = True  # rig tracking and odometry in worker processes (uavtrack.workers)
 
 
 @dataclass
@@ -108,8 +108,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     res = ReplayResult(out, missing=missing)
     pipe = Pipeline(rig, fusion=o.fusion)
     ext_names = {c.name for c in rig.cameras}
-    # started first: it forks only while this process is still single-threaded
-    worker = RigWorker(rig.text) if o.rig_worker else None
+    workers = (TrackingWorkers(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
+                               grids=pipe.tracker.grids) if o.workers else None)
     if o.mavlink:
         try:
             host, port = parse_endpoint(o.mavlink)
@@ -148,12 +148,12 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.metadata("uavtrack", {"kind": "replay", "version": __version__, "fusion": o.fusion,
                                      "input": inp.name, "phases": meta.get("phases", ""),
                                      "scenario": meta.get("scenario", ""), "rig": rig.name})
-        for m, img, dec_ms in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, worker):
+        for kind, m, img, dec_ms in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers):
             if stop is not None and stop.is_set():
                 res.interrupted = True
                 break
-            if m is None:  # a frame set the worker has tracked: its result, in log order
-                r = worker.result()
+            if kind == "rig":  # a frame set the workers have tracked: its result, in log order
+                r = workers.result()
                 decode_ms.update(r.decode_ms)
                 if r.corrupt:
                     res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + len(r.corrupt)
@@ -184,8 +184,20 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                 except (ValueError, KeyError, TypeError):
                     res.counts["imu_bad"] = res.counts.get("imu_bad", 0) + 1
                 continue
+            if kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
+                t_img = image_from_message(m).t_ns
+                if pipe.needs_fused_for_odometry(t_img):
+                    workers.send_fused(pipe.fusion.estimate(t_img))
+                r = workers.result()
+                if not isinstance(r, OdometryResult) or r.t_ns != t_img:
+                    raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
+                decode_ms[rig.onboard.name] = r.decode_ms
+                if r.corrupt:
+                    res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
+                n_ctl_events = _handle(pipe.on_odometry_result(r.step), n_ctl_events)
+                continue
             im = image_from_message(m)
-            if im is None or (worker is not None and im.camera in ext_names):
+            if im is None or (workers is not None and im.camera in ext_names):
                 continue
             decode_ms[im.camera] = dec_ms
             if img is None:
@@ -193,9 +205,16 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             n_ctl_events = _handle(pipe.on_image(im.camera, im.t_ns, img), n_ctl_events)
         if not res.interrupted:
             _emit(pipe.flush(), run, comp, ctl, o, res, decode_ms)
-        rig_counts = worker.close() if worker is not None else dict(pipe.tracker.counts)
-        worker = None
-        res.counts.update({"rig": rig_counts, "odometry": dict(pipe.odometry.counts),
+        if workers is not None:
+            wc = workers.close()
+            rig_counts, odo_counts = wc.get("rig", {}), wc.get("odometry", {})
+            for k in ("odometry_worker_peak_rss_mib", "odometry_worker_cpu_s"):
+                if wc.get(k) is not None:
+                    odo_counts[k] = wc[k]
+        else:
+            rig_counts, odo_counts = dict(pipe.tracker.counts), dict(pipe.odometry.counts)
+        workers = None
+        res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
         res.wall_s = time.perf_counter() - wall0
@@ -209,8 +228,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.abort()
         raise
     finally:
-        if worker is not None:
-            worker.close(timeout=1.0)
+        if workers is not None:
+            workers.close(timeout=1.0)
         bridge.close()
         if sink is not None:
             sink.close()
@@ -218,15 +237,17 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
 
 
 def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Event | None,
-              ext_names: set[str] | None = None, worker: RigWorker | None = None,
-              depth: int = 400) -> "Iterator[tuple[LogMessage | None, np.ndarray | None, float]]":
+              ext_names: set[str] | None = None, workers: TrackingWorkers | None = None,
+              depth: int = 400) -> "Iterator[tuple[str, LogMessage | None, np.ndarray | None, float]]":
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
-    messages ahead of the pipeline; yields (message, decoded image or None, decode ms).
+    messages ahead of the pipeline; yields (kind, message, decoded image or None, decode ms).
 
-    With a ``worker``, external images are not decoded here: each complete frame set goes to the
-    worker as soon as it is read, and a marker ``(None, None, t_ns)`` takes its place in the
-    stream where the sequential pipeline would have tracked it (the same :class:`FrameSetGrouper`
-    rule: all cameras in, a newer external stamp, or an onboard image at or after it)."""
+    ``kind`` is "msg" for a message to handle here. With ``workers``, images are not decoded here:
+    each complete external frame set goes to the rig worker as soon as it is read, and
+    ``("rig", None, None, t_ns)`` takes its place in the stream where the sequential pipeline would
+    have tracked it (the same :class:`FrameSetGrouper` rule: all cameras in, a newer external
+    stamp, or an onboard image at or after it); each onboard image goes to the odometry worker and
+    comes out as ``("odo", message, None, 0.0)`` (its result is due there)."""
     q: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
     quit_ = threading.Event()
@@ -244,8 +265,8 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
 
         def hand_over(sets_done: list[tuple[int, dict]]) -> None:
             for t, jpegs in sets_done:
-                worker.submit(t, jpegs)
-                put((None, None, t))
+                workers.submit_frame_set(t, jpegs)
+                put(("rig", None, None, t))
 
         try:
             for m in read_messages(path, None, report):
@@ -253,21 +274,24 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                     break
                 img, ms = None, 0.0
                 im = image_from_message(m)
-                if im is not None and worker is not None and im.camera in sets.names:
+                if im is not None and workers is not None and im.camera in sets.names:
                     completed = sets.add(im.camera, im.t_ns, im.jpeg)
                     # a newer stamp closes the pending set before this image; a complete set after it
                     hand_over([c for c in completed if c[0] != im.t_ns])
-                    put((m, None, 0.0))
+                    put(("msg", m, None, 0.0))
                     hand_over([c for c in completed if c[0] == im.t_ns])
                     continue
+                if im is not None and workers is not None and im.camera == onboard:
+                    hand_over(sets.before_onboard(im.t_ns))
+                    workers.submit_onboard(im.t_ns, im.jpeg)
+                    put(("odo", m, None, 0.0))
+                    continue
                 if im is not None:
-                    if worker is not None and im.camera == onboard:
-                        hand_over(sets.before_onboard(im.t_ns))
                     t0 = time.perf_counter()
                     img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
                     ms = (time.perf_counter() - t0) * 1e3
-                put((m, img, ms))
-            if worker is not None and not quit_.is_set():
+                put(("msg", m, img, ms))
+            if workers is not None and not quit_.is_set():
                 hand_over(sets.flush())
         except BaseException as e:  # noqa: BLE001 - handed to the consumer
             q.put(e)

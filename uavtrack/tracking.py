@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.adapters import opencv as cvad
+from uavtrack.adapters.jpeg import JpegImage
 from uavtrack.core.camera import CameraModel
 from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments,
                                   segment_blobs)
@@ -37,6 +38,13 @@ MAX_CANDIDATES = 5  # per colour and camera, nearest to the prediction first
 PRED_GATE_M = 0.5  # a triangulated marker farther than this from its prediction is rejected
 PNP_COV_INFLATION = 4.0  # see _solve
 MISSING_FRAMES_FULL = 6  # ROI mode: full-frame search after a marker is missing this many frames
+
+
+Image = NDArray[np.uint8] | JpegImage  # a decoded BGR image, or a JPEG decoded by regions on demand
+
+
+def _whole(img: Image) -> NDArray[np.uint8] | None:
+    return img.array() if isinstance(img, JpegImage) else img
 
 
 @dataclass
@@ -59,10 +67,26 @@ class _Search:
     blobs: list[Blob] | None
 
 
+def predict_pose(last: PoseEstimate | None, velocity: NDArray, t_ns: int) -> NDArray | None:
+    """``T_world_body`` (4, 4) at ``t_ns`` from the tracker's last pose moved at its velocity (3,)
+    [m/s], or None without a pose in the last ``LOST_AFTER_S`` (the tracker is then lost)."""
+    if last is None:
+        return None
+    dt = (t_ns - last.t_ns) * 1e-9
+    if dt > LOST_AFTER_S or dt < 0:
+        return None
+    T = last.T_world_body.copy()
+    T[:3, 3] += velocity * dt
+    return T
+
+
 class RigTracker:
     """Stateful tracker over frame sets. ``process`` never raises on bad frames."""
 
-    def __init__(self, rig: Rig, roi_tracking: bool = True, roi_margin_px: float = 18.0):
+    def __init__(self, rig: Rig, roi_tracking: bool = True, roi_margin_px: float = 18.0,
+                 grids: list[NDArray[np.float32]] | None = None):
+        """``grids``: the cameras' undistortion grids (``CameraModel.normalized_grid``) when already
+        computed (another tracker's ``grids``; ~0.2 s each to compute)."""
         self.rig = rig
         self.cams = list(rig.cameras)
         self.T_cam_world = np.array([c.T_cam_parent for c in self.cams])
@@ -80,7 +104,11 @@ class RigTracker:
         self.roi_margin = roi_margin_px
         self.max_speed = rig.vehicle.max_speed
         self.max_rate = rig.vehicle.max_rate
-        self.grids = [c.model.normalized_grid() for c in self.cams]  # undistortion lookup per camera
+        # undistortion lookup per camera
+        self.grids = list(grids) if grids is not None else [c.model.normalized_grid() for c in self.cams]
+        if len(self.grids) != len(self.cams) or any(g.shape != (c.model.height, c.model.width, 2)
+                                                     for g, c in zip(self.grids, self.cams)):
+            raise RigError(f"{rig.source}: undistortion grids do not match the cameras")
         self.disabled: set[str] = set()  # cameras whose current calibration is unusable
         self.miss_streak = [0] * len(self.cams)  # frames in a row with an expected marker missing
         self.last: PoseEstimate | None = None
@@ -113,17 +141,10 @@ class RigTracker:
 
     # -- prediction -------------------------------------------------------------------------
     def predict(self, t_ns: int) -> NDArray | None:
-        if self.last is None:
-            return None
-        dt = (t_ns - self.last.t_ns) * 1e-9
-        if dt > LOST_AFTER_S or dt < 0:
-            return None
-        T = self.last.T_world_body.copy()
-        T[:3, 3] += self.velocity * dt
-        return T
+        return predict_pose(self.last, self.velocity, t_ns)
 
     # -- per camera ---------------------------------------------------------------------------
-    def _search(self, ci: int, img: NDArray, T_pred: NDArray | None) -> _Search:
+    def _search(self, ci: int, img: Image, T_pred: NDArray | None) -> _Search:
         """Where to look in camera ci: the ROI's candidate blobs (unrefined), or the full-frame
         search's blobs when there is no prediction."""
         cam = self.cams[ci]
@@ -141,11 +162,28 @@ class RigTracker:
                        int(uvp[ok, 0].max() + mg) + 1, int(uvp[ok, 1].max() + mg) + 1)
                 # the predicted marker size sets the smallest blob worth refining (a quarter of the disc)
                 area_min = int(max(3, 0.25 * np.pi * (m.fx * self.rig.vehicle.marker_radius / depth.max()) ** 2))
-                seg = segment_blobs(img, self.colours, roi=roi, noise_sigma=cam.noise_sigma, min_area=area_min)
+                x0, y0 = max(roi[0], 0), max(roi[1], 0)
+                x1, y1 = min(roi[2], m.width), min(roi[3], m.height)
+                seg = None
+                if x1 - x0 >= 3 and y1 - y0 >= 3:
+                    # only the region's rows are decoded when the image is a row-decodable JPEG
+                    sub = img.crop(x0, y0, x1, y1) if isinstance(img, JpegImage) else img[y0:y1, x0:x1]
+                    if sub is None:
+                        self.counts["corrupt_region"] += 1
+                    else:
+                        seg = segment_blobs(sub, self.colours, noise_sigma=cam.noise_sigma, min_area=area_min,
+                                            offset=(x0, y0))
                 return _Search("roi", uvp, depth, seg, None)
-        return _Search("full", uvp, depth, None, detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma))
+        return _Search("full", uvp, depth, None, self._full_search(ci, img))
 
-    def _candidates(self, ci: int, img: NDArray, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
+    def _full_search(self, ci: int, img: Image) -> list[Blob]:
+        whole = _whole(img)
+        if whole is None:
+            self.counts["corrupt_image"] += 1
+            return []
+        return detect_blobs_coarse_to_fine(whole, self.colours, noise_sigma=self.cams[ci].noise_sigma)
+
+    def _candidates(self, ci: int, img: Image, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
         """Candidates per marker in camera ci from its refined blobs, and the search mode used."""
         cam = self.cams[ci]
         m = cam.model
@@ -159,7 +197,7 @@ class RigTracker:
                 # them; once one stays missing for MISSING_FRAMES_FULL frames, search the whole frame
                 self.miss_streak[ci] += 1
                 if self.miss_streak[ci] >= MISSING_FRAMES_FULL:
-                    blobs = detect_blobs_coarse_to_fine(img, self.colours, noise_sigma=cam.noise_sigma)
+                    blobs = self._full_search(ci, img)
                     mode = "full"
                     self.miss_streak[ci] = 0
             else:
@@ -252,14 +290,15 @@ class RigTracker:
         return p_pred is None or float(np.linalg.norm(p - p_pred)) <= PRED_GATE_M
 
     # -- the stage --------------------------------------------------------------------------------
-    def process(self, t_ns: int, images: dict[str, NDArray | None]) -> PoseEstimate:
-        """Estimate the body pose from one synchronised frame set (decoded images by camera name)."""
+    def process(self, t_ns: int, images: dict[str, Image | None]) -> PoseEstimate:
+        """Estimate the body pose from one synchronised frame set (by camera name: decoded BGR
+        images, or :class:`~uavtrack.adapters.jpeg.JpegImage` to decode only the searched rows)."""
         t0 = time.perf_counter()
         T_pred = self.predict(t_ns)
         n_m = len(self.markers)
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
         diag: dict = {"search": {}, "missing_images": []}
-        searches: dict[int, tuple[NDArray, _Search]] = {}
+        searches: dict[int, tuple[Image, _Search]] = {}
         for ci, cam in enumerate(self.cams):
             if cam.name in self.disabled:
                 diag["missing_images"].append(cam.name)

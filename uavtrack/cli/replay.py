@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="send the bridge's MAVLink (setpoints, vision, commands) to this endpoint")
     p.add_argument("--mission", choices=("land", "height"), default="land", help="what the PBVS controller flies")
     p.add_argument("--one-process", action="store_true",
-                   help="track the external cameras in this process (default: in a worker process, in parallel)")
+                   help="run every stage in this process (default: rig tracking and odometry in two worker processes, in parallel)")
     p.set_defaults(func=run_replay)
 
 
@@ -53,7 +53,7 @@ def run_replay(args: argparse.Namespace) -> int:
         if not rate > 0:
             raise UavtrackError("--rate must be > 0")
     opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
-                         rig_worker=not args.one_process)
+                         workers=not args.one_process)
     stop = _stop_on_signals()
     if args.watch:
         if args.input:

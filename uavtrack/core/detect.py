@@ -263,21 +263,22 @@ def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tup
 
 def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
                   min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
-                  noise_sigma: float = 2.0) -> Segments | None:
+                  noise_sigma: float = 2.0, offset: tuple[int, int] = (0, 0)) -> Segments | None:
     """Candidate blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)),
-    None when the region is empty.
+    None when the region is empty. ``offset``: where ``img_bgr``'s top-left pixel lies in the whole
+    image when it is itself a crop (the blobs come out in whole-image pixels).
 
     Shape filter: mask area in [min_area, max_area] px, fill ratio area / bbox area >= min_fill,
     bbox aspect <= max_aspect (a sphere images as a near-circle; tape and cables do not).
     """
     H, W = img_bgr.shape[:2]
     if roi is None:
-        ox, oy, sub = 0, 0, img_bgr
+        ox, oy, sub = offset[0], offset[1], img_bgr
     else:
         x0, y0, x1, y1 = max(roi[0], 0), max(roi[1], 0), min(roi[2], W), min(roi[3], H)
         if x1 - x0 < 3 or y1 - y0 < 3:
             return None
-        ox, oy, sub = x0, y0, img_bgr[y0:y1, x0:x1]
+        ox, oy, sub = offset[0] + x0, offset[1] + y0, img_bgr[y0:y1, x0:x1]
     hsv = cv2.cvtColor(sub, cv2.COLOR_BGR2HSV)
     # one labelling for all colours: the colour boxes are disjoint, so a class image
     # (0 = none, i + 1 = colour i) separates them; components are split by class below

@@ -1,0 +1,247 @@
+"""The replay's tracking stages in two worker processes: the rig tracker and the odometry.
+
+The replay's reader thread hands each complete external frame set (JPEG bytes) to the rig
+process and each onboard frame (JPEG bytes) to the odometry process as soon as it has read them,
+ahead of the pipeline; it also tells the odometry process where, in log order, each frame set
+falls (``stream``). The rig process decodes (only the searched rows when the JPEG has a restart
+interval per MCU row, ``uavtrack.adapters.jpeg``) and tracks; its results go to the odometry
+process, which takes each one over (the tracker's last pose and velocity are the odometry's
+reference) when the stream reaches it and forwards it, then decodes and runs each onboard frame
+(:class:`uavtrack.pipeline.OdometryStage`). The main process reads one ordered stream of rig and
+odometry results (:meth:`TrackingWorkers.result`) and does the fusion, control and output: the
+run is the same as the sequential one. The one input the odometry takes from the main process,
+the fused estimate while the rig is lost (or always, with the fused vertical), is sent by the
+main process when it reaches that frame (:meth:`TrackingWorkers.send_fused`, in the same cases,
+``Pipeline.needs_fused_for_odometry``); the odometry process waits for it then, and only then.
+
+Three processes on two cores: a 30 Hz frame set costs ~3.5 ms of rig tracking, ~5 ms of odometry
+and decoding and ~4 ms of reading, fusion, control and writing (``benchmarks/README.md``, Replay).
+
+The workers are forked when the calling process has a single OS thread (cheap, nothing to import),
+otherwise spawned (forking a threaded process is unsafe; numpy's BLAS usually has started threads
+by then, so spawning, ~0.3 s of imports, is the common case).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uavtrack.errors import UavtrackError
+from uavtrack.model import PoseEstimate
+from uavtrack.procs import os_threads
+
+RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds; this long means a worker is gone
+
+
+@dataclass
+class RigResult:
+    t_ns: int
+    est: PoseEstimate
+    last: PoseEstimate | None  # the tracker's state after this frame set (for prediction)
+    velocity: np.ndarray
+    decode_ms: dict[str, float] = field(default_factory=dict)
+    corrupt: list[str] = field(default_factory=list)
+    rig_ms: float = 0.0
+
+
+@dataclass
+class OdometryResult:
+    t_ns: int
+    step: object  # uavtrack.pipeline.OdometryStep
+    decode_ms: float = 0.0
+    corrupt: bool = False
+
+
+def _peak_rss_mib() -> float | None:
+    try:  # this process's peak memory (Linux), for the replay's figures
+        with open("/proc/self/status") as f:
+            return next(int(x.split()[1]) for x in f if x.startswith("VmHWM")) / 1024
+    except (OSError, StopIteration, ValueError):
+        return None
+
+
+def _child_setup() -> None:  # pragma: no cover - child
+    import signal
+
+    import cv2
+
+    # the parent owns shutdown: Ctrl-C reaches the whole process group, but only the parent acts
+    # on it (and finishes its output); SIGTERM (close() after a timeout) ends the worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    cv2.setNumThreads(1)  # one core each: the processes share the machine's two
+
+
+def _serve_rig(rig_text: str, roi_tracking: bool, grids: list | None, inq: mp.Queue,
+               outq: mp.Queue) -> None:  # pragma: no cover - child
+    _child_setup()
+    from uavtrack.adapters.jpeg import JpegImage
+    from uavtrack.rig import rig_from_text
+    from uavtrack.tracking import RigTracker
+
+    try:
+        tracker = RigTracker(rig_from_text(rig_text, "rig"), roi_tracking=roi_tracking, grids=grids)
+        while True:
+            item = inq.get()
+            if item is None:
+                break
+            t_ns, n = item
+            jpegs = dict(inq.get() for _ in range(n))
+            t1 = time.perf_counter()
+            # decoded lazily: only the rows of the search regions when the JPEG allows it
+            imgs = {cam: JpegImage(data) for cam, data in jpegs.items()}
+            bad = [cam for cam, im in imgs.items() if im.shape[0] == 0]
+            est = tracker.process(t_ns, {cam: (None if cam in bad else im) for cam, im in imgs.items()})
+            dec = {cam: im.decode_ms for cam, im in imgs.items()}
+            outq.put(RigResult(t_ns, est, tracker.last, tracker.velocity.copy(), dec, bad,
+                               (time.perf_counter() - t1) * 1e3 - sum(dec.values())))
+        counts: dict = dict(tracker.counts)
+        rss = _peak_rss_mib()
+        if rss is not None:
+            counts["worker_peak_rss_mib"] = rss
+        counts["worker_cpu_s"] = time.process_time()
+        outq.put(("counts", counts))
+    except BaseException as e:  # noqa: BLE001 - reported to the parent (through the odometry worker)
+        outq.put(("error", f"rig worker: {type(e).__name__}: {e}"))
+
+
+def _serve_odometry(rig_text: str, vertical: str, has_fusion: bool, stream: mp.Queue, rigq: mp.Queue,
+                    fusedq: mp.Queue, outq: mp.Queue) -> None:  # pragma: no cover - child
+    _child_setup()
+    from uavtrack.adapters.opencv import decode_jpeg
+    from uavtrack.pipeline import OdometryStage
+    from uavtrack.rig import rig_from_text
+
+    class Stopped(Exception):
+        pass
+
+    def rig_item():
+        item = rigq.get()
+        if isinstance(item, tuple) and item[0] == "error":
+            raise UavtrackError(item[1])
+        return item
+
+    def fused_at(t_ns: int) -> PoseEstimate:
+        est = fusedq.get()
+        if est is None:  # the run was stopped before it reached this frame
+            raise Stopped
+        return est
+
+    try:
+        stage = OdometryStage(rig_from_text(rig_text, "rig"), vertical=vertical)
+        last: PoseEstimate | None = None
+        velocity = np.zeros(3)
+        rig_now: PoseEstimate | None = None  # the sequential pipeline's flushed set: none here
+        fused = fused_at if has_fusion else None
+        try:
+            while True:
+                item = stream.get()
+                if item is None:
+                    break
+                if item[0] == "rig":
+                    r = rig_item()
+                    last, velocity = r.last, r.velocity
+                    outq.put(r)
+                    continue
+                _, t_ns, jpeg = item
+                t1 = time.perf_counter()
+                img = decode_jpeg(jpeg, grey=True)
+                dec = (time.perf_counter() - t1) * 1e3
+                step = stage.step(t_ns, img, last, velocity, fused, rig_now)
+                outq.put(OdometryResult(t_ns, step, dec, img is None))
+        except Stopped:
+            pass
+        while not (isinstance(item := rig_item(), tuple) and item[0] == "counts"):
+            pass  # frame sets tracked after the stop
+        outq.put(("counts", {"rig": item[1], "odometry": dict(stage.odometry.counts),
+                             "odometry_worker_peak_rss_mib": _peak_rss_mib(),
+                             "odometry_worker_cpu_s": time.process_time()}))
+    except BaseException as e:  # noqa: BLE001 - reported to the parent
+        outq.put(("error", f"{type(e).__name__}: {e}" if not isinstance(e, UavtrackError) else str(e)))
+
+
+class TrackingWorkers:
+    """The rig and odometry processes. The reader calls :meth:`submit_frame_set` /
+    :meth:`submit_onboard` in log order; the consumer calls :meth:`result` once per submission,
+    in the same order (a :class:`RigResult` or an :class:`OdometryResult`), :meth:`send_fused`
+    where the odometry needs the fused estimate, and :meth:`close` at the end (returns the
+    counters: ``{"rig": ..., "odometry": ...}``)."""
+
+    def __init__(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
+                 grids: list | None = None):
+        ctx = mp.get_context("fork" if os_threads() == 1 else "spawn")
+        self._rig_in: mp.Queue = ctx.Queue()
+        rig_out: mp.Queue = ctx.Queue()
+        self._stream: mp.Queue = ctx.Queue()
+        self._fused: mp.Queue = ctx.Queue()
+        self._out: mp.Queue = ctx.Queue()
+        self._queues = [self._rig_in, rig_out, self._stream, self._fused, self._out]
+        self._procs = [
+            ctx.Process(target=_serve_rig, args=(rig_text, roi_tracking, grids, self._rig_in, rig_out),
+                        name="uavtrack-rig", daemon=True),
+            ctx.Process(target=_serve_odometry, args=(rig_text, vertical, has_fusion, self._stream, rig_out,
+                                                      self._fused, self._out), name="uavtrack-odometry", daemon=True)]
+        for p in self._procs:
+            p.start()
+        self.pending = 0
+        self.counts: dict = {}
+
+    def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes]) -> None:
+        # one message per image: a frame set pickled whole (~170 kB) costs ~4x as much to pass,
+        # (messages above glibc's 128 kB mmap threshold are allocated afresh, page by page)
+        self._rig_in.put((t_ns, len(jpegs)))
+        for item in jpegs.items():
+            self._rig_in.put(item)
+        self._stream.put(("rig", t_ns))
+        self.pending += 1
+
+    def submit_onboard(self, t_ns: int, jpeg: bytes) -> None:
+        self._stream.put(("img", t_ns, jpeg))
+        self.pending += 1
+
+    def send_fused(self, est: PoseEstimate) -> None:
+        self._fused.put(est)
+
+    def result(self) -> RigResult | OdometryResult:
+        """The next submission's result (blocks until the workers have it)."""
+        while True:
+            try:
+                item = self._out.get(timeout=1.0)
+            except queue.Empty:
+                if not all(p.is_alive() for p in self._procs):
+                    raise UavtrackError("a tracking worker died") from None
+                continue
+            if isinstance(item, tuple) and item[0] == "error":
+                raise UavtrackError(f"tracking worker failed: {item[1]}")
+            self.pending -= 1
+            return item
+
+    def close(self, timeout: float = 5.0) -> dict:
+        """Stop the workers (after what was already submitted) and return their counters."""
+        try:
+            self._rig_in.put(None)
+            self._stream.put(None)
+            self._fused.put(None)  # unblocks an odometry waiting for a fused estimate it will not get
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                try:
+                    item = self._out.get(timeout=max(deadline - time.monotonic(), 0.01))
+                except queue.Empty:
+                    break
+                if isinstance(item, tuple) and item[0] == "counts":
+                    self.counts = item[1]
+                    break
+        finally:
+            for p in self._procs:
+                p.join(1.0)
+                if p.is_alive():
+                    p.terminate()
+                    p.join(1.0)
+            for q in self._queues:
+                q.close()
+        return self.counts
