@@ -135,6 +135,8 @@ def test_fast_reader_returns_what_the_stream_reader_does(cruise_log: Path) -> No
     slow = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages(cruise_log, topics)]
     fast = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages_fast(cruise_log, topics)]
     assert len(slow) > 1000 and fast == slow
+    # every topic (the replay's read): the same messages, schemas included
+    assert list(read_messages_fast(cruise_log, None)) == list(read_messages(cruise_log))
 
 
 def test_output_keeps_every_image_in_chunks_of_their_own(cruise_log: Path, tmp_path: Path) -> None:

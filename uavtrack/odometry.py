@@ -84,7 +84,9 @@ class HomographyOdometry:
 
     def __init__(self, rig: Rig, keyframes: bool = True, max_features: int = 180, min_tracks: int = 60,
                  min_inliers: int = 40, min_inlier_ratio: float = 0.6, min_spread: float = 0.15,
-                 normal_prior: str = "level"):
+                 normal_prior: str = "level", grid: NDArray[np.float32] | None = None):
+        """``grid``: the onboard camera's undistortion grid if already computed (another instance's
+        ``grid``)."""
         self.cam = rig.onboard
         self.model = rig.onboard.model
         self.T_body_cam = rig.onboard.T_parent_cam
@@ -112,7 +114,9 @@ class HomographyOdometry:
         self.min_spread = min_spread  # inlier spread (std of normalised coords) below this: degenerate
         self.kf: _Keyframe | None = None
         self.prev_img: NDArray[np.uint8] | None = None
-        self.grid = self.model.normalized_grid()
+        self.grid = grid if grid is not None else self.model.normalized_grid()
+        if self.grid.shape != (self.model.height, self.model.width, 2):
+            raise ValueError("undistortion grid does not match the onboard camera")
         self.T_world_cam: Array | None = None
         self.t_last: int | None = None
         self.t_prev_over_d: Array | None = None

@@ -222,8 +222,9 @@ class OdometryStage:
     through its arguments, so it can run in another process (``uavtrack.workers``) given the
     same inputs in the same order."""
 
-    def __init__(self, rig: Rig, keyframes: bool = True, normal_prior: str = "level", vertical: str = "rig"):
-        self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior)
+    def __init__(self, rig: Rig, keyframes: bool = True, normal_prior: str = "level", vertical: str = "rig",
+                 grid: np.ndarray | None = None):
+        self.odometry = HomographyOdometry(rig, keyframes=keyframes, normal_prior=normal_prior, grid=grid)
         self.vertical = vertical
 
     def needs_fused(self, t_ns: int, last: PoseEstimate | None, velocity: np.ndarray, has_fusion: bool) -> bool:

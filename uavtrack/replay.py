@@ -27,7 +27,7 @@ import numpy as np
 from uavtrack import __version__
 from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint
 from uavtrack.adapters.mcaplog import (LogMessage, McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
-                                       read_metadata)
+                                       read_messages_fast, read_metadata)
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.recording import image_from_message
 from uavtrack.bridge import MavlinkBridge
@@ -104,26 +104,35 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     inp, out = Path(in_path), Path(out_path)
     if inp.resolve() == out.resolve():
         raise UavtrackError(f"{out}: output would overwrite the input")
-    rig, meta, missing = validate_log(inp)
+    # the workers start first: their imports overlap the checks and set-up here
+    workers = TrackingWorkers() if o.workers else None
+    transport = sink = None
+    try:
+        rig, meta, missing = validate_log(inp)
+        pipe = Pipeline(rig, fusion=o.fusion)
+        if o.mavlink:
+            try:
+                host, port = parse_endpoint(o.mavlink)
+                transport = UdpTransport(("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0),
+                                         [(host, port)], learn_peers=False)
+            except (ValueError, OSError) as e:
+                raise UavtrackError(f"--mavlink: {e}") from None
+        else:
+            transport, sink = memory_pair()
+        writer = McapLogWriter(out)
+    except BaseException:
+        for c in (workers, transport, sink):
+            if c is not None:
+                c.close()
+        raise
     res = ReplayResult(out, missing=missing)
-    pipe = Pipeline(rig, fusion=o.fusion)
     ext_names = {c.name for c in rig.cameras}
-    workers = (TrackingWorkers(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
-                               grids=pipe.tracker.grids) if o.workers else None)
-    if o.mavlink:
-        try:
-            host, port = parse_endpoint(o.mavlink)
-            transport = UdpTransport(("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0),
-                                     [(host, port)], learn_peers=False)
-        except (ValueError, OSError) as e:
-            raise UavtrackError(f"--mavlink: {e}") from None
-        sink = None
-    else:
-        transport, sink = memory_pair()
+    if workers is not None:
+        workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
+                          grids=pipe.tracker.grids, onboard_grid=pipe.odometry.grid)
     wall0 = time.perf_counter()
     t_log0: int | None = None
     clock = [0.0]
-    writer = McapLogWriter(out)
     bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0])
     ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height)
     comp = Companion(bridge, ctl)
@@ -238,9 +247,10 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
 
 def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Event | None,
               ext_names: set[str] | None = None, workers: TrackingWorkers | None = None,
-              depth: int = 400) -> "Iterator[tuple[str, LogMessage | None, np.ndarray | None, float]]":
+              depth: int = 1600, batch: int = 32) -> "Iterator[tuple[str, LogMessage | None, np.ndarray | None, float]]":
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
-    messages ahead of the pipeline; yields (kind, message, decoded image or None, decode ms).
+    messages ahead of the pipeline, handed over ``batch`` at a time (one queue operation per
+    batch, not per message); yields (kind, message, decoded image or None, decode ms).
 
     ``kind`` is "msg" for a message to handle here. With ``workers``, images are not decoded here:
     each complete external frame set goes to the rig worker as soon as it is read, and
@@ -248,17 +258,26 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
     have tracked it (the same :class:`FrameSetGrouper` rule: all cameras in, a newer external
     stamp, or an onboard image at or after it); each onboard image goes to the odometry worker and
     comes out as ``("odo", message, None, 0.0)`` (its result is due there)."""
-    q: queue.Queue = queue.Queue(maxsize=depth)
+    q: queue.Queue = queue.Queue(maxsize=max(depth // batch, 2))
     done = object()
     quit_ = threading.Event()
+    pending: list = []
 
-    def put(item) -> None:
-        while not quit_.is_set():
+    def flush() -> None:
+        if workers is not None:
+            workers.flush_stream()
+        while pending and not quit_.is_set():
             try:
-                q.put(item, timeout=0.1)
+                q.put(pending[:], timeout=0.1)
+                pending.clear()
                 return
             except queue.Full:
                 continue
+
+    def put(item) -> None:
+        pending.append(item)
+        if len(pending) >= batch:
+            flush()
 
     def work() -> None:
         sets = FrameSetGrouper(ext_names or set())
@@ -269,7 +288,8 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                 put(("rig", None, None, t))
 
         try:
-            for m in read_messages(path, None, report):
+            # a complete log by its chunk index (struct-parsed), a truncated one by the forward scan
+            for m in read_messages_fast(path, None, report):
                 if quit_.is_set():
                     break
                 img, ms = None, 0.0
@@ -293,7 +313,9 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                 put(("msg", m, img, ms))
             if workers is not None and not quit_.is_set():
                 hand_over(sets.flush())
+            flush()
         except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            flush()
             q.put(e)
         q.put(done)
 
@@ -306,7 +328,7 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                 break
             if isinstance(item, BaseException):
                 raise item
-            yield item
+            yield from item
     finally:
         quit_.set()
         th.join(2)

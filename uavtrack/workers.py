@@ -57,6 +57,47 @@ class OdometryResult:
     corrupt: bool = False
 
 
+class _Batch(list):
+    """Several items sent as one queue message (one pickle, one pipe write, one wake-up)."""
+
+
+class _Sender:
+    """Collects items for a queue and sends them in batches of up to ``size``."""
+
+    def __init__(self, q: mp.Queue, size: int = 16):
+        self.q, self.size, self.items = q, size, _Batch()
+
+    def put(self, item) -> None:  # noqa: ANN001
+        self.items.append(item)
+        if len(self.items) >= self.size:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.items:
+            self.q.put(self.items)
+            self.items = _Batch()
+
+
+class _Receiver:
+    """Takes a queue's items one at a time, batches or not. Before it would block, it flushes the
+    given senders: a process never waits for input with results of its own held back (so the
+    batching adds no latency and cannot deadlock)."""
+
+    def __init__(self, q: mp.Queue, flush_first: tuple[_Sender, ...] = ()):
+        self.q, self.flush_first, self.items = q, flush_first, []
+
+    def get(self, timeout: float | None = None):  # noqa: ANN201
+        if not self.items:
+            try:
+                got = self.q.get_nowait()
+            except queue.Empty:
+                for s in self.flush_first:
+                    s.flush()
+                got = self.q.get(timeout=timeout)
+            self.items = list(reversed(got)) if isinstance(got, _Batch) else [got]
+        return self.items.pop()
+
+
 def _peak_rss_mib() -> float | None:
     try:  # this process's peak memory (Linux), for the replay's figures
         with open("/proc/self/status") as f:
@@ -77,15 +118,20 @@ def _child_setup() -> None:  # pragma: no cover - child
     cv2.setNumThreads(1)  # one core each: the processes share the machine's two
 
 
-def _serve_rig(rig_text: str, roi_tracking: bool, grids: list | None, inq: mp.Queue,
-               outq: mp.Queue) -> None:  # pragma: no cover - child
+def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - child
     _child_setup()
+    outq = _Sender(outq_, 8)
+    inq = _Receiver(inq_, (outq,))
     from uavtrack.adapters.jpeg import JpegImage
     from uavtrack.rig import rig_from_text
     from uavtrack.tracking import RigTracker
 
     try:
-        tracker = RigTracker(rig_from_text(rig_text, "rig"), roi_tracking=roi_tracking, grids=grids)
+        cfg = inq.get()  # imported while the parent checked the log; the rig and grids come now
+        if cfg is None:
+            return
+        tracker = RigTracker(rig_from_text(cfg["rig_text"], "rig"), roi_tracking=cfg["roi_tracking"],
+                             grids=cfg["grids"])
         while True:
             item = inq.get()
             if item is None:
@@ -108,11 +154,14 @@ def _serve_rig(rig_text: str, roi_tracking: bool, grids: list | None, inq: mp.Qu
         outq.put(("counts", counts))
     except BaseException as e:  # noqa: BLE001 - reported to the parent (through the odometry worker)
         outq.put(("error", f"rig worker: {type(e).__name__}: {e}"))
+    outq.flush()
 
 
-def _serve_odometry(rig_text: str, vertical: str, has_fusion: bool, stream: mp.Queue, rigq: mp.Queue,
-                    fusedq: mp.Queue, outq: mp.Queue) -> None:  # pragma: no cover - child
+def _serve_odometry(stream_: mp.Queue, rigq_: mp.Queue, fusedq_: mp.Queue,
+                    outq_: mp.Queue) -> None:  # pragma: no cover - child
     _child_setup()
+    outq = _Sender(outq_, 8)
+    stream, rigq, fusedq = (_Receiver(q, (outq,)) for q in (stream_, rigq_, fusedq_))
     from uavtrack.adapters.opencv import decode_jpeg
     from uavtrack.pipeline import OdometryStage
     from uavtrack.rig import rig_from_text
@@ -133,7 +182,11 @@ def _serve_odometry(rig_text: str, vertical: str, has_fusion: bool, stream: mp.Q
         return est
 
     try:
-        stage = OdometryStage(rig_from_text(rig_text, "rig"), vertical=vertical)
+        cfg = stream.get()
+        if cfg is None:
+            return
+        stage = OdometryStage(rig_from_text(cfg["rig_text"], "rig"), vertical=cfg["vertical"], grid=cfg["grid"])
+        has_fusion = cfg["has_fusion"]
         last: PoseEstimate | None = None
         velocity = np.zeros(3)
         rig_now: PoseEstimate | None = None  # the sequential pipeline's flushed set: none here
@@ -163,17 +216,18 @@ def _serve_odometry(rig_text: str, vertical: str, has_fusion: bool, stream: mp.Q
                              "odometry_worker_cpu_s": time.process_time()}))
     except BaseException as e:  # noqa: BLE001 - reported to the parent
         outq.put(("error", f"{type(e).__name__}: {e}" if not isinstance(e, UavtrackError) else str(e)))
+    outq.flush()
 
 
 class TrackingWorkers:
-    """The rig and odometry processes. The reader calls :meth:`submit_frame_set` /
-    :meth:`submit_onboard` in log order; the consumer calls :meth:`result` once per submission,
-    in the same order (a :class:`RigResult` or an :class:`OdometryResult`), :meth:`send_fused`
-    where the odometry needs the fused estimate, and :meth:`close` at the end (returns the
-    counters: ``{"rig": ..., "odometry": ...}``)."""
+    """The rig and odometry processes. Started first (their imports overlap the caller's set-up),
+    then :meth:`configure` d. The reader calls :meth:`submit_frame_set` / :meth:`submit_onboard`
+    in log order; the consumer calls :meth:`result` once per submission, in the same order (a
+    :class:`RigResult` or an :class:`OdometryResult`), :meth:`send_fused` where the odometry needs
+    the fused estimate, and :meth:`close` at the end (returns the counters: ``{"rig": ...,
+    "odometry": ...}``)."""
 
-    def __init__(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
-                 grids: list | None = None):
+    def __init__(self) -> None:
         ctx = mp.get_context("fork" if os_threads() == 1 else "spawn")
         self._rig_in: mp.Queue = ctx.Queue()
         rig_out: mp.Queue = ctx.Queue()
@@ -181,15 +235,25 @@ class TrackingWorkers:
         self._fused: mp.Queue = ctx.Queue()
         self._out: mp.Queue = ctx.Queue()
         self._queues = [self._rig_in, rig_out, self._stream, self._fused, self._out]
+        self._stream_out = _Sender(self._stream, 64)  # flushed by the reader (flush_stream)
+        self._results = _Receiver(self._out)
         self._procs = [
-            ctx.Process(target=_serve_rig, args=(rig_text, roi_tracking, grids, self._rig_in, rig_out),
-                        name="uavtrack-rig", daemon=True),
-            ctx.Process(target=_serve_odometry, args=(rig_text, vertical, has_fusion, self._stream, rig_out,
-                                                      self._fused, self._out), name="uavtrack-odometry", daemon=True)]
+            ctx.Process(target=_serve_rig, args=(self._rig_in, rig_out), name="uavtrack-rig", daemon=True),
+            ctx.Process(target=_serve_odometry, args=(self._stream, rig_out, self._fused, self._out),
+                        name="uavtrack-odometry", daemon=True)]
         for p in self._procs:
             p.start()
         self.pending = 0
         self.counts: dict = {}
+        self.configured = False
+
+    def configure(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
+                  grids: list | None = None, onboard_grid: np.ndarray | None = None) -> None:
+        """The rig (TOML text), tracking options and, when the caller has them, the cameras'
+        undistortion grids (``RigTracker.grids``, ``HomographyOdometry.grid``: ~0.8 s to compute)."""
+        self._rig_in.put({"rig_text": rig_text, "roi_tracking": roi_tracking, "grids": grids})
+        self._stream.put({"rig_text": rig_text, "vertical": vertical, "has_fusion": has_fusion, "grid": onboard_grid})
+        self.configured = True
 
     def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes]) -> None:
         # one message per image: a frame set pickled whole (~170 kB) costs ~4x as much to pass,
@@ -197,12 +261,17 @@ class TrackingWorkers:
         self._rig_in.put((t_ns, len(jpegs)))
         for item in jpegs.items():
             self._rig_in.put(item)
-        self._stream.put(("rig", t_ns))
+        self._stream_out.put(("rig", t_ns))
         self.pending += 1
 
     def submit_onboard(self, t_ns: int, jpeg: bytes) -> None:
-        self._stream.put(("img", t_ns, jpeg))
+        self._stream_out.put(("img", t_ns, jpeg))
         self.pending += 1
+
+    def flush_stream(self) -> None:
+        """Send the submissions collected for the odometry worker: the reader calls it before it
+        hands its messages on, so a result is never awaited before its submission went out."""
+        self._stream_out.flush()
 
     def send_fused(self, est: PoseEstimate) -> None:
         self._fused.put(est)
@@ -211,7 +280,7 @@ class TrackingWorkers:
         """The next submission's result (blocks until the workers have it)."""
         while True:
             try:
-                item = self._out.get(timeout=1.0)
+                item = self._results.get(timeout=1.0)
             except queue.Empty:
                 if not all(p.is_alive() for p in self._procs):
                     raise UavtrackError("a tracking worker died") from None
@@ -227,10 +296,12 @@ class TrackingWorkers:
             self._rig_in.put(None)
             self._stream.put(None)
             self._fused.put(None)  # unblocks an odometry waiting for a fused estimate it will not get
+            if not self.configured:  # the None was the configuration: nothing ran
+                timeout = 0.0
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
                 try:
-                    item = self._out.get(timeout=max(deadline - time.monotonic(), 0.01))
+                    item = self._results.get(timeout=max(deadline - time.monotonic(), 0.01))
                 except queue.Empty:
                     break
                 if isinstance(item, tuple) and item[0] == "counts":

@@ -253,8 +253,9 @@ def read_messages(path: str | Path, topics: set[str] | None = None,
             rep.problem = f"{type(e).__name__}: {e}"[:200]
 
 
-def read_messages_fast(path: str | Path, topics: set[str], report: ReadReport | None = None) -> Iterator[LogMessage]:
-    """The messages on ``topics`` of a *complete* file, in file order, fast: only the chunks that
+def read_messages_fast(path: str | Path, topics: set[str] | None,
+                       report: ReadReport | None = None) -> Iterator[LogMessage]:
+    """The messages on ``topics`` (None: all) of a *complete* file, in file order, fast: only the chunks that
     hold those channels (from the summary's chunk index) are read, CRC-checked and decompressed, and
     their records are walked with ``struct`` instead of mcap's per-record objects (~10x faster for a
     reader that wants a few topics of a big log). Falls back to :func:`read_messages` for a file
@@ -277,7 +278,7 @@ def read_messages_fast(path: str | Path, topics: set[str], report: ReadReport | 
         if summary is None or not summary.chunk_indexes:
             yield from read_messages(p, topics, report)
             return
-        wanted = {cid: ch for cid, ch in summary.channels.items() if ch.topic in topics}
+        wanted = {cid: ch for cid, ch in summary.channels.items() if topics is None or ch.topic in topics}
         info = {cid: (ch.topic, summary.schemas[ch.schema_id] if ch.schema_id in summary.schemas else None,
                       ch.message_encoding) for cid, ch in wanted.items()}
         dctx = zstandard.ZstdDecompressor()
