@@ -258,9 +258,7 @@ class TrackingWorkers:
     def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes]) -> None:
         # one message per image: a frame set pickled whole (~170 kB) costs ~4x as much to pass,
         # (messages above glibc's 128 kB mmap threshold are allocated afresh, page by page)
-        self._rig_in.put((t_ns, len(jpegs)))
-        for item in jpegs.items():
-            self._rig_in.put(item)
+        self._rig_in.put(_Batch([(t_ns, len(jpegs)), *jpegs.items()]))
         self._stream_out.put(("rig", t_ns))
         self.pending += 1
 
