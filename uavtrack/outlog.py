@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,26 @@ def _clean(x: Any) -> Any:
     return x
 
 
+def _plain(x: Any) -> Any:
+    """json.dumps' ``default``: numpy arrays and scalars, bytes (as :func:`_clean` has them)."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, (bytes, bytearray)):
+        return x.decode(errors="replace").rstrip("\x00")
+    raise TypeError(type(x).__name__)
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact JSON of a run-topic object, non-finite numbers as null: the C encoder directly when
+    every number is finite (the usual case, ~3x faster), else through :func:`_clean`."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_plain).encode()
+    except (ValueError, TypeError):
+        return json.dumps(_clean(obj), separators=(",", ":")).encode()
+
+
 class RunLogWriter:
     """Writes the run topics into an open :class:`McapLogWriter`."""
 
@@ -79,19 +100,22 @@ class RunLogWriter:
         src = est.source
         if est.valid:
             self.w.write_proto(f"/estimate/{src}/pose", fg.pose_in_frame(est.t_ns, "world", est.T_world_body), est.t_ns)
-        self.w.write_json(f"/estimate/{src}/state", _clean({
+        self._json(f"/estimate/{src}/state", {
             "timestamp_ns": est.t_ns, "source": src, "valid": bool(est.valid), "mode": est.mode,
             "covariance": np.asarray(est.cov, float).ravel(), "velocity": velocity,
             "sources": sources or [src], "diag": est.diag,
-        }), est.t_ns, "uavtrack.EstimateState", ESTIMATE_SCHEMA)
+        }, est.t_ns, "uavtrack.EstimateState", ESTIMATE_SCHEMA)
+
+    def _json(self, topic: str, obj: Any, t_ns: int, schema_name: str, schema: dict[str, Any]) -> None:
+        self.w.write_json(topic, None, t_ns, schema_name, schema, encoded=encode_json(obj))
 
     def command(self, cmd: ServoCommand) -> None:
-        self.w.write_json("/control/command", _clean({
+        self._json("/control/command", {
             "timestamp_ns": cmd.t_ns, "state": cmd.state, "velocity": cmd.v_world, "yaw_rate": cmd.yaw_rate,
-            "error": cmd.error, "request": cmd.request}), cmd.t_ns, "uavtrack.ControlCommand", COMMAND_SCHEMA)
+            "error": cmd.error, "request": cmd.request}, cmd.t_ns, "uavtrack.ControlCommand", COMMAND_SCHEMA)
 
     def timing(self, t_ns: int, stages: dict[str, float | None]) -> None:
-        self.w.write_json("/timing", _clean({"timestamp_ns": t_ns, **stages}), t_ns, "uavtrack.StageTiming", TIMING_SCHEMA)
+        self._json("/timing", {"timestamp_ns": t_ns, **stages}, t_ns, "uavtrack.StageTiming", TIMING_SCHEMA)
 
     def event(self, t_ns: int, kind: str, text: str) -> None:
         self.w.write_json("/events", {"timestamp_ns": int(t_ns), "kind": kind, "text": text}, int(t_ns),
@@ -100,6 +124,6 @@ class RunLogWriter:
     def mavlink(self, t_ns: int, direction: str, data: bytes, msgs: list[Any]) -> None:
         self.w.write_raw(f"/mavlink/{direction}", data, t_ns, "mavlink2")
         for m in msgs:
-            d = _clean(m.to_dict())
+            d = m.to_dict()
             d["direction"] = direction
-            self.w.write_json(f"/mavlink/{m.get_type()}", d, t_ns, "uavtrack.MavlinkMessage", MAVLINK_JSON_SCHEMA)
+            self._json(f"/mavlink/{m.get_type()}", d, t_ns, "uavtrack.MavlinkMessage", MAVLINK_JSON_SCHEMA)

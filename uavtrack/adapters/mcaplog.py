@@ -87,9 +87,12 @@ class McapLogWriter:
         cid = self._channel(topic, self._schema_proto(type(msg)), "protobuf")
         self._write(topic, cid, msg.SerializeToString(), log_time_ns, publish_time_ns)
 
-    def write_json(self, topic: str, obj: Any, log_time_ns: int, schema_name: str, schema: dict[str, Any]) -> None:
+    def write_json(self, topic: str, obj: Any, log_time_ns: int, schema_name: str, schema: dict[str, Any],
+                   encoded: bytes | None = None) -> None:
+        """``obj`` as JSON (or ``encoded``, the caller's own encoding of it)."""
         cid = self._channel(topic, self._schema_json(schema_name, schema), "json")
-        self._write(topic, cid, json.dumps(obj, separators=(",", ":")).encode(), log_time_ns, None)
+        data = encoded if encoded is not None else json.dumps(obj, separators=(",", ":")).encode()
+        self._write(topic, cid, data, log_time_ns, None)
 
     def write_raw(self, topic: str, data: bytes, log_time_ns: int, encoding: str) -> None:
         """Schemaless channel (e.g. raw MAVLink 2 frames, ``encoding="mavlink2"``)."""
