@@ -253,7 +253,7 @@ def _write_header(writer: McapLogWriter, rig: Rig, scenario: Scenario, seed: int
     })
 
 
-RECORDING_FORMAT = "2"  # 2: external JPEGs with one restart interval per MCU row (row-band decodable)
+RECORDING_FORMAT = "3"  # 3: JPEGs with restart intervals tiling the MCU rows (regions decodable on their own)
 
 
 def _write_static_tf(writer: McapLogWriter, rig: Rig, t_ns: int) -> None:

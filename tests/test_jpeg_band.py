@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 import cv2
 
-from uavtrack.adapters.jpeg import JpegImage, encode_jpeg
+from uavtrack.adapters.jpeg import JpegImage, encode_jpeg, restart_interval
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.recording import iter_frame_sets, load_rig_from_log
 from uavtrack.tracking import RigTracker
@@ -24,13 +24,16 @@ def _image(rng: np.random.Generator, h: int, w: int, grey: bool = False) -> np.n
     return img[:, :, 1].copy() if grey else img
 
 
-@given(h=st.integers(9, 120), w=st.integers(9, 120), grey=st.booleans(), seed=st.integers(0, 2**16),
+@given(h=st.integers(9, 120), w=st.integers(9, 400), grey=st.booleans(), seed=st.integers(0, 2**16),
        box=st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1)))
-def test_a_band_decodes_to_exactly_the_full_decode(h: int, w: int, grey: bool, seed: int, box) -> None:
+def test_a_region_decodes_to_exactly_the_full_decode(h: int, w: int, grey: bool, seed: int, box) -> None:
+    """Regions cutting restart intervals anywhere, on images whose rows hold one or many intervals
+    (a 400-px row: 50 MCUs, 10 intervals of 5) and whose size is not a multiple of 8."""
     data = encode_jpeg(_image(np.random.default_rng(seed), h, w, grey), 90, "444")
     full = decode_jpeg(data)
     img = JpegImage(data)
     assert img.banded and img.shape == (h, w, 3)
+    assert img._layout.per_row == -(-w // 8) // restart_interval(w)
     xa, xb = sorted((int(box[0] * (w - 1)), int(box[1] * (w - 1)) + 1))
     ya, yb = sorted((int(box[2] * (h - 1)), int(box[3] * (h - 1)) + 1))
     crop = img.crop(xa, ya, max(xb, xa + 1), max(yb, ya + 1))
@@ -38,10 +41,13 @@ def test_a_band_decodes_to_exactly_the_full_decode(h: int, w: int, grey: bool, s
 
 
 def test_other_layouts_fall_back_to_the_whole_image() -> None:
-    img = _image(np.random.default_rng(3), 64, 80)
+    img = _image(np.random.default_rng(3), 64, 160)
     plain = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()  # no restart markers
     prog = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
-    for data in (plain, prog, encode_jpeg(img, 90, "420"), encode_jpeg(img, 90, "422")):
+    # 20 MCUs a row: intervals of 3 do not tile the rows
+    untiled = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_RST_INTERVAL, 3, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])[1].tobytes()
+    for data in (plain, prog, untiled, encode_jpeg(img, 90, "420"), encode_jpeg(img, 90, "422")):
         j = JpegImage(data)
         assert not j.banded
         assert np.array_equal(j.crop(5, 9, 40, 33), decode_jpeg(data)[9:33, 5:40])

@@ -1,16 +1,18 @@
-"""JPEG encoding with one restart interval per MCU row, and decoding such a JPEG by bands of rows.
+"""JPEG encoding with restart intervals that tile the MCU rows, and decoding a region of such a
+JPEG on its own.
 
 A baseline JPEG is one entropy-coded scan; nothing in it can be decoded without everything before
-it. With a restart interval (DRI) of one MCU row, every MCU row starts with its DC predictors
-reset and byte-aligned after an RST marker (ITU-T T.81, sec. B.2.4.4 and F.1.2.3), so the rows
-[r0, r1) are a valid JPEG of their own: the original headers with the frame height set to the
-band's, those rows' restart intervals with their RST markers renumbered from RST0, and EOI. With
-4:4:4 (or one-component) sampling no decoding step crosses an 8-pixel block row (no chroma
-upsampling), so the band decodes to exactly the full decode's rows (checked by
-``tests/test_jpeg_band.py`` and ``python -m benchmarks.jpeg_band_decode``): the rig tracker then
-decodes only the rows of its search regions (~0.2 ms for an 80-pixel band of a 640x480 image
-against ~1.35 ms for the whole image). Any other layout (no restart markers, subsampled chroma,
-progressive, damaged markers) falls back to decoding the whole image.
+it. With a restart interval (DRI), every interval starts with its DC predictors reset and
+byte-aligned after an RST marker (ITU-T T.81, sec. B.2.4.4 and F.1.2.3). When the intervals tile
+every MCU row (:func:`restart_interval`: 16 MCUs, 128 px, on a 640-px image), a rectangle of
+intervals, rows [r0, r1) by columns [c0, c1), is a valid JPEG of its own: the original headers
+with the frame size set to the rectangle's, those intervals' data row by row with their RST
+markers renumbered from RST0, and EOI. With 4:4:4 (or one-component) sampling no decoding step
+crosses an 8-pixel block (no chroma upsampling), so the rectangle decodes to exactly the full
+decode's pixels (checked by ``tests/test_jpeg_band.py``): the rig tracker then decodes only its
+search regions (``python -m benchmarks.jpeg_band_decode``). Any other layout (no restart markers,
+intervals not tiling the rows, subsampled chroma, progressive, damaged markers) falls back to
+decoding the whole image.
 
 :class:`JpegImage` is what the tracker is handed instead of a decoded array; the OpenCV calls sit
 here (``cv2.imencode`` / ``cv2.imdecode``).
@@ -18,9 +20,9 @@ here (``cv2.imencode`` / ``cv2.imdecode``).
 
 from __future__ import annotations
 
-import re
 import struct
 import time
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -31,16 +33,27 @@ from uavtrack.adapters.opencv import decode_jpeg
 SAMPLING = {"444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "422": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
             "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
 _MCU_W = {"444": 8, "422": 16, "420": 16}
-_RST = re.compile(rb"\xff[\xd0-\xd7]")  # in entropy-coded data 0xFF is followed by 0x00 or a marker
 _SOF_BASELINE = (0xC0, 0xC1)  # Huffman, sequential (baseline / extended)
 
 
+RESTART_MCUS_MAX = 16  # restart interval: the largest divisor of the MCUs per row up to this (128 px)
+
+
+def restart_interval(width: int, mcu_w: int = 8) -> int:
+    """MCUs per restart interval for an image ``width`` px wide: the largest divisor of the MCUs
+    per row that is at most ``RESTART_MCUS_MAX``, so that intervals tile every row (640 px: 16
+    MCUs, 5 intervals per row)."""
+    n = -(-width // mcu_w)
+    return max(d for d in range(1, min(n, RESTART_MCUS_MAX) + 1) if n % d == 0)
+
+
 def encode_jpeg(img: NDArray[np.uint8], quality: int = 90, sampling: str = "444") -> bytes:
-    """JPEG of an image (BGR or grey) with a restart interval of one MCU row (+0.3-0.8 % size on
-    the recorded cameras, ``benchmarks/results/jpeg_band_decode.json``); decoders that ignore
-    restart markers decode it exactly as without them."""
+    """JPEG of an image (BGR or grey) with restart intervals that tile its MCU rows
+    (:func:`restart_interval`; +1.9 % size on the recorded cameras against none); decoders that
+    ignore restart markers decode it exactly as without them."""
     mcu_w = 8 if img.ndim == 2 else _MCU_W[sampling]
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_RST_INTERVAL, -(-img.shape[1] // mcu_w)]
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_RST_INTERVAL,
+              restart_interval(img.shape[1], mcu_w)]
     if img.ndim == 3:
         params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, SAMPLING[sampling]]
     ok, buf = cv2.imencode(".jpg", img, params)
@@ -49,9 +62,21 @@ def encode_jpeg(img: NDArray[np.uint8], quality: int = 90, sampling: str = "444"
     return buf.tobytes()
 
 
-def _row_layout(data: bytes) -> tuple[int, int, int, int, list[bytes]] | None:
-    """(SOF offset, end of headers, height, width, entropy-coded segment per MCU row), or None when
-    the JPEG cannot be decoded by rows exactly (see the module docstring)."""
+@dataclass(frozen=True)
+class _Layout:
+    sof: int  # offset of the SOF segment
+    end: int  # end of the headers (start of the entropy-coded data)
+    height: int
+    width: int
+    per_row: int  # restart intervals per MCU row
+    interval_px: int  # width of one interval [px]
+    starts: NDArray[np.int64]  # per interval (row-major): its entropy-coded bytes [start, stop) in the scan
+    stops: NDArray[np.int64]
+
+
+def _layout(data: bytes) -> _Layout | None:
+    """Where each restart interval's data is, or None when the JPEG cannot be decoded by regions
+    exactly (see the module docstring)."""
     if len(data) < 4 or data[:2] != b"\xff\xd8":
         return None
     i, n_data = 2, len(data)
@@ -84,33 +109,34 @@ def _row_layout(data: bytes) -> tuple[int, int, int, int, list[bytes]] | None:
                 return None
     except (IndexError, struct.error):
         return None
-    rows = -(-h // 8)
-    if h == 0 or w == 0 or dri != -(-w // 8) or not data.endswith(b"\xff\xd9"):
+    rows, mcus = -(-h // 8), -(-w // 8)
+    if h == 0 or w == 0 or dri <= 0 or mcus % dri or not data.endswith(b"\xff\xd9"):
         return None
-    scan = data[end:-2]
-    marks = [mm.start() for mm in _RST.finditer(scan)]
-    if len(marks) != rows - 1 or any(scan[p + 1] != 0xD0 + k % 8 for k, p in enumerate(marks)):
+    per_row = mcus // dri
+    scan = np.frombuffer(data, np.uint8, count=n_data - 2 - end, offset=end)
+    # RSTn markers: 0xFF then 0xD0..0xD7 (in entropy-coded data 0xFF is followed by 0x00 or a marker)
+    marks = np.flatnonzero((scan[:-1] == 0xFF) & ((scan[1:] & 0xF8) == 0xD0))
+    if len(marks) != rows * per_row - 1 or np.any(scan[marks + 1] != 0xD0 + np.arange(len(marks)) % 8):
         return None
-    starts = [0] + [p + 2 for p in marks]
-    stops = marks + [len(scan)]
-    return sof, end, h, w, [scan[a:b] for a, b in zip(starts, stops)]
+    starts = np.concatenate([[0], marks + 2])
+    stops = np.concatenate([marks, [len(scan)]])
+    return _Layout(sof, end, h, w, per_row, dri * 8, starts + end, stops + end)
 
 
 class JpegImage:
-    """A JPEG decoded lazily: :meth:`crop` decodes only the MCU rows the region needs when the
-    file allows it (:attr:`banded`), :meth:`array` the whole image (once). ``decode_ms`` adds up
+    """A JPEG decoded lazily: :meth:`crop` decodes only the restart intervals the region needs
+    when the file allows it (:attr:`banded`), :meth:`array` the whole image (once). ``decode_ms`` adds up
     the decoding time spent so far. A damaged band or image gives None, never an exception."""
 
     def __init__(self, data: bytes):
         t0 = time.perf_counter()
         self.data = data
-        self._layout = _row_layout(data)
+        self._layout = _layout(data)
         self._full: NDArray[np.uint8] | None = None
         self._decoded = False
         self.decode_ms = (time.perf_counter() - t0) * 1e3  # the header and marker scan count as decoding
         if self._layout is not None:
-            _, _, h, w, _ = self._layout
-            self.shape: tuple[int, ...] = (h, w, 3)
+            self.shape: tuple[int, ...] = (self._layout.height, self._layout.width, 3)
         else:
             self._decode_all()
             self.shape = self._full.shape if self._full is not None else (0, 0, 0)
@@ -138,23 +164,30 @@ class JpegImage:
         return self._full
 
     def crop(self, x0: int, y0: int, x1: int, y1: int) -> NDArray[np.uint8] | None:
-        """Pixels [y0:y1, x0:x1] (already clipped to the image) as (y1 - y0, x1 - x0, 3) BGR."""
-        if self._layout is None or self._decoded:
+        """Pixels [y0:y1, x0:x1] (already clipped to the image) as (y1 - y0, x1 - x0, 3) BGR:
+        only the restart intervals that cover them are decoded, when the file allows it."""
+        lay = self._layout
+        if lay is None or self._decoded:
             full = self.array()
             return None if full is None else full[y0:y1, x0:x1]
-        sof, end, h, w, segs = self._layout
         r0, r1 = y0 // 8, -(-y1 // 8)
-        head = bytearray(self.data[:end])
-        struct.pack_into(">H", head, sof + 5, min(r1 * 8, h) - r0 * 8)
-        parts = [bytes(head)]
-        for k, s in enumerate(segs[r0:r1]):
-            if k:
-                parts.append(bytes((0xFF, 0xD0 + (k - 1) % 8)))
-            parts.append(s)
+        c0, c1 = x0 // lay.interval_px, -(-x1 // lay.interval_px)
+        bh = min(r1 * 8, lay.height) - r0 * 8
+        bw = min(c1 * lay.interval_px, lay.width) - c0 * lay.interval_px
+        head = bytearray(self.data[:lay.end])
+        struct.pack_into(">HH", head, lay.sof + 5, bh, bw)  # SOF: precision (1 byte), height, width
+        data, parts = self.data, [bytes(head)]
+        k = 0
+        for r in range(r0, r1):
+            for j in range(r * lay.per_row + c0, r * lay.per_row + c1):
+                if k:
+                    parts.append(bytes((0xFF, 0xD0 + (k - 1) % 8)))
+                parts.append(data[lay.starts[j]:lay.stops[j]])
+                k += 1
         parts.append(b"\xff\xd9")
         t0 = time.perf_counter()
         band = decode_jpeg(b"".join(parts))
         self.decode_ms += (time.perf_counter() - t0) * 1e3
-        if band is None or band.ndim != 3 or band.shape[0] != min(r1 * 8, h) - r0 * 8 or band.shape[1] != w:
+        if band is None or band.ndim != 3 or band.shape[:2] != (bh, bw):
             return None
-        return band[y0 - r0 * 8:y1 - r0 * 8, x0:x1]
+        return band[y0 - r0 * 8:y1 - r0 * 8, x0 - c0 * lay.interval_px:x1 - c0 * lay.interval_px]
