@@ -182,3 +182,30 @@ def test_worker_processes_give_the_sequential_run(cruise_log: Path, tmp_path: Pa
         assert r.frame_sets > 100
     assert len(outs[True]) == len(outs[False]) > 300
     assert outs[True] == outs[False]
+
+
+def test_workers_give_the_sequential_run_while_the_rig_is_lost(cruise_log: Path, tmp_path: Path) -> None:
+    """With the external images blanked for 1.2 s the rig is lost and the odometry takes the fused
+    estimate as its reference, which the main process hands to the odometry worker: the run still
+    equals the one-process one, message for message, and the fused reference was used."""
+    from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments
+
+    blind = tmp_path / "blind.mcap"
+    w = McapLogWriter(blind)
+    for name, d in read_attachments(cruise_log).items():
+        w.attach(name, d, "application/toml")
+    for m in read_messages(cruise_log):
+        if m.topic.startswith("/cam/ext") and m.topic.endswith("/image") and 1.8e9 <= m.log_time_ns <= 3.0e9:
+            m = type(m)(m.topic, m.schema_name, m.encoding, m.log_time_ns, b"\xff\xd8 not a frame",
+                        m.schema_encoding, m.schema_data)
+        w.write_copy(m)
+    w.close()
+    outs = {}
+    for workers in (False, True):
+        out = tmp_path / f"b{int(workers)}.mcap"
+        replay(blind, out, ReplayOptions(progress=False, workers=workers))
+        outs[workers] = [(m.topic, m.log_time_ns, _untimed(m.data) if m.encoding == "json" else m.data)
+                         for m in read_messages(out) if m.topic.startswith(("/estimate/", "/control/", "/events"))]
+    assert outs[True] == outs[False]
+    sources = [d["diag"].get("height_source") for topic, _, d in outs[True] if topic == "/estimate/odometry/state"]
+    assert sources.count("fused") > 10

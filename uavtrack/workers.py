@@ -3,8 +3,8 @@
 The replay's reader thread hands each complete external frame set (JPEG bytes) to the rig
 process and each onboard frame (JPEG bytes) to the odometry process as soon as it has read them,
 ahead of the pipeline; it also tells the odometry process where, in log order, each frame set
-falls (``stream``). The rig process decodes (only the searched rows when the JPEG has a restart
-interval per MCU row, ``uavtrack.adapters.jpeg``) and tracks; its results go to the odometry
+falls (``stream``). The rig process decodes (only the restart intervals its search regions
+cover, when the JPEG allows it: ``uavtrack.adapters.jpeg``) and tracks; its results go to the odometry
 process, which takes each one over (the tracker's last pose and velocity are the odometry's
 reference) when the stream reaches it and forwards it, then decodes and runs each onboard frame
 (:class:`uavtrack.pipeline.OdometryStage`). The main process reads one ordered stream of rig and
@@ -14,12 +14,17 @@ the fused estimate while the rig is lost (or always, with the fused vertical), i
 main process when it reaches that frame (:meth:`TrackingWorkers.send_fused`, in the same cases,
 ``Pipeline.needs_fused_for_odometry``); the odometry process waits for it then, and only then.
 
-Three processes on two cores: a 30 Hz frame set costs ~3.5 ms of rig tracking, ~5 ms of odometry
-and decoding and ~4 ms of reading, fusion, control and writing (``benchmarks/README.md``, Replay).
+Three processes on two cores; per 30 Hz frame set ~3.8 ms of CPU in the rig worker, ~5.3 ms in
+the odometry worker, ~4 ms in the main process (reading, fusion, control, writing:
+``python -m benchmarks.replay_speed``). Messages between them go in batches (one pickle, pipe
+write and wake-up for several items): a process flushes what it holds before it waits for input,
+so batching adds no latency and cannot deadlock.
 
-The workers are forked when the calling process has a single OS thread (cheap, nothing to import),
-otherwise spawned (forking a threaded process is unsafe; numpy's BLAS usually has started threads
-by then, so spawning, ~0.3 s of imports, is the common case).
+The workers are started before the caller sets up (their imports overlap its work) and then
+configured (:meth:`TrackingWorkers.configure`: the rig and the undistortion grids the caller has
+computed). They are forked when the calling process has a single OS thread (cheap, nothing to
+import), otherwise spawned (forking a threaded process is unsafe; numpy's BLAS usually has
+started threads by then, so spawning, ~0.3 s of imports, is the common case).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import multiprocessing as mp
 import queue
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,8 +41,8 @@ from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
 from uavtrack.procs import os_threads
 
-RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds; this long means a worker is gone
-
+if TYPE_CHECKING:
+    from uavtrack.pipeline import OdometryStep
 
 @dataclass
 class RigResult:
@@ -52,9 +58,12 @@ class RigResult:
 @dataclass
 class OdometryResult:
     t_ns: int
-    step: object  # uavtrack.pipeline.OdometryStep
+    step: "OdometryStep"
     decode_ms: float = 0.0
     corrupt: bool = False
+
+
+RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds: this long without a result is a hang
 
 
 class _Batch(list):
@@ -276,12 +285,16 @@ class TrackingWorkers:
 
     def result(self) -> RigResult | OdometryResult:
         """The next submission's result (blocks until the workers have it)."""
+        waited = 0.0
         while True:
             try:
                 item = self._results.get(timeout=1.0)
             except queue.Empty:
                 if not all(p.is_alive() for p in self._procs):
                     raise UavtrackError("a tracking worker died") from None
+                waited += 1.0
+                if waited >= RESULT_TIMEOUT_S:
+                    raise UavtrackError(f"tracking workers gave no result for {RESULT_TIMEOUT_S:.0f} s") from None
                 continue
             if isinstance(item, tuple) and item[0] == "error":
                 raise UavtrackError(f"tracking worker failed: {item[1]}")

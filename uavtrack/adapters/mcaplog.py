@@ -284,13 +284,17 @@ def read_messages_fast(path: str | Path, topics: set[str] | None,
         wanted = {cid: ch for cid, ch in summary.channels.items() if topics is None or ch.topic in topics}
         info = {cid: (ch.topic, summary.schemas[ch.schema_id] if ch.schema_id in summary.schemas else None,
                       ch.message_encoding) for cid, ch in wanted.items()}
+        # only where the wanted chunks are: the summary's chunk index (per chunk, an offset per
+        # channel) grows with the log and is dropped here
+        chunks = [(ci.chunk_start_offset, ci.chunk_length)
+                  for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+                  if wanted.keys() & ci.message_index_offsets.keys()]
+        del summary
         dctx = zstandard.ZstdDecompressor()
         unpack_q, unpack_h = struct.Struct("<Q").unpack_from, struct.Struct("<H").unpack_from
-        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            if not wanted.keys() & ci.message_index_offsets.keys():
-                continue
-            f.seek(ci.chunk_start_offset)
-            rec = f.read(ci.chunk_length)
+        for start, length in chunks:
+            f.seek(start)
+            rec = f.read(length)
             try:
                 # chunk: opcode, length, start, end, uncompressed size, crc, compression, records
                 o = 9 + 16
