@@ -118,7 +118,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             except (ValueError, OSError) as e:
                 raise UavtrackError(f"--mavlink: {e}") from None
         else:
-            transport, sink = memory_pair()
+            transport, sink = memory_pair(maxlen=1024)  # nobody reads the sink: bounded
         writer = McapLogWriter(out)
     except BaseException:
         for c in (workers, transport, sink):

@@ -176,9 +176,11 @@ class _MemoryEnd:
         self.closed = True
 
 
-def memory_pair() -> tuple[_MemoryEnd, _MemoryEnd]:
-    """Two connected in-memory transports (what one sends, the other receives)."""
-    a, b = deque(), deque()
+def memory_pair(maxlen: int | None = None) -> tuple[_MemoryEnd, _MemoryEnd]:
+    """Two connected in-memory transports (what one sends, the other receives). ``maxlen``: each
+    end holds at most that many unread packets, dropping the oldest (as a full socket buffer
+    drops; for a sink nobody reads)."""
+    a, b = deque(maxlen=maxlen), deque(maxlen=maxlen)
     cond = threading.Condition()
     return _MemoryEnd(a, b, cond), _MemoryEnd(b, a, cond)
 

@@ -99,9 +99,12 @@ class McapLogWriter:
         cid = self._channel(topic, 0, encoding)
         self._write(topic, cid, data, log_time_ns, None)
 
-    def write_bulk_copy(self, m: "LogMessage", batch_bytes: int = 1 << 20) -> None:
+    def write_bulk_copy(self, m: "LogMessage", batch_bytes: int = 4 << 20) -> None:
         """Copy a bulky message (an image) so that it lands in chunks of its own, batched up to
-        ``batch_bytes``: readers that want only the small topics then skip those chunks entirely."""
+        ``batch_bytes``: readers that want only the small topics then skip those chunks entirely.
+        Each batch also closes the chunk of small messages in progress; 4 MiB (~18 frame sets of
+        the recorded cameras) keeps the chunk count, and the summary's chunk index the writer
+        holds until it finishes (~1.3 kB a chunk), 4x smaller than 1 MiB does."""
         self._bulk.append(m)
         self._bulk_bytes += len(m.data)
         if self._bulk_bytes >= batch_bytes:
