@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from uavtrack.outlog import _clean, encode_json
@@ -23,13 +23,11 @@ _obj = st.recursive(_leaf, lambda kids: st.one_of(
 
 
 def _reference(obj) -> bytes:  # noqa: ANN001
-    c = _clean(obj)
-    if isinstance(c, np.bool_):
-        c = bool(c)
-    return json.dumps(c, separators=(",", ":"), default=lambda x: x.item()).encode()
+    return json.dumps(_clean(obj), separators=(",", ":")).encode()
 
 
 @given(_obj)
+@example(obj=[np.inf, np.False_])  # a non-finite number beside a numpy bool: the cleaning path
 def test_fast_json_equals_the_cleaned_encoding(obj) -> None:  # noqa: ANN001
     out = encode_json(obj)
     assert out == _reference(obj)

@@ -55,7 +55,7 @@ MAVLINK_JSON_SCHEMA = {"type": "object", "title": "uavtrack.MavlinkMessage",
 def _clean(x: Any) -> Any:
     if isinstance(x, float):
         return x if np.isfinite(x) else None
-    if isinstance(x, (np.floating, np.integer)):
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
         return _clean(x.item())
     if isinstance(x, np.ndarray):
         if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
