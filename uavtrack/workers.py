@@ -44,6 +44,9 @@ from uavtrack.procs import os_threads
 if TYPE_CHECKING:
     from uavtrack.pipeline import OdometryStep
 
+RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds: this long without a result is a hang
+
+
 @dataclass
 class RigResult:
     t_ns: int
@@ -63,9 +66,6 @@ class OdometryResult:
     corrupt: bool = False
 
 
-RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds: this long without a result is a hang
-
-
 class _Batch(list):
     """Several items sent as one queue message (one pickle, one pipe write, one wake-up)."""
 
@@ -76,7 +76,7 @@ class _Sender:
     def __init__(self, q: mp.Queue, size: int = 16):
         self.q, self.size, self.items = q, size, _Batch()
 
-    def put(self, item) -> None:  # noqa: ANN001
+    def put(self, item: object) -> None:
         self.items.append(item)
         if len(self.items) >= self.size:
             self.flush()
@@ -95,7 +95,7 @@ class _Receiver:
     def __init__(self, q: mp.Queue, flush_first: tuple[_Sender, ...] = ()):
         self.q, self.flush_first, self.items = q, flush_first, []
 
-    def get(self, timeout: float | None = None):  # noqa: ANN201
+    def get(self, timeout: float | None = None) -> object:
         if not self.items:
             try:
                 got = self.q.get_nowait()
