@@ -23,13 +23,18 @@ CHILD = HWM + r"""
 import json, sys, time
 from uavtrack.replay import ReplayOptions, replay
 t0 = time.perf_counter()
+def rss():
+    return int([l for l in open('/proc/self/status') if l.startswith('VmRSS')][0].split()[1]) / 1024
+by_minute = {}  # the main process's RSS when each log minute is reached (flatness over the run)
 c0 = time.process_time()
-r = replay(sys.argv[1], sys.argv[2], ReplayOptions(fusion=sys.argv[3], progress=False))
+r = replay(sys.argv[1], sys.argv[2], ReplayOptions(fusion=sys.argv[3], progress=False),
+           on_progress=lambda t: by_minute.setdefault(int(t // 60), rss()))
 rig, odo = r.counts.get("rig", {}), r.counts.get("odometry", {})
 w_rig, w_odo = rig.get("worker_peak_rss_mib", 0.0), odo.get("odometry_worker_peak_rss_mib", 0.0)
 print(json.dumps({"frame_sets": r.frame_sets, "log_s": r.log_s, "wall_s": r.wall_s, "speed_x": r.speed,
                   "peak_rss_mib": hwm() + w_rig + w_odo, "main_peak_rss_mib": hwm(),
                   "rig_worker_peak_rss_mib": w_rig, "odometry_worker_peak_rss_mib": w_odo,
+                  "main_rss_mib_by_log_minute": [round(by_minute[k], 1) for k in sorted(by_minute)],
                   "cpu_ms_per_frame_set": {"main": 1e3 * (time.process_time() - c0) / r.frame_sets,
                                            "rig_worker": 1e3 * rig.get("worker_cpu_s", 0.0) / r.frame_sets,
                                            "odometry_worker": 1e3 * odo.get("odometry_worker_cpu_s", 0.0) / r.frame_sets}}))

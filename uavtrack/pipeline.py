@@ -230,7 +230,11 @@ class OdometryStage:
     def needs_fused(self, t_ns: int, last: PoseEstimate | None, velocity: np.ndarray, has_fusion: bool) -> bool:
         """Whether :meth:`step` at ``t_ns`` calls ``fused`` (once): when there is a fusion and the
         rig's prediction is missing, or the vertical is the fusion's."""
-        return has_fusion and (self.vertical == "fused" or predict_pose(last, velocity, t_ns) is None)
+        return has_fusion and self._reads_fused(predict_pose(last, velocity, t_ns))
+
+    def _reads_fused(self, ref: np.ndarray | None) -> bool:
+        """The one rule: the fused estimate is read with the fused vertical, or without a rig prediction."""
+        return self.vertical == "fused" or ref is None
 
     def step(self, t_ns: int, img: np.ndarray | None, last: PoseEstimate | None, velocity: np.ndarray,
              fused: Callable[[int], PoseEstimate] | None, rig_now: PoseEstimate | None = None,
@@ -251,7 +255,7 @@ class OdometryStage:
         ref, src = predict_pose(last, velocity, t_ns), "rig"
         sig_z = float(np.sqrt(max(last.cov[5, 5], 0.0))) if ref is not None and last is not None else 0.0
         f = None
-        if fused is not None and (ref is None or self.vertical == "fused"):
+        if fused is not None and self._reads_fused(ref):
             f = fused(t_ns)  # once: needs_fused() says when
         if ref is None and f is not None:
             ref, src = (f.T_world_body, "fused") if f.valid else (None, "rig")

@@ -157,7 +157,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.metadata("uavtrack", {"kind": "replay", "version": __version__, "fusion": o.fusion,
                                      "input": inp.name, "phases": meta.get("phases", ""),
                                      "scenario": meta.get("scenario", ""), "rig": rig.name})
-        for kind, m, img, dec_ms in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers):
+        # aux: a plain message's decode ms; the stamp of a "rig" / "odo" item (see _prefetch)
+        for kind, m, img, aux in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers):
             if stop is not None and stop.is_set():
                 res.interrupted = True
                 break
@@ -194,7 +195,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                     res.counts["imu_bad"] = res.counts.get("imu_bad", 0) + 1
                 continue
             if kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
-                t_img = image_from_message(m).t_ns
+                t_img = aux
                 if pipe.needs_fused_for_odometry(t_img):
                     workers.send_fused(pipe.fusion.estimate(t_img))
                 r = workers.result()
@@ -208,7 +209,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             im = image_from_message(m)
             if im is None or (workers is not None and im.camera in ext_names):
                 continue
-            decode_ms[im.camera] = dec_ms
+            decode_ms[im.camera] = aux
             if img is None:
                 res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
             n_ctl_events = _handle(pipe.on_image(im.camera, im.t_ns, img), n_ctl_events)
@@ -250,14 +251,15 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
               depth: int = 1600, batch: int = 32) -> "Iterator[tuple[str, LogMessage | None, np.ndarray | None, float]]":
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
     messages ahead of the pipeline, handed over ``batch`` at a time (one queue operation per
-    batch, not per message); yields (kind, message, decoded image or None, decode ms).
+    batch, not per message); yields (kind, message, decoded image or None, aux): aux is the decode
+    ms of a plain message, the stamp of a "rig" or "odo" item.
 
     ``kind`` is "msg" for a message to handle here. With ``workers``, images are not decoded here:
     each complete external frame set goes to the rig worker as soon as it is read, and
     ``("rig", None, None, t_ns)`` takes its place in the stream where the sequential pipeline would
     have tracked it (the same :class:`FrameSetGrouper` rule: all cameras in, a newer external
     stamp, or an onboard image at or after it); each onboard image goes to the odometry worker and
-    comes out as ``("odo", message, None, 0.0)`` (its result is due there)."""
+    comes out as ``("odo", message, None, t_ns)``, t_ns its stamp (its result is due there)."""
     q: queue.Queue = queue.Queue(maxsize=max(depth // batch, 2))
     done = object()
     quit_ = threading.Event()
@@ -304,7 +306,7 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                 if im is not None and workers is not None and im.camera == onboard:
                     hand_over(sets.before_onboard(im.t_ns))
                     workers.submit_onboard(im.t_ns, im.jpeg)
-                    put(("odo", m, None, 0.0))
+                    put(("odo", m, None, im.t_ns))
                     continue
                 if im is not None:
                     t0 = time.perf_counter()

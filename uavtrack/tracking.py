@@ -86,7 +86,7 @@ class RigTracker:
     def __init__(self, rig: Rig, roi_tracking: bool = True, roi_margin_px: float = 18.0,
                  grids: list[NDArray[np.float32]] | None = None):
         """``grids``: the cameras' undistortion grids (``CameraModel.normalized_grid``) when already
-        computed (another tracker's ``grids``; ~0.2 s each to compute)."""
+        computed (another tracker's ``grids``)."""
         self.rig = rig
         self.cams = list(rig.cameras)
         self.T_cam_world = np.array([c.T_cam_parent for c in self.cams])

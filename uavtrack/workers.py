@@ -145,8 +145,7 @@ def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - c
             item = inq.get()
             if item is None:
                 break
-            t_ns, n = item
-            jpegs = dict(inq.get() for _ in range(n))
+            t_ns, jpegs = item
             t1 = time.perf_counter()
             # decoded lazily: only the rows of the search regions when the JPEG allows it
             imgs = {cam: JpegImage(data) for cam, data in jpegs.items()}
@@ -252,28 +251,24 @@ class TrackingWorkers:
                         name="uavtrack-odometry", daemon=True)]
         for p in self._procs:
             p.start()
-        self.pending = 0
         self.counts: dict = {}
         self.configured = False
 
     def configure(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
                   grids: list | None = None, onboard_grid: np.ndarray | None = None) -> None:
         """The rig (TOML text), tracking options and, when the caller has them, the cameras'
-        undistortion grids (``RigTracker.grids``, ``HomographyOdometry.grid``: ~0.8 s to compute)."""
+        undistortion grids (``RigTracker.grids``, ``HomographyOdometry.grid``), which the workers
+        would otherwise compute again."""
         self._rig_in.put({"rig_text": rig_text, "roi_tracking": roi_tracking, "grids": grids})
         self._stream.put({"rig_text": rig_text, "vertical": vertical, "has_fusion": has_fusion, "grid": onboard_grid})
         self.configured = True
 
     def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes]) -> None:
-        # one message per image: a frame set pickled whole (~170 kB) costs ~4x as much to pass,
-        # (messages above glibc's 128 kB mmap threshold are allocated afresh, page by page)
-        self._rig_in.put(_Batch([(t_ns, len(jpegs)), *jpegs.items()]))
+        self._rig_in.put((t_ns, jpegs))  # one message per frame set
         self._stream_out.put(("rig", t_ns))
-        self.pending += 1
 
     def submit_onboard(self, t_ns: int, jpeg: bytes) -> None:
         self._stream_out.put(("img", t_ns, jpeg))
-        self.pending += 1
 
     def flush_stream(self) -> None:
         """Send the submissions collected for the odometry worker: the reader calls it before it
@@ -298,7 +293,6 @@ class TrackingWorkers:
                 continue
             if isinstance(item, tuple) and item[0] == "error":
                 raise UavtrackError(f"tracking worker failed: {item[1]}")
-            self.pending -= 1
             return item
 
     def close(self, timeout: float = 5.0) -> dict:

@@ -34,8 +34,6 @@ SAMPLING = {"444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "422": cv2.IMWRITE_JPEG
             "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
 _MCU_W = {"444": 8, "422": 16, "420": 16}
 _SOF_BASELINE = (0xC0, 0xC1)  # Huffman, sequential (baseline / extended)
-
-
 RESTART_MCUS_MAX = 16  # restart interval: the largest divisor of the MCUs per row up to this (128 px)
 
 
@@ -49,7 +47,8 @@ def restart_interval(width: int, mcu_w: int = 8) -> int:
 
 def encode_jpeg(img: NDArray[np.uint8], quality: int = 90, sampling: str = "444") -> bytes:
     """JPEG of an image (BGR or grey) with restart intervals that tile its MCU rows
-    (:func:`restart_interval`; +1.9 % size on the recorded cameras against none); decoders that
+    (:func:`restart_interval`; +1.2-1.8 % size on the recorded cameras against none,
+    ``python -m benchmarks.jpeg_band_decode``); decoders that
     ignore restart markers decode it exactly as without them."""
     mcu_w = 8 if img.ndim == 2 else _MCU_W[sampling]
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_RST_INTERVAL,

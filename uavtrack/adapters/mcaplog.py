@@ -104,7 +104,7 @@ class McapLogWriter:
         ``batch_bytes``: readers that want only the small topics then skip those chunks entirely.
         Each batch also closes the chunk of small messages in progress; 4 MiB (~18 frame sets of
         the recorded cameras) keeps the chunk count, and the summary's chunk index the writer
-        holds until it finishes (~1.3 kB a chunk), 4x smaller than 1 MiB does."""
+        holds until it finishes (an entry per chunk), 4x smaller than 1 MiB does."""
         self._bulk.append(m)
         self._bulk_bytes += len(m.data)
         if self._bulk_bytes >= batch_bytes:
