@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmarks.rig_tracking import ensure_log
 from sim.scenarios import load_scenario
-from uavtrack.adapters.recording import load_truth
+from uavtrack.logformat import load_truth
 from uavtrack.core.metrics import nees, pose_errors, summary
 from uavtrack.pipeline import run_log
 
@@ -49,7 +49,7 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig") -> di
     cov = np.array([e.cov for e in fused])
     nr, npos = nees(Tf, Tt, cov)
     out["fused"]["nees_rot"], out["fused"]["nees_pos"] = float(np.nanmean(nr)), float(np.nanmean(npos))
-    vel = np.array([e.diag["velocity"] for e in fused])
+    vel = np.array([e.velocity for e in fused])
     vt = np.array([truth.velocity[truth.index_at(e.t_ns)] for e in fused])
     out["fused"]["vel_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((vel - vt) ** 2, axis=1))))
     # rig alone (valid frames) and rig with hold (last valid pose held through losses)
@@ -93,7 +93,7 @@ def long_run(seconds: float, backend: str) -> dict:
     from test_graph import synthetic  # the same generator the tests use
 
     from uavtrack.adapters.gtsam_backend import PoseGraph
-    from uavtrack.fusion import PoseEkf
+    from uavtrack.fusion.ekf import PoseEkf
 
     imu, meas, cov = synthetic(seconds, np.random.default_rng(1))
     fu = PoseGraph() if backend == "graph" else PoseEkf()
@@ -108,7 +108,7 @@ def long_run(seconds: float, backend: str) -> dict:
         t1 = time.perf_counter()
         fu.update_pose(t, T, cov)
         t2 = time.perf_counter()
-        fu.estimate(t)
+        fu.predict(t)
         times.append((time.perf_counter() - t0) * 1e3)
         prop.append((t1 - t0) * 1e3)
         upd.append((t2 - t1) * 1e3)

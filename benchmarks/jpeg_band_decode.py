@@ -24,7 +24,7 @@ import numpy as np
 from benchmarks.rig_tracking import ensure_log
 from uavtrack.adapters.jpeg import JpegImage, restart_interval
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.adapters.recording import iter_frame_sets, load_rig_from_log
+from uavtrack.logformat import frame_sets_of, load_rig_from_log
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     log = ensure_log("cruise", 60.0, 1)
     rig = load_rig_from_log(log)
-    _, imgs = next(iter(iter_frame_sets(log, {c.name for c in rig.cameras})))
+    _, imgs = next(iter(frame_sets_of(log, rig)))
     n = args.repeat
 
     def best(f) -> float:  # noqa: ANN001

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from benchmarks.rig_tracking import ensure_log
-from uavtrack.adapters.recording import load_truth
+from uavtrack.logformat import load_truth
 from uavtrack.core.metrics import mape, pose_errors
 from uavtrack.pipeline import run_log
 

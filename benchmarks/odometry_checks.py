@@ -23,7 +23,7 @@ import numpy as np
 import uavtrack.odometry as odo
 from benchmarks.rig_tracking import ensure_log
 from uavtrack.adapters import opencv as cvad
-from uavtrack.adapters.recording import iter_images, load_rig_from_log, load_truth
+from uavtrack.logformat import iter_images, load_rig_from_log, load_truth
 from uavtrack.core.metrics import mape, pose_errors
 from uavtrack.frames import make_T, so3_exp
 

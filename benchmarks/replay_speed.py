@@ -57,7 +57,7 @@ def plain_copy(src: Path, dst: Path) -> Path:
 
     from uavtrack.adapters import foxglove as fg
     from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_messages_fast, read_metadata
-    from uavtrack.adapters.recording import image_from_message
+    from uavtrack.logformat import image_from_message
 
     if dst.exists() and dst.stat().st_mtime >= src.stat().st_mtime:
         return dst

@@ -26,7 +26,7 @@ from sim.record import RECORDING_FORMAT, record
 from sim.scenarios import load_scenario
 from uavtrack.adapters.mcaplog import read_attachments, read_metadata
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.adapters.recording import iter_frame_sets, load_marker_truth, load_rig_from_log, load_truth
+from uavtrack.logformat import frame_sets_of, load_marker_truth, load_rig_from_log, load_truth
 from uavtrack.core.detect import ColourSpec, detect_blobs
 from uavtrack.core.metrics import pose_errors, summary
 from uavtrack.core.rigidfit import Observation, fisher_information
@@ -54,7 +54,7 @@ def run_tracker(log: Path, roi: bool):
     tr = RigTracker(rig, roi_tracking=roi)
     names = {c.name for c in rig.cameras}
     out, decode_ms = [], []
-    for t, imgs in iter_frame_sets(log, names):
+    for t, imgs in frame_sets_of(log, rig):
         t0 = time.perf_counter()
         dec = {k: decode_jpeg(v) for k, v in imgs.items()}
         decode_ms.append((time.perf_counter() - t0) * 1e3)
@@ -66,7 +66,7 @@ def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
     """Measured per-axis RMS [px] of blob centroids vs projected truth (visible, unoccluded markers)."""
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
     errs = []
-    for k, (t, imgs) in enumerate(iter_frame_sets(log, {c.name for c in rig.cameras})):
+    for k, (t, imgs) in enumerate(frame_sets_of(log, rig)):
         if k % step:
             continue
         T = truth.T_world_body[truth.index_at(t)]

@@ -10,7 +10,7 @@ process on the wall clock and the loop paced to it, and measures the latency fro
 the setpoint leaving the socket.
 
 The output log has the recording's topics (images, calibration, /tf, truth, /imu) plus the run
-topics of ``uavtrack.outlog`` (estimates, commands, timing, events, MAVLink in and out), and a
+topics of ``uavtrack.logformat.runlog`` (estimates, commands, timing, events, MAVLink in and out), and a
 .tlog of the bridge's traffic next to it.
 """
 
@@ -28,26 +28,26 @@ from tqdm import tqdm
 
 from sim.autopilot import MockAutopilot, ProcessAutopilot
 from sim.imu import ImuModel
-from sim.record import IMU_SCHEMA, MARKERS_SCHEMA, STATE_SCHEMA, _write_static_tf, build_world
+from sim.record import build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
 from uavtrack import __version__
-from uavtrack.adapters import foxglove as fg
-from uavtrack.adapters.mavlink import UdpTransport
 from uavtrack.adapters.jpeg import encode_jpeg
+from uavtrack.adapters.mavlink import UdpTransport
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R
-from uavtrack.outlog import RunLogWriter
+from uavtrack.logformat import RecordingWriter, RunLogWriter
+from uavtrack.logformat.topics import META_FLIGHT
 from uavtrack.pipeline import Pipeline
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
+from uavtrack.run import START_AT_NS, CompanionRun, Mission
 
 TICK_NS = 1_000_000  # 1 kHz simulation clock
 IMU_EVERY = 5  # 200 Hz
-START_AT_NS = 1_500_000_000  # the mission starts once the autopilot's estimator is ready
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover"}
 
@@ -98,10 +98,12 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     now_s = (lambda: time.perf_counter() - wall0) if realtime else (lambda: clock_ns[0] * 1e-9)
     bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s)
     ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0)
-    comp = Companion(bridge, ctl)
     pipe = Pipeline(rig, fusion=fusion)
     writer = McapLogWriter(out)
-    run = RunLogWriter(writer)
+    rec = RecordingWriter(writer)
+    run_log = RunLogWriter(writer)
+    steps = list(height_steps or [(0.0, float(p0[2]) + 1.0)])
+    run = CompanionRun(Companion(bridge, ctl), run_log, Mission(mission, steps if mission == "height" else []))
     mav_pending: deque = deque()  # traffic to log; the streaming thread may add to it (the writer is ours)
     bridge.ep.tap = lambda d, data, msgs: mav_pending.append((_t_ns(), d, data, msgs))
 
@@ -118,17 +120,14 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     prev_on_ground = ap.state.on_ground
     airborne_once = not prev_on_ground
     last_v = np.zeros(3)
-    steps = list(height_steps or [(0.0, float(p0[2]) + 1.0)])
     if realtime:  # the autopilot in its own process, as a SITL is: it does not compete for our GIL
         ap = ProcessAutopilot(ap)  # type: ignore[assignment]
         bridge.start_stream(0.036)  # a frame period (33 ms) plus a little: repeats only after a late frame
     try:
-        writer.attach("rig.toml", rig.text.encode(), "application/toml")
-        writer.attach("scenario.toml", scenario.text.encode(), "application/toml")
-        writer.metadata("uavtrack", {"kind": "flight", "version": __version__, "rig": rig.name,
-                                     "scenario": scenario.name, "seed": str(seed), "mission": mission,
-                                     "fusion": fusion, "realtime": str(realtime), "duration_s": repr(dur),
-                                     "pad": ",".join(map(str, rig.pad_position))})
+        rec.header(rig, scenario.text, {"kind": "flight", "version": __version__, "rig": rig.name,
+                                        "scenario": scenario.name, "seed": str(seed), "mission": mission,
+                                        "fusion": fusion, "realtime": str(realtime), "duration_s": repr(dur),
+                                        "pad": ",".join(map(str, rig.pad_position))})
         n_ticks = int(round(dur * 1e9 / TICK_NS))
         bar = tqdm(total=n_ticks // (1_000_000_000 // TICK_NS), unit="sim s", disable=not progress,
                    desc=f"fly {scenario.name}", leave=False)
@@ -160,7 +159,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
             if t_ns >= next_tf:
                 next_tf += 1_000_000_000
                 bar.update(1)
-                _write_static_tf(writer, rig, t_ns)
+                rec.static_tf(rig, t_ns)
             # IMU and truth at 200 Hz from every dynamics step (the autopilot may run in its own process)
             while ap.history:
                 t_h, st_h = ap.history.popleft()
@@ -172,17 +171,10 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None], st_h.a_world[None],
                                  T_h[None, :3, :3], st_h.w_body()[None])
                 gyro, accel = imu.measure(ts, IMU_EVERY * TICK_NS * 1e-9)
-                writer.write_json("/imu", {"timestamp_ns": th_ns, "frame_id": "body",
-                                           "angular_velocity": dict(zip("xyz", map(float, gyro[0]))),
-                                           "linear_acceleration": dict(zip("xyz", map(float, accel[0])))},
-                                  th_ns, "uavtrack.Imu", IMU_SCHEMA)
+                rec.imu(th_ns, gyro[0], accel[0])
                 pipe.on_imu(th_ns, gyro[0], accel[0])
-                writer.write_proto("/truth/pose", fg.pose_in_frame(th_ns, "world", T_h), th_ns)
-                writer.write_json("/truth/state", {"timestamp_ns": th_ns, "velocity": st_h.v_world.tolist(),
-                                                   "acceleration": st_h.a_world.tolist(),
-                                                   "angular_velocity_body": st_h.w_body().tolist(),
-                                                   "phase": PHASE_OF_STATE.get(ctl.state, "")},
-                                  th_ns, "uavtrack.TruthState", STATE_SCHEMA)
+                rec.truth_pose(th_ns, T_h)
+                rec.truth_state(th_ns, st_h.v_world, st_h.a_world, st_h.w_body(), PHASE_OF_STATE.get(ctl.state, ""))
             # ground contact bookkeeping (truth)
             if st.on_ground and not prev_on_ground and airborne_once:
                 td = {"t_s": t_s, "xy_error_m": float(np.hypot(*(st.p_world[:2] - rig.pad_position[:2]))),
@@ -214,56 +206,28 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                     feed = img
                 t_cap = time.perf_counter()  # the frame exists from here on
                 o = pipe.on_image(cam.name, t_ns, feed)
-                if o.fused is not None or (o.rig is not None and pipe.fusion is None):
-                    est = o.fused if o.fused is not None else o.rig
-                    if t_ns >= START_AT_NS and ctl.state == "idle":
-                        if mission == "land":
-                            ctl.start_landing(t_ns, airborne=not st.on_ground)
-                        else:
-                            ctl.command_height(t_ns, steps[0][1])
-                    if mission == "height":
-                        for t_step, z in steps:
-                            if t_s >= t_step and ctl.height_ref != z and t_s - t_step < 0.05:
-                                ctl.command_height(t_ns, z)
-                    if kill_bridge_at is None or t_s < kill_bridge_at:
-                        cmd = comp.step(now_s(), est)
-                        if realtime:
-                            res.latency_ms.append((time.perf_counter() - t_cap) * 1e3)
-                        run.command(cmd)
-                    elif not any(e[1] == "link" for e in res.events):
-                        res.events.append((t_s, "link", "bridge killed"))
-                        run.event(t_ns, "link", "bridge killed")
+                if o.rig is not None and kill_bridge_at is not None and t_s >= kill_bridge_at:
+                    run.kill_link(t_ns)
+                cmd = run.step(o, now_s(), airborne=not st.on_ground)
+                if cmd is not None and realtime:
+                    res.latency_ms.append((time.perf_counter() - t_cap) * 1e3)
+                if o.rig is not None:
                     res.height_log.append((t_s, float(st.p_world[2])))
-                    res.frame_sets += 1
-                    for src in (o.rig, o.fused):
-                        if src is not None:
-                            run.estimate(src, np.array(src.diag["velocity"]) if "velocity" in src.diag else None,
-                                         src.diag.get("sources"))
-                    run.timing(t_ns, o.timing)
-                if o.odometry is not None:
-                    run.estimate(o.odometry)
                 # the log stores the frame as a recording does (off the control path)
-                jpeg = encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling)
-                writer.write_proto(f"/cam/{cam.name}/image", fg.compressed_image(t_ns, cam.name, jpeg), t_ns)
+                rec.image(cam.name, t_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling))
                 if frame_k[ci] % int(round(cam.rate_hz)) == 1:
-                    writer.write_proto(f"/cam/{cam.name}/calibration", fg.camera_calibration(t_ns, cam.name, cam.model), t_ns)
+                    rec.calibration(cam.name, t_ns, cam.model)
                 if mt is not None:
-                    writer.write_json(f"/truth/markers/{cam.name}", {
-                        "timestamp_ns": t_ns, "camera": cam.name,
-                        "markers": [{"name": m.name, "visible_fraction": round(x.visible_fraction, 4),
-                                     "in_frame": x.in_frame} for m, x in zip(rig.vehicle.markers, mt)]},
-                        t_ns, "uavtrack.MarkerTruth", MARKERS_SCHEMA)
+                    rec.marker_truth(cam.name, t_ns, [(m.name, round(x.visible_fraction, 4), x.in_frame)
+                                                      for m, x in zip(rig.vehicle.markers, mt)])
                 if not onboard and ci == 0:
-                    writer.write_proto("/tf", fg.frame_transform(t_ns, "world", "body", T_true), t_ns)
+                    rec.body_tf(t_ns, T_true)
             while mav_pending:
-                run.mavlink(*mav_pending.popleft())
-            for t_ev, kind, text in ((e.t, e.kind, e.text) for e in ap.events[ap_events_seen:]):
-                res.events.append((t_ev - ap.t0, "autopilot", text))
-                run.event(t_ns, "autopilot:" + kind, text)
+                run_log.mavlink(*mav_pending.popleft())
+            for e in ap.events[ap_events_seen:]:
+                res.events.append((e.t - ap.t0, "autopilot", e.text))
+                run_log.event(t_ns, "autopilot:" + e.kind, e.text)
             ap_events_seen = len(ap.events)
-            for t_ev, text in ctl.events[len([e for e in res.events if e[1] == "controller"]):]:
-                res.events.append((t_ev * 1e-9, "controller", text))
-                run.event(t_ev, "controller", text)
             if mission == "land" and ctl.state == "done" and done_at is None:
                 done_at = t_ns
             if done_at is not None and t_ns - done_at > 1_000_000_000:
@@ -271,12 +235,15 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
             k += 1
         bar.close()
         while mav_pending:
-            run.mavlink(*mav_pending.popleft())
+            run_log.mavlink(*mav_pending.popleft())
+        res.frame_sets = run.frame_sets
+        res.events = sorted(res.events + [(t_ev * 1e-9, kind, text) for t_ev, kind, text in run.events],
+                            key=lambda e: e[0])
         sent = np.array(bridge.setpoint_sent_at)
         res.setpoint_gaps_s = np.diff(sent[sent >= START_AT_NS * 1e-9]).tolist() if len(sent) > 2 else []
         res.sim_s = t_ns * 1e-9
         res.final_state = ctl.state
-        writer.metadata("uavtrack.flight", {"touchdown": repr(res.touchdown), "final_state": ctl.state,
+        writer.metadata(META_FLIGHT, {"touchdown": repr(res.touchdown), "final_state": ctl.state,
                                             "early_contact": str(res.early_contact)})
         writer.close()
     except BaseException:

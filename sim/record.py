@@ -24,9 +24,10 @@ from sim.imu import ImuModel
 from sim.render import ExternalRenderer, OnboardRenderer
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.world import make_background, make_ground
-from uavtrack.adapters import foxglove as fg
 from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.adapters.mcaplog import McapLogWriter
+from uavtrack.logformat import RecordingWriter
+from uavtrack.logformat.topics import RECORDING_FORMAT
 from uavtrack.errors import ScenarioError, UavtrackError
 from uavtrack.frames import make_T
 from uavtrack.procs import os_threads
@@ -35,44 +36,6 @@ from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 IMU_RATE_HZ = 200.0
 BLOCK_S = 1.0
 SUB_EXPOSURES_BLUR = 5
-
-IMU_SCHEMA = {
-    "type": "object",
-    "title": "uavtrack.Imu",
-    "description": "IMU sample in the body frame (FLU). Specific force: +9.81 on z at rest.",
-    "properties": {
-        "timestamp_ns": {"type": "integer"},
-        "frame_id": {"type": "string"},
-        "angular_velocity": {"type": "object", "description": "rad/s",
-                             "properties": {k: {"type": "number"} for k in "xyz"}},
-        "linear_acceleration": {"type": "object", "description": "m/s^2",
-                                "properties": {k: {"type": "number"} for k in "xyz"}},
-    },
-}
-STATE_SCHEMA = {
-    "type": "object",
-    "title": "uavtrack.TruthState",
-    "description": "Simulator truth: world-frame velocity and acceleration, body angular velocity, phase label.",
-    "properties": {
-        "timestamp_ns": {"type": "integer"},
-        "velocity": {"type": "array", "items": {"type": "number"}},
-        "acceleration": {"type": "array", "items": {"type": "number"}},
-        "angular_velocity_body": {"type": "array", "items": {"type": "number"}},
-        "phase": {"type": "string"},
-    },
-}
-MARKERS_SCHEMA = {
-    "type": "object",
-    "title": "uavtrack.MarkerTruth",
-    "description": "Per external image: each marker's unhidden silhouette fraction and whether it is fully in frame.",
-    "properties": {
-        "timestamp_ns": {"type": "integer"},
-        "camera": {"type": "string"},
-        "markers": {"type": "array", "items": {"type": "object", "properties": {
-            "name": {"type": "string"}, "visible_fraction": {"type": "number"}, "in_frame": {"type": "boolean"}}}},
-    },
-}
-
 
 @dataclass
 class World:
@@ -171,6 +134,7 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
                             f"{rig.vehicle.rest_height} m of rig {rig.name!r}")
     t_start = time.perf_counter()
     writer = McapLogWriter(out)
+    rec = RecordingWriter(writer)
     global _WORLD
     # One OpenCV thread per process: the pool already uses every core, and forking while
     # OpenCV's own thread pool is alive can deadlock the children.
@@ -186,7 +150,7 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         n_ext = len(rig.cameras)
         cams = [*rig.cameras, rig.onboard]
         cam_times = [_frame_times(c.rate_hz, c.time_offset_s, scenario.duration) for c in cams]
-        _write_header(writer, rig, scenario, seed)
+        _write_header(rec, rig, scenario, seed)
         imu = ImuModel(scenario.noise, np.random.default_rng([seed, 0x1A0]))
         n_blocks = int(np.ceil(scenario.duration / BLOCK_S + 1e-9))
         dur_ns = int(round(scenario.duration * 1e9))
@@ -214,19 +178,15 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
                 last = b == n_blocks - 1
                 t_imu = imu_times[(imu_times >= lo) & ((imu_times < hi) | (last & (imu_times <= hi)))]
                 t_cam = np.unique(np.array([r[2] for r in results], dtype=np.int64))
-                _write_static_tf(writer, rig, lo)
-                _write_truth_block(writer, scenario, imu, t_imu, t_cam)
+                rec.static_tf(rig, lo)
+                _write_truth_block(rec, scenario, imu, t_imu, t_cam)
                 for ci, k, t_ns, jpeg, truth in results:
                     cam = cams[ci]
-                    writer.write_proto(f"/cam/{cam.name}/image", fg.compressed_image(t_ns, cam.name, jpeg), t_ns)
+                    rec.image(cam.name, t_ns, jpeg)
                     if k % int(round(cam.rate_hz)) == 0:
-                        writer.write_proto(f"/cam/{cam.name}/calibration",
-                                           fg.camera_calibration(t_ns, cam.name, cam.model), t_ns)
+                        rec.calibration(cam.name, t_ns, cam.model)
                     if ci < n_ext:
-                        writer.write_json(f"/truth/markers/{cam.name}", {
-                            "timestamp_ns": t_ns, "camera": cam.name,
-                            "markers": [{"name": n, "visible_fraction": v, "in_frame": f} for n, v, f in truth]},
-                            t_ns, "uavtrack.MarkerTruth", MARKERS_SCHEMA)
+                        rec.marker_truth(cam.name, t_ns, truth)
                     images += 1
                 bar.update(int(sum(1 for r in results if r[0] == 0)))
         size = writer.part.stat().st_size
@@ -240,12 +200,10 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
     return RecordStats(Path(out), scenario.duration, len(cam_times[0]), images, time.perf_counter() - t_start, size)
 
 
-def _write_header(writer: McapLogWriter, rig: Rig, scenario: Scenario, seed: int) -> None:
+def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int) -> None:
     from uavtrack import __version__
 
-    writer.attach("rig.toml", rig.text.encode(), "application/toml")
-    writer.attach("scenario.toml", scenario.text.encode(), "application/toml")
-    writer.metadata("uavtrack", {
+    rec.header(rig, scenario.text, {
         "kind": "recording", "version": __version__, "format": RECORDING_FORMAT, "rig": rig.name,
         "scenario": scenario.name,
         "seed": str(seed), "duration_s": repr(scenario.duration),
@@ -253,26 +211,13 @@ def _write_header(writer: McapLogWriter, rig: Rig, scenario: Scenario, seed: int
     })
 
 
-RECORDING_FORMAT = "3"  # 3: JPEGs with restart intervals tiling the MCU rows (regions decodable on their own)
-
-
-def _write_static_tf(writer: McapLogWriter, rig: Rig, t_ns: int) -> None:
-    """Static transforms, repeated every second so a viewer that seeks still has them."""
-    for cam in rig.cameras:
-        writer.write_proto("/tf", fg.frame_transform(t_ns, "world", cam.name, cam.T_parent_cam), t_ns)
-    writer.write_proto("/tf", fg.frame_transform(t_ns, "body", rig.onboard.name, rig.onboard.T_parent_cam), t_ns)
-
-
-def _write_truth_block(writer: McapLogWriter, scenario: Scenario, imu: ImuModel, t_imu: np.ndarray,
+def _write_truth_block(rec: RecordingWriter, scenario: Scenario, imu: ImuModel, t_imu: np.ndarray,
                        t_cam: np.ndarray) -> None:
     if len(t_imu):
         s = scenario.trajectory.sample(t_imu * 1e-9)
         gyro, accel = imu.measure(s, 1.0 / IMU_RATE_HZ)
         for i, t in enumerate(t_imu):
-            writer.write_json("/imu", {
-                "timestamp_ns": int(t), "frame_id": "body",
-                "angular_velocity": dict(zip("xyz", map(float, gyro[i]))),
-                "linear_acceleration": dict(zip("xyz", map(float, accel[i])))}, int(t), "uavtrack.Imu", IMU_SCHEMA)
+            rec.imu(int(t), gyro[i], accel[i])
     # truth at every IMU and camera instant, in time order
     t_all = np.unique(np.concatenate([t_imu, t_cam]))
     if not len(t_all):
@@ -280,13 +225,10 @@ def _write_truth_block(writer: McapLogWriter, scenario: Scenario, imu: ImuModel,
     s = scenario.trajectory.sample(t_all * 1e-9)
     for i, t in enumerate(t_all):
         T = make_T(s.R_world_body[i], s.p_world_body[i])
-        writer.write_proto("/truth/pose", fg.pose_in_frame(int(t), "world", T), int(t))
+        rec.truth_pose(int(t), T)
         if i % 3 == 0 or t in t_cam:
-            writer.write_proto("/tf", fg.frame_transform(int(t), "world", "body", T), int(t))
-        writer.write_json("/truth/state", {
-            "timestamp_ns": int(t), "velocity": s.v_world[i].tolist(), "acceleration": s.a_world[i].tolist(),
-            "angular_velocity_body": s.w_body[i].tolist(), "phase": scenario.phase_at(t * 1e-9)},
-            int(t), "uavtrack.TruthState", STATE_SCHEMA)
+            rec.body_tf(int(t), T)
+        rec.truth_state(int(t), s.v_world[i], s.a_world[i], s.w_body[i], scenario.phase_at(t * 1e-9))
 
 
 # -- CLI -------------------------------------------------------------------------------------------

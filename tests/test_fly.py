@@ -12,7 +12,7 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
 from uavtrack.adapters import foxglove as fg
 from uavtrack.adapters.mcaplog import read_messages, summary_topics
-from uavtrack.adapters.recording import load_truth
+from uavtrack.logformat import load_truth
 from uavtrack.rig import DEFAULT_RIG, load_rig
 
 

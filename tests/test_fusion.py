@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from uavtrack.adapters.recording import load_truth
+from uavtrack.logformat import load_truth
 from uavtrack.core import eskf
 from uavtrack.core.metrics import pose_errors, summary
 from uavtrack.frames import R_from_rpy, make_T
-from uavtrack.fusion import PoseEkf
+from uavtrack.fusion.ekf import PoseEkf
 from uavtrack.pipeline import run_log
 
 
@@ -24,7 +24,7 @@ def test_fused_beats_or_matches_the_rig_and_gives_velocity(cruise_log):
     s_rig, s_fused = rmse(rig[30:]), rmse(fused[30:])  # after the first second (start-up), as the benchmark
     assert s_fused["pos_rmse_m"] <= 1.05 * s_rig["pos_rmse_m"]
     assert max(s_fused["roll_rmse_deg"], s_fused["pitch_rmse_deg"], s_fused["yaw_rmse_deg"]) < 0.3
-    vel = np.array([e.diag["velocity"] for e in fused[30:]])
+    vel = np.array([e.velocity for e in fused[30:]])
     v_true = np.array([truth.velocity[truth.index_at(e.t_ns)] for e in fused[30:]])
     assert np.sqrt(np.mean(np.sum((vel - v_true) ** 2, axis=1))) < 0.02
 
@@ -59,5 +59,5 @@ def test_gates_reject_wild_nan_and_late_measurements():
     ekf.add_imu(3_000_000_000, np.array([np.nan, 0, 0]), np.zeros(3))
     assert ekf.counts["gated"] == 1 and ekf.counts["invalid"] == 2 and ekf.counts["late"] == 1
     assert ekf.counts["imu_out_of_order"] == 1 and ekf.counts["imu_nan"] == 1
-    e = ekf.estimate(200_000_000)
+    e = ekf.predict(200_000_000)
     assert e.valid and np.allclose(e.T_world_body[:3, 3], [0, 0, 1.0], atol=1e-3)

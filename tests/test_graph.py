@@ -11,9 +11,10 @@ from hypothesis import given, strategies as st
 
 from sim.imu import ImuModel
 from sim.scenarios import load_scenario
-from uavtrack.adapters.gtsam_backend import GraphConfig, PoseGraph, cov_gtsam_from_world, cov_world_from_gtsam
+from uavtrack.adapters.gtsam_backend import PoseGraph, cov_gtsam_from_world, cov_world_from_gtsam
 from uavtrack.frames import R_from_rpy, make_T, so3_exp, so3_log
-from uavtrack.fusion import EkfConfig, PoseEkf
+from uavtrack.fusion import FusionPolicy
+from uavtrack.fusion.ekf import PoseEkf
 from uavtrack.pipeline import run_log
 
 
@@ -54,7 +55,7 @@ def run_backend(fu, imu, meas, cov):
             fu.add_imu(*imu[j])
             j += 1
         fu.update_pose(t, T, cov)
-        out.append((fu.estimate(t), Tt))
+        out.append((fu.predict(t), Tt))
     return out
 
 
@@ -73,8 +74,8 @@ def both():
     rng = np.random.default_rng(21)
     imu, meas, cov = synthetic(20.0, rng)
     # white synthetic noise: no inflation (the defaults model the rendered rig's correlated errors)
-    return (run_backend(PoseEkf(EkfConfig(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)), imu, meas, cov)[60:],
-            run_backend(PoseGraph(GraphConfig(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)), imu, meas, cov)[60:],
+    return (run_backend(PoseEkf(FusionPolicy(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)), imu, meas, cov)[60:],
+            run_backend(PoseGraph(policy=FusionPolicy(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)), imu, meas, cov)[60:],
             meas)
 
 
@@ -178,7 +179,7 @@ def test_a_poor_first_pose_does_not_outweigh_the_next_ones() -> None:
         assert fu.update_pose(0, T_first, cov) == "init"
         for k in range(1, 6):
             assert fu.update_pose(k * 33_333_333, T_true, cov) == "ok"
-            e = fu.estimate(k * 33_333_333)
+            e = fu.predict(k * 33_333_333)
             err = np.linalg.norm(so3_log(e.T_world_body[:3, :3] @ T_true[:3, :3].T))
             assert err < 3 * np.sqrt(e.cov[2, 2]), (type(fu).__name__, k)
         assert np.degrees(err) < 0.15, (type(fu).__name__, np.degrees(err))

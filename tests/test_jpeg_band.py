@@ -12,7 +12,7 @@ import cv2
 
 from uavtrack.adapters.jpeg import JpegImage, encode_jpeg, restart_interval
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.adapters.recording import iter_frame_sets, load_rig_from_log
+from uavtrack.logformat import frame_sets_of, load_rig_from_log
 from uavtrack.tracking import RigTracker
 
 
@@ -72,7 +72,7 @@ def test_tracker_estimates_are_the_same_from_lazily_decoded_frames(cruise_log) -
     names = {c.name for c in rig.cameras}
     a, b = RigTracker(rig), RigTracker(rig)
     n_banded = 0
-    for k, (t, jpegs) in enumerate(iter_frame_sets(cruise_log, names)):
+    for k, (t, jpegs) in enumerate(frame_sets_of(cruise_log, rig)):
         if k >= 60:
             break
         lazy = {c: JpegImage(d) for c, d in jpegs.items()}

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from uavtrack.adapters.recording import load_rig_from_log, load_truth
+from uavtrack.logformat import load_rig_from_log, load_truth
 from uavtrack.core.metrics import mape, pose_errors
 from uavtrack.odometry import HomographyOdometry
 from uavtrack.pipeline import run_log
@@ -51,7 +51,7 @@ def test_bad_frames_give_no_motion_and_the_chain_resumes(cruise_log):
     od = HomographyOdometry(rig)
     od.reset(0, truth.T_world_body[0])
     from uavtrack.adapters.opencv import decode_jpeg
-    from uavtrack.adapters.recording import iter_images
+    from uavtrack.logformat import iter_images
 
     frames = [(im.t_ns, decode_jpeg(im.jpeg, grey=True)) for im in iter_images(cruise_log, {"down"})][:60]
     outs = []
@@ -107,7 +107,7 @@ def test_levelled_keyframes_take_tilt_from_the_prior_and_keep_heading(record_log
     rotation about a horizontal axis. Against the truth, tilt and heading stay small."""
     from uavtrack.adapters.mcaplog import read_messages
     from uavtrack.adapters.opencv import decode_jpeg
-    from uavtrack.adapters.recording import image_from_message
+    from uavtrack.logformat import image_from_message
 
     log = record_log("cruise", 12.0)
     truth = load_truth(log)

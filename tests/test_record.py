@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from sim.record import record
 from sim.scenarios import load_scenario
 from uavtrack.adapters.mcaplog import read_messages, summary_topics
-from uavtrack.adapters.recording import iter_images, load_marker_truth, load_rig_from_log, load_truth
+from uavtrack.logformat import iter_images, load_marker_truth, load_rig_from_log, load_truth
 from uavtrack.core.detect import ColourSpec, detect_blobs
 from uavtrack.frames import transform_points
 from uavtrack.rig import load_rig

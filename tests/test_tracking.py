@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.adapters.recording import iter_frame_sets, load_rig_from_log, load_truth
+from uavtrack.logformat import frame_sets_of, load_rig_from_log, load_truth
 from uavtrack.core.metrics import pose_errors, summary
 from uavtrack.tracking import RigTracker
 
@@ -13,7 +13,7 @@ def run(log, roi=True, mangle=None):
     rig = load_rig_from_log(log)
     tr = RigTracker(rig, roi_tracking=roi)
     out = []
-    for k, (t, imgs) in enumerate(iter_frame_sets(log, {c.name for c in rig.cameras})):
+    for k, (t, imgs) in enumerate(frame_sets_of(log, rig)):
         if mangle:
             imgs = mangle(k, imgs)
         out.append(tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()}))
@@ -96,7 +96,7 @@ def test_nan_calibration_disables_the_camera_until_a_valid_one_arrives(cruise_lo
     good = rig.cameras[1].model
     bad = CameraModel.from_params(good.width, good.height, float("nan"), good.fy, good.cx, good.cy, good.dist)
     ests = []
-    for k, (t, imgs) in enumerate(iter_frame_sets(cruise_log, {c.name for c in rig.cameras})):
+    for k, (t, imgs) in enumerate(frame_sets_of(cruise_log, rig)):
         if k == 10:
             assert not tr.set_calibration("ext2", bad)
         if k == 20:

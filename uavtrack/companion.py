@@ -3,15 +3,16 @@
 One :meth:`Companion.step` per estimate (each external frame set, 30 Hz): the controller's command
 is streamed as a velocity setpoint (always, so the autopilot may enter offboard), the estimate is
 sent as external vision, and the controller's requests become commands: ``fly`` arms and then
-switches to offboard/guided, ``disarm`` disarms after touchdown. Used by ``uavtrack fly`` (closed
-loop) and ``uavtrack replay`` (open loop on a recorded log).
+switches to offboard/guided, ``disarm`` disarms after touchdown. Driven by
+:class:`uavtrack.run.CompanionRun` in ``uavtrack fly`` (closed loop) and ``uavtrack replay``
+(open loop on a recorded log).
 """
 
 from __future__ import annotations
 
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.core.servo import PbvsController, ServoCommand
-from uavtrack.model import PoseEstimate
+from uavtrack.model import FusedEstimate, PoseEstimate
 
 
 class Companion:
@@ -29,8 +30,8 @@ class Companion:
         if est is None:
             cmd = ctl.update(t_ns, None, None, False, landed)
         else:
-            srcs = est.diag.get("sources")
-            external = srcs is None or "rig" in srcs  # a rig-only estimate is external by definition
+            # a rig estimate is external by definition; a fused one while the rig is among its inputs
+            external = est.external if isinstance(est, FusedEstimate) else True
             cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed, external)
         br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True)
         if self.send_vision and est is not None and est.valid:
@@ -45,4 +46,3 @@ class Companion:
         if ctl.state == "touchdown" and br.ap.seen and not br.ap.armed:
             ctl.disarmed(t_ns)
         return cmd
-

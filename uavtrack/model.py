@@ -23,3 +23,22 @@ class PoseEstimate:
     cov: NDArray[np.float64] = field(default_factory=lambda: np.eye(6))
     mode: str = "lost"
     diag: dict = field(default_factory=dict)
+
+
+@dataclass
+class FusedEstimate(PoseEstimate):
+    """A fusion back end's estimate (``uavtrack.fusion.contract.FusionBackend.predict``): the pose
+    with its 6x6 covariance as :class:`PoseEstimate`, plus the velocity (3,) [m/s, world] with its
+    3x3 covariance, the IMU biases (3,) each (accelerometer [m/s^2], gyro [rad/s], body), and
+    which inputs corrected the state recently (``sources``: "imu", "rig", "odometry")."""
+
+    velocity: NDArray[np.float64] | None = None
+    velocity_cov: NDArray[np.float64] | None = None
+    accel_bias: NDArray[np.float64] | None = None
+    gyro_bias: NDArray[np.float64] | None = None
+    sources: tuple[str, ...] = ()
+
+    @property
+    def external(self) -> bool:
+        """Whether an external (rig) measurement is among the recent inputs."""
+        return "rig" in self.sources

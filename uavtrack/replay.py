@@ -5,7 +5,7 @@ validated first (MCAP magic, embedded rig, cameras present); a truncated log is 
 damage (every complete message), and what was missing is reported. The output (written to
 ``OUT.part`` and renamed when finished, so a finished name is always a whole file) holds what the
 report needs from the input (truth, calibration, transforms, attachments, metadata), the images
-and the IMU (so the output opens on its own in Foxglove), plus the run topics (``uavtrack.outlog``); the bridge's MAVLink traffic also goes to ``OUT.tlog``.
+and the IMU (so the output opens on its own in Foxglove), plus the run topics (``uavtrack.logformat.runlog``); the bridge's MAVLink traffic also goes to ``OUT.tlog``.
 
 PBVS runs on the fused estimate in open loop (the recorded vehicle does not obey it): its commands
 are what the controller would have sent, and they go to ``mavlink`` (an autopilot endpoint) when
@@ -29,18 +29,18 @@ from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint
 from uavtrack.adapters.mcaplog import (LogMessage, McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
                                        read_messages_fast, read_metadata)
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.adapters.recording import image_from_message
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, RigError, UavtrackError
-from uavtrack.outlog import RunLogWriter
-from uavtrack.pipeline import FrameSetGrouper, Pipeline, imu_from_message
-from uavtrack.rig import Rig, rig_from_text
-from uavtrack.workers import OdometryResult, TrackingWorkers
-
-COPIED_PREFIXES = ("/truth/", "/tf")
-START_AT_NS = 1_500_000_000
+from uavtrack.framesets import FrameSetGrouper
+from uavtrack.logformat import (RunLogWriter, image_from_message, image_topics, imu_from_message, is_imu,
+                                is_truth_or_static, rig_from_attachments)
+from uavtrack.logformat import topics as tp
+from uavtrack.pipeline import Pipeline, PipelineOutput
+from uavtrack.rig import Rig
+from uavtrack.run import CompanionRun, Mission
+from uavtrack.workers import OdometryResult, RigResult, TrackingWorkers
 
 
 @dataclass
@@ -74,23 +74,22 @@ def validate_log(path: str | Path) -> tuple[Rig, dict[str, str], list[str]]:
     Raises :class:`LogError` (one line) for an unusable log."""
     p = Path(path)
     att = read_attachments(p)  # raises LogError for a missing file or bad magic
-    if "rig.toml" not in att:
-        raise LogError(f"{p}: no embedded rig (attachment rig.toml): not a uavtrack recording")
     try:
-        rig = rig_from_text(att["rig.toml"].decode(errors="replace"), f"{p}:rig.toml")
+        rig = rig_from_attachments(att, str(p))
     except RigError as e:
         raise LogError(f"{p}: embedded rig is invalid: {e}") from None
-    meta = read_metadata(p).get("uavtrack", {})
+    meta = read_metadata(p).get(tp.META, {})
     missing = []
     seen: set[str] = set()
-    want = {f"/cam/{c.name}/image" for c in (*rig.cameras, rig.onboard)} | {"/truth/pose", "/imu"}
+    images = image_topics(rig)
+    want = images | {tp.TRUTH_POSE, tp.IMU}
     for m in read_messages(p):  # one pass over the first seconds tells which topics exist
         seen.add(m.topic)
         if want <= seen or m.log_time_ns > 2_000_000_000:
             break
     for t in sorted(want - seen):
         missing.append(t)
-    if not any(t.startswith("/cam/") and t in seen for t in want):
+    if not images & seen:
         raise LogError(f"{p}: no camera images in the first 2 s: nothing to track")
     if not is_complete(p):
         missing.append("end of file (truncated or still being written: complete messages are recovered)")
@@ -109,7 +108,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     transport = sink = None
     try:
         rig, meta, missing = validate_log(inp)
-        pipe = Pipeline(rig, fusion=o.fusion)
+        pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None)
         if o.mavlink:
             try:
                 host, port = parse_endpoint(o.mavlink)
@@ -127,48 +126,59 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         raise
     res = ReplayResult(out, missing=missing)
     ext_names = {c.name for c in rig.cameras}
-    if workers is not None:
+    if workers is not None:  # the grids are computed here while the workers import
         workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
-                          grids=pipe.tracker.grids, onboard_grid=pipe.odometry.grid)
+                          grids=[c.model.normalized_grid() for c in rig.cameras],
+                          onboard_grid=rig.onboard.model.normalized_grid())
     wall0 = time.perf_counter()
     t_log0: int | None = None
     clock = [0.0]
     bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0])
-    ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height)
-    comp = Companion(bridge, ctl)
-    run = RunLogWriter(writer)
+    run_log = RunLogWriter(writer)
+    run = CompanionRun(Companion(bridge, PbvsController(rig.pad_position, rig.vehicle.rest_height)), run_log,
+                       Mission(o.mission))
     t_now = [0]
-    bridge.ep.tap = lambda d, data, msgs: run.mavlink(t_now[0], d, data, msgs)
-    n_ctl_events = 0
-    decode_ms: dict[str, float] = {}
+    bridge.ep.tap = lambda d, data, msgs: run_log.mavlink(t_now[0], d, data, msgs)
+    decode_ms: dict[str, float] = {}  # per camera, since the last frame set
+    deferred: dict[str, float] = {}  # stage times of outputs without a frame set: logged with the next one
 
-    def _handle(out_, n_events: int) -> int:
-        """Emit one pipeline output, report progress, log the controller's new events."""
-        _emit(out_, run, comp, ctl, o, res, decode_ms)
-        if on_progress is not None and out_.rig is not None:
+    def handle(out_: PipelineOutput) -> None:
+        """One pipeline output to the run; its timing with the decode times of the images read since."""
+        if out_.rig is None:
+            deferred.update(out_.timing)
+            run.step(out_, clock[0])
+            return
+        run.step(out_, clock[0], timing={**deferred, "decode_ms": float(sum(decode_ms.values()))})
+        deferred.clear()
+        decode_ms.clear()
+        if on_progress is not None:
             on_progress(res.log_s)
-        for t_ev, text in ctl.events[n_events:]:
-            run.event(t_ev, "controller", text)
-        return len(ctl.events)
+
+    def count(key: str, n: int = 1) -> None:
+        res.counts[key] = res.counts.get(key, 0) + n
     try:
         for name, data in read_attachments(inp).items():
             writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")
-        writer.metadata("uavtrack.input", {**meta, "path": str(inp)})
-        writer.metadata("uavtrack", {"kind": "replay", "version": __version__, "fusion": o.fusion,
-                                     "input": inp.name, "phases": meta.get("phases", ""),
-                                     "scenario": meta.get("scenario", ""), "rig": rig.name})
-        # aux: a plain message's decode ms; the stamp of a "rig" / "odo" item (see _prefetch)
-        for kind, m, img, aux in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers):
+        writer.metadata(tp.META_INPUT, {**meta, "path": str(inp)})
+        writer.metadata(tp.META, {"kind": "replay", "version": __version__, "fusion": o.fusion,
+                                  "input": inp.name, "phases": meta.get("phases", ""),
+                                  "scenario": meta.get("scenario", ""), "rig": rig.name})
+        for item in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers):
             if stop is not None and stop.is_set():
                 res.interrupted = True
                 break
-            if kind == "rig":  # a frame set the workers have tracked: its result, in log order
+            if item.kind == "rig":  # a frame set the workers have tracked: its result, in log order
+                assert workers is not None
                 r = workers.result()
+                if not isinstance(r, RigResult) or r.t_ns != item.t_ns:
+                    raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
                 decode_ms.update(r.decode_ms)
                 if r.corrupt:
-                    res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + len(r.corrupt)
-                n_ctl_events = _handle(pipe.on_rig_result(r.est, r.last, r.velocity, r.rig_ms), n_ctl_events)
+                    count("corrupt_frames", len(r.corrupt))
+                handle(pipe.on_rig_result(r.est, r.state, r.rig_ms))
                 continue
+            m = item.msg
+            assert m is not None
             t = m.log_time_ns
             if t_log0 is None:
                 t_log0 = t
@@ -179,42 +189,43 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             clock[0] = t * 1e-9
             t_now[0] = t
             res.log_s = max(res.log_s, (t - t_log0) * 1e-9)
-            if m.topic.startswith(COPIED_PREFIXES) or m.topic.endswith("/calibration"):
+            if is_truth_or_static(m):
                 writer.write_copy(m)
                 continue
             # the output is self-contained: images and IMU open beside the estimates; images go into
             # chunks of their own so that the report reads the small topics without them
-            if m.topic.endswith("/image"):
-                writer.write_bulk_copy(m)
-            elif m.topic == "/imu":
+            if is_imu(m):
                 writer.write_copy(m)
-            if m.topic == "/imu":
                 try:
-                    pipe.on_imu(t, *imu_from_message(m.data))
+                    s = imu_from_message(m)
+                    pipe.on_imu(s.t_ns, s.gyro, s.accel)
                 except (ValueError, KeyError, TypeError):
-                    res.counts["imu_bad"] = res.counts.get("imu_bad", 0) + 1
+                    count("imu_bad")
                 continue
-            if kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
-                t_img = aux
-                if pipe.needs_fused_for_odometry(t_img):
-                    workers.send_fused(pipe.fusion.estimate(t_img))
+            if tp.camera_of_image_topic(m.topic) is not None:
+                writer.write_bulk_copy(m)
+            if item.kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
+                assert workers is not None
+                if pipe.needs_fused_for_odometry(item.t_ns):
+                    assert pipe.fusion is not None
+                    workers.send_fused(pipe.fusion.predict(item.t_ns))
                 r = workers.result()
-                if not isinstance(r, OdometryResult) or r.t_ns != t_img:
+                if not isinstance(r, OdometryResult) or r.t_ns != item.t_ns:
                     raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
                 decode_ms[rig.onboard.name] = r.decode_ms
                 if r.corrupt:
-                    res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
-                n_ctl_events = _handle(pipe.on_odometry_result(r.step), n_ctl_events)
+                    count("corrupt_frames")
+                handle(pipe.on_odometry_result(r.step))
                 continue
             im = image_from_message(m)
-            if im is None or (workers is not None and im.camera in ext_names):
+            if im is None or workers is not None:
                 continue
-            decode_ms[im.camera] = aux
-            if img is None:
-                res.counts["corrupt_frames"] = res.counts.get("corrupt_frames", 0) + 1
-            n_ctl_events = _handle(pipe.on_image(im.camera, im.t_ns, img), n_ctl_events)
-        if not res.interrupted:
-            _emit(pipe.flush(), run, comp, ctl, o, res, decode_ms)
+            decode_ms[im.camera] = item.decode_ms
+            if item.image is None:
+                count("corrupt_frames")
+            handle(pipe.on_image(im.camera, im.t_ns, item.image))
+        if not res.interrupted and workers is None:
+            handle(pipe.flush())
         if workers is not None:
             wc = workers.close()
             rig_counts, odo_counts = wc.get("rig", {}), wc.get("odometry", {})
@@ -222,13 +233,15 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                 if wc.get(k) is not None:
                     odo_counts[k] = wc[k]
         else:
-            rig_counts, odo_counts = dict(pipe.tracker.counts), dict(pipe.odometry.counts)
+            assert pipe.tracker is not None and pipe.odometry_stage is not None
+            rig_counts, odo_counts = dict(pipe.tracker.counts), dict(pipe.odometry_stage.odometry.counts)
         workers = None
+        res.frame_sets = run.frame_sets
         res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
         res.wall_s = time.perf_counter() - wall0
-        writer.metadata("uavtrack.replay", {
+        writer.metadata(tp.META_REPLAY, {
             "frame_sets": str(res.frame_sets), "log_s": f"{res.log_s:.3f}", "wall_s": f"{res.wall_s:.3f}",
             "interrupted": str(res.interrupted), "read_complete": str(res.read.complete),
             "read_problem": res.read.problem, "missing": "; ".join(res.missing)})
@@ -246,24 +259,33 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     return res
 
 
+@dataclass(frozen=True)
+class ReadItem:
+    """One item of the reader's stream (:func:`_prefetch`). ``kind``: "msg", a message to handle in
+    the main process (``image``: its decoded image when it is one the main process tracks, with
+    ``decode_ms``); "odo", an onboard image handed to the odometry worker (its result is due here;
+    ``t_ns`` its stamp); "rig", a frame set handed to the rig worker (``msg`` None, ``t_ns`` its
+    stamp: its result is due here, where the sequential pipeline would have tracked it)."""
+
+    kind: str
+    msg: LogMessage | None
+    t_ns: int = 0
+    image: np.ndarray | None = None
+    decode_ms: float = 0.0
+
+
 def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Event | None,
               ext_names: set[str] | None = None, workers: TrackingWorkers | None = None,
-              depth: int = 1600, batch: int = 32) -> "Iterator[tuple[str, LogMessage | None, np.ndarray | None, float]]":
+              depth: int = 1600, batch: int = 32) -> Iterator[ReadItem]:
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
     messages ahead of the pipeline, handed over ``batch`` at a time (one queue operation per
-    batch, not per message); yields (kind, message, decoded image or None, aux): aux is the decode
-    ms of a plain message, the stamp of a "rig" or "odo" item.
-
-    ``kind`` is "msg" for a message to handle here. With ``workers``, images are not decoded here:
-    each complete external frame set goes to the rig worker as soon as it is read, and
-    ``("rig", None, None, t_ns)`` takes its place in the stream where the sequential pipeline would
-    have tracked it (the same :class:`FrameSetGrouper` rule: all cameras in, a newer external
-    stamp, or an onboard image at or after it); each onboard image goes to the odometry worker and
-    comes out as ``("odo", message, None, t_ns)``, t_ns its stamp (its result is due there)."""
+    batch, not per message). With ``workers``, images are not decoded here: each complete
+    external frame set (the :class:`FrameSetGrouper` rule) goes to the rig worker as soon as it is
+    read and each onboard image to the odometry worker; see :class:`ReadItem` for the stream."""
     q: queue.Queue = queue.Queue(maxsize=max(depth // batch, 2))
     done = object()
     quit_ = threading.Event()
-    pending: list = []
+    pending: list[ReadItem] = []
 
     def flush() -> None:
         if workers is not None:
@@ -276,43 +298,44 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
             except queue.Full:
                 continue
 
-    def put(item) -> None:
+    def put(item: ReadItem) -> None:
         pending.append(item)
         if len(pending) >= batch:
             flush()
 
     def work() -> None:
-        sets = FrameSetGrouper(ext_names or set())
+        sets: FrameSetGrouper[bytes] = FrameSetGrouper(ext_names or set())
 
-        def hand_over(sets_done: list[tuple[int, dict]]) -> None:
+        def hand_over(sets_done: list[tuple[int, dict[str, bytes]]]) -> None:
+            assert workers is not None
             for t, jpegs in sets_done:
                 workers.submit_frame_set(t, jpegs)
-                put(("rig", None, None, t))
+                put(ReadItem("rig", None, t))
 
         try:
             # a complete log by its chunk index (struct-parsed), a truncated one by the forward scan
             for m in read_messages_fast(path, None, report):
                 if quit_.is_set():
                     break
-                img, ms = None, 0.0
                 im = image_from_message(m)
                 if im is not None and workers is not None and im.camera in sets.names:
                     completed = sets.add(im.camera, im.t_ns, im.jpeg)
                     # a newer stamp closes the pending set before this image; a complete set after it
                     hand_over([c for c in completed if c[0] != im.t_ns])
-                    put(("msg", m, None, 0.0))
+                    put(ReadItem("msg", m, im.t_ns))
                     hand_over([c for c in completed if c[0] == im.t_ns])
                     continue
                 if im is not None and workers is not None and im.camera == onboard:
                     hand_over(sets.before_onboard(im.t_ns))
                     workers.submit_onboard(im.t_ns, im.jpeg)
-                    put(("odo", m, None, im.t_ns))
+                    put(ReadItem("odo", m, im.t_ns))
                     continue
-                if im is not None:
-                    t0 = time.perf_counter()
-                    img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
-                    ms = (time.perf_counter() - t0) * 1e3
-                put(("msg", m, img, ms))
+                if im is None:
+                    put(ReadItem("msg", m, m.log_time_ns))
+                    continue
+                t0 = time.perf_counter()
+                img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
+                put(ReadItem("msg", m, im.t_ns, img, (time.perf_counter() - t0) * 1e3))
             if workers is not None and not quit_.is_set():
                 hand_over(sets.flush())
             flush()
@@ -325,46 +348,15 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
     th.start()
     try:
         while True:
-            item = q.get()
-            if item is done:
+            got = q.get()
+            if got is done:
                 break
-            if isinstance(item, BaseException):
-                raise item
-            yield from item
+            if isinstance(got, BaseException):
+                raise got
+            yield from got
     finally:
         quit_.set()
         th.join(2)
-
-
-def _emit(out, run: RunLogWriter, comp: Companion, ctl: PbvsController, o: ReplayOptions, res: ReplayResult,
-          decode_ms: dict[str, float]) -> None:
-    if out.odometry is not None:
-        run.estimate(out.odometry)
-    if out.rig is None:
-        decode_ms.update({k: v for k, v in out.timing.items()})  # odometry stage: reported with the next frame set
-        return
-    res.frame_sets += 1
-    t = out.rig.t_ns
-    run.estimate(out.rig)
-    est = out.fused if out.fused is not None else out.rig
-    if out.fused is not None:
-        run.estimate(out.fused, np.array(out.fused.diag["velocity"]) if "velocity" in out.fused.diag else None,
-                     out.fused.diag.get("sources"))
-    t0 = time.perf_counter()
-    if ctl.state == "idle" and t >= START_AT_NS:
-        if o.mission == "land":
-            ctl.start_landing(t, airborne=True)
-        else:
-            ctl.command_height(t, float(est.T_world_body[2, 3]))
-    cmd = comp.step(t * 1e-9, est)
-    run.command(cmd)
-    timing = dict(out.timing)
-    timing["control_ms"] = (time.perf_counter() - t0) * 1e3
-    for k in [k for k in decode_ms if k.endswith("_ms")]:
-        timing[k] = decode_ms.pop(k)
-    timing["decode_ms"] = float(sum(decode_ms.values()))
-    decode_ms.clear()
-    run.timing(t, timing)
 
 
 # -- the watch daemon -----------------------------------------------------------------------------

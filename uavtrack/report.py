@@ -21,22 +21,23 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from uavtrack.adapters.mcaplog import ReadReport, read_attachments, read_messages_fast, read_metadata
+from uavtrack.adapters.mcaplog import ReadReport, read_attachments, read_metadata
 from uavtrack.core import metrics as M
 from uavtrack.errors import LogError
+from uavtrack.logformat import read_run_topics, rig_from_attachments, topics
 from uavtrack.frames import T_from_pq_batch, quat_xyzw_from_R, so3_exp, so3_log
 
 Array = NDArray[np.float64]
 MAX_GAP_NS = 20_000_000
 MAPE_FLOOR_M = 0.1
-# The published trinocular / homography odometry figures (odometry alone, 1-minute flights), quoted by issue 3.
+# The published trinocular / homography odometry figures (odometry alone, 1-minute flights; the seeds' slides).
 PUBLISHED = {
     "takeoff": {"mape_x_pct": 13.74, "mape_y_pct": 3.32, "mape_z_pct": 7.26,
                 "roll_rmse_deg": 2.8, "pitch_rmse_deg": 1.5, "yaw_rmse_deg": 1.7},
     "landing": {"mape_x_pct": 8.12, "mape_y_pct": 15.44, "mape_z_pct": 3.70,
                 "roll_rmse_deg": 8.4, "pitch_rmse_deg": 1.5, "yaw_rmse_deg": 5.0},
 }
-SOURCES = ("rig", "odometry", "fused")
+SOURCES = topics.ESTIMATE_SOURCES
 
 
 @dataclass
@@ -66,66 +67,35 @@ class Run:
 
 def load_run(path: str | Path) -> Run:
     """Read a run log. Raises LogError only when nothing usable is in it."""
-    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-
     p = Path(path)
     meta = read_metadata(p)  # raises LogError for a missing / non-MCAP file
     rep = ReadReport()
-    tt, TT, vz, ph = [], [], {}, {}
-    poses: dict[str, dict[int, tuple]] = {s: {} for s in SOURCES}  # t -> (p, q), converted in one batch
-    states: dict[str, list[tuple[int, bool, list | None]]] = {s: [] for s in SOURCES}
-    timing: dict[str, list[float]] = {}
-    events: list[tuple[int, str, str]] = []
-    wanted = {"/truth/pose", "/truth/state", "/timing", "/events"} | {
-        f"/estimate/{s}/{k}" for s in SOURCES for k in ("pose", "state")}
-    for m in read_messages_fast(p, wanted, rep):
-        t = m.log_time_ns
-        if m.topic == "/truth/pose":
-            tt.append(t)
-            TT.append(_pq(PoseInFrame.FromString(m.data)))
-        elif m.topic == "/truth/state":
-            j = json.loads(m.data)
-            vz[t] = j["velocity"][2]
-            ph[t] = j.get("phase", "")
-        elif m.topic.startswith("/estimate/"):
-            parts = m.topic.split("/")
-            if len(parts) != 4 or parts[2] not in SOURCES:
-                continue
-            if parts[3] == "pose":
-                poses[parts[2]][t] = _pq(PoseInFrame.FromString(m.data))
-            elif parts[3] == "state":
-                j = json.loads(m.data)
-                states[parts[2]].append((t, bool(j.get("valid")), j.get("covariance")))
-        elif m.topic == "/timing":
-            for k, v in json.loads(m.data).items():
-                if k != "timestamp_ns" and isinstance(v, (int, float)):
-                    timing.setdefault(k, []).append(float(v))
-        elif m.topic == "/events":
-            j = json.loads(m.data)
-            events.append((t, j.get("kind", ""), j.get("text", "")))
+    rt = read_run_topics(p, rep)
     problems = []
     if not rep.complete:
         problems.append(f"log damaged or truncated ({rep.problem}); {rep.messages} complete messages used")
     truth = None
-    if tt:
+    if rt.truth:
+        tt = [t for t, _ in rt.truth]
         o = np.argsort(tt, kind="stable")
         t_arr = np.asarray(tt, np.int64)[o]
-        pq = np.asarray(TT)[o]
+        pq = np.asarray([x for _, x in rt.truth])[o]
         truth = Track(t_arr, T_from_pq_batch(pq[:, :3], pq[:, 3:]), frames=len(t_arr))
-        phase = [ph.get(int(x), "") for x in t_arr]
-        vz_arr = np.array([vz.get(int(x), np.nan) for x in t_arr])
+        phase = [rt.truth_state.get(int(x), (np.nan, ""))[1] for x in t_arr]
+        vz_arr = np.array([rt.truth_state.get(int(x), (np.nan, ""))[0] for x in t_arr], float)
     else:
         phase, vz_arr = [], np.zeros(0)
-        problems.append("no /truth/pose: accuracy cannot be computed (availability and timing only)")
+        problems.append(f"no {topics.TRUTH_POSE}: accuracy cannot be computed (availability and timing only)")
     sources = {}
     for s in SOURCES:
-        st = sorted(states[s], key=lambda x: x[0])
-        if not st and not poses[s]:
+        poses = rt.poses[s]
+        st = sorted(rt.states[s], key=lambda x: x[0])
+        if not st and not poses:
             continue
-        valid = [(t, c) for t, v, c in st if v and t in poses[s]] if st else [(t, None) for t in sorted(poses[s])]
+        valid = [(t, c) for t, v, c in st if v and t in poses] if st else [(t, None) for t in sorted(poses)]
         t_v = np.array([t for t, _ in valid], np.int64)
         if len(t_v):
-            pq = np.array([poses[s][int(t)] for t in t_v])
+            pq = np.array([poses[int(t)] for t in t_v])
             T_v = T_from_pq_batch(pq[:, :3], pq[:, 3:])
         else:
             T_v = np.zeros((0, 4, 4))
@@ -136,27 +106,18 @@ def load_run(path: str | Path) -> Run:
         inv = np.array([t for t, v, _ in st if not v], np.int64)
         sources[s] = Track(t_v, T_v, cov, frames=len(st) if st else len(t_v), invalid_t_ns=inv)
     rest = pad = None
-    att = read_attachments(p)
-    if "rig.toml" in att:
-        try:
-            from uavtrack.rig import rig_from_text
-
-            rig = rig_from_text(att["rig.toml"].decode(errors="replace"), f"{p}:rig.toml")
-            rest, pad = rig.vehicle.rest_height + float(rig.pad_position[2]), np.asarray(rig.pad_position[:2], float)
-        except LogError:
-            pass
-        except Exception as e:  # noqa: BLE001 - a bad embedded rig loses the landing metrics only
-            problems.append(f"embedded rig unreadable ({type(e).__name__}): no landing metrics")
+    try:
+        rig = rig_from_attachments(read_attachments(p), str(p))
+        rest, pad = rig.vehicle.rest_height + float(rig.pad_position[2]), np.asarray(rig.pad_position[:2], float)
+    except LogError:
+        pass  # no embedded rig: no landing metrics
+    except Exception as e:  # noqa: BLE001 - a bad embedded rig loses the landing metrics only
+        problems.append(f"embedded rig unreadable ({type(e).__name__}): no landing metrics")
     if not sources and truth is None:
         raise LogError(f"{p}: no estimates and no truth: nothing to report (is this a run log?)")
     if not sources:
         problems.append("no /estimate/* topics: this looks like a recording; run `uavtrack replay` on it first")
-    return Run(p, meta, truth, phase, vz_arr, sources, timing, events, rest, pad, rep, problems)
-
-
-def _pq(m) -> tuple:  # noqa: ANN001 - a foxglove.PoseInFrame
-    p, o = m.pose.position, m.pose.orientation
-    return (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems)
 
 
 def truth_at(truth: Track, t_ns: Array) -> tuple[Array, NDArray[np.bool_]]:
@@ -210,8 +171,8 @@ def _block(E: dict[str, Array], T_est: Array, T_ref: Array, cov: Array | None) -
 
 def compute(run: Run) -> dict:
     """All metrics (see docs/metrics.md for definitions)."""
-    out: dict = {"log": str(run.path), "kind": run.meta.get("uavtrack", {}).get("kind", ""),
-                 "scenario": run.meta.get("uavtrack", {}).get("scenario", ""),
+    out: dict = {"log": str(run.path), "kind": run.meta.get(topics.META, {}).get("kind", ""),
+                 "scenario": run.meta.get(topics.META, {}).get("scenario", ""),
                  "association": f"truth at the estimate stamp (exact, or interpolated across <= {MAX_GAP_NS / 1e6:g} ms)",
                  "mape_floor_m": MAPE_FLOOR_M, "published": PUBLISHED, "problems": list(run.problems), "sources": {}}
     for name, tr in run.sources.items():

@@ -14,7 +14,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,6 +80,23 @@ def predict_pose(last: PoseEstimate | None, velocity: NDArray, t_ns: int) -> NDA
     return T
 
 
+@dataclass
+class RigState:
+    """What the other stages need of the tracker: the last accepted pose and the smoothed velocity
+    (3,) [m/s, world], from which the pose at a later time is predicted (:func:`predict_pose`)."""
+
+    last: PoseEstimate | None = None
+    velocity: NDArray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def state(self) -> RigState:
+        """A copy of the state the odometry and the fusion read."""
+        return RigState(self.last, self.velocity.copy())
+
+    def predict(self, t_ns: int) -> NDArray | None:
+        return predict_pose(self.last, self.velocity, t_ns)
+
+
 class RigTracker:
     """Stateful tracker over frame sets. ``process`` never raises on bad frames."""
 
@@ -140,6 +157,11 @@ class RigTracker:
         return True
 
     # -- prediction -------------------------------------------------------------------------
+    @property
+    def state(self) -> RigState:
+        """A copy of the state the odometry and the fusion read."""
+        return RigState(self.last, self.velocity.copy())
+
     def predict(self, t_ns: int) -> NDArray | None:
         return predict_pose(self.last, self.velocity, t_ns)
 

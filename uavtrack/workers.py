@@ -7,18 +7,17 @@ falls (``stream``). The rig process decodes (only the restart intervals its sear
 cover, when the JPEG allows it: ``uavtrack.adapters.jpeg``) and tracks; its results go to the odometry
 process, which takes each one over (the tracker's last pose and velocity are the odometry's
 reference) when the stream reaches it and forwards it, then decodes and runs each onboard frame
-(:class:`uavtrack.pipeline.OdometryStage`). The main process reads one ordered stream of rig and
+(:class:`uavtrack.odometry_stage.OdometryStage`). The main process reads one ordered stream of rig and
 odometry results (:meth:`TrackingWorkers.result`) and does the fusion, control and output: the
 run is the same as the sequential one. The one input the odometry takes from the main process,
 the fused estimate while the rig is lost (or always, with the fused vertical), is sent by the
 main process when it reaches that frame (:meth:`TrackingWorkers.send_fused`, in the same cases,
-``Pipeline.needs_fused_for_odometry``); the odometry process waits for it then, and only then.
+``uavtrack.odometry_stage.needs_fused``); the odometry process waits for it then, and only then.
 
-Three processes on two cores; per 30 Hz frame set ~3.8 ms of CPU in the rig worker, ~5.3 ms in
-the odometry worker, ~4 ms in the main process (reading, fusion, control, writing:
-``python -m benchmarks.replay_speed``). Messages between them go in batches (one pickle, pipe
-write and wake-up for several items): a process flushes what it holds before it waits for input,
-so batching adds no latency and cannot deadlock.
+Three processes on two cores (their CPU per frame set: ``python -m benchmarks.replay_speed``).
+Messages between them are the small records below, sent in batches (one pickle, pipe write and
+wake-up for several items): a process flushes what it holds before it waits for input, so
+batching adds no latency and cannot deadlock.
 
 The workers are started before the caller sets up (their imports overlap its work) and then
 configured (:meth:`TrackingWorkers.configure`: the rig and the undistortion grids the caller has
@@ -40,19 +39,83 @@ import numpy as np
 from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
 from uavtrack.procs import os_threads
+from uavtrack.tracking import RigState
 
 if TYPE_CHECKING:
-    from uavtrack.pipeline import OdometryStep
+    from uavtrack.odometry_stage import OdometryStep
 
 RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds: this long without a result is a hang
+
+
+# -- the messages between the processes ---------------------------------------------------------------
+@dataclass(frozen=True)
+class RigConfig:
+    """To the rig worker, first: the rig (TOML text), tracking options, the undistortion grids."""
+
+    rig_text: str
+    roi_tracking: bool = True
+    grids: list | None = None
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """To the odometry worker, first: the rig, the vertical rule, whether there is a fusion, the grid."""
+
+    rig_text: str
+    vertical: str = "rig"
+    has_fusion: bool = True
+    grid: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class FrameSetJob:
+    """To the rig worker: one external frame set, JPEG bytes by camera."""
+
+    t_ns: int
+    jpegs: dict[str, bytes]
+
+
+@dataclass(frozen=True)
+class RigMark:
+    """In the odometry worker's stream: the frame set at ``t_ns`` falls here in log order (its
+    result, from the rig worker, is taken over and forwarded at this point)."""
+
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class OnboardJob:
+    """In the odometry worker's stream: one onboard frame (JPEG bytes)."""
+
+    t_ns: int
+    jpeg: bytes
+
+
+@dataclass(frozen=True)
+class Stop:
+    """End of input (to a worker), or: the run stopped before the fused estimate a worker waits for."""
+
+
+@dataclass(frozen=True)
+class WorkerError:
+    text: str
+
+
+@dataclass(frozen=True)
+class WorkerCounts:
+    """A worker's last message: its counters (and peak RSS, CPU seconds)."""
+
+    counts: dict
+
+
+STOP = Stop()
 
 
 @dataclass
 class RigResult:
     t_ns: int
     est: PoseEstimate
-    last: PoseEstimate | None  # the tracker's state after this frame set (for prediction)
-    velocity: np.ndarray
+    state: RigState  # the tracker's state after this frame set (the odometry's reference)
     decode_ms: dict[str, float] = field(default_factory=dict)
     corrupt: list[str] = field(default_factory=list)
     rig_ms: float = 0.0
@@ -137,31 +200,26 @@ def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - c
 
     try:
         cfg = inq.get()  # imported while the parent checked the log; the rig and grids come now
-        if cfg is None:
+        if not isinstance(cfg, RigConfig):
             return
-        tracker = RigTracker(rig_from_text(cfg["rig_text"], "rig"), roi_tracking=cfg["roi_tracking"],
-                             grids=cfg["grids"])
-        while True:
-            item = inq.get()
-            if item is None:
-                break
-            t_ns, jpegs = item
+        tracker = RigTracker(rig_from_text(cfg.rig_text, "rig"), roi_tracking=cfg.roi_tracking, grids=cfg.grids)
+        while isinstance(job := inq.get(), FrameSetJob):
             t1 = time.perf_counter()
             # decoded lazily: only the rows of the search regions when the JPEG allows it
-            imgs = {cam: JpegImage(data) for cam, data in jpegs.items()}
+            imgs = {cam: JpegImage(data) for cam, data in job.jpegs.items()}
             bad = [cam for cam, im in imgs.items() if im.shape[0] == 0]
-            est = tracker.process(t_ns, {cam: (None if cam in bad else im) for cam, im in imgs.items()})
+            est = tracker.process(job.t_ns, {cam: (None if cam in bad else im) for cam, im in imgs.items()})
             dec = {cam: im.decode_ms for cam, im in imgs.items()}
-            outq.put(RigResult(t_ns, est, tracker.last, tracker.velocity.copy(), dec, bad,
+            outq.put(RigResult(job.t_ns, est, tracker.state, dec, bad,
                                (time.perf_counter() - t1) * 1e3 - sum(dec.values())))
         counts: dict = dict(tracker.counts)
         rss = _peak_rss_mib()
         if rss is not None:
             counts["worker_peak_rss_mib"] = rss
         counts["worker_cpu_s"] = time.process_time()
-        outq.put(("counts", counts))
+        outq.put(WorkerCounts(counts))
     except BaseException as e:  # noqa: BLE001 - reported to the parent (through the odometry worker)
-        outq.put(("error", f"rig worker: {type(e).__name__}: {e}"))
+        outq.put(WorkerError(f"rig worker: {type(e).__name__}: {e}"))
     outq.flush()
 
 
@@ -171,59 +229,55 @@ def _serve_odometry(stream_: mp.Queue, rigq_: mp.Queue, fusedq_: mp.Queue,
     outq = _Sender(outq_, 8)
     stream, rigq, fusedq = (_Receiver(q, (outq,)) for q in (stream_, rigq_, fusedq_))
     from uavtrack.adapters.opencv import decode_jpeg
-    from uavtrack.pipeline import OdometryStage
+    from uavtrack.odometry_stage import OdometryStage
     from uavtrack.rig import rig_from_text
 
     class Stopped(Exception):
         pass
 
-    def rig_item():
+    def rig_item() -> object:
         item = rigq.get()
-        if isinstance(item, tuple) and item[0] == "error":
-            raise UavtrackError(item[1])
+        if isinstance(item, WorkerError):
+            raise UavtrackError(item.text)
         return item
 
     def fused_at(t_ns: int) -> PoseEstimate:
         est = fusedq.get()
-        if est is None:  # the run was stopped before it reached this frame
+        if not isinstance(est, PoseEstimate):  # Stop: the run ended before it reached this frame
             raise Stopped
         return est
 
     try:
         cfg = stream.get()
-        if cfg is None:
+        if not isinstance(cfg, OdometryConfig):
             return
-        stage = OdometryStage(rig_from_text(cfg["rig_text"], "rig"), vertical=cfg["vertical"], grid=cfg["grid"])
-        has_fusion = cfg["has_fusion"]
-        last: PoseEstimate | None = None
-        velocity = np.zeros(3)
+        stage = OdometryStage(rig_from_text(cfg.rig_text, "rig"), vertical=cfg.vertical, grid=cfg.grid)
+        rig = RigState()
         rig_now: PoseEstimate | None = None  # the sequential pipeline's flushed set: none here
-        fused = fused_at if has_fusion else None
+        fused = fused_at if cfg.has_fusion else None
         try:
-            while True:
-                item = stream.get()
-                if item is None:
-                    break
-                if item[0] == "rig":
+            while not isinstance(item := stream.get(), Stop):
+                if isinstance(item, RigMark):
                     r = rig_item()
-                    last, velocity = r.last, r.velocity
+                    assert isinstance(r, RigResult) and r.t_ns == item.t_ns
+                    rig = r.state
                     outq.put(r)
                     continue
-                _, t_ns, jpeg = item
+                assert isinstance(item, OnboardJob)
                 t1 = time.perf_counter()
-                img = decode_jpeg(jpeg, grey=True)
+                img = decode_jpeg(item.jpeg, grey=True)
                 dec = (time.perf_counter() - t1) * 1e3
-                step = stage.step(t_ns, img, last, velocity, fused, rig_now)
-                outq.put(OdometryResult(t_ns, step, dec, img is None))
+                step = stage.step(item.t_ns, img, rig, fused, rig_now)
+                outq.put(OdometryResult(item.t_ns, step, dec, img is None))
         except Stopped:
             pass
-        while not (isinstance(item := rig_item(), tuple) and item[0] == "counts"):
+        while not isinstance(last := rig_item(), WorkerCounts):
             pass  # frame sets tracked after the stop
-        outq.put(("counts", {"rig": item[1], "odometry": dict(stage.odometry.counts),
-                             "odometry_worker_peak_rss_mib": _peak_rss_mib(),
-                             "odometry_worker_cpu_s": time.process_time()}))
+        outq.put(WorkerCounts({"rig": last.counts, "odometry": dict(stage.odometry.counts),
+                               "odometry_worker_peak_rss_mib": _peak_rss_mib(),
+                               "odometry_worker_cpu_s": time.process_time()}))
     except BaseException as e:  # noqa: BLE001 - reported to the parent
-        outq.put(("error", f"{type(e).__name__}: {e}" if not isinstance(e, UavtrackError) else str(e)))
+        outq.put(WorkerError(f"{type(e).__name__}: {e}" if not isinstance(e, UavtrackError) else str(e)))
     outq.flush()
 
 
@@ -259,16 +313,16 @@ class TrackingWorkers:
         """The rig (TOML text), tracking options and, when the caller has them, the cameras'
         undistortion grids (``RigTracker.grids``, ``HomographyOdometry.grid``), which the workers
         would otherwise compute again."""
-        self._rig_in.put({"rig_text": rig_text, "roi_tracking": roi_tracking, "grids": grids})
-        self._stream.put({"rig_text": rig_text, "vertical": vertical, "has_fusion": has_fusion, "grid": onboard_grid})
+        self._rig_in.put(RigConfig(rig_text, roi_tracking, grids))
+        self._stream.put(OdometryConfig(rig_text, vertical, has_fusion, onboard_grid))
         self.configured = True
 
     def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes]) -> None:
-        self._rig_in.put((t_ns, jpegs))  # one message per frame set
-        self._stream_out.put(("rig", t_ns))
+        self._rig_in.put(FrameSetJob(t_ns, jpegs))  # one message per frame set
+        self._stream_out.put(RigMark(t_ns))
 
     def submit_onboard(self, t_ns: int, jpeg: bytes) -> None:
-        self._stream_out.put(("img", t_ns, jpeg))
+        self._stream_out.put(OnboardJob(t_ns, jpeg))
 
     def flush_stream(self) -> None:
         """Send the submissions collected for the odometry worker: the reader calls it before it
@@ -291,17 +345,18 @@ class TrackingWorkers:
                 if waited >= RESULT_TIMEOUT_S:
                     raise UavtrackError(f"tracking workers gave no result for {RESULT_TIMEOUT_S:.0f} s") from None
                 continue
-            if isinstance(item, tuple) and item[0] == "error":
-                raise UavtrackError(f"tracking worker failed: {item[1]}")
+            if isinstance(item, WorkerError):
+                raise UavtrackError(f"tracking worker failed: {item.text}")
+            assert isinstance(item, (RigResult, OdometryResult))
             return item
 
     def close(self, timeout: float = 5.0) -> dict:
         """Stop the workers (after what was already submitted) and return their counters."""
         try:
-            self._rig_in.put(None)
-            self._stream.put(None)
-            self._fused.put(None)  # unblocks an odometry waiting for a fused estimate it will not get
-            if not self.configured:  # the None was the configuration: nothing ran
+            self._rig_in.put(STOP)
+            self._stream.put(STOP)
+            self._fused.put(STOP)  # unblocks an odometry waiting for a fused estimate it will not get
+            if not self.configured:  # the Stop came in place of the configuration: nothing ran
                 timeout = 0.0
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
@@ -309,8 +364,8 @@ class TrackingWorkers:
                     item = self._results.get(timeout=max(deadline - time.monotonic(), 0.01))
                 except queue.Empty:
                     break
-                if isinstance(item, tuple) and item[0] == "counts":
-                    self.counts = item[1]
+                if isinstance(item, WorkerCounts):
+                    self.counts = item.counts
                     break
         finally:
             for p in self._procs:

@@ -1,7 +1,8 @@
 """Fusion, factor-graph back end (gtsam): an incremental fixed-lag smoother over IMU, rig and odometry.
 
-Same interface and output records as :class:`uavtrack.fusion.PoseEkf` (``add_imu``, ``update_pose``,
-``clone_at``, ``update_relative``, ``estimate``), so the pipeline takes either (``--fusion graph``).
+Satisfies :class:`uavtrack.fusion.contract.FusionBackend` as :class:`uavtrack.fusion.ekf.PoseEkf`
+does, with the same :class:`FusionPolicy` (gating, re-anchoring, inflation) and the same IMU
+integration rule (``ImuBuffer.intervals``), so the pipeline takes either (``--fusion graph``).
 
 Graph (Forster et al., "On-manifold preintegration for real-time visual-inertial odometry",
 T-RO 2017; gtsam's ``CombinedImuFactor``): a node (pose X, velocity V, bias B) at every rig frame
@@ -26,7 +27,7 @@ tangent is [omega, v] on the right, in the body frame: ``omega = R^T dtheta``, `
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass
 
 import gtsam
@@ -35,8 +36,8 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T, so3_log
-from uavtrack.fusion import CHI2_6_999, buffer_imu, inflate, is_precise, recent_sources
-from uavtrack.model import PoseEstimate
+from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, valid_cov
+from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
 
@@ -69,37 +70,29 @@ def T_of(p: "gtsam.Pose3") -> Array:
 
 @dataclass(frozen=True)
 class GraphConfig:
+    """The smoother's own settings; everything the EKF shares is in :class:`FusionPolicy`."""
+
     lag_s: float = 1.0
-    accel_sigma: float = 3e-3  # continuous-time densities, as the EKF's ImuNoise
-    gyro_sigma: float = 3e-4
-    accel_walk: float = 3e-4
-    gyro_walk: float = 3e-5
-    init_velocity_sigma: float = 0.5
-    init_accel_bias_sigma: float = 0.1
-    init_gyro_bias_sigma: float = 0.01
     huber_k: float = 1.345
-    gate_chi2: float = CHI2_6_999
-    rig_cov_inflation: float = 5.0  # as EkfConfig (see there)
-    rig_cov_inflation_rot: float | None = 100.0
-    odom_cov_inflation: float = 10.0
-    odom_gap_s: float = 0.1
-    precise_rig_sigma: float = 0.005
-    reanchor_after: int = 15  # consecutive gated precise rig poses before restarting on the rig
 
 
 class PoseGraph:
-    """Fixed-lag smoother over IMU + rig priors + odometry betweens (see module docstring)."""
+    """Fixed-lag smoother over IMU + rig priors + odometry betweens (see module docstring);
+    satisfies :class:`uavtrack.fusion.contract.FusionBackend`."""
 
-    def __init__(self, config: GraphConfig | None = None):
-        self.cfg = c = config or GraphConfig()
+    def __init__(self, config: GraphConfig | None = None, policy: FusionPolicy | None = None):
+        self.cfg = config or GraphConfig()
+        self.policy = pol = policy or FusionPolicy()
+        self.pol = PolicyState(pol)
+        n = pol.imu_noise  # continuous-time densities, as the EKF's
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(9.80665)
-        p.setAccelerometerCovariance(np.eye(3) * c.accel_sigma**2)
-        p.setGyroscopeCovariance(np.eye(3) * c.gyro_sigma**2)
+        p.setAccelerometerCovariance(np.eye(3) * n.accel**2)
+        p.setGyroscopeCovariance(np.eye(3) * n.gyro**2)
         p.setIntegrationCovariance(np.eye(3) * 1e-10)
-        p.setBiasAccCovariance(np.eye(3) * c.accel_walk**2)
-        p.setBiasOmegaCovariance(np.eye(3) * c.gyro_walk**2)
+        p.setBiasAccCovariance(np.eye(3) * n.accel_walk**2)
+        p.setBiasOmegaCovariance(np.eye(3) * n.gyro_walk**2)
         self.params = p
-        self.imu: deque[tuple[int, Array, Array]] = deque()
+        self.imu = ImuBuffer()
         self.counts: Counter[str] = Counter()
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self.k = -1  # latest node index
@@ -109,66 +102,45 @@ class PoseGraph:
         self.bias = gtsam.imuBias.ConstantBias()
         self.P_pose: Array = np.eye(6)  # marginal of the latest pose, gtsam tangent
         self.P_vel: Array = np.eye(3)
-        self.last_imu: tuple[Array, Array] | None = None
         self.clone_k: int | None = None
         # nodes of the current keyframe's span with their measured T_kf_node (and its covariance):
         # a motion is tied to the most recent of them still inside the smoother's window
         self.kf_meas: dict[int, tuple[Array, Array]] = {}
         self.clone_t: int | None = None
-        self.last_rig_ns: int | None = None
-        self.last_precise_rig_ns: int | None = None
-        self.last_odom_ns: int | None = None
-        self.x = None  # for symmetry with PoseEkf (initialised flag)
-        self.gated_streak = 0
+
+    @property
+    def initialised(self) -> bool:
+        return self.smoother is not None and self.nav is not None
 
     # -- inputs ---------------------------------------------------------------------------------
     def add_imu(self, t_ns: int, gyro: Array, accel: Array) -> None:
-        buffer_imu(self.imu, self.counts, t_ns, gyro, accel)
+        self.imu.add(t_ns, gyro, accel, self.counts)
 
-    def _preintegrate(self, t_ns: int) -> "gtsam.PreintegratedCombinedMeasurements":
-        """IMU from the latest node's time to t_ns (consumed from the buffer)."""
+    def _preintegrated(self, t_ns: int, consume: bool) -> "gtsam.PreintegratedCombinedMeasurements":
+        """IMU from the latest node's time to ``t_ns`` (``consume``: the samples leave the buffer)."""
+        assert self.t_ns is not None
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias)
-        t = self.t_ns
-        assert t is not None
-        while self.imu and self.imu[0][0] <= t_ns:
-            ts, g, a = self.imu.popleft()
-            if ts <= t:
-                self.last_imu = (g, a)
-                continue
-            if self.last_imu is not None:
-                gm, am = 0.5 * (g + self.last_imu[0]), 0.5 * (a + self.last_imu[1])
-            else:
-                gm, am = g, a
-            pim.integrateMeasurement(am, gm, (ts - t) * 1e-9)
-            t = ts
-            self.last_imu = (g, a)
-        if t_ns > t and self.last_imu is not None:
-            pim.integrateMeasurement(self.last_imu[1], self.last_imu[0], (t_ns - t) * 1e-9)
+        steps, _ = self.imu.intervals(self.t_ns, t_ns, consume)
+        for gyro, accel, dt in steps:
+            pim.integrateMeasurement(accel, gyro, dt)
         return pim
-
-    def _valid_cov(self, cov: Array) -> bool:
-        if not np.all(np.isfinite(cov)):
-            return False
-        try:
-            np.linalg.cholesky(cov)
-        except np.linalg.LinAlgError:
-            return False
-        return True
 
     def _robust(self, cov_g: Array) -> "gtsam.noiseModel.Base":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
                                               gtsam.noiseModel.Gaussian.Covariance(cov_g))
 
     def _init(self, t_ns: int, T: Array, cov: Array, v: Array | None = None, P_v: Array | None = None) -> None:
-        c = self.cfg
+        c = self.policy
         v0 = np.zeros(3) if v is None else np.asarray(v, float)
         v_noise = (gtsam.noiseModel.Isotropic.Sigma(3, c.init_velocity_sigma) if P_v is None
                    else gtsam.noiseModel.Gaussian.Covariance(np.asarray(P_v) + np.eye(3) * 1e-8))
         params = gtsam.ISAM2Params()
-        self.smoother = gtsam.IncrementalFixedLagSmoother(c.lag_s, params)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, params)
         self.k = 0
         self.t_ns = t_ns
         self.node_t = {0: t_ns}
+        self.clone_k = self.clone_t = None
+        self.kf_meas = {}
         P = cov_gtsam_from_world(cov, T[:3, :3])
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.PriorFactorPose3(X(0), pose3(T), gtsam.noiseModel.Gaussian.Covariance(P)))
@@ -180,11 +152,9 @@ class PoseGraph:
         vals.insert(V(0), v0)
         vals.insert(B(0), self.bias)
         if not self._update(graph, vals, {X(0): t_ns, V(0): t_ns, B(0): t_ns}):
-            self.smoother, self.x = None, None  # start again at the next rig pose
+            self.smoother = self.nav = None  # start again at the next rig pose
             return
-        self.x = True
-        while self.imu and self.imu[0][0] <= t_ns:
-            self.last_imu = self.imu.popleft()[1:]
+        self.imu.drop_through(t_ns)
 
     def _update(self, graph, vals, stamps: dict[int, int]) -> bool:
         assert self.smoother is not None
@@ -212,12 +182,10 @@ class PoseGraph:
         T = T_of(nav.pose())
         cov = cov_world_from_gtsam(P_pose + np.eye(6) * 1e-10, T[:3, :3])
         v = np.asarray(nav.velocity())
-        self.clone_k = self.clone_t = None
-        self.kf_meas = {}
         self._init(t_ns, T, cov, v, np.asarray(self.P_vel) + np.eye(3) * 1e-4)
 
     def _new_node(self, t_ns: int) -> tuple[int, "gtsam.PreintegratedCombinedMeasurements", gtsam.NavState]:
-        pim = self._preintegrate(t_ns)
+        pim = self._preintegrated(t_ns, consume=True)
         assert self.nav is not None
         pred = pim.predict(self.nav, self.bias)
         return self.k + 1, pim, pred
@@ -249,24 +217,23 @@ class PoseGraph:
         except np.linalg.LinAlgError:
             self.counts[prefix + "singular"] += 1
             return False
-        if not np.isfinite(d2) or d2 > self.cfg.gate_chi2:
+        if not np.isfinite(d2) or d2 > self.policy.gate_chi2:
             self.counts[prefix + "gated"] += 1
             return False
         return True
 
     def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
         T, cov = np.asarray(T_world_body, float), np.asarray(cov, float)
-        if not (np.all(np.isfinite(T)) and self._valid_cov(cov)):
+        if not (np.all(np.isfinite(T)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        # a rig pose starts (or restarts) the graph with the weight any rig pose gets (inflated
-        # covariance): with its raw covariance the first pose would outweigh ~100 later ones
-        cov_in = inflate(cov, self.cfg.rig_cov_inflation, self.cfg.rig_cov_inflation_rot)
+        cov_in = self.pol.rig_cov(cov)
         if self.smoother is None:
             self._init(t_ns, T, cov_in)
-            self.last_rig_ns = self.last_precise_rig_ns = t_ns
+            self.pol.started(t_ns)
             return "init"
-        if t_ns <= self.t_ns:  # type: ignore[operator]
+        assert self.t_ns is not None
+        if t_ns <= self.t_ns:
             self.counts["late"] += 1
             return "late"
         k, pim, pred = self._new_node(t_ns)
@@ -274,34 +241,21 @@ class PoseGraph:
         # innovation in the predicted pose's tangent
         r = gtsam.Pose3.Logmap(pred.pose().between(pose3(T)))
         S = self.P_pose + pim.preintMeasCov()[:6, :6] + cov_g
-        extra = []
-        status = "gated"
-        if self._gate(r, S, ""):
-            extra.append(gtsam.PriorFactorPose3(X(k), pose3(T), self._robust(cov_g)))
-            status = "ok"
-            self.gated_streak = 0
-        elif is_precise(cov, self.cfg.precise_rig_sigma):
-            self.gated_streak += 1
-            if self.gated_streak >= self.cfg.reanchor_after:
-                # the rig has disagreed, consistently and precisely, for reanchor_after frames: we are
-                # the one that is wrong. Restart on the rig pose, keeping velocity and biases.
-                self.counts["reanchored"] += 1
-                self.gated_streak = 0
-                self.t_ns = t_ns
-                v = np.asarray(pred.velocity())
-                P_v = np.asarray(self.P_vel) + np.eye(3) * 0.1**2
-                self.clone_k = self.clone_t = None
-                self.kf_meas = {}
-                self._init(t_ns, T, cov_in, v, P_v)
-                self.last_rig_ns = self.last_precise_rig_ns = t_ns
-                return "reanchored"
+        status = "ok" if self._gate(r, S, "") else "gated"
+        if status == "gated" and self.pol.rig_outcome(t_ns, status, cov):
+            # we are the one that is wrong: restart on the rig pose, keeping velocity and biases
+            self.counts["reanchored"] += 1
+            self.t_ns = t_ns
+            P_v = np.asarray(self.P_vel) + np.eye(3) * 0.1**2
+            self._init(t_ns, T, cov_in, np.asarray(pred.velocity()), P_v)
+            self.pol.started(t_ns)
+            return "reanchored"
+        extra = [gtsam.PriorFactorPose3(X(k), pose3(T), self._robust(cov_g))] if status == "ok" else []
         if not self._add_node(t_ns, pim, pred, extra):
             return "reset"
         if status == "ok":
             self.counts["updates"] += 1
-            self.last_rig_ns = t_ns
-            if is_precise(cov, self.cfg.precise_rig_sigma):
-                self.last_precise_rig_ns = t_ns
+            self.pol.rig_outcome(t_ns, status, cov)
         return status
 
     def clone_at(self, t_ns: int) -> bool:
@@ -320,17 +274,18 @@ class PoseGraph:
 
     def update_relative(self, t0_ns: int, t1_ns: int, T_b0_b1: Array, cov_b0: Array) -> str:
         T_rel, cov = np.asarray(T_b0_b1, float), np.asarray(cov_b0, float)
-        if not (np.all(np.isfinite(T_rel)) and self._valid_cov(cov)):
+        if not (np.all(np.isfinite(T_rel)) and valid_cov(cov)):
             self.counts["odom_invalid"] += 1
             return "invalid"
         anchors = [n for n in self.kf_meas if n in self.node_t]
         if self.smoother is None or self.clone_k is None or self.clone_t != t0_ns or not anchors:
             self.counts["odom_no_clone"] += 1
             return "no_clone"
-        if t1_ns <= self.t_ns:  # type: ignore[operator]
+        assert self.t_ns is not None
+        if t1_ns <= self.t_ns:
             self.counts["odom_late"] += 1
             return "late"
-        if self.last_precise_rig_ns is not None and (t1_ns - self.last_precise_rig_ns) * 1e-9 < self.cfg.odom_gap_s:
+        if self.pol.odometry_redundant(t1_ns):
             self.counts["odom_rig_present"] += 1
             return "rig"
         a = max(anchors)  # the keyframe's own node while it is in the window, else the latest fused one
@@ -339,7 +294,7 @@ class PoseGraph:
         R_a = T_kf_a[:3, :3].T  # our covariance is in b0 axes: rotate it into the anchor's
         cov_a = _blk(R_a) @ cov @ _blk(R_a).T
         k, pim, pred = self._new_node(t1_ns)
-        cov_g = cov_gtsam_from_world(cov_a * self.cfg.odom_cov_inflation, T_a_1[:3, :3])
+        cov_g = cov_gtsam_from_world(cov_a * self.policy.odom_cov_inflation, T_a_1[:3, :3])
         est = self.smoother.calculateEstimate()
         T0 = est.atPose3(X(a))
         r = gtsam.Pose3.Logmap(T0.between(pred.pose()).between(pose3(T_a_1)))
@@ -354,35 +309,24 @@ class PoseGraph:
         if status == "ok":
             self.kf_meas[k] = (T_rel, cov)
             self.counts["odom_updates"] += 1
-            self.last_odom_ns = t1_ns
+            self.pol.last_odom_ns = t1_ns
         return status
 
     # -- output ---------------------------------------------------------------------------------
-    def sources(self, t_ns: int, window_s: float = 0.1) -> list[str]:
-        return recent_sources(t_ns, self.last_rig_ns, self.last_odom_ns, window_s)
-
-    def estimate(self, t_ns: int) -> PoseEstimate:
-        """The smoothed pose at the latest node, predicted with the buffered IMU to ``t_ns``."""
+    def predict(self, t_ns: int) -> FusedEstimate:
+        """The smoothed state at the latest node, carried with the buffered IMU to ``t_ns`` (the
+        smoother is not changed); invalid before initialisation."""
         if self.smoother is None or self.nav is None or self.t_ns is None:
-            return PoseEstimate(t_ns, "fused", False, mode="uninitialised")
+            return FusedEstimate(t_ns, "fused", False, mode="uninitialised")
         nav, P = self.nav, self.P_pose
         if t_ns > self.t_ns:
-            pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.bias)
-            t, last = self.t_ns, self.last_imu
-            for ts, g, a in self.imu:
-                if ts > t_ns:
-                    break
-                if ts > t:
-                    pim.integrateMeasurement(a, g, (ts - t) * 1e-9)
-                    t, last = ts, (g, a)
-            if t_ns > t and last is not None:
-                pim.integrateMeasurement(last[1], last[0], (t_ns - t) * 1e-9)
+            pim = self._preintegrated(t_ns, consume=False)
             nav = pim.predict(nav, self.bias)
             P = P + pim.preintMeasCov()[:6, :6]
         T = T_of(nav.pose())
-        cov = cov_world_from_gtsam(P, T[:3, :3])
-        ba, bg = self.bias.accelerometer(), self.bias.gyroscope()
-        return PoseEstimate(t_ns, "fused", True, T, cov, "graph",
-                            {"sources": self.sources(t_ns), "velocity": np.asarray(nav.velocity()).tolist(),
-                             "velocity_cov": np.asarray(self.P_vel).tolist(),
-                             "accel_bias": np.asarray(ba).tolist(), "gyro_bias": np.asarray(bg).tolist()})
+        return FusedEstimate(t_ns, "fused", True, T, cov_world_from_gtsam(P, T[:3, :3]), "graph",
+                             velocity=np.asarray(nav.velocity(), float).copy(),
+                             velocity_cov=np.asarray(self.P_vel, float).copy(),
+                             accel_bias=np.asarray(self.bias.accelerometer(), float).copy(),
+                             gyro_bias=np.asarray(self.bias.gyroscope(), float).copy(),
+                             sources=self.pol.sources(t_ns))

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from uavtrack.outlog import _clean, encode_json
+from uavtrack.logformat.runlog import _clean, encode_json
 
 _leaf = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**40, 2**40), st.booleans(), st.none(),

@@ -1,0 +1,234 @@
+"""The fusion back ends' contract: one protocol, one policy, one IMU integration rule.
+
+Both back ends (:class:`uavtrack.fusion.ekf.PoseEkf`, filterpy; :class:`uavtrack.adapters.gtsam_backend.PoseGraph`,
+gtsam) satisfy :class:`FusionBackend` and take their gating, re-anchoring and covariance
+inflation from one :class:`FusionPolicy`, applied through :class:`PolicyState`. The IMU between
+two times is integrated by one rule, :meth:`ImuBuffer.intervals` (midpoint of consecutive samples,
+the latest sample held over a remainder).
+
+What the contract promises, and what later inputs rely on:
+
+- **Every measurement at its own time.** ``update_pose`` and ``update_relative`` take the stamp of
+  the exposure they come from, not of a frame set; anything at or after the back end's time
+  (``t_ns``) is applied after integrating the buffered IMU up to it, anything older is refused
+  as ``"late"`` and counted. A measurement source that is not synchronised with the others (one
+  camera's observation) is therefore one more stamped call, not a new rule.
+- **Reading is free of side effects.** :meth:`FusionBackend.predict` returns the state carried to a
+  time with the buffered IMU and changes nothing: asking twice, or asking and then updating,
+  gives the same result as not asking.
+- **Covariances in one tangent.** Pose covariances in and out are 6x6 over [dtheta, dp] (world
+  axes, left perturbation; docs/frames.md), so the back ends' outputs can be scored by NEES
+  against truth (tests/test_fusion_contract.py does, for both).
+- **Extra states** (camera extrinsics, a moving target) extend a back end's state and add their
+  own ``update_*`` calls; they report through :class:`uavtrack.model.FusedEstimate` without changing
+  the calls above.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.core.eskf import ImuNoise
+from uavtrack.model import FusedEstimate
+
+Array = NDArray[np.float64]
+CHI2_6_999 = 22.458  # chi-square, 6 dof, 99.9 %
+
+# Statuses an update returns: "init" (first pose started the state), "ok", "gated" (outside the
+# chi-square gate), "late" (older than the state), "invalid" (NaN or not positive definite),
+# "reanchored" (restarted on a consistently disagreeing precise rig pose), "reset" (the solver
+# failed and restarted from its last good state), "rig" (odometry not fused: the rig is present),
+# "no_clone" (odometry without its keyframe's clone).
+
+
+@dataclass(frozen=True)
+class FusionPolicy:
+    """The rules both back ends follow (one config, read by both).
+
+    Rig errors are correlated over many frames (the background under each marker changes slowly),
+    so a filter that treats them as white averages them too optimistically: rig covariances are
+    inflated before fusing, the rotation block by its own factor; successive keyframe -> frame
+    odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
+    only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
+    ``odom_gap_s``: with the rig present, the odometry's scale *is* the rig's height. After
+    ``reanchor_after`` consecutive gated precise rig poses the state restarts on the rig."""
+
+    imu_noise: ImuNoise = ImuNoise(accel=3e-3, gyro=3e-4, accel_walk=3e-4, gyro_walk=3e-5)
+    init_velocity_sigma: float = 0.5  # [m/s]
+    init_accel_bias_sigma: float = 0.1  # [m/s^2]
+    init_gyro_bias_sigma: float = 0.01  # [rad/s]
+    gate_chi2: float = CHI2_6_999
+    rig_cov_inflation: float = 5.0
+    rig_cov_inflation_rot: float | None = 100.0  # None: as the position's
+    odom_cov_inflation: float = 10.0
+    odom_gap_s: float = 0.1
+    precise_rig_sigma: float = 0.005  # [m]
+    reanchor_after: int = 15
+    sources_window_s: float = 0.1  # an input counts as a recent source this long after it corrected the state
+
+
+@runtime_checkable
+class FusionBackend(Protocol):
+    """A fusion back end over IMU, rig poses and odometry motions (see the module docstring).
+
+    All times are integer ns; poses ``T_world_body`` (4, 4); covariances 6x6 over [dtheta, dp]."""
+
+    counts: Counter[str]
+    t_ns: int | None  # time of the latest state (None before the first pose)
+
+    @property
+    def initialised(self) -> bool: ...
+
+    def add_imu(self, t_ns: int, gyro: Array, accel: Array) -> None:
+        """Buffer one IMU sample (body rate (3,) rad/s, specific force (3,) m/s^2); NaN and
+        out-of-order samples are counted and dropped."""
+
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
+        """A rig pose measured at ``t_ns`` (its exposure time). Returns a status (see above)."""
+
+    def clone_at(self, t_ns: int) -> bool:
+        """Keep the pose at ``t_ns`` (an odometry keyframe's time) as the anchor of later motions."""
+
+    def update_relative(self, t0_ns: int, t1_ns: int, T_b0_b1: Array, cov_b0: Array) -> str:
+        """The body at t1 in the body frame at t0 (a keyframe cloned by :meth:`clone_at`), cov over
+        [dtheta, dp] in b0 axes. Returns a status."""
+
+    def predict(self, t_ns: int) -> FusedEstimate:
+        """The state carried to ``t_ns`` with the buffered IMU, without changing the back end;
+        ``valid`` is False before initialisation."""
+
+
+def inflate(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
+    """Scale a [dtheta, dp] covariance: rotation block by ``k_rot`` (default ``k_pos``), position by
+    ``k_pos``, cross terms by their geometric mean (the correlation is kept)."""
+    kr = k_pos if k_rot is None else k_rot
+    d = np.sqrt(np.r_[[kr] * 3, [k_pos] * 3])
+    return np.asarray(cov) * np.outer(d, d)
+
+
+def is_precise(cov: Array, sigma_max: float) -> bool:
+    """A pose covariance ([dtheta, dp]) whose worst position sigma is within ``sigma_max`` [m]."""
+    return bool(np.sqrt(np.max(np.diag(cov)[3:])) <= sigma_max)
+
+
+def valid_cov(cov: Array) -> bool:
+    """Finite and positive definite."""
+    if not np.all(np.isfinite(cov)):
+        return False
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+ImuInterval = tuple[Array, Array, float]  # (gyro, accel, dt [s]) held over one interval
+
+
+@dataclass
+class ImuBuffer:
+    """IMU samples not yet integrated, and the one integration rule both back ends use.
+
+    A sample is the rate and force at its stamp; over the interval between two samples the back
+    ends integrate their mean (midpoint rule), and past the newest sample the newest value is
+    held. ``last`` is the latest sample at or before the integrated time."""
+
+    samples: deque[tuple[int, Array, Array]] = field(default_factory=deque)
+    last: tuple[Array, Array] | None = None
+
+    def add(self, t_ns: int, gyro: Array, accel: Array, counts: Counter[str]) -> None:
+        g, a = np.asarray(gyro, float), np.asarray(accel, float)
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+            counts["imu_nan"] += 1
+            return
+        if self.samples and t_ns <= self.samples[-1][0]:
+            counts["imu_out_of_order"] += 1
+            return
+        self.samples.append((t_ns, g, a))
+
+    def intervals(self, t_from: int, t_to: int, consume: bool) -> tuple[list[ImuInterval], int]:
+        """The intervals from ``t_from`` to ``t_to`` [ns] and the time they reach (``t_to``, or the
+        newest sample's time when no sample precedes the remainder). ``consume``: drop the samples
+        up to ``t_to`` (the integrated time moves there); otherwise the buffer is unchanged."""
+        out: list[ImuInterval] = []
+        t, last, n = t_from, self.last, 0
+        for ts, g, a in self.samples:
+            if ts > t_to:
+                break
+            n += 1
+            if ts <= t:
+                last = (g, a)
+                continue
+            if last is not None:
+                out.append((0.5 * (g + last[0]), 0.5 * (a + last[1]), (ts - t) * 1e-9))
+            else:
+                out.append((g, a, (ts - t) * 1e-9))
+            t, last = ts, (g, a)
+        if t_to > t and last is not None:
+            out.append((last[0], last[1], (t_to - t) * 1e-9))
+            t = t_to
+        if consume:
+            for _ in range(n):
+                self.samples.popleft()
+            self.last = last
+        return out, t
+
+    def drop_through(self, t_ns: int) -> None:
+        """Discard the samples up to ``t_ns`` (before a state exists they are of no use)."""
+        while self.samples and self.samples[0][0] <= t_ns:
+            self.last = self.samples.popleft()[1:]
+
+
+@dataclass
+class PolicyState:
+    """What :class:`FusionPolicy` needs remembered, and its decisions, shared by both back ends."""
+
+    policy: FusionPolicy
+    last_rig_ns: int | None = None
+    last_precise_rig_ns: int | None = None
+    last_odom_ns: int | None = None
+    gated_streak: int = 0
+
+    def rig_cov(self, cov: Array) -> Array:
+        """The covariance a rig pose is fused with (the first one too: with its raw covariance the
+        first pose would outweigh ~100 later ones)."""
+        return inflate(cov, self.policy.rig_cov_inflation, self.policy.rig_cov_inflation_rot)
+
+    def started(self, t_ns: int) -> None:
+        """The state (re)started on a rig pose at ``t_ns``."""
+        self.last_rig_ns = self.last_precise_rig_ns = t_ns
+
+    def rig_outcome(self, t_ns: int, status: str, cov: Array) -> bool:
+        """Record a rig update's status ("ok" or "gated"; raw ``cov``). True: the rig has
+        disagreed, consistently and precisely, ``reanchor_after`` times: the back end must restart
+        its pose on this one (keeping velocity and biases)."""
+        precise = is_precise(cov, self.policy.precise_rig_sigma)
+        if status == "ok":
+            self.gated_streak = 0
+            self.last_rig_ns = t_ns
+            if precise:
+                self.last_precise_rig_ns = t_ns
+        elif status == "gated" and precise:
+            self.gated_streak += 1
+            if self.gated_streak >= self.policy.reanchor_after:
+                self.gated_streak = 0
+                return True
+        return False
+
+    def odometry_redundant(self, t1_ns: int) -> bool:
+        """A precise rig pose is recent: an odometry motion ending at ``t1_ns`` is not fused."""
+        return self.last_precise_rig_ns is not None and \
+            (t1_ns - self.last_precise_rig_ns) * 1e-9 < self.policy.odom_gap_s
+
+    def sources(self, t_ns: int) -> tuple[str, ...]:
+        """Which inputs corrected the state within the window before ``t_ns`` (the IMU always)."""
+        out = ["imu"]
+        for name, t in (("rig", self.last_rig_ns), ("odometry", self.last_odom_ns)):
+            if t is not None and (t_ns - t) * 1e-9 <= self.policy.sources_window_s:
+                out.append(name)
+        return tuple(out)

@@ -1,0 +1,222 @@
+"""Recordings: the writer the simulator uses and the readers the pipeline, tests and benchmarks use.
+
+A recording holds measurements (camera images, calibration, static transforms, IMU) and, apart,
+truth (``/truth/*`` and the body's ``/tf``) for evaluation; the rig file and the scenario are
+attached. Topic names and schemas: :mod:`uavtrack.logformat.topics`. Truth is kept apart from
+measurements: the pipeline stages take :class:`ImageMsg` and :class:`ImuSample` and never see
+:class:`Truth`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable, Iterator, Mapping
+
+import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from google.protobuf.message import DecodeError
+from numpy.typing import NDArray
+
+from uavtrack.adapters import foxglove as fg
+from uavtrack.adapters.mcaplog import LogMessage, McapLogWriter, ReadReport, read_attachments, read_messages
+from uavtrack.errors import LogError
+from uavtrack.logformat import topics as tp
+from uavtrack.rig import Rig, rig_from_text
+
+if TYPE_CHECKING:
+    from uavtrack.core.camera import CameraModel
+
+
+# -- writing -----------------------------------------------------------------------------------------
+class RecordingWriter:
+    """Writes the recording topics into an open :class:`McapLogWriter` (times in ns)."""
+
+    def __init__(self, writer: McapLogWriter):
+        self.w = writer
+
+    def header(self, rig: Rig, scenario_text: str, meta: Mapping[str, str]) -> None:
+        """The attached rig and scenario and the ``uavtrack`` metadata record."""
+        self.w.attach(tp.RIG_ATTACHMENT, rig.text.encode(), "application/toml")
+        self.w.attach(tp.SCENARIO_ATTACHMENT, scenario_text.encode(), "application/toml")
+        self.w.metadata(tp.META, dict(meta))
+
+    def static_tf(self, rig: Rig, t_ns: int) -> None:
+        """Static transforms (world -> each external camera, body -> onboard camera), repeated
+        every second so a viewer that seeks still has them."""
+        for cam in rig.cameras:
+            self.w.write_proto(tp.TF, fg.frame_transform(t_ns, "world", cam.name, cam.T_parent_cam), t_ns)
+        self.w.write_proto(tp.TF, fg.frame_transform(t_ns, "body", rig.onboard.name, rig.onboard.T_parent_cam), t_ns)
+
+    def body_tf(self, t_ns: int, T_world_body: NDArray) -> None:
+        """The body's true pose as a transform (truth, for viewers)."""
+        self.w.write_proto(tp.TF, fg.frame_transform(t_ns, "world", "body", T_world_body), t_ns)
+
+    def imu(self, t_ns: int, gyro: NDArray, accel: NDArray) -> None:
+        """One IMU sample, body FLU: gyro (3,) rad/s, specific force (3,) m/s^2."""
+        self.w.write_json(tp.IMU, {
+            "timestamp_ns": int(t_ns), "frame_id": "body",
+            "angular_velocity": dict(zip("xyz", map(float, gyro))),
+            "linear_acceleration": dict(zip("xyz", map(float, accel)))}, int(t_ns), tp.IMU_SCHEMA_NAME, tp.IMU_SCHEMA)
+
+    def truth_pose(self, t_ns: int, T_world_body: NDArray) -> None:
+        self.w.write_proto(tp.TRUTH_POSE, fg.pose_in_frame(int(t_ns), "world", T_world_body), int(t_ns))
+
+    def truth_state(self, t_ns: int, v_world: NDArray, a_world: NDArray, w_body: NDArray, phase: str) -> None:
+        self.w.write_json(tp.TRUTH_STATE, {
+            "timestamp_ns": int(t_ns), "velocity": np.asarray(v_world, float).tolist(),
+            "acceleration": np.asarray(a_world, float).tolist(),
+            "angular_velocity_body": np.asarray(w_body, float).tolist(), "phase": phase},
+            int(t_ns), tp.TRUTH_STATE_SCHEMA_NAME, tp.TRUTH_STATE_SCHEMA)
+
+    def image(self, camera: str, t_ns: int, jpeg: bytes) -> None:
+        self.w.write_proto(tp.cam_image(camera), fg.compressed_image(t_ns, camera, jpeg), t_ns)
+
+    def calibration(self, camera: str, t_ns: int, model: "CameraModel") -> None:
+        self.w.write_proto(tp.cam_calibration(camera), fg.camera_calibration(t_ns, camera, model), t_ns)
+
+    def marker_truth(self, camera: str, t_ns: int, markers: Iterable[tuple[str, float, bool]]) -> None:
+        """(name, visible fraction, fully in frame) per marker of one external image."""
+        self.w.write_json(tp.truth_markers(camera), {
+            "timestamp_ns": int(t_ns), "camera": camera,
+            "markers": [{"name": n, "visible_fraction": v, "in_frame": f} for n, v, f in markers]},
+            int(t_ns), tp.MARKERS_SCHEMA_NAME, tp.MARKERS_SCHEMA)
+
+
+# -- reading -----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ImageMsg:
+    camera: str
+    t_ns: int
+    jpeg: bytes
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One IMU sample: body FLU angular velocity (3,) [rad/s] and specific force (3,) [m/s^2]."""
+
+    t_ns: int
+    gyro: NDArray[np.float64]
+    accel: NDArray[np.float64]
+
+
+@dataclass
+class Truth:
+    """Truth track: t_ns (N,), T_world_body (N, 4, 4), velocity (N, 3), phase labels (N,)."""
+
+    t_ns: NDArray[np.int64]
+    T_world_body: NDArray[np.float64]
+    velocity: NDArray[np.float64]
+    phase: list[str] = field(default_factory=list)
+
+    def index_at(self, t_ns: int) -> int:
+        """Index of the truth sample nearest to t_ns."""
+        i = int(np.searchsorted(self.t_ns, t_ns))
+        if i >= len(self.t_ns):
+            return len(self.t_ns) - 1
+        if i > 0 and abs(self.t_ns[i - 1] - t_ns) <= abs(self.t_ns[i] - t_ns):
+            return i - 1
+        return i
+
+
+def rig_from_attachments(att: Mapping[str, bytes], source: str) -> Rig:
+    """The rig embedded in a log's attachments (raises LogError when there is none; RigError
+    when it is invalid)."""
+    if tp.RIG_ATTACHMENT not in att:
+        raise LogError(f"{source}: no embedded rig (attachment {tp.RIG_ATTACHMENT}): not a uavtrack recording")
+    return rig_from_text(att[tp.RIG_ATTACHMENT].decode(errors="replace"), f"{source}:{tp.RIG_ATTACHMENT}")
+
+
+def load_rig_from_log(path: str | Path) -> Rig:
+    return rig_from_attachments(read_attachments(path), str(path))
+
+
+def is_imu(m: LogMessage) -> bool:
+    return m.topic == tp.IMU
+
+
+def imu_from_message(m: LogMessage) -> ImuSample:
+    """The sample in an ``/imu`` message, at the message's log time. Raises ValueError, KeyError or
+    TypeError for a malformed one."""
+    j = json.loads(m.data)
+    w, a = j["angular_velocity"], j["linear_acceleration"]
+    return ImuSample(m.log_time_ns, np.array([w["x"], w["y"], w["z"]], float), np.array([a["x"], a["y"], a["z"]], float))
+
+
+def image_from_message(m: LogMessage) -> ImageMsg | None:
+    """The image in a ``/cam/<camera>/image`` message; an undecodable message gives an empty payload
+    (the decoder then reports a corrupt frame); other topics give None."""
+    camera = tp.camera_of_image_topic(m.topic)
+    if camera is None:
+        return None
+    ci = CompressedImage()
+    try:
+        ci.ParseFromString(m.data)
+    except DecodeError:
+        return ImageMsg(camera, m.log_time_ns, b"")
+    return ImageMsg(camera, m.log_time_ns, ci.data)
+
+
+def image_topics(rig: Rig) -> set[str]:
+    """The image topics of every camera of ``rig`` (external and onboard)."""
+    return {tp.cam_image(c.name) for c in (*rig.cameras, rig.onboard)}
+
+
+def iter_images(path: str | Path, cameras: set[str] | None = None,
+                report: ReadReport | None = None) -> Iterator[ImageMsg]:
+    """Camera images in file order (which is exposure-time order for our recordings)."""
+    want = None if cameras is None else {tp.cam_image(c) for c in cameras}
+    for m in read_messages(path, want, report):
+        msg = image_from_message(m)
+        if msg is not None:
+            yield msg
+
+
+def load_truth(path: str | Path, report: ReadReport | None = None) -> Truth:
+    """Truth pose and state of a recording (raises LogError when the log has none)."""
+    t, T, vel, ph = [], [], {}, {}
+    for m in read_messages(path, {tp.TRUTH_POSE, tp.TRUTH_STATE}, report):
+        if m.topic == tp.TRUTH_POSE:
+            p = PoseInFrame()
+            p.ParseFromString(m.data)
+            t.append(m.log_time_ns)
+            T.append(fg.T_from_pose_in_frame(p))
+        else:
+            j = json.loads(m.data)
+            vel[m.log_time_ns] = j["velocity"]
+            ph[m.log_time_ns] = j.get("phase", "")
+    if not t:
+        raise LogError(f"{path}: no {tp.TRUTH_POSE} messages")
+    order = np.argsort(np.asarray(t), kind="stable")
+    t_arr = np.asarray(t, dtype=np.int64)[order]
+    return Truth(
+        t_arr, np.asarray(T)[order],
+        np.array([vel.get(int(x), [np.nan] * 3) for x in t_arr], float),
+        [ph.get(int(x), "") for x in t_arr])
+
+
+def load_marker_truth(path: str | Path) -> dict[tuple[str, int], list[dict]]:
+    """{(camera, t_ns): [{name, visible_fraction, in_frame}, ...]} from /truth/markers/*."""
+    out = {}
+    for m in read_messages(path):
+        if m.topic.startswith(tp.TRUTH_MARKERS_PREFIX):
+            j = json.loads(m.data)
+            out[(j["camera"], int(j["timestamp_ns"]))] = j["markers"]
+    return out
+
+
+def is_truth_or_static(m: LogMessage) -> bool:
+    """Truth, transforms and calibration: what a replay copies into its output unchanged."""
+    return m.topic.startswith((tp.TRUTH_PREFIX, tp.TF)) or tp.is_calibration_topic(m.topic)
+
+
+def frame_sets_of(path: str | Path, rig: Rig, report: ReadReport | None = None
+                  ) -> Iterator[tuple[int, dict[str, bytes]]]:
+    """The external frame sets of a recording, (t_ns, {camera: jpeg}), cut by the pipeline's own
+    rule (:func:`uavtrack.framesets.group_frame_sets`, onboard images included in the cut)."""
+    from uavtrack.framesets import group_frame_sets
+
+    images = ((im.camera, im.t_ns, im.jpeg) for im in iter_images(path, None, report))
+    return group_frame_sets(images, [c.name for c in rig.cameras], rig.onboard.name)

@@ -1,0 +1,179 @@
+"""Every topic name, schema name and JSON schema of uavtrack logs, defined once (docs/log-format.md).
+
+Recordings (``uavtrack sim record``, and the recording part of ``uavtrack fly``) and run logs
+(``uavtrack replay`` / ``uavtrack fly`` outputs) are written and read through
+:mod:`uavtrack.logformat.recording` and :mod:`uavtrack.logformat.runlog`; no other file spells a
+topic. A topic with a name in it (a camera, an estimate source, a MAVLink message type) is a
+function here, and its parser is beside it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# -- recordings -----------------------------------------------------------------------------------
+IMU = "/imu"
+TF = "/tf"
+TRUTH_POSE = "/truth/pose"
+TRUTH_STATE = "/truth/state"
+TRUTH_PREFIX = "/truth/"
+TRUTH_MARKERS_PREFIX = "/truth/markers/"
+CAM_PREFIX = "/cam/"
+
+
+def cam_image(camera: str) -> str:
+    """``/cam/<camera>/image``: foxglove.CompressedImage (JPEG), stamped at the exposure time."""
+    return f"{CAM_PREFIX}{camera}/image"
+
+
+def cam_calibration(camera: str) -> str:
+    """``/cam/<camera>/calibration``: foxglove.CameraCalibration, once a second."""
+    return f"{CAM_PREFIX}{camera}/calibration"
+
+
+def truth_markers(camera: str) -> str:
+    """``/truth/markers/<camera>``: per external image, each marker's visible fraction (evaluation only)."""
+    return f"{TRUTH_MARKERS_PREFIX}{camera}"
+
+
+def camera_of_image_topic(topic: str) -> str | None:
+    """The camera name of a ``/cam/<camera>/image`` topic, else None."""
+    if topic.startswith(CAM_PREFIX) and topic.endswith("/image"):
+        name = topic[len(CAM_PREFIX):-len("/image")]
+        return name if name and "/" not in name else None
+    return None
+
+
+def is_calibration_topic(topic: str) -> bool:
+    return topic.startswith(CAM_PREFIX) and topic.endswith("/calibration")
+
+
+# -- run topics ------------------------------------------------------------------------------------
+ESTIMATE_SOURCES = ("rig", "odometry", "fused")
+CONTROL_COMMAND = "/control/command"
+TIMING = "/timing"
+EVENTS = "/events"
+MAVLINK_PREFIX = "/mavlink/"
+
+
+def estimate_pose(source: str) -> str:
+    """``/estimate/<source>/pose``: foxglove.PoseInFrame in ``world`` (valid estimates only)."""
+    return f"/estimate/{source}/pose"
+
+
+def estimate_state(source: str) -> str:
+    """``/estimate/<source>/state``: JSON uavtrack.EstimateState (every estimate, valid or not)."""
+    return f"/estimate/{source}/state"
+
+
+def estimate_topic_parts(topic: str) -> tuple[str, str] | None:
+    """(source, "pose" | "state") of an estimate topic of a known source, else None."""
+    parts = topic.split("/")
+    if len(parts) == 4 and parts[0] == "" and parts[1] == "estimate" and parts[2] in ESTIMATE_SOURCES \
+            and parts[3] in ("pose", "state"):
+        return parts[2], parts[3]
+    return None
+
+
+def mavlink_raw(direction: str) -> str:
+    """``/mavlink/in`` or ``/mavlink/out``: raw MAVLink 2 packets."""
+    return f"{MAVLINK_PREFIX}{direction}"
+
+
+def mavlink_decoded(msg_type: str) -> str:
+    """``/mavlink/<TYPE>``: JSON of every decoded message of that type, with its direction."""
+    return f"{MAVLINK_PREFIX}{msg_type}"
+
+
+def is_run_topic(topic: str) -> bool:
+    """A topic the run adds (estimates, control, timing, events, MAVLink)."""
+    return topic.startswith(("/estimate/", MAVLINK_PREFIX)) or topic in (CONTROL_COMMAND, TIMING, EVENTS)
+
+
+# -- schemas ---------------------------------------------------------------------------------------
+IMU_SCHEMA_NAME = "uavtrack.Imu"
+IMU_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": IMU_SCHEMA_NAME,
+    "description": "IMU sample in the body frame (FLU). Specific force: +9.81 on z at rest.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"},
+        "frame_id": {"type": "string"},
+        "angular_velocity": {"type": "object", "description": "rad/s",
+                             "properties": {k: {"type": "number"} for k in "xyz"}},
+        "linear_acceleration": {"type": "object", "description": "m/s^2",
+                                "properties": {k: {"type": "number"} for k in "xyz"}},
+    },
+}
+TRUTH_STATE_SCHEMA_NAME = "uavtrack.TruthState"
+TRUTH_STATE_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": TRUTH_STATE_SCHEMA_NAME,
+    "description": "Simulator truth: world-frame velocity and acceleration, body angular velocity, phase label.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"},
+        "velocity": {"type": "array", "items": {"type": "number"}},
+        "acceleration": {"type": "array", "items": {"type": "number"}},
+        "angular_velocity_body": {"type": "array", "items": {"type": "number"}},
+        "phase": {"type": "string"},
+    },
+}
+MARKERS_SCHEMA_NAME = "uavtrack.MarkerTruth"
+MARKERS_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": MARKERS_SCHEMA_NAME,
+    "description": "Per external image: each marker's unhidden silhouette fraction and whether it is fully in frame.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"},
+        "camera": {"type": "string"},
+        "markers": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string"}, "visible_fraction": {"type": "number"}, "in_frame": {"type": "boolean"}}}},
+    },
+}
+ESTIMATE_SCHEMA_NAME = "uavtrack.EstimateState"
+ESTIMATE_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": ESTIMATE_SCHEMA_NAME,
+    "description": "A pose estimate's validity, covariance (6x6 row-major over [dtheta, dp], world axes, rad and m) "
+                   "and diagnostics.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"}, "source": {"type": "string"}, "valid": {"type": "boolean"},
+        "mode": {"type": "string"}, "covariance": {"type": "array", "items": {"type": "number"}},
+        "velocity": {"type": ["array", "null"], "items": {"type": "number"}},
+        "sources": {"type": "array", "items": {"type": "string"}}, "diag": {"type": "object"},
+    },
+}
+COMMAND_SCHEMA_NAME = "uavtrack.ControlCommand"
+COMMAND_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": COMMAND_SCHEMA_NAME,
+    "description": "PBVS controller output: state, world-frame velocity setpoint [m/s], yaw rate about world z [rad/s], "
+                   "task error (x, y, z [m], yaw [rad]).",
+    "properties": {
+        "timestamp_ns": {"type": "integer"}, "state": {"type": "string"},
+        "velocity": {"type": "array", "items": {"type": "number"}}, "yaw_rate": {"type": "number"},
+        "error": {"type": "array", "items": {"type": ["number", "null"]}}, "request": {"type": ["string", "null"]},
+    },
+}
+TIMING_SCHEMA_NAME = "uavtrack.StageTiming"
+TIMING_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": TIMING_SCHEMA_NAME,
+    "description": "Milliseconds per pipeline stage for one frame set; latency_ms from image stamp to setpoint.",
+    "additionalProperties": {"type": ["number", "integer", "null"]}}
+EVENT_SCHEMA_NAME = "uavtrack.Event"
+EVENT_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": EVENT_SCHEMA_NAME,
+    "properties": {"timestamp_ns": {"type": "integer"}, "kind": {"type": "string"}, "text": {"type": "string"}}}
+MAVLINK_SCHEMA_NAME = "uavtrack.MavlinkMessage"
+MAVLINK_JSON_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": MAVLINK_SCHEMA_NAME,
+    "description": "A decoded MAVLink message (pymavlink to_dict) with its direction (in/out)."}
+MAVLINK_ENCODING = "mavlink2"
+
+# -- metadata and attachments ----------------------------------------------------------------------
+RIG_ATTACHMENT = "rig.toml"
+SCENARIO_ATTACHMENT = "scenario.toml"
+META = "uavtrack"  # kind (recording | replay | flight), version, rig, scenario, ...
+META_INPUT = "uavtrack.input"  # a replay output: the input recording's "uavtrack" metadata
+META_REPLAY = "uavtrack.replay"  # a replay output: frame sets, log / wall seconds, interrupted, read problems
+META_FLIGHT = "uavtrack.flight"  # a flight output: touchdown, final state
+# 3: JPEGs with restart intervals tiling the MCU rows (regions decodable on their own)
+RECORDING_FORMAT = "3"
