@@ -14,6 +14,7 @@ from uavtrack.adapters import foxglove as fg
 from uavtrack.adapters.mcaplog import read_messages, summary_topics
 from uavtrack.logformat import load_truth
 from uavtrack.rig import DEFAULT_RIG, load_rig
+from uavtrack.logformat import topics as tp
 
 
 def test_closed_loop_landing_with_an_outage(tmp_path: Path) -> None:
@@ -31,14 +32,15 @@ def test_closed_loop_landing_with_an_outage(tmp_path: Path) -> None:
     gaps = np.array(r.setpoint_gaps_s)
     assert gaps.max() < 0.05  # simulated clock: >= 20 Hz always
     topics = summary_topics(out)
-    for t in ("/estimate/fused/pose", "/estimate/rig/pose", "/control/command", "/mavlink/out", "/mavlink/in",
-              "/mavlink/HEARTBEAT", "/truth/pose", "/cam/ext1/image", "/imu", "/events"):
+    for t in (tp.estimate_pose("fused"), tp.estimate_pose("rig"), tp.CONTROL_COMMAND, tp.mavlink_raw("out"),
+              tp.mavlink_raw("in"), tp.mavlink_decoded("HEARTBEAT"), tp.TRUTH_POSE, tp.cam_image("ext1"), tp.IMU,
+              tp.EVENTS):
         assert t in topics, t
     assert out.with_suffix(".tlog").stat().st_size > 1000
     # the fused estimate stayed close to the truth during the outage (odometry + IMU)
     truth = load_truth(out)
     errs = []
-    for m in read_messages(out, {"/estimate/fused/pose"}):
+    for m in read_messages(out, {tp.estimate_pose("fused")}):
         if 4.0e9 <= m.log_time_ns <= 5.5e9:
             T = fg.T_from_pose_in_frame(PoseInFrame.FromString(m.data))
             errs.append(np.linalg.norm(T[:3, 3] - truth.T_world_body[truth.index_at(m.log_time_ns)][:3, 3]))

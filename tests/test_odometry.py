@@ -6,6 +6,7 @@ from uavtrack.logformat import load_rig_from_log, load_truth
 from uavtrack.core.metrics import mape, pose_errors
 from uavtrack.odometry import HomographyOdometry
 from uavtrack.pipeline import run_log
+from uavtrack.logformat import topics as tp
 
 
 def odometry_errors(log, keyframes=True):
@@ -114,7 +115,7 @@ def test_levelled_keyframes_take_tilt_from_the_prior_and_keep_heading(record_log
     rig = load_rig_from_log(log)
     od = HomographyOdometry(rig, normal_prior="level")
     checked, errs = 0, []
-    for m in read_messages(log, {"/cam/down/image"}):
+    for m in read_messages(log, {tp.cam_image("down")}):
         im = image_from_message(m)
         T_ref = truth.T_world_body[truth.index_at(im.t_ns)]
         if not od.initialised:

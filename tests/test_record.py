@@ -18,17 +18,18 @@ from uavtrack.logformat import iter_images, load_marker_truth, load_rig_from_log
 from uavtrack.core.detect import ColourSpec, detect_blobs
 from uavtrack.frames import transform_points
 from uavtrack.rig import load_rig
+from uavtrack.logformat import topics as tp
 
 
 def test_log_contract(cruise_log):
     topics = summary_topics(cruise_log)
     for cam in ("ext1", "ext2", "ext3", "down"):
-        assert topics[f"/cam/{cam}/image"][0] == "foxglove.CompressedImage"
-        assert topics[f"/cam/{cam}/calibration"][0] == "foxglove.CameraCalibration"
-        assert topics[f"/cam/{cam}/image"][1] >= 4 * 30
-    assert topics["/tf"][0] == "foxglove.FrameTransform"
-    assert topics["/truth/pose"][0] == "foxglove.PoseInFrame"
-    assert topics["/imu"][1] >= 4 * 200
+        assert topics[tp.cam_image(cam)][0] == "foxglove.CompressedImage"
+        assert topics[tp.cam_calibration(cam)][0] == "foxglove.CameraCalibration"
+        assert topics[tp.cam_image(cam)][1] >= 4 * 30
+    assert topics[tp.TF][0] == "foxglove.FrameTransform"
+    assert topics[tp.TRUTH_POSE][0] == "foxglove.PoseInFrame"
+    assert topics[tp.IMU][1] >= 4 * 200
     with open(cruise_log, "rb") as f:
         r = make_reader(f)
         s = r.get_summary()
@@ -147,4 +148,4 @@ def test_record_cli_writes_a_log(tmp_path):
     assert r.returncode == 0, r.stderr
     assert out.exists() and not (tmp_path / "h.mcap.part").exists()
     counts = Counter(m.topic for m in read_messages(out))
-    assert counts["/cam/ext1/image"] == 16
+    assert counts[tp.cam_image("ext1")] == 16

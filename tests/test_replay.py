@@ -13,6 +13,7 @@ from sim.autopilot import MockAutopilot
 from uavtrack.adapters.mavlink import UdpTransport
 from uavtrack.adapters.mcaplog import is_complete, read_messages, read_metadata, summary_topics
 from uavtrack.replay import ReplayOptions, finished, replay, watch
+from uavtrack.logformat import topics as tp
 
 
 def test_truncated_log_recovers_complete_messages(cruise_log: Path, tmp_path: Path) -> None:
@@ -24,7 +25,7 @@ def test_truncated_log_recovers_complete_messages(cruise_log: Path, tmp_path: Pa
     r = replay(cut, out, ReplayOptions(progress=False))
     assert not r.read.complete and any("end of file" in m for m in r.missing)
     assert r.frame_sets > 20
-    assert is_complete(out) and "/estimate/fused/pose" in summary_topics(out)
+    assert is_complete(out) and tp.estimate_pose("fused") in summary_topics(out)
 
 
 def test_bit_flips_in_images_do_not_stop_it(cruise_log: Path, tmp_path: Path) -> None:
@@ -102,7 +103,7 @@ def test_replay_sends_mavlink_to_the_mock_autopilot(cruise_log: Path, tmp_path: 
     assert ap.counts["rx_VISION_POSITION_ESTIMATE"] > 30 and ap.counts["rx_SET_POSITION_TARGET_LOCAL_NED"] > 30
     assert ap.vision_count > 30
     topics = summary_topics(out)
-    assert "/mavlink/HEARTBEAT" in topics  # the autopilot's heartbeats came back and were logged
+    assert tp.mavlink_decoded("HEARTBEAT") in topics  # the autopilot's heartbeats came back and were logged
     tlog = out.with_suffix(".tlog").read_bytes()
     assert len(tlog) > 1000
     from pymavlink import mavutil
@@ -131,7 +132,7 @@ def test_watch_redoes_an_interrupted_output(cruise_log: Path, tmp_path: Path) ->
 def test_fast_reader_returns_what_the_stream_reader_does(cruise_log: Path) -> None:
     from uavtrack.adapters.mcaplog import read_messages_fast
 
-    topics = {"/truth/pose", "/imu", "/cam/ext2/image"}
+    topics = {tp.TRUTH_POSE, tp.IMU, tp.cam_image("ext2")}
     slow = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages(cruise_log, topics)]
     fast = [(m.topic, m.log_time_ns, m.data, m.schema_name) for m in read_messages_fast(cruise_log, topics)]
     assert len(slow) > 1000 and fast == slow
@@ -150,7 +151,7 @@ def test_output_keeps_every_image_in_chunks_of_their_own(cruise_log: Path, tmp_p
     with open(out, "rb") as f:
         s = make_reader(f).get_summary()
     image_ids = {cid for cid, ch in s.channels.items() if ch.topic.endswith("/image")}
-    truth_ids = {cid for cid, ch in s.channels.items() if ch.topic == "/truth/pose"}
+    truth_ids = {cid for cid, ch in s.channels.items() if ch.topic == tp.TRUTH_POSE}
     mixed = [ci for ci in s.chunk_indexes if ci.message_index_offsets.keys() & image_ids
              and ci.message_index_offsets.keys() & truth_ids]
     assert not mixed  # the report can skip every image chunk
@@ -178,7 +179,7 @@ def test_worker_processes_give_the_sequential_run(cruise_log: Path, tmp_path: Pa
         out = tmp_path / f"w{int(w)}.mcap"
         r = replay(cruise_log, out, ReplayOptions(progress=False, workers=w))
         outs[w] = [(m.topic, m.log_time_ns, _untimed(m.data) if m.encoding == "json" else m.data)
-                   for m in read_messages(out) if m.topic.startswith(("/estimate/", "/control/", "/events"))]
+                   for m in read_messages(out) if tp.estimate_topic_parts(m.topic) or m.topic in (tp.CONTROL_COMMAND, tp.EVENTS)]
         assert r.frame_sets > 100
     assert len(outs[True]) == len(outs[False]) > 300
     assert outs[True] == outs[False]
@@ -195,7 +196,7 @@ def test_workers_give_the_sequential_run_while_the_rig_is_lost(cruise_log: Path,
     for name, d in read_attachments(cruise_log).items():
         w.attach(name, d, "application/toml")
     for m in read_messages(cruise_log):
-        if m.topic.startswith("/cam/ext") and m.topic.endswith("/image") and 1.8e9 <= m.log_time_ns <= 3.0e9:
+        if (tp.camera_of_image_topic(m.topic) or "").startswith("ext") and 1.8e9 <= m.log_time_ns <= 3.0e9:
             m = type(m)(m.topic, m.schema_name, m.encoding, m.log_time_ns, b"\xff\xd8 not a frame",
                         m.schema_encoding, m.schema_data)
         w.write_copy(m)
@@ -205,7 +206,7 @@ def test_workers_give_the_sequential_run_while_the_rig_is_lost(cruise_log: Path,
         out = tmp_path / f"b{int(workers)}.mcap"
         replay(blind, out, ReplayOptions(progress=False, workers=workers))
         outs[workers] = [(m.topic, m.log_time_ns, _untimed(m.data) if m.encoding == "json" else m.data)
-                         for m in read_messages(out) if m.topic.startswith(("/estimate/", "/control/", "/events"))]
+                         for m in read_messages(out) if tp.estimate_topic_parts(m.topic) or m.topic in (tp.CONTROL_COMMAND, tp.EVENTS)]
     assert outs[True] == outs[False]
-    sources = [d["diag"].get("height_source") for topic, _, d in outs[True] if topic == "/estimate/odometry/state"]
+    sources = [d["diag"].get("height_source") for topic, _, d in outs[True] if topic == tp.estimate_state("odometry")]
     assert sources.count("fused") > 10

@@ -95,7 +95,7 @@ class HomographyOdometry:
         # the flat-terrain prior's vertical: from the pipeline's attitude estimate ("reference", as the
         # height is) or from the odometry's own integrated attitude ("self"). With "self", an attitude
         # error tilts the assumed plane, and translation along the normal turns that tilt into more
-        # rotation error (positive feedback, measured: roll grows to ~2 deg over a 0.2 -> 0.9 m climb).
+        # rotation error (positive feedback: the roll error grows with the height climbed).
         # "level" (default) also takes each keyframe's roll and pitch from that vertical, as inertial
         # VO takes them from gravity: heading and position stay the homographies' own, but a tilt error
         # no longer persists and turns every later translation.

@@ -429,8 +429,9 @@ class RigTracker:
         if mode in ("6dof", "yaw") and len(idx) < 3 and len(cams_used) == 1:
             mode = "pnp"
         if mode == "pnp":
-            # single-view depth is dominated by centroid bias that the white-noise model misses:
-            # measured errors are ~2x the predicted sigma at 6 m (occlusion scenario), so variance x4
+            # single-view depth is dominated by centroid bias that the white-noise model misses: the
+            # variance is scaled so that one-camera poses' errors fall inside their sigma (the PnP-only
+            # frames of benchmarks/rig_tracking.py's occlusion run)
             cov = cov * PNP_COV_INFLATION
         diag = {"markers": len(used), "triangulated": len(idx), "cameras_used": cams_used,
                 "observations": n_obs, "reproj_rms_px": rms_px, "chi2": chi2}

@@ -6,7 +6,7 @@ per type, JSON channels with a JSON schema, raw channels (e.g. MAVLink bytes). I
 
 Reader: :func:`read_messages` validates CRCs and, when the file has no usable summary (a
 recorder that crashed), falls back to a forward scan that recovers every complete message
-(the default indexed reader yields none of them; see shared/FIELD-NOTES.md).
+(the default indexed reader yields none of them; docs/field-notes.md).
 """
 
 from __future__ import annotations
@@ -205,7 +205,7 @@ class ReadReport:
 
 
 # A damaged file has been seen to raise mcap's own errors, struct.error, CRC ValueErrors, zstd/lz4
-# errors, OverflowError, protobuf DecodeError (FIELD-NOTES): they share no base class but Exception.
+# errors, OverflowError, protobuf DecodeError: they share no base class but Exception.
 _READ_ERRORS = (McapError, struct.error, ValueError, EOFError, OverflowError, DecodeError, MemoryError,
                 Exception)
 
@@ -263,7 +263,7 @@ def read_messages_fast(path: str | Path, topics: set[str] | None,
                        report: ReadReport | None = None) -> Iterator[LogMessage]:
     """The messages on ``topics`` (None: all) of a *complete* file, in file order, fast: only the chunks that
     hold those channels (from the summary's chunk index) are read, CRC-checked and decompressed, and
-    their records are walked with ``struct`` instead of mcap's per-record objects (~10x faster for a
+    their records are walked with ``struct`` instead of mcap's per-record objects (much faster for a
     reader that wants a few topics of a big log). Falls back to :func:`read_messages` for a file
     without a usable summary."""
     import zlib

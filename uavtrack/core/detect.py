@@ -246,8 +246,8 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
 
 _K3 = np.ones((3, 3), np.uint8)
 # Error the alpha-noise model does not see (JPEG, background structure under the fringe, lens):
-# the measured centroid error on the default rig is 0.06-0.07 px per axis RMS for whole markers
-# (benchmarks/rig_tracking.py, centroid_noise_px_per_axis); the floor is set a little above it.
+# the floor is set a little above the measured centroid error of whole markers on the default rig
+# (benchmarks/rig_tracking.py, centroid_noise_px_per_axis; figures in benchmarks/README.md).
 CENTROID_FLOOR_PX = 0.09
 FLOOR2 = CENTROID_FLOOR_PX**2
 
