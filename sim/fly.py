@@ -148,8 +148,6 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 clock_ns[0] = t_ns
                 if k > 0:
                     ap.step(TICK_NS * 1e-9)
-                else:
-                    ap.history.append(ap.snapshot)
                 st = ap.state
             if t_ns > n_ticks * TICK_NS:
                 break
@@ -161,8 +159,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 bar.update(1)
                 rec.static_tf(rig, t_ns)
             # IMU and truth at 200 Hz from every dynamics step (the autopilot may run in its own process)
-            while ap.history:
-                t_h, st_h = ap.history.popleft()
+            for t_h, st_h in ap.drain_history():
                 th_ns = int(round((t_h - ap.t0) * 1e9))
                 if th_ns < next_imu:
                     continue

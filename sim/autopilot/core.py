@@ -1,0 +1,421 @@
+"""A SITL-style mock autopilot: real MAVLink 2 over UDP, PX4 or ArduPilot conventions, simulated dynamics.
+
+Ports follow PX4 SITL: it listens on 127.0.0.1:14580 and sends to 127.0.0.1:14540 (offboard APIs
+such as MAVSDK) and 127.0.0.1:14550 (ground stations), and answers any peer that writes to it.
+
+Modes (``HEARTBEAT.custom_mode``, always the current one):
+
+| mode      | PX4 (main<<16 | sub<<24)      | ArduCopter |
+|-----------|-------------------------------|------------|
+| manual    | MANUAL 65536                  | STABILIZE 0 |
+| hold      | AUTO_LOITER 50593792          | LOITER 5   |
+| takeoff   | AUTO_TAKEOFF 33816576         | GUIDED 4 (takeoff) |
+| land      | AUTO_LAND 100925440           | LAND 9     |
+| offboard  | OFFBOARD 393216               | GUIDED 4   |
+
+Behaviour (documented in docs/autopilot.md): arming checks with a STATUSTEXT reason; offboard /
+guided entry only while setpoints stream (one within ``0.5 s``); offboard-loss failsafe (no setpoint
+for ``COM_OF_LOSS_T`` s: hold, then land after ``UT_FS_LAND_T`` s); geofence (``GF_MAX_HOR_DIST``,
+``GF_MAX_VER_DIST`` from home: hold); auto-disarm ``COM_DISARM_LAND`` s after landing. External
+vision (VISION_POSITION_ESTIMATE, ODOMETRY) is blended into the autopilot's own position
+estimate, which otherwise drifts as a random walk; SYS_STATUS reports the vision sensor bit and
+a STATUSTEXT says when fusion starts and stops.
+
+The pieces: ``modes`` (mode encodings), ``params`` (parameters and their protocol),
+``estimator`` (the position estimate and its vision fusion), ``telemetry`` (the streams), and
+``core`` (commands, setpoints, failsafes, control, dynamics); ``process`` runs it in a process of
+its own, ``cli`` is ``uavtrack sim autopilot``.
+
+Time is a parameter: :meth:`MockAutopilot.step` advances a simulated clock (lockstep, used by
+``uavtrack fly`` and the tests); :meth:`MockAutopilot.serve` runs it against wall time.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.autopilot.estimator import PositionEstimator
+from sim.autopilot.modes import ModeCodec
+from sim.autopilot.params import Parameters
+from sim.autopilot.telemetry import HOME_ALT, Telemetry
+from sim.vehicle import DynamicsLimits, VehicleState, step as vehicle_step
+from uavtrack.adapters import mavlink as ml
+from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
+
+SETPOINT_FRESH_S = 0.5
+HISTORY_MAX = 5000  # dynamics steps kept for a reader that samples an IMU from them
+
+
+@dataclass
+class Setpoint:
+    t: float
+    p: np.ndarray | None = None  # world
+    v: np.ndarray | None = None
+    a: np.ndarray | None = None
+    yaw: float | None = None  # world yaw
+    yaw_rate: float | None = None  # world yaw rate (z up)
+
+
+@dataclass
+class Event:
+    t: float
+    kind: str
+    text: str
+
+
+class MockAutopilot:
+    """The mock autopilot over any :class:`Transport`. ``rng`` drives the estimator drift."""
+
+    def __init__(self, transport: Transport, *, flavour: str = "px4", sysid: int = 1, compid: int = 1,
+                 signing: SigningConfig | None = None, home_world: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 rest_height: float = 0.1, start_world: tuple[float, float, float] | None = None,
+                 start_yaw: float = 0.0, rng: np.random.Generator | None = None, tlog: str | Path | None = None,
+                 limits: DynamicsLimits = DynamicsLimits(), params: dict[str, float] | None = None,
+                 estimator_drift: float = 0.02, now: float = 0.0):
+        self.modes = ModeCodec(flavour)
+        self.flavour = flavour
+        self.now = now
+        self.t0 = now
+        self.ep = MavEndpoint(transport, sysid, compid, signing, tlog, clock=lambda: self.now)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.home = np.asarray(home_world, float)
+        self.rest_height = rest_height
+        st = np.array(start_world if start_world is not None else (home_world[0], home_world[1], rest_height), float)
+        st[2] = max(st[2], rest_height)
+        self.state = VehicleState(p_world=st, yaw=start_yaw, on_ground=st[2] <= rest_height + 1e-9)
+        self.limits = limits
+        self.counts: Counter[str] = Counter()
+        self.params = Parameters(params, sysid, self.counts)
+        self.mode = self.modes.initial
+        self.armed = False
+        self.setpoint: Setpoint | None = None
+        self.hold_p: np.ndarray | None = None
+        self.takeoff_z: float | None = None
+        self.failsafe_t: float | None = None
+        self.landed_since: float | None = now
+        self.est = PositionEstimator(self.state.p_world, estimator_drift, self.rng)
+        if not self.state.on_ground:  # started in the air (a scenario's start): armed, holding there
+            self.armed, self.mode, self.hold_p, self.landed_since = True, "hold", self.est.p_est.copy(), None
+        self.telemetry = Telemetry(self)
+        self.events: list[Event] = []
+        self.snapshot: tuple[float, VehicleState] = (self.now, self.state)
+        self._history: deque[tuple[float, VehicleState]] = deque([self.snapshot], maxlen=HISTORY_MAX)
+        self.on_step: Any = None  # called after every step (the process runner publishes the state)
+
+    # -- what the estimator knows -------------------------------------------------------------------
+    @property
+    def p_est(self) -> np.ndarray:
+        """The autopilot's own position estimate (world)."""
+        return self.est.p_est
+
+    @property
+    def vision_count(self) -> int:
+        return self.est.vision_count
+
+    @property
+    def vision_used(self) -> bool:
+        return self.est.vision_used
+
+    def drain_history(self) -> list[tuple[float, VehicleState]]:
+        """Every dynamics step's (time, state) since the last call (the first includes the start)."""
+        out = list(self._history)
+        self._history.clear()
+        return out
+
+    # -- modes and arming ------------------------------------------------------------------------
+    def _event(self, kind: str, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
+        self.events.append(Event(self.now, kind, text))
+        self.ep.send(self.ep.mav.statustext_encode(severity, text.encode()[:50]))
+
+    def _setpoint_fresh(self) -> bool:
+        return self.setpoint is not None and self.now - self.setpoint.t <= SETPOINT_FRESH_S
+
+    def set_mode(self, mode: str) -> tuple[int, str]:
+        """Switch mode; returns (MAV_RESULT, reason)."""
+        if mode == self.mode:
+            return mav.MAV_RESULT_ACCEPTED, ""
+        if mode == "offboard" and not self._setpoint_fresh():
+            return mav.MAV_RESULT_TEMPORARILY_REJECTED, "offboard rejected: no setpoint stream"
+        if mode == "land" and not self.armed:
+            return mav.MAV_RESULT_DENIED, "land rejected: disarmed"
+        if mode == "takeoff":
+            if not self.armed:
+                return mav.MAV_RESULT_DENIED, "takeoff rejected: disarmed"
+            self.takeoff_z = self.est.p_est[2] + self.params["MIS_TAKEOFF_ALT"]
+        if mode == "hold":
+            self.hold_p = self.est.p_est.copy()
+        self.mode = mode
+        self.failsafe_t = None
+        self._event("mode", f"mode {mode}")
+        return mav.MAV_RESULT_ACCEPTED, ""
+
+    def arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
+        if arm == self.armed:
+            return mav.MAV_RESULT_ACCEPTED, ""
+        if not arm:
+            if not self.state.on_ground and not force:
+                return mav.MAV_RESULT_DENIED, "disarm rejected: in air"
+            self.armed = False
+            self._event("disarm", "disarmed")
+            return mav.MAV_RESULT_ACCEPTED, ""
+        if not force:
+            if self.now - self.t0 < 1.0:
+                return mav.MAV_RESULT_TEMPORARILY_REJECTED, "arming denied: estimator not ready"
+            if not self.state.on_ground:
+                return mav.MAV_RESULT_DENIED, "arming denied: not landed"
+            if self.outside_fence(self.est.p_est):
+                return mav.MAV_RESULT_DENIED, "arming denied: outside geofence"
+            if self.mode == "land":
+                return mav.MAV_RESULT_DENIED, "arming denied: land mode"
+        self.armed = True
+        self.landed_since = self.now
+        self._event("arm", "armed")
+        return mav.MAV_RESULT_ACCEPTED, ""
+
+    def outside_fence(self, p: np.ndarray) -> bool:
+        d = p - self.home
+        return bool(np.hypot(d[0], d[1]) > self.params["GF_MAX_HOR_DIST"] or d[2] > self.params["GF_MAX_VER_DIST"])
+
+    # -- message handling -------------------------------------------------------------------------
+    def handle(self, m: Any) -> None:
+        t = m.get_type()
+        self.counts[f"rx_{t}"] += 1
+        if t == "COMMAND_LONG":
+            if m.target_system not in (0, self.ep.mav.srcSystem) or m.target_component not in (0, self.ep.mav.srcComponent):
+                self.counts["not_for_us"] += 1
+                return
+            result, reason = self._command(m)
+            if reason:
+                self._event("reject" if result != mav.MAV_RESULT_ACCEPTED else "info", reason, mav.MAV_SEVERITY_WARNING)
+            self.ep.send(self.ep.mav.command_ack_encode(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+        elif t == "COMMAND_INT":
+            self.ep.send(self.ep.mav.command_ack_encode(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, 0,
+                                                        m.get_srcSystem(), m.get_srcComponent()))
+        elif t == "SET_MODE":
+            mode = self.modes.from_set_mode(m.base_mode, m.custom_mode)
+            if mode is not None:
+                self.set_mode(mode)
+        elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint(m)
+        elif t == "VISION_POSITION_ESTIMATE":
+            self._vision(np.array([m.x, m.y, m.z]))
+        elif t == "ODOMETRY":
+            if m.frame_id in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
+                self._vision(np.array([m.x, m.y, m.z]))
+        elif t == "PARAM_REQUEST_LIST":
+            self.params.request_list(self.ep.mav, self.ep.send)
+        elif t == "PARAM_REQUEST_READ":
+            self.params.request_read(m, self.ep.mav, self.ep.send)
+        elif t == "PARAM_SET":
+            self.params.set(m, self.ep.mav, self.ep.send)
+        elif t in ("HEARTBEAT", "SYSTEM_TIME", "TIMESYNC", "PING"):
+            if t == "TIMESYNC" and m.tc1 == 0:
+                self.ep.send(self.ep.mav.timesync_encode(int(self.now * 1e9), m.ts1))
+        else:
+            self.counts["ignored"] += 1
+
+    def _command(self, m: Any) -> tuple[int, str]:
+        c = m.command
+        p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+        if c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p[0]):
+                return mav.MAV_RESULT_DENIED, "arm: param1 missing"
+            return self.arm(p[0] > 0.5, force=math.isfinite(p[1]) and int(p[1]) == 21196)
+        if c == mav.MAV_CMD_NAV_TAKEOFF:
+            if not self.armed:
+                return mav.MAV_RESULT_DENIED, "takeoff rejected: disarmed"
+            alt = p[6]
+            rel = self.params["MIS_TAKEOFF_ALT"] if not math.isfinite(alt) else (alt - HOME_ALT if alt > 100 else alt)
+            r = self.set_mode("takeoff")
+            self.takeoff_z = self.home[2] + self.rest_height + max(rel, 0.3)
+            return r
+        if c == mav.MAV_CMD_NAV_LAND:
+            return self.set_mode("land")
+        if c == mav.MAV_CMD_DO_SET_MODE:
+            mode = self.modes.from_command(p[0], p[1], p[2])
+            if mode is None:
+                return mav.MAV_RESULT_DENIED, "set mode: unknown mode"
+            return self.set_mode(mode)
+        if c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if not math.isfinite(p[0]) or not math.isfinite(p[1]):
+                return mav.MAV_RESULT_DENIED, ""
+            self.telemetry.set_interval(int(p[0]), p[1])
+            return mav.MAV_RESULT_ACCEPTED, ""
+        if c in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mav.MAV_CMD_GET_HOME_POSITION):
+            mid = (int(p[0]) if math.isfinite(p[0]) else -1) if c == mav.MAV_CMD_REQUEST_MESSAGE else \
+                (mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION if c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+                 else mav.MAVLINK_MSG_ID_HOME_POSITION)
+            if not self.telemetry.send(mid):
+                return mav.MAV_RESULT_UNSUPPORTED, ""
+            return mav.MAV_RESULT_ACCEPTED, ""
+        if c == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.set_mode("land")
+        return mav.MAV_RESULT_UNSUPPORTED, ""
+
+    def _setpoint(self, m: Any) -> None:
+        if m.target_system not in (0, self.ep.mav.srcSystem):
+            self.counts["not_for_us"] += 1
+            return
+        tm = m.type_mask
+        vals = [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate]
+        if not all(math.isfinite(v) for i, v in enumerate(vals) if not tm & (1 << (i if i < 9 else i + 1))):
+            self.counts["setpoint_nan"] += 1
+            return
+        frame = m.coordinate_frame
+        if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_OFFSET_NED, mav.MAV_FRAME_BODY_NED,
+                         mav.MAV_FRAME_BODY_OFFSET_NED, mav.MAV_FRAME_BODY_FRD):
+            self.counts["setpoint_bad_frame"] += 1
+            return
+        yaw_ned = ml.yaw_ned_from_world(self.state.yaw)
+
+        def conv(v: np.ndarray, offset: bool) -> np.ndarray:
+            if frame in (mav.MAV_FRAME_BODY_NED, mav.MAV_FRAME_BODY_OFFSET_NED, mav.MAV_FRAME_BODY_FRD):
+                c, s = math.cos(yaw_ned), math.sin(yaw_ned)
+                v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+            w = ml.world_from_ned(v)
+            return w + (self.est.p_est if offset else self.home)
+
+        sp = Setpoint(self.now)
+        if not tm & 0b111:
+            sp.p = conv(np.array([m.x, m.y, m.z]), frame in (mav.MAV_FRAME_LOCAL_OFFSET_NED,
+                                                             mav.MAV_FRAME_BODY_OFFSET_NED, mav.MAV_FRAME_BODY_FRD))
+        if not tm & 0b111000:
+            sp.v = conv(np.array([m.vx, m.vy, m.vz]), False) - self.home
+        if not tm & 0b111000000:
+            sp.a = conv(np.array([m.afx, m.afy, m.afz]), False) - self.home
+        if not tm & 1024:
+            sp.yaw = ml.yaw_world_from_ned(m.yaw)
+        if not tm & 2048:
+            sp.yaw_rate = -m.yaw_rate
+        if sp.p is None and sp.v is None and sp.a is None and sp.yaw is None and sp.yaw_rate is None:
+            self.counts["setpoint_empty"] += 1
+            return
+        self.setpoint = sp
+        self.counts["setpoints"] += 1
+
+    def _vision(self, p_ned: np.ndarray) -> None:
+        r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now)
+        if r == "rejected":
+            self.counts["vision_rejected"] += 1
+        elif r == "started":
+            self._event("vision", "EKF: fusing external vision")
+
+    # -- control and dynamics ---------------------------------------------------------------------
+    def _command_velocity(self) -> tuple[np.ndarray | None, float | None, float | None]:
+        kp = self.params["MPC_XY_P"]
+        if not self.armed:
+            return None, None, None
+        if self.mode == "offboard" and self.setpoint is not None:
+            sp = self.setpoint
+            v = np.zeros(3)
+            if sp.p is not None:
+                v += kp * (sp.p - self.est.p_est)
+            if sp.v is not None:
+                v += sp.v
+            if sp.a is not None:
+                v += sp.a * self.limits.tau_v
+            return v, sp.yaw, sp.yaw_rate
+        if self.mode == "takeoff":
+            z = self.takeoff_z if self.takeoff_z is not None else self.est.p_est[2] + 1.5
+            hp = self.hold_p if self.hold_p is not None else self.est.p_est
+            v = np.array([kp * (hp[0] - self.est.p_est[0]), kp * (hp[1] - self.est.p_est[1]), np.clip(1.5 * (z - self.est.p_est[2]), -1, 1)])
+            if abs(z - self.est.p_est[2]) < 0.05:
+                self.hold_p = np.array([hp[0], hp[1], z])
+                self.set_mode("hold")
+            return v, None, 0.0
+        if self.mode == "land":
+            hp = self.hold_p if self.hold_p is not None else self.est.p_est
+            return np.array([kp * (hp[0] - self.est.p_est[0]), kp * (hp[1] - self.est.p_est[1]),
+                             -self.params["MPC_LAND_SPEED"]]), None, 0.0
+        if self.mode in ("hold", "position", "altitude", "manual"):
+            if self.state.on_ground:
+                return np.zeros(3), None, 0.0
+            if self.hold_p is None:
+                self.hold_p = self.est.p_est.copy()
+            return kp * (self.hold_p - self.est.p_est), None, 0.0
+        return np.zeros(3), None, 0.0
+
+    def step(self, dt: float) -> None:
+        """Advance the simulated clock by ``dt`` [s]: messages in, failsafes, dynamics, telemetry out."""
+        for m in self.ep.poll():
+            self.handle(m)
+        self.now += dt
+        # offboard loss failsafe
+        if self.mode == "offboard" and self.armed and self.setpoint is not None and \
+                self.now - self.setpoint.t > self.params["COM_OF_LOSS_T"]:
+            self.set_mode("hold")
+            self.failsafe_t = self.now
+            self._event("failsafe", "failsafe: offboard lost, hold", mav.MAV_SEVERITY_CRITICAL)
+        if self.failsafe_t is not None and self.mode == "hold" and self.now - self.failsafe_t > self.params["UT_FS_LAND_T"]:
+            self.set_mode("land")
+            self._event("failsafe", "failsafe: landing", mav.MAV_SEVERITY_CRITICAL)
+        if self.armed and not self.state.on_ground and self.outside_fence(self.est.p_est) and self.mode not in ("hold", "land"):
+            self.set_mode("hold")
+            self.hold_p = self.est.p_est.copy()
+            self.hold_p[:2] = self.home[:2] + (self.hold_p[:2] - self.home[:2]) * 0.95
+            self.hold_p[2] = min(self.hold_p[2], self.home[2] + 0.95 * self.params["GF_MAX_VER_DIST"])
+            self._event("geofence", "geofence breached: hold", mav.MAV_SEVERITY_CRITICAL)
+        v_cmd, yaw_cmd, yaw_rate = self._command_velocity()
+        prev = self.state
+        self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height, self.limits)
+        # estimator: IMU-propagated state that drifts unless external vision pulls it back
+        self.est.propagate(self.state.p_world - prev.p_world, dt, still=self.state.on_ground and not self.armed)
+        if self.est.timed_out(self.now):
+            self._event("vision", "EKF: external vision lost", mav.MAV_SEVERITY_WARNING)
+        # landed detection and auto-disarm
+        if self.state.on_ground:
+            if self.landed_since is None:
+                self.landed_since = self.now
+                if self.armed:
+                    self._event("landed", "landed")
+            if self.armed and self.mode != "takeoff" and self.now - self.landed_since > self.params["COM_DISARM_LAND"] and \
+                    (self.mode == "land" or (v_cmd is not None and v_cmd[2] <= 0)):
+                self.armed = False
+                self._event("disarm", "disarmed: landed")
+                if self.mode == "land":
+                    self.mode = self.modes.after_landing
+        else:
+            self.landed_since = None
+        self.telemetry.tick()
+        self.snapshot = (self.now, self.state)  # one assignment: a consistent pair for other threads
+        self._history.append(self.snapshot)  # every step's state, for an IMU sampled by another thread
+        if self.on_step is not None:
+            self.on_step(self)
+
+    # -- telemetry --------------------------------------------------------------------------------
+    def landed_state(self) -> int:
+        if self.state.on_ground:
+            return mav.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == "land":
+            return mav.MAV_LANDED_STATE_LANDING
+        if self.mode == "takeoff":
+            return mav.MAV_LANDED_STATE_TAKEOFF
+        return mav.MAV_LANDED_STATE_IN_AIR
+
+    def serve(self, stop: threading.Event, rate_hz: float = 250.0, duration: float | None = None) -> None:
+        """Run against wall time until ``stop`` is set (or ``duration`` s pass)."""
+        dt = 1.0 / rate_hz
+        t_wall = time.monotonic()
+        end = t_wall + duration if duration is not None else None
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            self.step(dt)
+            t_wall += dt
+            wait = t_wall - time.monotonic()
+            if wait > 0:
+                for m in self.ep.poll(timeout=wait):
+                    self.handle(m)
+            elif wait < -0.5:  # fell far behind (suspended): resynchronise
+                t_wall = time.monotonic()
+
+    def close(self) -> None:
+        self.ep.close()
+
+

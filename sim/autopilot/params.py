@@ -1,0 +1,85 @@
+"""The mock autopilot's parameters and the MAVLink parameter protocol over them
+(PARAM_REQUEST_LIST, PARAM_REQUEST_READ, PARAM_SET -> PARAM_VALUE)."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Any, Callable
+
+from uavtrack.adapters.mavlink import mav
+
+DEFAULT_PARAMS: dict[str, float] = {
+    "COM_OF_LOSS_T": 1.0,  # offboard loss timeout [s] (PX4 default)
+    "UT_FS_LAND_T": 3.0,  # hold this long after offboard loss, then land [s]
+    "COM_DISARM_LAND": 2.0,  # disarm after landing [s]
+    "GF_MAX_HOR_DIST": 6.0,  # geofence radius from home [m]
+    "GF_MAX_VER_DIST": 4.0,  # geofence height [m]
+    "MIS_TAKEOFF_ALT": 1.5,  # default take-off height [m]
+    "MPC_LAND_SPEED": 0.5,  # [m/s]
+    "MPC_XY_P": 1.0,  # position gain [1/s]
+    "EKF2_EV_DELAY": 0.0,
+    "EKF2_EV_CTRL": 15.0,
+    "SYSID_THISMAV": 1.0,
+}
+
+
+def param_name(raw: Any) -> str:
+    """A param_id field as text (pymavlink gives str or bytes, NUL-padded)."""
+    return (raw if isinstance(raw, str) else bytes(raw).decode(errors="replace")).rstrip("\x00")
+
+
+class Parameters:
+    """Named float parameters in a fixed order (their index), and the protocol's answers.
+
+    ``send(msg)`` sends an encoded message; ``mav`` is the encoder (``MavEndpoint.mav``)."""
+
+    def __init__(self, overrides: dict[str, float] | None, sysid: int, counts: Counter[str]):
+        self.values = dict(DEFAULT_PARAMS)
+        self.values.update(overrides or {})
+        self.values["SYSID_THISMAV"] = float(sysid)
+        self.counts = counts
+
+    def __getitem__(self, name: str) -> float:
+        return self.values[name]
+
+    def __setitem__(self, name: str, value: float) -> None:
+        self.values[name] = float(value)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.values
+
+    def __iter__(self):
+        return iter(self.values)
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def names(self) -> list[str]:
+        return list(self.values)
+
+    def _value(self, enc: Any, name: str) -> Any:
+        return enc.param_value_encode(name.encode(), self.values[name], mav.MAV_PARAM_TYPE_REAL32, len(self.values),
+                                      self.names().index(name))
+
+    def request_list(self, enc: Any, send: Callable[[Any], None]) -> None:
+        for name in self.values:
+            send(self._value(enc, name))
+
+    def request_read(self, m: Any, enc: Any, send: Callable[[Any], None]) -> None:
+        names = self.names()
+        pid = param_name(m.param_id)
+        if 0 <= m.param_index < len(names):
+            send(self._value(enc, names[m.param_index]))
+        elif pid in self.values:
+            send(self._value(enc, pid))
+        else:
+            self.counts["param_unknown"] += 1
+
+    def set(self, m: Any, enc: Any, send: Callable[[Any], None]) -> None:
+        pid = param_name(m.param_id)
+        if pid in self.values and math.isfinite(m.param_value):
+            self.values[pid] = float(m.param_value)
+            send(self._value(enc, pid))
+        else:
+            self.counts["param_rejected"] += 1
