@@ -79,6 +79,42 @@ class _Keyframe:
     height_sigma: float = 0.0  # the reference height's standard deviation at the keyframe [m]
 
 
+@dataclass(frozen=True)
+class _CamMotion:
+    """The keyframe camera -> current camera motion of one fit: ``T_c2_c1`` as (R21, t21), its 6x6
+    covariance (camera frame c1, [dtheta, dp]), which of the given tracks are inliers (indices), and
+    the fit's diagnostics."""
+
+    R21: Array
+    t21: Array
+    cov: Array
+    inliers: NDArray[np.intp]
+    diag: dict
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """One attempt at the current frame: the motion (None when it failed), the number of tracks,
+    the tracked points (N, 2) and which tracked (N,)."""
+
+    motion: _CamMotion | None
+    n_tracks: int
+    p1: NDArray[np.float32]
+    ok: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """The state a trial re-anchoring may change, kept to put back when the trial fails."""
+
+    kf: "_Keyframe | None"
+    prev_img: NDArray[np.uint8] | None
+    T_world_cam: Array | None
+    R_corr: Array
+    t_prev_over_d: Array | None
+    kf_in_past: bool
+
+
 class HomographyOdometry:
     """Stateful odometry; :meth:`reset` sets the known initial pose. Never raises on bad frames."""
 
@@ -174,8 +210,8 @@ class HomographyOdometry:
         """One onboard frame. ``T_world_body_ref``: the pipeline's current pose estimate (for the
         height that scales the motion, and the vertical); None when there is none (the odometry's own
         height is used, reported as ``height_source = odometry``). ``ref_vertical_ok=False``: the
-        reference's attitude is poor (a one-camera PnP pose: 0.4-0.7 deg): then neither the tilt prior
-        nor the levelling uses it, and the odometry's tilt is its own until the reference is good.
+        reference's attitude is poor (a one-camera PnP pose): then neither the tilt prior nor the
+        levelling uses it, and the odometry's tilt is its own until the reference is good.
         ``ref_height_sigma`` [m]: the reference height's standard deviation (scales the motions'
         translation covariance; at least 1 cm is assumed). ``ref_tilt_sigma_deg``: the tilt prior's
         standard deviation for this reference (default ``TILT_PRIOR_SIGMA``, set for the rig)."""
@@ -185,80 +221,107 @@ class HomographyOdometry:
         if img is None or img.ndim != 2 or img.shape != (self.model.height, self.model.width):
             self.counts["bad_frame"] += 1
             return self._pose(t_ns, False, "bad_frame", t0), None
-        if T_world_body_ref is not None and np.all(np.isfinite(T_world_body_ref)):
-            T_ref_cam = T_world_body_ref @ self.T_body_cam
-            height = float(T_ref_cam[2, 3])
-            source = ref_source
-            self.R_ref = T_ref_cam[:3, :3] if ref_vertical_ok else None
-            self.ref_height_sigma = float(ref_height_sigma) if np.isfinite(ref_height_sigma) else 1.0
-            self.ref_tilt_sigma = TILT_PRIOR_SIGMA if ref_tilt_sigma_deg is None else float(ref_tilt_sigma_deg)
-            if self.normal_prior != "self" and ref_vertical_ok:
-                # complementary filter: our own attitude, pulled toward the reference with time
-                # constant PRIOR_TAU_S (averages the reference's per-frame noise, removes our drift)
-                dt = 1.0 / self.cam.rate_hz
-                R_mine = self.R_corr @ self.T_world_cam[:3, :3]
-                err = so3_log(self.R_ref @ R_mine.T)
-                self.R_corr = so3_exp(min(dt / PRIOR_TAU_S, 1.0) * err) @ self.R_corr
-        else:
-            height = float(self.T_world_cam[2, 3])
-            source = "odometry"
-            self.R_ref = None
+        height, source = self._take_reference(T_world_body_ref, ref_source, ref_vertical_ok, ref_height_sigma,
+                                              ref_tilt_sigma_deg)
         if self.kf is None or self.prev_img is None:
             self._new_keyframe(t_ns, img, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
-        motion, n_tracks, p1, ok = self._fit_with_retry(img)
-        if motion is None and self.kf.t_ns != self.t_prev_good:
+        fit = self._fit_frame(img)
+        if fit.motion is None:
+            return self._no_motion(t_ns, img, height, source, fit, t0), None
+        return self._accept(t_ns, img, height, source, fit, t0)
+
+    def _take_reference(self, T_world_body_ref: Array | None, ref_source: str, ref_vertical_ok: bool,
+                        ref_height_sigma: float, ref_tilt_sigma_deg: float | None) -> tuple[float, str]:
+        """Take the reference's height and vertical (see :meth:`process`); returns the height that
+        scales this frame's motion and where it came from."""
+        if T_world_body_ref is None or not np.all(np.isfinite(T_world_body_ref)):
+            self.R_ref = None
+            return float(self.T_world_cam[2, 3]), "odometry"
+        T_ref_cam = T_world_body_ref @ self.T_body_cam
+        self.R_ref = T_ref_cam[:3, :3] if ref_vertical_ok else None
+        self.ref_height_sigma = float(ref_height_sigma) if np.isfinite(ref_height_sigma) else 1.0
+        self.ref_tilt_sigma = TILT_PRIOR_SIGMA if ref_tilt_sigma_deg is None else float(ref_tilt_sigma_deg)
+        if self.normal_prior != "self" and ref_vertical_ok:
+            # complementary filter: our own attitude, pulled toward the reference with time
+            # constant PRIOR_TAU_S (averages the reference's per-frame noise, removes our drift)
+            dt = 1.0 / self.cam.rate_hz
+            R_mine = self.R_corr @ self.T_world_cam[:3, :3]
+            err = so3_log(self.R_ref @ R_mine.T)
+            self.R_corr = so3_exp(min(dt / PRIOR_TAU_S, 1.0) * err) @ self.R_corr
+        return float(T_ref_cam[2, 3]), ref_source
+
+    def _fit_frame(self, img: NDArray[np.uint8]) -> _Fit:
+        """The keyframe -> this frame motion, with the fallbacks: re-anchor at the last good frame
+        when the keyframe's tracks gave out; measure from the last good frame instead when the
+        keyframe's fit is degrading (kept only if that works)."""
+        fit = self._fit_with_retry(img)
+        if fit.motion is None and self.kf.t_ns != self.t_prev_good:
             # the keyframe's tracks gave out: re-anchor at the last good frame (its pose is known)
             # and try once more from there, so no motion is lost
-            motion, n_tracks, p1, ok = self._reanchor_and_fit(img, compensate=True)
-        if motion is None:
-            # no motion for this frame: skip it (the next frame is tracked from the last good one);
-            # after 5 frames in a row, restart from here with the last pose (a gap in the chain)
-            self.counts["no_motion"] += 1
-            self.fail_streak += 1
-            self.frames_since_good += 1
-            if self.fail_streak > 5:
-                self.counts["chain_restarts"] += 1
-                self._new_keyframe(t_ns, img, height, source)
-                self.fail_streak = 0
-                self.frames_since_good = 1
-            return self._pose(t_ns, False, "no_motion", t0, {"tracks": n_tracks, "reason": self.last_reject}), None
-        if self.keyframes and self.kf.t_ns != self.t_prev_good and self._degraded(n_tracks, motion[3]):
+            fit = self._reanchor_and_fit(img, compensate=True)
+        if fit.motion is not None and self.keyframes and self.kf.t_ns != self.t_prev_good and \
+                self._degraded(fit.n_tracks, fit.motion.diag):
             # the keyframe's tracks are thinning or the fit is degrading: measure this frame from
             # the last good frame instead (a fresh keyframe there, one step away) rather than keep
             # a degraded fit and hand it on to the next keyframe
-            saved = (self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d, self.kf_in_past)
+            saved = self._save_chain()
             retry = self._reanchor_and_fit(img, compensate=False)
-            if retry[0] is not None:
-                motion, n_tracks, p1, ok = retry
+            if retry.motion is not None:
+                fit = retry
                 self.counts["early_keyframes"] += 1
             else:
-                self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d, self.kf_in_past = saved
-        kf = self.kf
+                self._restore_chain(saved)
+        return fit
+
+    def _save_chain(self) -> _Chain:
+        return _Chain(self.kf, self.prev_img, self.T_world_cam, self.R_corr, self.t_prev_over_d, self.kf_in_past)
+
+    def _restore_chain(self, c: _Chain) -> None:
+        self.kf, self.prev_img, self.T_world_cam, self.R_corr = c.kf, c.prev_img, c.T_world_cam, c.R_corr
+        self.t_prev_over_d, self.kf_in_past = c.t_prev_over_d, c.kf_in_past
+
+    def _no_motion(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str, fit: _Fit,
+                   t0: float) -> PoseEstimate:
+        """No motion for this frame: skip it (the next frame is tracked from the last good one);
+        after 5 frames in a row, restart from here with the last pose (a gap in the chain)."""
+        self.counts["no_motion"] += 1
+        self.fail_streak += 1
+        self.frames_since_good += 1
+        if self.fail_streak > 5:
+            self.counts["chain_restarts"] += 1
+            self._new_keyframe(t_ns, img, height, source)
+            self.fail_streak = 0
+            self.frames_since_good = 1
+        return self._pose(t_ns, False, "no_motion", t0, {"tracks": fit.n_tracks, "reason": self.last_reject})
+
+    def _accept(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str, fit: _Fit,
+                t0: float) -> tuple[PoseEstimate, RelativeMotion]:
+        """A fitted frame: the chain moves on, the motion goes out, a keyframe is taken when due."""
+        kf, m = self.kf, fit.motion
+        assert kf is not None and m is not None
         prev_pts = kf.pts_prev
-        kf.pts_kf, kf.pts_prev = kf.pts_kf[ok], p1[ok]
+        kf.pts_kf, kf.pts_prev = kf.pts_kf[fit.ok], fit.p1[fit.ok]
         self.prev_img = img
         self.t_prev_good = t_ns
         self.h_prev_good = (height, source)
         self.fail_streak = 0
-        R21, t21, cov_c, diag = motion
-        inl = np.flatnonzero(ok)[diag.pop("inlier_mask")]
+        inl = np.flatnonzero(fit.ok)[m.inliers]
         if self.frames_since_good == 1:  # the step's image motion, from the homography's inliers
-            self.H_step = cvad.fit_homography_lsq(prev_pts[inl], p1[inl])
+            self.H_step = cvad.fit_homography_lsq(prev_pts[inl], fit.p1[inl])
         self.frames_since_good = 1
-        T_c2_c1 = make_T(R21, t21)
-        T_kf_cur = invert_T(T_c2_c1)
+        T_kf_cur = invert_T(make_T(m.R21, m.t21))
         self.T_world_cam = kf.T_world_cam @ T_kf_cur
         rel = RelativeMotion(kf.t_ns, t_ns, self.T_body_cam @ T_kf_cur @ self.T_cam_body,
-                             self._cov_to_body(T_kf_cur, cov_c),
-                             dict(diag, height_source=kf.height_source, normal_prior=self.normal_prior
+                             self._cov_to_body(T_kf_cur, m.cov),
+                             dict(m.diag, height_source=kf.height_source, normal_prior=self.normal_prior
                                   if self.R_ref is not None else "self"))
         # keyframe management
-        if not self.keyframes or self.kf_in_past or self._degraded(n_tracks, diag):
+        if not self.keyframes or self.kf_in_past or self._degraded(fit.n_tracks, m.diag):
             self._new_keyframe(t_ns, img, height, source)
             self.kf_in_past = False
         self.last_cov = self._pose_cov(rel)
-        est = self._pose(t_ns, True, "homography", t0, dict(diag, height=kf.height, height_source=kf.height_source))
+        est = self._pose(t_ns, True, "homography", t0, dict(m.diag, height=kf.height, height_source=kf.height_source))
         return est, rel
 
     def _degraded(self, n_tracks: int, diag: dict) -> bool:
@@ -266,16 +329,16 @@ class HomographyOdometry:
         return (n_tracks < self.min_tracks or diag["inlier_ratio"] < self.min_inlier_ratio + 0.1
                 or diag["spread"] < 1.5 * self.min_spread)
 
-    def _fit_with_retry(self, img: NDArray[np.uint8]):
+    def _fit_with_retry(self, img: NDArray[np.uint8]) -> _Fit:
         """:meth:`_track_and_fit`, and once more on an exposure-compensated copy if that fails.
 
         Compensation (KLT assumes brightness constancy) is only a retry: the mean level also
         changes with the scenery under fast motion, and the raw frame stays the next "previous"
         (chained compensated copies drift until they saturate)."""
         res = self._track_and_fit(img)
-        return res if res[0] is not None else (self._retry_compensated(img) or res)
+        return res if res.motion is not None else (self._retry_compensated(img) or res)
 
-    def _reanchor_and_fit(self, img: NDArray[np.uint8], compensate: bool):
+    def _reanchor_and_fit(self, img: NDArray[np.uint8], compensate: bool) -> _Fit:
         """A new keyframe at the last good frame, then this frame measured from it. The keyframe
         is then in the past: the frame measured from it becomes the next keyframe (see process),
         so that the fusion, which clones the pose when a keyframe is taken and cannot clone an
@@ -284,7 +347,7 @@ class HomographyOdometry:
         self.kf_in_past = True
         return self._fit_with_retry(img) if compensate else self._track_and_fit(img)
 
-    def _retry_compensated(self, img: NDArray[np.uint8]):
+    def _retry_compensated(self, img: NDArray[np.uint8]) -> _Fit | None:
         assert self.prev_img is not None
         m_prev, m_cur = float(cv2.mean(self.prev_img)[0]), float(cv2.mean(img)[0])
         if m_cur <= 1.0 or abs(m_prev / m_cur - 1.0) < 0.03:
@@ -292,7 +355,7 @@ class HomographyOdometry:
         self.counts["exposure_compensated"] += 1
         return self._track_and_fit(cv2.convertScaleAbs(img, alpha=m_prev / m_cur))
 
-    def _track_and_fit(self, img: NDArray[np.uint8]):
+    def _track_and_fit(self, img: NDArray[np.uint8]) -> _Fit:
         """KLT from the last good frame to img, then the keyframe -> img motion (or None).
 
         First from the constant-velocity prediction on a shallow pyramid; if that gives too few
@@ -309,12 +372,12 @@ class HomographyOdometry:
                 p1 = self._realign(img, p1, ok)
                 motion = self._motion(kf, kf.pts_kf[ok], p1[ok], n)
                 if motion is not None:
-                    return motion, n, p1, ok
+                    return _Fit(motion, n, p1, ok)
         p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev)
         n = int(ok.sum())
         self.counts["full_search"] += 1
         p1 = self._realign(img, p1, ok)
-        return self._motion(kf, kf.pts_kf[ok], p1[ok], n), n, p1, ok
+        return _Fit(self._motion(kf, kf.pts_kf[ok], p1[ok], n), n, p1, ok)
 
     def _realign(self, img: NDArray[np.uint8], p1: NDArray[np.float32], ok: NDArray[np.bool_]) -> NDArray[np.float32]:
         """Re-align the chained tracks on the keyframe image through the current warp.
@@ -341,7 +404,10 @@ class HomographyOdometry:
         self.counts["realigned_tracks"] += int(good.sum())
         return out
 
-    def _motion(self, kf: _Keyframe, pts_kf: NDArray, pts_cur: NDArray, n_tracks: int):
+    def _motion(self, kf: _Keyframe, pts_kf: NDArray, pts_cur: NDArray, n_tracks: int) -> _CamMotion | None:
+        """The keyframe -> current camera motion from matched points (distorted px), or None (the
+        reason counted and kept in ``last_reject``): robust homography, decomposition with the
+        flat-terrain prior, 6-DoF refinement with the plane fixed, covariance from the information."""
         if n_tracks < self.min_inliers:
             return self._reject("few_tracks")
         x1 = self.model.lookup_normalized(self.grid, pts_kf)
@@ -385,10 +451,10 @@ class HomographyOdometry:
         s_rel = max(0.01, kf.height_sigma) / max(d, 0.05)
         p12 = -R21.T @ t21
         cov[3:, 3:] += np.outer(p12, p12) * s_rel**2
-        diag = {"inlier_mask": inl, "tracks": n_tracks, "inliers": n_in, "inlier_ratio": n_in / n_tracks, "spread": spread,
+        diag = {"tracks": n_tracks, "inliers": n_in, "inlier_ratio": n_in / n_tracks, "spread": spread,
                 "residual_px": sigma * self.model.fx, "normal_angle_deg": float(np.degrees(np.arccos(
                     np.clip(sol.n @ n_prior, -1, 1)))), "h_residual_px": float(self._h_residual(Hn, x1[inl], x2[inl]))}
-        return R21, t21, cov, diag
+        return _CamMotion(R21, t21, cov, np.flatnonzero(inl), diag)
 
     def _reject(self, why: str) -> None:
         self.counts[f"reject_{why}"] += 1

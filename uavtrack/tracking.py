@@ -55,6 +55,19 @@ class _Cand:
     cov: NDArray  # (2, 2) normalised
 
 
+@dataclass(frozen=True)
+class _PoseFit:
+    """A refined pose: T_world_body, its 6x6 covariance, chi2, the observations and cameras it
+    rests on, and their reprojection RMS [px]."""
+
+    T: NDArray
+    cov: NDArray
+    chi2: float
+    n_obs: int
+    cams_used: list[str]
+    rms_px: float
+
+
 @dataclass
 class _Search:
     """One camera's search: its mode, the projected prediction (or None) and either the ROI's
@@ -369,10 +382,45 @@ class RigTracker:
 
     def _solve(self, t_ns: int, tri_idx: list[int], tri_p: NDArray, used: dict[int, list[_Cand]],
                T_pred: NDArray | None) -> PoseEstimate:
-        T0 = None
-        mode = "lost"
-        idx = list(tri_idx)
-        P = tri_p
+        """The pose from the markers' triangulations and views: an initial pose
+        (:meth:`_initial_pose`), the multi-view refinement (:meth:`_refine`), then the gates on
+        reprojection error and dynamics. ``used`` (marker -> views) is pruned in place."""
+        T0, mode, idx = self._initial_pose(tri_idx, tri_p, used, T_pred)
+        if T0 is None:
+            self.counts["lost"] += 1
+            return PoseEstimate(t_ns, "rig", False, mode="lost", diag={"markers": 0})
+        fit = self._refine(T0, used)
+        if fit is None:
+            self.counts["singular_refinement"] += 1
+            return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
+        cov = fit.cov
+        if mode == "yaw" and len(fit.cams_used) < 2:
+            cov = cov + np.diag([1.0, 1.0, 0, 0, 0, 0])  # roll/pitch unobservable from 2 markers
+        if mode in ("6dof", "yaw") and len(idx) < 3 and len(fit.cams_used) == 1:
+            mode = "pnp"
+        if mode == "pnp":
+            # single-view depth is dominated by centroid bias that the white-noise model misses: the
+            # variance is scaled so that one-camera poses' errors fall inside their sigma (the PnP-only
+            # frames of benchmarks/rig_tracking.py's occlusion run)
+            cov = cov * PNP_COV_INFLATION
+        T = fit.T
+        diag = {"markers": len(used), "triangulated": len(idx), "cameras_used": fit.cams_used,
+                "observations": fit.n_obs, "reproj_rms_px": fit.rms_px, "chi2": fit.chi2}
+        if not np.all(np.isfinite(T)) or not np.all(np.isfinite(cov)) or fit.rms_px > REPROJ_GATE_PX:
+            self.counts["rejected_reprojection"] += 1
+            return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason="reprojection"))
+        too_fast = self._dynamics_violation(t_ns, T)
+        if too_fast:
+            self.counts["rejected_dynamics"] += 1
+            return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason=too_fast))
+        return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
+
+    def _initial_pose(self, tri_idx: list[int], tri_p: NDArray, used: dict[int, list[_Cand]],
+                      T_pred: NDArray | None) -> tuple[NDArray | None, str, list[int]]:
+        """(T0, mode, triangulated markers kept): Kabsch on >= 3 triangulated markers (the farthest
+        from the rigid fit dropped while over RIGID_GATE_M), the planar yaw fit on 2 (tilt from the
+        prediction), else PnP on the best single view."""
+        idx, P = list(tri_idx), tri_p
         if len(idx) >= 3:
             R, p = kabsch(self.X_body[idx], P)
             res = np.linalg.norm(self.X_body[idx] @ R.T + p - P, axis=1)
@@ -384,29 +432,27 @@ class RigTracker:
                 R, p = kabsch(self.X_body[idx], P)
                 res = np.linalg.norm(self.X_body[idx] @ R.T + p - P, axis=1)
             if res.max() <= RIGID_GATE_M:
-                T0, mode = make_T(R, p), "6dof"
-        if T0 is None and len(idx) == 2:
+                return make_T(R, p), "6dof", idx
+        if len(idx) == 2:
             tilt = np.eye(3)
             if T_pred is not None:
                 r, pch, _ = rpy_from_R(T_pred[:3, :3])
                 tilt = R_from_rpy(r, pch, 0.0)
             psi, p = yaw_fit(self.X_body[idx], P, tilt)
-            T0, mode = make_T(R_from_rpy(0, 0, psi) @ tilt, p), "yaw"
-        if T0 is None:
-            T0, mode = self._pnp(used, T_pred)
-        if T0 is None:
-            self.counts["lost"] += 1
-            return PoseEstimate(t_ns, "rig", False, mode="lost", diag={"markers": 0})
-        obs = self._observations(used)
-        n_obs = sum(len(o.marker_idx) for o in obs)
-        cams_used = sorted({self.cams[c.cam].name for v in used.values() for c in v})
+            return make_T(R_from_rpy(0, 0, psi) @ tilt, p), "yaw", idx
+        T0, mode = self._pnp(used, T_pred)
+        return T0, mode, idx
+
+    def _refine(self, T0: NDArray, used: dict[int, list[_Cand]]) -> "_PoseFit | None":
+        """Multi-view reprojection refinement from ``T0``; observations the refined pose does not
+        explain (distractors seen once) are dropped from ``used`` and the pose refitted. None when
+        the refinement is singular."""
         try:
-            T, cov, chi2 = refine_pose(T0, self.X_body, obs)
+            T, cov, chi2 = refine_pose(T0, self.X_body, self._observations(used))
         except np.linalg.LinAlgError:
-            self.counts["singular_refinement"] += 1
-            return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
-        # drop observations that the refined pose does not explain (distractors seen once), refit
+            return None
         errs = self._obs_errors_px(T, used)
+        n_obs = len(errs)
         bad = [(mi, c) for mi, c, e in errs if e > REPROJ_GATE_PX]
         if bad and n_obs - len(bad) >= 3:
             for mi, c in bad:
@@ -414,40 +460,27 @@ class RigTracker:
                 if not used[mi]:
                     used.pop(mi)
             self.counts["dropped_observations"] += len(bad)
-            obs = self._observations(used)
             try:
-                T, cov, chi2 = refine_pose(T, self.X_body, obs)
+                T, cov, chi2 = refine_pose(T, self.X_body, self._observations(used))
             except np.linalg.LinAlgError:
-                self.counts["singular_refinement"] += 1
-                return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
-            cams_used = sorted({self.cams[c.cam].name for v in used.values() for c in v})
-            n_obs = sum(len(o.marker_idx) for o in obs)
+                return None
             errs = self._obs_errors_px(T, used)
+        cams_used = sorted({self.cams[c.cam].name for v in used.values() for c in v})
         rms_px = float(np.sqrt(np.mean([e * e for _, _, e in errs]))) if errs else float("nan")
-        if mode == "yaw" and len(cams_used) < 2:
-            cov = cov + np.diag([1.0, 1.0, 0, 0, 0, 0])  # roll/pitch unobservable from 2 markers
-        if mode in ("6dof", "yaw") and len(idx) < 3 and len(cams_used) == 1:
-            mode = "pnp"
-        if mode == "pnp":
-            # single-view depth is dominated by centroid bias that the white-noise model misses: the
-            # variance is scaled so that one-camera poses' errors fall inside their sigma (the PnP-only
-            # frames of benchmarks/rig_tracking.py's occlusion run)
-            cov = cov * PNP_COV_INFLATION
-        diag = {"markers": len(used), "triangulated": len(idx), "cameras_used": cams_used,
-                "observations": n_obs, "reproj_rms_px": rms_px, "chi2": chi2}
-        if not np.all(np.isfinite(T)) or not np.all(np.isfinite(cov)) or rms_px > REPROJ_GATE_PX:
-            self.counts["rejected_reprojection"] += 1
-            return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason="reprojection"))
-        if self.last is not None and self.last.valid:
-            dt = (t_ns - self.last.t_ns) * 1e-9
-            if 0 < dt <= LOST_AFTER_S:
-                speed = np.linalg.norm(T[:3, 3] - self.last.T_world_body[:3, 3]) / dt
-                rate = rotation_angle(T[:3, :3] @ self.last.T_world_body[:3, :3].T) / dt
-                if speed > self.max_speed * 1.5 or rate > self.max_rate * 1.5:
-                    self.counts["rejected_dynamics"] += 1
-                    return PoseEstimate(t_ns, "rig", False, T, cov, "rejected",
-                                        dict(diag, reason=f"dynamics: {speed:.1f} m/s, {rate:.1f} rad/s"))
-        return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
+        return _PoseFit(T, cov, chi2, len(errs), cams_used, rms_px)
+
+    def _dynamics_violation(self, t_ns: int, T: NDArray) -> str:
+        """Why ``T`` at ``t_ns`` is faster than the vehicle can move from the last pose ("" if not)."""
+        if self.last is None or not self.last.valid:
+            return ""
+        dt = (t_ns - self.last.t_ns) * 1e-9
+        if not 0 < dt <= LOST_AFTER_S:
+            return ""
+        speed = np.linalg.norm(T[:3, 3] - self.last.T_world_body[:3, 3]) / dt
+        rate = rotation_angle(T[:3, :3] @ self.last.T_world_body[:3, :3].T) / dt
+        if speed > self.max_speed * 1.5 or rate > self.max_rate * 1.5:
+            return f"dynamics: {speed:.1f} m/s, {rate:.1f} rad/s"
+        return ""
 
     def _pnp(self, used: dict[int, list[_Cand]], T_pred: NDArray | None) -> tuple[NDArray | None, str]:
         by_cam: dict[int, list[tuple[int, _Cand]]] = {}
