@@ -19,6 +19,7 @@ from uavtrack.errors import UavtrackError
 from uavtrack.replay import ReplayOptions, replay
 from uavtrack.report import compute, load_run, table, write_html
 from uavtrack.rig import DEFAULT_RIG, load_rig
+from uavtrack.signals import StopSignals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,8 +50,18 @@ def run_demo(args: argparse.Namespace) -> int:
     rig = load_rig(DEFAULT_RIG)
     log = out / f"{scenario.name}.mcap"
     print(f"[1/4] recording {scenario.name} ({scenario.duration:g} s, seed {args.seed}) -> {log}", flush=True)
-    st = record(scenario, rig, args.seed, log, progress=True)
+    with StopSignals() as sig:
+        return _demo(args, out, scenario, rig, log, sig, t0)
+
+
+def _demo(args: argparse.Namespace, out: Path, scenario, rig, log: Path, sig: StopSignals, t0: float) -> int:  # noqa: ANN001
+    """The demo's steps; a first SIGINT / SIGTERM ends the step in progress with a whole output and
+    skips the rest (exit 128 + the signal)."""
+    st = record(scenario, rig, args.seed, log, progress=True, stop=sig.event)
     print(f"      {st.frame_sets} frame sets in {st.wall_s:.1f} s", flush=True)
+    if sig.event.is_set():
+        print(f"stopped: {log} holds {st.duration_s:g} s", flush=True)
+        return sig.exit_code
     ap, tr = _autopilot()
     stop = threading.Event()
     th = threading.Thread(target=ap.serve, args=(stop,), daemon=True)
@@ -60,7 +71,7 @@ def run_demo(args: argparse.Namespace) -> int:
     run_path = out / f"{scenario.name}_run.mcap"
     print(f"[3/4] replaying through the pipeline (fusion {args.fusion}), MAVLink to udpout:{host}:{port}", flush=True)
     try:
-        r = replay(log, run_path, ReplayOptions(fusion=args.fusion, mavlink=f"udpout:{host}:{port}"))
+        r = replay(log, run_path, ReplayOptions(fusion=args.fusion, mavlink=f"udpout:{host}:{port}"), sig.event)
     finally:
         stop.set()
         th.join(5)
@@ -68,6 +79,9 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"      {r.frame_sets} frame sets, {r.log_s:.1f} s of log in {r.wall_s:.1f} s ({r.speed:.2f}x real time); "
           f"the autopilot received {ap.counts['rx_SET_POSITION_TARGET_LOCAL_NED']} setpoints and "
           f"{ap.vision_count} vision poses", flush=True)
+    if sig.event.is_set():
+        print(f"stopped: {run_path} holds what was replayed (valid, marked interrupted)", flush=True)
+        return sig.exit_code
     if not ap.counts["rx_SET_POSITION_TARGET_LOCAL_NED"]:
         raise UavtrackError("the mock autopilot received no setpoints: MAVLink link failed")
     print("[4/4] report", flush=True)

@@ -17,6 +17,7 @@ topics of ``uavtrack.logformat.runlog`` (estimates, commands, timing, events, MA
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -45,6 +46,7 @@ from uavtrack.logformat.topics import META_FLIGHT
 from uavtrack.pipeline import Pipeline
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 from uavtrack.run import START_AT_NS, CompanionRun, Mission
+from uavtrack.signals import StopSignals
 
 TICK_NS = 1_000_000  # 1 kHz simulation clock
 IMU_EVERY = 5  # 200 Hz
@@ -65,14 +67,16 @@ class FlightResult:
     latency_ms: list[float] = field(default_factory=list)
     setpoint_gaps_s: list[float] = field(default_factory=list)
     height_log: list[tuple[float, float]] = field(default_factory=list)
+    interrupted: bool = False
 
 
 def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str = "ekf", mission: str = "land",
         start: tuple[float, float, float] | None = None, height_steps: list[tuple[float, float]] | None = None,
         blind: list[tuple[str, float, float]] | None = None, kill_bridge_at: float | None = None,
         realtime: bool = False, duration: float | None = None, progress: bool = True,
-        flavour: str = "px4") -> FlightResult:
-    """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``)."""
+        flavour: str = "px4", stop: threading.Event | None = None) -> FlightResult:
+    """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
+    ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``)."""
     out = Path(out)
     blind = list(blind or [])
     cam_names = [c.name for c in rig.cameras]
@@ -137,6 +141,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         next_imu = 0
         next_tf = 0
         while True:
+            if stop is not None and stop.is_set():
+                res.interrupted = True
+                break
             if realtime:  # the autopilot process owns the dynamics; stamp with the state's own time
                 t_ap, st = ap.snapshot
                 t_ns = int(round((t_ap - ap.t0) * 1e9))
@@ -241,6 +248,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         res.sim_s = t_ns * 1e-9
         res.final_state = ctl.state
         writer.metadata(META_FLIGHT, {"touchdown": repr(res.touchdown), "final_state": ctl.state,
+                                      "interrupted": str(res.interrupted),
                                             "early_contact": str(res.early_contact)})
         writer.close()
     except BaseException:
@@ -305,10 +313,12 @@ def run_fly(args: argparse.Namespace) -> int:
         for h in args.height:
             t, z = _floats(h.replace(":", ","), 2, "--height")
             steps.append((t, z))
-    r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,  # type: ignore[arg-type]
-            height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
-            flavour=args.flavour)
-    print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}: {r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
+    with StopSignals() as sig:
+        r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,
+                height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
+                flavour=args.flavour, stop=sig.event)
+    print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}{' (interrupted, the log is whole)' if r.interrupted else ''}: "
+          f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
           f"{r.frame_sets} frame sets, final state {r.final_state}")
     if r.touchdown:
         td = r.touchdown
@@ -322,4 +332,4 @@ def run_fly(args: argparse.Namespace) -> int:
     for t, kind, text in r.events:
         if kind != "controller" or "hold" in text:
             print(f"  {t:7.2f} s  {kind}: {text}")
-    return 0
+    return sig.exit_code

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,11 +28,12 @@ from sim.world import make_background, make_ground
 from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.logformat import RecordingWriter
-from uavtrack.logformat.topics import RECORDING_FORMAT
+from uavtrack.logformat.topics import META_RECORD, RECORDING_FORMAT
 from uavtrack.errors import ScenarioError, UavtrackError
 from uavtrack.frames import make_T
-from uavtrack.procs import os_threads
+from uavtrack.procs import die_with_parent, os_threads
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
+from uavtrack.signals import StopSignals
 
 IMU_RATE_HZ = 200.0
 BLOCK_S = 1.0
@@ -65,11 +67,18 @@ def T_world_body_at(scenario: Scenario, t_s: np.ndarray) -> list[np.ndarray]:
 _WORLD: World | None = None  # set in the parent before forking the pool
 
 
-def _init_worker(rig: Rig, scenario: Scenario, seed: int) -> None:
-    """Spawned render worker: one OpenCV thread, and the world built here (same seed, same world)."""
+def _init_worker(rig: Rig | None, scenario: Scenario | None, seed: int) -> None:
+    """Render worker: dies with the recorder, ignores Ctrl-C (the parent finishes the log), one
+    OpenCV thread; spawned ones build the world here (same seed, same world), forked ones share
+    the parent's (``rig`` None)."""
+    import signal
+
     global _WORLD
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent()
     cv2.setNumThreads(1)
-    _WORLD = build_world(rig, scenario, seed)
+    if rig is not None and scenario is not None:
+        _WORLD = build_world(rig, scenario, seed)
 
 
 def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list]:
@@ -109,6 +118,7 @@ class RecordStats:
     images: int
     wall_s: float
     bytes: int
+    interrupted: bool = False
 
     @property
     def frame_sets_per_s(self) -> float:
@@ -123,8 +133,10 @@ def _frame_times(rate_hz: float, offset_s: float, duration_s: float) -> np.ndarr
 
 
 def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: int | None = None,
-           progress: bool = True) -> RecordStats:
-    """Simulate ``scenario`` on ``rig`` and write ``out`` (MCAP). Returns what was written."""
+           progress: bool = True, stop: threading.Event | None = None) -> RecordStats:
+    """Simulate ``scenario`` on ``rig`` and write ``out`` (MCAP). Returns what was written. ``stop``
+    ends it after the block being written: the log is then whole, shorter, and says so in its
+    metadata (``uavtrack.record.interrupted``)."""
     for e in scenario.events:
         if e.type == "blind" and e.camera not in [c.name for c in rig.cameras]:
             raise ScenarioError(f"{scenario.source}: events: blind camera {e.camera!r} is not in rig {rig.name!r}")
@@ -157,7 +169,7 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         imu_times = np.round(np.arange(0, dur_ns + 1, 1e9 / IMU_RATE_HZ)).astype(np.int64)
         n_workers = workers or min(2, os.cpu_count() or 1)
         ctx = mp.get_context("fork" if use_fork else "spawn")
-        pool_args = {} if use_fork else {"initializer": _init_worker, "initargs": (rig, scenario, seed)}
+        pool_args = {"initializer": _init_worker, "initargs": (None, None, seed) if use_fork else (rig, scenario, seed)}
         images = 0
         with ctx.Pool(n_workers, **pool_args) as pool, tqdm(total=len(cam_times[0]), unit="frame set", disable=not progress,
                                                desc=f"record {scenario.name}", leave=False) as bar:
@@ -170,9 +182,11 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
                 return sorted(tasks, key=lambda x: (x[2], x[0]))
 
             pending = pool.map_async(_render_task, block_tasks(0), chunksize=4)
+            interrupted = False
             for b in range(n_blocks):
                 results = pending.get()
-                if b + 1 < n_blocks:
+                interrupted = stop is not None and stop.is_set()
+                if b + 1 < n_blocks and not interrupted:
                     pending = pool.map_async(_render_task, block_tasks(b + 1), chunksize=4)
                 lo, hi = int(b * BLOCK_S * 1e9), int((b + 1) * BLOCK_S * 1e9)
                 last = b == n_blocks - 1
@@ -189,6 +203,10 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
                         rec.marker_truth(cam.name, t_ns, truth)
                     images += 1
                 bar.update(int(sum(1 for r in results if r[0] == 0)))
+                written_s = min((b + 1) * BLOCK_S, scenario.duration)
+                if interrupted:
+                    break
+        writer.metadata(META_RECORD, {"interrupted": str(interrupted), "recorded_s": repr(written_s)})
         size = writer.part.stat().st_size
         writer.close()
     except BaseException:
@@ -197,7 +215,8 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
     finally:
         _WORLD = None
         cv2.setNumThreads(cv_threads)
-    return RecordStats(Path(out), scenario.duration, len(cam_times[0]), images, time.perf_counter() - t_start, size)
+    frame_sets = int(np.sum(cam_times[0] <= int(round(written_s * 1e9))))
+    return RecordStats(Path(out), written_s, frame_sets, images, time.perf_counter() - t_start, size, interrupted)
 
 
 def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int) -> None:
@@ -250,8 +269,10 @@ def run_record(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("logs") / f"{scenario.name}.mcap"
     if out.suffix != ".mcap":
         raise UavtrackError(f"{out}: output must end in .mcap")
-    st = record(scenario, rig, args.seed, out, workers=args.workers, progress=True)
-    print(f"wrote {st.path} ({st.bytes / 2**20:.1f} MiB): {scenario.name}, {st.duration_s:g} s, "
+    with StopSignals() as sig:
+        st = record(scenario, rig, args.seed, out, workers=args.workers, progress=True, stop=sig.event)
+    print(f"wrote {st.path} ({st.bytes / 2**20:.1f} MiB{', interrupted: the log is whole but shorter' if st.interrupted else ''}): "
+          f"{scenario.name}, {st.duration_s:g} s, "
           f"{st.frame_sets} frame sets, {st.images} images in {st.wall_s:.1f} s "
           f"({st.frame_sets_per_s:.1f} frame sets/s, {st.duration_s / st.wall_s:.2f}x real time)")
-    return 0
+    return sig.exit_code

@@ -40,3 +40,13 @@ def record_log(tmp_path_factory: pytest.TempPathFactory):
         return cache[key]
 
     return make
+
+
+@pytest.fixture(scope="session")
+def run_log(cruise_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The replay output of ``cruise_log`` (EKF, workers)."""
+    from uavtrack.replay import ReplayOptions, replay
+
+    out = tmp_path_factory.mktemp("runs") / "cruise_run.mcap"
+    replay(cruise_log, out, ReplayOptions(progress=False))
+    return out

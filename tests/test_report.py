@@ -9,15 +9,7 @@ import numpy as np
 import pytest
 
 from uavtrack.cli import main
-from uavtrack.replay import ReplayOptions, replay
 from uavtrack.report import compute, export_tum, flatten, load_run
-
-
-@pytest.fixture(scope="module")
-def run_log(cruise_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("runs") / "cruise_run.mcap"
-    replay(cruise_log, out, ReplayOptions(progress=False))
-    return out
 
 
 def test_report_agrees_with_evo(run_log: Path, tmp_path: Path) -> None:
@@ -64,7 +56,7 @@ def test_report_cli_outputs_and_fail_above(run_log: Path, tmp_path: Path, capsys
     assert "data:image/png;base64," in page.read_text()
     rc = main(["report", str(run_log), "--fail-above", "rig.all.pos_rmse_m=1e-9", "--fail-above", "no.such=1"])
     err = capsys.readouterr().out
-    assert rc == 1 and "rig.all.pos_rmse_m" in err and "no.such: not computed" in err
+    assert rc == 1 and "rig.all.pos_rmse_m" in err and "no.such: unknown metric" in err
 
 
 def test_report_on_a_recording_says_what_it_cannot_do(cruise_log: Path, capsys: pytest.CaptureFixture) -> None:

@@ -106,6 +106,10 @@ class MavlinkBridge:
             self.ap.custom_mode = m.custom_mode
             self.ap.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         elif t == "COMMAND_ACK":
+            if getattr(m, "target_system", 0) not in (0, self.ep.mav.srcSystem) or \
+                    getattr(m, "target_component", 0) not in (0, self.ep.mav.srcComponent):
+                self.counts["ack_for_another"] += 1  # another client's answer on a shared link
+                return
             p = self.pending.get(m.command)
             if p is None:
                 self.counts["unexpected_ack"] += 1
@@ -118,8 +122,12 @@ class MavlinkBridge:
         elif t == "EXTENDED_SYS_STATE":
             self.ap.landed_state = m.landed_state
         elif t == "LOCAL_POSITION_NED":
-            self.ap.p_world = ml.world_from_ned([m.x, m.y, m.z])
-            self.ap.v_world = ml.world_from_ned([m.vx, m.vy, m.vz])
+            pv = np.array([m.x, m.y, m.z, m.vx, m.vy, m.vz], float)
+            if not np.all(np.isfinite(pv)):
+                self.counts["bad_position"] += 1
+                return
+            self.ap.p_world = ml.world_from_ned(pv[:3])
+            self.ap.v_world = ml.world_from_ned(pv[3:])
         elif t == "STATUSTEXT":
             txt = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
             self.ap.statustext.append((self.now, txt.rstrip("\x00")))

@@ -15,6 +15,7 @@ the next message and finishes the output with everything processed so far.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -25,7 +26,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from uavtrack import __version__
-from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint
+from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint, resolve_endpoint
 from uavtrack.adapters.mcaplog import (LogMessage, McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
                                        read_messages_fast, read_metadata)
 from uavtrack.adapters.opencv import decode_jpeg
@@ -67,6 +68,26 @@ class ReplayResult:
     @property
     def speed(self) -> float:
         return self.log_s / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def partial(self) -> bool:
+        """The input was damaged or truncated: the output holds what could be read."""
+        return not self.read.complete
+
+    @property
+    def state(self) -> str:
+        parts = ["interrupted, partial output is valid" if self.interrupted else "done"]
+        if self.partial:
+            parts.append(f"input damaged: partial, {self.read.lost_s:.1f} s of log lost" if self.read.lost_ns
+                         else "input truncated: partial")
+        return "; ".join(parts)
+
+    def damage_text(self) -> str:
+        """One line on what the input's damage cost."""
+        lost = ", ".join(f"{a * 1e-9:.2f}-{b * 1e-9:.2f} s" for a, b in self.read.lost_ns[:8])
+        more = f" (+{len(self.read.lost_ns) - 8} more)" if len(self.read.lost_ns) > 8 else ""
+        return (f"damaged or truncated ({self.read.problem}); read on past it, {self.read.messages} messages "
+                f"recovered" + (f"; lost log time {lost}{more}" if lost else ""))
 
 
 def validate_log(path: str | Path) -> tuple[Rig, dict[str, str], list[str]]:
@@ -111,8 +132,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None)
         if o.mavlink:
             try:
-                host, port = parse_endpoint(o.mavlink)
-                transport = UdpTransport(("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0),
+                host, port = resolve_endpoint(*parse_endpoint(o.mavlink))  # once, at start: a bad name fails here
+                transport = UdpTransport(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0),
                                          [(host, port)], learn_peers=False)
             except (ValueError, OSError) as e:
                 raise UavtrackError(f"--mavlink: {e}") from None
@@ -163,67 +184,70 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         writer.metadata(tp.META, {"kind": "replay", "version": __version__, "fusion": o.fusion,
                                   "input": inp.name, "phases": meta.get("phases", ""),
                                   "scenario": meta.get("scenario", ""), "rig": rig.name})
-        for item in _prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers):
-            if stop is not None and stop.is_set():
-                res.interrupted = True
-                break
-            if item.kind == "rig":  # a frame set the workers have tracked: its result, in log order
-                assert workers is not None
-                r = workers.result()
-                if not isinstance(r, RigResult) or r.t_ns != item.t_ns:
-                    raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
-                decode_ms.update(r.decode_ms)
-                if r.corrupt:
-                    count("corrupt_frames", len(r.corrupt))
-                handle(pipe.on_rig_result(r.est, r.state, r.rig_ms))
-                continue
-            m = item.msg
-            assert m is not None
-            t = m.log_time_ns
-            if t_log0 is None:
-                t_log0 = t
-            if o.rate:
-                ahead = (t - t_log0) * 1e-9 / o.rate - (time.perf_counter() - wall0)
-                if ahead > 0:
-                    time.sleep(min(ahead, 0.5))
-            clock[0] = t * 1e-9
-            t_now[0] = t
-            res.log_s = max(res.log_s, (t - t_log0) * 1e-9)
-            if is_truth_or_static(m):
-                writer.write_copy(m)
-                continue
-            # the output is self-contained: images and IMU open beside the estimates; images go into
-            # chunks of their own so that the report reads the small topics without them
-            if is_imu(m):
-                writer.write_copy(m)
-                try:
-                    s = imu_from_message(m)
-                    pipe.on_imu(s.t_ns, s.gyro, s.accel)
-                except (ValueError, KeyError, TypeError):
-                    count("imu_bad")
-                continue
-            if tp.camera_of_image_topic(m.topic) is not None:
-                writer.write_bulk_copy(m)
-            if item.kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
-                assert workers is not None
-                if pipe.needs_fused_for_odometry(item.t_ns):
-                    assert pipe.fusion is not None
-                    workers.send_fused(pipe.fusion.predict(item.t_ns))
-                r = workers.result()
-                if not isinstance(r, OdometryResult) or r.t_ns != item.t_ns:
-                    raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
-                decode_ms[rig.onboard.name] = r.decode_ms
-                if r.corrupt:
+        # closed here, not by the garbage collector: an exception while it stops (a second signal
+        # during the reader thread's join) then propagates instead of being printed and lost
+        with contextlib.closing(_prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers)) as items:
+            for item in items:
+                if stop is not None and stop.is_set():
+                    res.interrupted = True
+                    break
+                if item.kind == "rig":  # a frame set the workers have tracked: its result, in log order
+                    assert workers is not None
+                    r = workers.result()
+                    if not isinstance(r, RigResult) or r.t_ns != item.t_ns:
+                        raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
+                    decode_ms.update(r.decode_ms)
+                    if r.corrupt:
+                        count("corrupt_frames", len(r.corrupt))
+                    handle(pipe.on_rig_result(r.est, r.state, r.rig_ms))
+                    continue
+                m = item.msg
+                assert m is not None
+                t = m.log_time_ns
+                if t_log0 is None:
+                    t_log0 = t
+                if o.rate:
+                    ahead = (t - t_log0) * 1e-9 / o.rate - (time.perf_counter() - wall0)
+                    if ahead > 0:
+                        time.sleep(min(ahead, 0.5))
+                clock[0] = t * 1e-9
+                t_now[0] = t
+                res.log_s = max(res.log_s, (t - t_log0) * 1e-9)
+                if is_truth_or_static(m):
+                    writer.write_copy(m)
+                    continue
+                # the output is self-contained: images and IMU open beside the estimates; images go into
+                # chunks of their own so that the report reads the small topics without them
+                if is_imu(m):
+                    writer.write_copy(m)
+                    try:
+                        s = imu_from_message(m)
+                        pipe.on_imu(s.t_ns, s.gyro, s.accel)
+                    except (ValueError, KeyError, TypeError):
+                        count("imu_bad")
+                    continue
+                if tp.camera_of_image_topic(m.topic) is not None:
+                    writer.write_bulk_copy(m)
+                if item.kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
+                    assert workers is not None
+                    if pipe.needs_fused_for_odometry(item.t_ns):
+                        assert pipe.fusion is not None
+                        workers.send_fused(pipe.fusion.predict(item.t_ns))
+                    r = workers.result()
+                    if not isinstance(r, OdometryResult) or r.t_ns != item.t_ns:
+                        raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
+                    decode_ms[rig.onboard.name] = r.decode_ms
+                    if r.corrupt:
+                        count("corrupt_frames")
+                    handle(pipe.on_odometry_result(r.step))
+                    continue
+                im = image_from_message(m)
+                if im is None or workers is not None:
+                    continue
+                decode_ms[im.camera] = item.decode_ms
+                if item.image is None:
                     count("corrupt_frames")
-                handle(pipe.on_odometry_result(r.step))
-                continue
-            im = image_from_message(m)
-            if im is None or workers is not None:
-                continue
-            decode_ms[im.camera] = item.decode_ms
-            if item.image is None:
-                count("corrupt_frames")
-            handle(pipe.on_image(im.camera, im.t_ns, item.image))
+                handle(pipe.on_image(im.camera, im.t_ns, item.image))
         if not res.interrupted and workers is None:
             handle(pipe.flush())
         if workers is not None:
@@ -241,11 +265,21 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
         res.wall_s = time.perf_counter() - wall0
-        writer.metadata(tp.META_REPLAY, {
-            "frame_sets": str(res.frame_sets), "log_s": f"{res.log_s:.3f}", "wall_s": f"{res.wall_s:.3f}",
-            "interrupted": str(res.interrupted), "read_complete": str(res.read.complete),
-            "read_problem": res.read.problem, "missing": "; ".join(res.missing)})
-        writer.close()
+        _finish(writer, res)
+    except KeyboardInterrupt:
+        # stop now (a second signal): no waiting for the workers; the output keeps what was done,
+        # marked interrupted, or, if it cannot be closed cleanly, no file under its final name
+        if workers is not None:
+            workers.close(timeout=0.0)
+            workers = None
+        res.interrupted = True
+        res.wall_s = time.perf_counter() - wall0
+        res.frame_sets = run.frame_sets
+        try:
+            _finish(writer, res, aborted=True)
+        except Exception:  # noqa: BLE001 - the writer was cut mid-record
+            writer.abort()
+        raise
     except BaseException:
         # an unexpected failure must not leave a half file under the final name
         writer.abort()
@@ -257,6 +291,17 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         if sink is not None:
             sink.close()
     return res
+
+
+def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> None:
+    """The replay's metadata record, and the output closed (renamed to its final name)."""
+    writer.metadata(tp.META_REPLAY, {
+        "frame_sets": str(res.frame_sets), "log_s": f"{res.log_s:.3f}", "wall_s": f"{res.wall_s:.3f}",
+        "interrupted": str(res.interrupted), "aborted": str(aborted), "read_complete": str(res.read.complete),
+        "partial": str(res.partial), "read_problem": res.read.problem, "missing": "; ".join(res.missing),
+        "lost_s": f"{res.read.lost_s:.3f}",
+        "lost_ranges_s": ";".join(f"{a * 1e-9:.3f}:{b * 1e-9:.3f}" for a, b in res.read.lost_ns)})
+    writer.close()
 
 
 @dataclass(frozen=True)
@@ -409,7 +454,8 @@ def watch(in_dir: str | Path, out_dir: str | Path, opts: ReplayOptions, stop: th
                 status(f"interrupted {p.name}: partial output kept (valid MCAP), it will be redone")
             else:
                 status(f"done {p.name}: {r.frame_sets} frame sets, {r.log_s:.1f} s of log in {r.wall_s:.1f} s "
-                       f"({r.speed:.2f}x)" + (f"; missing: {', '.join(r.missing)}" if r.missing else ""))
+                       f"({r.speed:.2f}x)" + (f"; missing: {', '.join(r.missing)}" if r.missing else "")
+                       + (f"; partial: {r.damage_text()}" if r.partial else ""))
         if once:
             break
         status(f"watching {src} ({len(waiting)} being written, {len(failed)} unusable)")

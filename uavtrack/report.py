@@ -15,8 +15,10 @@ from __future__ import annotations
 import base64
 import io
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -228,30 +230,71 @@ def _landing(run: Run) -> dict | None:
     return None
 
 
+def _leaves(x: object, prefix: str) -> Iterator[tuple[str, object]]:
+    """Every leaf of a nested dict as (dotted path, value) (lists are not descended into)."""
+    if isinstance(x, dict):
+        for k, v in x.items():
+            yield from _leaves(v, f"{prefix}.{k}" if prefix else str(k))
+    else:
+        yield prefix, x
+
+
 def flatten(metrics: dict) -> dict[str, float]:
-    """Scalar metrics as ``source.phase.metric`` (and ``source.rpe_per_m.rmse``, ``landing.xy_error_m``,
-    ``latency.<stage>.p99``): the names ``--fail-above`` takes."""
+    """Every number of the metrics (the JSON output) by its dotted path, e.g.
+    ``sources.fused.phases.all.ate.rmse`` or ``landing.xy_error_m``; per source also the short
+    form without ``sources.`` and ``phases.`` (``fused.all.ate.rmse``, ``fused.all.pos_rmse_m``,
+    ``fused.rpe_per_m.rmse``), and ``latency.<stage>.p99`` for ``latency_ms``: the names
+    ``--fail-above`` takes. Numbers that could not be computed (None, NaN) are left out."""
     flat: dict[str, float] = {}
-    for s, d in metrics["sources"].items():
-        flat[f"{s}.availability_pct"] = d["availability_pct"]
-        for ph, b in d.get("phases", {}).items():
-            for k, v in b.items():
-                if isinstance(v, (int, float)):
-                    flat[f"{s}.{ph}.{k}"] = float(v)
-                elif isinstance(v, dict):
-                    for k2, v2 in v.items():
-                        flat[f"{s}.{ph}.{k}_{k2}"] = float(v2)
-        for key in ("rpe_per_s", "rpe_per_m"):
-            if key in d:
-                flat[f"{s}.{key}.rmse"] = d[key]["rmse"]
-        if d.get("end_drift_pct") is not None:
-            flat[f"{s}.end_drift_pct"] = d["end_drift_pct"]
+
+    def put(name: str, v: object) -> None:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+            flat[name] = float(v)
+
+    for path, v in _leaves(metrics, ""):
+        put(path, v)
+    for src, d in metrics.get("sources", {}).items():
+        for path, v in _leaves(d, ""):
+            put(f"{src}.{path.removeprefix('phases.')}", v)
+            if path.startswith("phases.") and path.count(".") == 3:  # fused.all.ate_rmse (older name)
+                ph, k, k2 = path.split(".")[1:]
+                put(f"{src}.{ph}.{k}_{k2}", v)
     for k, v in metrics.get("latency_ms", {}).items():
-        flat[f"latency.{k}.p50"], flat[f"latency.{k}.p99"] = v["p50"], v["p99"]
-    if metrics.get("landing"):
-        for k, v in metrics["landing"].items():
-            flat[f"landing.{k}"] = v
+        for q in ("p50", "p99"):
+            put(f"latency.{k}.{q}", v.get(q))
     return flat
+
+
+def metric_names(metrics: dict) -> set[str]:
+    """Every name :func:`flatten` could give for a log with these sources (computed or not)."""
+    out = set(flatten(metrics))
+    for path, v in _leaves(metrics, ""):
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+            out.add(path)
+    return out
+
+
+def check_bounds(metrics: dict, bounds: dict[str, float]) -> list[str]:
+    """What is over its bound, one text per bound: a metric above it, a known metric this log did
+    not compute, or an unknown name (with the nearest known ones)."""
+    import difflib
+
+    flat = flatten(metrics)
+    names = metric_names(metrics)
+    leaves = {n.rsplit(".", 1)[-1] for n in names}
+    bad = []
+    for k, lim in bounds.items():
+        if not math.isfinite(lim):
+            raise ValueError(f"bound for {k} is not a finite number ({lim})")
+        if k in flat:
+            if not flat[k] <= lim:
+                bad.append(f"{k} = {flat[k]:.6g} > {lim:g}")
+        elif k in names or (k.split(".", 1)[0] in SOURCES + ("landing", "latency") and k.rsplit(".", 1)[-1] in leaves):
+            bad.append(f"{k}: not computed for this log")
+        else:
+            near = difflib.get_close_matches(k, sorted(names), n=3, cutoff=0.5)
+            bad.append(f"{k}: unknown metric" + (f" (nearest: {', '.join(near)})" if near else ""))
+    return bad
 
 
 def table(metrics: dict) -> str:
@@ -289,18 +332,6 @@ def table(metrics: dict) -> str:
         lines.append("stage time p50/p99 ms: " + ", ".join(
             f"{k.removesuffix('_ms')} {v['p50']:.2f}/{v['p99']:.2f}" for k, v in metrics["latency_ms"].items()))
     return "\n".join(lines)
-
-
-def check_bounds(metrics: dict, bounds: dict[str, float]) -> list[str]:
-    """Names of every metric over its bound (an unknown metric name is reported as such)."""
-    flat = flatten(metrics)
-    bad = []
-    for k, lim in bounds.items():
-        if k not in flat:
-            bad.append(f"{k}: not computed for this log")
-        elif not flat[k] <= lim:
-            bad.append(f"{k} = {flat[k]:.6g} > {lim:g}")
-    return bad
 
 
 def export_tum(run: Run, out_dir: str | Path) -> list[Path]:

@@ -38,7 +38,7 @@ import numpy as np
 
 from uavtrack.errors import UavtrackError
 from uavtrack.model import PoseEstimate
-from uavtrack.procs import os_threads
+from uavtrack.procs import die_with_parent, os_threads
 from uavtrack.tracking import RigState
 
 if TYPE_CHECKING:
@@ -187,6 +187,7 @@ def _child_setup() -> None:  # pragma: no cover - child
     # on it (and finishes its output); SIGTERM (close() after a timeout) ends the worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    die_with_parent()  # a parent killed with SIGKILL must not leave the workers running
     cv2.setNumThreads(1)  # one core each: the processes share the machine's two
 
 

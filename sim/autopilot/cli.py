@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import threading
 
 import numpy as np
 
@@ -11,6 +10,7 @@ from sim.autopilot.core import MockAutopilot
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import SigningConfig, UdpTransport
 from uavtrack.errors import UavtrackError
+from uavtrack.signals import StopSignals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,23 +36,32 @@ def run_autopilot(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UavtrackError(str(e)) from None
     try:
+        bind = (ml.resolve_endpoint(*bind)[0], bind[1])
+        peers = [ml.resolve_endpoint(*p) for p in peers]
+    except ValueError as e:
+        raise UavtrackError(str(e)) from None
+    try:
         tr = UdpTransport(bind, peers)
     except OSError as e:
         raise UavtrackError(f"cannot bind {args.bind}: {e.strerror}") from None
+    if not 1 <= args.sysid <= 255:
+        raise UavtrackError(f"--sysid must be 1-255, got {args.sysid}")
     signing = SigningConfig(ml.signing_key_from_passphrase(args.signing_key), args.permissive) if args.signing_key else None
     params = {"UT_FS_LAND_T": args.failsafe_land_delay} if args.failsafe_land_delay is not None else None
-    ap = MockAutopilot(tr, flavour=args.flavour, sysid=args.sysid, signing=signing, tlog=args.tlog,
-                       rng=np.random.default_rng(args.seed), params=params)
+    try:
+        ap = MockAutopilot(tr, flavour=args.flavour, sysid=args.sysid, signing=signing, tlog=args.tlog,
+                           rng=np.random.default_rng(args.seed), params=params)
+    except OSError as e:
+        tr.close()
+        raise UavtrackError(f"--tlog {args.tlog}: cannot write: {e.strerror or e}") from None
     print(f"mock autopilot ({args.flavour}) on {tr.address[0]}:{tr.address[1]} -> "
           f"{', '.join(f'{h}:{p}' for h, p in peers)}; Ctrl-C stops", flush=True)
-    stop = threading.Event()
-    try:
-        ap.serve(stop, duration=args.duration)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        ap.close()
+    with StopSignals() as sig:  # SIGINT / SIGTERM: the summary below, the .tlog whole
+        try:
+            ap.serve(sig.event, duration=args.duration)
+        finally:
+            ap.close()  # flushes and closes the .tlog
     dropped = {k: v for k, v in ap.ep.counts.items() if k not in ("sent", "received")}
     print(f"stopped at t={ap.now - ap.t0:.1f} s; received {ap.ep.counts['received']}, sent {ap.ep.counts['sent']}, "
-          f"dropped {dropped or 'nothing'}")
-    return 0
+          f"dropped {dropped or 'nothing'}", flush=True)
+    return sig.exit_code

@@ -44,13 +44,35 @@ import numpy as np
 
 from sim.autopilot.estimator import PositionEstimator
 from sim.autopilot.modes import ModeCodec
-from sim.autopilot.params import Parameters
+from sim.autopilot.mission import MissionServer
+from sim.autopilot.params import Parameters, param_name
 from sim.autopilot.telemetry import HOME_ALT, Telemetry
 from sim.vehicle import DynamicsLimits, VehicleState, step as vehicle_step
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
 
 SETPOINT_FRESH_S = 0.5
+MAX_POS_M = 1.0e4  # a position from the network farther than this from the origin is refused
+MAX_SPEED_M_S = 100.0  # velocities, accelerations [m/s^2] and rates [rad/s] are refused above this
+STATUSTEXT_REPEAT_S = 1.0
+APM_GUIDED_TIMEOUT_S = 3.0  # ArduCopter stops (holds) when GUIDED velocity setpoints stop for this long  # the same STATUSTEXT at most once per this
+
+
+def command_params(m: Any) -> list[float]:
+    """Params 1-7 of a COMMAND_LONG, or of a COMMAND_INT (x, y: degrees * 1e7 in global frames,
+    metres * 1e4 in local ones; z as is), as floats."""
+    if m.get_type() == "COMMAND_LONG":
+        return [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+    scale = 1e-7 if m.frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_INT,
+                                 mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                                 mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT) else 1e-4
+    return [m.param1, m.param2, m.param3, m.param4, m.x * scale, m.y * scale, m.z]
+
+
+def in_range(values: Any, limit: float) -> bool:
+    """All finite and within +-limit."""
+    a = np.asarray(values, float)
+    return bool(np.all(np.isfinite(a)) and np.all(np.abs(a) <= limit))
 HISTORY_MAX = 5000  # dynamics steps kept for a reader that samples an IMU from them
 
 
@@ -105,6 +127,9 @@ class MockAutopilot:
         if not self.state.on_ground:  # started in the air (a scenario's start): armed, holding there
             self.armed, self.mode, self.hold_p, self.landed_since = True, "hold", self.est.p_est.copy(), None
         self.telemetry = Telemetry(self)
+        self.mission = MissionServer(self.ep.mav, self.ep.send, self.counts)
+        self.took_off = not self.state.on_ground  # since arming (for the pre-flight auto-disarm)
+        self._last_text: dict[str, float] = {}
         self.events: list[Event] = []
         self.snapshot: tuple[float, VehicleState] = (self.now, self.state)
         self._history: deque[tuple[float, VehicleState]] = deque([self.snapshot], maxlen=HISTORY_MAX)
@@ -124,6 +149,10 @@ class MockAutopilot:
     def vision_used(self) -> bool:
         return self.est.vision_used
 
+    def custom_mode(self, mode: str | None = None) -> int:
+        """HEARTBEAT.custom_mode of ``mode`` (default: the current one) in this flavour's encoding."""
+        return self.modes.custom_mode(mode or self.mode)
+
     def drain_history(self) -> list[tuple[float, VehicleState]]:
         """Every dynamics step's (time, state) since the last call (the first includes the start)."""
         out = list(self._history)
@@ -132,6 +161,13 @@ class MockAutopilot:
 
     # -- modes and arming ------------------------------------------------------------------------
     def _event(self, kind: str, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
+        """An event, and its STATUSTEXT: the same text at most once per STATUSTEXT_REPEAT_S (a
+        condition that persists must not flood the link)."""
+        last = self._last_text.get(text)
+        if last is not None and self.now - last < STATUSTEXT_REPEAT_S:
+            self.counts["statustext_suppressed"] += 1
+            return
+        self._last_text[text] = self.now
         self.events.append(Event(self.now, kind, text))
         self.ep.send(self.ep.mav.statustext_encode(severity, text.encode()[:50]))
 
@@ -142,7 +178,8 @@ class MockAutopilot:
         """Switch mode; returns (MAV_RESULT, reason)."""
         if mode == self.mode:
             return mav.MAV_RESULT_ACCEPTED, ""
-        if mode == "offboard" and not self._setpoint_fresh():
+        if mode == "offboard" and not self._setpoint_fresh() and self.flavour == "px4":
+            # PX4 enters offboard only while setpoints stream; ArduCopter's GUIDED holds without them
             return mav.MAV_RESULT_TEMPORARILY_REJECTED, "offboard rejected: no setpoint stream"
         if mode == "land" and not self.armed:
             return mav.MAV_RESULT_DENIED, "land rejected: disarmed"
@@ -164,6 +201,7 @@ class MockAutopilot:
             if not self.state.on_ground and not force:
                 return mav.MAV_RESULT_DENIED, "disarm rejected: in air"
             self.armed = False
+            self.failsafe_t = None
             self._event("disarm", "disarmed")
             return mav.MAV_RESULT_ACCEPTED, ""
         if not force:
@@ -176,6 +214,7 @@ class MockAutopilot:
             if self.mode == "land":
                 return mav.MAV_RESULT_DENIED, "arming denied: land mode"
         self.armed = True
+        self.took_off = not self.state.on_ground
         self.landed_since = self.now
         self._event("arm", "armed")
         return mav.MAV_RESULT_ACCEPTED, ""
@@ -185,46 +224,67 @@ class MockAutopilot:
         return bool(np.hypot(d[0], d[1]) > self.params["GF_MAX_HOR_DIST"] or d[2] > self.params["GF_MAX_VER_DIST"])
 
     # -- message handling -------------------------------------------------------------------------
+    def _for_us(self, m: Any, component: bool = True) -> bool:
+        """PX4's rule: a message with a target is for us when it names our system (or 0, broadcast)
+        and, where it has one, our component (or 0). Others are ignored (counted)."""
+        ok = int(getattr(m, "target_system", 0)) in (0, self.ep.mav.srcSystem)
+        if ok and component and hasattr(m, "target_component"):
+            ok = int(m.target_component) in (0, self.ep.mav.srcComponent)
+        if not ok:
+            self.counts["not_for_us"] += 1
+        return ok
+
+    def _ack(self, m: Any, command: int, result: int) -> None:
+        self.ep.send(self.ep.mav.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
     def handle(self, m: Any) -> None:
         t = m.get_type()
         self.counts[f"rx_{t}"] += 1
-        if t == "COMMAND_LONG":
-            if m.target_system not in (0, self.ep.mav.srcSystem) or m.target_component not in (0, self.ep.mav.srcComponent):
-                self.counts["not_for_us"] += 1
+        if t in ("COMMAND_LONG", "COMMAND_INT"):
+            if not self._for_us(m):
                 return
-            result, reason = self._command(m)
+            result, reason = self._command(m.command, command_params(m))
             if reason:
                 self._event("reject" if result != mav.MAV_RESULT_ACCEPTED else "info", reason, mav.MAV_SEVERITY_WARNING)
-            self.ep.send(self.ep.mav.command_ack_encode(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
-        elif t == "COMMAND_INT":
-            self.ep.send(self.ep.mav.command_ack_encode(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, 0,
-                                                        m.get_srcSystem(), m.get_srcComponent()))
+            self._ack(m, m.command, result)
         elif t == "SET_MODE":
+            if not self._for_us(m, component=False):
+                return
             mode = self.modes.from_set_mode(m.base_mode, m.custom_mode)
-            if mode is not None:
-                self.set_mode(mode)
+            result, reason = self.set_mode(mode) if mode is not None else (mav.MAV_RESULT_DENIED, "set mode: unknown mode")
+            if reason:
+                self._event("reject", reason, mav.MAV_SEVERITY_WARNING)
+            self._ack(m, mav.MAV_CMD_DO_SET_MODE, result)  # as PX4 answers a SET_MODE
         elif t == "SET_POSITION_TARGET_LOCAL_NED":
-            self._setpoint(m)
+            if self._for_us(m):
+                self._setpoint(m)
         elif t == "VISION_POSITION_ESTIMATE":
-            self._vision(np.array([m.x, m.y, m.z]))
+            self._vision(np.array([m.x, m.y, m.z], float), (m.roll, m.pitch, m.yaw), m.covariance[0])
         elif t == "ODOMETRY":
             if m.frame_id in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
-                self._vision(np.array([m.x, m.y, m.z]))
-        elif t == "PARAM_REQUEST_LIST":
-            self.params.request_list(self.ep.mav, self.ep.send)
-        elif t == "PARAM_REQUEST_READ":
-            self.params.request_read(m, self.ep.mav, self.ep.send)
-        elif t == "PARAM_SET":
-            self.params.set(m, self.ep.mav, self.ep.send)
+                self._vision(np.array([m.x, m.y, m.z], float), tuple(m.q), m.pose_covariance[0])
+            else:
+                self.counts["vision_bad_frame"] += 1
+        elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if not self._for_us(m):
+                return
+            if t == "PARAM_REQUEST_LIST":
+                self.params.request_list(self.ep.mav, self.ep.send)
+            elif t == "PARAM_REQUEST_READ":
+                self.params.request_read(m, self.ep.mav, self.ep.send)
+            elif self.params.set(m, self.ep.mav, self.ep.send) != "ok":
+                self._event("param", f"param {param_name(m.param_id)[:16]} refused", mav.MAV_SEVERITY_WARNING)
+        elif t.startswith("MISSION_"):
+            if self._for_us(m) and not self.mission.handle(m):
+                self.counts["ignored"] += 1
         elif t in ("HEARTBEAT", "SYSTEM_TIME", "TIMESYNC", "PING"):
             if t == "TIMESYNC" and m.tc1 == 0:
                 self.ep.send(self.ep.mav.timesync_encode(int(self.now * 1e9), m.ts1))
         else:
             self.counts["ignored"] += 1
 
-    def _command(self, m: Any) -> tuple[int, str]:
-        c = m.command
-        p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+    def _command(self, c: int, p: list[float]) -> tuple[int, str]:
+        """One command (COMMAND_LONG or COMMAND_INT, params 1-7 as floats): (MAV_RESULT, reason)."""
         if c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             if not math.isfinite(p[0]):
                 return mav.MAV_RESULT_DENIED, "arm: param1 missing"
@@ -234,6 +294,8 @@ class MockAutopilot:
                 return mav.MAV_RESULT_DENIED, "takeoff rejected: disarmed"
             alt = p[6]
             rel = self.params["MIS_TAKEOFF_ALT"] if not math.isfinite(alt) else (alt - HOME_ALT if alt > 100 else alt)
+            if not 0.0 <= rel <= self.params["GF_MAX_VER_DIST"]:
+                return mav.MAV_RESULT_DENIED, "takeoff rejected: altitude out of range"
             r = self.set_mode("takeoff")
             self.takeoff_z = self.home[2] + self.rest_height + max(rel, 0.3)
             return r
@@ -261,13 +323,15 @@ class MockAutopilot:
         return mav.MAV_RESULT_UNSUPPORTED, ""
 
     def _setpoint(self, m: Any) -> None:
-        if m.target_system not in (0, self.ep.mav.srcSystem):
-            self.counts["not_for_us"] += 1
-            return
         tm = m.type_mask
         vals = [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate]
-        if not all(math.isfinite(v) for i, v in enumerate(vals) if not tm & (1 << (i if i < 9 else i + 1))):
+        used = [v for i, v in enumerate(vals) if not tm & (1 << (i if i < 9 else i + 1))]
+        if not all(math.isfinite(v) for v in used):
             self.counts["setpoint_nan"] += 1
+            return
+        limits = [MAX_POS_M] * 3 + [MAX_SPEED_M_S] * 6 + [2 * math.pi, MAX_SPEED_M_S]
+        if any(abs(v) > lim for i, (v, lim) in enumerate(zip(vals, limits)) if not tm & (1 << (i if i < 9 else i + 1))):
+            self.counts["setpoint_out_of_range"] += 1
             return
         frame = m.coordinate_frame
         if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_OFFSET_NED, mav.MAV_FRAME_BODY_NED,
@@ -301,8 +365,15 @@ class MockAutopilot:
         self.setpoint = sp
         self.counts["setpoints"] += 1
 
-    def _vision(self, p_ned: np.ndarray) -> None:
-        r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now)
+    def _vision(self, p_ned: np.ndarray, attitude: tuple, var_x: float) -> None:
+        """An external-vision position (NED, from VISION_POSITION_ESTIMATE or ODOMETRY): checked
+        (finite, within MAX_POS_M, attitude finite) before it can touch the estimate."""
+        if not in_range(p_ned, MAX_POS_M) or not all(math.isfinite(float(x)) for x in attitude):
+            self.counts["vision_rejected"] += 1
+            self.counts["vision_out_of_range"] += 1
+            return
+        sigma = math.sqrt(var_x) if math.isfinite(var_x) and var_x > 0 else 0.0
+        r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now, sigma)
         if r == "rejected":
             self.counts["vision_rejected"] += 1
         elif r == "started":
@@ -313,7 +384,16 @@ class MockAutopilot:
         kp = self.params["MPC_XY_P"]
         if not self.armed:
             return None, None, None
+        if self.mode == "offboard" and (self.setpoint is None or (self.flavour == "ardupilot" and
+                                                                  self.now - self.setpoint.t > APM_GUIDED_TIMEOUT_S)):
+            # ArduCopter's GUIDED without a (recent) setpoint: hold where it is
+            if self.state.on_ground:
+                return np.zeros(3), None, 0.0
+            if self.hold_p is None:
+                self.hold_p = self.est.p_est.copy()
+            return kp * (self.hold_p - self.est.p_est), None, 0.0
         if self.mode == "offboard" and self.setpoint is not None:
+            self.hold_p = None
             sp = self.setpoint
             v = np.zeros(3)
             if sp.p is not None:
@@ -328,8 +408,10 @@ class MockAutopilot:
             hp = self.hold_p if self.hold_p is not None else self.est.p_est
             v = np.array([kp * (hp[0] - self.est.p_est[0]), kp * (hp[1] - self.est.p_est[1]), np.clip(1.5 * (z - self.est.p_est[2]), -1, 1)])
             if abs(z - self.est.p_est[2]) < 0.05:
+                # PX4 holds after a take-off; ArduCopter stays in GUIDED, holding there
                 self.hold_p = np.array([hp[0], hp[1], z])
-                self.set_mode("hold")
+                self.set_mode("hold" if self.flavour == "px4" else "offboard")
+                self.hold_p = np.array([hp[0], hp[1], z])
             return v, None, 0.0
         if self.mode == "land":
             hp = self.hold_p if self.hold_p is not None else self.est.p_est
@@ -348,15 +430,20 @@ class MockAutopilot:
         for m in self.ep.poll():
             self.handle(m)
         self.now += dt
-        # offboard loss failsafe
-        if self.mode == "offboard" and self.armed and self.setpoint is not None and \
+        # offboard loss failsafe (PX4; ArduCopter's GUIDED just stops and holds, see _command_velocity)
+        if self.flavour == "px4" and self.mode == "offboard" and self.armed and self.setpoint is not None and \
                 self.now - self.setpoint.t > self.params["COM_OF_LOSS_T"]:
             self.set_mode("hold")
             self.failsafe_t = self.now
             self._event("failsafe", "failsafe: offboard lost, hold", mav.MAV_SEVERITY_CRITICAL)
+        if not self.armed:
+            self.failsafe_t = None  # failsafe states clear on disarm
         if self.failsafe_t is not None and self.mode == "hold" and self.now - self.failsafe_t > self.params["UT_FS_LAND_T"]:
-            self.set_mode("land")
-            self._event("failsafe", "failsafe: landing", mav.MAV_SEVERITY_CRITICAL)
+            self.failsafe_t = None
+            if self.state.on_ground:
+                self._event("failsafe", "failsafe: on the ground, holding")
+            elif self.set_mode("land")[0] == mav.MAV_RESULT_ACCEPTED:
+                self._event("failsafe", "failsafe: landing", mav.MAV_SEVERITY_CRITICAL)
         if self.armed and not self.state.on_ground and self.outside_fence(self.est.p_est) and self.mode not in ("hold", "land"):
             self.set_mode("hold")
             self.hold_p = self.est.p_est.copy()
@@ -370,20 +457,25 @@ class MockAutopilot:
         self.est.propagate(self.state.p_world - prev.p_world, dt, still=self.state.on_ground and not self.armed)
         if self.est.timed_out(self.now):
             self._event("vision", "EKF: external vision lost", mav.MAV_SEVERITY_WARNING)
-        # landed detection and auto-disarm
+        # landed detection and auto-disarm: COM_DISARM_LAND after a landing, COM_DISARM_PRFLT when
+        # armed on the ground without taking off (PX4's two rules; a negative value disables)
         if self.state.on_ground:
             if self.landed_since is None:
                 self.landed_since = self.now
                 if self.armed:
                     self._event("landed", "landed")
-            if self.armed and self.mode != "takeoff" and self.now - self.landed_since > self.params["COM_DISARM_LAND"] and \
+            wait = self.params["COM_DISARM_LAND" if self.took_off else "COM_DISARM_PRFLT"]
+            if self.armed and self.mode != "takeoff" and wait >= 0 and self.now - self.landed_since > wait and \
                     (self.mode == "land" or (v_cmd is not None and v_cmd[2] <= 0)):
                 self.armed = False
-                self._event("disarm", "disarmed: landed")
+                self.failsafe_t = None
+                self._event("disarm", "disarmed: landed" if self.took_off else "disarmed: not taken off")
                 if self.mode == "land":
                     self.mode = self.modes.after_landing
         else:
             self.landed_since = None
+            if self.armed:
+                self.took_off = True
         self.telemetry.tick()
         self.snapshot = (self.now, self.state)  # one assignment: a consistent pair for other threads
         self._history.append(self.snapshot)  # every step's state, for an IMU sampled by another thread

@@ -13,6 +13,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "COM_OF_LOSS_T": 1.0,  # offboard loss timeout [s] (PX4 default)
     "UT_FS_LAND_T": 3.0,  # hold this long after offboard loss, then land [s]
     "COM_DISARM_LAND": 2.0,  # disarm after landing [s]
+    "COM_DISARM_PRFLT": 10.0,  # disarm when armed on the ground without taking off [s] (PX4 default)
     "GF_MAX_HOR_DIST": 6.0,  # geofence radius from home [m]
     "GF_MAX_VER_DIST": 4.0,  # geofence height [m]
     "MIS_TAKEOFF_ALT": 1.5,  # default take-off height [m]
@@ -21,6 +22,13 @@ DEFAULT_PARAMS: dict[str, float] = {
     "EKF2_EV_DELAY": 0.0,
     "EKF2_EV_CTRL": 15.0,
     "SYSID_THISMAV": 1.0,
+}
+# the values each parameter may take (PX4's ranges where it has them); a PARAM_SET outside is refused
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "COM_OF_LOSS_T": (0.0, 60.0), "UT_FS_LAND_T": (0.0, 300.0), "COM_DISARM_LAND": (-1.0, 20.0),
+    "COM_DISARM_PRFLT": (-1.0, 20.0), "GF_MAX_HOR_DIST": (0.0, 10000.0), "GF_MAX_VER_DIST": (0.0, 10000.0),
+    "MIS_TAKEOFF_ALT": (0.0, 100.0), "MPC_LAND_SPEED": (0.1, 10.0), "MPC_XY_P": (0.0, 10.0),
+    "EKF2_EV_DELAY": (0.0, 300.0), "EKF2_EV_CTRL": (0.0, 15.0), "SYSID_THISMAV": (1.0, 250.0),
 }
 
 
@@ -76,10 +84,23 @@ class Parameters:
         else:
             self.counts["param_unknown"] += 1
 
-    def set(self, m: Any, enc: Any, send: Callable[[Any], None]) -> None:
+    def valid(self, name: str, value: float) -> bool:
+        lo, hi = PARAM_RANGES.get(name, (-math.inf, math.inf))
+        return math.isfinite(value) and lo <= value <= hi
+
+    def set(self, m: Any, enc: Any, send: Callable[[Any], None]) -> str:
+        """PARAM_SET: a known name with a value in range is taken; every answer is the PARAM_VALUE
+        with the value now in force (PX4's rule: a refused value is answered with the current one).
+        Returns "ok", "rejected" or "unknown" (no answer possible: there is no such index)."""
         pid = param_name(m.param_id)
-        if pid in self.values and math.isfinite(m.param_value):
-            self.values[pid] = float(m.param_value)
-            send(self._value(enc, pid))
+        if pid not in self.values:
+            self.counts["param_unknown"] += 1
+            return "unknown"
+        value = float(m.param_value)
+        ok = self.valid(pid, value)
+        if ok:
+            self.values[pid] = value
         else:
             self.counts["param_rejected"] += 1
+        send(self._value(enc, pid))
+        return "ok" if ok else "rejected"

@@ -47,6 +47,12 @@ class ProcessAutopilot:
         ap.ep.transport.close()  # the child owns the socket now
 
     def _child(self, ap: MockAutopilot, rate_hz: float) -> None:
+        import signal
+
+        from uavtrack.procs import die_with_parent
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops it (close)
+        die_with_parent()
         last_slot = [-1]
         n_ev = [0]
 

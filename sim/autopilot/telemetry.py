@@ -18,6 +18,15 @@ if TYPE_CHECKING:
 HOME_LAT, HOME_LON, HOME_ALT = 47.397742, 8.545594, 488.0  # PX4 SITL's default home (Zurich)
 
 
+def _i32(x: float) -> int:
+    """An int32 field, saturated (the state is checked where it comes in; this is the last guard)."""
+    return int(min(max(x, -(2**31)), 2**31 - 1)) if math.isfinite(x) else 0
+
+
+def _i16(x: float) -> int:
+    return int(min(max(x, -(2**15)), 2**15 - 1)) if math.isfinite(x) else 0
+
+
 class Telemetry:
     """The streams of one :class:`MockAutopilot` (default intervals as PX4 SITL's onboard link)."""
 
@@ -76,14 +85,16 @@ class Telemetry:
             lon = HOME_LON + math.degrees(ned[1] / (6378137.0 * math.cos(math.radians(HOME_LAT))))
             v = ml.ned_from_world(s.v_world)
             hdg = int(math.degrees(ml.yaw_ned_from_world(s.yaw)) % 360 * 100)
-            ap.ep.send(e.global_position_int_encode(tb, int(lat * 1e7), int(lon * 1e7), int((HOME_ALT - ned[2]) * 1e3),
-                                                      int(-ned[2] * 1e3), int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), hdg))
+            ap.ep.send(e.global_position_int_encode(tb, _i32(lat * 1e7), _i32(lon * 1e7), _i32((HOME_ALT - ned[2]) * 1e3),
+                                                    _i32(-ned[2] * 1e3), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
+                                                    hdg))
         elif mid == mav.MAVLINK_MSG_ID_HOME_POSITION:
             ap.ep.send(e.home_position_encode(int(HOME_LAT * 1e7), int(HOME_LON * 1e7), int(HOME_ALT * 1e3),
                                                 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
         elif mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED |
-                    mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+                    mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT |
+                    mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
             ap.ep.send(e.autopilot_version_encode(caps, 0x01100000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18))
         else:
             return False

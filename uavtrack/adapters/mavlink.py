@@ -20,10 +20,12 @@ applies the MAVLink 2 signing policy, and keeps a .tlog of everything in and out
 
 from __future__ import annotations
 
+import hashlib
 import os
 import socket
 import struct
 import threading
+import time
 from collections import Counter, deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -198,9 +200,25 @@ class SigningConfig:
 
 def signing_key_from_passphrase(passphrase: str) -> bytes:
     """The 32-byte key MAVProxy's ``signing setup PASSPHRASE`` derives (SHA-256 of the passphrase)."""
-    import hashlib
-
     return hashlib.sha256(passphrase.encode()).digest()
+
+
+SIGNING_EPOCH_UNIX = 1420070400  # 2015-01-01 00:00:00 UTC
+SIGNING_NEW_STREAM_WINDOW = 6000 * 1000  # a new stream may be this far behind us (1 min in 10 us units)
+
+
+def signing_timestamp_now() -> int:
+    """MAVLink 2 signing timestamp from the wall clock: 10 us units since 2015-01-01 UTC (never < 0)."""
+    return max(int((time.time() - SIGNING_EPOCH_UNIX) * 1e5), 0)
+
+
+def resolve_endpoint(host: str, port: int) -> tuple[str, int]:
+    """The IPv4 address of ``host`` (resolved once, at start); ValueError naming it when it does not resolve."""
+    try:
+        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ValueError(f"cannot resolve host {host!r}: {getattr(e, 'strerror', None) or e}") from None
+    return infos[0][4][0], port
 
 
 def _split_frames(data: bytes) -> list[bytes]:
@@ -229,13 +247,14 @@ class MavEndpoint:
 
     def __init__(self, transport: Transport, sysid: int, compid: int, signing: SigningConfig | None = None,
                  tlog: str | Path | None = None, clock: Callable[[], float] | None = None):
-        import time
-
         self.transport = transport
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.counts: Counter[str] = Counter()
         self.clock = clock or time.time
+        # .tlog stamps are Unix epoch microseconds (what mavlogdump.py and MAVProxy expect): a
+        # simulated or log clock is carried onto the wall clock at which the endpoint started
+        self._tlog_offset = time.time() - self.clock()
         self._tlog: BinaryIO | None = open(tlog, "wb") if tlog else None
         # tap(direction, packet bytes, decoded messages): lets a caller log the traffic (e.g. into MCAP)
         self.tap: Callable[[str, bytes, list[Any]], None] | None = None
@@ -247,8 +266,9 @@ class MavEndpoint:
             s.secret_key = signing.key
             s.sign_outgoing = True
             s.link_id = signing.link_id
-            s.timestamp = int((self.clock() - 1420070400) * 1e5)  # 10 us since 2015-01-01
+            s.timestamp = signing_timestamp_now()  # the wall clock, whatever clock the endpoint runs on
             s.allow_unsigned_callback = self._allow_unsigned
+            self.mav.check_signature = self._check_signature  # pymavlink's stores the stamp before checking
 
     def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
         if self._frame_signed:  # the signature was wrong: never accepted
@@ -260,6 +280,28 @@ class MavEndpoint:
         self.counts["unsigned_rejected"] += 1
         return False
 
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """MAVLink 2 signature check with the stream timestamp advanced only by a packet whose
+        signature verifies (pymavlink records the timestamp first, so one forged packet with a
+        huge timestamp would lock the real sender out for ever)."""
+        s = self.mav.signing
+        assert s.secret_key is not None
+        tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        timestamp = tlow + (thigh << 32)
+        if hashlib.sha256(bytes(s.secret_key) + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        stream = (msgbuf[-13], src_system, src_component)
+        last = s.stream_timestamps.get(stream)
+        if last is not None and timestamp <= last:
+            self.counts["replayed_signature"] += 1  # an old (replayed) packet
+            return False
+        if last is None and timestamp + SIGNING_NEW_STREAM_WINDOW < s.timestamp:
+            self.counts["stale_stream"] += 1
+            return False
+        s.stream_timestamps[stream] = timestamp
+        s.timestamp = max(s.timestamp, timestamp)
+        return True
+
     def _reset_parser(self) -> None:
         m = self.mav
         m.buf = bytearray()
@@ -269,10 +311,17 @@ class MavEndpoint:
 
     def _log(self, data: bytes) -> None:
         if self._tlog is not None:
-            self._tlog.write(struct.pack(">Q", int(self.clock() * 1e6)) + data)
+            self._tlog.write(struct.pack(">Q", max(int((self.clock() + self._tlog_offset) * 1e6), 0)) + data)
+
+    def flush(self) -> None:
+        """Write what the .tlog holds to disk (a long-running server calls it on a signal)."""
+        if self._tlog is not None:
+            self._tlog.flush()
 
     def send(self, msg: Any) -> bytes:
         with self._lock:  # a streaming thread may send too: sequence numbers and signing stay ordered
+            if self.signing is not None:  # monotonic per link, and never behind the wall clock
+                self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing_timestamp_now())
             data = msg.pack(self.mav)
             self.transport.send(data)
             self._log(data)
@@ -295,7 +344,9 @@ class MavEndpoint:
                 self.counts["truncated"] += 1
                 self._reset_parser()
             for m in msgs:
-                if m.get_type() == "BAD_DATA":
+                if m.get_type().startswith("UNKNOWN_"):  # robust parsing yields ids outside the dialect so
+                    self.counts["unknown_id"] += 1
+                elif m.get_type() == "BAD_DATA":
                     reason = getattr(m, "reason", "")
                     key = ("bad_crc" if "CRC" in reason else "unknown_id" if "unknown MAVLink message ID" in reason
                            else "rejected_signature" if "signature" in reason else "bad_data")

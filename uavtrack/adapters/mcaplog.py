@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import os
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -197,11 +197,25 @@ class LogMessage:
 
 @dataclass
 class ReadReport:
-    """What a read recovered: message count, whether the file was complete, and the problem if not."""
+    """What a read recovered: message count, whether the file was complete, the problem if not, and
+    the log-time ranges [ns] of the chunks that were damaged and skipped (the read goes on past them)."""
 
     messages: int = 0
     complete: bool = True
     problem: str = ""
+    lost_ns: list[tuple[int, int]] = field(default_factory=list)
+
+    def damaged(self, problem: str, lost: tuple[int, int] | None = None) -> None:
+        self.complete = False
+        if not self.problem:
+            self.problem = problem[:200]
+        if lost is not None:
+            self.lost_ns.append(lost)
+
+    @property
+    def lost_s(self) -> float:
+        """Log time covered by the skipped chunks [s]."""
+        return sum(max(b - a, 0) for a, b in self.lost_ns) * 1e-9
 
 
 # A damaged file has been seen to raise mcap's own errors, struct.error, CRC ValueErrors, zstd/lz4
@@ -222,41 +236,183 @@ def _check_magic(path: Path) -> None:
         raise LogError(f"{path}: not an MCAP file (bad magic)")
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
+_MAX_CHUNK = 1 << 31  # a chunk header claiming more than this is damage, not data
+
+
+class _Body:
+    """Little-endian field reader over a record body (raises struct.error / ValueError past its end)."""
+
+    def __init__(self, data: bytes | memoryview, pos: int = 0):
+        self.d, self.p = data, pos
+
+    def u16(self) -> int:
+        v = struct.unpack_from("<H", self.d, self.p)[0]
+        self.p += 2
+        return v
+
+    def u32(self) -> int:
+        v = struct.unpack_from("<I", self.d, self.p)[0]
+        self.p += 4
+        return v
+
+    def u64(self) -> int:
+        v = struct.unpack_from("<Q", self.d, self.p)[0]
+        self.p += 8
+        return v
+
+    def raw(self, n: int) -> bytes:
+        if self.p + n > len(self.d):
+            raise ValueError("field past the record's end")
+        v = bytes(self.d[self.p:self.p + n])
+        self.p += n
+        return v
+
+    def text(self) -> str:
+        return self.raw(self.u32()).decode()
+
+
+def _chunk_data(body: bytes | memoryview) -> tuple[int, int, bytes]:
+    """(message start, message end, records) of a chunk record's body, decompressed and CRC-checked."""
+    import zlib
+
+    b = _Body(body)
+    t0, t1, size, crc = b.u64(), b.u64(), b.u64(), b.u32()
+    comp = b.text()
+    payload = b.raw(b.u64())
+    if size > _MAX_CHUNK:
+        raise ValueError("implausible chunk size")
+    if comp == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(payload, max_output_size=size)
+    elif comp == "":
+        data = payload
+    elif comp == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(payload)
+    else:
+        raise ValueError(f"unknown compression {comp!r}")
+    if crc and zlib.crc32(data) != crc:
+        raise ValueError("chunk CRC mismatch")
+    return t0, t1, data
+
+
+def _chunk_times(body: bytes | memoryview) -> tuple[int, int] | None:
+    try:
+        t0, t1 = struct.unpack_from("<QQ", body, 0)
+    except struct.error:
+        return None
+    return (t0, t1) if t0 <= t1 else None
+
+
+def _plausible_chunk(buf: memoryview, pos: int, size: int) -> bool:
+    """Whether a chunk record plausibly starts at ``pos`` (to resynchronise after damage)."""
+    try:
+        ln, t0, t1, usize, _crc, n = struct.unpack_from("<QQQQII", buf, pos + 1)
+    except struct.error:
+        return False
+    if pos + 9 + ln > size or usize > _MAX_CHUNK or t0 > t1 or n > 4:
+        return False
+    return bytes(buf[pos + 41:pos + 41 + n]) in (b"", b"zstd", b"lz4")
+
+
 def read_messages(path: str | Path, topics: set[str] | None = None,
                   report: ReadReport | None = None) -> Iterator[LogMessage]:
-    """Yield the messages of a log in file order, validating CRCs.
+    """Yield the messages of a log in file order, validating chunk CRCs, by a forward scan.
 
-    A truncated or damaged file yields every complete message before the damage; ``report``
-    (if given) says how far it got. A file that is not MCAP raises :class:`LogError`.
+    A truncated file yields every complete message before the cut. A damaged chunk is skipped,
+    its time range recorded in ``report.lost_ns``, and the scan goes on with the next record (by
+    the damaged record's length, or, where that is damaged too, at the next plausible chunk
+    header): one bad chunk never costs the rest of the log. A file that is not MCAP raises
+    :class:`LogError`.
     """
+    import mmap
+
     p = Path(path)
     _check_magic(p)
     rep = report if report is not None else ReadReport()
-    size = p.stat().st_size
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
+    schemas: dict[int, tuple[str, str, bytes]] = {}
+    channels: dict[int, tuple[str, int, str]] = {}
+
+    def records(data: bytes | memoryview, in_chunk: bool) -> Iterator[LogMessage]:
+        pos, end = 0, len(data)
+        while pos + 9 <= end:
+            op = data[pos]
+            ln = struct.unpack_from("<Q", data, pos + 1)[0]
+            if pos + 9 + ln > end:
+                raise ValueError("record past the end of its chunk")
+            body = data[pos + 9:pos + 9 + ln]
+            pos += 9 + ln
+            if op == _OP_SCHEMA:
+                b = _Body(body)
+                sid, name, enc = b.u16(), b.text(), b.text()
+                schemas[sid] = (name, enc, b.raw(b.u32()))
+            elif op == _OP_CHANNEL:
+                b = _Body(body)
+                cid, sid, topic, enc = b.u16(), b.u16(), b.text(), b.text()
+                channels[cid] = (topic, sid, enc)
+            elif op == _OP_MESSAGE:
+                cid = struct.unpack_from("<H", body, 0)[0]
+                ch = channels.get(cid)
+                if ch is None or (topics is not None and ch[0] not in topics):
+                    continue
+                sc = schemas.get(ch[1], ("", "", b""))
+                rep.messages += 1
+                yield LogMessage(ch[0], sc[0], ch[2], struct.unpack_from("<Q", body, 6)[0], bytes(body[22:]),
+                                 sc[1], sc[2])
+
     with open(p, "rb") as f:
-        reader = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True,
-                              record_size_limit=max(size, 1024))
+        size = os.fstat(f.fileno()).st_size
+        if size <= len(_MAGIC):
+            rep.damaged("empty file")
+            return
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        buf = memoryview(mm)
         try:
-            for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, McapMessage):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        continue
-                    if topics is not None and ch.topic not in topics:
-                        continue
-                    sc = schemas.get(ch.schema_id)
-                    rep.messages += 1
-                    yield LogMessage(ch.topic, sc.name if sc else "", ch.message_encoding, rec.log_time, rec.data,
-                                     sc.encoding if sc else "", sc.data if sc else b"")
-        except _READ_ERRORS as e:  # noqa: BLE001 - stop cleanly at the damage
-            rep.complete = False
-            rep.problem = f"{type(e).__name__}: {e}"[:200]
+            pos = len(_MAGIC)
+            while pos + 9 <= size:
+                op = buf[pos]
+                ln = struct.unpack_from("<Q", buf, pos + 1)[0]
+                if op == 0 or op > 0x7F or pos + 9 + ln > size:
+                    if op == _OP_CHUNK and pos + 9 + ln > size and ln < _MAX_CHUNK:
+                        rep.damaged("truncated: the last chunk is incomplete")  # a recorder that stopped
+                        break
+                    nxt = pos + 1
+                    while True:  # resynchronise on the next plausible chunk header
+                        nxt = mm.find(b"\x06", nxt)
+                        if nxt < 0 or _plausible_chunk(buf, nxt, size):
+                            break
+                        nxt += 1
+                    rep.damaged(f"damaged record at byte {pos}" + ("" if nxt >= 0 else "; nothing readable after it"))
+                    if nxt < 0:
+                        break
+                    pos = nxt
+                    continue
+                body = buf[pos + 9:pos + 9 + ln]
+                pos += 9 + ln
+                try:
+                    if op == _OP_CHUNK:
+                        _, _, data = _chunk_data(body)
+                        yield from records(data, True)
+                    elif op in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE):
+                        yield from records(buf[pos - 9 - ln:pos], False)
+                    elif op == _OP_DATA_END:
+                        break
+                except _READ_ERRORS as e:  # noqa: BLE001 - skip the damaged record, go on
+                    rep.damaged(f"{type(e).__name__}: {e}", _chunk_times(body) if op == _OP_CHUNK else None)
+                finally:
+                    body.release()
+            if rep.complete and not is_complete(p):
+                rep.damaged("truncated: no footer")
+        finally:
+            try:
+                buf.release()
+                mm.close()
+            except BufferError:  # a consumer stopped mid-chunk and still holds a view: closed when collected
+                pass
 
 
 def read_messages_fast(path: str | Path, topics: set[str] | None,
@@ -289,13 +445,13 @@ def read_messages_fast(path: str | Path, topics: set[str] | None,
                       ch.message_encoding) for cid, ch in wanted.items()}
         # only where the wanted chunks are: the summary's chunk index (per chunk, an offset per
         # channel) grows with the log and is dropped here
-        chunks = [(ci.chunk_start_offset, ci.chunk_length)
+        chunks = [(ci.chunk_start_offset, ci.chunk_length, (ci.message_start_time, ci.message_end_time))
                   for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
                   if wanted.keys() & ci.message_index_offsets.keys()]
         del summary
         dctx = zstandard.ZstdDecompressor()
         unpack_q, unpack_h = struct.Struct("<Q").unpack_from, struct.Struct("<H").unpack_from
-        for start, length in chunks:
+        for start, length, times in chunks:
             f.seek(start)
             rec = f.read(length)
             try:
@@ -319,9 +475,9 @@ def read_messages_fast(path: str | Path, topics: set[str] | None,
                 if crc and zlib.crc32(data) != crc:
                     raise ValueError("chunk CRC mismatch")
             except (struct.error, ValueError, zstandard.ZstdError, UnicodeDecodeError) as e:
-                rep.complete = False
-                rep.problem = f"{type(e).__name__}: {e}"[:200]
-                return
+                # skip the damaged chunk (the summary's index says where the next one is), go on
+                rep.damaged(f"{type(e).__name__}: {e}", times)
+                continue
             pos, end = 0, len(data)
             while pos + 9 <= end:
                 op = data[pos]

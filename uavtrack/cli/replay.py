@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 from pathlib import Path
 
 from tqdm import tqdm
 
+from uavtrack.adapters.mavlink import parse_endpoint, resolve_endpoint
 from uavtrack.errors import UavtrackError
 from uavtrack.replay import ReplayOptions, replay, validate_log, watch
+from uavtrack.signals import StopSignals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,19 +29,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_replay)
 
 
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-
-    def handler(signum, frame):  # noqa: ANN001
-        if stop.is_set():
-            raise KeyboardInterrupt
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
-
-
 def run_replay(args: argparse.Namespace) -> int:
     if args.rate == "max":
         rate = None
@@ -54,12 +41,17 @@ def run_replay(args: argparse.Namespace) -> int:
             raise UavtrackError("--rate must be > 0")
     opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
                          workers=not args.one_process)
-    stop = _stop_on_signals()
+    if args.mavlink:  # resolved once, at start: a name that does not resolve is one line, before any work
+        try:
+            resolve_endpoint(*parse_endpoint(args.mavlink))
+        except ValueError as e:
+            raise UavtrackError(f"--mavlink: {e}") from None
     if args.watch:
         if args.input:
             raise UavtrackError("give either an input log or --watch DIR, not both")
-        watch(args.watch, args.out_dir, opts, stop, status=lambda s: print(s, flush=True))
-        return 0
+        with StopSignals() as sig:
+            watch(args.watch, args.out_dir, opts, sig.event, status=_status)
+        return sig.exit_code
     if not args.input:
         raise UavtrackError("no input log (or --watch DIR)")
     inp = Path(args.input)
@@ -70,16 +62,23 @@ def run_replay(args: argparse.Namespace) -> int:
     for m in missing:
         print(f"uavtrack: warning: {inp}: missing {m}")
     total = float(meta["duration_s"]) if "duration_s" in meta else None
-    with tqdm(total=total, unit="log s", desc=f"replay {inp.name}", leave=False,
-              bar_format="{l_bar}{bar}| {n:.1f}/{total_fmt} s [{elapsed}<{remaining}, {rate_fmt}]") as bar:
+    with StopSignals() as sig, tqdm(total=total, unit="log s", desc=f"replay {inp.name}", leave=False,
+                                    bar_format="{l_bar}{bar}| {n:.1f}/{total_fmt} s [{elapsed}<{remaining}, {rate_fmt}]"
+                                    ) as bar:
         def progress(t: float) -> None:
             bar.update(t - bar.n)
 
-        r = replay(inp, out, opts, stop, progress)
-    state = "interrupted, partial output is valid" if r.interrupted else "done"
-    print(f"wrote {out} and {out.with_suffix('.tlog')} ({state}): {r.frame_sets} frame sets, {r.log_s:.1f} s of log "
+        r = replay(inp, out, opts, sig.event, progress)
+    print(f"wrote {out} and {out.with_suffix('.tlog')} ({r.state}): {r.frame_sets} frame sets, {r.log_s:.1f} s of log "
           f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")
     if not r.read.complete:
-        print(f"uavtrack: warning: {inp}: read stopped at damage ({r.read.problem}); "
-              f"{r.read.messages} complete messages recovered")
-    return 0
+        print(f"uavtrack: warning: {inp}: {r.damage_text()}")
+    return sig.exit_code
+
+
+def _status(text: str) -> None:
+    """A daemon's status line; a closed stdout does not stop the daemon."""
+    try:
+        print(text, flush=True)
+    except (BrokenPipeError, ValueError):
+        pass

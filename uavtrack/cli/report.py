@@ -40,6 +40,8 @@ def run_report(args: argparse.Namespace) -> int:
             bounds[name] = float(val)
         except ValueError:
             raise UavtrackError(f"--fail-above: expected METRIC=VALUE, got {b!r}") from None
+        if not name or not math.isfinite(bounds[name]):
+            raise UavtrackError(f"--fail-above: {b!r}: the bound must be a finite number for a named metric")
     run = load_run(args.log)
     metrics = compute(run)
     print(table(metrics))

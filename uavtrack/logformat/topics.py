@@ -174,6 +174,7 @@ SCENARIO_ATTACHMENT = "scenario.toml"
 META = "uavtrack"  # kind (recording | replay | flight), version, rig, scenario, ...
 META_INPUT = "uavtrack.input"  # a replay output: the input recording's "uavtrack" metadata
 META_REPLAY = "uavtrack.replay"  # a replay output: frame sets, log / wall seconds, interrupted, read problems
-META_FLIGHT = "uavtrack.flight"  # a flight output: touchdown, final state
+META_FLIGHT = "uavtrack.flight"  # a flight output: touchdown, final state, interrupted
+META_RECORD = "uavtrack.record"  # a recording: whether it was stopped early, the seconds recorded
 # 3: JPEGs with restart intervals tiling the MCU rows (regions decodable on their own)
 RECORDING_FORMAT = "3"
