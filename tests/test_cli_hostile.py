@@ -239,3 +239,32 @@ def test_a_closed_pipe_ends_quietly() -> None:
     r = subprocess.run(f"{sys.executable} -m uavtrack.cli rig check {ROOT / 'rigs' / 'lab.toml'} | head -1",
                        shell=True, capture_output=True, text=True, timeout=120)
     assert r.stdout.count("\n") == 1 and "Traceback" not in r.stderr and "BrokenPipe" not in r.stderr, r.stderr
+
+
+def test_wrong_payloads_are_counted_not_fatal(cruise_log: Path, tmp_path: Path) -> None:
+    """IMU samples that are not JSON, an image message that carries another schema's bytes: the
+    replay counts them and goes on."""
+    from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments
+    from uavtrack.replay import ReplayOptions, replay
+
+    bad = tmp_path / "payloads.mcap"
+    w = McapLogWriter(bad)
+    for name, d in read_attachments(cruise_log).items():
+        w.attach(name, d, "application/toml")
+    k_imu = k_img = 0
+    for m in read_messages(cruise_log):
+        if m.topic == tp.IMU:
+            k_imu += 1
+            if k_imu % 10 == 0:
+                m = type(m)(m.topic, m.schema_name, m.encoding, m.log_time_ns, b"\x00not json{", m.schema_encoding,
+                            m.schema_data)
+        elif tp.camera_of_image_topic(m.topic) == "ext1":
+            k_img += 1
+            if k_img == 40:
+                m = type(m)(m.topic, m.schema_name, m.encoding, m.log_time_ns, b'{"angular_velocity": 1}',
+                            m.schema_encoding, m.schema_data)
+        w.write_copy(m)
+    w.close()
+    r = replay(bad, tmp_path / "o.mcap", ReplayOptions(progress=False))
+    assert r.counts["imu_bad"] == k_imu // 10 and r.counts.get("corrupt_frames", 0) >= 1
+    assert r.frame_sets > 100 and not r.interrupted
