@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     log = ensure_log("cruise", 60.0, 1)
     rig = load_rig_from_log(log)
-    _, imgs = next(iter(frame_sets_of(log, rig)))
+    imgs = next(iter(frame_sets_of(log, rig))).items
     n = args.repeat
 
     def best(f) -> float:  # noqa: ANN001

@@ -54,11 +54,11 @@ def run_tracker(log: Path, roi: bool):
     tr = RigTracker(rig, roi_tracking=roi)
     names = {c.name for c in rig.cameras}
     out, decode_ms = [], []
-    for t, imgs in frame_sets_of(log, rig):
+    for t, imgs, stamps in frame_sets_of(log, rig):
         t0 = time.perf_counter()
         dec = {k: decode_jpeg(v) for k, v in imgs.items()}
         decode_ms.append((time.perf_counter() - t0) * 1e3)
-        out.append(tr.process(t, dec))
+        out.append(tr.process(t, dec, stamps))
     return rig, out, decode_ms, tr.counts
 
 
@@ -66,7 +66,7 @@ def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
     """Measured per-axis RMS [px] of blob centroids vs projected truth (visible, unoccluded markers)."""
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
     errs = []
-    for k, (t, imgs) in enumerate(frame_sets_of(log, rig)):
+    for k, (t, imgs, _) in enumerate(frame_sets_of(log, rig)):
         if k % step:
             continue
         T = truth.T_world_body[truth.index_at(t)]

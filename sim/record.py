@@ -32,7 +32,7 @@ from uavtrack.logformat.topics import META_RECORD, RECORDING_FORMAT
 from uavtrack.errors import ScenarioError, UavtrackError
 from uavtrack.frames import make_T
 from uavtrack.procs import die_with_parent, os_threads
-from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
+from uavtrack.rig import DEFAULT_RIG, Camera, Rig, load_rig
 from uavtrack.signals import StopSignals
 
 IMU_RATE_HZ = 200.0
@@ -126,10 +126,29 @@ class RecordStats:
 
 
 def _frame_times(rate_hz: float, offset_s: float, duration_s: float) -> np.ndarray:
-    """Exposure-centre stamps [ns] of every frame inside [0, duration]."""
+    """Nominal exposure-centre times [ns] of every frame inside [0, duration]."""
     n = int(np.floor(duration_s * rate_hz + 1e-9)) + 1
     t = np.round(np.arange(n) * 1e9 / rate_hz + offset_s * 1e9).astype(np.int64)
     return t[(t >= 0) & (t <= int(duration_s * 1e9))]
+
+
+def camera_clock(cam: Camera, duration_s: float, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(true exposure times, stamps) [ns] of the frames a camera delivers, by its clock keys
+    (rigs/README.md): nominal times with ``time_offset_s``, plus exposure jitter (uniform,
+    ``time_jitter_s``; the stamp reports it), then the stamp's own error (``stamp_error_s``,
+    constant) and noise (``stamp_noise_s``, Gaussian); ``drop_rate`` of the frames never arrive.
+    With every key at 0 the stamps are the nominal times, as before."""
+    t = _frame_times(cam.rate_hz, cam.time_offset_s, duration_s)
+    if cam.time_jitter_s:
+        t = t + np.round(rng.uniform(-cam.time_jitter_s, cam.time_jitter_s, len(t)) * 1e9).astype(np.int64)
+    stamp = t + int(round(cam.stamp_error_s * 1e9))
+    if cam.stamp_noise_s:
+        stamp = stamp + np.round(rng.normal(0.0, cam.stamp_noise_s, len(t)) * 1e9).astype(np.int64)
+    keep = (t >= 0) & (t <= int(duration_s * 1e9)) & (stamp >= 0)
+    if cam.drop_rate:
+        keep &= rng.random(len(t)) >= cam.drop_rate
+    return t[keep], stamp[keep]
 
 
 def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: int | None = None,
@@ -161,7 +180,9 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
             _WORLD = build_world(rig, scenario, seed)
         n_ext = len(rig.cameras)
         cams = [*rig.cameras, rig.onboard]
-        cam_times = [_frame_times(c.rate_hz, c.time_offset_s, scenario.duration) for c in cams]
+        clocks = [camera_clock(c, scenario.duration, np.random.default_rng([seed, 0xC10C, ci])) for ci, c in enumerate(cams)]
+        cam_times = [c[0] for c in clocks]
+        stamp_of = {(ci, k): int(c[1][k]) for ci, c in enumerate(clocks) for k in range(len(c[1]))}
         _write_header(rec, rig, scenario, seed)
         imu = ImuModel(scenario.noise, np.random.default_rng([seed, 0x1A0]))
         n_blocks = int(np.ceil(scenario.duration / BLOCK_S + 1e-9))
@@ -191,11 +212,13 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
                 lo, hi = int(b * BLOCK_S * 1e9), int((b + 1) * BLOCK_S * 1e9)
                 last = b == n_blocks - 1
                 t_imu = imu_times[(imu_times >= lo) & ((imu_times < hi) | (last & (imu_times <= hi)))]
-                t_cam = np.unique(np.array([r[2] for r in results], dtype=np.int64))
+                # images and truth carry the stamps (the true exposure times only shaped the pixels)
+                t_cam = np.unique(np.array([stamp_of[(r[0], r[1])] for r in results], dtype=np.int64))
                 rec.static_tf(rig, lo)
                 _write_truth_block(rec, scenario, imu, t_imu, t_cam)
-                for ci, k, t_ns, jpeg, truth in results:
+                for ci, k, _, jpeg, truth in results:
                     cam = cams[ci]
+                    t_ns = stamp_of[(ci, k)]
                     rec.image(cam.name, t_ns, jpeg)
                     if k % int(round(cam.rate_hz)) == 0:
                         rec.calibration(cam.name, t_ns, cam.model)

@@ -86,10 +86,10 @@ def test_a_forged_packet_with_a_huge_timestamp_does_not_lock_the_real_client_out
     assert heartbeats(3) == 3  # the real client still gets in
     # a replayed (old) packet of the real client is refused
     old = good.mav.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-    raw = _forge(forger, old, signing_timestamp_now() - 10, KEY)
+    raw = _forge(forger, old, good.mav.signing.timestamp - 3, KEY)  # older than the stream's last stamp
     b.send(raw)
     ap.step(DT)
-    assert ap.ep.counts["replayed_signature"] >= 1 or ap.ep.counts["stale_stream"] >= 1
+    assert ap.ep.counts["replayed_signature"] == 1
 
 
 def test_offboard_loss_on_the_ground_disarms_once_and_is_quiet() -> None:

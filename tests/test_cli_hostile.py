@@ -110,7 +110,8 @@ def test_watch_stops_cleanly_on_sigterm(cruise_log: Path, tmp_path: Path) -> Non
     src, dst = tmp_path / "in", tmp_path / "out"
     src.mkdir()
     p = start("replay", "--watch", str(src), "--out-dir", str(dst))
-    time.sleep(3.0)
+    assert wait_for(dst.exists, 60)  # made once the handlers are in place
+    time.sleep(1.5)
     p.send_signal(signal.SIGTERM)
     rc, out, err = finish(p, 30)
     assert rc == 143 and "Traceback" not in err and "watching" in out
@@ -184,7 +185,8 @@ def test_autopilot_stops_cleanly_on_sigterm_with_its_tlog(tmp_path: Path) -> Non
     tlog = tmp_path / "ap.tlog"
     p = start("sim", "autopilot", "--bind", "127.0.0.1:14791", "--send", "127.0.0.1:14792", "--tlog", str(tlog),
               "--signing-key", "k")
-    time.sleep(2.5)
+    assert wait_for(tlog.exists, 60)  # opened just before the handlers go in
+    time.sleep(1.5)
     p.send_signal(signal.SIGTERM)
     rc, out, err = finish(p, 20)
     assert rc == 143 and "Traceback" not in err and "stopped at t=" in out, err

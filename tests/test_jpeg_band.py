@@ -72,13 +72,13 @@ def test_tracker_estimates_are_the_same_from_lazily_decoded_frames(cruise_log) -
     names = {c.name for c in rig.cameras}
     a, b = RigTracker(rig), RigTracker(rig)
     n_banded = 0
-    for k, (t, jpegs) in enumerate(frame_sets_of(cruise_log, rig)):
+    for k, (t, jpegs, stamps) in enumerate(frame_sets_of(cruise_log, rig)):
         if k >= 60:
             break
         lazy = {c: JpegImage(d) for c, d in jpegs.items()}
         n_banded += sum(j.banded for j in lazy.values())
-        ea = a.process(t, {c: decode_jpeg(d) for c, d in jpegs.items()})
-        eb = b.process(t, lazy)
+        ea = a.process(t, {c: decode_jpeg(d) for c, d in jpegs.items()}, stamps)
+        eb = b.process(t, lazy, stamps)
         assert ea.valid == eb.valid and ea.mode == eb.mode
         assert np.array_equal(ea.T_world_body, eb.T_world_body) and np.array_equal(ea.cov, eb.cov)
         # after the first (full-frame) set only the ROI rows are decoded

@@ -13,10 +13,10 @@ def run(log, roi=True, mangle=None):
     rig = load_rig_from_log(log)
     tr = RigTracker(rig, roi_tracking=roi)
     out = []
-    for k, (t, imgs) in enumerate(frame_sets_of(log, rig)):
+    for k, (t, imgs, stamps) in enumerate(frame_sets_of(log, rig)):
         if mangle:
             imgs = mangle(k, imgs)
-        out.append(tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()}))
+        out.append(tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()}, stamps))
     return rig, out, tr
 
 
@@ -96,12 +96,12 @@ def test_nan_calibration_disables_the_camera_until_a_valid_one_arrives(cruise_lo
     good = rig.cameras[1].model
     bad = CameraModel.from_params(good.width, good.height, float("nan"), good.fy, good.cx, good.cy, good.dist)
     ests = []
-    for k, (t, imgs) in enumerate(frame_sets_of(cruise_log, rig)):
+    for k, (t, imgs, stamps) in enumerate(frame_sets_of(cruise_log, rig)):
         if k == 10:
             assert not tr.set_calibration("ext2", bad)
         if k == 20:
             assert tr.set_calibration("ext2", good)
-        e = tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()})
+        e = tr.process(t, {n: decode_jpeg(j) for n, j in imgs.items()}, stamps)
         ests.append(e)
         if 10 <= k < 20:
             assert "ext2" not in e.diag.get("cameras_used", [])

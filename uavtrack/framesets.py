@@ -1,57 +1,106 @@
 """The one rule that groups external images into frame sets (the pipeline, the replay's reader, tests
 and benchmarks all use it).
 
-A set is the external images of one exposure stamp, in log order. It is complete when every
-camera is in, when a newer external stamp arrives, or when an onboard image stamped at or after it
-arrives (the odometry then sees that set's rig pose).
+A set is the external images of one exposure, in log order: the same stamp for a synchronised
+rig; for cameras whose frames are offset by a known ``time_offset_s`` (the rig file), the same
+stamp once each camera's offset is taken off, within half a frame period (exposure jitter). A set
+is complete when every camera is in, when an image of another exposure arrives (or one of a
+camera already in it), or when an onboard image stamped at or after its exposure (its last
+camera's nominal exposure time, plus the tolerance) arrives: the odometry then sees that set's rig
+pose. Each image keeps its own stamp (``FrameSet.stamps``):
+the set's time is their mean, and the tracker moves each camera's observations to it.
 """
 
 from __future__ import annotations
 
-from typing import Generic, Iterable, Iterator, TypeVar
+from typing import Generic, Iterable, Iterator, Mapping, NamedTuple, TypeVar
 
 T = TypeVar("T")
 
 
+class FrameSet(NamedTuple, Generic[T]):
+    """One exposure of the external cameras: ``t_ns`` the set's time (the mean of its images'
+    stamps), ``items`` by camera, ``stamps`` each image's own stamp [ns]."""
+
+    t_ns: int
+    items: dict[str, T]
+    stamps: dict[str, int]
+
+
 class FrameSetGrouper(Generic[T]):
-    """Groups items (decoded images, JPEG bytes) of the cameras ``names`` by stamp; see the module
-    docstring for when a set is complete."""
+    """Groups items (decoded images, JPEG bytes) of the cameras ``names`` by exposure; see the
+    module docstring. ``offsets_ns``: each camera's known time offset; ``tolerance_ns``: how far a
+    camera's offset-corrected stamp may be from the set's (0: the same stamp exactly; a rig with
+    offsets gets half its frame period)."""
 
-    def __init__(self, names: Iterable[str]):
+    def __init__(self, names: Iterable[str], offsets_ns: Mapping[str, int] | None = None, tolerance_ns: int = 0):
         self.names = set(names)
-        self.t_ns: int | None = None
+        self.offsets = {n: int((offsets_ns or {}).get(n, 0)) for n in self.names}
+        self.tolerance = int(tolerance_ns)
+        self.u_ns: int | None = None  # the pending set's offset-corrected time (its first image's)
+        self.t_first: int | None = None
         self.items: dict[str, T] = {}
+        self.stamps: dict[str, int] = {}
 
-    def add(self, camera: str, t_ns: int, item: T) -> list[tuple[int, dict[str, T]]]:
+    @property
+    def t_ns(self) -> int | None:
+        """The pending set's first stamp, if any."""
+        return self.t_first
+
+    def _same_exposure(self, camera: str, t_ns: int) -> bool:
+        assert self.u_ns is not None
+        if camera in self.stamps and self.stamps[camera] != t_ns:
+            return False  # a camera's next frame
+        return abs(t_ns - self.offsets.get(camera, 0) - self.u_ns) <= self.tolerance
+
+    def add(self, camera: str, t_ns: int, item: T) -> list[FrameSet[T]]:
         """One external image; returns the sets it completes (in order)."""
-        done = self.flush() if self.t_ns is not None and t_ns != self.t_ns else []
-        self.t_ns = t_ns
+        done = self.flush() if self.u_ns is not None and not self._same_exposure(camera, t_ns) else []
+        if self.u_ns is None:
+            self.u_ns, self.t_first = t_ns - self.offsets.get(camera, 0), t_ns
         self.items[camera] = item
+        self.stamps[camera] = t_ns
         if len(self.items) == len(self.names):
             done += self.flush()
         return done
 
-    def before_onboard(self, t_ns: int) -> list[tuple[int, dict[str, T]]]:
-        """An onboard image at ``t_ns`` arrives: the pending set if it is not later."""
-        return self.flush() if self.t_ns is not None and self.t_ns <= t_ns else []
-
-    def flush(self) -> list[tuple[int, dict[str, T]]]:
-        """The pending set, if any."""
-        if self.t_ns is None:
+    def before_onboard(self, t_ns: int) -> list[FrameSet[T]]:
+        """An onboard image at ``t_ns`` arrives: the pending set if its exposure is over by then (its
+        last camera's nominal exposure plus the tolerance, for a synchronised rig its stamp, is not
+        later)."""
+        if self.u_ns is None or self.u_ns + max(self.offsets.values(), default=0) + self.tolerance > t_ns:
             return []
-        done = [(self.t_ns, self.items)]
-        self.t_ns, self.items = None, {}
+        return self.flush()
+
+    def flush(self) -> list[FrameSet[T]]:
+        """The pending set, if any."""
+        if self.u_ns is None:
+            return []
+        t = int(round(sum(self.stamps.values()) / len(self.stamps)))
+        done = [FrameSet(t, self.items, self.stamps)]
+        self.u_ns = self.t_first = None
+        self.items, self.stamps = {}, {}
         return done
 
 
 def group_frame_sets(images: Iterable[tuple[str, int, T]], external: Iterable[str],
-                     onboard: str | None = None) -> Iterator[tuple[int, dict[str, T]]]:
-    """(camera, t_ns, item) in log order -> (t_ns, {camera: item}) frame sets by the grouper's rule
-    (the pipeline's); items of other cameras are skipped, an ``onboard`` camera's close sets."""
-    g: FrameSetGrouper[T] = FrameSetGrouper(external)
+                     onboard: str | None = None, offsets_ns: Mapping[str, int] | None = None,
+                     tolerance_ns: int = 0) -> Iterator[FrameSet[T]]:
+    """(camera, t_ns, item) in log order -> frame sets by the grouper's rule (the pipeline's); items
+    of other cameras are skipped, an ``onboard`` camera's close sets."""
+    g: FrameSetGrouper[T] = FrameSetGrouper(external, offsets_ns, tolerance_ns)
     for cam, t_ns, item in images:
         if cam in g.names:
             yield from g.add(cam, t_ns, item)
         elif cam == onboard:
             yield from g.before_onboard(t_ns)
     yield from g.flush()
+
+
+def grouper_for(cameras: Iterable, item_type: type | None = None) -> "FrameSetGrouper":
+    """The grouper for a rig's external cameras (``uavtrack.rig.Camera``): their known offsets and,
+    when they differ, a tolerance of half the shortest frame period."""
+    cams = list(cameras)
+    offsets = {c.name: int(round(c.time_offset_s * 1e9)) for c in cams}
+    tol = int(0.5e9 / max(c.rate_hz for c in cams)) if len(set(offsets.values())) > 1 else 0
+    return FrameSetGrouper([c.name for c in cams], offsets, tol)

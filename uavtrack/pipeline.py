@@ -19,7 +19,7 @@ import numpy as np
 
 from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.framesets import FrameSetGrouper
+from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionBackend, make_fusion
 from uavtrack.logformat import image_from_message, image_topics, imu_from_message, is_imu, load_rig_from_log
 from uavtrack.model import FusedEstimate, PoseEstimate
@@ -80,7 +80,7 @@ class Pipeline:
                                else None)
         self._rig_state = RigState()  # with the stages elsewhere: taken from their results
         self.ext_names = {c.name for c in rig.cameras}
-        self.sets: FrameSetGrouper[np.ndarray | None] = FrameSetGrouper(self.ext_names)
+        self.sets: FrameSetGrouper[np.ndarray | None] = grouper_for(rig.cameras)
         self.initial_pose: tuple[int, np.ndarray] | None = None  # known initial pose for the odometry
 
     @property
@@ -95,14 +95,14 @@ class Pipeline:
         """Track the pending frame set, if any (at the end of a log)."""
         return self._track(self.sets.flush())
 
-    def _track(self, sets: list[tuple[int, dict]]) -> PipelineOutput:
+    def _track(self, sets: list[FrameSet]) -> PipelineOutput:
         """Track completed frame sets in order; the output is the last one's."""
         assert self.tracker is not None, "stages_here=False: frame sets are tracked by the workers"
         out = PipelineOutput()
-        for t, images in sets:
+        for fs in sets:
             out = PipelineOutput()
             t0 = time.perf_counter()
-            out.rig = self.tracker.process(t, images)
+            out.rig = self.tracker.process(fs.t_ns, fs.items, fs.stamps)
             out.timing["rig_ms"] = (time.perf_counter() - t0) * 1e3
             self._fuse_rig(out)
         return out

@@ -21,12 +21,12 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Generator
 
 import numpy as np
 
 from uavtrack import __version__
-from uavtrack.adapters.mavlink import UdpTransport, memory_pair, parse_endpoint, resolve_endpoint
+from uavtrack.adapters.mavlink import Transport, UdpTransport, memory_pair, parse_endpoint, resolve_endpoint
 from uavtrack.adapters.mcaplog import (LogMessage, McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
                                        read_messages_fast, read_metadata)
 from uavtrack.adapters.opencv import decode_jpeg
@@ -34,7 +34,7 @@ from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, RigError, UavtrackError
-from uavtrack.framesets import FrameSetGrouper
+from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.logformat import (RunLogWriter, image_from_message, image_topics, imu_from_message, is_imu,
                                 is_truth_or_static, rig_from_attachments)
 from uavtrack.logformat import topics as tp
@@ -126,7 +126,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         raise UavtrackError(f"{out}: output would overwrite the input")
     # the workers start first: their imports overlap the checks and set-up here
     workers = TrackingWorkers() if o.workers else None
-    transport = sink = None
+    transport: Transport | None = None
+    sink: Transport | None = None
     try:
         rig, meta, missing = validate_log(inp)
         pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None)
@@ -146,7 +147,6 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                 c.close()
         raise
     res = ReplayResult(out, missing=missing)
-    ext_names = {c.name for c in rig.cameras}
     if workers is not None:  # the grids are computed here while the workers import
         workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
                           grids=[c.model.normalized_grid() for c in rig.cameras],
@@ -186,7 +186,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                                   "scenario": meta.get("scenario", ""), "rig": rig.name})
         # closed here, not by the garbage collector: an exception while it stops (a second signal
         # during the reader thread's join) then propagates instead of being printed and lost
-        with contextlib.closing(_prefetch(inp, res.read, rig.onboard.name, stop, ext_names, workers)) as items:
+        with contextlib.closing(_prefetch(inp, res.read, rig, stop, workers)) as items:
             for item in items:
                 if stop is not None and stop.is_set():
                     res.interrupted = True
@@ -319,9 +319,9 @@ class ReadItem:
     decode_ms: float = 0.0
 
 
-def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Event | None,
-              ext_names: set[str] | None = None, workers: TrackingWorkers | None = None,
-              depth: int = 1600, batch: int = 32) -> Iterator[ReadItem]:
+def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | None,
+              workers: TrackingWorkers | None = None,
+              depth: int = 1600, batch: int = 32) -> Generator[ReadItem, None, None]:
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
     messages ahead of the pipeline, handed over ``batch`` at a time (one queue operation per
     batch, not per message). With ``workers``, images are not decoded here: each complete
@@ -349,13 +349,14 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
             flush()
 
     def work() -> None:
-        sets: FrameSetGrouper[bytes] = FrameSetGrouper(ext_names or set())
+        sets: FrameSetGrouper[bytes] = grouper_for(rig.cameras)
+        onboard = rig.onboard.name
 
-        def hand_over(sets_done: list[tuple[int, dict[str, bytes]]]) -> None:
+        def hand_over(sets_done: list[FrameSet[bytes]]) -> None:
             assert workers is not None
-            for t, jpegs in sets_done:
-                workers.submit_frame_set(t, jpegs)
-                put(ReadItem("rig", None, t))
+            for fs in sets_done:
+                workers.submit_frame_set(fs.t_ns, fs.items, fs.stamps)
+                put(ReadItem("rig", None, fs.t_ns))
 
         try:
             # a complete log by its chunk index (struct-parsed), a truncated one by the forward scan
@@ -365,10 +366,11 @@ def _prefetch(path: Path, report: ReadReport, onboard: str, stop: threading.Even
                 im = image_from_message(m)
                 if im is not None and workers is not None and im.camera in sets.names:
                     completed = sets.add(im.camera, im.t_ns, im.jpeg)
-                    # a newer stamp closes the pending set before this image; a complete set after it
-                    hand_over([c for c in completed if c[0] != im.t_ns])
+                    # another exposure closes the pending set before this image; a complete set after it
+                    mine = [c.stamps.get(im.camera) == im.t_ns and c.items.get(im.camera) is im.jpeg for c in completed]
+                    hand_over([c for c, own in zip(completed, mine) if not own])
                     put(ReadItem("msg", m, im.t_ns))
-                    hand_over([c for c in completed if c[0] == im.t_ns])
+                    hand_over([c for c, own in zip(completed, mine) if own])
                     continue
                 if im is not None and workers is not None and im.camera == onboard:
                     hand_over(sets.before_onboard(im.t_ns))

@@ -49,6 +49,11 @@ class Camera:
     noise_sigma: float
     jpeg_quality: int
     jpeg_sampling: str  # "444" or "420" (chroma subsampling of the recorded JPEG)
+    # the simulator's clock model for this camera (rigs/README.md); the pipeline knows only time_offset_s
+    time_jitter_s: float = 0.0  # exposure-time jitter, uniform +- this (the stamp reports the true time)
+    stamp_noise_s: float = 0.0  # stamp noise, Gaussian sigma (not in the true time)
+    stamp_error_s: float = 0.0  # a constant stamp error that no file records
+    drop_rate: float = 0.0  # share of frames that never arrive
 
     @property
     def T_cam_parent(self) -> Array:
@@ -102,7 +107,7 @@ class Rig:
 
 
 _CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "rate_hz", "exposure_s",
-                "time_offset_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation"}
+                "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation"}
 
 
 def _camera(t: Table) -> Camera:
@@ -136,6 +141,10 @@ def _camera(t: Table) -> Camera:
         noise_sigma=t.number("noise_sigma", 2.0, min=0.0, max=50.0),
         jpeg_quality=t.integer("jpeg_quality", 90, min=10, max=100),
         jpeg_sampling=_choice(t, "jpeg_sampling", ("444", "422", "420"), "444"),
+        time_jitter_s=t.number("time_jitter_s", 0.0, min=0.0, max=0.25 / rate),
+        stamp_noise_s=t.number("stamp_noise_s", 0.0, min=0.0, max=0.1 / rate),
+        stamp_error_s=t.number("stamp_error_s", 0.0, min=-0.5 / rate, max=0.5 / rate),
+        drop_rate=t.number("drop_rate", 0.0, min=0.0, max=0.5),
     )
 
 

@@ -27,7 +27,7 @@ from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coars
 from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, yaw_fit
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
-from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, transform_points
+from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, so3_exp, so3_log, transform_points
 from uavtrack.model import PoseEstimate
 from uavtrack.rig import Rig
 
@@ -100,11 +100,7 @@ class RigState:
 
     last: PoseEstimate | None = None
     velocity: NDArray = field(default_factory=lambda: np.zeros(3))
-
-    @property
-    def state(self) -> RigState:
-        """A copy of the state the odometry and the fusion read."""
-        return RigState(self.last, self.velocity.copy())
+    omega: NDArray = field(default_factory=lambda: np.zeros(3))  # angular velocity (3,) [rad/s, world]
 
     def predict(self, t_ns: int) -> NDArray | None:
         return predict_pose(self.last, self.velocity, t_ns)
@@ -143,6 +139,8 @@ class RigTracker:
         self.miss_streak = [0] * len(self.cams)  # frames in a row with an expected marker missing
         self.last: PoseEstimate | None = None
         self.velocity = np.zeros(3)
+        self.omega = np.zeros(3)
+        self._Tcw = self.T_cam_world  # the extrinsics of the frame set being tracked
         self.counts: Counter[str] = Counter()
 
     # -- calibration updates ------------------------------------------------------------------
@@ -173,10 +171,29 @@ class RigTracker:
     @property
     def state(self) -> RigState:
         """A copy of the state the odometry and the fusion read."""
-        return RigState(self.last, self.velocity.copy())
+        return RigState(self.last, self.velocity.copy(), self.omega.copy())
 
     def predict(self, t_ns: int) -> NDArray | None:
         return predict_pose(self.last, self.velocity, t_ns)
+
+    def _exposure_compensated(self, t_ns: int, stamps: dict[str, int] | None, T_pred: NDArray | None) -> NDArray:
+        """Each camera's extrinsics (n, 4, 4) moved to the set's time ``t_ns``: a camera exposed at
+        ``t_c`` saw the body where the motion model (the tracker's velocity and angular velocity
+        about the predicted body position) puts it at ``t_c``; observing the world moved by that
+        motion M is observing the world at ``t_ns`` through ``T_cam_world @ M``. Without stamps
+        (a synchronised set) or a prediction, the extrinsics as they are."""
+        if not stamps or T_pred is None or all(v == t_ns for v in stamps.values()):
+            return self.T_cam_world
+        out = self.T_cam_world.copy()
+        p = T_pred[:3, 3]
+        for ci, cam in enumerate(self.cams):
+            dt = (stamps.get(cam.name, t_ns) - t_ns) * 1e-9
+            if dt == 0.0:
+                continue
+            R = so3_exp(self.omega * dt)
+            M = make_T(R, p + self.velocity * dt - R @ p)
+            out[ci] = self.T_cam_world[ci] @ M
+        return out
 
     # -- per camera ---------------------------------------------------------------------------
     def _search(self, ci: int, img: Image, T_pred: NDArray | None) -> _Search:
@@ -186,7 +203,7 @@ class RigTracker:
         m = cam.model
         uvp = depth = None
         if T_pred is not None:  # the prediction, projected once
-            pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
+            pc = transform_points(self._Tcw[ci] @ T_pred, self.X_body)
             depth = np.maximum(pc[:, 2], 0.3)
             uvp = m.project(pc)
         if self.roi_tracking and uvp is not None:
@@ -295,7 +312,7 @@ class RigTracker:
                     c = cands[mi][ci][0]
                     xy[r, ci], cov[r, ci], present[r, ci] = c.xy, c.cov, True
         try:
-            P, _, res = triangulate_many(self.T_cam_world, xy, cov, present)
+            P, _, res = triangulate_many(self._Tcw, xy, cov, present)
         except np.linalg.LinAlgError:
             return {}
         err_px = np.linalg.norm(res * self.f_xy[None], axis=2)  # (M, V)
@@ -308,7 +325,7 @@ class RigTracker:
 
     def _check_views(self, views: list[_Cand], p_pred: NDArray | None) -> tuple[float, NDArray | None]:
         """Triangulate one marker from these views: (max reprojection error px, point), or (inf, None)."""
-        T = self.T_cam_world[[v.cam for v in views]]
+        T = self._Tcw[[v.cam for v in views]]
         try:
             p, _, res = triangulate(T, np.array([v.xy for v in views]), np.array([v.cov for v in views]))
         except np.linalg.LinAlgError:
@@ -325,11 +342,15 @@ class RigTracker:
         return p_pred is None or float(np.linalg.norm(p - p_pred)) <= PRED_GATE_M
 
     # -- the stage --------------------------------------------------------------------------------
-    def process(self, t_ns: int, images: dict[str, Image | None]) -> PoseEstimate:
-        """Estimate the body pose from one synchronised frame set (by camera name: decoded BGR
-        images, or :class:`~uavtrack.adapters.jpeg.JpegImage` to decode only the searched rows)."""
+    def process(self, t_ns: int, images: dict[str, Image | None], stamps: dict[str, int] | None = None) -> PoseEstimate:
+        """Estimate the body pose at ``t_ns`` from one frame set (by camera name: decoded BGR images,
+        or :class:`~uavtrack.adapters.jpeg.JpegImage` to decode only the searched rows).
+        ``stamps``: each image's exposure time when the cameras are not synchronised; their
+        observations are then moved to ``t_ns`` with the motion model
+        (:meth:`_exposure_compensated`)."""
         t0 = time.perf_counter()
         T_pred = self.predict(t_ns)
+        self._Tcw = self._exposure_compensated(t_ns, stamps, T_pred)
         n_m = len(self.markers)
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
         diag: dict = {"search": {}, "missing_images": []}
@@ -496,7 +517,7 @@ class RigTracker:
         lst = by_cam[best]
         X = self.X_body[[mi for mi, _ in lst]]
         xy = np.array([c.xy for _, c in lst])
-        T_world_cam = invert_T(self.T_cam_world[best])
+        T_world_cam = invert_T(self._Tcw[best])
         sols = []
         if len(lst) >= 4:
             r = cvad.pnp_ransac(X, xy)
@@ -523,7 +544,7 @@ class RigTracker:
         for mi, views in used.items():
             for c in views:
                 per_cam.setdefault(c.cam, []).append((mi, c))
-        return [Observation(self.T_cam_world[ci], np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
+        return [Observation(self._Tcw[ci], np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
                             np.array([c.cov for _, c in lst])) for ci, lst in sorted(per_cam.items())]
 
     def _obs_errors_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> list[tuple[int, _Cand, float]]:
@@ -538,7 +559,7 @@ class RigTracker:
         for ci in np.unique(cam_of):
             sel = cam_of == ci
             cam = self.cams[ci]
-            uv[sel] = cam.model.project_world(cam.T_cam_parent, pw[mi_of[sel]])
+            uv[sel] = cam.model.project_world(self._Tcw[ci], pw[mi_of[sel]])
         e = np.linalg.norm(uv - np.array([c.blob.uv for _, c in flat]), axis=1)
         return [(mi, c, float(x)) for (mi, c), x in zip(flat, e)]
 
@@ -549,7 +570,9 @@ class RigTracker:
             dt = (est.t_ns - self.last.t_ns) * 1e-9
             if 0 < dt <= LOST_AFTER_S:
                 v = (est.T_world_body[:3, 3] - self.last.T_world_body[:3, 3]) / dt
+                w = so3_log(est.T_world_body[:3, :3] @ self.last.T_world_body[:3, :3].T) / dt
                 self.velocity = 0.5 * self.velocity + 0.5 * v
+                self.omega = 0.5 * self.omega + 0.5 * w
             else:
-                self.velocity = np.zeros(3)
+                self.velocity, self.omega = np.zeros(3), np.zeros(3)
         self.last = est

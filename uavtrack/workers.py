@@ -69,10 +69,11 @@ class OdometryConfig:
 
 @dataclass(frozen=True)
 class FrameSetJob:
-    """To the rig worker: one external frame set, JPEG bytes by camera."""
+    """To the rig worker: one external frame set, JPEG bytes and their stamps by camera."""
 
     t_ns: int
     jpegs: dict[str, bytes]
+    stamps: dict[str, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,8 @@ class _Receiver:
     batching adds no latency and cannot deadlock)."""
 
     def __init__(self, q: mp.Queue, flush_first: tuple[_Sender, ...] = ()):
-        self.q, self.flush_first, self.items = q, flush_first, []
+        self.q, self.flush_first = q, flush_first
+        self.items: list[object] = []
 
     def get(self, timeout: float | None = None) -> object:
         if not self.items:
@@ -209,7 +211,7 @@ def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - c
             # decoded lazily: only the rows of the search regions when the JPEG allows it
             imgs = {cam: JpegImage(data) for cam, data in job.jpegs.items()}
             bad = [cam for cam, im in imgs.items() if im.shape[0] == 0]
-            est = tracker.process(job.t_ns, {cam: (None if cam in bad else im) for cam, im in imgs.items()})
+            est = tracker.process(job.t_ns, {cam: (None if cam in bad else im) for cam, im in imgs.items()}, job.stamps)
             dec = {cam: im.decode_ms for cam, im in imgs.items()}
             outq.put(RigResult(job.t_ns, est, tracker.state, dec, bad,
                                (time.perf_counter() - t1) * 1e3 - sum(dec.values())))
@@ -318,8 +320,8 @@ class TrackingWorkers:
         self._stream.put(OdometryConfig(rig_text, vertical, has_fusion, onboard_grid))
         self.configured = True
 
-    def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes]) -> None:
-        self._rig_in.put(FrameSetJob(t_ns, jpegs))  # one message per frame set
+    def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes], stamps: dict[str, int] | None = None) -> None:
+        self._rig_in.put(FrameSetJob(t_ns, jpegs, stamps))  # one message per frame set
         self._stream_out.put(RigMark(t_ns))
 
     def submit_onboard(self, t_ns: int, jpeg: bytes) -> None:

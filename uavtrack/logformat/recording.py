@@ -28,6 +28,7 @@ from uavtrack.rig import Rig, rig_from_text
 
 if TYPE_CHECKING:
     from uavtrack.core.camera import CameraModel
+    from uavtrack.framesets import FrameSet
 
 
 # -- writing -----------------------------------------------------------------------------------------
@@ -212,11 +213,15 @@ def is_truth_or_static(m: LogMessage) -> bool:
     return m.topic.startswith((tp.TRUTH_PREFIX, tp.TF)) or tp.is_calibration_topic(m.topic)
 
 
-def frame_sets_of(path: str | Path, rig: Rig, report: ReadReport | None = None
-                  ) -> Iterator[tuple[int, dict[str, bytes]]]:
+def frame_sets_of(path: str | Path, rig: Rig, report: ReadReport | None = None) -> Iterator["FrameSet[bytes]"]:
     """The external frame sets of a recording, (t_ns, {camera: jpeg}), cut by the pipeline's own
     rule (:func:`uavtrack.framesets.group_frame_sets`, onboard images included in the cut)."""
-    from uavtrack.framesets import group_frame_sets
+    from uavtrack.framesets import grouper_for
 
-    images = ((im.camera, im.t_ns, im.jpeg) for im in iter_images(path, None, report))
-    return group_frame_sets(images, [c.name for c in rig.cameras], rig.onboard.name)
+    g = grouper_for(rig.cameras)
+    for im in iter_images(path, None, report):
+        if im.camera in g.names:
+            yield from g.add(im.camera, im.t_ns, im.jpeg)
+        elif im.camera == rig.onboard.name:
+            yield from g.before_onboard(im.t_ns)
+    yield from g.flush()

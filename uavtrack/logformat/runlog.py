@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
@@ -97,7 +97,7 @@ class RunLogWriter:
             "timestamp_ns": cmd.t_ns, "state": cmd.state, "velocity": cmd.v_world, "yaw_rate": cmd.yaw_rate,
             "error": cmd.error, "request": cmd.request}, cmd.t_ns, tp.COMMAND_SCHEMA_NAME, tp.COMMAND_SCHEMA)
 
-    def timing(self, t_ns: int, stages: dict[str, float | None]) -> None:
+    def timing(self, t_ns: int, stages: Mapping[str, float | None]) -> None:
         self._json(tp.TIMING, {"timestamp_ns": t_ns, **stages}, t_ns, tp.TIMING_SCHEMA_NAME, tp.TIMING_SCHEMA)
 
     def event(self, t_ns: int, kind: str, text: str) -> None:

@@ -1,0 +1,53 @@
+"""Benchmark: rig tracking with cameras that are not synchronised (known offsets, exposure jitter,
+stamp noise, dropped frames; the simulator's clock keys) against the same trajectory with a
+synchronised rig: position RMSE (truth at each set's time), the multi-view share, and the same sets
+without the motion model that moves each camera's observations to the set's time. JSON out.
+
+    python -m benchmarks.clocks [--scenarios cruise,aggressive] [--duration 20] [--seed 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from benchmarks.rig_tracking import OUT
+from sim.evaluate import track_against_truth
+from sim.record import record
+from sim.rigvariants import with_clocks
+from sim.scenarios import load_scenario
+
+JITTER = {"time_jitter_s": 0.001, "stamp_noise_s": 0.0002, "drop_rate": 0.01}
+CASES = [("synchronised", [0, 0, 0], {}), ("offsets 0/5/11 ms", [0, 5, 11], {}),
+         ("offsets 0/5/11 ms + 1 ms jitter, 0.2 ms stamp noise, 1 % drops", [0, 5, 11], JITTER),
+         ("offsets 0/13.7/27.2 ms + jitter, noise, drops", [0, 13.7, 27.2], JITTER)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", default="cruise,aggressive")
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    OUT.mkdir(exist_ok=True)
+    results = []
+    for name in args.scenarios.split(","):
+        sc = load_scenario(name, duration=args.duration)
+        base = None
+        for k, (case, offs, keys) in enumerate(CASES):
+            log = OUT / f"clocks_{name}_{args.duration:g}_{args.seed}_{k}.mcap"
+            if not log.exists():
+                record(sc, with_clocks([o / 1000 for o in offs], **keys), args.seed, log, progress=False)
+            r = {"scenario": name, "case": case, **track_against_truth(log, True),
+                 "without_motion_model": track_against_truth(log, False)}
+            base = base or r["pos_rmse_m"]
+            r["rmse_vs_synchronised"] = r["pos_rmse_m"] / base
+            print(json.dumps(r), file=sys.stderr)
+            results.append(r)
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

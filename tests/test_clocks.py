@@ -1,0 +1,77 @@
+"""Cameras that are not synchronised: known offsets, exposure jitter, stamp noise, dropped frames
+(the simulator's clock keys, rigs/README.md). The frame sets form per exposure and each camera's
+observations are moved to the set's time with the motion model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.evaluate import track_against_truth
+from sim.record import camera_clock, record
+from sim.rigvariants import with_clocks
+from sim.scenarios import load_scenario
+from uavtrack.adapters.mcaplog import read_messages
+from uavtrack.logformat import topics as tp
+from uavtrack.replay import ReplayOptions, replay
+
+CLOCK = {"time_jitter_s": 0.001, "stamp_noise_s": 0.0002, "drop_rate": 0.01}
+
+
+def rig_with(offsets_ms: list[float], clock: dict | None = None):
+    """The default rig with these external camera offsets (and clock keys)."""
+    return with_clocks([o / 1000.0 for o in offsets_ms], **(clock or {}))
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> dict[str, Path]:
+    sc = load_scenario("cruise", duration=4.0)
+    out = {}
+    for name, rig in (("sync", rig_with([0, 0, 0])), ("async", rig_with([0, 5, 11], CLOCK))):
+        out[name] = tmp_path_factory.mktemp("clocks") / f"{name}.mcap"
+        record(sc, rig, 1, out[name], progress=False)
+    return out
+
+
+def track(log: Path, use_stamps: bool = True) -> tuple[float, float]:
+    """(position RMSE [m] against the truth at each set's time, multi-view share)."""
+    r = track_against_truth(log, use_stamps)
+    return r["pos_rmse_m"], r["multi_view_pct"] / 100.0
+
+
+def test_the_clock_keys_shape_the_stamps() -> None:
+    rig = rig_with([0, 5, 11], CLOCK)
+    t, stamp = camera_clock(rig.cameras[2], 60.0, np.random.default_rng(0))
+    nominal = np.round(np.arange(len(t) + 30) * 1e9 / 30 + 11e6)
+    assert 0.97 * 1801 < len(t) < 0.995 * 1801  # ~1 % dropped
+    k = np.searchsorted(nominal, t - 1.5e6)
+    assert np.all(np.abs(t - nominal[k]) <= 1.0e6 + 1)  # +-1 ms jitter, reported in the stamp
+    assert 0.1e6 < np.std(stamp - t) < 0.3e6  # 0.2 ms stamp noise, not
+    t0, s0 = camera_clock(rig_with([0, 0, 0]).cameras[0], 1.0, np.random.default_rng(0))
+    assert np.array_equal(t0, s0)  # every key at 0: the nominal times, as before
+
+
+def test_unsynchronised_cameras_stay_multi_view_and_accurate(logs: dict[str, Path]) -> None:
+    """Offsets 0 / 5 / 11 ms, +-1 ms jitter, 0.2 ms stamp noise, 1 % dropped frames: the multi-view
+    share stays >= 95 % and the RMSE within 1.3x the synchronised rig's; without the motion model
+    the same sets are several times worse."""
+    rmse_sync, multi_sync = track(logs["sync"])
+    rmse_async, multi_async = track(logs["async"])
+    rmse_raw, _ = track(logs["async"], use_stamps=False)
+    assert multi_sync > 0.99 and multi_async >= 0.95
+    assert rmse_async <= 1.3 * rmse_sync, (rmse_async, rmse_sync)
+    assert rmse_raw > 1.8 * rmse_async, (rmse_raw, rmse_async)
+    stamps = {m.log_time_ns for m in read_messages(logs["async"], {tp.cam_image("ext3")})}
+    assert len(stamps) < 121 and any(s % 1_000_000 for s in stamps)  # dropped frames, stamps off the grid
+
+
+def test_the_replay_workers_group_and_compensate_as_one_process(logs: dict[str, Path], tmp_path: Path) -> None:
+    outs = {}
+    for w in (False, True):
+        out = tmp_path / f"w{int(w)}.mcap"
+        r = replay(logs["async"], out, ReplayOptions(progress=False, workers=w))
+        outs[w] = [(m.log_time_ns, m.data) for m in read_messages(out, {tp.estimate_pose("rig")})]
+        assert r.frame_sets > 100
+    assert outs[True] == outs[False] and len(outs[True]) > 100
