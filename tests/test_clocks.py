@@ -75,3 +75,38 @@ def test_the_replay_workers_group_and_compensate_as_one_process(logs: dict[str, 
         outs[w] = [(m.log_time_ns, m.data) for m in read_messages(out, {tp.estimate_pose("rig")})]
         assert r.frame_sets > 100
     assert outs[True] == outs[False] and len(outs[True]) > 100
+
+
+def test_receive_latency_in_log_time_costs_nothing(cruise_log: Path, tmp_path: Path) -> None:
+    """A recorder that logs on receipt: every image's log time 5-30 ms after its stamp (jittered),
+    the IMU's 1-3 ms, the file in receive order. The pipeline takes each message's time from its own
+    stamp and reads in stamp order: the rig's estimates are the clean log's, the fused ones as good."""
+    from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_metadata
+    from uavtrack.logformat import message_stamp
+    from uavtrack.report import compute, load_run
+
+    rng = np.random.default_rng(7)
+    late = tmp_path / "late.mcap"
+    msgs = []
+    for m in read_messages(cruise_log):
+        t = message_stamp(m)
+        if tp.camera_of_image_topic(m.topic) is not None:
+            t += int(rng.uniform(5e6, 30e6))
+        elif m.topic == tp.IMU:
+            t += int(rng.uniform(1e6, 3e6))
+        msgs.append((t, len(msgs), m))
+    w = McapLogWriter(late)
+    for name, d in read_attachments(cruise_log).items():
+        w.attach(name, d, "application/toml")
+    w.metadata(tp.META, read_metadata(cruise_log)[tp.META])
+    for t, _, m in sorted(msgs):
+        w.write_copy(type(m)(m.topic, m.schema_name, m.encoding, t, m.data, m.schema_encoding, m.schema_data))
+    w.close()
+    got = {}
+    for name, log in (("clean", cruise_log), ("late", late)):
+        out = tmp_path / f"{name}_run.mcap"
+        replay(log, out, ReplayOptions(progress=False))
+        got[name] = ([(m.log_time_ns, m.data) for m in read_messages(out, {tp.estimate_pose("rig")})],
+                     compute(load_run(out))["sources"]["fused"]["phases"]["all"]["pos_rmse_m"])
+    assert got["late"][0] == got["clean"][0] and len(got["clean"][0]) > 100
+    assert got["late"][1] <= 1.02 * got["clean"][1], (got["late"][1], got["clean"][1])

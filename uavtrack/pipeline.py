@@ -21,7 +21,7 @@ from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionBackend, make_fusion
-from uavtrack.logformat import image_from_message, image_topics, imu_from_message, is_imu, load_rig_from_log
+from uavtrack.logformat import image_from_message, image_topics, imu_from_message, in_stamp_order, is_imu, load_rig_from_log
 from uavtrack.model import FusedEstimate, PoseEstimate
 from uavtrack.odometry import RelativeMotion
 from uavtrack.odometry_stage import OdometryStage, OdometryStep, needs_fused
@@ -176,7 +176,7 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
                     odometry_vertical=odometry_vertical, fuse_odometry=fuse_odometry)
     pipe.initial_pose = initial_pose
     res = RunResult()
-    for m in read_messages(path, None if fusion_name else image_topics(rig), res.report):
+    for m in in_stamp_order(read_messages(path, None if fusion_name else image_topics(rig), res.report), res.counts):
         if is_imu(m):
             s = imu_from_message(m)
             pipe.on_imu(s.t_ns, s.gyro, s.accel)
@@ -190,7 +190,7 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
         _collect(res, pipe.on_image(im.camera, im.t_ns, img))
     _collect(res, pipe.flush())
     assert pipe.tracker is not None and pipe.odometry_stage is not None
-    res.counts = {"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry_stage.odometry.counts)}
+    res.counts.update({"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry_stage.odometry.counts)})
     if pipe.fusion is not None:
         res.counts["fusion"] = dict(pipe.fusion.counts)
     return res

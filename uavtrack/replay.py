@@ -35,8 +35,8 @@ from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, RigError, UavtrackError
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
-from uavtrack.logformat import (RunLogWriter, image_from_message, image_topics, imu_from_message, is_imu,
-                                is_truth_or_static, rig_from_attachments)
+from uavtrack.logformat import (RunLogWriter, image_from_message, image_topics, imu_from_message, in_stamp_order,
+                                is_imu, is_truth_or_static, rig_from_attachments)
 from uavtrack.logformat import topics as tp
 from uavtrack.pipeline import Pipeline, PipelineOutput
 from uavtrack.rig import Rig
@@ -161,6 +161,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     t_now = [0]
     bridge.ep.tap = lambda d, data, msgs: run_log.mavlink(t_now[0], d, data, msgs)
     decode_ms: dict[str, float] = {}  # per camera, since the last frame set
+    stamp_counts: dict[str, int] = {}  # the reader's: messages out of stamp order, stamps far from log time
     deferred: dict[str, float] = {}  # stage times of outputs without a frame set: logged with the next one
 
     def handle(out_: PipelineOutput) -> None:
@@ -186,7 +187,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                                   "scenario": meta.get("scenario", ""), "rig": rig.name})
         # closed here, not by the garbage collector: an exception while it stops (a second signal
         # during the reader thread's join) then propagates instead of being printed and lost
-        with contextlib.closing(_prefetch(inp, res.read, rig, stop, workers)) as items:
+        with contextlib.closing(_prefetch(inp, res.read, rig, stop, workers, stamp_counts)) as items:
             for item in items:
                 if stop is not None and stop.is_set():
                     res.interrupted = True
@@ -203,7 +204,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                     continue
                 m = item.msg
                 assert m is not None
-                t = m.log_time_ns
+                t = m.log_time_ns  # the companion's clock: when the message was logged (received)
                 if t_log0 is None:
                     t_log0 = t
                 if o.rate:
@@ -261,6 +262,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
             rig_counts, odo_counts = dict(pipe.tracker.counts), dict(pipe.odometry_stage.odometry.counts)
         workers = None
         res.frame_sets = run.frame_sets
+        res.counts.update(stamp_counts)
         res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
@@ -320,7 +322,7 @@ class ReadItem:
 
 
 def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | None,
-              workers: TrackingWorkers | None = None,
+              workers: TrackingWorkers | None = None, stamp_counts: dict | None = None,
               depth: int = 1600, batch: int = 32) -> Generator[ReadItem, None, None]:
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
     messages ahead of the pipeline, handed over ``batch`` at a time (one queue operation per
@@ -360,7 +362,7 @@ def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | 
 
         try:
             # a complete log by its chunk index (struct-parsed), a truncated one by the forward scan
-            for m in read_messages_fast(path, None, report):
+            for m in in_stamp_order(read_messages_fast(path, None, report), stamp_counts):
                 if quit_.is_set():
                     break
                 im = image_from_message(m)

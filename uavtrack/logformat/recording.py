@@ -138,12 +138,18 @@ def is_imu(m: LogMessage) -> bool:
     return m.topic == tp.IMU
 
 
+def _json_stamp(j: dict, m: LogMessage) -> int:
+    t = j.get("timestamp_ns")
+    return int(t) if isinstance(t, int) and not isinstance(t, bool) and t >= 0 else m.log_time_ns
+
+
 def imu_from_message(m: LogMessage) -> ImuSample:
-    """The sample in an ``/imu`` message, at the message's log time. Raises ValueError, KeyError or
-    TypeError for a malformed one."""
+    """The sample in an ``/imu`` message, at its own stamp (``timestamp_ns``; the log time when it
+    has none). Raises ValueError, KeyError or TypeError for a malformed one."""
     j = json.loads(m.data)
     w, a = j["angular_velocity"], j["linear_acceleration"]
-    return ImuSample(m.log_time_ns, np.array([w["x"], w["y"], w["z"]], float), np.array([a["x"], a["y"], a["z"]], float))
+    return ImuSample(_json_stamp(j, m), np.array([w["x"], w["y"], w["z"]], float),
+                     np.array([a["x"], a["y"], a["z"]], float))
 
 
 def image_from_message(m: LogMessage) -> ImageMsg | None:
@@ -157,7 +163,70 @@ def image_from_message(m: LogMessage) -> ImageMsg | None:
         ci.ParseFromString(m.data)
     except DecodeError:
         return ImageMsg(camera, m.log_time_ns, b"")
-    return ImageMsg(camera, m.log_time_ns, ci.data)
+    return ImageMsg(camera, _proto_stamp(ci, m), ci.data)
+
+
+def _proto_stamp(msg, m: LogMessage) -> int:  # noqa: ANN001 - a Foxglove message with a timestamp
+    """The message's ``timestamp`` when it has one (0 is a stamp too), else the log time."""
+    if not msg.HasField("timestamp"):
+        return m.log_time_ns
+    ts = msg.timestamp
+    return ts.seconds * 1_000_000_000 + ts.nanos
+
+
+def message_stamp(m: LogMessage) -> int:
+    """A message's own time: a camera image's or an IMU sample's stamp (the exposure, the sample),
+    which a recorder that logs on receipt puts apart from its ``log_time``; the log time for every
+    other message, and for one whose stamp is missing or unreadable."""
+    if tp.camera_of_image_topic(m.topic) is not None:
+        ci = CompressedImage()
+        try:
+            ci.ParseFromString(m.data)
+        except DecodeError:
+            return m.log_time_ns
+        return _proto_stamp(ci, m)
+    if m.topic == tp.IMU:
+        try:
+            return _json_stamp(json.loads(m.data), m)
+        except (ValueError, TypeError, AttributeError):
+            return m.log_time_ns
+    return m.log_time_ns
+
+
+REORDER_WINDOW_NS = 50_000_000  # how late (by log time) a message may arrive after its stamp
+
+
+def in_stamp_order(messages: Iterable[LogMessage], counts: dict | None = None,
+                   window_ns: int = REORDER_WINDOW_NS) -> Iterator[LogMessage]:
+    """``messages`` (in file order: for a recorder that logs on receipt, receive order) in the order
+    of their own stamps (:func:`message_stamp`): a message is held until one logged ``window_ns``
+    after its stamp has been read, so receive latency up to the window is undone; ties keep the
+    file's order, so a log whose stamps are its log times comes out as it is. What the reordering
+    cannot undo is counted in ``counts``: a topic whose stamps still go backwards
+    (``stamps_backwards``), a stamp more than a second from its log time
+    (``stamps_far_from_log_time``)."""
+    import heapq
+
+    heap: list[tuple[int, int, LogMessage]] = []
+    last: dict[str, int] = {}
+
+    def out(t: int, m: LogMessage) -> LogMessage:
+        if counts is not None and t < last.get(m.topic, t):
+            counts["stamps_backwards"] = counts.get("stamps_backwards", 0) + 1
+        last[m.topic] = max(t, last.get(m.topic, t))
+        return m
+
+    for seq, m in enumerate(messages):
+        st = message_stamp(m)
+        if counts is not None and abs(st - m.log_time_ns) > 1_000_000_000:
+            counts["stamps_far_from_log_time"] = counts.get("stamps_far_from_log_time", 0) + 1
+        heapq.heappush(heap, (st, seq, m))
+        while heap and heap[0][0] + window_ns <= m.log_time_ns:
+            t, _, m0 = heapq.heappop(heap)
+            yield out(t, m0)
+    while heap:
+        t, _, m0 = heapq.heappop(heap)
+        yield out(t, m0)
 
 
 def image_topics(rig: Rig) -> set[str]:
@@ -169,7 +238,7 @@ def iter_images(path: str | Path, cameras: set[str] | None = None,
                 report: ReadReport | None = None) -> Iterator[ImageMsg]:
     """Camera images in file order (which is exposure-time order for our recordings)."""
     want = None if cameras is None else {tp.cam_image(c) for c in cameras}
-    for m in read_messages(path, want, report):
+    for m in in_stamp_order(read_messages(path, want, report)):
         msg = image_from_message(m)
         if msg is not None:
             yield msg
