@@ -13,6 +13,7 @@ from sim.evaluate import track_against_truth
 from sim.record import camera_clock, record
 from sim.rigvariants import with_clocks
 from sim.scenarios import load_scenario
+from uavtrack.rig import DEFAULT_RIG
 from uavtrack.adapters.mcaplog import read_messages
 from uavtrack.logformat import topics as tp
 from uavtrack.replay import ReplayOptions, replay
@@ -110,3 +111,29 @@ def test_receive_latency_in_log_time_costs_nothing(cruise_log: Path, tmp_path: P
                      compute(load_run(out))["sources"]["fused"]["phases"]["all"]["pos_rmse_m"])
     assert got["late"][0] == got["clean"][0] and len(got["clean"][0]) > 100
     assert got["late"][1] <= 1.02 * got["clean"][1], (got["late"][1], got["clean"][1])
+
+
+def test_unsynchronised_cameras_nobody_declared_are_named(logs: dict[str, Path], tmp_path: Path) -> None:
+    """The same unsynchronised log with a rig file that says the cameras are synchronised: the replay
+    says so, with the offsets it sees, instead of quietly tracking one camera at a time."""
+    from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_metadata
+    from uavtrack.cli import main
+
+    undeclared = tmp_path / "undeclared.mcap"
+    w = McapLogWriter(undeclared)
+    for name, d in read_attachments(logs["async"]).items():
+        w.attach(name, Path(DEFAULT_RIG).read_bytes() if name == "rig.toml" else d, "application/toml")
+    for m in read_messages(logs["async"]):
+        w.write_copy(m)
+    w.close()
+    out = tmp_path / "u_run.mcap"
+    r = replay(undeclared, out, ReplayOptions(progress=False))
+    assert r.clocks["multi_view_pct"] < 50
+    offs = r.clocks["offsets_seen_ms"]
+    assert abs(offs["ext2"] - offs["ext1"] - 5.0) < 1.0 and abs(offs["ext3"] - offs["ext1"] - 11.0) < 1.0
+    warn = " ".join(r.warnings())
+    assert "cameras not synchronised?" in warn and "ext3 1" in warn and "time_offset_s" in warn
+    assert "cameras not synchronised?" in read_metadata(out)[tp.META_REPLAY]["warnings"]
+    # the declared log: no warning, nearly every pose multi-view
+    r2 = replay(logs["async"], tmp_path / "d_run.mcap", ReplayOptions(progress=False))
+    assert r2.clocks["multi_view_pct"] > 95 and not r2.warnings()

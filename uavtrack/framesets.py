@@ -104,3 +104,51 @@ def grouper_for(cameras: Iterable, item_type: type | None = None) -> "FrameSetGr
     offsets = {c.name: int(round(c.time_offset_s * 1e9)) for c in cams}
     tol = int(0.5e9 / max(c.rate_hz for c in cams)) if len(set(offsets.values())) > 1 else 0
     return FrameSetGrouper([c.name for c in cams], offsets, tol)
+
+
+class ClockReport:
+    """What the cameras' stamps say about their clocks, for the replay's summary: each camera's
+    phase within the frame period relative to the first camera seen (a synchronised rig: all 0;
+    offsets nobody set show here), the share of frame sets each camera shared with another, and
+    how many sets were multi-camera."""
+
+    def __init__(self, period_ns: int):
+        self.period = int(period_ns)
+        self.ref: int | None = None
+        self.phases: dict[str, list[int]] = {}
+        self.sets = 0
+        self.shared: dict[str, int] = {}
+        self.seen: dict[str, int] = {}
+
+    def image(self, camera: str, t_ns: int) -> None:
+        if self.ref is None:
+            self.ref = t_ns
+        ph = (t_ns - self.ref) % self.period
+        if ph > self.period // 2:
+            ph -= self.period
+        lst = self.phases.setdefault(camera, [])
+        if len(lst) < 5000:
+            lst.append(ph)
+
+    def frame_set(self, fs: FrameSet) -> None:
+        self.sets += 1
+        for cam in fs.items:
+            self.seen[cam] = self.seen.get(cam, 0) + 1
+            if len(fs.items) > 1:
+                self.shared[cam] = self.shared.get(cam, 0) + 1
+
+    def offsets_ms(self) -> dict[str, float]:
+        """Each camera's median phase [ms], the earliest camera's taken as 0, in camera name order."""
+        med = {}
+        for cam, v in self.phases.items():
+            s = sorted(v)
+            med[cam] = s[len(s) // 2] * 1e-6 if s else 0.0
+        lo = min(med.values(), default=0.0)
+        return {c: med[c] - lo for c in sorted(med)}
+
+    def never_shared(self) -> list[str]:
+        """Cameras whose frames never joined another camera's in a set while other cameras' did
+        (when none ever did, that is the multi-view share's to say)."""
+        if not any(self.shared.values()):
+            return []
+        return sorted(c for c, n in self.seen.items() if n and not self.shared.get(c))

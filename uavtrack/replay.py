@@ -34,7 +34,7 @@ from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, RigError, UavtrackError
-from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
+from uavtrack.framesets import ClockReport, FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.logformat import (RunLogWriter, image_from_message, image_topics, imu_from_message, in_stamp_order,
                                 is_imu, is_truth_or_static, rig_from_attachments)
 from uavtrack.logformat import topics as tp
@@ -64,6 +64,23 @@ class ReplayResult:
     read: ReadReport = field(default_factory=ReadReport)
     missing: list[str] = field(default_factory=list)
     counts: dict = field(default_factory=dict)
+    clocks: dict = field(default_factory=dict)  # see _clock_summary
+
+    def warnings(self) -> list[str]:
+        """What the run's clocks and inputs suggest is wrong, one line each, with the likely cause."""
+        c, out = self.clocks, []
+        if c.get("multi_view_pct", 100.0) < 50.0 and self.frame_sets:
+            offs = ", ".join(f"{k} {v:.1f} ms" for k, v in c.get("offsets_seen_ms", {}).items())
+            out.append(f"only {c['multi_view_pct']:.0f} % of the rig poses come from two or more cameras: cameras not "
+                       f"synchronised? offsets seen: {offs} (set each camera's time_offset_s in the rig file)")
+        for cam in c.get("never_shared", []):
+            out.append(f"camera {cam}: its frames never overlap another camera's in time")
+        if c.get("imu_dropped", 0):
+            out.append(f"{c['imu_dropped']} IMU samples dropped ({c['imu_malformed']} malformed, "
+                       f"{c['imu_out_of_order']} out of order or non-finite)")
+        if c.get("stamps_backwards", 0):
+            out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped by the stages that need order)")
+        return out
 
     @property
     def speed(self) -> float:
@@ -162,6 +179,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     bridge.ep.tap = lambda d, data, msgs: run_log.mavlink(t_now[0], d, data, msgs)
     decode_ms: dict[str, float] = {}  # per camera, since the last frame set
     stamp_counts: dict[str, int] = {}  # the reader's: messages out of stamp order, stamps far from log time
+    clocks = ClockReport(int(round(1e9 / max(c.rate_hz for c in rig.cameras))))  # the reader's too
     deferred: dict[str, float] = {}  # stage times of outputs without a frame set: logged with the next one
 
     def handle(out_: PipelineOutput) -> None:
@@ -187,7 +205,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                                   "scenario": meta.get("scenario", ""), "rig": rig.name})
         # closed here, not by the garbage collector: an exception while it stops (a second signal
         # during the reader thread's join) then propagates instead of being printed and lost
-        with contextlib.closing(_prefetch(inp, res.read, rig, stop, workers, stamp_counts)) as items:
+        with contextlib.closing(_prefetch(inp, res.read, rig, stop, workers, stamp_counts, clocks)) as items:
             for item in items:
                 if stop is not None and stop.is_set():
                     res.interrupted = True
@@ -263,6 +281,7 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
         workers = None
         res.frame_sets = run.frame_sets
         res.counts.update(stamp_counts)
+        res.clocks = _clock_summary(clocks, run, res, pipe)
         res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
@@ -295,6 +314,17 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     return res
 
 
+def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pipe: Pipeline) -> dict:
+    """The clocks and inputs, for the summary line, the metadata and the warnings."""
+    fus = pipe.fusion.counts if pipe.fusion is not None else {}
+    bad_imu = int(res.counts.get("imu_bad", 0))
+    late_imu = int(fus.get("imu_out_of_order", 0) + fus.get("imu_nan", 0))
+    return {"multi_view_pct": 100.0 * run.multi_view / run.frame_sets if run.frame_sets else 0.0,
+            "offsets_seen_ms": clocks.offsets_ms(), "never_shared": clocks.never_shared(),
+            "imu_dropped": bad_imu + late_imu, "imu_malformed": bad_imu, "imu_out_of_order": late_imu,
+            "stamps_backwards": int(res.counts.get("stamps_backwards", 0))}
+
+
 def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> None:
     """The replay's metadata record, and the output closed (renamed to its final name)."""
     writer.metadata(tp.META_REPLAY, {
@@ -302,7 +332,11 @@ def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> 
         "interrupted": str(res.interrupted), "aborted": str(aborted), "read_complete": str(res.read.complete),
         "partial": str(res.partial), "read_problem": res.read.problem, "missing": "; ".join(res.missing),
         "lost_s": f"{res.read.lost_s:.3f}",
-        "lost_ranges_s": ";".join(f"{a * 1e-9:.3f}:{b * 1e-9:.3f}" for a, b in res.read.lost_ns)})
+        "lost_ranges_s": ";".join(f"{a * 1e-9:.3f}:{b * 1e-9:.3f}" for a, b in res.read.lost_ns),
+        "multi_view_pct": f"{res.clocks.get('multi_view_pct', 0.0):.2f}",
+        "offsets_seen_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("offsets_seen_ms", {}).items()),
+        "imu_dropped": str(res.clocks.get("imu_dropped", 0)),
+        "stamps_backwards": str(res.clocks.get("stamps_backwards", 0)), "warnings": " | ".join(res.warnings())})
     writer.close()
 
 
@@ -323,6 +357,7 @@ class ReadItem:
 
 def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | None,
               workers: TrackingWorkers | None = None, stamp_counts: dict | None = None,
+              clocks: ClockReport | None = None,
               depth: int = 1600, batch: int = 32) -> Generator[ReadItem, None, None]:
     """Read and JPEG-decode in a second thread (``cv2.imdecode`` releases the GIL), ``depth``
     messages ahead of the pipeline, handed over ``batch`` at a time (one queue operation per
@@ -357,6 +392,8 @@ def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | 
         def hand_over(sets_done: list[FrameSet[bytes]]) -> None:
             assert workers is not None
             for fs in sets_done:
+                if clocks is not None:
+                    clocks.frame_set(fs)
                 workers.submit_frame_set(fs.t_ns, fs.items, fs.stamps)
                 put(ReadItem("rig", None, fs.t_ns))
 
@@ -366,6 +403,8 @@ def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | 
                 if quit_.is_set():
                     break
                 im = image_from_message(m)
+                if im is not None and clocks is not None and im.camera in sets.names:
+                    clocks.image(im.camera, im.t_ns)
                 if im is not None and workers is not None and im.camera in sets.names:
                     completed = sets.add(im.camera, im.t_ns, im.jpeg)
                     # another exposure closes the pending set before this image; a complete set after it

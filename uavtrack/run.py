@@ -61,6 +61,7 @@ class CompanionRun:
         self.log = run_log
         self.mission = mission
         self.frame_sets = 0
+        self.multi_view = 0  # frame sets whose rig pose came from two or more cameras (6-DoF)
         self.link_alive = True
         self.events: list[tuple[int, str, str]] = []  # (t_ns, kind, text) written by this run
         self._ctl_events = 0
@@ -77,6 +78,8 @@ class CompanionRun:
         if out.rig is None:
             return None
         self.frame_sets += 1
+        if out.rig.valid and out.rig.mode == "6dof" and len(out.rig.diag.get("cameras_used", ())) >= 2:
+            self.multi_view += 1
         t = out.rig.t_ns
         self.log.estimate(out.rig)
         if out.fused is not None:

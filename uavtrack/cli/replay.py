@@ -69,8 +69,11 @@ def run_replay(args: argparse.Namespace) -> int:
             bar.update(t - bar.n)
 
         r = replay(inp, out, opts, sig.event, progress)
-    print(f"wrote {out} and {out.with_suffix('.tlog')} ({r.state}): {r.frame_sets} frame sets, {r.log_s:.1f} s of log "
+    print(f"wrote {out} and {out.with_suffix('.tlog')} ({r.state}): {r.frame_sets} frame sets "
+          f"({r.clocks.get('multi_view_pct', 0.0):.1f} % multi-view), {r.log_s:.1f} s of log "
           f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")
+    for w in r.warnings():
+        print(f"uavtrack: warning: {inp}: {w}")
     if not r.read.complete:
         print(f"uavtrack: warning: {inp}: {r.damage_text()}")
     return sig.exit_code

@@ -202,7 +202,7 @@ def in_stamp_order(messages: Iterable[LogMessage], counts: dict | None = None,
     of their own stamps (:func:`message_stamp`): a message is held until one logged ``window_ns``
     after its stamp has been read, so receive latency up to the window is undone; ties keep the
     file's order, so a log whose stamps are its log times comes out as it is. What the reordering
-    cannot undo is counted in ``counts``: a topic whose stamps still go backwards
+    cannot undo is counted in ``counts``: a camera or the IMU whose stamps still go backwards
     (``stamps_backwards``), a stamp more than a second from its log time
     (``stamps_far_from_log_time``)."""
     import heapq
@@ -211,7 +211,7 @@ def in_stamp_order(messages: Iterable[LogMessage], counts: dict | None = None,
     last: dict[str, int] = {}
 
     def out(t: int, m: LogMessage) -> LogMessage:
-        if counts is not None and t < last.get(m.topic, t):
+        if counts is not None and t < last.get(m.topic, t) and (m.topic == tp.IMU or tp.camera_of_image_topic(m.topic)):
             counts["stamps_backwards"] = counts.get("stamps_backwards", 0) + 1
         last[m.topic] = max(t, last.get(m.topic, t))
         return m
