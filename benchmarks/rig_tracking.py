@@ -52,7 +52,6 @@ def ensure_log(name: str, duration: float | None, seed: int) -> Path:
 def run_tracker(log: Path, roi: bool):
     rig = load_rig_from_log(log)
     tr = RigTracker(rig, roi_tracking=roi)
-    names = {c.name for c in rig.cameras}
     out, decode_ms = [], []
     for t, imgs, stamps in frame_sets_of(log, rig):
         t0 = time.perf_counter()

@@ -117,7 +117,6 @@ def test_unsynchronised_cameras_nobody_declared_are_named(logs: dict[str, Path],
     """The same unsynchronised log with a rig file that says the cameras are synchronised: the replay
     says so, with the offsets it sees, instead of quietly tracking one camera at a time."""
     from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_metadata
-    from uavtrack.cli import main
 
     undeclared = tmp_path / "undeclared.mcap"
     w = McapLogWriter(undeclared)

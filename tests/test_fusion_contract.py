@@ -10,7 +10,7 @@ from hypothesis import given, strategies as st
 
 from test_graph import nees, run_backend, synthetic
 from uavtrack.fusion import FusionBackend, FusionPolicy, ImuBuffer, make_fusion
-from uavtrack.frames import make_T, so3_exp
+from uavtrack.frames import make_T
 from uavtrack.model import FusedEstimate
 
 WHITE = FusionPolicy(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)  # the synthetic noise is white

@@ -42,11 +42,6 @@ class FrameSetGrouper(Generic[T]):
         self.items: dict[str, T] = {}
         self.stamps: dict[str, int] = {}
 
-    @property
-    def t_ns(self) -> int | None:
-        """The pending set's first stamp, if any."""
-        return self.t_first
-
     def _same_exposure(self, camera: str, t_ns: int) -> bool:
         assert self.u_ns is not None
         if camera in self.stamps and self.stamps[camera] != t_ns:
@@ -97,7 +92,7 @@ def group_frame_sets(images: Iterable[tuple[str, int, T]], external: Iterable[st
     yield from g.flush()
 
 
-def grouper_for(cameras: Iterable, item_type: type | None = None) -> "FrameSetGrouper":
+def grouper_for(cameras: Iterable) -> FrameSetGrouper:
     """The grouper for a rig's external cameras (``uavtrack.rig.Camera``): their known offsets and,
     when they differ, a tolerance of half the shortest frame period."""
     cams = list(cameras)

@@ -78,6 +78,10 @@ class ReplayResult:
         if c.get("imu_dropped", 0):
             out.append(f"{c['imu_dropped']} IMU samples dropped ({c['imu_malformed']} malformed, "
                        f"{c['imu_out_of_order']} out of order or non-finite)")
+        restarts = self.counts.get("odometry", {}).get("chain_restarts", 0)
+        if restarts:
+            out.append(f"the odometry lost its tracks and restarted its chain {restarts} times (its position "
+                       f"carries on from the last pose it had: stale where the rig did not re-anchor it)")
         if c.get("stamps_backwards", 0):
             out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped by the stages that need order)")
         return out

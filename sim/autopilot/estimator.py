@@ -33,11 +33,10 @@ class PositionEstimator:
 
     def propagate(self, dp_world: np.ndarray, dt: float, still: bool) -> None:
         """The vehicle moved by ``dp_world`` over ``dt``; ``still``: disarmed on the ground (no drift)."""
+        walk = self.rng.normal(0, self.drift * math.sqrt(dt), 3)  # drawn either way: one random stream
+        self.p_est = self.p_est + dp_world + (0.0 if still else 1.0) * walk
         if not still:
-            self.p_est = self.p_est + dp_world + self.rng.normal(0, self.drift * math.sqrt(dt), 3)
             self.var += self.drift**2 * dt
-        else:
-            self.p_est = self.p_est + dp_world + self.rng.normal(0, self.drift * math.sqrt(dt), 3) * 0.0
 
     def vision(self, p_world: np.ndarray, now: float, sigma: float = VISION_MIN_SIGMA_M) -> str:
         """One external-vision position (world), its noise ``sigma`` [m] as reported (at least

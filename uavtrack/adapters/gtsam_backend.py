@@ -35,7 +35,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
-from uavtrack.frames import make_T, so3_log
+from uavtrack.frames import make_T
 from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, valid_cov
 from uavtrack.model import FusedEstimate
 

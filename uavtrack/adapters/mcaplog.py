@@ -22,7 +22,6 @@ from google.protobuf.message import DecodeError, Message
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Message as McapMessage, Schema
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -337,7 +336,7 @@ def read_messages(path: str | Path, topics: set[str] | None = None,
     schemas: dict[int, tuple[str, str, bytes]] = {}
     channels: dict[int, tuple[str, int, str]] = {}
 
-    def records(data: bytes | memoryview, in_chunk: bool) -> Iterator[LogMessage]:
+    def records(data: bytes | memoryview) -> Iterator[LogMessage]:
         pos, end = 0, len(data)
         while pos + 9 <= end:
             op = data[pos]
@@ -396,9 +395,9 @@ def read_messages(path: str | Path, topics: set[str] | None = None,
                 try:
                     if op == _OP_CHUNK:
                         _, _, data = _chunk_data(body)
-                        yield from records(data, True)
+                        yield from records(data)
                     elif op in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE):
-                        yield from records(buf[pos - 9 - ln:pos], False)
+                        yield from records(buf[pos - 9 - ln:pos])
                     elif op == _OP_DATA_END:
                         break
                 except _READ_ERRORS as e:  # noqa: BLE001 - skip the damaged record, go on

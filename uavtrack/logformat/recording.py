@@ -18,6 +18,7 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from google.protobuf.message import DecodeError
+from google.protobuf.timestamp_pb2 import Timestamp
 from numpy.typing import NDArray
 
 from uavtrack.adapters import foxglove as fg
@@ -174,17 +175,31 @@ def _proto_stamp(msg, m: LogMessage) -> int:  # noqa: ANN001 - a Foxglove messag
     return ts.seconds * 1_000_000_000 + ts.nanos
 
 
+def _image_stamp(m: LogMessage) -> int:
+    """A CompressedImage's stamp without parsing (and copying) its image: protobuf writes field 1,
+    the timestamp, first; any other layout is parsed whole."""
+    d = m.data
+    if len(d) > 2 and d[0] == 0x0A and d[1] < 0x80:  # field 1, length-delimited, a one-byte length
+        ts = Timestamp()
+        try:
+            ts.ParseFromString(d[2:2 + d[1]])
+        except DecodeError:
+            return m.log_time_ns
+        return ts.seconds * 1_000_000_000 + ts.nanos
+    ci = CompressedImage()
+    try:
+        ci.ParseFromString(d)
+    except DecodeError:
+        return m.log_time_ns
+    return _proto_stamp(ci, m)
+
+
 def message_stamp(m: LogMessage) -> int:
     """A message's own time: a camera image's or an IMU sample's stamp (the exposure, the sample),
     which a recorder that logs on receipt puts apart from its ``log_time``; the log time for every
     other message, and for one whose stamp is missing or unreadable."""
     if tp.camera_of_image_topic(m.topic) is not None:
-        ci = CompressedImage()
-        try:
-            ci.ParseFromString(m.data)
-        except DecodeError:
-            return m.log_time_ns
-        return _proto_stamp(ci, m)
+        return _image_stamp(m)
     if m.topic == tp.IMU:
         try:
             return _json_stamp(json.loads(m.data), m)

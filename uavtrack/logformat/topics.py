@@ -85,10 +85,6 @@ def mavlink_decoded(msg_type: str) -> str:
     return f"{MAVLINK_PREFIX}{msg_type}"
 
 
-def is_run_topic(topic: str) -> bool:
-    """A topic the run adds (estimates, control, timing, events, MAVLink)."""
-    return topic.startswith(("/estimate/", MAVLINK_PREFIX)) or topic in (CONTROL_COMMAND, TIMING, EVENTS)
-
 
 # -- schemas ---------------------------------------------------------------------------------------
 IMU_SCHEMA_NAME = "uavtrack.Imu"
