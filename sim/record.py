@@ -64,6 +64,14 @@ def T_world_body_at(scenario: Scenario, t_s: np.ndarray) -> list[np.ndarray]:
     return [make_T(R, p) for R, p in zip(s.R_world_body, s.p_world_body)]
 
 
+def _poses_array(scenario: Scenario, t_s: np.ndarray) -> np.ndarray:
+    """T_world_body (k, 4, 4) at the times ``t_s`` (k,) [s]."""
+    smp = scenario.trajectory.sample(np.asarray(t_s, float))
+    T = np.zeros((len(smp.p_world_body), 4, 4))
+    T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = smp.R_world_body, smp.p_world_body, 1.0
+    return T
+
+
 _WORLD: World | None = None  # set in the parent before forking the pool
 
 
@@ -96,7 +104,10 @@ def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list
         ts = t + (np.arange(SUB_EXPOSURES_BLUR) + 0.5) / SUB_EXPOSURES_BLUR * exposure - exposure / 2
     else:
         ts = np.array([t])
-    poses = T_world_body_at(sc, ts)
+    poses: list = T_world_body_at(sc, ts)
+    if not onboard and cam.readout_s > 0:  # rolling shutter: row v exposed line_delay * v after row 0
+        line = cam.line_delay_s
+        poses = [lambda v, ti=ti: _poses_array(sc, ti + v * line) for ti in ts]
     gain = sc.gain(t)
     scale = sc.noise.pixel_scale
     if onboard:

@@ -4,8 +4,9 @@ External cameras: each marker is a sphere and the airframe an ellipsoid; every p
 bounding box is supersampled (4 x 4 rays through the distorted lens model), the rays are
 intersected exactly with the spheres and the ellipsoid (nearest hit wins, so markers are hidden
 by each other and by the body), shaded with hemispherical overhead lighting, and composited
-over the background with the sub-pixel coverage (anti-aliasing). Motion blur averages several
-renders over the exposure. Gain, saturation, read noise and JPEG follow. Blob centroids are
+over the background with the sub-pixel coverage (anti-aliasing). A rolling shutter
+(``readout_s``) exposes each supersample row at its own time: its rays meet the vehicle where the
+trajectory has it then. Motion blur averages several renders over the exposure. Gain, saturation, read noise and JPEG follow. Blob centroids are
 therefore only as good as the rendering: nothing is added to true pixel positions.
 
 Onboard camera: every pixel's ray (through the distorted lens) meets the ground plane z = 0; the
@@ -16,6 +17,7 @@ aliasing when high.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -26,6 +28,7 @@ from sim.world import GroundTexture
 from uavtrack.rig import Camera, Rig
 
 U8 = NDArray[np.uint8]
+PoseOfRow = Callable[[NDArray], NDArray]  # image rows v (k,) [px] -> T_world_body (k, 4, 4) at their exposure
 SUPERSAMPLE = 4  # supersampling per axis for small markers
 
 
@@ -81,31 +84,47 @@ class ExternalRenderer:
         self.body_rgb = v.body_rgb.astype(float)
         self.ambient = rig.ambient
 
-    def render_radiance(self, T_world_body: NDArray) -> tuple[NDArray | None, tuple[int, int, int, int], list[MarkerTruth]]:
-        """Render the vehicle at one instant.
+    def _footprint(self, T_world_body: NDArray) -> tuple[NDArray, NDArray, NDArray] | None:
+        """(centres (M+1, 3) in the camera [m], their pixels (M+1, 2), their radii on the image
+        (M+1,) [px, generous]) of the markers and the body at one pose, or None when something is
+        too close to the camera or behind it."""
+        v = self.rig.vehicle
+        T_cam_body = self.T_cam_world @ T_world_body
+        centres = np.vstack([v.marker_positions_body @ T_cam_body[:3, :3].T + T_cam_body[:3, 3], T_cam_body[:3, 3]])
+        radii = np.append(np.full(len(v.markers), v.marker_radius), v.body_radii.max())
+        if np.any(centres[:, 2] <= radii + 0.05):
+            return None
+        uv = self.model.project(centres)
+        return centres, uv, np.maximum(self.model.fx, self.model.fy) * radii / centres[:, 2] * 1.25 + 2.0
 
+    def render_radiance(self, pose: NDArray | PoseOfRow
+                        ) -> tuple[NDArray | None, tuple[int, int, int, int], list[MarkerTruth]]:
+        """Render the vehicle during one exposure.
+
+        ``pose``: T_world_body (4, 4) for a global shutter, or for a rolling shutter a function
+        from image rows v (k,) [px] to the poses (k, 4, 4) at each row's exposure: every supersample
+        row is then intersected with the vehicle where it was when that row was exposed.
         Returns (fg, bbox, truth): fg (h, w, 4) float32 = premultiplied RGB sum and coverage
         over the bbox (x0, y0, x1, y1) [px, exclusive], or None when nothing is in view.
         """
         v = self.rig.vehicle
         m = self.model
-        T_cam_body = self.T_cam_world @ T_world_body
-        R_cb, t_cb = T_cam_body[:3, :3], T_cam_body[:3, 3]
-        c_markers = v.marker_positions_body @ R_cb.T + t_cb  # (M, 3) in cam
-        nm = len(c_markers)
+        nm = len(v.markers)
         truth = [MarkerTruth(0.0, False) for _ in range(nm)]
-        centres = np.vstack([c_markers, t_cb])
-        radii = np.append(np.full(nm, v.marker_radius), v.body_radii.max())
-        if np.any(centres[:, 2] <= radii + 0.05):
+        if callable(pose):  # the footprint over the readout: union of the first and last rows'
+            ends = pose(np.array([0.0, m.height - 1.0]))
+            fps = [self._footprint(T) for T in ends]
+        else:
+            fps = [self._footprint(pose)]
+        if any(f is None for f in fps):
             return None, (0, 0, 0, 0), truth  # too close or behind: not rendered
-        uv = m.project(centres)
-        r_px = np.maximum(m.fx, m.fy) * radii / centres[:, 2] * 1.25 + 2.0
-        x0 = int(np.floor(np.min(uv[:, 0] - r_px)))
-        x1 = int(np.ceil(np.max(uv[:, 0] + r_px))) + 1
-        y0 = int(np.floor(np.min(uv[:, 1] - r_px)))
-        y1 = int(np.ceil(np.max(uv[:, 1] + r_px))) + 1
-        in_frame = [(uv[i, 0] - r_px[i] >= 0 and uv[i, 0] + r_px[i] < m.width and uv[i, 1] - r_px[i] >= 0
-                     and uv[i, 1] + r_px[i] < m.height) for i in range(nm)]
+        lo = np.min([f[1] - f[2][:, None] for f in fps], axis=0)  # (M+1, 2) per object, over the readout
+        hi = np.max([f[1] + f[2][:, None] for f in fps], axis=0)
+        r_px = np.min([f[2] for f in fps], axis=0)
+        x0, x1 = int(np.floor(lo[:, 0].min())), int(np.ceil(hi[:, 0].max())) + 1
+        y0, y1 = int(np.floor(lo[:, 1].min())), int(np.ceil(hi[:, 1].max())) + 1
+        in_frame = [bool(lo[i, 0] >= 0 and hi[i, 0] < m.width and lo[i, 1] >= 0 and hi[i, 1] < m.height)
+                    for i in range(nm)]
         x0, y0 = max(x0, 0), max(y0, 0)
         x1, y1 = min(x1, m.width), min(y1, m.height)
         if x1 <= x0 or y1 <= y0:
@@ -120,52 +139,67 @@ class ExternalRenderer:
         mu, mv = np.meshgrid(us, vs)
         rx = cv2.remap(self.grid_x, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         ry = cv2.remap(self.grid_y, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # the pose per supersample row (k = 1 for a global shutter: broadcast over the rows)
+        Tw = pose(vs.astype(np.float64)) if callable(pose) else pose[None]  # (k, 4, 4)
+        T_cb = self.T_cam_world[None] @ Tw
+        R_cb, t_cb = T_cb[:, :3, :3], T_cb[:, :3, 3]
+        c_rows = np.einsum("kij,mj->kmi", R_cb, v.marker_positions_body) + t_cb[:, None, :]  # (k, M, 3)
+        R_bc = np.transpose(R_cb, (0, 2, 1))
+        inv_r = 1.0 / v.body_radii
+        o_rows = np.einsum("kij,kj->ki", R_bc, -t_cb) * inv_r  # (k, 3) camera centre, body axes scaled
+        zr_rows = Tw[:, 2, :3]  # (k, 3) world z of the body axes
+
+        def rows(a: NDArray, a0: int, a1: int) -> NDArray:
+            return a if len(a) == 1 else a[a0:a1]
+
         n_obj = nm + 1
         # z-buffer over the supersamples: nearest depth, object id (-1: background) and shade
         zbuf = np.full(rx.shape, np.inf, np.float32)
         ibuf = np.full(rx.shape, -1, np.int8)
         sbuf = np.zeros(rx.shape, np.float32)
         R_world_cam_z = self.R_world_cam[2, :]
-        R_bc = R_cb.T
-        inv_r = 1.0 / v.body_radii
-        o_e = (R_bc @ (-t_cb)) * inv_r
         n_sil = np.zeros(nm, int)
         boxes = []
         for i in range(n_obj):
             # only the object's own sub-box of samples
-            sx0 = max(int((uv[i, 0] - r_px[i] - x0) * SS), 0)
-            sx1 = min(int(np.ceil((uv[i, 0] + r_px[i] - x0) * SS)), w * SS)
-            sy0 = max(int((uv[i, 1] - r_px[i] - y0) * SS), 0)
-            sy1 = min(int(np.ceil((uv[i, 1] + r_px[i] - y0) * SS)), h * SS)
+            sx0 = max(int((lo[i, 0] - x0) * SS), 0)
+            sx1 = min(int(np.ceil((hi[i, 0] - x0) * SS)), w * SS)
+            sy0 = max(int((lo[i, 1] - y0) * SS), 0)
+            sy1 = min(int(np.ceil((hi[i, 1] - y0) * SS)), h * SS)
             boxes.append((sy0, sy1, sx0, sx1))
             if sx1 <= sx0 or sy1 <= sy0:
                 continue
             x = rx[sy0:sy1, sx0:sx1].astype(np.float64)
             y = ry[sy0:sy1, sx0:sx1].astype(np.float64)
             if i < nm:  # sphere: |lam d - c|^2 = r^2 with d = (x, y, 1)
-                c = c_markers[i]
+                c = rows(c_rows[:, i], sy0, sy1)  # (k, 3)
+                c0, c1, c2 = c[:, 0:1], c[:, 1:2], c[:, 2:3]
                 dd = x * x + y * y + 1.0
-                dc = x * c[0] + y * c[1] + c[2]
-                disc = dc * dc - dd * (c @ c - v.marker_radius**2)
+                dc = x * c0 + y * c1 + c2
+                disc = dc * dc - dd * ((c * c).sum(1)[:, None] - v.marker_radius**2)
                 hit = disc >= 0
                 lam = (dc - np.sqrt(np.where(hit, disc, 0.0))) / dd
-                nz = ((lam * x - c[0]) * R_world_cam_z[0] + (lam * y - c[1]) * R_world_cam_z[1]
-                      + (lam - c[2]) * R_world_cam_z[2]) / v.marker_radius
+                nz = ((lam * x - c0) * R_world_cam_z[0] + (lam * y - c1) * R_world_cam_z[1]
+                      + (lam - c2) * R_world_cam_z[2]) / v.marker_radius
             else:  # ellipsoid: in body axes scaled to the unit sphere, ray o_e + lam d_e
-                d_e0 = (R_bc[0, 0] * x + R_bc[0, 1] * y + R_bc[0, 2]) * inv_r[0]
-                d_e1 = (R_bc[1, 0] * x + R_bc[1, 1] * y + R_bc[1, 2]) * inv_r[1]
-                d_e2 = (R_bc[2, 0] * x + R_bc[2, 1] * y + R_bc[2, 2]) * inv_r[2]
+                Rb = rows(R_bc, sy0, sy1)
+                o_e = rows(o_rows, sy0, sy1)
+                oe0, oe1, oe2 = o_e[:, 0:1], o_e[:, 1:2], o_e[:, 2:3]
+                d_e0 = (Rb[:, 0, 0, None] * x + Rb[:, 0, 1, None] * y + Rb[:, 0, 2, None]) * inv_r[0]
+                d_e1 = (Rb[:, 1, 0, None] * x + Rb[:, 1, 1, None] * y + Rb[:, 1, 2, None]) * inv_r[1]
+                d_e2 = (Rb[:, 2, 0, None] * x + Rb[:, 2, 1, None] * y + Rb[:, 2, 2, None]) * inv_r[2]
                 a = d_e0 * d_e0 + d_e1 * d_e1 + d_e2 * d_e2
-                b = d_e0 * o_e[0] + d_e1 * o_e[1] + d_e2 * o_e[2]
-                disc = b * b - a * (o_e @ o_e - 1.0)
+                b = d_e0 * oe0 + d_e1 * oe1 + d_e2 * oe2
+                disc = b * b - a * ((o_e * o_e).sum(1)[:, None] - 1.0)
                 hit = disc >= 0
                 lam = (-b - np.sqrt(np.where(hit, disc, 0.0))) / a
                 # normal = gradient of the ellipsoid, in body axes; its world z
-                g0 = (o_e[0] + lam * d_e0) * inv_r[0]
-                g1 = (o_e[1] + lam * d_e1) * inv_r[1]
-                g2 = (o_e[2] + lam * d_e2) * inv_r[2]
-                zr = T_world_body[2, :3]
-                nz = (g0 * zr[0] + g1 * zr[1] + g2 * zr[2]) / np.maximum(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12)
+                g0 = (oe0 + lam * d_e0) * inv_r[0]
+                g1 = (oe1 + lam * d_e1) * inv_r[1]
+                g2 = (oe2 + lam * d_e2) * inv_r[2]
+                zr = rows(zr_rows, sy0, sy1)
+                nz = ((g0 * zr[:, 0:1] + g1 * zr[:, 1:2] + g2 * zr[:, 2:3])
+                      / np.maximum(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12))
             hit &= lam > 0
             if i < nm:
                 n_sil[i] = int(hit.sum())
@@ -185,10 +219,11 @@ class ExternalRenderer:
             truth[i] = MarkerTruth(float(vis / n_sil[i]) if n_sil[i] else 0.0, bool(in_frame[i] and n_sil[i] > 0))
         return fg.astype(np.float32), (x0, y0, x1, y1), truth
 
-    def render(self, poses: list[NDArray], gain: float, blinded: bool, rng: np.random.Generator,
+    def render(self, poses: list[NDArray] | list[PoseOfRow], gain: float, blinded: bool, rng: np.random.Generator,
                noise_scale: float = 1.0) -> tuple[U8, list[MarkerTruth]]:
-        """Render one exposure: ``poses`` are T_world_body at sub-exposure instants (averaged: motion
-        blur); the middle one gives the marker truth."""
+        """Render one exposure: ``poses`` are the vehicle at sub-exposure instants (averaged: motion
+        blur), each T_world_body or, for a rolling shutter, a function of the image row
+        (:meth:`render_radiance`); the middle one gives the marker truth."""
         img = self.background.copy()
         truth_mid: list[MarkerTruth] = []
         renders = [self.render_radiance(T) for T in poses]

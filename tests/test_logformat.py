@@ -84,3 +84,28 @@ def test_run_log_writer_and_reader_round_trip(tmp_path) -> None:
     assert [(t, v) for t, v, _ in got.states["rig"]] == [(10, True), (20, False)]
     assert got.states["rig"][0][2] == (np.eye(6) * 2.0).ravel().tolist()
     assert got.timing == {"rig_ms": [1.5]} and got.events == [(10, "controller", "idle->approach")]
+
+
+def test_stamps_that_jump_or_go_backwards_are_skipped_and_counted() -> None:
+    """IMU samples every 5 ms: one stamped 5 s ahead (a glitch), one 100 ms in the past, then
+    a clock that jumps 7 s for good: the glitch and the one going backwards are skipped and
+    counted, the new clock taken after three samples agree on it, and everything else passes in order."""
+    import json as _json
+
+    from uavtrack.adapters.mcaplog import LogMessage
+    from uavtrack.logformat import in_stamp_order
+
+    def imu(log_ms: int, stamp_ms: int) -> LogMessage:
+        data = _json.dumps({"timestamp_ns": stamp_ms * 1_000_000, "angular_velocity": [0, 0, 0],
+                            "linear_acceleration": [0, 0, 9.8]}).encode()
+        return LogMessage(tp.IMU, "uavtrack.Imu", "json", log_ms * 1_000_000, data)
+
+    msgs = [imu(5 * k, 5 * k) for k in range(40)]
+    msgs[10] = imu(50, 5050)  # 5 s ahead
+    msgs[30] = imu(150, 50)  # 100 ms back: beyond the reordering window
+    msgs += [imu(200 + 5 * k, 7200 + 5 * k) for k in range(10)]  # the clock jumps 7 s for good
+    counts: dict = {}
+    out = [_json.loads(m.data)["timestamp_ns"] // 1_000_000 for m in in_stamp_order(iter(msgs), counts)]
+    assert 5050 not in out and 50 not in out  # (sample 10 was the glitch: no stamp 50 is left)
+    assert out == sorted(out) and len(out) == 50 - 2 - 2  # the first two on the new clock wait for the third
+    assert counts["stamps_jumped"] == 3 and counts["stamps_backwards"] == 1 and counts["clock_jumps"] == 1

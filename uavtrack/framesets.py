@@ -9,10 +9,17 @@ camera already in it), or when an onboard image stamped at or after its exposure
 camera's nominal exposure time, plus the tolerance) arrives: the odometry then sees that set's rig
 pose. Each image keeps its own stamp (``FrameSet.stamps``):
 the set's time is their mean, and the tracker moves each camera's observations to it.
+
+Offsets nobody declared (a camera's constant stamp error, free-running cameras) would split the
+sets: with a common frame rate the grouper also learns each camera's phase from its stamps (the
+median, over its last frames, of its offset-corrected stamp minus the first camera's latest, within
+half a period) and groups by the declared offset plus the learnt phase (``learnt_ms``). A
+synchronised rig's phases are exactly 0 and its rule stays the exact stamp.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Generic, Iterable, Iterator, Mapping, NamedTuple, TypeVar
 
 T = TypeVar("T")
@@ -33,10 +40,22 @@ class FrameSetGrouper(Generic[T]):
     camera's offset-corrected stamp may be from the set's (0: the same stamp exactly; a rig with
     offsets gets half its frame period)."""
 
-    def __init__(self, names: Iterable[str], offsets_ns: Mapping[str, int] | None = None, tolerance_ns: int = 0):
+    PHASE_FRAMES = 31  # frames in each camera's phase median
+    PHASE_MIN_FRAMES = 5  # before this many, no learnt phase
+    PHASE_MIN_NS = 500_000  # learnt phases below this are taken as 0 (stamp noise, jitter)
+
+    def __init__(self, names: Iterable[str], offsets_ns: Mapping[str, int] | None = None, tolerance_ns: int = 0,
+                 period_ns: int | None = None):
+        """``period_ns``: the cameras' common frame period, to learn their phases (None: not learnt)."""
         self.names = set(names)
-        self.offsets = {n: int((offsets_ns or {}).get(n, 0)) for n in self.names}
+        self.declared = {n: int((offsets_ns or {}).get(n, 0)) for n in self.names}
+        self.offsets = dict(self.declared)  # declared plus learnt
         self.tolerance = int(tolerance_ns)
+        self.period = int(period_ns) if period_ns else None
+        self.ref = min(self.names) if self.names else None
+        self._ref_u: int | None = None
+        self._phases: dict[str, deque[int]] = {n: deque(maxlen=self.PHASE_FRAMES) for n in self.names}
+        self.learnt: dict[str, int] = {n: 0 for n in self.names}
         self.u_ns: int | None = None  # the pending set's offset-corrected time (its first image's)
         self.t_first: int | None = None
         self.items: dict[str, T] = {}
@@ -48,8 +67,35 @@ class FrameSetGrouper(Generic[T]):
             return False  # a camera's next frame
         return abs(t_ns - self.offsets.get(camera, 0) - self.u_ns) <= self.tolerance
 
+    def _learn(self, camera: str, t_ns: int) -> None:
+        """Update ``camera``'s phase from this stamp (see the module docstring)."""
+        if self.period is None:
+            return
+        u = t_ns - self.declared[camera]
+        if camera == self.ref:
+            self._ref_u = u
+            return
+        if self._ref_u is None:
+            return
+        half = self.period // 2
+        ph = (u - self._ref_u + half) % self.period - half
+        hist = self._phases[camera]
+        hist.append(ph)
+        if len(hist) < self.PHASE_MIN_FRAMES:
+            return
+        med = int(sorted(hist)[len(hist) // 2])
+        self.learnt[camera] = med if abs(med) >= self.PHASE_MIN_NS else 0
+        self.offsets[camera] = self.declared[camera] + self.learnt[camera]
+        if self.learnt[camera] and self.tolerance == 0:
+            self.tolerance = half  # cameras are not synchronised after all: group within half a period
+
+    def learnt_ms(self) -> dict[str, float]:
+        """Each camera's learnt phase [ms] beyond its declared offset (0 where none was seen)."""
+        return {n: self.learnt[n] * 1e-6 for n in sorted(self.names)}
+
     def add(self, camera: str, t_ns: int, item: T) -> list[FrameSet[T]]:
         """One external image; returns the sets it completes (in order)."""
+        self._learn(camera, t_ns)
         done = self.flush() if self.u_ns is not None and not self._same_exposure(camera, t_ns) else []
         if self.u_ns is None:
             self.u_ns, self.t_first = t_ns - self.offsets.get(camera, 0), t_ns
@@ -80,10 +126,10 @@ class FrameSetGrouper(Generic[T]):
 
 def group_frame_sets(images: Iterable[tuple[str, int, T]], external: Iterable[str],
                      onboard: str | None = None, offsets_ns: Mapping[str, int] | None = None,
-                     tolerance_ns: int = 0) -> Iterator[FrameSet[T]]:
+                     tolerance_ns: int = 0, period_ns: int | None = None) -> Iterator[FrameSet[T]]:
     """(camera, t_ns, item) in log order -> frame sets by the grouper's rule (the pipeline's); items
-    of other cameras are skipped, an ``onboard`` camera's close sets."""
-    g: FrameSetGrouper[T] = FrameSetGrouper(external, offsets_ns, tolerance_ns)
+    of other cameras are skipped, an ``onboard`` camera's close sets. ``period_ns``: learn phases."""
+    g: FrameSetGrouper[T] = FrameSetGrouper(external, offsets_ns, tolerance_ns, period_ns)
     for cam, t_ns, item in images:
         if cam in g.names:
             yield from g.add(cam, t_ns, item)
@@ -94,11 +140,14 @@ def group_frame_sets(images: Iterable[tuple[str, int, T]], external: Iterable[st
 
 def grouper_for(cameras: Iterable) -> FrameSetGrouper:
     """The grouper for a rig's external cameras (``uavtrack.rig.Camera``): their known offsets and,
-    when they differ, a tolerance of half the shortest frame period."""
+    when they differ, a tolerance of half the shortest frame period; phases learnt when the cameras
+    share one frame rate."""
     cams = list(cameras)
     offsets = {c.name: int(round(c.time_offset_s * 1e9)) for c in cams}
     tol = int(0.5e9 / max(c.rate_hz for c in cams)) if len(set(offsets.values())) > 1 else 0
-    return FrameSetGrouper([c.name for c in cams], offsets, tol)
+    rates = {c.rate_hz for c in cams}
+    period = int(round(1e9 / rates.pop())) if len(rates) == 1 else None
+    return FrameSetGrouper([c.name for c in cams], offsets, tol, period)
 
 
 class ClockReport:

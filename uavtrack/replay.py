@@ -73,6 +73,12 @@ class ReplayResult:
             offs = ", ".join(f"{k} {v:.1f} ms" for k, v in c.get("offsets_seen_ms", {}).items())
             out.append(f"only {c['multi_view_pct']:.0f} % of the rig poses come from two or more cameras: cameras not "
                        f"synchronised? offsets seen: {offs} (set each camera's time_offset_s in the rig file)")
+        und = c.get("undeclared_offsets_ms", {})
+        if und:
+            offs = ", ".join(f"{k} {v:.1f} ms" for k, v in c.get("offsets_seen_ms", {}).items())
+            out.append(f"cameras not synchronised as the rig file says? offsets seen: {offs}; beyond the declared "
+                       f"ones: {', '.join(f'{k} {v:+.1f} ms' for k, v in und.items())} (the frame sets were grouped "
+                       f"by the phases seen; set each camera's time_offset_s in the rig file)")
         for cam in c.get("never_shared", []):
             out.append(f"camera {cam}: its frames never overlap another camera's in time")
         if c.get("imu_dropped", 0):
@@ -82,8 +88,18 @@ class ReplayResult:
         if restarts:
             out.append(f"the odometry lost its tracks and restarted its chain {restarts} times (its position "
                        f"carries on from the last pose it had: stale where the rig did not re-anchor it)")
+        for cam, (e, sd) in c.get("stamp_errors_ms", {}).items():
+            # its sigma is optimistic in the first seconds (the estimate's early bias reaches ~1 ms
+            # on a steady flight): only errors well above both are named
+            if abs(e) > max(5.0 * sd, 2.0):
+                out.append(f"camera {cam}: its stamps are {abs(e):.2f} +- {sd:.2f} ms {'late' if e > 0 else 'early'} "
+                           f"against the other cameras' (estimated from the images; an offset to declare in "
+                           f"its time_offset_s?)")
         if c.get("stamps_backwards", 0):
-            out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped by the stages that need order)")
+            out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped)")
+        if c.get("stamps_jumped", 0) or c.get("clock_jumps", 0):
+            out.append(f"{c.get('stamps_jumped', 0)} messages whose stamps jump more than a second ahead (skipped); "
+                       f"{c.get('clock_jumps', 0)} clock jumps taken as a topic's new clock")
         return out
 
     @property
@@ -326,7 +342,32 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
     return {"multi_view_pct": 100.0 * run.multi_view / run.frame_sets if run.frame_sets else 0.0,
             "offsets_seen_ms": clocks.offsets_ms(), "never_shared": clocks.never_shared(),
             "imu_dropped": bad_imu + late_imu, "imu_malformed": bad_imu, "imu_out_of_order": late_imu,
-            "stamps_backwards": int(res.counts.get("stamps_backwards", 0))}
+            "stamps_backwards": int(res.counts.get("stamps_backwards", 0)),
+            "stamps_jumped": int(res.counts.get("stamps_jumped", 0)), "clock_jumps": int(res.counts.get("clock_jumps", 0)),
+            "stamp_errors_ms": _stamp_errors_ms(pipe),
+            "undeclared_offsets_ms": _undeclared(clocks.offsets_ms(), pipe.rig, clocks.period)}
+
+
+def _undeclared(seen_ms: dict[str, float], rig: Rig, period_ns: int) -> dict[str, float]:
+    """Each camera's phase seen beyond its declared ``time_offset_s`` [ms], relative to the first
+    camera's, where some camera's differs by more than 1 ms ({} otherwise)."""
+    declared = {c.name: c.time_offset_s * 1e3 for c in rig.cameras}
+    cams = [c for c in sorted(seen_ms) if c in declared]
+    if len(cams) < 2:
+        return {}
+    per = period_ns * 1e-6
+    dev = {c: seen_ms[c] - declared[c] for c in cams}
+    rel = {c: (dev[c] - dev[cams[0]] + per / 2) % per - per / 2 for c in cams}
+    return rel if max(abs(v) for v in rel.values()) > 1.0 else {}
+
+def _stamp_errors_ms(pipe: Pipeline) -> dict[str, tuple[float, float]]:
+    """Each external camera's estimated constant stamp error and its sigma [ms], zero mean over the
+    cameras (the tracker's ``stamp_errors``), when the tracker has learnt any."""
+    st = pipe.rig_state
+    if st.stamp_errors_s is None or st.stamp_sigma_s is None:
+        return {}
+    names = [c.name for c in pipe.rig.cameras]
+    return {n: (float(e) * 1e3, float(sd) * 1e3) for n, e, sd in zip(names, st.stamp_errors_s, st.stamp_sigma_s)}
 
 
 def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> None:
@@ -340,7 +381,11 @@ def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> 
         "multi_view_pct": f"{res.clocks.get('multi_view_pct', 0.0):.2f}",
         "offsets_seen_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("offsets_seen_ms", {}).items()),
         "imu_dropped": str(res.clocks.get("imu_dropped", 0)),
-        "stamps_backwards": str(res.clocks.get("stamps_backwards", 0)), "warnings": " | ".join(res.warnings())})
+        "stamps_backwards": str(res.clocks.get("stamps_backwards", 0)),
+        "stamps_jumped": str(res.clocks.get("stamps_jumped", 0)), "clock_jumps": str(res.clocks.get("clock_jumps", 0)),
+        "undeclared_offsets_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("undeclared_offsets_ms", {}).items()),
+        "stamp_errors_ms": ";".join(f"{k}:{e:.3f}+-{sd:.3f}" for k, (e, sd) in res.clocks.get("stamp_errors_ms", {}).items()),
+        "warnings": " | ".join(res.warnings())})
     writer.close()
 
 

@@ -54,6 +54,14 @@ class Camera:
     stamp_noise_s: float = 0.0  # stamp noise, Gaussian sigma (not in the true time)
     stamp_error_s: float = 0.0  # a constant stamp error that no file records
     drop_rate: float = 0.0  # share of frames that never arrive
+    # rolling shutter: the time from the first row's exposure to the last's [s]; row v (pixel
+    # centre v) is exposed at stamp + v * readout_s / height. 0: a global shutter. The pipeline uses it.
+    readout_s: float = 0.0
+
+    @property
+    def line_delay_s(self) -> float:
+        """Time between the exposures of two consecutive rows [s] (0 for a global shutter)."""
+        return self.readout_s / self.model.height
 
     @property
     def T_cam_parent(self) -> Array:
@@ -98,6 +106,9 @@ class Rig:
     pad_position: Array  # (3,) world
     pad_size: float
     text: str = field(repr=False, default="")
+    # the external cameras' constant stamp errors (uavtrack/core/clockcal.py): "report" estimates
+    # them and says so; "correct" also takes them off the stamps as they are learnt
+    stamp_errors: str = "report"
 
     def camera(self, name: str) -> Camera:
         for c in (*self.cameras, self.onboard):
@@ -107,7 +118,7 @@ class Rig:
 
 
 _CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "rate_hz", "exposure_s",
-                "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation"}
+                "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "readout_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation"}
 
 
 def _camera(t: Table) -> Camera:
@@ -145,6 +156,7 @@ def _camera(t: Table) -> Camera:
         stamp_noise_s=t.number("stamp_noise_s", 0.0, min=0.0, max=0.1 / rate),
         stamp_error_s=t.number("stamp_error_s", 0.0, min=-0.5 / rate, max=0.5 / rate),
         drop_rate=t.number("drop_rate", 0.0, min=0.0, max=0.5),
+        readout_s=t.number("readout_s", 0.0, min=0.0, max=1.0 / rate),
     )
 
 
@@ -158,7 +170,7 @@ def _choice(t: Table, key: str, options: tuple[str, ...], default: str) -> str:
 def parse_rig(data: dict, source: str, text: str = "") -> Rig:
     """Validate a parsed rig table (see ``rigs/README.md``)."""
     root = Table(data, source, "", RigError)
-    root.check_unknown({"name", "volume", "lighting", "colours", "vehicle", "pad", "cameras", "onboard"})
+    root.check_unknown({"name", "volume", "lighting", "colours", "vehicle", "pad", "cameras", "onboard", "stamp_errors"})
     vol = root.table("volume")
     vmin, vmax = vol.array("min", (3,)), vol.array("max", (3,))
     if np.any(vmax <= vmin):
@@ -215,6 +227,8 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
 
     cams = [_camera(c) for c in root.tables("cameras", min_count=2)]
     onboard = _camera(root.table("onboard"))
+    if onboard.readout_s:
+        raise root.table("onboard").fail("readout_s", "rolling shutter is modelled for the external cameras only")
     all_names = [c.name for c in cams] + [onboard.name]
     if len(set(all_names)) != len(all_names):
         raise root.fail("cameras", "camera names must be unique")
@@ -233,6 +247,7 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
         pad_position=pad.array("position", (3,)),
         pad_size=pad.number("size", positive=True),
         text=text,
+        stamp_errors=_choice(root, "stamp_errors", ("report", "correct"), "report"),
     )
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -22,12 +22,14 @@ from numpy.typing import NDArray
 from uavtrack.adapters import opencv as cvad
 from uavtrack.adapters.jpeg import JpegImage
 from uavtrack.core.camera import CameraModel
+from uavtrack.core.clockcal import StampErrorEstimate
 from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments,
                                   segment_blobs)
-from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, yaw_fit
+from uavtrack.core.motion import MotionState, fit_motion
+from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, time_offset_information, yaw_fit
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
-from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, so3_exp, so3_log, transform_points
+from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, so3_log, transform_points
 from uavtrack.model import PoseEstimate
 from uavtrack.rig import Rig
 
@@ -38,6 +40,8 @@ MAX_CANDIDATES = 5  # per colour and camera, nearest to the prediction first
 PRED_GATE_M = 0.5  # a triangulated marker farther than this from its prediction is rejected
 PNP_COV_INFLATION = 4.0  # see _solve
 MISSING_FRAMES_FULL = 6  # ROI mode: full-frame search after a marker is missing this many frames
+MOTION_WINDOW = 6  # poses in the motion model's fit (core.motion.fit_motion)
+MOTION_SIGMA0 = (0.3, 0.5)  # the motion model's velocity [m/s] and rate [rad/s] error before it has a record
 
 
 Image = NDArray[np.uint8] | JpegImage  # a decoded BGR image, or a JPEG decoded by regions on demand
@@ -51,8 +55,11 @@ def _whole(img: Image) -> NDArray[np.uint8] | None:
 class _Cand:
     cam: int
     blob: Blob
-    xy: NDArray  # (2,) normalised
+    xy: NDArray  # (2,) normalised, moved to the set's time
     cov: NDArray  # (2, 2) normalised
+    u: NDArray  # (2,) image velocity [normalised / s] (zero without a motion model)
+    gate_px: float  # its reprojection gate: REPROJ_GATE_PX widened by the time correction's uncertainty
+    cov_meas: NDArray  # (2, 2) cov without the stamp error's uncertainty (what the stamp errors learn from)
 
 
 @dataclass(frozen=True)
@@ -95,12 +102,15 @@ def predict_pose(last: PoseEstimate | None, velocity: NDArray, t_ns: int) -> NDA
 
 @dataclass
 class RigState:
-    """What the other stages need of the tracker: the last accepted pose and the smoothed velocity
-    (3,) [m/s, world], from which the pose at a later time is predicted (:func:`predict_pose`)."""
+    """What the other stages need of the tracker: the last accepted pose and the motion model's
+    velocity (3,) [m/s, world] at it, from which the pose at a later time is predicted (:func:`predict_pose`)."""
 
     last: PoseEstimate | None = None
     velocity: NDArray = field(default_factory=lambda: np.zeros(3))
     omega: NDArray = field(default_factory=lambda: np.zeros(3))  # angular velocity (3,) [rad/s, world]
+    # each external camera's estimated constant stamp error and its sigma (n,) [s] (core.clockcal)
+    stamp_errors_s: NDArray | None = None
+    stamp_sigma_s: NDArray | None = None
 
     def predict(self, t_ns: int) -> NDArray | None:
         return predict_pose(self.last, self.velocity, t_ns)
@@ -110,9 +120,14 @@ class RigTracker:
     """Stateful tracker over frame sets. ``process`` never raises on bad frames."""
 
     def __init__(self, rig: Rig, roi_tracking: bool = True, roi_margin_px: float = 18.0,
-                 grids: list[NDArray[np.float32]] | None = None):
+                 grids: list[NDArray[np.float32]] | None = None, motion_compensation: bool = True,
+                 apply_stamp_errors: bool | None = None):
         """``grids``: the cameras' undistortion grids (``CameraModel.normalized_grid``) when already
-        computed (another tracker's ``grids``)."""
+        computed (another tracker's ``grids``). ``motion_compensation``: move every observation to
+        its frame set's time (camera stamps, rolling-shutter rows); off only to measure its effect.
+        The cameras' constant stamp errors are always estimated (``stamp_errors``);
+        ``apply_stamp_errors`` also takes them off the stamps as they are learnt (None: as the rig
+        file's ``stamp_errors`` says)."""
         self.rig = rig
         self.cams = list(rig.cameras)
         self.T_cam_world = np.array([c.T_cam_parent for c in self.cams])
@@ -140,7 +155,18 @@ class RigTracker:
         self.last: PoseEstimate | None = None
         self.velocity = np.zeros(3)
         self.omega = np.zeros(3)
-        self._Tcw = self.T_cam_world  # the extrinsics of the frame set being tracked
+        self.motion_compensation = motion_compensation
+        self.line_delay = np.array([c.line_delay_s for c in self.cams])  # (n,) rolling shutter [s/row]
+        self._history: deque[tuple[int, NDArray]] = deque(maxlen=MOTION_WINDOW)  # (t_ns, T_world_body)
+        # mean square of the motion model's velocity [m2/s2] and rate [rad2/s2] error per axis, from
+        # its prediction errors (see _accept): the uncertainty of moving an observation in time
+        self.motion_ms = np.square(MOTION_SIGMA0)
+        self._set_dt: dict[int, float] = {}  # camera index -> its stamp minus the set's time [s]
+        self._motion: MotionState | None = None  # the motion model at the set being tracked
+        # each camera's constant stamp error, estimated online from the residuals (core.clockcal)
+        self.stamp_errors = StampErrorEstimate(len(self.cams))
+        self._applied = np.zeros(len(self.cams))  # the stamp errors taken off the set being tracked
+        self.apply_stamp_errors = rig.stamp_errors == "correct" if apply_stamp_errors is None else apply_stamp_errors
         self.counts: Counter[str] = Counter()
 
     # -- calibration updates ------------------------------------------------------------------
@@ -171,29 +197,71 @@ class RigTracker:
     @property
     def state(self) -> RigState:
         """A copy of the state the odometry and the fusion read."""
-        return RigState(self.last, self.velocity.copy(), self.omega.copy())
+        return RigState(self.last, self.velocity.copy(), self.omega.copy(), self.stamp_errors.e.copy(),
+                        self.stamp_errors.sigma)
 
     def predict(self, t_ns: int) -> NDArray | None:
-        return predict_pose(self.last, self.velocity, t_ns)
+        """``T_world_body`` (4, 4) at ``t_ns`` by the motion model, or None while lost."""
+        m = self.motion_at(t_ns)
+        return None if m is None else m.T_world_body
 
-    def _exposure_compensated(self, t_ns: int, stamps: dict[str, int] | None, T_pred: NDArray | None) -> NDArray:
-        """Each camera's extrinsics (n, 4, 4) moved to the set's time ``t_ns``: a camera exposed at
-        ``t_c`` saw the body where the motion model (the tracker's velocity and angular velocity
-        about the predicted body position) puts it at ``t_c``; observing the world moved by that
-        motion M is observing the world at ``t_ns`` through ``T_cam_world @ M``. Without stamps
-        (a synchronised set) or a prediction, the extrinsics as they are."""
-        if not stamps or T_pred is None or all(v == t_ns for v in stamps.values()):
-            return self.T_cam_world
-        out = self.T_cam_world.copy()
-        p = T_pred[:3, 3]
-        for ci, cam in enumerate(self.cams):
-            dt = (stamps.get(cam.name, t_ns) - t_ns) * 1e-9
-            if dt == 0.0:
-                continue
-            R = so3_exp(self.omega * dt)
-            M = make_T(R, p + self.velocity * dt - R @ p)
-            out[ci] = self.T_cam_world[ci] @ M
-        return out
+    def motion_at(self, t_ns: int) -> MotionState | None:
+        """The motion model (:func:`uavtrack.core.motion.fit_motion` over the last ``MOTION_WINDOW``
+        poses) at ``t_ns``, or None without a pose in the last ``LOST_AFTER_S``."""
+        if self.last is None or not self._history:
+            return None
+        dt = (t_ns - self.last.t_ns) * 1e-9
+        if dt > LOST_AFTER_S or dt < 0:
+            return None
+        t0 = self._history[-1][0]
+        ts = np.array([(t - t0) * 1e-9 for t, _ in self._history])
+        Ts = np.array([T for _, T in self._history])
+        return fit_motion(ts, Ts[:, :3, 3], Ts[:, :3, :3], (t_ns - t0) * 1e-9)
+
+    def _moved_to_set_time(self, ci: int, uv: NDArray, xy: NDArray, cov: NDArray, marker: NDArray
+                           ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+        """Observations of camera ``ci`` (pixels uv (n, 2), normalised xy (n, 2) with covariances
+        (n, 2, 2), of markers ``marker`` (n,)) moved to the frame set's time: each was exposed at
+        the camera's stamp, less its estimated stamp error, plus its row's rolling-shutter delay, dt
+        from the set's time; the motion model (:meth:`motion_at`) says where the marker was then and
+        where at the set's time, and the observation moves by the difference of their projections.
+        Its covariance grows by the motion model's error over dt (velocity and rate, isotropic,
+        projected); its gate also by the stamp error's uncertainty along the image velocity.
+        Returns (xy, cov, the cov the stamp errors learn from, image velocities (n, 2) [1/s],
+        the gate's added variance (n,) [px^2]); unchanged, with zero velocities, without a motion
+        model or with compensation off."""
+        ms = self._motion
+        n = len(xy)
+        if ms is None or not self.motion_compensation:
+            return xy, cov, cov, np.zeros((n, 2)), np.zeros(n)
+        dt = (self._set_dt.get(ci, 0.0) - self._applied[ci]) + uv[:, 1] * self.line_delay[ci]
+        X_set = transform_points(ms.T_world_body, self.X_body[marker])  # (n, 3)
+        T = self.T_cam_world[ci]
+
+        def xy_at(d: NDArray) -> NDArray:
+            pc = ms.move_points(X_set, d) @ T[:3, :3].T + T[:3, 3]
+            return pc[:, :2] / pc[:, 2:3]
+
+        eps = 1e-3
+        u = (xy_at(dt + eps) - xy_at(dt - eps)) / (2 * eps)
+        pc_set = X_set @ T[:3, :3].T + T[:3, 3]
+        xy_out = xy + pc_set[:, :2] / pc_set[:, 2:3] - xy_at(dt) if np.any(dt) else xy
+        # d xy / d X_world = [I2 | -xy] R_cw / z; the world displacement's variance per axis
+        z = pc_set[:, 2]
+        x_n = pc_set[:, :2] / z[:, None]
+        J = np.concatenate([np.broadcast_to(np.eye(2), (n, 2, 2)), -x_n[:, :, None]], axis=2) / z[:, None, None]
+        J = J @ T[:3, :3]
+        lever2 = np.sum(np.square(X_set - ms.p), axis=1)
+        var = dt * dt * (self.motion_ms[0] + self.motion_ms[1] * lever2)
+        add = var[:, None, None] * np.einsum("nai,nbi->nab", J, J)
+        # the stamp error's uncertainty widens the gates (an offset not yet learnt must not reject
+        # its camera) but not the weights: it is common to all of a camera's observations, and
+        # falls within seconds (core.clockcal)
+        gate_add = add + (self.stamp_errors.sigma[ci] ** 2 * np.einsum("na,nb->nab", u, u)
+                          if self.apply_stamp_errors else 0.0)
+        f2 = self.f_xy[ci] ** 2
+        add_px = 0.5 * (gate_add[:, 0, 0] * f2[0] + gate_add[:, 1, 1] * f2[1])
+        return xy_out, cov + add, cov + add, u, add_px
 
     # -- per camera ---------------------------------------------------------------------------
     def _search(self, ci: int, img: Image, T_pred: NDArray | None) -> _Search:
@@ -203,7 +271,7 @@ class RigTracker:
         m = cam.model
         uvp = depth = None
         if T_pred is not None:  # the prediction, projected once
-            pc = transform_points(self._Tcw[ci] @ T_pred, self.X_body)
+            pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
             depth = np.maximum(pc[:, 2], 0.3)
             uvp = m.project(pc)
         if self.roi_tracking and uvp is not None:
@@ -268,8 +336,10 @@ class RigTracker:
             ratio = np.array([b.area for b in blobs]) / area_exp
             cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
         cov = m.normalized_cov(xy, cov_px)
+        xy, cov, cov_meas, u, add_px = self._moved_to_set_time(ci, uv, xy, cov, col_idx)
+        gate = np.sqrt(REPROJ_GATE_PX**2 + 9.0 * add_px)
         for k, b in enumerate(blobs):
-            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k]))
+            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k], u[k], float(gate[k]), cov_meas[k]))
         for mi, lst in enumerate(per_marker):
             if len(lst) > 1:
                 if uvp is not None and np.all(np.isfinite(uvp[mi])):
@@ -305,17 +375,19 @@ class RigTracker:
             return {}
         xy = np.zeros((len(idx), n_c, 2))
         cov = np.tile(np.eye(2), (len(idx), n_c, 1, 1))
+        gate = np.full((len(idx), n_c), REPROJ_GATE_PX)
         present = np.zeros((len(idx), n_c), bool)
         for r, mi in enumerate(idx):
             for ci in range(n_c):
                 if cands[mi][ci]:
                     c = cands[mi][ci][0]
-                    xy[r, ci], cov[r, ci], present[r, ci] = c.xy, c.cov, True
+                    xy[r, ci], cov[r, ci], gate[r, ci], present[r, ci] = c.xy, c.cov, c.gate_px, True
         try:
-            P, _, res = triangulate_many(self._Tcw, xy, cov, present)
+            P, _, res = triangulate_many(self.T_cam_world, xy, cov, present)
         except np.linalg.LinAlgError:
             return {}
-        err_px = np.linalg.norm(res * self.f_xy[None], axis=2)  # (M, V)
+        # each view's error against its own gate, in units of REPROJ_GATE_PX
+        err_px = np.linalg.norm(res * self.f_xy[None], axis=2) / gate * REPROJ_GATE_PX  # (M, V)
         out = {}
         for r, mi in enumerate(idx):
             if not self._passes_gates(float(err_px[r].max()), P[r], None if p_pred is None else p_pred[mi]):
@@ -325,13 +397,14 @@ class RigTracker:
 
     def _check_views(self, views: list[_Cand], p_pred: NDArray | None) -> tuple[float, NDArray | None]:
         """Triangulate one marker from these views: (max reprojection error px, point), or (inf, None)."""
-        T = self._Tcw[[v.cam for v in views]]
+        T = self.T_cam_world[[v.cam for v in views]]
         try:
             p, _, res = triangulate(T, np.array([v.xy for v in views]), np.array([v.cov for v in views]))
         except np.linalg.LinAlgError:
             return np.inf, None
         f = self.f_xy[[v.cam for v in views]]
-        err = float(np.sqrt(((res * f) ** 2).sum(1)).max())
+        gate = np.array([v.gate_px for v in views])
+        err = float((np.sqrt(((res * f) ** 2).sum(1)) / gate).max() * REPROJ_GATE_PX)
         return (err, p) if self._passes_gates(err, p, p_pred) else (np.inf, None)
 
     @staticmethod
@@ -345,12 +418,17 @@ class RigTracker:
     def process(self, t_ns: int, images: dict[str, Image | None], stamps: dict[str, int] | None = None) -> PoseEstimate:
         """Estimate the body pose at ``t_ns`` from one frame set (by camera name: decoded BGR images,
         or :class:`~uavtrack.adapters.jpeg.JpegImage` to decode only the searched rows).
-        ``stamps``: each image's exposure time when the cameras are not synchronised; their
-        observations are then moved to ``t_ns`` with the motion model
-        (:meth:`_exposure_compensated`)."""
+        ``stamps``: each image's exposure time (of its first row) when the cameras are not
+        synchronised. Every observation is moved to ``t_ns`` by the motion model from its own
+        exposure time, the image's stamp plus its row's rolling-shutter delay
+        (:meth:`_moved_to_set_time`)."""
         t0 = time.perf_counter()
-        T_pred = self.predict(t_ns)
-        self._Tcw = self._exposure_compensated(t_ns, stamps, T_pred)
+        self._motion = self.motion_at(t_ns)
+        # the stamp errors taken off this set's observations (fixed for the set)
+        self._applied = self.stamp_errors.e.copy() if self.apply_stamp_errors else np.zeros(len(self.cams))
+        T_pred = None if self._motion is None else self._motion.T_world_body
+        self._set_dt = {ci: (stamps[c.name] - t_ns) * 1e-9 for ci, c in enumerate(self.cams)
+                        if stamps and c.name in stamps}
         n_m = len(self.markers)
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
         diag: dict = {"search": {}, "missing_images": []}
@@ -434,7 +512,38 @@ class RigTracker:
         if too_fast:
             self.counts["rejected_dynamics"] += 1
             return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason=too_fast))
+        if mode == "6dof" and len(fit.cams_used) >= 2:
+            self._learn_stamp_errors(T, used, fit.rms_px)
         return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
+
+    def _learn_stamp_errors(self, T: NDArray, used: dict[int, list[_Cand]], rms_px: float) -> None:
+        """The set's information about the cameras' stamp errors into ``stamp_errors``
+        (:func:`uavtrack.core.rigidfit.time_offset_information`), from the observations' own
+        covariances; skipped without a motion model, with fewer than two cameras of two markers
+        each, or when the fit's residuals are not those of noise (chi2 above 3 per degree of freedom)."""
+        if self._motion is None or not self.motion_compensation or rms_px > 1.0:
+            return
+        per_cam: dict[int, list[tuple[int, _Cand]]] = {}
+        for mi, views in used.items():
+            for c in views:
+                per_cam.setdefault(c.cam, []).append((mi, c))
+        per_cam = {ci: lst for ci, lst in per_cam.items() if len(lst) >= 2}
+        if len(per_cam) < 2:
+            return
+        cams = sorted(per_cam)
+        obs = [Observation(self.T_cam_world[ci], np.array([mi for mi, _ in per_cam[ci]]),
+                           np.array([c.xy for _, c in per_cam[ci]]), np.array([c.cov_meas for _, c in per_cam[ci]]))
+               for ci in cams]
+        u = [np.array([c.u for _, c in per_cam[ci]]) for ci in cams]
+        try:
+            H, g, chi2 = time_offset_information(T, self.X_body, obs, u)
+        except np.linalg.LinAlgError:
+            return
+        dof = 2 * sum(len(v) for v in per_cam.values()) - 6
+        if not np.all(np.isfinite(H)) or not np.isfinite(chi2) or chi2 > 3.0 * max(dof, 1) + 10.0:
+            self.counts["stamp_error_sets_skipped"] += 1
+            return
+        self.stamp_errors.update(cams, H, g, self._applied[cams])
 
     def _initial_pose(self, tri_idx: list[int], tri_p: NDArray, used: dict[int, list[_Cand]],
                       T_pred: NDArray | None) -> tuple[NDArray | None, str, list[int]]:
@@ -474,7 +583,7 @@ class RigTracker:
             return None
         errs = self._obs_errors_px(T, used)
         n_obs = len(errs)
-        bad = [(mi, c) for mi, c, e in errs if e > REPROJ_GATE_PX]
+        bad = [(mi, c) for mi, c, e in errs if e > c.gate_px]
         if bad and n_obs - len(bad) >= 3:
             for mi, c in bad:
                 used[mi] = [x for x in used[mi] if x is not c]
@@ -517,7 +626,7 @@ class RigTracker:
         lst = by_cam[best]
         X = self.X_body[[mi for mi, _ in lst]]
         xy = np.array([c.xy for _, c in lst])
-        T_world_cam = invert_T(self._Tcw[best])
+        T_world_cam = invert_T(self.T_cam_world[best])
         sols = []
         if len(lst) >= 4:
             r = cvad.pnp_ransac(X, xy)
@@ -544,35 +653,46 @@ class RigTracker:
         for mi, views in used.items():
             for c in views:
                 per_cam.setdefault(c.cam, []).append((mi, c))
-        return [Observation(self._Tcw[ci], np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
+        return [Observation(self.T_cam_world[ci], np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
                             np.array([c.cov for _, c in lst])) for ci, lst in sorted(per_cam.items())]
 
     def _obs_errors_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> list[tuple[int, _Cand, float]]:
-        """Reprojection error [px] of every used observation under pose T (one projection per camera)."""
+        """Reprojection error [px] of every used observation under pose T: in normalised
+        coordinates, where the observations were moved to the set's time, scaled by the focal lengths."""
         flat = [(mi, c) for mi, v in used.items() for c in v]
         if not flat:
             return []
         pw = transform_points(T, self.X_body)
         cam_of = np.array([c.cam for _, c in flat])
         mi_of = np.array([mi for mi, _ in flat])
-        uv = np.empty((len(flat), 2))
-        for ci in np.unique(cam_of):
-            sel = cam_of == ci
-            cam = self.cams[ci]
-            uv[sel] = cam.model.project_world(self._Tcw[ci], pw[mi_of[sel]])
-        e = np.linalg.norm(uv - np.array([c.blob.uv for _, c in flat]), axis=1)
+        Tc = self.T_cam_world[cam_of]  # (n, 4, 4)
+        pc = np.einsum("nij,nj->ni", Tc[:, :3, :3], pw[mi_of]) + Tc[:, :3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = (pc[:, :2] / pc[:, 2:3] - np.array([c.xy for _, c in flat])) * self.f_xy[cam_of]
+        e = np.where(pc[:, 2] > 0, np.linalg.norm(d, axis=1), np.inf)
         return [(mi, c, float(x)) for (mi, c), x in zip(flat, e)]
 
     def _accept(self, est: PoseEstimate) -> None:
+        """Take a valid pose into the motion model: its prediction error over the gap from the last
+        pose updates the model's velocity and rate error (a running mean square of error / gap,
+        per axis); the velocity and rate the other stages read are the refit's at the new pose."""
         if not est.valid:
             return
-        if self.last is not None and self.last.valid:
+        T = est.T_world_body
+        if self.last is not None and self.last.valid and self._history:
             dt = (est.t_ns - self.last.t_ns) * 1e-9
             if 0 < dt <= LOST_AFTER_S:
-                v = (est.T_world_body[:3, 3] - self.last.T_world_body[:3, 3]) / dt
-                w = so3_log(est.T_world_body[:3, :3] @ self.last.T_world_body[:3, :3].T) / dt
-                self.velocity = 0.5 * self.velocity + 0.5 * v
-                self.omega = 0.5 * self.omega + 0.5 * w
+                pred = self.motion_at(est.t_ns)
+                if pred is not None and len(self._history) >= 3:
+                    ev = float(np.sum(np.square(T[:3, 3] - pred.p))) / (3 * dt * dt)
+                    ew = float(np.sum(np.square(so3_log(T[:3, :3] @ pred.R.T)))) / (3 * dt * dt)
+                    self.motion_ms = 0.9 * self.motion_ms + 0.1 * np.array([ev, ew])
             else:
-                self.velocity, self.omega = np.zeros(3), np.zeros(3)
+                self._history.clear()
+        else:
+            self._history.clear()
+        self._history.append((est.t_ns, T))
         self.last = est
+        m = self.motion_at(est.t_ns)
+        if m is not None:
+            self.velocity, self.omega = m.v, m.w

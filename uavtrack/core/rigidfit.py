@@ -139,3 +139,34 @@ def fisher_information(T_world_body: Array, X_body: Array, obs: list[Observation
     """Fisher information (6, 6) of the pose for these observations (at the given pose)."""
     _, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, _stack(obs))
     return J.T @ J
+
+
+def time_offset_information(T_world_body: Array, X_body: Array, obs: list[Observation], u_xy: list[Array]
+                            ) -> tuple[Array, Array, float]:
+    """What one pose fit says about each camera's clock error, the pose eliminated.
+
+    Model: an observation exposed ``d_c`` before the time it was given (its camera's stamp error
+    not yet taken off) sits ``u d_c`` short of where the pose projects it, ``u`` its image
+    velocity (normalised units per s). Linearised at the refined pose (whose gradient vanishes),
+    the joint least squares over the pose and d gives, for d alone, the Schur complement
+    ``H = U^T (I - J (J^T J)^+ J^T) U`` and ``g = U^T r`` with whitened residuals r (projection
+    minus observation), Jacobian J over the pose and U over d: ``d ~ N(H^+ g, H^+)`` (online
+    temporal calibration, Li and Mourikis, IJRR 2014, with the pose marginalised instead of kept in
+    a filter state).
+
+    ``obs`` as for :func:`refine_pose` (one entry per camera), ``u_xy`` one (K, 2) array of image
+    velocities per entry. Returns (H (n, n), g (n,), chi2) over the entries' cameras in order. A
+    time shift common to every camera moves the whole body and is absorbed by the pose: H has that
+    direction in its null space."""
+    st = _stack(obs)
+    r, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, st)
+    Lt = st[4]
+    U = np.zeros((len(r), len(obs)))
+    k0 = 0
+    for c, (o, u) in enumerate(zip(obs, u_xy)):
+        k = len(o.marker_idx)
+        U[2 * k0:2 * (k0 + k), c] = np.einsum("kab,kb->ka", Lt[k0:k0 + k], u).ravel()
+        k0 += k
+    JtU = J.T @ U
+    H = U.T @ U - JtU.T @ np.linalg.pinv(J.T @ J) @ JtU
+    return 0.5 * (H + H.T), U.T @ r, float(r @ r)

@@ -211,37 +211,78 @@ def message_stamp(m: LogMessage) -> int:
 REORDER_WINDOW_NS = 50_000_000  # how late (by log time) a message may arrive after its stamp
 
 
+STAMP_JUMP_NS = 1_000_000_000  # a topic's stamp running ahead of its log time by more than this: a jump
+JUMP_CONFIRM = 3  # messages in a row on the jumped clock before it is taken as the topic's new clock
+
+
 def in_stamp_order(messages: Iterable[LogMessage], counts: dict | None = None,
                    window_ns: int = REORDER_WINDOW_NS) -> Iterator[LogMessage]:
     """``messages`` (in file order: for a recorder that logs on receipt, receive order) in the order
     of their own stamps (:func:`message_stamp`): a message is held until one logged ``window_ns``
     after its stamp has been read, so receive latency up to the window is undone; ties keep the
-    file's order, so a log whose stamps are its log times comes out as it is. What the reordering
-    cannot undo is counted in ``counts``: a camera or the IMU whose stamps still go backwards
-    (``stamps_backwards``), a stamp more than a second from its log time
-    (``stamps_far_from_log_time``)."""
+    file's order, so a log whose stamps are its log times comes out as it is.
+
+    What the reordering cannot undo is skipped and counted in ``counts``, for the cameras and the
+    IMU: a message whose stamp goes backwards on its topic (``stamps_backwards``); one whose stamp
+    jumps ahead of its topic's last by more than a second beyond what the log times advanced
+    (``stamps_jumped``) unless ``JUMP_CONFIRM`` messages in a row agree on the new clock, which is
+    then the topic's (``clock_jumps``). Also counted: stamps more than a second from their log time
+    (``stamps_far_from_log_time``; a recorder's clock unlike the sensors', not skipped)."""
     import heapq
 
-    heap: list[tuple[int, int, LogMessage]] = []
-    last: dict[str, int] = {}
+    def count(key: str) -> None:
+        if counts is not None:
+            counts[key] = counts.get(key, 0) + 1
 
-    def out(t: int, m: LogMessage) -> LogMessage:
-        if counts is not None and t < last.get(m.topic, t) and (m.topic == tp.IMU or tp.camera_of_image_topic(m.topic)):
-            counts["stamps_backwards"] = counts.get("stamps_backwards", 0) + 1
-        last[m.topic] = max(t, last.get(m.topic, t))
-        return m
+    heap: list[tuple[int, int, LogMessage]] = []
+    last: dict[str, tuple[int, int]] = {}  # topic -> (stamp, log time) of its last message passed on
+    pending_jump: dict[str, list[tuple[int, int]]] = {}
+
+    def judged(st: int, m: LogMessage) -> bool:
+        """Whether ``m`` (stamp ``st``) is on its topic's clock (at the input, in file order)."""
+        if not (m.topic == tp.IMU or tp.camera_of_image_topic(m.topic)):
+            return True
+        prev = last.get(m.topic)
+        if prev is not None and st - prev[0] > STAMP_JUMP_NS + max(m.log_time_ns - prev[1], 0):
+            run = pending_jump.setdefault(m.topic, [])
+            if run and abs((st - run[-1][0]) - (m.log_time_ns - run[-1][1])) > STAMP_JUMP_NS:
+                run.clear()
+            run.append((st, m.log_time_ns))
+            if len(run) < JUMP_CONFIRM:
+                count("stamps_jumped")
+                return False
+            count("clock_jumps")
+            run.clear()
+        else:
+            pending_jump.pop(m.topic, None)
+        last[m.topic] = (st, m.log_time_ns)
+        return True
+
+    out_last: dict[str, int] = {}
+
+    def ordered(t: int, m: LogMessage) -> bool:
+        """Whether ``m`` keeps its topic's stamps going forward (at the output)."""
+        if (m.topic == tp.IMU or tp.camera_of_image_topic(m.topic)) and t < out_last.get(m.topic, t):
+            count("stamps_backwards")
+            return False
+        out_last[m.topic] = max(t, out_last.get(m.topic, t))
+        return True
 
     for seq, m in enumerate(messages):
         st = message_stamp(m)
-        if counts is not None and abs(st - m.log_time_ns) > 1_000_000_000:
-            counts["stamps_far_from_log_time"] = counts.get("stamps_far_from_log_time", 0) + 1
+        if abs(st - m.log_time_ns) > STAMP_JUMP_NS:
+            count("stamps_far_from_log_time")
+        if not judged(st, m):
+            continue
         heapq.heappush(heap, (st, seq, m))
         while heap and heap[0][0] + window_ns <= m.log_time_ns:
             t, _, m0 = heapq.heappop(heap)
-            yield out(t, m0)
+            if ordered(t, m0):
+                yield m0
     while heap:
         t, _, m0 = heapq.heappop(heap)
-        yield out(t, m0)
+        if ordered(t, m0):
+            yield m0
 
 
 def image_topics(rig: Rig) -> set[str]:
