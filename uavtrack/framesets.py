@@ -6,7 +6,7 @@ rig; for cameras whose frames are offset by a known ``time_offset_s`` (the rig f
 stamp once each camera's offset is taken off, within half a frame period (exposure jitter). A set
 is complete when every camera is in, when an image of another exposure arrives (or one of a
 camera already in it), or when an onboard image stamped at or after its exposure (its last
-camera's nominal exposure time, plus the tolerance) arrives: the odometry then sees that set's rig
+camera's nominal exposure time, plus a few ms of jitter) arrives: the odometry then sees that set's rig
 pose. Each image keeps its own stamp (``FrameSet.stamps``):
 the set's time is their mean, and the tracker moves each camera's observations to it.
 
@@ -23,6 +23,8 @@ from collections import deque
 from typing import Generic, Iterable, Iterator, Mapping, NamedTuple, TypeVar
 
 T = TypeVar("T")
+
+ONBOARD_MARGIN_NS = 5_000_000  # how far past its last camera's nominal exposure a set may still grow
 
 
 class FrameSet(NamedTuple, Generic[T]):
@@ -107,9 +109,12 @@ class FrameSetGrouper(Generic[T]):
 
     def before_onboard(self, t_ns: int) -> list[FrameSet[T]]:
         """An onboard image at ``t_ns`` arrives: the pending set if its exposure is over by then (its
-        last camera's nominal exposure plus the tolerance, for a synchronised rig its stamp, is not
-        later)."""
-        if self.u_ns is None or self.u_ns + max(self.offsets.values(), default=0) + self.tolerance > t_ns:
+        last camera's nominal exposure plus a margin for jitter, the tolerance or ONBOARD_MARGIN_NS
+        whichever is less, for a synchronised rig its stamp, is not later). The fusion takes
+        measurements in time order: a set still pending when a later onboard frame is fused would
+        arrive too late for it."""
+        margin = min(self.tolerance, ONBOARD_MARGIN_NS)
+        if self.u_ns is None or self.u_ns + max(self.offsets.values(), default=0) + margin > t_ns:
             return []
         return self.flush()
 

@@ -12,7 +12,7 @@ odometry's own height (reported per step as ``height_source``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +21,15 @@ from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionBackend, make_fusion
+from uavtrack.fusion.timeshift import CameraImuTimeshift
 from uavtrack.logformat import image_from_message, image_topics, imu_from_message, in_stamp_order, is_imu, load_rig_from_log
 from uavtrack.model import FusedEstimate, PoseEstimate
 from uavtrack.odometry import RelativeMotion
 from uavtrack.odometry_stage import OdometryStage, OdometryStep, needs_fused
 from uavtrack.rig import Rig
+
+MAX_DEFERRED = 3  # odometry steps held for the fusion while no rig pose comes
+TIMESHIFT_USE_SIGMA_S = 0.5e-3  # the camera-IMU offset re-times the rig's poses once known this well
 from uavtrack.tracking import RigState, RigTracker
 
 
@@ -82,18 +86,32 @@ class Pipeline:
         self.ext_names = {c.name for c in rig.cameras}
         self.sets: FrameSetGrouper[np.ndarray | None] = grouper_for(rig.cameras)
         self.initial_pose: tuple[int, np.ndarray] | None = None  # known initial pose for the odometry
+        # the cameras' clock against the IMU's, estimated beside the fusion (fusion/timeshift.py);
+        # with the rig's stamp_errors = "correct" the rig's poses are re-timed by it once known
+        self.timeshift = CameraImuTimeshift()
+        # odometry steps held for the fusion until the next rig pose (see fuse_odometry_step)
+        self._deferred: list[tuple[int, PipelineOutput, OdometryStep]] = []
+        self.correct_timeshift = rig.stamp_errors == "correct"
 
     @property
     def rig_state(self) -> RigState:
         return self.tracker.state if self.tracker is not None else self._rig_state
 
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+        self.timeshift.add_imu(t_ns * 1e-9, gyro, accel)
         if self.fusion is not None:
             self.fusion.add_imu(t_ns, gyro, accel)
 
     def flush(self) -> PipelineOutput:
-        """Track the pending frame set, if any (at the end of a log)."""
-        return self._track(self.sets.flush())
+        """Track the pending frame set, if any, and fuse the held odometry steps (at the end of a log)."""
+        out = self._track(self.sets.flush())
+        self.flush_fusion()
+        return out
+
+    def flush_fusion(self) -> None:
+        """Fuse the odometry steps held for a rig pose (the end of a log)."""
+        if self.fusion is not None:
+            self._apply_deferred()
 
     def _track(self, sets: list[FrameSet]) -> PipelineOutput:
         """Track completed frame sets in order; the output is the last one's."""
@@ -116,13 +134,20 @@ class Pipeline:
         return out
 
     def _fuse_rig(self, out: PipelineOutput) -> None:
+        if out.rig is not None and out.rig.valid:
+            self.timeshift.add_pose(out.rig.t_ns * 1e-9, out.rig.T_world_body, out.rig.cov)
+            if self.correct_timeshift and self.timeshift.sigma < TIMESHIFT_USE_SIGMA_S:
+                # the pose shows the body at IMU time t - td: logged and fused there
+                out.rig = replace(out.rig, t_ns=out.rig.t_ns - int(round(self.timeshift.td * 1e9)))
         if self.fusion is None or out.rig is None:
             return
+        self._apply_deferred(out.rig.t_ns)  # the held odometry steps older than the pose first
         t1 = time.perf_counter()
         if out.rig.valid:
             out.rig.diag["fusion"] = self.fusion.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov)
         out.fused = self.fusion.predict(out.rig.t_ns)
         out.timing["fusion_ms"] = (time.perf_counter() - t1) * 1e3
+        self._apply_deferred()
 
     def on_image(self, camera: str, t_ns: int, img: np.ndarray | None) -> PipelineOutput:
         out = PipelineOutput()
@@ -152,9 +177,21 @@ class Pipeline:
 
     def fuse_odometry_step(self, out: PipelineOutput, step: OdometryStep) -> None:
         """The fusion's side of an odometry step (here or from ``uavtrack.workers``): the motion
-        as a relative-pose measurement, and a clone at a new keyframe."""
+        as a relative-pose measurement, and a clone at a new keyframe.
+
+        The fusion takes measurements in time order, and a frame set's pose can reach it after a
+        later onboard frame (a camera exposing after that frame, the set's time their mean): so a
+        step is held until the next rig pose, then fused before or after it by time (at most
+        ``MAX_DEFERRED`` are held, for when the rig has no poses)."""
         if self.fusion is None or not self.fuse_odometry:
             return
+        t = step.motion.t1_ns if step.motion is not None else (step.new_keyframe or 0)
+        self._deferred.append((t, out, step))
+        while len(self._deferred) > MAX_DEFERRED:
+            self._apply_odometry(*self._deferred.pop(0))
+
+    def _apply_odometry(self, t: int, out: PipelineOutput, step: OdometryStep) -> None:
+        assert self.fusion is not None
         t1 = time.perf_counter()
         if out.motion is not None:
             out.motion.diag["fusion"] = self.fusion.update_relative(
@@ -162,6 +199,11 @@ class Pipeline:
         if step.new_keyframe is not None:
             self.fusion.clone_at(step.new_keyframe)
         out.timing["fusion_odom_ms"] = (time.perf_counter() - t1) * 1e3
+
+    def _apply_deferred(self, up_to_ns: int | None = None) -> None:
+        """The held odometry steps up to ``up_to_ns`` (all: None), in order."""
+        while self._deferred and (up_to_ns is None or self._deferred[0][0] <= up_to_ns):
+            self._apply_odometry(*self._deferred.pop(0))
 
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,

@@ -102,6 +102,16 @@ class ReplayResult:
                        f"{c.get('clock_jumps', 0)} clock jumps taken as a topic's new clock")
         return out
 
+    def clock_line(self) -> str:
+        """The clocks in one line: the estimated offsets (camera-IMU, each camera's stamp error
+        against the others'), IMU samples dropped, stamps skipped."""
+        c = self.clocks
+        td, sd = c.get("camera_imu_offset_ms", (0.0, float("nan")))
+        errs = ", ".join(f"{k} {e:+.2f}+-{s:.2f}" for k, (e, s) in c.get("stamp_errors_ms", {}).items())
+        return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; camera stamp errors (ms) {errs or 'none'}; "
+                f"IMU samples dropped {c.get('imu_dropped', 0)}; stamps backwards {c.get('stamps_backwards', 0)}, "
+                f"jumped {c.get('stamps_jumped', 0)}")
+
     @property
     def speed(self) -> float:
         return self.log_s / self.wall_s if self.wall_s > 0 else float("nan")
@@ -289,6 +299,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
                 handle(pipe.on_image(im.camera, im.t_ns, item.image))
         if not res.interrupted and workers is None:
             handle(pipe.flush())
+        elif not res.interrupted:
+            pipe.flush_fusion()
         if workers is not None:
             wc = workers.close()
             rig_counts, odo_counts = wc.get("rig", {}), wc.get("odometry", {})
@@ -345,6 +357,7 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             "stamps_backwards": int(res.counts.get("stamps_backwards", 0)),
             "stamps_jumped": int(res.counts.get("stamps_jumped", 0)), "clock_jumps": int(res.counts.get("clock_jumps", 0)),
             "stamp_errors_ms": _stamp_errors_ms(pipe),
+            "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
             "undeclared_offsets_ms": _undeclared(clocks.offsets_ms(), pipe.rig, clocks.period)}
 
 
@@ -383,6 +396,7 @@ def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> 
         "imu_dropped": str(res.clocks.get("imu_dropped", 0)),
         "stamps_backwards": str(res.clocks.get("stamps_backwards", 0)),
         "stamps_jumped": str(res.clocks.get("stamps_jumped", 0)), "clock_jumps": str(res.clocks.get("clock_jumps", 0)),
+        "camera_imu_offset_ms": "{:.3f}+-{:.3f}".format(*res.clocks.get("camera_imu_offset_ms", (0.0, 10.0))),
         "undeclared_offsets_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("undeclared_offsets_ms", {}).items()),
         "stamp_errors_ms": ";".join(f"{k}:{e:.3f}+-{sd:.3f}" for k, (e, sd) in res.clocks.get("stamp_errors_ms", {}).items()),
         "warnings": " | ".join(res.warnings())})

@@ -310,6 +310,7 @@ class TrackingWorkers:
             p.start()
         self.counts: dict = {}
         self.configured = False
+        self._closing = False  # close() has begun
 
     def configure(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
                   grids: list | None = None, onboard_grid: np.ndarray | None = None) -> None:
@@ -354,7 +355,19 @@ class TrackingWorkers:
             return item
 
     def close(self, timeout: float = 5.0) -> dict:
-        """Stop the workers (after what was already submitted) and return their counters."""
+        """Stop the workers (after what was already submitted) and return their counters. Once
+        closed (or while closing, when a second signal interrupts it), a second call only finishes
+        the processes off."""
+        if self._closing:
+            for p in self._procs:
+                if p.is_alive():
+                    p.terminate()
+                    p.join(1.0)
+            for q in self._queues:
+                q.cancel_join_thread()  # what is still buffered for a dead worker must not hold up the exit
+                q.close()
+            return self.counts
+        self._closing = True
         try:
             self._rig_in.put(STOP)
             self._stream.put(STOP)
@@ -377,5 +390,6 @@ class TrackingWorkers:
                     p.terminate()
                     p.join(1.0)
             for q in self._queues:
+                q.cancel_join_thread()
                 q.close()
         return self.counts

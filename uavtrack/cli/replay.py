@@ -72,6 +72,7 @@ def run_replay(args: argparse.Namespace) -> int:
     print(f"wrote {out} and {out.with_suffix('.tlog')} ({r.state}): {r.frame_sets} frame sets "
           f"({r.clocks.get('multi_view_pct', 0.0):.1f} % multi-view), {r.log_s:.1f} s of log "
           f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")
+    print(r.clock_line())
     for w in r.warnings():
         print(f"uavtrack: warning: {inp}: {w}")
     if not r.read.complete:

@@ -1,0 +1,121 @@
+"""Benchmark: offsets nobody told us. The cameras' stamps carry constant errors of +3.2 / -8.7 /
++9.6 ms (the simulator's ``stamp_error_s``, in no file the pipeline reads as such) on top of known
+offsets 0/5/11 ms, jitter, stamp noise and drops (``benchmarks.clocks``'s last case). The pipeline
+runs with the rig's ``stamp_errors = "correct"``: each camera's error relative to the others
+(core/clockcal.py) and the cameras' common offset from the IMU (fusion/timeshift.py) are estimated
+online and used. Reported: both estimates against the truth after 10 s and at the end with their
+sigmas, and the rig's and the fused position RMSE against the truth at the poses' times (after
+10 s), beside the same trajectory with synchronised cameras. JSON out.
+
+    python -m benchmarks.clock_offsets [--scenarios cruise,aggressive] [--duration 20] [--seed 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.clocks import CASES
+from benchmarks.rig_tracking import OUT
+from sim.record import record
+from sim.rigvariants import with_clocks
+from sim.scenarios import load_scenario
+from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_messages
+from uavtrack.adapters.opencv import decode_jpeg
+from uavtrack.logformat import image_from_message, imu_from_message, in_stamp_order, is_imu, load_rig_from_log, load_truth
+from uavtrack.pipeline import Pipeline
+
+UNKNOWN_CASE = 6  # benchmarks.clocks CASES index: unknown stamp errors
+
+
+def _with_correction(log: Path, out: Path) -> None:
+    """A copy of ``log`` whose embedded rig says ``stamp_errors = "correct"``."""
+    w = McapLogWriter(out)
+    for name, d in read_attachments(log).items():
+        if name == "rig.toml":
+            text = d.decode()
+            d = text.replace("\n[", '\nstamp_errors = "correct"\n\n[', 1).encode()
+        w.attach(name, d, "application/toml")
+    for m in read_messages(log):
+        w.write_copy(m)
+    w.close()
+
+
+def _rmse(est: list, truth, after_ns: int) -> float:
+    e = [np.linalg.norm(T[:3, 3] - np.array([np.interp(t, truth.t_ns, truth.T_world_body[:, k, 3]) for k in range(3)]))
+         for t, T in est if t >= after_ns]
+    return float(np.sqrt(np.mean(np.square(e)))) if e else float("nan")
+
+
+def run(log: Path) -> dict:
+    rig = load_rig_from_log(log)
+    truth = load_truth(log)
+    e_true = np.array([c.stamp_error_s for c in rig.cameras])
+    pipe = Pipeline(rig, fusion="ekf")
+    rig_est, fused_est, snap = [], [], {}
+
+    def take(out) -> None:
+        if out.rig is not None and out.rig.valid:
+            rig_est.append((out.rig.t_ns, out.rig.T_world_body))
+        if out.fused is not None and out.fused.valid:
+            fused_est.append((out.fused.t_ns, out.fused.T_world_body))
+
+    def snapshot() -> dict:
+        assert pipe.tracker is not None
+        rel = (e_true - e_true.mean()) * 1e3
+        st = pipe.tracker.stamp_errors
+        return {"camera_imu_ms": pipe.timeshift.td * 1e3, "camera_imu_sigma_ms": pipe.timeshift.sigma * 1e3,
+                "camera_imu_misfit_ms": pipe.timeshift.td * 1e3 - e_true.mean() * 1e3,
+                "stamp_errors_misfit_ms": {c.name: float(x * 1e3 - r) for c, x, r in zip(rig.cameras, st.e, rel)},
+                "stamp_errors_sigma_ms": {c.name: float(s * 1e3) for c, s in zip(rig.cameras, st.sigma)}}
+
+    for m in in_stamp_order(read_messages(log)):
+        if is_imu(m):
+            s = imu_from_message(m)
+            pipe.on_imu(s.t_ns, s.gyro, s.accel)
+            continue
+        im = image_from_message(m)
+        if im is None:
+            continue
+        if "10s" not in snap and im.t_ns >= 10e9:
+            snap["10s"] = snapshot()
+        take(pipe.on_image(im.camera, im.t_ns, decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))))
+    take(pipe.flush())
+    snap["end"] = snapshot()
+    return {"true_stamp_errors_ms": (e_true * 1e3).tolist(), "true_camera_imu_ms": float(e_true.mean() * 1e3), **snap,
+            "rig_pos_rmse_after_10s_m": _rmse(rig_est, truth, int(10e9)),
+            "fused_pos_rmse_after_10s_m": _rmse(fused_est, truth, int(10e9))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", default="cruise,aggressive")
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    OUT.mkdir(exist_ok=True)
+    results = []
+    for name in args.scenarios.split(","):
+        sc = load_scenario(name, duration=args.duration)
+        r: dict = {"scenario": name}
+        for label, k in (("synchronised", 0), ("unknown stamp errors", UNKNOWN_CASE)):
+            _, offs, keys = CASES[k]
+            log = OUT / f"clocks_{name}_{args.duration:g}_{args.seed}_{k}.mcap"
+            if not log.exists():
+                record(sc, with_clocks([o / 1000 for o in offs], **keys), args.seed, log, progress=False)
+            fixed = OUT / f"clocks_{name}_{args.duration:g}_{args.seed}_{k}_correct.mcap"
+            if not fixed.exists():
+                _with_correction(log, fixed)
+            r[label] = run(fixed)
+        print(json.dumps(r), file=sys.stderr)
+        results.append(r)
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

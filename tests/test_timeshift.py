@@ -1,0 +1,56 @@
+"""The cameras' clock against the IMU's (uavtrack/fusion/timeshift.py), on the simulator's
+trajectory and IMU model: rig poses stamped 1.37 ms late, with rig-like noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.imu import ImuModel
+from sim.record import IMU_RATE_HZ
+from sim.scenarios import load_scenario
+from uavtrack.frames import make_T, so3_exp
+from uavtrack.fusion.timeshift import CameraImuTimeshift
+
+
+def run(scenario: str, td_true: float, seconds: float = 10.0, seed: int = 4) -> CameraImuTimeshift:
+    sc = load_scenario(scenario, duration=seconds + 1.0)
+    rng = np.random.default_rng(seed)
+    imu = ImuModel(sc.noise, np.random.default_rng([seed, 1]))
+    t_imu = np.arange(0.0, seconds + 0.5, 1.0 / IMU_RATE_HZ)
+    gyro, accel = imu.measure(sc.trajectory.sample(t_imu), 1.0 / IMU_RATE_HZ)
+    t_cam = np.arange(0.05, seconds, 1.0 / 30)
+    truth = sc.trajectory.sample(t_cam - td_true)  # a pose stamped t shows the body at t - td
+    cov = np.diag([2e-3**2] * 3 + [0.6e-3**2] * 3)
+    est = CameraImuTimeshift()
+    k = 0
+    for i, t in enumerate(t_cam):
+        while k < len(t_imu) and t_imu[k] <= t + 0.05:
+            est.add_imu(t_imu[k], gyro[k], accel[k])
+            k += 1
+        noise = rng.multivariate_normal(np.zeros(6), cov)
+        T = make_T(so3_exp(noise[:3]) @ truth.R_world_body[i], truth.p_world_body[i] + noise[3:])
+        est.add_pose(t, T, cov)
+    return est
+
+
+@pytest.mark.parametrize("td_true", [0.00137, -0.0085])
+def test_the_offset_is_estimated_within_0_2_ms_on_an_aggressive_flight(td_true: float) -> None:
+    est = run("aggressive", td_true)
+    assert abs(est.td - td_true) < 0.2e-3, (est.td, td_true)
+    assert est.sigma < 0.2e-3 and abs(est.td - td_true) < 4 * est.sigma
+    assert est.updates > 250
+
+
+def test_a_gentle_flight_says_it_knows_less() -> None:
+    """Cruise excites the offset less: its sigma is larger than aggressive's, and still honest."""
+    gentle, hard = run("cruise", 0.00137), run("aggressive", 0.00137)
+    assert gentle.sigma > 1.5 * hard.sigma
+    assert abs(gentle.td - 0.00137) < 4 * gentle.sigma
+
+
+def test_a_synchronised_rig_gives_zero_not_half_an_imu_period() -> None:
+    """The reason for the midpoint integration: with a synchronised rig the estimate is ~0, not the
+    half IMU period (2.5 ms) a zero-order hold delays the integrated trajectory by."""
+    est = run("aggressive", 0.0)
+    assert abs(est.td) < 0.2e-3
