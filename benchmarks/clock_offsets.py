@@ -12,18 +12,14 @@ sigmas, and the rig's and the fused position RMSE against the truth at the poses
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.clocks import CASES
+from benchmarks.clocks import arguments, case_log
 from benchmarks.rig_tracking import OUT
-from sim.record import record
-from sim.rigvariants import with_clocks
-from sim.scenarios import load_scenario
 from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.logformat import image_from_message, imu_from_message, in_stamp_order, is_imu, load_rig_from_log, load_truth
@@ -92,21 +88,12 @@ def run(log: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenarios", default="cruise,aggressive")
-    ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--seed", type=int, default=1)
-    args = ap.parse_args(argv)
-    OUT.mkdir(exist_ok=True)
+    args = arguments(__doc__ or "", argv)
     results = []
     for name in args.scenarios.split(","):
-        sc = load_scenario(name, duration=args.duration)
         r: dict = {"scenario": name}
         for label, k in (("synchronised", 0), ("unknown stamp errors", UNKNOWN_CASE)):
-            _, offs, keys = CASES[k]
-            log = OUT / f"clocks_{name}_{args.duration:g}_{args.seed}_{k}.mcap"
-            if not log.exists():
-                record(sc, with_clocks([o / 1000 for o in offs], **keys), args.seed, log, progress=False)
+            log = case_log(name, args.duration, args.seed, k)
             fixed = OUT / f"clocks_{name}_{args.duration:g}_{args.seed}_{k}_correct.mcap"
             if not fixed.exists():
                 _with_correction(log, fixed)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from benchmarks.rig_tracking import OUT
 from sim.evaluate import track_against_truth
@@ -32,21 +33,34 @@ CASES = [("synchronised", [0, 0, 0], {}), ("offsets 0/5/11 ms", [0, 5, 11], {}),
           {**JITTER, "stamp_error_s": UNKNOWN})]
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def arguments(doc: str, argv: list[str] | None) -> argparse.Namespace:
+    """The clock benchmarks' command line: scenarios, duration, seed."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", default="cruise,aggressive")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
     OUT.mkdir(exist_ok=True)
+    return args
+
+
+def case_log(name: str, duration: float, seed: int, k: int) -> Path:
+    """The recording of ``CASES[k]`` on scenario ``name`` (made once, then reused)."""
+    _, offs, keys = CASES[k]
+    log = OUT / f"clocks_{name}_{duration:g}_{seed}_{k}.mcap"
+    if not log.exists():
+        record(load_scenario(name, duration=duration), with_clocks([o / 1000 for o in offs], **keys), seed, log,
+               progress=False)
+    return log
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = arguments(__doc__ or "", argv)
     results = []
     for name in args.scenarios.split(","):
-        sc = load_scenario(name, duration=args.duration)
         base = None
-        for k, (case, offs, keys) in enumerate(CASES):
-            log = OUT / f"clocks_{name}_{args.duration:g}_{args.seed}_{k}.mcap"
-            if not log.exists():
-                record(sc, with_clocks([o / 1000 for o in offs], **keys), args.seed, log, progress=False)
+        for k, (case, _, keys) in enumerate(CASES):
+            log = case_log(name, args.duration, args.seed, k)
             r = {"scenario": name, "case": case, **track_against_truth(log, True, apply_stamp_errors=False),
                  "without_motion_model": track_against_truth(log, False)}
             if "stamp_error_s" in keys:
