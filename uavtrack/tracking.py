@@ -163,6 +163,7 @@ class RigTracker:
         self.motion_ms = np.square(MOTION_SIGMA0)
         self._set_dt: dict[int, float] = {}  # camera index -> its stamp minus the set's time [s]
         self._motion: MotionState | None = None  # the motion model at the set being tracked
+        self._motion_t: int | None = None  # ... and that set's time
         # each camera's constant stamp error, estimated online from the residuals (core.clockcal)
         self.stamp_errors = StampErrorEstimate(len(self.cams))
         self._applied = np.zeros(len(self.cams))  # the stamp errors taken off the set being tracked
@@ -237,15 +238,13 @@ class RigTracker:
         dt = (self._set_dt.get(ci, 0.0) - self._applied[ci]) + uv[:, 1] * self.line_delay[ci]
         X_set = transform_points(ms.T_world_body, self.X_body[marker])  # (n, 3)
         T = self.T_cam_world[ci]
-
-        def xy_at(d: NDArray) -> NDArray:
-            pc = ms.move_points(X_set, d) @ T[:3, :3].T + T[:3, 3]
-            return pc[:, :2] / pc[:, 2:3]
-
-        eps = 1e-3
-        u = (xy_at(dt + eps) - xy_at(dt - eps)) / (2 * eps)
+        X_obs, V_obs = ms.move_points(X_set, dt)
+        pc_obs = X_obs @ T[:3, :3].T + T[:3, 3]
+        vc = V_obs @ T[:3, :3].T  # the points' velocities in the camera
+        # image velocity: d/dt (x / z, y / z) = (v_xy - xy v_z) / z
+        u = (vc[:, :2] - pc_obs[:, :2] / pc_obs[:, 2:3] * vc[:, 2:3]) / pc_obs[:, 2:3]
         pc_set = X_set @ T[:3, :3].T + T[:3, 3]
-        xy_out = xy + pc_set[:, :2] / pc_set[:, 2:3] - xy_at(dt) if np.any(dt) else xy
+        xy_out = xy + pc_set[:, :2] / pc_set[:, 2:3] - pc_obs[:, :2] / pc_obs[:, 2:3] if np.any(dt) else xy
         # d xy / d X_world = [I2 | -xy] R_cw / z; the world displacement's variance per axis
         z = pc_set[:, 2]
         x_n = pc_set[:, :2] / z[:, None]
@@ -423,7 +422,7 @@ class RigTracker:
         exposure time, the image's stamp plus its row's rolling-shutter delay
         (:meth:`_moved_to_set_time`)."""
         t0 = time.perf_counter()
-        self._motion = self.motion_at(t_ns)
+        self._motion, self._motion_t = self.motion_at(t_ns), t_ns
         # the stamp errors taken off this set's observations (fixed for the set)
         self._applied = self.stamp_errors.e.copy() if self.apply_stamp_errors else np.zeros(len(self.cams))
         T_pred = None if self._motion is None else self._motion.T_world_body
@@ -682,7 +681,8 @@ class RigTracker:
         if self.last is not None and self.last.valid and self._history:
             dt = (est.t_ns - self.last.t_ns) * 1e-9
             if 0 < dt <= LOST_AFTER_S:
-                pred = self.motion_at(est.t_ns)
+                # the model this set was tracked with (the same poses, the same time), or a fit
+                pred = self._motion if self._motion is not None and self._motion_t == est.t_ns else self.motion_at(est.t_ns)
                 if pred is not None and len(self._history) >= 3:
                     ev = float(np.sum(np.square(T[:3, 3] - pred.p))) / (3 * dt * dt)
                     ew = float(np.sum(np.square(so3_log(T[:3, :3] @ pred.R.T)))) / (3 * dt * dt)

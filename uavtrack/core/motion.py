@@ -40,20 +40,26 @@ class MotionState:
         T[:3, :3], T[:3, 3] = self.R, self.p
         return T
 
-    def move_points(self, X_world: Array, dt_s: Array) -> Array:
+    def move_points(self, X_world: Array, dt_s: Array) -> tuple[Array, Array]:
         """Where the body-fixed points ``X_world`` (n, 3) [m, at this state's time] are ``dt_s`` (n,)
-        [s] later: X' = p + v dt + a dt^2 / 2 + exp(w dt) (X - p)."""
+        [s] later, X' = p + v dt + a dt^2 / 2 + exp(w dt) (X - p), and their velocities then
+        (n, 3) [m/s], v + a dt + w x (X' - p - v dt - a dt^2 / 2)."""
         dt = np.asarray(dt_s, float)[:, None]
         rel = X_world - self.p
-        # exp(w dt) applied to each point: Rodrigues with a per-point angle
+        # exp(w dt) applied to each point: Rodrigues with a per-point angle, the cross products by hand
         th = self.w[None, :] * dt  # (n, 3)
-        ang = np.linalg.norm(th, axis=1, keepdims=True)
-        safe = np.where(ang > 1e-12, ang, 1.0)
-        k = th / safe
-        cross = np.cross(k, rel)
-        rot = rel * np.cos(ang) + cross * np.sin(ang) + k * (k * rel).sum(1, keepdims=True) * (1 - np.cos(ang))
-        rot = np.where(ang > 1e-12, rot, rel + np.cross(th, rel))
-        return self.p + self.v * dt + 0.5 * self.a * dt * dt + rot
+        ang = np.sqrt(np.sum(th * th, axis=1, keepdims=True))
+        small = ang < 1e-9
+        k = th / np.where(small, 1.0, ang)
+        kxr = np.stack([k[:, 1] * rel[:, 2] - k[:, 2] * rel[:, 1], k[:, 2] * rel[:, 0] - k[:, 0] * rel[:, 2],
+                        k[:, 0] * rel[:, 1] - k[:, 1] * rel[:, 0]], axis=1)
+        c, s_ = np.cos(ang), np.sin(ang)
+        rot = rel * c + kxr * s_ + k * np.sum(k * rel, axis=1, keepdims=True) * (1 - c)
+        rot = np.where(small, rel, rot)
+        w = self.w
+        wxr = np.stack([w[1] * rot[:, 2] - w[2] * rot[:, 1], w[2] * rot[:, 0] - w[0] * rot[:, 2],
+                        w[0] * rot[:, 1] - w[1] * rot[:, 0]], axis=1)
+        return self.p + self.v * dt + 0.5 * self.a * dt * dt + rot, self.v + self.a * dt + wxr
 
 
 def fit_motion(t_s: Array, p: Array, R: Array, t_eval: float) -> MotionState:
