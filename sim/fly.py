@@ -40,7 +40,7 @@ from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import UavtrackError
-from uavtrack.frames import make_T, rpy_from_R
+from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
 from uavtrack.logformat.topics import META_FLIGHT
 from uavtrack.pipeline import Pipeline
@@ -49,6 +49,13 @@ from uavtrack.run import START_AT_NS, CompanionRun, Mission
 from uavtrack.signals import StopSignals
 
 TICK_NS = 1_000_000  # 1 kHz simulation clock
+
+
+def _moved(T_world_body: np.ndarray, v_world: np.ndarray, w_world: np.ndarray, dt_s: float) -> np.ndarray:
+    """The body pose ``dt_s`` [s] from ``T_world_body`` at constant linear and angular velocity (world)."""
+    if dt_s == 0.0:
+        return T_world_body
+    return make_T(so3_exp(w_world * dt_s) @ T_world_body[:3, :3], T_world_body[:3, 3] + v_world * dt_s)
 IMU_EVERY = 5  # 200 Hz
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover"}
@@ -198,18 +205,34 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 frame_k[ci] += 1
                 onboard = ci == len(rig.cameras)
                 rng = np.random.default_rng([seed, ci, frame_k[ci]])
+                # the camera's clock keys (rigs/README.md, as sim/record.py's camera_clock): exposure
+                # jitter (in the stamp), a constant stamp error and stamp noise (not), drops, and for
+                # an external camera a rolling shutter; the pose off the tick from the vehicle's
+                # velocities (a few ms: their change is negligible)
+                clk = np.random.default_rng([seed, 0xC10C, ci, frame_k[ci]])
+                if cam.drop_rate and clk.random() < cam.drop_rate:
+                    continue
+                jit = clk.uniform(-cam.time_jitter_s, cam.time_jitter_s) if cam.time_jitter_s else 0.0
+                err = cam.stamp_error_s + (clk.normal(0.0, cam.stamp_noise_s) if cam.stamp_noise_s else 0.0)
+                stamp_ns = max(t_ns + int(round((jit + err) * 1e9)), 0)
+                w_world = T_true[:3, :3] @ st.w_body()
+                poses: list = [_moved(T_true, st.v_world, w_world, jit)]
+                if not onboard and cam.readout_s > 0:
+                    line = cam.line_delay_s
+                    poses = [lambda v, T0=T_true, vw=st.v_world.copy(), ww=w_world, j=jit:
+                             np.array([_moved(T0, vw, ww, j + vi * line) for vi in np.atleast_1d(v)])]
                 if onboard:
-                    img = world.onboard.render([T_true], scenario.gain(t_s), rng, scenario.noise.pixel_scale)
+                    img = world.onboard.render(poses, scenario.gain(t_s), rng, scenario.noise.pixel_scale)
                     feed = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
                     mt = None
                 else:
                     blinded = scenario.blinded(cam.name, t_s) or any(
                         c in ("all", cam.name) and a <= t_s <= b for c, a, b in blind)
-                    img, mt = world.external[ci].render([T_true], scenario.gain(t_s), blinded, rng,
+                    img, mt = world.external[ci].render(poses, scenario.gain(t_s), blinded, rng,
                                                         scenario.noise.pixel_scale)
                     feed = img
                 t_cap = time.perf_counter()  # the frame exists from here on
-                o = pipe.on_image(cam.name, t_ns, feed)
+                o = pipe.on_image(cam.name, stamp_ns, feed)
                 if o.rig is not None and kill_bridge_at is not None and t_s >= kill_bridge_at:
                     run.kill_link(t_ns)
                 cmd = run.step(o, now_s(), airborne=not st.on_ground)
@@ -218,11 +241,11 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 if o.rig is not None:
                     res.height_log.append((t_s, float(st.p_world[2])))
                 # the log stores the frame as a recording does (off the control path)
-                rec.image(cam.name, t_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling))
+                rec.image(cam.name, stamp_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling))
                 if frame_k[ci] % int(round(cam.rate_hz)) == 1:
-                    rec.calibration(cam.name, t_ns, cam.model)
+                    rec.calibration(cam.name, stamp_ns, cam.model)
                 if mt is not None:
-                    rec.marker_truth(cam.name, t_ns, [(m.name, round(x.visible_fraction, 4), x.in_frame)
+                    rec.marker_truth(cam.name, stamp_ns, [(m.name, round(x.visible_fraction, 4), x.in_frame)
                                                       for m, x in zip(rig.vehicle.markers, mt)])
                 if not onboard and ci == 0:
                     rec.body_tf(t_ns, T_true)

@@ -45,3 +45,22 @@ def test_closed_loop_landing_with_an_outage(tmp_path: Path) -> None:
             T = fg.T_from_pose_in_frame(PoseInFrame.FromString(m.data))
             errs.append(np.linalg.norm(T[:3, 3] - truth.T_world_body[truth.index_at(m.log_time_ns)][:3, 3]))
     assert len(errs) >= 40 and max(errs) < 0.02
+
+
+def test_closed_loop_with_unsynchronised_rolling_shutter_cameras(tmp_path: Path) -> None:
+    """The closed loop honours the cameras' clock keys: offsets 0/5/11 ms, +-1 ms jitter, 0.2 ms
+    stamp noise, 1 % drops and a 15 ms rolling shutter. It still lands on the pad, and the rig's
+    estimates stay multi-view and within a millimetre."""
+    from sim.rigvariants import with_clocks
+    from uavtrack.report import compute, load_run
+
+    rig = with_clocks([0, 0.005, 0.011], time_jitter_s=0.001, stamp_noise_s=0.0002, drop_rate=0.01,
+                      readout_s=0.015)
+    out = tmp_path / "fly_clocks.mcap"
+    r = fly(load_scenario("landing"), rig, 3, out, start=(0.25, -0.2, 0.9), duration=16.0, progress=False)
+    assert r.final_state == "done" and r.touchdown is not None and not r.early_contact
+    assert r.touchdown["xy_error_m"] < 0.01
+    stamps = [m.log_time_ns for m in read_messages(out, {tp.cam_image("ext3")})]
+    assert len(stamps) < 0.995 * 16 * 30 and any(s % 1_000_000 for s in stamps)  # drops; stamps off the tick
+    rep = compute(load_run(out))["sources"]["rig"]["phases"]["all"]
+    assert rep["pos_rmse_m"] < 1e-3, rep["pos_rmse_m"]
