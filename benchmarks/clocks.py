@@ -30,7 +30,8 @@ CASES = [("synchronised", [0, 0, 0], {}), ("offsets 0/5/11 ms", [0, 5, 11], {}),
           {**JITTER, "readout_s": 0.015}),
          ("synchronised, 15 ms rolling shutter", [0, 0, 0], {"readout_s": 0.015}),
          ("offsets 0/5/11 ms + jitter, noise, drops + unknown stamp errors +3.2/-8.7/+9.6 ms", [0, 5, 11],
-          {**JITTER, "stamp_error_s": UNKNOWN})]
+          {**JITTER, "stamp_error_s": UNKNOWN}),
+         ("offsets 0/5/11 ms, two cameras at 30 Hz and one at 60 Hz", [0, 5, 11], {"rate_hz": [30.0, 30.0, 60.0]})]
 
 
 def arguments(doc: str, argv: list[str] | None) -> argparse.Namespace:

@@ -93,8 +93,8 @@ class ReplayResult:
             # on a steady flight): only errors well above both are named
             if abs(e) > max(5.0 * sd, 2.0):
                 out.append(f"camera {cam}: its stamps are {abs(e):.2f} +- {sd:.2f} ms {'late' if e > 0 else 'early'} "
-                           f"against the other cameras' (estimated from the images; an offset to declare in "
-                           f"its time_offset_s?)")
+                           f"against the other cameras' (estimated from the images: declare it in its "
+                           f"time_offset_s, or let the rig's stamp_errors = \"correct\" take it off)")
         if c.get("stamps_backwards", 0):
             out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped)")
         if c.get("stamps_jumped", 0) or c.get("clock_jumps", 0):
