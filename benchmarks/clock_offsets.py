@@ -21,9 +21,8 @@ import numpy as np
 from benchmarks.clocks import arguments, case_log
 from benchmarks.rig_tracking import OUT
 from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments, read_messages
-from uavtrack.adapters.opencv import decode_jpeg
-from uavtrack.logformat import image_from_message, imu_from_message, in_stamp_order, is_imu, load_rig_from_log, load_truth
-from uavtrack.pipeline import Pipeline
+from uavtrack.logformat import load_rig_from_log, load_truth
+from uavtrack.pipeline import Pipeline, run_log
 
 UNKNOWN_CASE = 6  # benchmarks.clocks CASES index: unknown stamp errors
 
@@ -42,8 +41,8 @@ def _with_correction(log: Path, out: Path) -> None:
 
 
 def _rmse(est: list, truth, after_ns: int) -> float:
-    e = [np.linalg.norm(T[:3, 3] - np.array([np.interp(t, truth.t_ns, truth.T_world_body[:, k, 3]) for k in range(3)]))
-         for t, T in est if t >= after_ns]
+    """Position RMSE [m] of the valid estimates at or after ``after_ns`` against the truth at their times."""
+    e = [np.linalg.norm(x.T_world_body[:3, 3] - truth.position_at(x.t_ns)) for x in est if x.valid and x.t_ns >= after_ns]
     return float(np.sqrt(np.mean(np.square(e)))) if e else float("nan")
 
 
@@ -51,40 +50,25 @@ def run(log: Path) -> dict:
     rig = load_rig_from_log(log)
     truth = load_truth(log)
     e_true = np.array([c.stamp_error_s for c in rig.cameras])
-    pipe = Pipeline(rig, fusion="ekf")
-    rig_est, fused_est, snap = [], [], {}
+    rel = (e_true - e_true.mean()) * 1e3
+    snap: dict = {}
 
-    def take(out) -> None:
-        if out.rig is not None and out.rig.valid:
-            rig_est.append((out.rig.t_ns, out.rig.T_world_body))
-        if out.fused is not None and out.fused.valid:
-            fused_est.append((out.fused.t_ns, out.fused.T_world_body))
-
-    def snapshot() -> dict:
+    def snapshot(pipe: Pipeline, t_ns: int | None) -> None:
+        """The estimates after 10 s and at the end."""
+        key = "end" if t_ns is None else "10s"
+        if key in snap or (t_ns is not None and t_ns < 10e9):
+            return
         assert pipe.tracker is not None
-        rel = (e_true - e_true.mean()) * 1e3
         st = pipe.tracker.stamp_errors
-        return {"camera_imu_ms": pipe.timeshift.td * 1e3, "camera_imu_sigma_ms": pipe.timeshift.sigma * 1e3,
-                "camera_imu_misfit_ms": pipe.timeshift.td * 1e3 - e_true.mean() * 1e3,
-                "stamp_errors_misfit_ms": {c.name: float(x * 1e3 - r) for c, x, r in zip(rig.cameras, st.e, rel)},
-                "stamp_errors_sigma_ms": {c.name: float(s * 1e3) for c, s in zip(rig.cameras, st.sigma)}}
+        snap[key] = {"camera_imu_ms": pipe.timeshift.td * 1e3, "camera_imu_sigma_ms": pipe.timeshift.sigma * 1e3,
+                     "camera_imu_misfit_ms": pipe.timeshift.td * 1e3 - e_true.mean() * 1e3,
+                     "stamp_errors_misfit_ms": {c.name: float(x * 1e3 - r) for c, x, r in zip(rig.cameras, st.e, rel)},
+                     "stamp_errors_sigma_ms": {c.name: float(s * 1e3) for c, s in zip(rig.cameras, st.sigma)}}
 
-    for m in in_stamp_order(read_messages(log)):
-        if is_imu(m):
-            s = imu_from_message(m)
-            pipe.on_imu(s.t_ns, s.gyro, s.accel)
-            continue
-        im = image_from_message(m)
-        if im is None:
-            continue
-        if "10s" not in snap and im.t_ns >= 10e9:
-            snap["10s"] = snapshot()
-        take(pipe.on_image(im.camera, im.t_ns, decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))))
-    take(pipe.flush())
-    snap["end"] = snapshot()
+    res = run_log(log, fusion="ekf", observe=snapshot)
     return {"true_stamp_errors_ms": (e_true * 1e3).tolist(), "true_camera_imu_ms": float(e_true.mean() * 1e3), **snap,
-            "rig_pos_rmse_after_10s_m": _rmse(rig_est, truth, int(10e9)),
-            "fused_pos_rmse_after_10s_m": _rmse(fused_est, truth, int(10e9))}
+            "rig_pos_rmse_after_10s_m": _rmse(res.rig_estimates, truth, int(10e9)),
+            "fused_pos_rmse_after_10s_m": _rmse(res.fused_estimates, truth, int(10e9))}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,11 +35,9 @@ def track_against_truth(log: str | Path, use_stamps: bool = True, skip: int = 5,
             at_10s = tr.stamp_errors.e.copy()
         n += 1
         if e.valid and n > skip:
-            p = np.array([np.interp(t, truth.t_ns, truth.T_world_body[:, k, 3]) for k in range(3)])
-            d = e.T_world_body[:3, 3] - p
+            d = e.T_world_body[:3, 3] - truth.position_at(t)
             errs.append(float(np.linalg.norm(d)))
-            p_true = np.array([np.interp(t - common_ns, truth.t_ns, truth.T_world_body[:, k, 3]) for k in range(3)])
-            errs_true.append(float(np.linalg.norm(e.T_world_body[:3, 3] - p_true)))
+            errs_true.append(float(np.linalg.norm(e.T_world_body[:3, 3] - truth.position_at(t - common_ns))))
             nees.append(float(d @ np.linalg.solve(e.cov[3:, 3:], d)))
             multi += e.mode == "6dof" and len(e.diag.get("cameras_used", [])) >= 2
     names = [c.name for c in rig.cameras]

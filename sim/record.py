@@ -60,8 +60,8 @@ def build_world(rig: Rig, scenario: Scenario, seed: int) -> World:
 
 
 def T_world_body_at(scenario: Scenario, t_s: np.ndarray) -> list[np.ndarray]:
-    s = scenario.trajectory.sample(np.asarray(t_s, float))
-    return [make_T(R, p) for R, p in zip(s.R_world_body, s.p_world_body)]
+    """T_world_body (4, 4) at each of the times ``t_s`` [s]."""
+    return list(_poses_array(scenario, t_s))
 
 
 def _poses_array(scenario: Scenario, t_s: np.ndarray) -> np.ndarray:

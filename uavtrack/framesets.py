@@ -13,7 +13,7 @@ the set's time is their mean, and the tracker moves each camera's observations t
 Offsets nobody declared (a camera's constant stamp error, free-running cameras) would split the
 sets: with a common frame rate the grouper also learns each camera's phase from its stamps (the
 median, over its last frames, of its offset-corrected stamp minus the first camera's latest, within
-half a period) and groups by the declared offset plus the learnt phase (``learnt_ms``). A
+half a period) and groups by the declared offset plus the learnt phase (``learnt``, ns). A
 synchronised rig's phases are exactly 0 and its rule stays the exact stamp.
 """
 
@@ -90,10 +90,6 @@ class FrameSetGrouper(Generic[T]):
         self.offsets[camera] = self.declared[camera] + self.learnt[camera]
         if self.learnt[camera] and self.tolerance == 0:
             self.tolerance = half  # cameras are not synchronised after all: group within half a period
-
-    def learnt_ms(self) -> dict[str, float]:
-        """Each camera's learnt phase [ms] beyond its declared offset (0 where none was seen)."""
-        return {n: self.learnt[n] * 1e-6 for n in sorted(self.names)}
 
     def add(self, camera: str, t_ns: int, item: T) -> list[FrameSet[T]]:
         """One external image; returns the sets it completes (in order)."""

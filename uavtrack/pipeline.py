@@ -12,6 +12,7 @@ odometry's own height (reported per step as ``height_source``).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -208,10 +209,13 @@ class Pipeline:
 
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
             initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "level",
-            fusion: bool | str | None = False, odometry_vertical: str = "rig", fuse_odometry: bool = True) -> RunResult:
+            fusion: bool | str | None = False, odometry_vertical: str = "rig", fuse_odometry: bool = True,
+            observe: Callable[[Pipeline, int | None], None] | None = None) -> RunResult:
     """Run rig tracking and odometry (and, with ``fusion`` = "ekf"/"graph" or True for the EKF,
     the fusion back end over IMU, rig and odometry) over a recording and collect every estimate.
-    ``odometry_vertical``, ``fuse_odometry``: as for :class:`Pipeline`."""
+    ``odometry_vertical``, ``fuse_odometry``: as for :class:`Pipeline`. ``observe``: called with
+    the pipeline before each image (with its stamp) and once at the end (with None), to read its
+    state as the log goes."""
     rig = load_rig_from_log(path)
     fusion_name = "ekf" if fusion is True else (fusion or None)
     pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior, fusion=fusion_name,
@@ -226,11 +230,15 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
         im = image_from_message(m)
         if im is None:
             continue
+        if observe is not None:
+            observe(pipe, im.t_ns)
         t0 = time.perf_counter()
         img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
         res.decode_ms.append((time.perf_counter() - t0) * 1e3)
         _collect(res, pipe.on_image(im.camera, im.t_ns, img))
     _collect(res, pipe.flush())
+    if observe is not None:
+        observe(pipe, None)
     assert pipe.tracker is not None and pipe.odometry_stage is not None
     res.counts.update({"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry_stage.odometry.counts)})
     if pipe.fusion is not None:

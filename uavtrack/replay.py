@@ -79,6 +79,11 @@ class ReplayResult:
             out.append(f"cameras not synchronised as the rig file says? offsets seen: {offs}; beyond the declared "
                        f"ones: {', '.join(f'{k} {v:+.1f} ms' for k, v in und.items())} (the frame sets were grouped "
                        f"by the phases seen; set each camera's time_offset_s in the rig file)")
+        rates = c.get("rates_hz", {})
+        if len(set(rates.values())) > 1:
+            out.append(f"cameras at different frame rates ({', '.join(f'{k} {v:g} Hz' for k, v in rates.items())}): "
+                       f"the faster cameras' frames between the others' are tracked from one camera (PnP), "
+                       f"far less accurate than a multi-view pose")
         for cam in c.get("never_shared", []):
             out.append(f"camera {cam}: its frames never overlap another camera's in time")
         if c.get("imu_dropped", 0):
@@ -358,6 +363,7 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             "stamps_jumped": int(res.counts.get("stamps_jumped", 0)), "clock_jumps": int(res.counts.get("clock_jumps", 0)),
             "stamp_errors_ms": _stamp_errors_ms(pipe),
             "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
+            "rates_hz": {cam.name: cam.rate_hz for cam in pipe.rig.cameras},
             "undeclared_offsets_ms": _undeclared(clocks.offsets_ms(), pipe.rig, clocks.period)}
 
 

@@ -59,7 +59,6 @@ class _Cand:
     cov: NDArray  # (2, 2) normalised
     u: NDArray  # (2,) image velocity [normalised / s] (zero without a motion model)
     gate_px: float  # its reprojection gate: REPROJ_GATE_PX widened by the time correction's uncertainty
-    cov_meas: NDArray  # (2, 2) cov without the stamp error's uncertainty (what the stamp errors learn from)
 
 
 @dataclass(frozen=True)
@@ -163,7 +162,6 @@ class RigTracker:
         self.motion_ms = np.square(MOTION_SIGMA0)
         self._set_dt: dict[int, float] = {}  # camera index -> its stamp minus the set's time [s]
         self._motion: MotionState | None = None  # the motion model at the set being tracked
-        self._motion_t: int | None = None  # ... and that set's time
         # each camera's constant stamp error, estimated online from the residuals (core.clockcal)
         self.stamp_errors = StampErrorEstimate(len(self.cams))
         self._applied = np.zeros(len(self.cams))  # the stamp errors taken off the set being tracked
@@ -220,7 +218,7 @@ class RigTracker:
         return fit_motion(ts, Ts[:, :3, 3], Ts[:, :3, :3], (t_ns - t0) * 1e-9)
 
     def _moved_to_set_time(self, ci: int, uv: NDArray, xy: NDArray, cov: NDArray, marker: NDArray
-                           ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+                           ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """Observations of camera ``ci`` (pixels uv (n, 2), normalised xy (n, 2) with covariances
         (n, 2, 2), of markers ``marker`` (n,)) moved to the frame set's time: each was exposed at
         the camera's stamp, less its estimated stamp error, plus its row's rolling-shutter delay, dt
@@ -228,13 +226,12 @@ class RigTracker:
         where at the set's time, and the observation moves by the difference of their projections.
         Its covariance grows by the motion model's error over dt (velocity and rate, isotropic,
         projected); its gate also by the stamp error's uncertainty along the image velocity.
-        Returns (xy, cov, the cov the stamp errors learn from, image velocities (n, 2) [1/s],
-        the gate's added variance (n,) [px^2]); unchanged, with zero velocities, without a motion
-        model or with compensation off."""
+        Returns (xy, cov, image velocities (n, 2) [1/s], the gate's added variance (n,) [px^2]);
+        unchanged, with zero velocities, without a motion model or with compensation off."""
         ms = self._motion
         n = len(xy)
         if ms is None or not self.motion_compensation:
-            return xy, cov, cov, np.zeros((n, 2)), np.zeros(n)
+            return xy, cov, np.zeros((n, 2)), np.zeros(n)
         dt = (self._set_dt.get(ci, 0.0) - self._applied[ci]) + uv[:, 1] * self.line_delay[ci]
         X_set = transform_points(ms.T_world_body, self.X_body[marker])  # (n, 3)
         T = self.T_cam_world[ci]
@@ -260,7 +257,7 @@ class RigTracker:
                           if self.apply_stamp_errors else 0.0)
         f2 = self.f_xy[ci] ** 2
         add_px = 0.5 * (gate_add[:, 0, 0] * f2[0] + gate_add[:, 1, 1] * f2[1])
-        return xy_out, cov + add, cov + add, u, add_px
+        return xy_out, cov + add, u, add_px
 
     # -- per camera ---------------------------------------------------------------------------
     def _search(self, ci: int, img: Image, T_pred: NDArray | None) -> _Search:
@@ -335,10 +332,10 @@ class RigTracker:
             ratio = np.array([b.area for b in blobs]) / area_exp
             cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
         cov = m.normalized_cov(xy, cov_px)
-        xy, cov, cov_meas, u, add_px = self._moved_to_set_time(ci, uv, xy, cov, col_idx)
+        xy, cov, u, add_px = self._moved_to_set_time(ci, uv, xy, cov, col_idx)
         gate = np.sqrt(REPROJ_GATE_PX**2 + 9.0 * add_px)
         for k, b in enumerate(blobs):
-            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k], u[k], float(gate[k]), cov_meas[k]))
+            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k], u[k], float(gate[k])))
         for mi, lst in enumerate(per_marker):
             if len(lst) > 1:
                 if uvp is not None and np.all(np.isfinite(uvp[mi])):
@@ -422,7 +419,7 @@ class RigTracker:
         exposure time, the image's stamp plus its row's rolling-shutter delay
         (:meth:`_moved_to_set_time`)."""
         t0 = time.perf_counter()
-        self._motion, self._motion_t = self.motion_at(t_ns), t_ns
+        self._motion = self.motion_at(t_ns)
         # the stamp errors taken off this set's observations (fixed for the set)
         self._applied = self.stamp_errors.e.copy() if self.apply_stamp_errors else np.zeros(len(self.cams))
         T_pred = None if self._motion is None else self._motion.T_world_body
@@ -522,17 +519,11 @@ class RigTracker:
         each, or when the fit's residuals are not those of noise (chi2 above 3 per degree of freedom)."""
         if self._motion is None or not self.motion_compensation or rms_px > 1.0:
             return
-        per_cam: dict[int, list[tuple[int, _Cand]]] = {}
-        for mi, views in used.items():
-            for c in views:
-                per_cam.setdefault(c.cam, []).append((mi, c))
-        per_cam = {ci: lst for ci, lst in per_cam.items() if len(lst) >= 2}
+        per_cam = {ci: lst for ci, lst in sorted(self._by_camera(used).items()) if len(lst) >= 2}
         if len(per_cam) < 2:
             return
-        cams = sorted(per_cam)
-        obs = [Observation(self.T_cam_world[ci], np.array([mi for mi, _ in per_cam[ci]]),
-                           np.array([c.xy for _, c in per_cam[ci]]), np.array([c.cov_meas for _, c in per_cam[ci]]))
-               for ci in cams]
+        cams = list(per_cam)
+        obs = self._observations(used, min_per_camera=2)
         u = [np.array([c.u for _, c in per_cam[ci]]) for ci in cams]
         try:
             H, g, chi2 = time_offset_information(T, self.X_body, obs, u)
@@ -611,11 +602,17 @@ class RigTracker:
             return f"dynamics: {speed:.1f} m/s, {rate:.1f} rad/s"
         return ""
 
-    def _pnp(self, used: dict[int, list[_Cand]], T_pred: NDArray | None) -> tuple[NDArray | None, str]:
+    @staticmethod
+    def _by_camera(used: dict[int, list[_Cand]]) -> dict[int, list[tuple[int, _Cand]]]:
+        """The used views (marker -> views) regrouped by camera: camera -> [(marker, view)]."""
         by_cam: dict[int, list[tuple[int, _Cand]]] = {}
         for mi, views in used.items():
             for c in views:
                 by_cam.setdefault(c.cam, []).append((mi, c))
+        return by_cam
+
+    def _pnp(self, used: dict[int, list[_Cand]], T_pred: NDArray | None) -> tuple[NDArray | None, str]:
+        by_cam = self._by_camera(used)
         best = None
         for ci, lst in by_cam.items():
             if len(lst) >= 3 and (best is None or len(lst) > len(by_cam[best])):
@@ -647,13 +644,12 @@ class RigTracker:
                 used.pop(mi)
         return Ts[0], "pnp"
 
-    def _observations(self, used: dict[int, list[_Cand]]) -> list[Observation]:
-        per_cam: dict[int, list[tuple[int, _Cand]]] = {}
-        for mi, views in used.items():
-            for c in views:
-                per_cam.setdefault(c.cam, []).append((mi, c))
+    def _observations(self, used: dict[int, list[_Cand]], min_per_camera: int = 1) -> list[Observation]:
+        """The used views as refinement observations, one per camera with ``min_per_camera`` or more,
+        in camera order."""
         return [Observation(self.T_cam_world[ci], np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
-                            np.array([c.cov for _, c in lst])) for ci, lst in sorted(per_cam.items())]
+                            np.array([c.cov for _, c in lst]))
+                for ci, lst in sorted(self._by_camera(used).items()) if len(lst) >= min_per_camera]
 
     def _obs_errors_px(self, T: NDArray, used: dict[int, list[_Cand]]) -> list[tuple[int, _Cand, float]]:
         """Reprojection error [px] of every used observation under pose T: in normalised
@@ -681,8 +677,7 @@ class RigTracker:
         if self.last is not None and self.last.valid and self._history:
             dt = (est.t_ns - self.last.t_ns) * 1e-9
             if 0 < dt <= LOST_AFTER_S:
-                # the model this set was tracked with (the same poses, the same time), or a fit
-                pred = self._motion if self._motion is not None and self._motion_t == est.t_ns else self.motion_at(est.t_ns)
+                pred = self._motion  # the model this set was tracked with: its prediction at est.t_ns
                 if pred is not None and len(self._history) >= 3:
                     ev = float(np.sum(np.square(T[:3, 3] - pred.p))) / (3 * dt * dt)
                     ew = float(np.sum(np.square(so3_log(T[:3, :3] @ pred.R.T)))) / (3 * dt * dt)

@@ -122,6 +122,10 @@ class Truth:
             return i - 1
         return i
 
+    def position_at(self, t_ns: float) -> NDArray[np.float64]:
+        """The body position (3,) [m, world] at ``t_ns``, linearly interpolated."""
+        return np.array([np.interp(t_ns, self.t_ns, self.T_world_body[:, k, 3]) for k in range(3)])
+
 
 def rig_from_attachments(att: Mapping[str, bytes], source: str) -> Rig:
     """The rig embedded in a log's attachments (raises LogError when there is none; RigError
