@@ -8,7 +8,12 @@ frame at the start and end of a 10-minute synthetic run (IMU + rig poses, no ren
 it is flat. JSON out.
 
     python -m benchmarks.fusion [--scenarios hover,cruise,landing,occlusion,fov_exit] [--backends ekf,graph]
-                                [--long-s 600]
+                                [--long-s 600] [--rig rigs/lab.toml --rig rigs/lab_realistic.toml] [--duration S]
+
+Each scenario runs on each rig (default: both, side by side). Per run, the NEES consistency test
+of docs/metrics.md (mean NEES against chi-square bounds for the effective number of samples) for
+the rig and the fused estimate, and the fused RMSE over the frames the rig has, as a ratio to the
+rig's (``fused_over_rig``).
 """
 
 from __future__ import annotations
@@ -17,13 +22,14 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from benchmarks.rig_tracking import ensure_log
+from benchmarks.rig_tracking import ROOT, ensure_log
 from sim.scenarios import load_scenario
 from uavtrack.logformat import load_truth
-from uavtrack.core.metrics import nees, pose_errors, summary
+from uavtrack.core.metrics import nees, nees_test, pose_errors, summary
 from uavtrack.pipeline import run_log
 
 PRECISE_SIGMA = 0.005
@@ -33,7 +39,7 @@ def _rmse_pos(T, Tt) -> float:
     return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - Tt[:, :3, 3]) ** 2, axis=1)))) if len(T) else float("nan")
 
 
-def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig") -> dict:
+def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab") -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
     res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical)
@@ -43,19 +49,34 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig") -> di
     Tt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in fused])
     Tf = np.array([e.T_world_body for e in fused])
     E = pose_errors(Tf, Tt)
-    out: dict = {"scenario": name, "backend": backend, "frames": len(fused), "counts": res.counts.get("fusion", {})}
+    out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "frames": len(fused),
+                 "counts": res.counts.get("fusion", {})}
     out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
     out["fused"] = summary(E)
     cov = np.array([e.cov for e in fused])
     nr, npos = nees(Tf, Tt, cov)
     out["fused"]["nees_rot"], out["fused"]["nees_pos"] = float(np.nanmean(nr)), float(np.nanmean(npos))
+    out["fused"]["nees_rot_test"], out["fused"]["nees_pos_test"] = nees_test(nr), nees_test(npos)
     vel = np.array([e.velocity for e in fused])
     vt = np.array([truth.velocity[truth.index_at(e.t_ns)] for e in fused])
     out["fused"]["vel_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((vel - vt) ** 2, axis=1))))
     # rig alone (valid frames) and rig with hold (last valid pose held through losses)
     rv = [e for e in rig if e.valid]
-    out["rig_only_rmse_m"] = _rmse_pos(np.array([e.T_world_body for e in rv]),
-                                       np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in rv]))
+    Trv = np.array([e.T_world_body for e in rv])
+    Ttv = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in rv])
+    out["rig_only_rmse_m"] = _rmse_pos(Trv, Ttv)
+    if rv:
+        Er = pose_errors(Trv, Ttv)
+        out["rig_only"] = {k: v for k, v in summary(Er).items() if k.endswith("_deg")}
+        r_nr, r_np = nees(Trv, Ttv, np.array([e.cov for e in rv]))
+        out["rig_only"]["nees_rot_test"], out["rig_only"]["nees_pos_test"] = nees_test(r_nr), nees_test(r_np)
+        # the fused estimate over the rig's frames (same stamps), against the rig
+        by_t = {e.t_ns: e for e in fused}
+        pairs = [(by_t[e.t_ns].T_world_body, truth.T_world_body[truth.index_at(e.t_ns)]) for e in rv if e.t_ns in by_t]
+        if pairs:
+            fr = _rmse_pos(np.array([a for a, _ in pairs]), np.array([b for _, b in pairs]))
+            out["fused_rmse_on_rig_frames_m"] = fr
+            out["fused_over_rig"] = fr / out["rig_only_rmse_m"]
     held, last = [], None
     for e in rig:
         if e.valid:
@@ -128,16 +149,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--odometry-vertical", default="rig", choices=["rig", "fused"],
                     help="the odometry's vertical: the rig's, or the fusion's own attitude (see Pipeline)")
+    ap.add_argument("--rig", action="append", default=None,
+                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+    ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
     args = ap.parse_args(argv)
     import cv2
 
     cv2.setNumThreads(1)
     results: dict = {"scenarios": [], "long": []}
-    for name in [s for s in args.scenarios.split(",") if s]:
-        log = ensure_log(name, None, args.seed)
-        for b in args.backends.split(","):
-            results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical))
-            print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
+    for rig_path in args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]:
+        default = Path(rig_path).resolve() == ROOT / "rigs" / "lab.toml"
+        for name in [s for s in args.scenarios.split(",") if s]:
+            log = ensure_log(name, args.duration, args.seed, None if default else rig_path)
+            for b in args.backends.split(","):
+                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, Path(rig_path).stem))
+                print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):
             results["long"].append(long_run(args.long_s, b))

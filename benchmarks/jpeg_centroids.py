@@ -1,70 +1,100 @@
-"""Benchmark: marker centroid error against the projected truth, before JPEG and after JPEG with
-4:4:4 and 4:2:0 chroma sampling (why the rig records 4:4:4).
+"""Benchmark: marker centroid error against the projected truth, per rig, before JPEG and after
+the camera's own JPEG (and 4:2:0 when the camera records 4:4:4), with and without the specular
+highlights of the rig's sun (``lighting.specular``).
 
 Renders frames of a scenario directly (no log), detects each visible, unoccluded marker near its
-projected centre and reports the RMS and mean error per variant. JSON out.
+projected centre with the tracker's detector (the camera's transfer curve undone when it has
+``gamma = "srgb"``; ``jpeg_not_linearised``: without that) and reports the RMS, the mean (bias) overall and per colour, and the p99.
+JSON out.
 
-    python benchmarks/jpeg_centroids.py [--scenario cruise] [--step 7] [--quality 90] [--seed 1]
+    python benchmarks/jpeg_centroids.py [--rig rigs/lab_realistic.toml] [--scenario cruise] [--step 7] [--seed 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from sim.record import T_world_body_at, build_world
 from sim.scenarios import load_scenario
+from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.core.detect import ColourSpec, detect_blobs
 from uavtrack.frames import transform_points
-from uavtrack.rig import load_rig
+from uavtrack.rig import Rig, load_rig
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", default="cruise")
-    ap.add_argument("--step", type=int, default=7, help="use every step-th frame")
-    ap.add_argument("--quality", type=int, default=90)
-    ap.add_argument("--seed", type=int, default=1)
-    args = ap.parse_args(argv)
-    rig, sc = load_rig(), load_scenario(args.scenario)
-    world = build_world(rig, sc, args.seed)
+def measure(rig: Rig, scenario: str, step: int, seed: int) -> dict:
+    sc = load_scenario(scenario)
+    world = build_world(rig, sc, seed)
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
-    variants = {"raw": None, "jpeg_444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "jpeg_420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
+    variants = ["raw", "jpeg"] + (["jpeg_420"] if rig.cameras[0].jpeg_sampling != "420" else []) + \
+        (["jpeg_not_linearised"] if rig.cameras[0].gamma == "srgb" else [])
     errs: dict[str, list] = {k: [] for k in variants}
+    by_colour: dict[str, dict[str, list]] = {k: {c: [] for c in cols} for k in variants}
     missed = {k: 0 for k in variants}
     n_frames = int(sc.duration * rig.cameras[0].rate_hz)
-    for k in range(0, n_frames, args.step):
+    for k in range(0, n_frames, step):
         T = T_world_body_at(sc, [k / rig.cameras[0].rate_hz])[0]
         for ci, ren in enumerate(world.external):
-            img, truth = ren.render([T], 1.0, False, np.random.default_rng([args.seed, ci, k]))
+            img, truth = ren.render([T], 1.0, False, np.random.default_rng([seed, ci, k]))
             cam = rig.cameras[ci]
             uv = cam.model.project_world(cam.T_cam_parent, transform_points(T, rig.vehicle.marker_positions_body))
-            for name, sampling in variants.items():
-                if sampling is None:
+            for name in variants:
+                if name == "raw":
                     im = img
                 else:
-                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, args.quality,
-                                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR, sampling])
-                    im = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+                    im = cv2.imdecode(np.frombuffer(encode_jpeg(img, cam.jpeg_quality, "420" if name == "jpeg_420"
+                                                                else cam.jpeg_sampling, cam.jpeg_restart), np.uint8),
+                                      cv2.IMREAD_COLOR)
                 for i, mk in enumerate(rig.vehicle.markers):
                     if truth[i].visible_fraction < 0.999 or not truth[i].in_frame:
                         continue
                     x, y = np.round(uv[i]).astype(int)
-                    bl = detect_blobs(im, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13))
+                    bl = detect_blobs(im, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13),
+                                      noise_sigma=cam.noise_sigma,
+                                      linear=None if name == "jpeg_not_linearised" else cam.linear_lut)
                     if not bl:
                         missed[name] += 1
                         continue
-                    errs[name].append(min((b.uv - uv[i] for b in bl), key=np.linalg.norm))
-    out = {"benchmark": "jpeg_centroids", "scenario": sc.name, "seed": args.seed, "quality": args.quality}
+                    e = min((b.uv - uv[i] for b in bl), key=np.linalg.norm)
+                    errs[name].append(e)
+                    by_colour[name][mk.colour].append(e)
+    out: dict = {}
     for name, e in errs.items():
-        e = np.array(e)
-        out[name] = {"markers": len(e), "missed": missed[name], "rms_px": float(np.sqrt(np.mean(np.sum(e**2, 1)))),
-                     "mean_px": e.mean(0).tolist(), "p99_px": float(np.percentile(np.linalg.norm(e, axis=1), 99))}
-    print(json.dumps(out, indent=1))
+        e = np.array(e).reshape(-1, 2)
+        out[name] = {"markers": len(e), "missed": missed[name],
+                     "rms_px": float(np.sqrt(np.mean(np.sum(e**2, 1)))) if len(e) else float("nan"),
+                     "mean_px": e.mean(0).tolist() if len(e) else None,
+                     "p99_px": float(np.percentile(np.linalg.norm(e, axis=1), 99)) if len(e) else float("nan"),
+                     "mean_px_by_colour": {c: np.mean(v, axis=0).round(4).tolist() for c, v in by_colour[name].items() if v}}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rig", action="append", default=None,
+                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml)")
+    ap.add_argument("--scenario", default="cruise")
+    ap.add_argument("--step", type=int, default=7, help="use every step-th frame")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    results = []
+    for path in args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]:
+        rig = load_rig(path)
+        res = {"benchmark": "jpeg_centroids", "rig": rig.name, "scenario": args.scenario, "seed": args.seed,
+               "highlights": measure(rig, args.scenario, args.step, args.seed)}
+        if rig.specular > 0:
+            res["no_highlights"] = measure(dataclasses.replace(rig, specular=0.0), args.scenario, args.step, args.seed)
+        results.append(res)
+    print(json.dumps(results, indent=1))
     return 0
 
 

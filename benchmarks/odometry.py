@@ -9,6 +9,9 @@ time of the stage on one OpenCV thread, decoding excluded. JSON out.
 
     python -m benchmarks.odometry [--scenarios takeoff,cruise,landing,aggressive,lighting] [--duration S]
                                   [--normal-prior reference|self] [--vertical fused|rig]
+                                  [--rig rigs/lab.toml --rig rigs/lab_realistic.toml] [--no-f2f]
+
+Each scenario runs on each rig (default: both, side by side).
 
 ``--vertical fused`` (default): the tilt prior and the levelling take the vertical from an EKF over
 the IMU and the rig poses (the fusion without the odometry's motions, so the odometry is still
@@ -21,11 +24,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from benchmarks.rig_tracking import ensure_log
+from benchmarks.rig_tracking import ROOT, ensure_log
 from uavtrack.logformat import load_truth
 from uavtrack.core.metrics import mape, pose_errors
 from uavtrack.pipeline import run_log
@@ -74,17 +78,25 @@ def main(argv: list[str] | None = None) -> int:
                     help="vertical of the flat-terrain prior: the rig attitude (filtered) or the odometry's own")
     ap.add_argument("--vertical", default="fused", choices=["rig", "fused"],
                     help="the reference attitude: an IMU + rig EKF's (default, see above) or the rig's")
+    ap.add_argument("--rig", action="append", default=None,
+                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+    ap.add_argument("--no-f2f", action="store_true", help="skip the frame-to-frame comparison")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the figure is for one core
     results = []
-    for name in args.scenarios.split(","):
-        log = ensure_log(name, args.duration, args.seed)
-        r = {"scenario": name, "normal_prior": args.normal_prior, "vertical": args.vertical,
-             "keyframes": evaluate(log, True, args.normal_prior, args.vertical)}
-        f2f = evaluate(log, False, args.normal_prior, args.vertical)
-        r["frame_to_frame"] = {k: f2f[k] for k in ("end_drift_pct", "max_drift_pct_after_1m", "pos_rmse_m",
-                                                  "angle_rmse_deg", "mape_xyz_pct", "rmse_rpy_deg", "stage_ms_median")}
-        results.append(r)
+    for rig_path in args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]:
+        default = Path(rig_path).resolve() == ROOT / "rigs" / "lab.toml"
+        for name in args.scenarios.split(","):
+            log = ensure_log(name, args.duration, args.seed, None if default else rig_path)
+            r = {"rig": Path(rig_path).stem, "scenario": name, "normal_prior": args.normal_prior,
+                 "vertical": args.vertical, "keyframes": evaluate(log, True, args.normal_prior, args.vertical)}
+            if not args.no_f2f:
+                f2f = evaluate(log, False, args.normal_prior, args.vertical)
+                r["frame_to_frame"] = {k: f2f[k] for k in ("end_drift_pct", "max_drift_pct_after_1m", "pos_rmse_m",
+                                                          "angle_rmse_deg", "mape_xyz_pct", "rmse_rpy_deg",
+                                                          "stage_ms_median")}
+            results.append(r)
+            print(json.dumps(r), file=sys.stderr)
     print(json.dumps(results, indent=1))
     return 0
 

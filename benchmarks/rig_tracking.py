@@ -28,24 +28,27 @@ from uavtrack.adapters.mcaplog import read_attachments, read_metadata
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.logformat import frame_sets_of, load_marker_truth, load_rig_from_log, load_truth
 from uavtrack.core.detect import ColourSpec, detect_blobs
-from uavtrack.core.metrics import pose_errors, summary
+from uavtrack.core.metrics import nees, pose_errors, summary
 from uavtrack.core.rigidfit import Observation, fisher_information
 from uavtrack.frames import transform_points
 from uavtrack.rig import load_rig
 from uavtrack.tracking import RigTracker
 
 OUT = Path(__file__).resolve().parent / "out"
+ROOT = Path(__file__).resolve().parent.parent
 ALL = ["hover", "cruise", "landing", "occlusion", "distractors", "fov_exit", "lighting"]
 
 
-def ensure_log(name: str, duration: float | None, seed: int) -> Path:
+def ensure_log(name: str, duration: float | None, seed: int, rig_path: str | None = None) -> Path:
+    """The scenario recorded with a rig (default rigs/lab.toml), cached under benchmarks/out/."""
     OUT.mkdir(exist_ok=True)
-    p = OUT / f"{name}_{duration or 'full'}_{seed}.mcap"
+    tag = "" if rig_path is None else f"{Path(rig_path).stem}_"
+    p = OUT / f"{tag}{name}_{duration or 'full'}_{seed}.mcap"
     # a log cached by an older recorder (another image encoding) is recorded again
     if p.exists() and read_metadata(p).get("uavtrack", {}).get("format") != RECORDING_FORMAT:
         p.unlink()
     if not p.exists():
-        record(load_scenario(name, duration=duration), load_rig(), seed, p, progress=False)
+        record(load_scenario(name, duration=duration), load_rig(rig_path), seed, p, progress=False)
     return p
 
 
@@ -104,8 +107,8 @@ def crlb_position(rig, T: np.ndarray, seen: dict[str, list[int]], sigma_px: floa
     return float(np.sqrt(np.trace(C[3:, 3:])))
 
 
-def evaluate(name: str, duration: float | None, seed: int, timing: bool) -> dict:
-    log = ensure_log(name, duration, seed)
+def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_path: str | None = None) -> dict:
+    log = ensure_log(name, duration, seed, rig_path)
     rig, ests, decode_ms, counts = run_tracker(log, roi=True)
     truth = load_truth(log)
     vis = load_marker_truth(log)
@@ -126,6 +129,11 @@ def evaluate(name: str, duration: float | None, seed: int, timing: bool) -> dict
     res = {"scenario": name, "log": log.name, "frame_sets": len(rows), "centroid_noise_px_per_axis": sigma / np.sqrt(2),
            "centroid_noise_px_rms": sigma, **summary(errs)}
     eligible = [r for r in rows if r[3] >= 2]
+    six = [i for i, r in enumerate(valid) if r[0].mode == "6dof"]
+    if six:
+        nr, npos = nees(np.array([valid[i][0].T_world_body for i in six]), np.array([valid[i][1] for i in six]),
+                        np.array([valid[i][0].cov for i in six]))
+        res["nees_rot"], res["nees_pos"] = float(np.mean(nr)), float(np.mean(npos))
     res["availability_2cams_3markers"] = float(np.mean([r[0].valid for r in eligible])) if eligible else float("nan")
     res["availability_all"] = float(np.mean([r[0].valid for r in rows]))
     cr = [crlb_position(rig, r[1], {k: v for k, v in r[2].items() if k in r[0].diag.get("cameras_used", [])},
@@ -178,9 +186,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default=",".join(ALL))
     ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--rig", action="append", default=None,
+                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+    ap.add_argument("--no-timing", action="store_true", help="skip the full-frame timing run")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the speed figures are for one core
-    results = [evaluate(n, args.duration, args.seed, timing=(n == "cruise")) for n in args.scenarios.split(",")]
+    rigs = args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]
+    results = [dict(evaluate(n, args.duration, args.seed, timing=(n == "cruise" and not args.no_timing),
+                             rig_path=None if Path(r).resolve() == (ROOT / "rigs" / "lab.toml") else r), rig=Path(r).stem)
+               for r in rigs for n in args.scenarios.split(",")]
     print(json.dumps(results, indent=1, default=float))
     return 0
 

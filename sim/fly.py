@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from sim.autopilot import MockAutopilot, ProcessAutopilot
 from sim.imu import ImuModel
-from sim.record import build_world
+from sim.record import SUB_EXPOSURES_BLUR, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
 from uavtrack import __version__
@@ -216,11 +216,13 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 err = cam.stamp_error_s + (clk.normal(0.0, cam.stamp_noise_s) if cam.stamp_noise_s else 0.0)
                 stamp_ns = max(t_ns + int(round((jit + err) * 1e9)), 0)
                 w_world = T_true[:3, :3] @ st.w_body()
-                poses: list = [_moved(T_true, st.v_world, w_world, jit)]
+                subs = ((np.arange(SUB_EXPOSURES_BLUR) + 0.5) / SUB_EXPOSURES_BLUR - 0.5) * cam.exposure_s \
+                    if cam.motion_blur else np.zeros(1)  # motion blur: sub-exposures over exposure_s
+                poses: list = [_moved(T_true, st.v_world, w_world, jit + d) for d in subs]
                 if not onboard and cam.readout_s > 0:
                     line = cam.line_delay_s
-                    poses = [lambda v, T0=T_true, vw=st.v_world.copy(), ww=w_world, j=jit:
-                             np.array([_moved(T0, vw, ww, j + vi * line) for vi in np.atleast_1d(v)])]
+                    poses = [lambda v, T0=T_true, vw=st.v_world.copy(), ww=w_world, j=jit + d:
+                             np.array([_moved(T0, vw, ww, j + vi * line) for vi in np.atleast_1d(v)]) for d in subs]
                 if onboard:
                     img = world.onboard.render(poses, scenario.gain(t_s), rng, scenario.noise.pixel_scale)
                     feed = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -241,7 +243,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 if o.rig is not None:
                     res.height_log.append((t_s, float(st.p_world[2])))
                 # the log stores the frame as a recording does (off the control path)
-                rec.image(cam.name, stamp_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling))
+                rec.image(cam.name, stamp_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling, cam.jpeg_restart))
                 if frame_k[ci] % int(round(cam.rate_hz)) == 1:
                     rec.calibration(cam.name, stamp_ns, cam.model)
                 if mt is not None:

@@ -99,8 +99,8 @@ def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list
     t = t_ns * 1e-9
     onboard = ci == len(rig.cameras)
     cam = rig.onboard if onboard else rig.cameras[ci]
-    if sc.motion_blur:
-        exposure = max(sc.blur_exposure_s, cam.exposure_s)
+    if sc.motion_blur or cam.motion_blur:  # the scenario's long exposures, or the camera's own
+        exposure = max(sc.blur_exposure_s if sc.motion_blur else 0.0, cam.exposure_s)
         ts = t + (np.arange(SUB_EXPOSURES_BLUR) + 0.5) / SUB_EXPOSURES_BLUR * exposure - exposure / 2
     else:
         ts = np.array([t])
@@ -118,7 +118,7 @@ def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list
         img, mt = w.external[ci].render(poses, gain, sc.blinded(cam.name, t), rng, scale)
         truth = [(m.name, round(x.visible_fraction, 4), x.in_frame) for m, x in zip(rig.vehicle.markers, mt)]
     # one restart interval per MCU row: the tracker can decode the rows it searches on their own
-    return ci, k, t_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling), truth
+    return ci, k, t_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling, cam.jpeg_restart), truth
 
 
 @dataclass

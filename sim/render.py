@@ -3,8 +3,12 @@
 External cameras: each marker is a sphere and the airframe an ellipsoid; every pixel of their
 bounding box is supersampled (4 x 4 rays through the distorted lens model), the rays are
 intersected exactly with the spheres and the ellipsoid (nearest hit wins, so markers are hidden
-by each other and by the body), shaded with hemispherical overhead lighting, and composited
-over the background with the sub-pixel coverage (anti-aliasing). A rolling shutter
+by each other and by the body, and by the arms when the rig has them), shaded with hemispherical
+overhead lighting plus, when the rig has a sun (``lighting.specular``), a Blinn-Phong highlight on
+the spheres; translucent propeller discs are laid over what lies behind them; everything is
+composited over the background with the sub-pixel coverage (anti-aliasing). A camera with the
+realistic sensor keys is composited in linear light and exposed through ``sim/sensor.py``
+(optics blur, vignetting, shot and read noise, the sRGB curve). A rolling shutter
 (``readout_s``) exposes each supersample row at its own time: its rays meet the vehicle where the
 trajectory has it then. Motion blur averages several renders over the exposure. Gain, saturation, read noise and JPEG follow. Blob centroids are
 therefore only as good as the rendering: nothing is added to true pixel positions.
@@ -24,6 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from sim.sensor import Sensor
 from sim.world import GroundTexture
 from uavtrack.rig import Camera, Rig
 
@@ -83,15 +88,37 @@ class ExternalRenderer:
         self.marker_rgb = np.array([rig.colours[m.colour].rgb for m in v.markers], float)
         self.body_rgb = v.body_rgb.astype(float)
         self.ambient = rig.ambient
+        # the realistic camera (sim/sensor.py): radiance in linear light
+        self.sensor: Sensor | None = None
+        if cam.realistic_sensor:
+            self.sensor = Sensor(cam, background.shape, np.random.default_rng(rng.integers(2**63)))
+            self.marker_rgb = self.sensor.linear(np.round(self.marker_rgb).astype(np.uint8)).astype(float)
+            self.body_rgb = self.sensor.linear(np.round(self.body_rgb).astype(np.uint8)).astype(float)
+            self.bg_linear = self.sensor.linear(background)
+            self.bg_blurred = self.sensor.blur(self.bg_linear)
+        # the arms (ellipsoids from the body origin to each propeller hub) and the propeller discs
+        self.arms: list[tuple[NDArray, NDArray, NDArray]] = []  # (centre (3,), R_body_arm (3, 3), radii (3,))
+        if v.arm_radius > 0:
+            for hub, _ in v.propellers:
+                L = float(np.linalg.norm(hub))
+                x = hub / max(L, 1e-9)
+                z = np.array([0.0, 0.0, 1.0]) - x[2] * x
+                z /= np.linalg.norm(z)
+                self.arms.append((hub / 2, np.column_stack([x, np.cross(z, x), z]),
+                                  np.array([L / 2, v.arm_radius, v.arm_radius])))
+        self.sun_cam = self.T_cam_world[:3, :3] @ rig.sun  # towards the sun, camera frame
 
     def _footprint(self, T_world_body: NDArray) -> tuple[NDArray, NDArray, NDArray] | None:
-        """(centres (M+1, 3) in the camera [m], their pixels (M+1, 2), their radii on the image
-        (M+1,) [px, generous]) of the markers and the body at one pose, or None when something is
-        too close to the camera or behind it."""
+        """(centres (n, 3) in the camera [m], their pixels (n, 2), their radii on the image
+        (n,) [px, generous]) of the markers, the body, the arms and the propeller discs at one pose
+        (n = M + 1 + arms + discs), or None when something is too close to the camera or behind it."""
         v = self.rig.vehicle
         T_cam_body = self.T_cam_world @ T_world_body
-        centres = np.vstack([v.marker_positions_body @ T_cam_body[:3, :3].T + T_cam_body[:3, 3], T_cam_body[:3, 3]])
-        radii = np.append(np.full(len(v.markers), v.marker_radius), v.body_radii.max())
+        extra = np.array([a[0] for a in self.arms] + [hub for hub, _ in v.propellers]).reshape(-1, 3)
+        centres = np.vstack([v.marker_positions_body @ T_cam_body[:3, :3].T + T_cam_body[:3, 3], T_cam_body[:3, 3],
+                             extra @ T_cam_body[:3, :3].T + T_cam_body[:3, 3]])
+        radii = np.concatenate([np.full(len(v.markers), v.marker_radius), [v.body_radii.max()],
+                                [a[2].max() for a in self.arms], [r for _, r in v.propellers]])
         if np.any(centres[:, 2] <= radii + 0.05):
             return None
         uv = self.model.project(centres)
@@ -152,25 +179,28 @@ class ExternalRenderer:
         def rows(a: NDArray, a0: int, a1: int) -> NDArray:
             return a if len(a) == 1 else a[a0:a1]
 
-        n_obj = nm + 1
+        n_arm, n_disc = len(self.arms), len(v.propellers)
+        n_obj = nm + 1 + n_arm  # opaque: markers, body, arms; the discs are translucent, after them
         # z-buffer over the supersamples: nearest depth, object id (-1: background) and shade
         zbuf = np.full(rx.shape, np.inf, np.float32)
         ibuf = np.full(rx.shape, -1, np.int8)
         sbuf = np.zeros(rx.shape, np.float32)
+        hbuf = np.zeros(rx.shape, np.float32) if self.rig.specular > 0 else None  # specular highlight
         R_world_cam_z = self.R_world_cam[2, :]
         n_sil = np.zeros(nm, int)
         boxes = []
-        for i in range(n_obj):
+        for i in range(n_obj + n_disc):
             # only the object's own sub-box of samples
             sx0 = max(int((lo[i, 0] - x0) * SS), 0)
             sx1 = min(int(np.ceil((hi[i, 0] - x0) * SS)), w * SS)
             sy0 = max(int((lo[i, 1] - y0) * SS), 0)
             sy1 = min(int(np.ceil((hi[i, 1] - y0) * SS)), h * SS)
             boxes.append((sy0, sy1, sx0, sx1))
-            if sx1 <= sx0 or sy1 <= sy0:
+            if sx1 <= sx0 or sy1 <= sy0 or i >= n_obj:
                 continue
             x = rx[sy0:sy1, sx0:sx1].astype(np.float64)
             y = ry[sy0:sy1, sx0:sx1].astype(np.float64)
+            spec = None
             if i < nm:  # sphere: |lam d - c|^2 = r^2 with d = (x, y, 1)
                 c = rows(c_rows[:, i], sy0, sy1)  # (k, 3)
                 c0, c1, c2 = c[:, 0:1], c[:, 1:2], c[:, 2:3]
@@ -181,37 +211,58 @@ class ExternalRenderer:
                 lam = (dc - np.sqrt(np.where(hit, disc, 0.0))) / dd
                 nz = ((lam * x - c0) * R_world_cam_z[0] + (lam * y - c1) * R_world_cam_z[1]
                       + (lam - c2) * R_world_cam_z[2]) / v.marker_radius
-            else:  # ellipsoid: in body axes scaled to the unit sphere, ray o_e + lam d_e
-                Rb = rows(R_bc, sy0, sy1)
-                o_e = rows(o_rows, sy0, sy1)
-                oe0, oe1, oe2 = o_e[:, 0:1], o_e[:, 1:2], o_e[:, 2:3]
-                d_e0 = (Rb[:, 0, 0, None] * x + Rb[:, 0, 1, None] * y + Rb[:, 0, 2, None]) * inv_r[0]
-                d_e1 = (Rb[:, 1, 0, None] * x + Rb[:, 1, 1, None] * y + Rb[:, 1, 2, None]) * inv_r[1]
-                d_e2 = (Rb[:, 2, 0, None] * x + Rb[:, 2, 1, None] * y + Rb[:, 2, 2, None]) * inv_r[2]
-                a = d_e0 * d_e0 + d_e1 * d_e1 + d_e2 * d_e2
-                b = d_e0 * oe0 + d_e1 * oe1 + d_e2 * oe2
-                disc = b * b - a * ((o_e * o_e).sum(1)[:, None] - 1.0)
-                hit = disc >= 0
-                lam = (-b - np.sqrt(np.where(hit, disc, 0.0))) / a
-                # normal = gradient of the ellipsoid, in body axes; its world z
-                g0 = (oe0 + lam * d_e0) * inv_r[0]
-                g1 = (oe1 + lam * d_e1) * inv_r[1]
-                g2 = (oe2 + lam * d_e2) * inv_r[2]
-                zr = rows(zr_rows, sy0, sy1)
-                nz = ((g0 * zr[:, 0:1] + g1 * zr[:, 1:2] + g2 * zr[:, 2:3])
-                      / np.maximum(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12))
+                if hbuf is not None:  # Blinn-Phong: (n . h)^s, h halfway between the sun and the eye
+                    l_c = self.sun_cam
+                    inv_d = 1.0 / np.sqrt(dd)
+                    h0, h1, h2 = l_c[0] - x * inv_d, l_c[1] - y * inv_d, l_c[2] - inv_d
+                    inv_h = 1.0 / np.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+                    ndh = ((lam * x - c0) * h0 + (lam * y - c1) * h1 + (lam - c2) * h2) * inv_h / v.marker_radius
+                    spec = np.maximum(ndh, 0.0) ** self.rig.shininess
+            elif i == nm:  # the airframe: in body axes scaled to the unit sphere, ray o_e + lam d_e
+                hit, lam, nz = _ellipsoid_hit(x, y, rows(R_bc, sy0, sy1), rows(o_rows, sy0, sy1), inv_r,
+                                              rows(zr_rows, sy0, sy1))
+            else:  # an arm: the same in the arm's own axes
+                ca, Ra, ra = self.arms[i - nm - 1]
+                inv_ra = 1.0 / ra
+                A = np.einsum("ji,kjl->kil", Ra, rows(R_bc, sy0, sy1))  # R_arm_body R_body_cam
+                o_b = rows(o_rows, sy0, sy1) * v.body_radii  # camera centre in the body frame
+                hit, lam, nz = _ellipsoid_hit(x, y, A, ((o_b - ca) @ Ra) * inv_ra, inv_ra,
+                                              rows(zr_rows, sy0, sy1) @ Ra)
             hit &= lam > 0
             if i < nm:
                 n_sil[i] = int(hit.sum())
             zb = zbuf[sy0:sy1, sx0:sx1]
             closer = hit & (lam < zb)
             zb[closer] = lam[closer]
-            ibuf[sy0:sy1, sx0:sx1][closer] = i
+            ibuf[sy0:sy1, sx0:sx1][closer] = min(i, nm)  # arms take the body's colour
             sbuf[sy0:sy1, sx0:sx1][closer] = (self.ambient + (1 - self.ambient) * 0.5 * (1 + nz))[closer]
-        rgb = np.vstack([self.marker_rgb, self.body_rgb, np.zeros(3)]).astype(np.float32)  # id -1 -> row n_obj
+            if hbuf is not None:
+                hbuf[sy0:sy1, sx0:sx1][closer] = spec[closer] if spec is not None else 0.0
+        rgb = np.vstack([self.marker_rgb, self.body_rgb, np.zeros(3)]).astype(np.float32)  # id -1 -> row nm + 1
         any_hit = ibuf >= 0
         col = rgb[ibuf] * sbuf[..., None]  # background rows give 0 (sbuf = 0 there)
+        if hbuf is not None:  # a white highlight of `specular` x full scale
+            col += (hbuf * np.float32(255.0 * self.rig.specular))[..., None]
         fg = np.concatenate([col, any_hit[..., None].astype(np.float32)], axis=-1)
+        for j, (hub, r_p) in enumerate(v.propellers):  # translucent discs in the body's x-y plane at the hub
+            sy0, sy1, sx0, sx1 = boxes[n_obj + j]
+            if sx1 <= sx0 or sy1 <= sy0:
+                continue
+            x = rx[sy0:sy1, sx0:sx1].astype(np.float64)
+            y = ry[sy0:sy1, sx0:sx1].astype(np.float64)
+            Rk = rows(R_cb, sy0, sy1)
+            n_c = Rk[:, :, 2]  # (k, 3) body z in the camera
+            h_c = Rk @ hub + rows(t_cb, sy0, sy1)  # (k, 3) hub in the camera
+            den = n_c[:, 0:1] * x + n_c[:, 1:2] * y + n_c[:, 2:3]
+            lam = (n_c * h_c).sum(1)[:, None] / np.where(np.abs(den) > 1e-12, den, 1e-12)
+            d0, d1, d2 = lam * x - h_c[:, 0:1], lam * y - h_c[:, 1:2], lam - h_c[:, 2:3]
+            on = (lam > 0) & (d0 * d0 + d1 * d1 + d2 * d2 < r_p * r_p) & (lam < zbuf[sy0:sy1, sx0:sx1])
+            if not on.any():
+                continue
+            a_p = np.float32(v.propeller_opacity)
+            shade = self.ambient + (1 - self.ambient) * 0.5 * (1 + abs(float(rows(zr_rows, sy0, sy1)[:, 2].mean())))
+            f = fg[sy0:sy1, sx0:sx1]
+            f[on] = (1 - a_p) * f[on] + a_p * np.append(self.body_rgb * shade, 1.0).astype(np.float32)
         fg = fg.reshape(h, SS, w, SS, 4).sum(axis=(1, 3)) * (1.0 / (SS * SS))
         for i in range(nm):
             sy0, sy1, sx0, sx1 = boxes[i]
@@ -224,10 +275,13 @@ class ExternalRenderer:
         """Render one exposure: ``poses`` are the vehicle at sub-exposure instants (averaged: motion
         blur), each T_world_body or, for a rolling shutter, a function of the image row
         (:meth:`render_radiance`); the middle one gives the marker truth."""
-        img = self.background.copy()
         truth_mid: list[MarkerTruth] = []
         renders = [self.render_radiance(T) for T in poses]
         truth_mid = renders[len(renders) // 2][2]
+        if self.sensor is not None:
+            return self._expose(renders, gain, blinded, rng, noise_scale), (
+                [MarkerTruth(0.0, t.in_frame) for t in truth_mid] if blinded else truth_mid)
+        img = self.background.copy()
         boxes = [b for fg, b, _ in renders if fg is not None]
         if boxes:
             x0 = min(b[0] for b in boxes)
@@ -250,6 +304,60 @@ class ExternalRenderer:
         if blinded:
             truth_mid = [MarkerTruth(0.0, t.in_frame) for t in truth_mid]
         return img, truth_mid
+
+    def _expose(self, renders: list, gain: float, blinded: bool, rng: np.random.Generator, noise_scale: float) -> U8:
+        """The realistic camera (sim/sensor.py): the renders composited over the background in
+        linear light, the optics' blur over the changed region only (the background's is
+        precomputed), then vignetting, gain, noise and the sRGB curve over the whole image."""
+        sen = self.sensor
+        assert sen is not None
+        if blinded:
+            return np.full_like(self.background, 6)
+        irr = self.bg_blurred.copy()
+        boxes = [b for fg, b, _ in renders if fg is not None]
+        if boxes:
+            H, W = irr.shape[:2]
+            m = sen.margin
+            x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+            x1, y1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+            X0, Y0, X1, Y1 = max(x0 - 2 * m, 0), max(y0 - 2 * m, 0), min(x1 + 2 * m, W), min(y1 + 2 * m, H)
+            acc = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
+            for fg, b, _ in renders:
+                if fg is not None:
+                    acc[b[1] - y0:b[3] - y0, b[0] - x0:b[2] - x0] += fg
+            acc /= len(renders)
+            lin = self.bg_linear[Y0:Y1, X0:X1].copy()
+            sub = lin[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
+            sub[:] = acc[..., 2::-1] + (1.0 - acc[..., 3:4]) * sub  # fg is RGB, image BGR
+            bl = sen.blur(lin)
+            ix0, iy0 = max(x0 - m, 0), max(y0 - m, 0)
+            ix1, iy1 = min(x1 + m, W), min(y1 + m, H)
+            irr[iy0:iy1, ix0:ix1] = bl[iy0 - Y0:iy1 - Y0, ix0 - X0:ix1 - X0]
+        return sen.expose(irr, gain, rng, noise_scale)
+
+
+def _ellipsoid_hit(x: NDArray, y: NDArray, A: NDArray, o_e: NDArray, inv_r: NDArray, zr: NDArray
+                   ) -> tuple[NDArray, NDArray, NDArray]:
+    """Rays d = (x, y, 1) (camera) against an ellipsoid: in its axes scaled to the unit sphere the
+    ray is o_e + lam d_e with d_e = diag(inv_r) A d. A (k, 3, 3): R_ellipsoid_cam per supersample
+    row (k = 1: all rows), o_e (k, 3) the camera centre there, zr (k, 3) the world z of the
+    ellipsoid's axes. Returns (hit, lam, world z of the surface normal), each shaped like x."""
+    oe0, oe1, oe2 = o_e[:, 0:1], o_e[:, 1:2], o_e[:, 2:3]
+    d_e0 = (A[:, 0, 0, None] * x + A[:, 0, 1, None] * y + A[:, 0, 2, None]) * inv_r[0]
+    d_e1 = (A[:, 1, 0, None] * x + A[:, 1, 1, None] * y + A[:, 1, 2, None]) * inv_r[1]
+    d_e2 = (A[:, 2, 0, None] * x + A[:, 2, 1, None] * y + A[:, 2, 2, None]) * inv_r[2]
+    a = d_e0 * d_e0 + d_e1 * d_e1 + d_e2 * d_e2
+    b = d_e0 * oe0 + d_e1 * oe1 + d_e2 * oe2
+    disc = b * b - a * ((o_e * o_e).sum(1)[:, None] - 1.0)
+    hit = disc >= 0
+    lam = (-b - np.sqrt(np.where(hit, disc, 0.0))) / a
+    # normal = gradient of the ellipsoid in its axes; its world z
+    g0 = (oe0 + lam * d_e0) * inv_r[0]
+    g1 = (oe1 + lam * d_e1) * inv_r[1]
+    g2 = (oe2 + lam * d_e2) * inv_r[2]
+    nz = ((g0 * zr[:, 0:1] + g1 * zr[:, 1:2] + g2 * zr[:, 2:3])
+          / np.maximum(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12))
+    return hit, lam, nz
 
 
 class OnboardRenderer:
@@ -278,6 +386,8 @@ class OnboardRenderer:
                                                (v + self.pad_y).astype(np.float32), cv2.CV_16SC2)
         self.noise = NoiseBank(rng, (m.height, m.width), self.cam.noise_sigma)
         self.K_canvas_inv = np.linalg.inv(self.K_canvas)
+        self.sensor = (Sensor(self.cam, (m.height, m.width), np.random.default_rng(rng.integers(2**63)))
+                       if self.cam.realistic_sensor else None)
 
     def _sample(self, T_world_cam: NDArray, level: int, detail: bool = False) -> U8:
         R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
@@ -341,6 +451,8 @@ class OnboardRenderer:
                 acc += self.render_ideal(T)
             ideal = np.clip(acc / len(poses) + 0.5, 0, 255).astype(np.uint8)
         img = cv2.remap(ideal, self.map1, self.map2, cv2.INTER_LINEAR)
+        if self.sensor is not None:
+            return self.sensor.expose(self.sensor.blur(self.sensor.linear(img)), gain, rng, noise_scale)
         if gain != 1.0:
             img = cv2.convertScaleAbs(img, alpha=gain)
         return self.noise.apply(img, rng, noise_scale)

@@ -90,6 +90,19 @@ def make_ground(rng: np.random.Generator, rig: Rig, size_px: int = 8192, size_m:
     cv2.rectangle(img, (int(cx - hw), int(cy - hh)), (int(cx - hw + bar), int(cy + hh)), 25, -1)
     cv2.rectangle(img, (int(cx + hw - bar), int(cy - hh)), (int(cx + hw), int(cy + hh)), 25, -1)
     cv2.rectangle(img, (int(cx - hw), int(cy - bar / 2)), (int(cx + hw), int(cy + bar / 2)), 25, -1)
+    if rig.ground_illumination > 0:  # sun and shade: a slow field over 0.5-4 m, times (1 + a f), f in [-1, 1]
+        irng = np.random.default_rng(rng.integers(2**63))
+        f = np.zeros((4, 4), np.float32)
+        for _ in range(5):  # 4 -> 128 samples over size_m: ~6 cm, blurred to ~0.5 m
+            f = cv2.pyrUp(f) + irng.standard_normal((f.shape[0] * 2, f.shape[1] * 2)).astype(np.float32)
+        f = np.tile(f, (3, 3))  # blurred periodically, as the texture repeats
+        n = f.shape[0] // 3
+        f = cv2.GaussianBlur(f, (0, 0), 4.0)[n:2 * n, n:2 * n]
+        f /= max(float(np.abs(f).max()), 1e-6)
+        big = cv2.resize(1.0 + rig.ground_illumination * f, (size_px, size_px), interpolation=cv2.INTER_LINEAR)
+        for r0 in range(0, size_px, 1024):
+            img[r0:r0 + 1024] = np.clip(img[r0:r0 + 1024] * big[r0:r0 + 1024], 0, 255).astype(np.uint8)
+        del big
     levels = [img]
     while levels[-1].shape[0] > 512:
         levels.append(cv2.pyrDown(levels[-1]))

@@ -58,13 +58,14 @@ def test_the_clock_keys_shape_the_stamps() -> None:
 def test_unsynchronised_cameras_stay_multi_view_and_accurate(logs: dict[str, Path]) -> None:
     """Offsets 0 / 5 / 11 ms, +-1 ms jitter, 0.2 ms stamp noise, 1 % dropped frames: the multi-view
     share stays >= 95 % and the RMSE within 1.3x the synchronised rig's; without the motion model
-    the same sets are several times worse."""
+    the same sets are much worse (1.8x; 2.6x before the tracker estimated each camera's noise
+    from its residuals, which weights the late cameras' observations down)."""
     rmse_sync, multi_sync = track(logs["sync"])
     rmse_async, multi_async = track(logs["async"])
     rmse_raw, _ = track(logs["async"], use_stamps=False)
     assert multi_sync > 0.99 and multi_async >= 0.95
     assert rmse_async <= 1.3 * rmse_sync, (rmse_async, rmse_sync)
-    assert rmse_raw > 1.8 * rmse_async, (rmse_raw, rmse_async)
+    assert rmse_raw > 1.5 * rmse_async, (rmse_raw, rmse_async)
     stamps = {m.log_time_ns for m in read_messages(logs["async"], {tp.cam_image("ext3")})}
     assert len(stamps) < 121 and any(s % 1_000_000 for s in stamps)  # dropped frames, stamps off the grid
 

@@ -169,16 +169,19 @@ def test_a_poor_first_pose_does_not_outweigh_the_next_ones() -> None:
     gravity does not reveal the error) is corrected within five true poses with the same
     covariance, and the error stays within 3 sigma of the stated covariance throughout. Started
     from the raw covariance while later poses enter inflated, the first pose weighed as much as
-    ~100 later ones: 0.46 deg left after five poses, at 3.5 sigma."""
+    ~100 later ones: 0.46 deg left after five poses, at 3.5 sigma. The poses come with a correlation
+    time of 25 frames (as the tracker measures one from its residuals), so each is fused with
+    25 times its covariance."""
     cov = np.diag([np.radians(0.1) ** 2] * 3 + [1e-6] * 3)
+    corr = 25.0
     T_true = make_T(np.eye(3), [0.0, 0.0, 1.0])
     T_first = make_T(R_from_rpy(0.0, 0.0, np.radians(0.5)), [0.0, 0.0, 1.0])
     for fu in (PoseEkf(), PoseGraph()):
         for k in range(0, 220):  # 1.1 s of IMU at rest, level: specific force +g up
             fu.add_imu(k * 5_000_000, np.zeros(3), np.array([0.0, 0.0, 9.80665]))
-        assert fu.update_pose(0, T_first, cov) == "init"
+        assert fu.update_pose(0, T_first, cov, corr) == "init"
         for k in range(1, 6):
-            assert fu.update_pose(k * 33_333_333, T_true, cov) == "ok"
+            assert fu.update_pose(k * 33_333_333, T_true, cov, corr) == "ok"
             e = fu.predict(k * 33_333_333)
             err = np.linalg.norm(so3_log(e.T_world_body[:3, :3] @ T_true[:3, :3].T))
             assert err < 3 * np.sqrt(e.cov[2, 2]), (type(fu).__name__, k)

@@ -166,3 +166,42 @@ def test_fused_vertical_pins_the_odometry_tilt_to_the_imu_rig_attitude(record_lo
     assert np.sqrt(np.mean(np.array(diffs) ** 2)) < 0.03  # deg
     rmse = np.sqrt(np.mean(np.array(errs) ** 2, axis=0))
     assert np.all(rmse[:2] < 0.15) and rmse[2] < 0.3
+
+
+def test_a_broken_chain_restarts_on_the_reference_or_declares_itself_lost(cruise_log):
+    """Textureless frames break the chain (more than 5 without motion). With a reference pose the
+    chain restarts on it (here the truth moved by 0.2 m, so a stale chain would show); without
+    one the odometry reports no position ("lost") until a reference comes, then starts from it."""
+    rig = load_rig_from_log(cruise_log)
+    truth = load_truth(cruise_log)
+    from uavtrack.adapters.opencv import decode_jpeg
+    from uavtrack.logformat import iter_images
+
+    frames = [(im.t_ns, decode_jpeg(im.jpeg, grey=True)) for im in iter_images(cruise_log, {"down"})][:70]
+    shift = np.eye(4)
+    shift[:3, 3] = [0.2, 0.0, 0.0]
+    for with_ref in (True, False):
+        od = HomographyOdometry(rig)
+        od.reset(frames[0][0], truth.T_world_body[truth.index_at(frames[0][0])])
+        outs = []
+        for k, (t, img) in enumerate(frames):
+            ref = truth.T_world_body[truth.index_at(t)]
+            if k >= 20:
+                ref = shift @ ref  # the reference the pipeline has after the break (moved: detectable)
+            if 20 <= k < 28:
+                img = np.full_like(img, 128)
+                if not with_ref:
+                    ref = None
+            outs.append(od.process(t, img, ref)[0])
+        modes = [e.mode for e in outs]
+        assert od.counts["chain_restarts"] >= 1
+        if with_ref:
+            assert od.counts["reanchored"] == od.counts["chain_restarts"] and "lost" not in modes
+        else:
+            assert "lost" in modes and not any(e.valid for e, m in zip(outs, modes) if m == "lost")
+        # the chain after the break follows the new reference, not the stale pose
+        later = [(e, t) for e, (t, _) in zip(outs[30:], frames[30:]) if e.valid]
+        assert len(later) > 30
+        err = [np.linalg.norm(e.T_world_body[:3, 3] - (shift @ truth.T_world_body[truth.index_at(t)])[:3, 3])
+               for e, t in later]
+        assert max(err) < 0.02

@@ -73,3 +73,23 @@ def test_bad_input_is_one_line(tmp_path: Path, content: bytes, capsys: pytest.Ca
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("uavtrack: error:")
     assert not (tmp_path / "o.mcap").exists()
+
+
+def test_report_runs_the_consistency_test_and_flags_overconfidence(run_log: Path) -> None:
+    """Each source's NEES test is in the JSON; a covariance shrunk 10x (NEES x 10) is flagged in the
+    table and the JSON as not consistent, while the run as recorded is judged on its own figures."""
+    from uavtrack.report import table
+
+    run = load_run(run_log)
+    m = compute(run)
+    b = m["sources"]["rig"]["phases"]["all"]
+    t = b["nees_pos_test"]
+    assert t["n"] == b["n"] and t["tau"] >= 1.0 and t["bounds"][0] < 3.0 < t["bounds"][1]
+    assert b["covariance"] == ("consistent" if t["consistent"] and b["nees_rot_test"]["consistent"]
+                               else "covariance not consistent")
+    run.sources["rig"].cov = run.sources["rig"].cov / 10.0
+    m2 = compute(run)
+    b2 = m2["sources"]["rig"]["phases"]["all"]
+    assert b2["nees_pos"] == pytest.approx(10 * b["nees_pos"], rel=1e-6)
+    assert b2["covariance"] == "covariance not consistent"
+    assert "! covariance not consistent" in table(m2) and "rig all" in table(m2)

@@ -161,6 +161,7 @@ class HomographyOdometry:
         self.fail_streak = 0
         self.last_reject = ""
         self.kf_in_past = False  # the keyframe was re-anchored on an earlier frame (see process)
+        self.lost = False  # the chain broke without a reference to restart from: no position
         # constant-velocity prediction of the image motion (pixels, previous -> current frame), the
         # KLT search's starting point: large motions then need no coarse pyramid levels
         self.H_step: Array | None = None
@@ -176,6 +177,7 @@ class HomographyOdometry:
         self.prev_img = None
         self.H_step = None
         self.t_last = t_ns
+        self.lost = False
 
     @property
     def initialised(self) -> bool:
@@ -223,12 +225,21 @@ class HomographyOdometry:
             return self._pose(t_ns, False, "bad_frame", t0), None
         height, source = self._take_reference(T_world_body_ref, ref_source, ref_vertical_ok, ref_height_sigma,
                                               ref_tilt_sigma_deg)
+        if self.lost:
+            # the chain broke with no reference to restart from: no position until one comes, then
+            # a fresh chain from it (never the stale pose)
+            if T_world_body_ref is None or not np.all(np.isfinite(T_world_body_ref)):
+                self.counts["lost_frames"] += 1
+                return self._pose(t_ns, False, "lost", t0), None
+            self._anchor(T_world_body_ref)
+            self._new_keyframe(t_ns, img, height, source)
+            return self._pose(t_ns, True, "keyframe", t0, {"reanchored": ref_source}), None
         if self.kf is None or self.prev_img is None:
             self._new_keyframe(t_ns, img, height, source)
             return self._pose(t_ns, True, "keyframe", t0), None
         fit = self._fit_frame(img)
         if fit.motion is None:
-            return self._no_motion(t_ns, img, height, source, fit, t0), None
+            return self._no_motion(t_ns, img, height, source, fit, t0, T_world_body_ref, ref_source), None
         return self._accept(t_ns, img, height, source, fit, t0)
 
     def _take_reference(self, T_world_body_ref: Array | None, ref_source: str, ref_vertical_ok: bool,
@@ -282,18 +293,37 @@ class HomographyOdometry:
         self.t_prev_over_d, self.kf_in_past = c.t_prev_over_d, c.kf_in_past
 
     def _no_motion(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str, fit: _Fit,
-                   t0: float) -> PoseEstimate:
-        """No motion for this frame: skip it (the next frame is tracked from the last good one);
-        after 5 frames in a row, restart from here with the last pose (a gap in the chain)."""
+                   t0: float, T_world_body_ref: Array | None = None, ref_source: str = "rig") -> PoseEstimate:
+        """No motion for this frame: skip it (the next frame is tracked from the last good one).
+        After 5 frames in a row the chain is broken: it restarts here, anchored on the reference
+        pose when there is one; without one the odometry is lost (no position) until a reference
+        comes (:meth:`process`). A chain never carries on from the stale pose."""
         self.counts["no_motion"] += 1
         self.fail_streak += 1
         self.frames_since_good += 1
         if self.fail_streak > 5:
             self.counts["chain_restarts"] += 1
-            self._new_keyframe(t_ns, img, height, source)
             self.fail_streak = 0
             self.frames_since_good = 1
+            if T_world_body_ref is not None and np.all(np.isfinite(T_world_body_ref)):
+                self._anchor(T_world_body_ref)
+                self.counts["reanchored"] += 1
+                self._new_keyframe(t_ns, img, height, source)
+                return self._pose(t_ns, False, "no_motion", t0, {"tracks": fit.n_tracks, "reason": self.last_reject,
+                                                                  "reanchored": ref_source})
+            self.lost = True
+            self.kf = None
+            return self._pose(t_ns, False, "lost", t0, {"tracks": fit.n_tracks, "reason": self.last_reject})
         return self._pose(t_ns, False, "no_motion", t0, {"tracks": fit.n_tracks, "reason": self.last_reject})
+
+    def _anchor(self, T_world_body: Array) -> None:
+        """Take the reference pose as the chain's pose (its covariance is the reference's, not ours:
+        the integrated pose restarts as known)."""
+        self.T_world_cam = T_world_body @ self.T_body_cam
+        self.R_corr = np.eye(3)
+        self.last_cov = np.zeros((6, 6))
+        self.H_step = None
+        self.lost = False
 
     def _accept(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str, fit: _Fit,
                 t0: float) -> tuple[PoseEstimate, RelativeMotion]:

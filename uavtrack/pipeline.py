@@ -145,7 +145,8 @@ class Pipeline:
         self._apply_deferred(out.rig.t_ns)  # the held odometry steps older than the pose first
         t1 = time.perf_counter()
         if out.rig.valid:
-            out.rig.diag["fusion"] = self.fusion.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov)
+            out.rig.diag["fusion"] = self.fusion.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov,
+                                                             out.rig.diag.get("error_corr_frames", 1.0))
         out.fused = self.fusion.predict(out.rig.t_ns)
         out.timing["fusion_ms"] = (time.perf_counter() - t1) * 1e3
         self._apply_deferred()

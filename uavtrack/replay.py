@@ -91,8 +91,10 @@ class ReplayResult:
                        f"{c['imu_out_of_order']} out of order or non-finite)")
         restarts = self.counts.get("odometry", {}).get("chain_restarts", 0)
         if restarts:
-            out.append(f"the odometry lost its tracks and restarted its chain {restarts} times (its position "
-                       f"carries on from the last pose it had: stale where the rig did not re-anchor it)")
+            od = self.counts.get("odometry", {})
+            out.append(f"the odometry lost its tracks and restarted its chain {restarts} times ({od.get('reanchored', 0)} "
+                       f"re-anchored on the reference pose; {od.get('lost_frames', 0)} frames without a position while "
+                       f"it had none)")
         for cam, (e, sd) in c.get("stamp_errors_ms", {}).items():
             # its sigma is optimistic in the first seconds (the estimate's early bias reaches ~1 ms
             # on a steady flight): only errors well above both are named

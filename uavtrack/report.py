@@ -168,6 +168,11 @@ def _block(E: dict[str, Array], T_est: Array, T_ref: Array, cov: Array | None) -
         nr, npos = M.nees(T_est, T_ref, cov)
         b["nees_rot"] = float(np.nanmean(nr))
         b["nees_pos"] = float(np.nanmean(npos))
+        # the consistency test per run and source (docs/metrics.md): mean NEES against chi-square
+        # bounds for the effective number of independent samples
+        b["nees_rot_test"], b["nees_pos_test"] = M.nees_test(nr), M.nees_test(npos)
+        verdicts = [t["consistent"] for t in (b["nees_rot_test"], b["nees_pos_test"]) if t["consistent"] is not None]
+        b["covariance"] = ("consistent" if all(verdicts) else "covariance not consistent") if verdicts else "untested"
     return b
 
 
@@ -312,6 +317,8 @@ def table(metrics: dict) -> str:
                 lines.append(f"{s:9} {ph:8} {0:>5} {d['availability_pct']:7.1f}  (no scored estimates)")
                 continue
             nees = f"{b['nees_rot']:5.1f}/{b['nees_pos']:<5.1f}" if "nees_rot" in b else "-"
+            if b.get("covariance") == "covariance not consistent":
+                nees += " !"  # explained under the table
             lines.append(
                 f"{s:9} {ph:8} {b['n']:>5} {d['availability_pct']:7.1f} {b['pos_rmse_m'] * 1e3:8.2f} "
                 f"{b['pos_rmse_x_m'] * 1e3:7.2f} {b['pos_rmse_y_m'] * 1e3:7.2f} {b['pos_rmse_z_m'] * 1e3:7.2f} "
@@ -320,6 +327,11 @@ def table(metrics: dict) -> str:
         if "rpe_per_m" in d:
             lines.append(f"{'':9} RPE {d['rpe_per_m']['rmse'] * 1e3:.2f} mm per m, {d['rpe_per_s']['rmse'] * 1e3:.2f} mm per s;"
                          f" ATE {d['phases']['all']['ate']['rmse'] * 1e3:.2f} mm")
+    bad = [f"{s} {ph}" for s, d in metrics["sources"].items() for ph, b in d.get("phases", {}).items()
+           if b.get("covariance") == "covariance not consistent"]
+    if bad:
+        lo, hi = M.NEES_BAND
+        lines.append(f"! covariance not consistent (mean NEES outside [{lo:g}, {hi:g}], 3 expected): " + ", ".join(bad))
     lines.append("")
     lines.append("published (odometry alone): " + "; ".join(
         f"{ph} MAPE {v['mape_x_pct']}/{v['mape_y_pct']}/{v['mape_z_pct']} %, RMSE {v['roll_rmse_deg']}/"

@@ -6,7 +6,7 @@ the file, the key and the problem. ``rigs/README.md`` documents every key.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +57,27 @@ class Camera:
     # rolling shutter: the time from the first row's exposure to the last's [s]; row v (pixel
     # centre v) is exposed at stamp + v * readout_s / height. 0: a global shutter. The pipeline uses it.
     readout_s: float = 0.0
+    # the simulator's sensor and optics (rigs/README.md); defaults: the plain renderer of lab.toml
+    gamma: str = "none"  # "srgb": rendered in linear light, written sRGB-encoded
+    vignetting: float = 0.0  # relative loss of irradiance at the image corner (cos^4-like falloff)
+    full_well_e: float = 0.0  # electrons at full scale: shot noise (0: none)
+    psf_sigma_px: float = 0.0  # Gaussian optics blur [px]
+    motion_blur: bool = False  # integrate the vehicle's motion over exposure_s
+    jpeg_restart: bool = True  # restart markers tiling the MCU rows (False: plain baseline JPEG)
+
+    @property
+    def linear_lut(self) -> Array | None:
+        """(256,) 8-bit code -> linear light (same 0..255 scale) for a camera whose images are
+        sRGB-encoded (``gamma = "srgb"``), None when the codes are linear."""
+        if self.gamma != "srgb":
+            return None
+        x = np.arange(256) / 255.0
+        return 255.0 * np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+    @property
+    def realistic_sensor(self) -> bool:
+        """Whether the simulator renders this camera through the linear-light sensor model."""
+        return self.gamma != "none" or self.vignetting > 0 or self.full_well_e > 0 or self.psf_sigma_px > 0
 
     @property
     def line_delay_s(self) -> float:
@@ -85,6 +106,11 @@ class Vehicle:
     max_speed: float
     max_accel: float
     max_rate: float
+    # simulator only: spinning propellers as translucent discs (hub (3,) body [m], radius [m]) and
+    # the arms from the body origin to each hub as thin ellipsoids of ``arm_radius`` [m] (0: none)
+    propellers: tuple[tuple[Array, float], ...] = ()
+    propeller_opacity: float = 0.3
+    arm_radius: float = 0.0
 
     @property
     def marker_positions_body(self) -> Array:
@@ -109,6 +135,13 @@ class Rig:
     # the external cameras' constant stamp errors (uavtrack/core/clockcal.py): "report" estimates
     # them and says so; "correct" also takes them off the stamps as they are learnt
     stamp_errors: str = "report"
+    # simulator only (rigs/README.md): a sun for the markers' specular highlights (Blinn-Phong,
+    # strength ``specular`` of full scale, exponent ``shininess``) and a slow illumination field
+    # over the ground (relative amplitude ``ground_illumination``)
+    specular: float = 0.0
+    shininess: float = 40.0
+    sun: Array = field(default_factory=lambda: np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0]))
+    ground_illumination: float = 0.0
 
     def camera(self, name: str) -> Camera:
         for c in (*self.cameras, self.onboard):
@@ -118,7 +151,8 @@ class Rig:
 
 
 _CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "rate_hz", "exposure_s",
-                "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "readout_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation"}
+                "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "readout_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation",
+                "gamma", "vignetting", "full_well_e", "psf_sigma_px", "motion_blur", "jpeg_restart"}
 
 
 def _camera(t: Table) -> Camera:
@@ -157,6 +191,12 @@ def _camera(t: Table) -> Camera:
         stamp_error_s=t.number("stamp_error_s", 0.0, min=-0.5 / rate, max=0.5 / rate),
         drop_rate=t.number("drop_rate", 0.0, min=0.0, max=0.5),
         readout_s=t.number("readout_s", 0.0, min=0.0, max=1.0 / rate),
+        gamma=_choice(t, "gamma", ("none", "srgb"), "none"),
+        vignetting=t.number("vignetting", 0.0, min=0.0, max=0.9),
+        full_well_e=t.number("full_well_e", 0.0, min=0.0, max=1e7),
+        psf_sigma_px=t.number("psf_sigma_px", 0.0, min=0.0, max=3.0),
+        motion_blur=t.boolean("motion_blur", False),
+        jpeg_restart=t.boolean("jpeg_restart", True),
     )
 
 
@@ -176,7 +216,11 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
     if np.any(vmax <= vmin):
         raise vol.fail("max", "must exceed volume.min on every axis")
     light = root.table("lighting", {})
+    light.check_unknown({"ambient", "specular", "shininess", "sun", "ground_illumination"})
     ambient = light.number("ambient", 0.6, min=0.0, max=1.0)
+    sun = light.array("sun", (3,), default=[0.3, -0.2, 1.0])
+    if np.linalg.norm(sun) < 1e-9 or sun[2] <= 0:
+        raise light.fail("sun", "must point up, towards the light (world, z > 0)")
 
     colours: dict[str, Colour] = {}
     ctab = root.table("colours")
@@ -198,7 +242,7 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
 
     vt = root.table("vehicle")
     vt.check_unknown({"marker_radius", "body_radii", "body_rgb", "rest_height", "max_speed", "max_accel",
-                      "max_rate", "markers"})
+                      "max_rate", "markers", "propellers", "propeller_opacity", "arm_radius"})
     markers = []
     for mt in vt.tables("markers", min_count=3):
         mt.check_unknown({"name", "colour", "position"})
@@ -222,6 +266,13 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
         max_accel=vt.number("max_accel", 15.0, positive=True),
         max_rate=vt.number("max_rate", 6.0, positive=True),
     )
+    props = []
+    for pt in vt.tables("propellers"):
+        pt.check_unknown({"position", "radius"})
+        props.append((pt.array("position", (3,)), pt.number("radius", positive=True, max=1.0)))
+    vehicle = replace(vehicle, propellers=tuple(props),
+                      propeller_opacity=vt.number("propeller_opacity", 0.3, min=0.0, max=1.0),
+                      arm_radius=vt.number("arm_radius", 0.0, min=0.0, max=0.2))
     if np.any(vehicle.body_radii <= 0):
         raise vt.fail("body_radii", "must be > 0")
 
@@ -248,6 +299,10 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
         pad_size=pad.number("size", positive=True),
         text=text,
         stamp_errors=_choice(root, "stamp_errors", ("report", "correct"), "report"),
+        specular=light.number("specular", 0.0, min=0.0, max=1.0),
+        shininess=light.number("shininess", 40.0, min=1.0, max=2000.0),
+        sun=sun / np.linalg.norm(sun),
+        ground_illumination=light.number("ground_illumination", 0.0, min=0.0, max=0.8),
     )
 
 

@@ -26,7 +26,9 @@ from uavtrack.core.clockcal import StampErrorEstimate
 from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments,
                                   segment_blobs)
 from uavtrack.core.motion import MotionState, fit_motion
-from uavtrack.core.rigidfit import Observation, kabsch, refine_pose, time_offset_information, yaw_fit
+from uavtrack.core.noise import CommonModeNoise, ResidualCorrelation, VarianceFactors
+from uavtrack.core.rigidfit import (Observation, common_mode_terms, kabsch, refine_pose, time_offset_information,
+                                    yaw_fit)
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
 from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, so3_log, transform_points
@@ -140,6 +142,7 @@ class RigTracker:
                         for m in self.markers]
         self.colour_index = {c.name: i for i, c in enumerate(self.colours)}
         self.f_xy = np.array([[c.model.fx, c.model.fy] for c in self.cams])
+        self.linear = [c.linear_lut for c in self.cams]  # the cameras' transfer curves inverted (gamma)
         self.roi_tracking = roi_tracking
         self.roi_margin = roi_margin_px
         self.max_speed = rig.vehicle.max_speed
@@ -164,6 +167,10 @@ class RigTracker:
         self._motion: MotionState | None = None  # the motion model at the set being tracked
         # each camera's constant stamp error, estimated online from the residuals (core.clockcal)
         self.stamp_errors = StampErrorEstimate(len(self.cams))
+        # each camera's centroid variance factor, from the fits' residuals (core/noise.py)
+        self.noise = VarianceFactors(len(self.cams))
+        self.residual_corr = ResidualCorrelation()  # their correlation over frames (the fusion's weight)
+        self.common_mode = CommonModeNoise(len(self.cams))  # errors shared by a camera's markers
         self._applied = np.zeros(len(self.cams))  # the stamp errors taken off the set being tracked
         self.apply_stamp_errors = rig.stamp_errors == "correct" if apply_stamp_errors is None else apply_stamp_errors
         self.counts: Counter[str] = Counter()
@@ -288,7 +295,7 @@ class RigTracker:
                         self.counts["corrupt_region"] += 1
                     else:
                         seg = segment_blobs(sub, self.colours, noise_sigma=cam.noise_sigma, min_area=area_min,
-                                            offset=(x0, y0))
+                                            offset=(x0, y0), linear=self.linear[ci])
                 return _Search("roi", uvp, depth, seg, None)
         return _Search("full", uvp, depth, None, self._full_search(ci, img))
 
@@ -297,7 +304,8 @@ class RigTracker:
         if whole is None:
             self.counts["corrupt_image"] += 1
             return []
-        return detect_blobs_coarse_to_fine(whole, self.colours, noise_sigma=self.cams[ci].noise_sigma)
+        return detect_blobs_coarse_to_fine(whole, self.colours, noise_sigma=self.cams[ci].noise_sigma,
+                                           linear=self.linear[ci])
 
     def _candidates(self, ci: int, img: Image, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
         """Candidates per marker in camera ci from its refined blobs, and the search mode used."""
@@ -333,7 +341,10 @@ class RigTracker:
             cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
         cov = m.normalized_cov(xy, cov_px)
         xy, cov, u, add_px = self._moved_to_set_time(ci, uv, xy, cov, col_idx)
-        gate = np.sqrt(REPROJ_GATE_PX**2 + 9.0 * add_px)
+        # the residuals' variance factor: the covariances as the data show them, the gates with them
+        f = float(self.noise.factor[ci])
+        cov = cov * f
+        gate = np.sqrt(REPROJ_GATE_PX**2 * max(f, 1.0) + 9.0 * add_px)
         for k, b in enumerate(blobs):
             per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k], u[k], float(gate[k])))
         for mi, lst in enumerate(per_marker):
@@ -469,8 +480,12 @@ class RigTracker:
             singles = [c[0] for c in cands[mi] if len(c) == 1 or (c and T_pred is not None)]
             if singles:
                 used[mi] = singles[:1] if len(tri_idx) >= 3 else singles
+        self._learned = False
         est = self._solve(t_ns, tri_idx, np.array(tri_p) if tri_p else np.zeros((0, 3)), used, T_pred)
+        if not self._learned:
+            self.residual_corr.skip()
         est.diag.update(diag)
+        est.diag["error_corr_frames"] = self.residual_corr.tau
         est.diag["ms"] = (time.perf_counter() - t0) * 1e3
         self._accept(est)
         return est
@@ -488,7 +503,7 @@ class RigTracker:
         if fit is None:
             self.counts["singular_refinement"] += 1
             return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
-        cov = fit.cov
+        cov = self._with_common_mode(fit, used, learn=mode == "6dof" and len(fit.cams_used) >= 2)
         if mode == "yaw" and len(fit.cams_used) < 2:
             cov = cov + np.diag([1.0, 1.0, 0, 0, 0, 0])  # roll/pitch unobservable from 2 markers
         if mode in ("6dof", "yaw") and len(idx) < 3 and len(fit.cams_used) == 1:
@@ -501,7 +516,8 @@ class RigTracker:
         T = fit.T
         diag = {"markers": len(used), "triangulated": len(idx), "cameras_used": fit.cams_used,
                 "observations": fit.n_obs, "reproj_rms_px": fit.rms_px, "chi2": fit.chi2}
-        if not np.all(np.isfinite(T)) or not np.all(np.isfinite(cov)) or fit.rms_px > REPROJ_GATE_PX:
+        gate = REPROJ_GATE_PX * float(np.sqrt(max(np.mean(self.noise.factor), 1.0)))
+        if not np.all(np.isfinite(T)) or not np.all(np.isfinite(cov)) or fit.rms_px > gate:
             self.counts["rejected_reprojection"] += 1
             return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason="reprojection"))
         too_fast = self._dynamics_violation(t_ns, T)
@@ -510,7 +526,56 @@ class RigTracker:
             return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason=too_fast))
         if mode == "6dof" and len(fit.cams_used) >= 2:
             self._learn_stamp_errors(T, used, fit.rms_px)
+            self._learn_noise(T, used)
         return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
+
+    def _with_common_mode(self, fit: "_PoseFit", used: dict[int, list[_Cand]], learn: bool) -> NDArray:
+        """The fit's covariance with the errors its cameras share across their markers
+        (:class:`~uavtrack.core.noise.CommonModeNoise`): + sum_c s_c B_c B_c^T. ``learn``: this
+        fit's mean residuals also update s (multi-camera 6-DoF fits only)."""
+        obs = self._observations(used)
+        cams = np.array(sorted(self._by_camera(used)))
+        try:
+            B, Q, W = common_mode_terms(fit.T, self.X_body, obs, fit.cov)
+        except np.linalg.LinAlgError:
+            return fit.cov
+        if learn:
+            pw = transform_points(fit.T, self.X_body)
+            rbar = []
+            for o in obs:
+                pc = pw[o.marker_idx] @ o.T_cam_world[:3, :3].T + o.T_cam_world[:3, 3]
+                rbar.append(np.mean(pc[:, :2] / pc[:, 2:3] - o.xy, axis=0))
+            self.common_mode.update(cams, rbar, Q, W)
+        s = self.common_mode.variance[cams]
+        return fit.cov + sum(sc * Bc @ Bc.T for sc, Bc in zip(s, B))
+
+    def _learn_noise(self, T: NDArray, used: dict[int, list[_Cand]]) -> None:
+        """The set's residuals into each camera's variance factor (:class:`~uavtrack.core.noise.VarianceFactors`):
+        per camera, the chi2 of its observations under the covariances they were fitted with,
+        times the factor those had (the detector's model alone)."""
+        by_cam = self._by_camera(used)
+        if len(by_cam) < 2:
+            return
+        cams = np.array(sorted(by_cam))
+        pw = transform_points(T, self.X_body)
+        chi2, n = np.zeros(len(cams)), np.zeros(len(cams), int)
+        keys, white = [], []
+        for k, ci in enumerate(cams):
+            lst = by_cam[ci]
+            Tc = self.T_cam_world[ci]
+            pc = pw[[mi for mi, _ in lst]] @ Tc[:3, :3].T + Tc[:3, 3]
+            if np.any(pc[:, 2] <= 0):
+                return
+            r = pc[:, :2] / pc[:, 2:3] - np.array([c.xy for _, c in lst])
+            C = np.array([c.cov for _, c in lst])
+            chi2[k] = float(np.einsum("na,nab,nb->", r, np.linalg.inv(C), r))
+            n[k] = len(lst)
+            L = np.linalg.cholesky(C)
+            white.append(np.linalg.solve(L, r[:, :, None])[:, :, 0])  # (n, 2), unit covariance
+            keys += [(int(ci), mi) for mi, _ in lst]
+        self.noise.update(cams, chi2 * self.noise.factor[cams], n)
+        self.residual_corr.update(keys, np.concatenate(white))
+        self._learned = True
 
     def _learn_stamp_errors(self, T: NDArray, used: dict[int, list[_Cand]], rms_px: float) -> None:
         """The set's information about the cameras' stamp errors into ``stamp_errors``

@@ -222,12 +222,12 @@ class PoseGraph:
             return False
         return True
 
-    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
         T, cov = np.asarray(T_world_body, float), np.asarray(cov, float)
         if not (np.all(np.isfinite(T)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        cov_in = self.pol.rig_cov(cov)
+        cov_in = self.pol.rig_cov(cov, corr_frames)
         if self.smoother is None:
             self._init(t_ns, T, cov_in)
             self.pol.started(t_ns)

@@ -45,14 +45,16 @@ def restart_interval(width: int, mcu_w: int = 8) -> int:
     return max(d for d in range(1, min(n, RESTART_MCUS_MAX) + 1) if n % d == 0)
 
 
-def encode_jpeg(img: NDArray[np.uint8], quality: int = 90, sampling: str = "444") -> bytes:
+def encode_jpeg(img: NDArray[np.uint8], quality: int = 90, sampling: str = "444", restart: bool = True) -> bytes:
     """JPEG of an image (BGR or grey) with restart intervals that tile its MCU rows
     (:func:`restart_interval`; +1.2-1.8 % size on the recorded cameras against none,
     ``python -m benchmarks.jpeg_band_decode``); decoders that
-    ignore restart markers decode it exactly as without them."""
+    ignore restart markers decode it exactly as without them. ``restart=False``: a plain baseline
+    JPEG, as most cameras write (the replay then decodes whole frames)."""
     mcu_w = 8 if img.ndim == 2 else _MCU_W[sampling]
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_RST_INTERVAL,
-              restart_interval(img.shape[1], mcu_w)]
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    if restart:
+        params += [cv2.IMWRITE_JPEG_RST_INTERVAL, restart_interval(img.shape[1], mcu_w)]
     if img.ndim == 3:
         params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, SAMPLING[sampling]]
     ok, buf = cv2.imencode(".jpg", img, params)

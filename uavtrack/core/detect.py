@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import ndimage
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
@@ -68,34 +69,55 @@ def colour_mask(hsv: NDArray[np.uint8], c: ColourSpec) -> NDArray[np.uint8]:
     return cv2.bitwise_or(a, b)
 
 
-def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
-                     shade_range: tuple[float, float] = SHADE_RANGE) -> tuple[NDArray, float]:
-    """Per-pixel coverage alpha (h, w) of a marker over a background, and the alpha noise
-    per unit pixel noise (for the covariance). Pixels whose implied shade a_s / alpha is
-    implausible (dark grey body, other colours) get weight 0."""
+def colour_coverage(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
+                    shade_range: tuple[float, float] = SHADE_RANGE) -> tuple[NDArray, NDArray, NDArray, float]:
+    """The colour model's coverage: per-pixel alpha (h, w) (unclipped); the pixels whose implied
+    shade a_s / alpha is implausible (h, w) bool (dark grey body, other colours, highlights); of
+    those, the too bright ones (h, w) bool (a specular highlight); and the alpha noise per unit
+    pixel noise (inf when the background's colour is the marker's)."""
     a, b = albedo_bgr, -bg_bgr  # d = a_s * a + alpha * b
     aa, ab, bb = a @ a, a @ b, b @ b
     det = aa * bb - ab * ab
     if det <= 1e-9 * aa * bb:  # background colour parallel to the marker's: no coverage signal
-        return np.zeros(patch_bgr.shape[:2]), np.inf
+        z = np.zeros(patch_bgr.shape[:2])
+        return z, np.ones(z.shape, bool), np.zeros(z.shape, bool), np.inf
     pinv = np.array([bb * a - ab * b, aa * b - ab * a]) / det  # (2, 3) = (A^T A)^-1 A^T
     d = patch_bgr - bg_bgr  # float64 by promotion
     a_s = d @ pinv[0]
     alpha = d @ pinv[1]
     # implied shade a_s / alpha outside the plausible range, written without a division
-    bad = (alpha > 0.15) & ((a_s < shade_range[0] * alpha) | (a_s > shade_range[1] * alpha))
+    covered = alpha > 0.15
+    bright = covered & (a_s > shade_range[1] * alpha)
+    bad = bright | (covered & (a_s < shade_range[0] * alpha))
+    return alpha, bad, bright, float(np.sqrt(pinv[1] @ pinv[1]))
+
+
+def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
+                     shade_range: tuple[float, float] = SHADE_RANGE) -> tuple[NDArray, float]:
+    """Per-pixel coverage alpha (h, w) of a marker over a background from its colour, clipped to
+    [0, 1] and 0 where implausible (:func:`colour_coverage`), and the alpha noise per unit pixel
+    noise (for the covariance)."""
+    alpha, bad, _, k = colour_coverage(patch_bgr, albedo_bgr, bg_bgr, shade_range)
     w = np.clip(alpha, 0.0, 1.0)
     w[bad] = 0.0
-    return w, float(np.sqrt(pinv[1] @ pinv[1]))
+    return w, k
 
 
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
-                    colour: ColourSpec, noise_sigma: float = 2.0, ring: int = 3) -> Blob | None:
+                    colour: ColourSpec, noise_sigma: float = 2.0, ring: int = 3,
+                    linear: NDArray | None = None) -> Blob | None:
     """Coverage-weighted centroid of one blob.
 
     ``mask_local`` (h, w) marks the blob's segmented pixels in the box starting at (X0, Y0), which
     should extend one pixel beyond the blob on every side (for the anti-aliased fringe). The
-    background is the median of a ``ring``-pixel frame around that box.
+    background is the median of a ``ring``-pixel frame around that box. ``linear`` (256,): the
+    camera's transfer curve inverted (8-bit code -> linear light), so that the coverage model
+    mixes in linear light, as light does; None: the codes are taken as linear.
+
+    Weights: each pixel of the mask (holes filled) dilated by one has its colour-model coverage
+    (:func:`colour_coverage`), except that coverage 1 goes to the mask's holes and too-bright
+    pixels (a specular highlight: desaturated, it falls out of the colour box or past the shade
+    range) and to interior pixels that the colour model does not call partly covered.
     """
     H, W = img_bgr.shape[:2]
     h, w_ = mask_local.shape
@@ -111,24 +133,45 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     k = len(ring_px) // 2
     bg = np.partition(ring_px, k, axis=0)[k].astype(np.float64)  # per-channel (upper) median
     patch = outer[iy0:iy0 + h, ix0:ix0 + w_]
-    support = cv2.dilate(mask_local.view(np.uint8), _K3)
-    w, k = coverage_weights(patch, colour.albedo_bgr, bg)
-    w *= support
+    albedo = colour.albedo_bgr
+    if linear is not None:
+        bg, patch, albedo = linear[bg.astype(np.intp)], linear[patch], np.interp(albedo, np.arange(256), linear)
+    filled = fill_holes(mask_local)
+    inner = interior(filled)
+    support = cv2.dilate(filled.view(np.uint8), _K3).astype(bool)
+    alpha, bad, bright, k = colour_coverage(patch, albedo, bg)
+    if not np.isfinite(k):
+        return None
+    w = np.where(bad, 0.0, np.clip(alpha, 0.0, 1.0)) * support
+    w[(filled & (~mask_local | bright)) | (inner & (bad | (alpha > 0.5)))] = 1.0
     s = float(w.sum())
-    if s < 0.5 or not np.isfinite(k):
+    if s < 0.5:
         return None
     xs = np.arange(X0, X1, dtype=np.float64)
     ys = np.arange(Y0, Y1, dtype=np.float64)
     u = float(w.sum(0) @ xs) / s
     v = float(w.sum(1) @ ys) / s
-    # covariance: alpha noise sigma_a = k * noise_sigma per pixel, independent pixels in the support
-    m = (w > 0).astype(np.float64)
+    # covariance: alpha noise sigma_a = k * noise_sigma per fringe pixel (0 < w < 1), independent
+    m = ((w > 0) & (w < 1)).astype(np.float64)
     dx, dy = xs - u, ys - v
     c = (k * noise_sigma / s) ** 2
     cxy = float(dy @ m @ dx)
     cov = np.array([[c * float(m.sum(0) @ (dx * dx)) + FLOOR2, c * cxy],
                     [c * cxy, c * float(m.sum(1) @ (dy * dy)) + FLOOR2]])
     return Blob(colour.name, np.array([u, v]), cov, s, int(np.count_nonzero(mask_local)), float(np.sqrt(s / np.pi)))
+
+
+def fill_holes(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The mask with its holes filled: pixels not reachable from the box's border through
+    unmasked pixels (4-connected). A specular highlight is desaturated and falls out of the
+    colour box, leaving a hole inside the marker's disc."""
+    return ndimage.binary_fill_holes(mask)
+
+
+def interior(filled: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Pixels whose 8 neighbours are all in the (filled) mask: wholly covered by the marker,
+    coverage 1 whatever their colour says (highlights, saturation, mixed chroma)."""
+    return ndimage.binary_erosion(filled, _S3, border_value=0)
 
 
 def _rowdot(x: Array, y: Array) -> Array:
@@ -146,6 +189,7 @@ class Segments:
     corners: list[tuple[int, int]]  # per blob: its box's top-left corner (X0, Y0) in ``sub``
     colours: list[ColourSpec]  # per blob
     noise_sigma: float  # image noise [grey levels]
+    linear: NDArray | None = None  # (256,) the camera's transfer curve inverted (code -> linear), None: linear
 
 
 def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
@@ -194,17 +238,30 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
     vals.sort(axis=1)
     bg = vals[np.arange(n), np.minimum(cnt // 2, vals.shape[1] - 1)].astype(np.float64)  # (n, 3)
     patch = outer[:, r:r + hm, r:r + wm]  # (n, hm, wm, 3)
+    a = np.array([c.albedo_bgr for c in colours], np.float64)  # (n, 3)
+    if any(sg.linear is not None for sg in segs):  # mix in linear light: one lookup table per region
+        luts = np.stack([np.arange(256, dtype=np.float64) if sg.linear is None else np.asarray(sg.linear, np.float64)
+                         for sg in segs])
+        base = (seg_of * 256)[:, None]
+        flat = luts.ravel()
+        bg = flat[base + bg.astype(np.intp)]
+        patch = flat[base[:, :, None, None] + patch]
+        a = np.stack([np.interp(a[i], np.arange(256), luts[seg_of[i]]) for i in range(n)])
     box = in_box[:, r:r + hm, r:r + wm]
     m = np.zeros((n, hm + 2, wm + 2), bool)
+    holes = np.zeros((n, hm, wm), bool)  # the filled mask's pixels that the mask lacks
     for i, mk in enumerate(masks):
-        m[i, 1:1 + mk.shape[0], 1:1 + mk.shape[1]] = mk
+        f = fill_holes(mk)
+        m[i, 1:1 + mk.shape[0], 1:1 + mk.shape[1]] = f
+        holes[i, :mk.shape[0], :mk.shape[1]] = f & ~mk
     support = np.zeros((n, hm, wm), bool)  # 3x3 dilation inside the box (cv2.dilate's border)
+    inner = np.ones((n, hm, wm), bool)  # 3x3 erosion (interior)
     for dy in range(3):
         for dx in range(3):
             support |= m[:, dy:dy + hm, dx:dx + wm]
+            inner &= m[:, dy:dy + hm, dx:dx + wm]
     support &= box
     # coverage weights (coverage_weights, per blob)
-    a = np.array([c.albedo_bgr for c in colours], np.float64)  # (n, 3)
     b = -bg
     aa, ab, bb = _rowdot(a, a), _rowdot(a, b), _rowdot(b, b)
     det = aa * bb - ab * ab
@@ -217,9 +274,13 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
     # so the batch rounds the same way as the one-blob function
     a_s = np.matmul(d.reshape(n, -1, 3), p0[:, :, None]).reshape(n, hm, wm)
     alpha = np.matmul(d.reshape(n, -1, 3), p1[:, :, None]).reshape(n, hm, wm)
-    bad = (alpha > 0.15) & ((a_s < SHADE_RANGE[0] * alpha) | (a_s > SHADE_RANGE[1] * alpha))
+    covered = alpha > 0.15
+    bright = covered & (a_s > SHADE_RANGE[1] * alpha)
+    bad = bright | (covered & (a_s < SHADE_RANGE[0] * alpha))
     w = np.clip(alpha, 0.0, 1.0)
     w[bad | ~support] = 0.0
+    filled = m[:, 1:1 + hm, 1:1 + wm]
+    w[holes | (filled & bright) | (inner & (bad | (alpha > 0.5)))] = 1.0
     k = np.sqrt(_rowdot(p1, p1))
     s = w.sum((1, 2))
     keep = ok & (s >= 0.5) & (cnt >= 4)
@@ -228,7 +289,7 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
     ys = Y0[:, None] + np.arange(hm)[None, :].astype(np.float64)
     u = (w.sum(1) * xs).sum(1) / s_
     v = (w.sum(2) * ys).sum(1) / s_
-    mm = (w > 0).astype(np.float64)
+    mm = ((w > 0) & (w < 1)).astype(np.float64)
     dx_ = xs - u[:, None]
     dy_ = ys - v[:, None]
     c = (k * noise / s_) ** 2
@@ -245,6 +306,7 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
 
 
 _K3 = np.ones((3, 3), np.uint8)
+_S3 = np.ones((3, 3), bool)
 # Error the alpha-noise model does not see (JPEG, background structure under the fringe, lens):
 # the floor is set a little above the measured centroid error of whole markers on the default rig
 # (benchmarks/rig_tracking.py, centroid_noise_px_per_axis; figures in benchmarks/README.md).
@@ -254,16 +316,17 @@ FLOOR2 = CENTROID_FLOOR_PX**2
 
 def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
                  min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
-                 noise_sigma: float = 2.0) -> list[Blob]:
+                 noise_sigma: float = 2.0, linear: NDArray | None = None) -> list[Blob]:
     """All blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)):
     :func:`segment_blobs` then :func:`refine_segments`."""
-    seg = segment_blobs(img_bgr, colours, roi, min_area, max_area, min_fill, max_aspect, noise_sigma)
+    seg = segment_blobs(img_bgr, colours, roi, min_area, max_area, min_fill, max_aspect, noise_sigma, linear=linear)
     return refine_segments([seg])[0] if seg is not None else []
 
 
 def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
                   min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
-                  noise_sigma: float = 2.0, offset: tuple[int, int] = (0, 0)) -> Segments | None:
+                  noise_sigma: float = 2.0, offset: tuple[int, int] = (0, 0),
+                  linear: NDArray | None = None) -> Segments | None:
     """Candidate blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)),
     None when the region is empty. ``offset``: where ``img_bgr``'s top-left pixel lies in the whole
     image when it is itself a crop (the blobs come out in whole-image pixels).
@@ -316,11 +379,11 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
             todo_m.append(m)
             todo_xy.append((int(X0), int(Y0)))
             todo_c.append(colours[i])
-    return Segments(sub, (ox, oy), todo_m, todo_xy, todo_c, noise_sigma)
+    return Segments(sub, (ox, oy), todo_m, todo_xy, todo_c, noise_sigma, linear)
 
 
 def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], noise_sigma: float = 2.0,
-                                pad: int = 5, **kw) -> list[Blob]:
+                                pad: int = 5, linear: NDArray | None = None, **kw) -> list[Blob]:
     """Full-frame search at half resolution, then :func:`segment_blobs` at full resolution only in
     boxes around the candidates (about 4x less work than a full-resolution search), all refined in
     one :func:`refine_segments` batch."""
@@ -337,7 +400,7 @@ def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[Colour
             if area > kw.get("max_area", 2500) // 4 + 4:
                 continue
             roi = (2 * bx - pad, 2 * by - pad, 2 * (bx + bw) + pad, 2 * (by + bh) + pad)
-            sg = segment_blobs(img_bgr, [c], roi=roi, noise_sigma=noise_sigma, **kw)
+            sg = segment_blobs(img_bgr, [c], roi=roi, noise_sigma=noise_sigma, linear=linear, **kw)
             if sg is not None and sg.masks:
                 segs.append(sg)
     out = [b for blobs in refine_segments(segs) for b in blobs]

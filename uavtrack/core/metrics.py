@@ -115,3 +115,51 @@ def nees(T_est: Array, T_ref: Array, cov: Array) -> tuple[Array, Array]:
         except np.linalg.LinAlgError:
             rot[k] = pos[k] = np.nan
     return rot, pos
+
+
+def autocorrelation_time(x: Array, c: float = 5.0) -> float:
+    """Integrated autocorrelation time tau = 1 + 2 sum_k rho_k of a series (n,), in samples, with
+    Sokal's automatic window (the smallest W with W >= c tau(W); Sokal, "Monte Carlo methods in
+    statistical mechanics", 1997, sec. 3). The mean of n samples has the variance of n / tau
+    independent ones. 1 for white noise; NaN for fewer than 4 samples."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n < 4:
+        return float("nan")
+    d = x - x.mean()
+    var = float(d @ d)
+    if var <= 0:
+        return 1.0
+    m = 1 << int(np.ceil(np.log2(2 * n)))
+    f = np.fft.rfft(d, m)
+    rho = np.fft.irfft(f * np.conj(f), m)[:n] / var
+    taus = 2.0 * np.cumsum(rho) - 1.0  # tau(W) = 1 + 2 sum_{k=1..W} rho_k
+    w = np.arange(n)
+    ok = w >= c * taus
+    W = int(np.argmax(ok)) if ok.any() else n - 1
+    return float(max(taus[W], 1.0))
+
+
+NEES_BAND = (1.5, 6.0)  # a run's mean NEES (3 dof) outside this band: "covariance not consistent"
+
+
+def nees_test(values: Array, dof: int = 3, alpha: float = 0.05) -> dict:
+    """Consistency of one run's NEES series (n,) with ``dof`` degrees of freedom (Bar-Shalom, Li and
+    Kirubarajan, *Estimation with Applications to Tracking and Navigation*, 2001, sec. 5.4.2): the
+    mean NEES against the two-sided chi-square bounds of the mean of n_eff independent samples,
+    n_eff = n / tau with tau the series' integrated autocorrelation time (errors of successive
+    frames are correlated: n samples are worth far fewer). Returns mean, n, tau, n_eff, the
+    (1 - alpha) bounds, ``within_bounds`` and ``consistent`` (mean inside :data:`NEES_BAND`)."""
+    from scipy.stats import chi2
+
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if len(v) < 4:
+        return {"n": int(len(v)), "mean": float(np.mean(v)) if len(v) else float("nan"), "consistent": None}
+    tau = autocorrelation_time(v)
+    n_eff = max(len(v) / tau, 1.0)
+    lo, hi = chi2.ppf([alpha / 2, 1 - alpha / 2], dof * n_eff) / n_eff
+    mean = float(np.mean(v))
+    return {"n": int(len(v)), "mean": mean, "tau": tau, "n_eff": float(n_eff), "bounds": [float(lo), float(hi)],
+            "within_bounds": bool(lo <= mean <= hi), "consistent": bool(NEES_BAND[0] <= mean <= NEES_BAND[1])}

@@ -170,3 +170,42 @@ def time_offset_information(T_world_body: Array, X_body: Array, obs: list[Observ
     JtU = J.T @ U
     H = U.T @ U - JtU.T @ np.linalg.pinv(J.T @ J) @ JtU
     return 0.5 * (H + H.T), U.T @ r, float(r @ r)
+
+
+def common_mode_terms(T_world_body: Array, X_body: Array, obs: list[Observation], cov: Array
+                      ) -> tuple[list[Array], list[Array], list[Array]]:
+    """How an error common to all of one camera's observations (a shift delta_c (2,) in its
+    normalised image, shared by its markers: a highlight on the same side of every sphere, chroma
+    subsampling, a calibration error) enters the pose and the residuals of a least-squares fit
+    weighted by the observations' own covariances.
+
+    ``cov`` (6, 6) is the fit's covariance (J^T J)^-1 (whitened J). For camera entry c, with G_c
+    the whitened map from delta_c to its observations, returns per entry:
+    ``B_c = (J^T J)^-1 J^T G_c`` (6, 2): the pose error per unit delta_c, so a common-mode
+    covariance S_c adds ``B_c S_c B_c^T`` to the pose's (the sandwich covariance of a least-squares
+    estimator whose noise is not the one it weighted with; e.g. Foerstner and Wrobel,
+    *Photogrammetric Computer Vision*, 2016, sec. 4.2.3);
+    ``Q_c`` (2, 2): the mean (de-whitened) residual of the camera's observations per unit delta_c
+    (the part of the shift the pose does not absorb, what the residuals can show);
+    ``W_c`` (2, 2): the white noise's contribution to the covariance of that mean residual."""
+    st = _stack(obs)
+    _, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, st)
+    Lt = st[4]
+    K = len(Lt)
+    P = J @ cov @ J.T  # hat matrix (2K, 2K) in whitened coordinates
+    Linv = np.linalg.inv(Lt)  # (K, 2, 2): de-whitening
+    B, Q, W = [], [], []
+    k0 = 0
+    for o in obs:
+        k = len(o.marker_idx)
+        G = np.zeros((2 * K, 2))
+        G[2 * k0:2 * (k0 + k)] = Lt[k0:k0 + k].reshape(-1, 2)
+        B.append(cov @ (J.T @ G))
+        R = P @ G - G  # whitened residuals (projection - observation) per unit delta: -(I - P) G
+        D = np.zeros((2, 2 * K))  # mean de-whitened residual of this camera's observations
+        for j in range(k):
+            D[:, 2 * (k0 + j):2 * (k0 + j) + 2] = Linv[k0 + j] / k
+        Q.append(D @ R)
+        W.append(D @ (np.eye(2 * K) - P) @ D.T)  # white whitened noise: cov of (I - P) e is (I - P)
+        k0 += k
+    return B, Q, W

@@ -50,9 +50,12 @@ CHI2_6_999 = 22.458  # chi-square, 6 dof, 99.9 %
 class FusionPolicy:
     """The rules both back ends follow (one config, read by both).
 
-    Rig errors are correlated over many frames (the background under each marker changes slowly),
-    so a filter that treats them as white averages them too optimistically: rig covariances are
-    inflated before fusing, the rotation block by its own factor; successive keyframe -> frame
+    Rig errors are correlated over many frames (the background under each marker changes slowly,
+    highlights and chroma subsampling bias the centroids alike from frame to frame), so a filter
+    that treats them as white averages them too optimistically: each rig covariance is inflated
+    before fusing by the correlation time [frames] the tracker measures in its residuals
+    (``corr_frames`` of :meth:`FusionBackend.update_pose`, :class:`uavtrack.core.noise.ResidualCorrelation`),
+    or, when ``rig_cov_inflation`` is set, by fixed factors (the rotation block by its own); successive keyframe -> frame
     odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
     only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
     ``odom_gap_s``: with the rig present, the odometry's scale *is* the rig's height. After
@@ -63,8 +66,8 @@ class FusionPolicy:
     init_accel_bias_sigma: float = 0.1  # [m/s^2]
     init_gyro_bias_sigma: float = 0.01  # [rad/s]
     gate_chi2: float = CHI2_6_999
-    rig_cov_inflation: float = 5.0
-    rig_cov_inflation_rot: float | None = 100.0  # None: as the position's
+    rig_cov_inflation: float | None = None  # None: the measured correlation time (corr_frames)
+    rig_cov_inflation_rot: float | None = None  # None: as the position's
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1
     precise_rig_sigma: float = 0.005  # [m]
@@ -88,8 +91,9 @@ class FusionBackend(Protocol):
         """Buffer one IMU sample (body rate (3,) rad/s, specific force (3,) m/s^2); NaN and
         out-of-order samples are counted and dropped."""
 
-    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
-        """A rig pose measured at ``t_ns`` (its exposure time). Returns a status (see above)."""
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
+        """A rig pose measured at ``t_ns`` (its exposure time); ``corr_frames``: the correlation time
+        of its errors in frames (the tracker's ``diag["error_corr_frames"]``). Returns a status (see above)."""
 
     def clone_at(self, t_ns: int) -> bool:
         """Keep the pose at ``t_ns`` (an odometry keyframe's time) as the anchor of later motions."""
@@ -194,9 +198,13 @@ class PolicyState:
     last_odom_ns: int | None = None
     gated_streak: int = 0
 
-    def rig_cov(self, cov: Array) -> Array:
+    def rig_cov(self, cov: Array, corr_frames: float = 1.0) -> Array:
         """The covariance a rig pose is fused with (the first one too: with its raw covariance the
-        first pose would outweigh ~100 later ones)."""
+        first pose would outweigh the later ones): times the errors' correlation time, or the
+        policy's fixed factors when it sets them."""
+        if self.policy.rig_cov_inflation is None:
+            k = float(corr_frames) if np.isfinite(corr_frames) and corr_frames > 1.0 else 1.0
+            return inflate(cov, k)
         return inflate(cov, self.policy.rig_cov_inflation, self.policy.rig_cov_inflation_rot)
 
     def started(self, t_ns: int) -> None:

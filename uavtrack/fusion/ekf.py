@@ -80,11 +80,11 @@ class PoseEkf:
         steps, self.t_ns = self.imu.intervals(self.t_ns, t_ns, consume=True)
         self.x, self.kf.P = _propagate(self.x, self.kf.P, steps, self.policy.imu_noise)
 
-    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array) -> str:
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
         if not (np.all(np.isfinite(T_world_body)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        cov_in = self.pol.rig_cov(cov)
+        cov_in = self.pol.rig_cov(cov, corr_frames)
         if self.x is None:
             self._init(t_ns, T_world_body, cov_in)
             return "init"
