@@ -102,6 +102,15 @@ class ReplayResult:
                 out.append(f"camera {cam}: its stamps are {abs(e):.2f} +- {sd:.2f} ms {'late' if e > 0 else 'early'} "
                            f"against the other cameras' (estimated from the images: declare it in its "
                            f"time_offset_s, or let the rig's stamp_errors = \"correct\" take it off)")
+        for cam, x in c.get("centroid_noise_x", {}).items():
+            if x > 2.0:
+                out.append(f"camera {cam}: its marker centroids scatter {x:.1f}x what the detector's noise model "
+                           f"(noise_sigma) predicts (from its reprojection residuals; the rig's covariances use "
+                           f"the measured noise): compression, blur, highlights or calibration")
+        tau = c.get("rig_error_corr_frames", 1.0)
+        if tau > 10.0:
+            out.append(f"the rig's errors are correlated over {tau:.0f} frames (its residuals): the fusion weights "
+                       f"each rig pose as 1/{tau:.0f} of an independent one")
         if c.get("stamps_backwards", 0):
             out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped)")
         if c.get("stamps_jumped", 0) or c.get("clock_jumps", 0):
@@ -364,6 +373,8 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             "stamps_backwards": int(res.counts.get("stamps_backwards", 0)),
             "stamps_jumped": int(res.counts.get("stamps_jumped", 0)), "clock_jumps": int(res.counts.get("clock_jumps", 0)),
             "stamp_errors_ms": _stamp_errors_ms(pipe),
+            "centroid_noise_x": _noise_factors(pipe),
+            "rig_error_corr_frames": float(pipe.rig_state.error_corr_frames),
             "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
             "rates_hz": {cam.name: cam.rate_hz for cam in pipe.rig.cameras},
             "undeclared_offsets_ms": _undeclared(clocks.offsets_ms(), pipe.rig, clocks.period)}
@@ -380,6 +391,15 @@ def _undeclared(seen_ms: dict[str, float], rig: Rig, period_ns: int) -> dict[str
     dev = {c: seen_ms[c] - declared[c] for c in cams}
     rel = {c: (dev[c] - dev[cams[0]] + per / 2) % per - per / 2 for c in cams}
     return rel if max(abs(v) for v in rel.values()) > 1.0 else {}
+
+def _noise_factors(pipe: Pipeline) -> dict[str, float]:
+    """Each external camera's centroid noise as a multiple of what the detector's model (from the
+    rig's ``noise_sigma``) predicts: the square root of the variance factor its residuals show."""
+    st = pipe.rig_state
+    if st.noise_factors is None:
+        return {}
+    return {c.name: float(np.sqrt(f)) for c, f in zip(pipe.rig.cameras, st.noise_factors)}
+
 
 def _stamp_errors_ms(pipe: Pipeline) -> dict[str, tuple[float, float]]:
     """Each external camera's estimated constant stamp error and its sigma [ms], zero mean over the
@@ -407,6 +427,8 @@ def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> 
         "camera_imu_offset_ms": "{:.3f}+-{:.3f}".format(*res.clocks.get("camera_imu_offset_ms", (0.0, 10.0))),
         "undeclared_offsets_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("undeclared_offsets_ms", {}).items()),
         "stamp_errors_ms": ";".join(f"{k}:{e:.3f}+-{sd:.3f}" for k, (e, sd) in res.clocks.get("stamp_errors_ms", {}).items()),
+        "centroid_noise_x": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("centroid_noise_x", {}).items()),
+        "rig_error_corr_frames": f"{res.clocks.get('rig_error_corr_frames', 1.0):.2f}",
         "warnings": " | ".join(res.warnings())})
     writer.close()
 

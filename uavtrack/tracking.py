@@ -112,6 +112,10 @@ class RigState:
     # each external camera's estimated constant stamp error and its sigma (n,) [s] (core.clockcal)
     stamp_errors_s: NDArray | None = None
     stamp_sigma_s: NDArray | None = None
+    # each external camera's centroid variance factor from the residuals (core.noise), and the
+    # correlation time of the rig's errors [frame sets]
+    noise_factors: NDArray | None = None
+    error_corr_frames: float = 1.0
 
     def predict(self, t_ns: int) -> NDArray | None:
         return predict_pose(self.last, self.velocity, t_ns)
@@ -204,7 +208,7 @@ class RigTracker:
     def state(self) -> RigState:
         """A copy of the state the odometry and the fusion read."""
         return RigState(self.last, self.velocity.copy(), self.omega.copy(), self.stamp_errors.e.copy(),
-                        self.stamp_errors.sigma)
+                        self.stamp_errors.sigma, self.noise.factor.copy(), self.residual_corr.tau)
 
     def predict(self, t_ns: int) -> NDArray | None:
         """``T_world_body`` (4, 4) at ``t_ns`` by the motion model, or None while lost."""
