@@ -18,7 +18,7 @@ def test_variance_factors_find_the_true_scale() -> None:
     """Residual chi2 drawn for noise 2.5 sigma (variance factor 6.25) with 3 cameras: the factor
     converges there from its prior 1."""
     rng = np.random.default_rng(0)
-    vf = VarianceFactors(3)
+    vf = VarianceFactors(3)  # (its floor 1 is below the truth here)
     n = np.array([4, 4, 3])
     red = 2 * n.sum() - 6
     for _ in range(2000):

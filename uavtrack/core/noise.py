@@ -32,11 +32,13 @@ class VarianceFactors:
     factor 1 in degrees of freedom (the factor starts at the detector's model and moves off it as
     residuals arrive); ``clip``: one set's factor counts at most this much (a gross outlier that
     the gates let through must not inflate the noise of the next seconds); ``bounds``: the range
-    of the factor.
+    of the factor. It never goes below 1 (the detector's model): residuals miss the part of the
+    errors the pose absorbs, so residuals smaller than the model predicts are no evidence of less
+    noise (on lab.toml a factor of ~0.7 took the cruise position NEES from 3.7 to 4.9).
     """
 
     def __init__(self, n_cams: int, window: float = 300.0, prior_dof: float = 20.0, clip: float = 25.0,
-                 bounds: tuple[float, float] = (0.25, 400.0)):
+                 bounds: tuple[float, float] = (1.0, 400.0)):
         self.lam = 1.0 - 1.0 / window
         self.prior_dof = prior_dof
         self.clip = clip
