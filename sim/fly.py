@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from sim.autopilot import MockAutopilot, ProcessAutopilot
 from sim.imu import ImuModel
-from sim.record import SUB_EXPOSURES_BLUR, build_world
+from sim.record import SUB_EXPOSURES_CAMERA, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
 from uavtrack import __version__
@@ -216,7 +216,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 err = cam.stamp_error_s + (clk.normal(0.0, cam.stamp_noise_s) if cam.stamp_noise_s else 0.0)
                 stamp_ns = max(t_ns + int(round((jit + err) * 1e9)), 0)
                 w_world = T_true[:3, :3] @ st.w_body()
-                subs = ((np.arange(SUB_EXPOSURES_BLUR) + 0.5) / SUB_EXPOSURES_BLUR - 0.5) * cam.exposure_s \
+                subs = ((np.arange(SUB_EXPOSURES_CAMERA) + 0.5) / SUB_EXPOSURES_CAMERA - 0.5) * cam.exposure_s \
                     if cam.motion_blur else np.zeros(1)  # motion blur: sub-exposures over exposure_s
                 poses: list = [_moved(T_true, st.v_world, w_world, jit + d) for d in subs]
                 if not onboard and cam.readout_s > 0:

@@ -38,6 +38,8 @@ from uavtrack.signals import StopSignals
 IMU_RATE_HZ = 200.0
 BLOCK_S = 1.0
 SUB_EXPOSURES_BLUR = 5
+# a camera's own motion blur (short exposures: a few mm of travel) from fewer sub-exposures
+SUB_EXPOSURES_CAMERA = 3
 
 @dataclass
 class World:
@@ -101,7 +103,8 @@ def _render_task(task: tuple[int, int, int]) -> tuple[int, int, int, bytes, list
     cam = rig.onboard if onboard else rig.cameras[ci]
     if sc.motion_blur or cam.motion_blur:  # the scenario's long exposures, or the camera's own
         exposure = max(sc.blur_exposure_s if sc.motion_blur else 0.0, cam.exposure_s)
-        ts = t + (np.arange(SUB_EXPOSURES_BLUR) + 0.5) / SUB_EXPOSURES_BLUR * exposure - exposure / 2
+        n_sub = SUB_EXPOSURES_BLUR if sc.motion_blur else SUB_EXPOSURES_CAMERA
+        ts = t + (np.arange(n_sub) + 0.5) / n_sub * exposure - exposure / 2
     else:
         ts = np.array([t])
     poses: list = T_world_body_at(sc, ts)

@@ -167,7 +167,7 @@ class ExternalRenderer:
         rx = cv2.remap(self.grid_x, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         ry = cv2.remap(self.grid_y, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         # the pose per supersample row (k = 1 for a global shutter: broadcast over the rows)
-        Tw = pose(vs.astype(np.float64)) if callable(pose) else pose[None]  # (k, 4, 4)
+        Tw = _rows_pose(pose, vs.astype(np.float64)) if callable(pose) else pose[None]  # (k, 4, 4)
         T_cb = self.T_cam_world[None] @ Tw
         R_cb, t_cb = T_cb[:, :3, :3], T_cb[:, :3, 3]
         c_rows = np.einsum("kij,mj->kmi", R_cb, v.marker_positions_body) + t_cb[:, None, :]  # (k, M, 3)
@@ -334,6 +334,23 @@ class ExternalRenderer:
             ix1, iy1 = min(x1 + m, W), min(y1 + m, H)
             irr[iy0:iy1, ix0:ix1] = bl[iy0 - Y0:iy1 - Y0, ix0 - X0:ix1 - X0]
         return sen.expose(irr, gain, rng, noise_scale)
+
+
+ROW_KNOTS = 9  # rolling shutter: poses evaluated at this many rows of the box, interpolated between
+
+
+def _rows_pose(pose: PoseOfRow, v: NDArray) -> NDArray:
+    """The poses (k, 4, 4) of rows v (k,) [px]: ``pose`` at ROW_KNOTS rows spanning them, linearly
+    interpolated element-wise in between (the body turns by at most ~0.01 rad between knots over a
+    readout: the interpolated rotation is off orthonormal by ~1e-5, a few um at the markers)."""
+    if len(v) <= ROW_KNOTS:
+        return pose(v)
+    knots = np.linspace(v.min(), v.max(), ROW_KNOTS)
+    Tk = pose(knots).reshape(ROW_KNOTS, 16)
+    out = np.empty((len(v), 16))
+    for j in range(16):
+        out[:, j] = np.interp(v, knots, Tk[:, j])
+    return out.reshape(-1, 4, 4)
 
 
 def _ellipsoid_hit(x: NDArray, y: NDArray, A: NDArray, o_e: NDArray, inv_r: NDArray, zr: NDArray

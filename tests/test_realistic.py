@@ -25,7 +25,8 @@ REALISTIC = Path(__file__).resolve().parent.parent / "rigs" / "lab_realistic.tom
 
 @given(st.floats(0.0, 1.0))
 def test_srgb_curve_round_trips(x: float) -> None:
-    assert float(linear_to_srgb(srgb_to_linear(x))) == pytest.approx(x, abs=1e-9)
+    # the standard constants meet at 0.04045 to ~1e-7 (the curve is continuous to that)
+    assert float(linear_to_srgb(srgb_to_linear(x))) == pytest.approx(x, abs=1e-6)
 
 
 def _camera(**kw):
