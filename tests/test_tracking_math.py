@@ -169,3 +169,16 @@ def test_closed_form_whitening_is_the_information_cholesky(sx, sy, rho):
     Lt = whitening_2x2(cov)[0]
     L = np.linalg.cholesky(np.linalg.inv(cov[0]))
     assert np.allclose(Lt, L.T, rtol=1e-7, atol=0)
+
+
+def test_fill_holes_agrees_with_scipy() -> None:
+    """The detector's hole filling (an OpenCV flood fill from the box's frame) is scipy's
+    binary_fill_holes on random masks."""
+    from scipy import ndimage
+
+    from uavtrack.core.detect import fill_holes
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        m = rng.random((int(rng.integers(1, 14)), int(rng.integers(1, 14)))) < 0.6
+        assert np.array_equal(fill_holes(m), ndimage.binary_fill_holes(m))

@@ -28,7 +28,7 @@ from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coars
 from uavtrack.core.motion import MotionState, fit_motion
 from uavtrack.core.noise import CommonModeNoise, ResidualCorrelation, VarianceFactors
 from uavtrack.core.rigidfit import (Observation, common_mode_terms, kabsch, refine_pose, time_offset_information,
-                                    yaw_fit)
+                                    whitening_2x2, yaw_fit)
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
 from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, so3_log, transform_points
@@ -571,11 +571,13 @@ class RigTracker:
             if np.any(pc[:, 2] <= 0):
                 return
             r = pc[:, :2] / pc[:, 2:3] - np.array([c.xy for _, c in lst])
-            C = np.array([c.cov for _, c in lst])
-            chi2[k] = float(np.einsum("na,nab,nb->", r, np.linalg.inv(C), r))
+            try:
+                w = np.einsum("nab,nb->na", whitening_2x2(np.array([c.cov for _, c in lst])), r)
+            except np.linalg.LinAlgError:
+                return
+            white.append(w)  # (n, 2), unit covariance
+            chi2[k] = float(np.sum(w * w))
             n[k] = len(lst)
-            L = np.linalg.cholesky(C)
-            white.append(np.linalg.solve(L, r[:, :, None])[:, :, 0])  # (n, 2), unit covariance
             keys += [(int(ci), mi) for mi, _ in lst]
         self.noise.update(cams, chi2 * self.noise.factor[cams], n)
         self.residual_corr.update(keys, np.concatenate(white))

@@ -165,7 +165,11 @@ def fill_holes(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
     """The mask with its holes filled: pixels not reachable from the box's border through
     unmasked pixels (4-connected). A specular highlight is desaturated and falls out of the
     colour box, leaving a hole inside the marker's disc."""
-    return ndimage.binary_fill_holes(mask)
+    h, w = mask.shape
+    bg = np.ones((h + 2, w + 2), np.uint8)  # 1: not the blob (a frame of it around the box), 0: the blob
+    bg[1:-1, 1:-1] = ~mask
+    cv2.floodFill(bg, None, (0, 0), 2)  # 4-connected from the frame: what stays 1 is enclosed
+    return mask | (bg[1:-1, 1:-1] == 1)
 
 
 def interior(filled: NDArray[np.bool_]) -> NDArray[np.bool_]:

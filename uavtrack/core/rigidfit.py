@@ -193,7 +193,10 @@ def common_mode_terms(T_world_body: Array, X_body: Array, obs: list[Observation]
     Lt = st[4]
     K = len(Lt)
     P = J @ cov @ J.T  # hat matrix (2K, 2K) in whitened coordinates
-    Linv = np.linalg.inv(Lt)  # (K, 2, 2): de-whitening
+    # de-whitening (K, 2, 2): the inverse of the upper-triangular L^T in closed form
+    Linv = np.zeros_like(Lt)
+    Linv[:, 0, 0], Linv[:, 1, 1] = 1.0 / Lt[:, 0, 0], 1.0 / Lt[:, 1, 1]
+    Linv[:, 0, 1] = -Lt[:, 0, 1] / (Lt[:, 0, 0] * Lt[:, 1, 1])
     B, Q, W = [], [], []
     k0 = 0
     for o in obs:
