@@ -30,6 +30,7 @@ from benchmarks.rig_tracking import ROOT, ensure_log
 from sim.scenarios import load_scenario
 from uavtrack.logformat import load_truth
 from uavtrack.core.metrics import nees, nees_test, pose_errors, summary
+from uavtrack.fusion import FusionPolicy
 from uavtrack.pipeline import run_log
 
 PRECISE_SIGMA = 0.005
@@ -39,17 +40,19 @@ def _rmse_pos(T, Tt) -> float:
     return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - Tt[:, :3, 3]) ** 2, axis=1)))) if len(T) else float("nan")
 
 
-def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab") -> dict:
+def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab",
+             inflation: str = "fixed") -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
-    res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical)
+    policy = FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None) if inflation == "measured" else None
+    res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical, policy=policy)
     skip = 30  # the first second (filter start-up)
     rig = res.rig_estimates[skip:]
     fused = res.fused_estimates[skip:]
     Tt = np.array([truth.T_world_body[truth.index_at(e.t_ns)] for e in fused])
     Tf = np.array([e.T_world_body for e in fused])
     E = pose_errors(Tf, Tt)
-    out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "frames": len(fused),
+    out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "rig_inflation": inflation, "frames": len(fused),
                  "counts": res.counts.get("fusion", {})}
     out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
     out["fused"] = summary(E)
@@ -152,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rig", action="append", default=None,
                     help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
     ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
+    ap.add_argument("--rig-inflation", default="fixed", choices=["fixed", "measured"],
+                    help="rig covariances inflated by the policy's fixed factors (default) or by the "
+                         "correlation time the tracker measures in its residuals")
     args = ap.parse_args(argv)
     import cv2
 
@@ -162,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in [s for s in args.scenarios.split(",") if s]:
             log = ensure_log(name, args.duration, args.seed, None if default else rig_path)
             for b in args.backends.split(","):
-                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, Path(rig_path).stem))
+                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, Path(rig_path).stem,
+                                                     args.rig_inflation))
                 print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):

@@ -169,11 +169,9 @@ def test_a_poor_first_pose_does_not_outweigh_the_next_ones() -> None:
     gravity does not reveal the error) is corrected within five true poses with the same
     covariance, and the error stays within 3 sigma of the stated covariance throughout. Started
     from the raw covariance while later poses enter inflated, the first pose weighed as much as
-    ~100 later ones: 0.46 deg left after five poses, at 3.5 sigma. The poses come with a correlation
-    time of 25 frames (as the tracker measures one from its residuals), so each is fused with
-    25 times its covariance."""
+    ~100 later ones: 0.46 deg left after five poses, at 3.5 sigma."""
     cov = np.diag([np.radians(0.1) ** 2] * 3 + [1e-6] * 3)
-    corr = 25.0
+    corr = 25.0  # (ignored with the default fixed inflation)
     T_true = make_T(np.eye(3), [0.0, 0.0, 1.0])
     T_first = make_T(R_from_rpy(0.0, 0.0, np.radians(0.5)), [0.0, 0.0, 1.0])
     for fu in (PoseEkf(), PoseGraph()):

@@ -83,8 +83,8 @@ def test_nees_test_passes_white_chi2_and_flags_an_overconfident_run() -> None:
     assert corr["n_eff"] < 300 and corr["bounds"][1] - corr["bounds"][0] > 3 * (ok["bounds"][1] - ok["bounds"][0])
 
 
-def test_rig_poses_are_fused_with_their_measured_correlation_time() -> None:
-    pol = PolicyState(FusionPolicy())
+def test_rig_poses_can_be_fused_with_their_measured_correlation_time() -> None:
+    pol = PolicyState(FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None))
     cov = np.diag([1e-6] * 3 + [1e-6] * 3)
     assert pol.rig_cov(cov, 12.0) == pytest.approx(12.0 * cov)
     assert pol.rig_cov(cov, float("nan")) == pytest.approx(cov)

@@ -21,7 +21,7 @@ import numpy as np
 from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
-from uavtrack.fusion import FusionBackend, make_fusion
+from uavtrack.fusion import FusionBackend, FusionPolicy, make_fusion
 from uavtrack.fusion.timeshift import CameraImuTimeshift
 from uavtrack.logformat import image_from_message, image_topics, imu_from_message, in_stamp_order, is_imu, load_rig_from_log
 from uavtrack.model import FusedEstimate, PoseEstimate
@@ -66,12 +66,13 @@ class Pipeline:
 
     def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "level",
                  fusion: str | None = None, odometry_vertical: str = "rig", fuse_odometry: bool = True,
-                 stages_here: bool = True):
+                 stages_here: bool = True, policy: FusionPolicy | None = None):
         """``odometry_vertical``: where the odometry's tilt prior and levelling take the vertical from:
         "rig" (the rig's pose, default) or "fused" (the fusion's attitude, IMU-propagated, once it is
         initialised; the height still comes from the rig while it has a pose). ``fuse_odometry=False``
         keeps the odometry's motions out of the fusion (the odometry is then measured on its own
-        with an IMU + rig attitude, as ``benchmarks/odometry.py --vertical fused`` does)."""
+        with an IMU + rig attitude, as ``benchmarks/odometry.py --vertical fused`` does). ``policy``:
+        the fusion's rules (default :class:`~uavtrack.fusion.contract.FusionPolicy`)."""
         if odometry_vertical not in ("rig", "fused"):
             raise ValueError("odometry_vertical must be 'rig' or 'fused'")
         if odometry_vertical == "fused" and fusion is None:
@@ -79,7 +80,7 @@ class Pipeline:
         self.odometry_vertical = odometry_vertical
         self.fuse_odometry = fuse_odometry
         self.rig = rig
-        self.fusion: FusionBackend | None = make_fusion(fusion)
+        self.fusion: FusionBackend | None = make_fusion(fusion, policy)
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking) if stages_here else None
         self.odometry_stage = (OdometryStage(rig, keyframes, normal_prior, odometry_vertical) if stages_here
                                else None)
@@ -214,7 +215,8 @@ class Pipeline:
 def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
             initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "level",
             fusion: bool | str | None = False, odometry_vertical: str = "rig", fuse_odometry: bool = True,
-            observe: Callable[[Pipeline, int | None], None] | None = None) -> RunResult:
+            observe: Callable[[Pipeline, int | None], None] | None = None,
+            policy: FusionPolicy | None = None) -> RunResult:
     """Run rig tracking and odometry (and, with ``fusion`` = "ekf"/"graph" or True for the EKF,
     the fusion back end over IMU, rig and odometry) over a recording and collect every estimate.
     ``odometry_vertical``, ``fuse_odometry``: as for :class:`Pipeline`. ``observe``: called with
@@ -223,7 +225,7 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
     rig = load_rig_from_log(path)
     fusion_name = "ekf" if fusion is True else (fusion or None)
     pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior, fusion=fusion_name,
-                    odometry_vertical=odometry_vertical, fuse_odometry=fuse_odometry)
+                    odometry_vertical=odometry_vertical, fuse_odometry=fuse_odometry, policy=policy)
     pipe.initial_pose = initial_pose
     res = RunResult()
     for m in in_stamp_order(read_messages(path, None if fusion_name else image_topics(rig), res.report), res.counts):

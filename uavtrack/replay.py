@@ -109,8 +109,8 @@ class ReplayResult:
                            f"the measured noise): compression, blur, highlights or calibration")
         tau = c.get("rig_error_corr_frames", 1.0)
         if tau > 10.0:
-            out.append(f"the rig's errors are correlated over {tau:.0f} frames (its residuals): the fusion weights "
-                       f"each rig pose as 1/{tau:.0f} of an independent one")
+            out.append(f"the rig's errors are correlated over {tau:.0f} frames (its residuals): successive rig poses "
+                       f"are far from independent measurements")
         if c.get("stamps_backwards", 0):
             out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped)")
         if c.get("stamps_jumped", 0) or c.get("clock_jumps", 0):

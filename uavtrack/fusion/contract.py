@@ -53,9 +53,14 @@ class FusionPolicy:
     Rig errors are correlated over many frames (the background under each marker changes slowly,
     highlights and chroma subsampling bias the centroids alike from frame to frame), so a filter
     that treats them as white averages them too optimistically: each rig covariance is inflated
-    before fusing by the correlation time [frames] the tracker measures in its residuals
-    (``corr_frames`` of :meth:`FusionBackend.update_pose`, :class:`uavtrack.core.noise.ResidualCorrelation`),
-    or, when ``rig_cov_inflation`` is set, by fixed factors (the rotation block by its own); successive keyframe -> frame
+    before fusing, by fixed factors (``rig_cov_inflation``, the rotation block by its own; the
+    default), or, with ``rig_cov_inflation = None``, by the correlation time [frames] the tracker
+    measures in its residuals (``corr_frames`` of :meth:`FusionBackend.update_pose`,
+    :class:`uavtrack.core.noise.ResidualCorrelation`). Measured (``python -m benchmarks.fusion
+    --rig-inflation measured``): the residuals' correlation time (12-30 frames on lab.toml) is far
+    shorter than the rig's attitude errors', which are biases the pose absorbs: with it the fused
+    rotation NEES is 5-12 on lab.toml against 1.4-4.3 with the fixed factors, and the fused hover
+    and cruise positions 5 % worse, so the fixed factors stay the default. Successive keyframe -> frame
     odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
     only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
     ``odom_gap_s``: with the rig present, the odometry's scale *is* the rig's height. After
@@ -66,8 +71,8 @@ class FusionPolicy:
     init_accel_bias_sigma: float = 0.1  # [m/s^2]
     init_gyro_bias_sigma: float = 0.01  # [rad/s]
     gate_chi2: float = CHI2_6_999
-    rig_cov_inflation: float | None = None  # None: the measured correlation time (corr_frames)
-    rig_cov_inflation_rot: float | None = None  # None: as the position's
+    rig_cov_inflation: float | None = 5.0  # None: the measured correlation time (corr_frames)
+    rig_cov_inflation_rot: float | None = 100.0  # None: as the position's
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1
     precise_rig_sigma: float = 0.005  # [m]
