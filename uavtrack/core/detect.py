@@ -12,7 +12,12 @@ with a 2x3 pseudo-inverse. ``a_s = alpha * shade * gain`` absorbs shading and ex
 weights are free of the bias that brightness weighting has on a shaded sphere (brighter on top);
 the moments are otherwise the classic intensity-weighted ones (Chiorboli & Vecchi, "Comments on
 'Design of fiducials for accurate registration using machine vision'", IEEE PAMI 1993).
-The centroid covariance is propagated from the per-pixel alpha noise.
+The coverage model mixes in linear light when the camera's images are sRGB-encoded (its
+``gamma``: the detector undoes the curve first), and coverage 1 goes to the mask's holes, to
+too-bright pixels inside it (a specular highlight is desaturated: it leaves the colour box or
+the shade range) and to interior pixels the model does not call partly covered.
+The centroid covariance is propagated from the per-pixel alpha noise of the fringe; the tracker
+scales it by each camera's variance factor from its residuals (``core/noise.py``).
 
 Two steps: :func:`segment_blobs` finds the candidates of one region, :func:`refine_segments`
 computes the centroids of any number of regions' candidates in one array batch (the tracker
@@ -21,7 +26,7 @@ blobs per camera). :func:`refine_centroid` is the same computation for one blob,
 readable reference the batch is tested against.
 
 Everything here takes arrays and returns arrays; the only OpenCV calls are colour conversion,
-``inRange``, connected components and a 3x3 dilation (image primitives, no I/O).
+``inRange``, connected components, a 3x3 dilation and a flood fill (image primitives, no I/O).
 """
 
 from __future__ import annotations
@@ -90,17 +95,6 @@ def colour_coverage(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     bright = covered & (a_s > shade_range[1] * alpha)
     bad = bright | (covered & (a_s < shade_range[0] * alpha))
     return alpha, bad, bright, float(np.sqrt(pinv[1] @ pinv[1]))
-
-
-def coverage_weights(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
-                     shade_range: tuple[float, float] = SHADE_RANGE) -> tuple[NDArray, float]:
-    """Per-pixel coverage alpha (h, w) of a marker over a background from its colour, clipped to
-    [0, 1] and 0 where implausible (:func:`colour_coverage`), and the alpha noise per unit pixel
-    noise (for the covariance)."""
-    alpha, bad, _, k = colour_coverage(patch_bgr, albedo_bgr, bg_bgr, shade_range)
-    w = np.clip(alpha, 0.0, 1.0)
-    w[bad] = 0.0
-    return w, k
 
 
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
@@ -265,7 +259,7 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
             support |= m[:, dy:dy + hm, dx:dx + wm]
             inner &= m[:, dy:dy + hm, dx:dx + wm]
     support &= box
-    # coverage weights (coverage_weights, per blob)
+    # coverage weights (colour_coverage, per blob)
     b = -bg
     aa, ab, bb = _rowdot(a, a), _rowdot(a, b), _rowdot(b, b)
     det = aa * bb - ab * ab
@@ -274,7 +268,7 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
     p0 = (bb[:, None] * a - ab[:, None] * b) / det_s[:, None]
     p1 = (aa[:, None] * b - ab[:, None] * a) / det_s[:, None]
     d = patch - bg[:, None, None, :]
-    # matmul, as in coverage_weights: the shade gate compares quantised values that can tie exactly,
+    # matmul, as in colour_coverage: the shade gate compares quantised values that can tie exactly,
     # so the batch rounds the same way as the one-blob function
     a_s = np.matmul(d.reshape(n, -1, 3), p0[:, :, None]).reshape(n, hm, wm)
     alpha = np.matmul(d.reshape(n, -1, 3), p1[:, :, None]).reshape(n, hm, wm)
