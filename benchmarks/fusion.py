@@ -22,11 +22,10 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-from benchmarks.rig_tracking import ROOT, ensure_log
+from benchmarks.rig_tracking import add_rig_argument, ensure_log, rigs_of
 from sim.scenarios import load_scenario
 from uavtrack.logformat import load_truth
 from uavtrack.core.metrics import nees, nees_test, pose_errors, summary
@@ -152,8 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--odometry-vertical", default="rig", choices=["rig", "fused"],
                     help="the odometry's vertical: the rig's, or the fusion's own attitude (see Pipeline)")
-    ap.add_argument("--rig", action="append", default=None,
-                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+    add_rig_argument(ap)
     ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
     ap.add_argument("--rig-inflation", default="fixed", choices=["fixed", "measured"],
                     help="rig covariances inflated by the policy's fixed factors (default) or by the "
@@ -163,13 +161,11 @@ def main(argv: list[str] | None = None) -> int:
 
     cv2.setNumThreads(1)
     results: dict = {"scenarios": [], "long": []}
-    for rig_path in args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]:
-        default = Path(rig_path).resolve() == ROOT / "rigs" / "lab.toml"
+    for rig_path, rig_name in rigs_of(args):
         for name in [s for s in args.scenarios.split(",") if s]:
-            log = ensure_log(name, args.duration, args.seed, None if default else rig_path)
+            log = ensure_log(name, args.duration, args.seed, rig_path)
             for b in args.backends.split(","):
-                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, Path(rig_path).stem,
-                                                     args.rig_inflation))
+                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, rig_name, args.rig_inflation))
                 print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):

@@ -21,15 +21,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run as a script: the repo root for `benchmarks`
+from benchmarks.rig_tracking import add_rig_argument, rigs_of  # noqa: E402
 from sim.record import T_world_body_at, build_world
 from sim.scenarios import load_scenario
 from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.core.detect import ColourSpec, detect_blobs
 from uavtrack.frames import transform_points
 from uavtrack.rig import Rig, load_rig
-
-ROOT = Path(__file__).resolve().parent.parent
-
 
 def measure(rig: Rig, scenario: str, step: int, seed: int) -> dict:
     sc = load_scenario(scenario)
@@ -80,14 +79,13 @@ def measure(rig: Rig, scenario: str, step: int, seed: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rig", action="append", default=None,
-                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml)")
+    add_rig_argument(ap)
     ap.add_argument("--scenario", default="cruise")
     ap.add_argument("--step", type=int, default=7, help="use every step-th frame")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
     results = []
-    for path in args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]:
+    for path, _ in rigs_of(args):
         rig = load_rig(path)
         res = {"benchmark": "jpeg_centroids", "rig": rig.name, "scenario": args.scenario, "seed": args.seed,
                "highlights": measure(rig, args.scenario, args.step, args.seed)}

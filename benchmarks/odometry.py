@@ -24,12 +24,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from benchmarks.rig_tracking import ROOT, ensure_log
+from benchmarks.rig_tracking import add_rig_argument, ensure_log, rigs_of
 from uavtrack.logformat import load_truth
 from uavtrack.core.metrics import mape, pose_errors
 from uavtrack.pipeline import run_log
@@ -78,17 +77,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="vertical of the flat-terrain prior: the rig attitude (filtered) or the odometry's own")
     ap.add_argument("--vertical", default="fused", choices=["rig", "fused"],
                     help="the reference attitude: an IMU + rig EKF's (default, see above) or the rig's")
-    ap.add_argument("--rig", action="append", default=None,
-                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+    add_rig_argument(ap)
     ap.add_argument("--no-f2f", action="store_true", help="skip the frame-to-frame comparison")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the figure is for one core
     results = []
-    for rig_path in args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]:
-        default = Path(rig_path).resolve() == ROOT / "rigs" / "lab.toml"
+    for rig_path, rig_name in rigs_of(args):
         for name in args.scenarios.split(","):
-            log = ensure_log(name, args.duration, args.seed, None if default else rig_path)
-            r = {"rig": Path(rig_path).stem, "scenario": name, "normal_prior": args.normal_prior,
+            log = ensure_log(name, args.duration, args.seed, rig_path)
+            r = {"rig": rig_name, "scenario": name, "normal_prior": args.normal_prior,
                  "vertical": args.vertical, "keyframes": evaluate(log, True, args.normal_prior, args.vertical)}
             if not args.no_f2f:
                 f2f = evaluate(log, False, args.normal_prior, args.vertical)

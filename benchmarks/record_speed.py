@@ -3,7 +3,7 @@
 Prints JSON: wall time, frame sets per second, real-time factor, peak memory (main process and
 the largest render worker), and the log size. Seeded; run it as
 
-    python benchmarks/record_speed.py [--duration 60] [--scenario landing] [--seed 1]
+    python benchmarks/record_speed.py [--duration 60] [--scenario landing] [--seed 1] [--rig rigs/lab_realistic.toml]
 """
 
 from __future__ import annotations
@@ -26,16 +26,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", default=None, help="keep the log at this path")
+    ap.add_argument("--rig", default=None, help="rig file (default rigs/lab.toml)")
     args = ap.parse_args(argv)
     sc = load_scenario(args.scenario, duration=args.duration)
-    rig = load_rig()
+    rig = load_rig(args.rig)
     with tempfile.TemporaryDirectory() as d:
         out = Path(args.keep) if args.keep else Path(d) / "bench.mcap"
         st = record(sc, rig, args.seed, out, progress=False)
     self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     print(json.dumps({
-        "benchmark": "record_speed", "scenario": sc.name, "seed": args.seed, "duration_s": st.duration_s,
+        "benchmark": "record_speed", "rig": rig.name, "scenario": sc.name, "seed": args.seed, "duration_s": st.duration_s,
         "frame_sets": st.frame_sets, "images": st.images, "wall_s": round(st.wall_s, 2),
         "frame_sets_per_s": round(st.frame_sets_per_s, 1), "realtime_factor": round(st.duration_s / st.wall_s, 2),
         "peak_rss_main_mib": round(self_kb / 1024, 1), "peak_rss_worker_mib": round(child_kb / 1024, 1),

@@ -36,6 +36,20 @@ from uavtrack.tracking import RigTracker
 
 OUT = Path(__file__).resolve().parent / "out"
 ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_RIGS = (ROOT / "rigs" / "lab.toml", ROOT / "rigs" / "lab_realistic.toml")
+
+
+def add_rig_argument(ap: argparse.ArgumentParser) -> None:
+    """The benchmarks' ``--rig`` (repeatable; default both rigs side by side)."""
+    ap.add_argument("--rig", action="append", default=None,
+                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+
+
+def rigs_of(args: argparse.Namespace) -> list[tuple[str | None, str]]:
+    """Per rig asked for: (its path, None for the default rigs/lab.toml, as ensure_log and
+    load_rig take it; its name for the results)."""
+    paths = args.rig or [str(p) for p in DEFAULT_RIGS]
+    return [(None if Path(p).resolve() == DEFAULT_RIGS[0] else p, Path(p).stem) for p in paths]
 ALL = ["hover", "cruise", "landing", "occlusion", "distractors", "fov_exit", "lighting"]
 
 
@@ -186,15 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default=",".join(ALL))
     ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--rig", action="append", default=None,
-                    help="rig file (repeatable; default rigs/lab.toml and rigs/lab_realistic.toml side by side)")
+    add_rig_argument(ap)
     ap.add_argument("--no-timing", action="store_true", help="skip the full-frame timing run")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the speed figures are for one core
-    rigs = args.rig or [str(ROOT / "rigs" / "lab.toml"), str(ROOT / "rigs" / "lab_realistic.toml")]
     results = [dict(evaluate(n, args.duration, args.seed, timing=(n == "cruise" and not args.no_timing),
-                             rig_path=None if Path(r).resolve() == (ROOT / "rigs" / "lab.toml") else r), rig=Path(r).stem)
-               for r in rigs for n in args.scenarios.split(",")]
+                             rig_path=path), rig=name)
+               for path, name in rigs_of(args) for n in args.scenarios.split(",")]
     print(json.dumps(results, indent=1, default=float))
     return 0
 

@@ -275,24 +275,16 @@ class ExternalRenderer:
         """Render one exposure: ``poses`` are the vehicle at sub-exposure instants (averaged: motion
         blur), each T_world_body or, for a rolling shutter, a function of the image row
         (:meth:`render_radiance`); the middle one gives the marker truth."""
-        truth_mid: list[MarkerTruth] = []
         renders = [self.render_radiance(T) for T in poses]
         truth_mid = renders[len(renders) // 2][2]
+        if blinded:
+            truth_mid = [MarkerTruth(0.0, t.in_frame) for t in truth_mid]
         if self.sensor is not None:
-            return self._expose(renders, gain, blinded, rng, noise_scale), (
-                [MarkerTruth(0.0, t.in_frame) for t in truth_mid] if blinded else truth_mid)
+            return self._expose(renders, gain, blinded, rng, noise_scale), truth_mid
         img = self.background.copy()
-        boxes = [b for fg, b, _ in renders if fg is not None]
-        if boxes:
-            x0 = min(b[0] for b in boxes)
-            y0 = min(b[1] for b in boxes)
-            x1 = max(b[2] for b in boxes)
-            y1 = max(b[3] for b in boxes)
-            acc = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
-            for fg, b, _ in renders:
-                if fg is not None:
-                    acc[b[1] - y0:b[3] - y0, b[0] - x0:b[2] - x0] += fg
-            acc /= len(renders)
+        comp = _accumulate(renders)
+        if comp is not None:
+            acc, (x0, y0, x1, y1) = comp
             bg = img[y0:y1, x0:x1].astype(np.float32)
             out = acc[..., 2::-1] + (1.0 - acc[..., 3:4]) * bg  # fg is RGB, image BGR
             img[y0:y1, x0:x1] = np.clip(out + 0.5, 0, 255).astype(np.uint8)
@@ -300,10 +292,7 @@ class ExternalRenderer:
             img = np.full_like(img, 6)
         elif gain != 1.0:
             img = cv2.convertScaleAbs(img, alpha=gain)
-        img = self.noise.apply(img, rng, noise_scale)
-        if blinded:
-            truth_mid = [MarkerTruth(0.0, t.in_frame) for t in truth_mid]
-        return img, truth_mid
+        return self.noise.apply(img, rng, noise_scale), truth_mid
 
     def _expose(self, renders: list, gain: float, blinded: bool, rng: np.random.Generator, noise_scale: float) -> U8:
         """The realistic camera (sim/sensor.py): the renders composited over the background in
@@ -314,18 +303,12 @@ class ExternalRenderer:
         if blinded:
             return np.full_like(self.background, 6)
         irr = self.bg_blurred.copy()
-        boxes = [b for fg, b, _ in renders if fg is not None]
-        if boxes:
+        comp = _accumulate(renders)
+        if comp is not None:
+            acc, (x0, y0, x1, y1) = comp
             H, W = irr.shape[:2]
             m = sen.margin
-            x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
-            x1, y1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
             X0, Y0, X1, Y1 = max(x0 - 2 * m, 0), max(y0 - 2 * m, 0), min(x1 + 2 * m, W), min(y1 + 2 * m, H)
-            acc = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
-            for fg, b, _ in renders:
-                if fg is not None:
-                    acc[b[1] - y0:b[3] - y0, b[0] - x0:b[2] - x0] += fg
-            acc /= len(renders)
             lin = self.bg_linear[Y0:Y1, X0:X1].copy()
             sub = lin[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
             sub[:] = acc[..., 2::-1] + (1.0 - acc[..., 3:4]) * sub  # fg is RGB, image BGR
@@ -334,6 +317,22 @@ class ExternalRenderer:
             ix1, iy1 = min(x1 + m, W), min(y1 + m, H)
             irr[iy0:iy1, ix0:ix1] = bl[iy0 - Y0:iy1 - Y0, ix0 - X0:ix1 - X0]
         return sen.expose(irr, gain, rng, noise_scale)
+
+
+def _accumulate(renders: list) -> tuple[NDArray, tuple[int, int, int, int]] | None:
+    """The mean of the sub-exposures' foregrounds (premultiplied RGB + coverage, float32) over the
+    union of their boxes (x0, y0, x1, y1), or None when none has anything in view."""
+    boxes = [b for fg, b, _ in renders if fg is not None]
+    if not boxes:
+        return None
+    x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+    x1, y1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+    acc = np.zeros((y1 - y0, x1 - x0, 4), np.float32)
+    for fg, b, _ in renders:
+        if fg is not None:
+            acc[b[1] - y0:b[3] - y0, b[0] - x0:b[2] - x0] += fg
+    acc /= len(renders)
+    return acc, (x0, y0, x1, y1)
 
 
 ROW_KNOTS = 9  # rolling shutter: poses evaluated at this many rows of the box, interpolated between

@@ -24,23 +24,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from uavtrack.core.camera import linear_to_srgb
 from uavtrack.rig import Camera
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 ENCODE_LEVELS = 16384  # the linear signal is quantised to 14 bits before the 8-bit transfer curve
-
-
-def srgb_to_linear(x: NDArray) -> NDArray:
-    """sRGB-encoded values in [0, 1] -> linear light in [0, 1] (IEC 61966-2-1)."""
-    x = np.asarray(x, np.float64)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(y: NDArray) -> NDArray:
-    """Linear light in [0, 1] -> sRGB-encoded values in [0, 1]."""
-    y = np.clip(np.asarray(y, np.float64), 0.0, 1.0)
-    return np.where(y <= 0.0031308, 12.92 * y, 1.055 * y ** (1 / 2.4) - 0.055)
 
 
 class Sensor:
@@ -57,9 +46,8 @@ class Sensor:
             np.hypot(max(m.cx, w - 1 - m.cx), max(m.cy, h - 1 - m.cy)) ** 2, 1.0)
         vig = (1.0 - cam.vignetting * rho2).astype(np.float32)
         self.vignette = vig if len(shape) == 2 else np.repeat(vig[:, :, None], shape[2], axis=2)
-        codes = np.arange(256) / 255.0
-        lin = srgb_to_linear(codes) if cam.gamma == "srgb" else codes
-        self.to_linear = (lin * 255.0).astype(np.float32)  # 8-bit code -> linear DN
+        lut = cam.linear_lut
+        self.to_linear = (np.arange(256.0) if lut is None else lut).astype(np.float32)  # 8-bit code -> linear DN
         y = np.arange(ENCODE_LEVELS + 1) / ENCODE_LEVELS
         enc = linear_to_srgb(y) if cam.gamma == "srgb" else y
         self.encode_lut = np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8)

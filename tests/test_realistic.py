@@ -14,7 +14,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from sim.render import ExternalRenderer
-from sim.sensor import Sensor, linear_to_srgb, srgb_to_linear
+from sim.sensor import Sensor
+from uavtrack.core.camera import linear_to_srgb, srgb_to_linear
 from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.core.detect import ColourSpec, detect_blobs
 from uavtrack.frames import make_T, transform_points

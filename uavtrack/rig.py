@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.config import Table, load_toml
-from uavtrack.core.camera import CameraModel
+from uavtrack.core.camera import CameraModel, srgb_to_linear
 from uavtrack.errors import RigError
 from uavtrack.frames import invert_T, make_T
 
@@ -69,10 +69,7 @@ class Camera:
     def linear_lut(self) -> Array | None:
         """(256,) 8-bit code -> linear light (same 0..255 scale) for a camera whose images are
         sRGB-encoded (``gamma = "srgb"``), None when the codes are linear."""
-        if self.gamma != "srgb":
-            return None
-        x = np.arange(256) / 255.0
-        return 255.0 * np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+        return 255.0 * srgb_to_linear(np.arange(256) / 255.0) if self.gamma == "srgb" else None
 
     @property
     def realistic_sensor(self) -> bool:

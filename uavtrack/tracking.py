@@ -537,8 +537,10 @@ class RigTracker:
         """The fit's covariance with the errors its cameras share across their markers
         (:class:`~uavtrack.core.noise.CommonModeNoise`): + sum_c s_c B_c B_c^T. ``learn``: this
         fit's mean residuals also update s (multi-camera 6-DoF fits only)."""
-        obs = self._observations(used)
         cams = np.array(sorted(self._by_camera(used)))
+        if not learn and not np.any(self.common_mode.variance[cams]):
+            return fit.cov  # nothing learnt to add, nothing to learn
+        obs = self._observations(used)
         try:
             B, Q, W = common_mode_terms(fit.T, self.X_body, obs, fit.cov)
         except np.linalg.LinAlgError:

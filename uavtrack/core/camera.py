@@ -195,3 +195,16 @@ class CameraModel:
         u, v = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
         xy = self.pixels_to_normalized(np.column_stack([u.ravel(), v.ravel()]))
         return xy.reshape(self.height, self.width, 2).astype(np.float32)
+
+
+def srgb_to_linear(x: NDArray) -> NDArray:
+    """sRGB-encoded values in [0, 1] -> linear light in [0, 1] (IEC 61966-2-1): the transfer curve
+    of a camera with ``gamma = "srgb"`` undone."""
+    x = np.asarray(x, np.float64)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(y: NDArray) -> NDArray:
+    """Linear light in [0, 1] -> sRGB-encoded values in [0, 1] (clipped)."""
+    y = np.clip(np.asarray(y, np.float64), 0.0, 1.0)
+    return np.where(y <= 0.0031308, 12.92 * y, 1.055 * y ** (1 / 2.4) - 0.055)

@@ -45,7 +45,6 @@ class VarianceFactors:
         self.bounds = bounds
         self.chi2 = np.full(n_cams, prior_dof)  # windowed sums: residual chi2 under the detector's model
         self.dof = np.full(n_cams, prior_dof)  # and the degrees of freedom it had
-        self.updates = np.zeros(n_cams, int)
 
     @property
     def factor(self) -> Array:
@@ -70,7 +69,6 @@ class VarianceFactors:
         self.dof += self.prior_dof * (1 - self.lam)
         self.chi2[cams] += per * dof
         self.dof[cams] += dof
-        self.updates[cams] += 1
 
 
 class ResidualCorrelation:
