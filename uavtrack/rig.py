@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.config import Table, load_toml
-from uavtrack.core.camera import CameraModel, srgb_to_linear
+from uavtrack.core.camera import DISTORTION_MODELS, CameraModel, srgb_to_linear
 from uavtrack.errors import RigError
 from uavtrack.frames import invert_T, make_T
 
@@ -147,7 +147,7 @@ class Rig:
         raise KeyError(name)
 
 
-_CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "rate_hz", "exposure_s",
+_CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "distortion_model", "rate_hz", "exposure_s",
                 "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "readout_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation",
                 "gamma", "vignetting", "full_well_e", "psf_sigma_px", "motion_blur", "jpeg_restart"}
 
@@ -160,14 +160,11 @@ def _camera(t: Table) -> Camera:
     fy = t.number("fy", positive=True)
     cx = t.number("cx", min=0, max=w)
     cy = t.number("cy", min=0, max=h)
-    dist = t.array("distortion", (5,))
-    model = CameraModel.from_params(w, h, fx, fy, cx, cy, dist)
+    dmodel = _choice(t, "distortion_model", tuple(DISTORTION_MODELS), "plumb_bob")
+    dist = t.array("distortion", (DISTORTION_MODELS[dmodel],))
+    model = CameraModel.from_params(w, h, fx, fy, cx, cy, dist, dmodel)
     # the distortion must stay invertible over the image: monotone radial mapping to the corner
-    r_corner = np.hypot(max(cx, w - cx) / fx, max(cy, h - cy) / fy)
-    r = np.linspace(0, r_corner * 1.05, 200)
-    k1, k2, _, _, k3 = dist
-    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
-    if np.any(np.diff(rd) <= 0):
+    if not model.radial_monotone():
         raise t.fail("distortion", "radial distortion folds over inside the image (not invertible)")
     rate = t.number("rate_hz", 30.0, positive=True)
     exposure = t.number("exposure_s", 0.004, positive=True)

@@ -54,8 +54,10 @@ def compressed_image(t_ns: int, frame_id: str, jpeg: bytes) -> CompressedImage:
 
 
 def camera_calibration(t_ns: int, frame_id: str, model: CameraModel) -> CameraCalibration:
-    """``foxglove.CameraCalibration`` with the plumb_bob (OpenCV k1 k2 p1 p2 k3) model."""
-    m = CameraCalibration(frame_id=frame_id, width=model.width, height=model.height, distortion_model="plumb_bob")
+    """``foxglove.CameraCalibration`` of a camera model (its ROS distortion model name and D, K, R = I,
+    P = [K | 0]: an unrectified image)."""
+    m = CameraCalibration(frame_id=frame_id, width=model.width, height=model.height,
+                          distortion_model=model.distortion_model)
     _stamp(m, t_ns)
     m.D.extend(float(x) for x in model.dist)
     m.K.extend(float(x) for x in model.K.ravel())
@@ -66,5 +68,9 @@ def camera_calibration(t_ns: int, frame_id: str, model: CameraModel) -> CameraCa
 
 
 def model_from_calibration(m: CameraCalibration) -> CameraModel:
-    K = np.array(m.K, dtype=float).reshape(3, 3)
-    return CameraModel.from_params(m.width, m.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], list(m.D))
+    """The camera model a ``foxglove.CameraCalibration`` describes (as ROS defines CameraInfo:
+    :meth:`CameraModel.from_ros`). Raises ValueError for an uncalibrated or unknown one."""
+    if len(m.K) != 9:
+        raise ValueError(f"K has {len(m.K)} values, not 9")
+    return CameraModel.from_ros(m.width, m.height, m.distortion_model, list(m.D), list(m.K),
+                                list(m.P) if len(m.P) == 12 else None)

@@ -1,12 +1,18 @@
-"""Pinhole camera with radial-tangential (Brown-Conrady) distortion, pure numpy.
+"""Pinhole camera with OpenCV's lens models, pure numpy: plumb_bob, rational_polynomial, equidistant.
 
-The model is OpenCV's five-coefficient one (Bradski & Kaehler, *Learning OpenCV*, ch. 11;
+The default model is OpenCV's five-coefficient one (Bradski & Kaehler, *Learning OpenCV*, ch. 11;
 Brown, "Decentering distortion of lenses", 1966): for normalised, undistorted coordinates
 ``(x, y)`` with ``r^2 = x^2 + y^2``
 
     x_d = x (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x y + p2 (r^2 + 2 x^2)
     y_d = y (1 + k1 r^2 + k2 r^4 + k3 r^6) + p1 (r^2 + 2 y^2) + 2 p2 x y
     u = fx x_d + cx,  v = fy y_d + cy
+
+``rational_polynomial`` divides the radial factor by ``1 + k4 r^2 + k5 r^4 + k6 r^6`` (OpenCV's
+eight-coefficient model); ``equidistant`` is the fisheye model of ``cv2.fisheye`` (Kannala & Brandt,
+"A generic camera model and calibration method for conventional, wide-angle, and fish-eye
+lenses", PAMI 2006): ``theta = atan(r)``, ``theta_d = theta (1 + k1 theta^2 + ... + k4 theta^8)``,
+``x_d = (theta_d / r) x``. The names are ROS ``CameraInfo.distortion_model``'s.
 
 Camera frame ``cam``: OpenCV convention, x right, y down, z along the optical axis.
 Undistortion inverts the polynomial by Newton's method with the analytic Jacobian, to
@@ -26,6 +32,10 @@ from uavtrack.frames import transform_points
 Array = NDArray[np.float64]
 
 
+DISTORTION_MODELS: dict[str, int] = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4}
+"""The lens models (their ROS ``distortion_model`` names) and their coefficient counts."""
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Intrinsics of one camera.
@@ -34,22 +44,66 @@ class CameraModel:
     ----------
     width, height : image size [px]
     K : (3, 3) camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] [px]
-    dist : (5,) distortion (k1, k2, p1, p2, k3), OpenCV order
+    dist : (n,) distortion coefficients in OpenCV's order for ``distortion_model``:
+        ``"plumb_bob"`` (5) k1 k2 p1 p2 k3; ``"rational_polynomial"`` (8) k1 k2 p1 p2 k3 k4 k5 k6;
+        ``"equidistant"`` (4) k1 k2 k3 k4 (OpenCV's ``cv2.fisheye``, Kannala & Brandt 2006)
+    distortion_model : one of :data:`DISTORTION_MODELS`
     """
 
     width: int
     height: int
     K: Array
     dist: Array
+    distortion_model: str = "plumb_bob"
+
+    def __post_init__(self) -> None:
+        n = DISTORTION_MODELS.get(self.distortion_model)
+        if n is None:
+            raise ValueError(f"unknown distortion model {self.distortion_model!r} "
+                             f"(known: {', '.join(DISTORTION_MODELS)})")
+        if np.asarray(self.dist).shape != (n,):
+            raise ValueError(f"{self.distortion_model} takes {n} distortion coefficients, got {np.size(self.dist)}")
 
     @staticmethod
     def from_params(width: int, height: int, fx: float, fy: float, cx: float, cy: float,
-                    dist: ArrayLike = (0, 0, 0, 0, 0)) -> "CameraModel":
+                    dist: ArrayLike = (0, 0, 0, 0, 0), distortion_model: str = "plumb_bob") -> "CameraModel":
+        """A model from its parameters; ``dist`` may be shorter than the model's count (missing
+        coefficients are 0, as ROS and OpenCV read a short D) but not longer."""
+        n = DISTORTION_MODELS.get(distortion_model)
+        if n is None:
+            raise ValueError(f"unknown distortion model {distortion_model!r} (known: {', '.join(DISTORTION_MODELS)})")
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        d = np.zeros(5)
+        d = np.zeros(n)
         dd = np.asarray(dist, dtype=float).ravel()
+        if dd.size > n:
+            if np.any(dd[n:]):
+                raise ValueError(f"{distortion_model} takes {n} distortion coefficients, got {dd.size}")
+            dd = dd[:n]
         d[: dd.size] = dd
-        return CameraModel(int(width), int(height), K, d)
+        return CameraModel(int(width), int(height), K, d, distortion_model)
+
+    @staticmethod
+    def from_ros(width: int, height: int, distortion_model: str, D: ArrayLike, K: ArrayLike,
+                 P: ArrayLike | None = None) -> "CameraModel":
+        """The model of the images a ROS ``CameraInfo`` describes (REP 104; sensor_msgs/CameraInfo's
+        definition): ``K`` (9,) and ``D`` for a raw (distorted) image. A rectified image (all of D
+        zero) is described by ``P`` (12,), whose left 3x3 is then its camera matrix, so P is used
+        where it differs from K. Raises ValueError for an uncalibrated one (K[0] = 0) or an unknown
+        distortion model."""
+        Km = np.asarray(K, dtype=float).reshape(3, 3)
+        if not Km[0, 0] > 0:
+            raise ValueError("uncalibrated (K[0] = 0)")
+        d = np.asarray(D, dtype=float).ravel()
+        model = distortion_model or "plumb_bob"
+        if model not in DISTORTION_MODELS:
+            raise ValueError(f"unknown distortion model {model!r} (known: {', '.join(DISTORTION_MODELS)})")
+        if P is not None and not np.any(d) and model != "equidistant":
+            Pm = np.asarray(P, dtype=float).reshape(3, 4)
+            if Pm[0, 0] > 0 and not np.allclose(Pm[:, :3], Km):
+                Km = Pm[:, :3]
+        if not (np.isclose(Km[0, 1], 0.0) and np.allclose(Km[2], [0, 0, 1])):
+            raise ValueError("camera matrix with skew or a bad last row is not supported")
+        return CameraModel.from_params(width, height, Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2], d, model)
 
     @property
     def fx(self) -> float:
@@ -67,25 +121,67 @@ class CameraModel:
     def cy(self) -> float:
         return float(self.K[1, 2])
 
+    @property
+    def fisheye(self) -> bool:
+        return self.distortion_model == "equidistant"
+
     # -- normalised <-> distorted normalised ---------------------------------------------
+    def _radial(self, r2: Array) -> tuple[Array, Array]:
+        """The radial factor s(r^2) with x_d = s x (+ tangential terms) and ds/d(r^2), each (N,).
+
+        plumb_bob: s = 1 + k1 r^2 + k2 r^4 + k3 r^6; rational_polynomial: that over
+        1 + k4 r^2 + k5 r^4 + k6 r^6 (OpenCV's ``projectPoints``); equidistant: s = theta_d / r with
+        theta = atan r, theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
+        (``cv2.fisheye``), by its series below r = 1e-6."""
+        d = self.dist
+        if self.distortion_model == "equidistant":
+            k1, k2, k3, k4 = d
+            r = np.sqrt(r2)
+            small = r < 1e-6
+            rs = np.where(small, 1.0, r)
+            th = np.arctan(rs)
+            t2 = th * th
+            poly = 1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))
+            thd = th * poly
+            dthd_dth = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            dthd_dr = dthd_dth / (1 + rs * rs)
+            s = thd / rs
+            ds_dr2 = (dthd_dr * rs - thd) / (rs * rs) / (2 * rs)
+            s = np.where(small, 1 + (k1 - 1 / 3) * r2, s)
+            ds_dr2 = np.where(small, k1 - 1 / 3, ds_dr2)
+            return s, ds_dr2
+        k1, k2, k3 = d[0], d[1], d[4]
+        num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+        if self.distortion_model == "plumb_bob":
+            return num, dnum
+        k4, k5, k6 = d[5], d[6], d[7]
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+        return num / den, (dnum * den - num * dden) / (den * den)
+
+    def _tangential(self) -> tuple[float, float]:
+        if self.distortion_model == "equidistant":
+            return 0.0, 0.0
+        return float(self.dist[2]), float(self.dist[3])
+
     def distort(self, xy: ArrayLike) -> Array:
         """Apply distortion to normalised points (N, 2) -> distorted normalised points (N, 2)."""
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        k1, k2, p1, p2, k3 = self.dist
+        p1, p2 = self._tangential()
         x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        radial, _ = self._radial(r2)
         xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         return np.column_stack([xd, yd])
 
     def _distort_jacobian(self, xy: Array) -> Array:
         """d(distort)/d(xy), shape (N, 2, 2)."""
-        k1, k2, p1, p2, k3 = self.dist
+        p1, p2 = self._tangential()
         x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dradial_dr2 = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+        radial, dradial_dr2 = self._radial(r2)
         J = np.empty((xy.shape[0], 2, 2))
         J[:, 0, 0] = radial + x * dradial_dr2 * 2 * x + 2 * p1 * y + p2 * 6 * x
         J[:, 0, 1] = x * dradial_dr2 * 2 * y + 2 * p1 * x + p2 * 2 * y
@@ -94,8 +190,12 @@ class CameraModel:
         return J
 
     def undistort(self, xy_d: ArrayLike, iterations: int = 20, tol: float = 1e-14) -> Array:
-        """Invert :meth:`distort` (N, 2) -> (N, 2) by Newton's method (start: the distorted point)."""
+        """Invert :meth:`distort` (N, 2) -> (N, 2): Newton's method from the distorted point; for
+        the equidistant model a one-dimensional Newton on theta (as ``cv2.fisheye.undistortPoints``),
+        NaN where theta would reach 90 degrees."""
         xy_d = np.asarray(xy_d, dtype=float).reshape(-1, 2)
+        if self.distortion_model == "equidistant":  # theta_d = theta is not the identity: never skipped
+            return self._undistort_equidistant(xy_d, iterations, tol)
         if not np.any(self.dist):
             return xy_d.copy()
         xy = xy_d.copy()
@@ -106,6 +206,43 @@ class CameraModel:
             J = self._distort_jacobian(xy)
             xy = xy - np.linalg.solve(J, res[:, :, None])[:, :, 0]
         return xy
+
+    def _undistort_equidistant(self, xy_d: Array, iterations: int, tol: float) -> Array:
+        k1, k2, k3, k4 = self.dist
+        thd = np.hypot(xy_d[:, 0], xy_d[:, 1])
+        th = np.minimum(thd, np.pi / 2 * 0.999)
+        for _ in range(iterations):
+            t2 = th * th
+            f = th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - thd
+            if np.max(np.abs(f), initial=0.0) < tol:
+                break
+            df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            th = th - f / df
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(thd > 1e-12, np.tan(th) / np.where(thd > 1e-12, thd, 1.0), 1.0)
+        scale = np.where((th >= 0) & (th < np.pi / 2), scale, np.nan)
+        return xy_d * scale[:, None]
+
+    def radial_monotone(self, margin: float = 1.05) -> bool:
+        """Whether the radial mapping is one-to-one (its distorted radius strictly increasing) from
+        the centre out to ``margin`` times the image corner's radius: the condition for the
+        distortion to be invertible over the image."""
+        r_corner_d = np.hypot(max(self.cx, self.width - self.cx) / self.fx, max(self.cy, self.height - self.cy) / self.fy)
+        if self.distortion_model == "equidistant":
+            k1, k2, k3, k4 = self.dist
+            th = np.linspace(0, np.pi / 2, 2000)[:-1]
+            t2 = th * th
+            thd = th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+            reach = thd >= r_corner_d * margin
+            upto = int(np.argmax(reach)) + 1 if np.any(reach) else th.size
+            return bool(np.any(reach)) and bool(np.all(np.diff(thd[:upto]) > 0))
+        r = np.linspace(0, 4.0, 4000)[1:]
+        rd = r * self._radial(r * r)[0]
+        reach = rd >= r_corner_d * margin
+        if not np.any(reach):
+            return False
+        upto = int(np.argmax(reach)) + 1
+        return bool(np.all(np.diff(rd[:upto]) > 0))
 
     # -- pixels ---------------------------------------------------------------------------
     def normalized_to_pixels(self, xy: ArrayLike) -> Array:
