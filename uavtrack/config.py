@@ -134,3 +134,57 @@ class Table:
         for k in self.data:
             if k not in allowed:
                 raise self.fail(k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def dump_toml(data: dict[str, Any], header: str = "") -> str:
+    """TOML text of a table of the shapes rig and scenario files use (strings, booleans, numbers,
+    arrays of numbers or of arrays, sub-tables, arrays of tables); ``tomllib.loads`` gives ``data``
+    back (floats by ``repr``, exact). ``header``: comment lines put first."""
+    lines = [f"# {h}" if h else "#" for h in header.splitlines()]
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, np.integer)):
+            return str(int(v))
+        if isinstance(v, (float, np.floating)):
+            f = float(v)
+            if not math.isfinite(f):
+                raise ValueError(f"TOML cannot hold {f}")
+            return repr(f)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+        if isinstance(v, np.ndarray):
+            return value(v.tolist())
+        if isinstance(v, (list, tuple)):
+            if v and all(isinstance(x, (list, tuple, np.ndarray)) for x in v):  # a matrix: one row per line
+                return "[\n" + "".join(f"  {value(x)},\n" for x in v) + "]"
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+    def is_table(v: Any) -> bool:
+        return isinstance(v, dict)
+
+    def is_table_array(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    def emit(table: dict[str, Any], path: str) -> None:
+        for k, v in table.items():
+            if not is_table(v) and not is_table_array(v):
+                lines.append(f"{_key(k)} = {value(v)}")
+        for k, v in table.items():
+            sub = f"{path}.{_key(k)}" if path else _key(k)
+            if is_table(v):
+                lines.extend(["", f"[{sub}]"])
+                emit(v, sub)
+            elif is_table_array(v):
+                for item in v:
+                    lines.extend(["", f"[[{sub}]]"])
+                    emit(item, sub)
+
+    emit(data, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _key(k: str) -> str:
+    return k if k and all(c.isalnum() or c in "_-" for c in k) else '"' + k.replace('"', '\\"') + '"'
