@@ -9,7 +9,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="the simulated world: record scenarios, run the mock autopilot")
     ss = p.add_subparsers(dest="sim_command", metavar="ACTION")
     ss.required = True
-    from sim import autopilot, record
+    from sim import autopilot, record, ros2bag
 
     record.register(ss)
     autopilot.register(ss)
+    ros2bag.register(ss)

@@ -27,17 +27,17 @@ import numpy as np
 
 from uavtrack import __version__
 from uavtrack.adapters.mavlink import Transport, UdpTransport, memory_pair, parse_endpoint, resolve_endpoint
-from uavtrack.adapters.mcaplog import (LogMessage, McapLogWriter, ReadReport, is_complete, read_attachments, read_messages,
-                                       read_messages_fast, read_metadata)
+from uavtrack.adapters.mcaplog import LogMessage, McapLogWriter, ReadReport, is_complete, read_metadata
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
-from uavtrack.errors import LogError, RigError, UavtrackError
+from uavtrack.errors import LogError, UavtrackError
 from uavtrack.framesets import ClockReport, FrameSet, FrameSetGrouper, grouper_for
-from uavtrack.logformat import (RunLogWriter, image_from_message, image_topics, imu_from_message, in_stamp_order,
-                                is_imu, is_truth_or_static, rig_from_attachments)
+from uavtrack.logformat import (RunLogWriter, image_from_message, imu_from_message, in_stamp_order, is_imu,
+                                is_truth_or_static)
 from uavtrack.logformat import topics as tp
+from uavtrack.logformat.source import LogSource, open_log
 from uavtrack.pipeline import Pipeline, PipelineOutput
 from uavtrack.rig import Rig
 from uavtrack.run import CompanionRun, Mission
@@ -50,6 +50,10 @@ class ReplayOptions:
     rate: float | None = None  # None: as fast as possible; 1.0: the recorded rate
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
     mission: str = "land"
+    # the rig file (None: the log's own); its cameras without calibration come from the log
+    rig: str | None = None
+    camera_topics: dict[str, str] | None = None  # ROS 2 bags: camera name -> image topic
+    truth_topic: str | None = None  # ROS 2 bags: a geometry_msgs/PoseStamped topic holding the truth
     progress: bool = True
     workers: bool = True  # rig tracking and odometry in worker processes (uavtrack.workers)
 
@@ -156,35 +160,17 @@ class ReplayResult:
 def validate_log(path: str | Path) -> tuple[Rig, dict[str, str], list[str]]:
     """Check a log is usable before running: returns (rig, recording metadata, what is missing).
     Raises :class:`LogError` (one line) for an unusable log."""
-    p = Path(path)
-    att = read_attachments(p)  # raises LogError for a missing file or bad magic
-    try:
-        rig = rig_from_attachments(att, str(p))
-    except RigError as e:
-        raise LogError(f"{p}: embedded rig is invalid: {e}") from None
-    meta = read_metadata(p).get(tp.META, {})
-    missing = []
-    seen: set[str] = set()
-    images = image_topics(rig)
-    want = images | {tp.TRUTH_POSE, tp.IMU}
-    for m in read_messages(p):  # one pass over the first seconds tells which topics exist
-        seen.add(m.topic)
-        if want <= seen or m.log_time_ns > 2_000_000_000:
-            break
-    for t in sorted(want - seen):
-        missing.append(t)
-    if not images & seen:
-        raise LogError(f"{p}: no camera images in the first 2 s: nothing to track")
-    if not is_complete(p):
-        missing.append("end of file (truncated or still being written: complete messages are recovered)")
-    return rig, meta, missing
+    src = open_log(path)
+    return src.rig, src.meta, src.missing
 
 
-def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None = None,
+def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOptions | None = None,
            stop: threading.Event | None = None, on_progress: Callable[[float], None] | None = None) -> ReplayResult:
-    """Run the pipeline over ``in_path`` and write ``out_path``. ``stop`` ends it early (cleanly)."""
+    """Run the pipeline over ``in_path`` (a log, or one opened with :func:`open_log`) and write
+    ``out_path``. ``stop`` ends it early (cleanly)."""
     o = opts or ReplayOptions()
-    inp, out = Path(in_path), Path(out_path)
+    src_given = in_path if isinstance(in_path, LogSource) else None
+    inp, out = (src_given.path if src_given is not None else Path(in_path)), Path(out_path)
     if inp.resolve() == out.resolve():
         raise UavtrackError(f"{out}: output would overwrite the input")
     # the workers start first: their imports overlap the checks and set-up here
@@ -192,7 +178,8 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     transport: Transport | None = None
     sink: Transport | None = None
     try:
-        rig, meta, missing = validate_log(inp)
+        src = src_given or open_log(inp, o.rig, o.camera_topics, o.truth_topic)
+        rig, meta, missing = src.rig, src.meta, src.missing
         pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None)
         if o.mavlink:
             try:
@@ -243,15 +230,16 @@ def replay(in_path: str | Path, out_path: str | Path, opts: ReplayOptions | None
     def count(key: str, n: int = 1) -> None:
         res.counts[key] = res.counts.get(key, 0) + n
     try:
-        for name, data in read_attachments(inp).items():
+        for name, data in src.attachments.items():  # the rig the run used (resolved: open_log)
             writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")
-        writer.metadata(tp.META_INPUT, {**meta, "path": str(inp)})
+        writer.metadata(tp.META_INPUT, {**meta, "path": str(inp), "format": src.kind})
         writer.metadata(tp.META, {"kind": "replay", "version": __version__, "fusion": o.fusion,
                                   "input": inp.name, "phases": meta.get("phases", ""),
-                                  "scenario": meta.get("scenario", ""), "rig": rig.name})
+                                  "scenario": meta.get("scenario", ""), "rig": rig.name,
+                                  "rig_source": src.rig_source})
         # closed here, not by the garbage collector: an exception while it stops (a second signal
         # during the reader thread's join) then propagates instead of being printed and lost
-        with contextlib.closing(_prefetch(inp, res.read, rig, stop, workers, stamp_counts, clocks)) as items:
+        with contextlib.closing(_prefetch(src, res.read, rig, stop, workers, stamp_counts, clocks)) as items:
             for item in items:
                 if stop is not None and stop.is_set():
                     res.interrupted = True
@@ -372,7 +360,8 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             "imu_dropped": bad_imu + late_imu, "imu_malformed": bad_imu, "imu_out_of_order": late_imu,
             "stamps_backwards": int(res.counts.get("stamps_backwards", 0)),
             "stamps_jumped": int(res.counts.get("stamps_jumped", 0)), "clock_jumps": int(res.counts.get("clock_jumps", 0)),
-            "stamp_errors_ms": _stamp_errors_ms(pipe),
+            # cameras of the rig that sent no image (an extra camera in the rig file) have no estimate
+            "stamp_errors_ms": {k: v for k, v in _stamp_errors_ms(pipe).items() if k in clocks.offsets_ms()},
             "centroid_noise_x": _noise_factors(pipe),
             "rig_error_corr_frames": float(pipe.rig_state.error_corr_frames),
             "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
@@ -448,7 +437,7 @@ class ReadItem:
     decode_ms: float = 0.0
 
 
-def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | None,
+def _prefetch(src: LogSource, report: ReadReport, rig: Rig, stop: threading.Event | None,
               workers: TrackingWorkers | None = None, stamp_counts: dict | None = None,
               clocks: ClockReport | None = None,
               depth: int = 1600, batch: int = 32) -> Generator[ReadItem, None, None]:
@@ -492,7 +481,7 @@ def _prefetch(path: Path, report: ReadReport, rig: Rig, stop: threading.Event | 
 
         try:
             # a complete log by its chunk index (struct-parsed), a truncated one by the forward scan
-            for m in in_stamp_order(read_messages_fast(path, None, report), stamp_counts):
+            for m in in_stamp_order(src.messages(report), stamp_counts):
                 if quit_.is_set():
                     break
                 im = image_from_message(m)

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from uavtrack.core.camera import DISTORTION_MODELS, CameraModel
 from uavtrack.errors import RigError
 from uavtrack.frames import invert_T, is_rotation
+from uavtrack.logformat import topics as tp
 
 Array = NDArray[np.float64]
 FORMATS = ("opencv", "ros", "kalibr")
@@ -277,7 +278,7 @@ def kalibr_camchain_dict(cams: list[tuple[str, CameraModel, Array]]) -> dict[str
         c: dict[str, Any] = {"camera_model": "pinhole", "intrinsics": [m.fx, m.fy, m.cx, m.cy],
                              "distortion_model": "radtan" if m.distortion_model == "plumb_bob" else "equidistant",
                              "distortion_coeffs": [float(x) for x in dist], "resolution": [m.width, m.height],
-                             "rostopic": f"/{name}/image_raw"}
+                             "rostopic": tp.bag_image(name, compressed=False)}
         if prev is not None:
             c["T_cn_cnm1"] = (invert_T(T_world_cam) @ prev).tolist()
         prev = np.asarray(T_world_cam, float)

@@ -47,8 +47,8 @@ def T_from_frame_transform(m: FrameTransform) -> NDArray:
     return make_T(R_from_quat_xyzw([r.x, r.y, r.z, r.w]), [t.x, t.y, t.z])
 
 
-def compressed_image(t_ns: int, frame_id: str, jpeg: bytes) -> CompressedImage:
-    m = CompressedImage(frame_id=frame_id, data=jpeg, format="jpeg")
+def compressed_image(t_ns: int, frame_id: str, jpeg: bytes, fmt: str = "jpeg") -> CompressedImage:
+    m = CompressedImage(frame_id=frame_id, data=jpeg, format=fmt)
     _stamp(m, t_ns)
     return m
 

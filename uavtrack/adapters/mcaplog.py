@@ -562,3 +562,18 @@ def summary_topics(path: str | Path) -> dict[str, tuple[str, int]]:
         sc = s.schemas.get(ch.schema_id)
         out[ch.topic] = (sc.name if sc else "", counts.get(cid, 0))
     return out
+
+
+def log_time_span(path: str | Path) -> tuple[int, int] | None:
+    """(first, last) message log time [ns] from a complete file's summary statistics, else None."""
+    p = Path(path)
+    if not is_complete(p):
+        return None
+    with open(p, "rb") as f:
+        try:
+            s = make_reader(f).get_summary()
+        except _READ_ERRORS:  # noqa: BLE001
+            return None
+    if s is None or s.statistics is None or not s.statistics.message_count:
+        return None
+    return int(s.statistics.message_start_time), int(s.statistics.message_end_time)

@@ -152,3 +152,17 @@ def find_homography(x1: NDArray, x2: NDArray, threshold: float) -> tuple[NDArray
         return None, np.zeros(len(x1), bool)
     H = np.diag([1.0 / s, 1.0 / s, 1.0]) @ Hs @ np.diag([s, s, 1.0])
     return H, mask.ravel().astype(bool)
+
+
+def bayer_rggb_to_bgr(mosaic: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Demosaic an RGGB Bayer image (H, W) to BGR (H, W, 3). OpenCV names Bayer patterns by the
+    second row's first two pixels, so ROS's ``bayer_rggb8`` is its ``BayerBG`` (as cv_bridge maps it)."""
+    return cv2.cvtColor(mosaic, cv2.COLOR_BayerBG2BGR)
+
+
+def encode_png(img: NDArray[np.uint8], level: int = 1) -> bytes:
+    """Lossless PNG of an 8-bit image (compression ``level`` 0-9; 1 is fast)."""
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()

@@ -9,13 +9,20 @@ from tqdm import tqdm
 
 from uavtrack.adapters.mavlink import parse_endpoint, resolve_endpoint
 from uavtrack.errors import UavtrackError
-from uavtrack.replay import ReplayOptions, replay, validate_log, watch
+from uavtrack.logformat.source import open_log
+from uavtrack.replay import ReplayOptions, replay, watch
 from uavtrack.signals import StopSignals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="run the full pipeline over a recorded log (or watch a directory)")
-    p.add_argument("input", nargs="?", help="input .mcap")
+    p.add_argument("input", nargs="?", help="input: a uavtrack recording (.mcap), a rosbag2 MCAP file or bag folder")
+    p.add_argument("--rig", help="rig file giving or overriding the log's rig; its cameras without calibration "
+                                 "come from the log's calibration and static transforms (needed for ROS 2 bags)")
+    p.add_argument("--camera-topic", action="append", default=[], metavar="NAME=TOPIC",
+                   help="ROS 2 bags: the image topic of rig camera NAME (default: matched by header.frame_id)")
+    p.add_argument("--truth-topic", metavar="TOPIC",
+                   help="ROS 2 bags: a geometry_msgs/msg/PoseStamped topic of the vehicle's true pose (mocap), for the report")
     p.add_argument("--out", help="output .mcap (default runs/<input name>)")
     p.add_argument("--watch", metavar="DIR", help="daemon: process every new finished log in DIR")
     p.add_argument("--out-dir", default="runs", help="with --watch: where outputs go (default runs/)")
@@ -39,8 +46,15 @@ def run_replay(args: argparse.Namespace) -> int:
             raise UavtrackError(f"--rate: expected a number or 'max', got {args.rate!r}") from None
         if not rate > 0:
             raise UavtrackError("--rate must be > 0")
+    topics = {}
+    for item in args.camera_topic:
+        name, sep, topic = item.partition("=")
+        if not sep or not name or not topic:
+            raise UavtrackError(f"--camera-topic: expected NAME=TOPIC, got {item!r}")
+        topics[name] = topic
     opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
-                         workers=not args.one_process)
+                         workers=not args.one_process, rig=args.rig, camera_topics=topics or None,
+                         truth_topic=args.truth_topic)
     if args.mavlink:  # resolved once, at start: a name that does not resolve is one line, before any work
         try:
             resolve_endpoint(*parse_endpoint(args.mavlink))
@@ -55,20 +69,23 @@ def run_replay(args: argparse.Namespace) -> int:
     if not args.input:
         raise UavtrackError("no input log (or --watch DIR)")
     inp = Path(args.input)
-    out = Path(args.out) if args.out else Path("runs") / inp.name
+    out = Path(args.out) if args.out else Path("runs") / (inp.name if inp.suffix == ".mcap" else inp.name + ".mcap")
     if out.suffix != ".mcap":
         raise UavtrackError(f"{out}: output must end in .mcap")
-    _, meta, missing = validate_log(inp)
-    for m in missing:
+    src = open_log(inp, opts.rig, opts.camera_topics, opts.truth_topic)
+    print(f"{inp.name}: {'ROS 2 bag' if src.kind == 'ros2' else 'uavtrack recording'}; {src.rig_source}")
+    for n in src.notes:
+        print(f"uavtrack: note: {inp}: {n}")
+    for m in src.missing:
         print(f"uavtrack: warning: {inp}: missing {m}")
-    total = float(meta["duration_s"]) if "duration_s" in meta else None
+    total = float(src.meta["duration_s"]) if "duration_s" in src.meta else src.duration_s()
     with StopSignals() as sig, tqdm(total=total, unit="log s", desc=f"replay {inp.name}", leave=False,
                                     bar_format="{l_bar}{bar}| {n:.1f}/{total_fmt} s [{elapsed}<{remaining}, {rate_fmt}]"
                                     ) as bar:
         def progress(t: float) -> None:
             bar.update(t - bar.n)
 
-        r = replay(inp, out, opts, sig.event, progress)
+        r = replay(src, out, opts, sig.event, progress)
     print(f"wrote {out} and {out.with_suffix('.tlog')} ({r.state}): {r.frame_sets} frame sets "
           f"({r.clocks.get('multi_view_pct', 0.0):.1f} % multi-view), {r.log_s:.1f} s of log "
           f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")

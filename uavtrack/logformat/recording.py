@@ -28,6 +28,8 @@ from uavtrack.logformat import topics as tp
 from uavtrack.rig import Rig, rig_from_text
 
 if TYPE_CHECKING:
+    from google.protobuf.message import Message
+
     from uavtrack.core.camera import CameraModel
     from uavtrack.framesets import FrameSet
 
@@ -58,10 +60,7 @@ class RecordingWriter:
 
     def imu(self, t_ns: int, gyro: NDArray, accel: NDArray) -> None:
         """One IMU sample, body FLU: gyro (3,) rad/s, specific force (3,) m/s^2."""
-        self.w.write_json(tp.IMU, {
-            "timestamp_ns": int(t_ns), "frame_id": "body",
-            "angular_velocity": dict(zip("xyz", map(float, gyro))),
-            "linear_acceleration": dict(zip("xyz", map(float, accel)))}, int(t_ns), tp.IMU_SCHEMA_NAME, tp.IMU_SCHEMA)
+        self.w.write_json(tp.IMU, None, int(t_ns), tp.IMU_SCHEMA_NAME, tp.IMU_SCHEMA, encode_imu(t_ns, gyro, accel))
 
     def truth_pose(self, t_ns: int, T_world_body: NDArray) -> None:
         self.w.write_proto(tp.TRUTH_POSE, fg.pose_in_frame(int(t_ns), "world", T_world_body), int(t_ns))
@@ -85,6 +84,27 @@ class RecordingWriter:
             "timestamp_ns": int(t_ns), "camera": camera,
             "markers": [{"name": n, "visible_fraction": v, "in_frame": f} for n, v, f in markers]},
             int(t_ns), tp.MARKERS_SCHEMA_NAME, tp.MARKERS_SCHEMA)
+
+
+def encode_imu(t_ns: int, gyro: NDArray, accel: NDArray) -> bytes:
+    """The ``/imu`` JSON of one sample (body FLU: gyro (3,) rad/s, specific force (3,) m/s^2)."""
+    return json.dumps({"timestamp_ns": int(t_ns), "frame_id": "body",
+                       "angular_velocity": dict(zip("xyz", map(float, gyro))),
+                       "linear_acceleration": dict(zip("xyz", map(float, accel)))}, separators=(",", ":")).encode()
+
+
+_FDS: dict[str, bytes] = {}
+
+
+def proto_message(topic: str, msg: "Message", log_time_ns: int) -> LogMessage:
+    """A protobuf message as a :class:`LogMessage` with its schema (as a reader would have given it),
+    for a stream converted from another format."""
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    name = msg.DESCRIPTOR.full_name
+    if name not in _FDS:
+        _FDS[name] = build_file_descriptor_set(type(msg)).SerializeToString()
+    return LogMessage(topic, name, "protobuf", int(log_time_ns), msg.SerializeToString(), "protobuf", _FDS[name])
 
 
 # -- reading -----------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ function here, and its parser is beside it.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 # -- recordings -----------------------------------------------------------------------------------
@@ -86,6 +87,22 @@ def mavlink_decoded(msg_type: str) -> str:
 
 
 
+# -- ROS 2 bags (read by uavtrack.logformat.source; the simulator's bag writer uses the names a
+# camera driver, an IMU driver and a mocap bridge commonly publish) -----------------------------
+ROS_TF_STATIC = "/tf_static"
+BAG_IMU = "/imu/data"
+BAG_TRUTH = "/mocap/pose"
+
+
+def bag_image(camera: str, compressed: bool = True) -> str:
+    """``/<camera>/image_raw[/compressed]``, image_transport's names."""
+    return f"/{camera}/image_raw" + ("/compressed" if compressed else "")
+
+
+def bag_camera_info(camera: str) -> str:
+    return f"/{camera}/camera_info"
+
+
 # -- schemas ---------------------------------------------------------------------------------------
 IMU_SCHEMA_NAME = "uavtrack.Imu"
 IMU_SCHEMA: dict[str, Any] = {
@@ -101,6 +118,7 @@ IMU_SCHEMA: dict[str, Any] = {
                                 "properties": {k: {"type": "number"} for k in "xyz"}},
     },
 }
+IMU_SCHEMA_BYTES = json.dumps(IMU_SCHEMA).encode()  # as the writer registers it (a converted stream's)
 TRUTH_STATE_SCHEMA_NAME = "uavtrack.TruthState"
 TRUTH_STATE_SCHEMA: dict[str, Any] = {
     "type": "object",
