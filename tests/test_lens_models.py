@@ -122,3 +122,32 @@ def test_ros_camera_info_rectified_uses_P():
     assert (m.fx, m.cx) == (400, 320)
     with pytest.raises(ValueError, match="uncalibrated"):
         CameraModel.from_ros(640, 480, "plumb_bob", [0] * 5, [0] * 9, None)
+
+
+def test_every_stage_runs_on_every_lens_model(tmp_path):
+    """A lab whose ext1 is rational_polynomial and whose ext2 and onboard camera are fisheyes
+    (equidistant): rendered, tracked, odometry and fusion as on the plain lab."""
+    import tomllib
+
+    from sim.record import record
+    from sim.scenarios import load_scenario
+    from uavtrack.config import dump_toml
+    from uavtrack.replay import ReplayOptions, replay
+    from uavtrack.report import compute, load_run
+    from uavtrack.rig import DEFAULT_RIG, load_rig
+
+    d = tomllib.loads(DEFAULT_RIG.read_text())
+    c = d["cameras"]
+    c[0].update(distortion_model="rational_polynomial", distortion=[-0.1, 0.05, 5e-4, -3e-4, 0.002, 0.15, 0.01, 0.002])
+    c[1].update(distortion_model="equidistant", distortion=[0.02, -0.01, 0.003, -0.001], fx=330.0, fy=330.0)
+    d["onboard"].update(distortion_model="equidistant", distortion=[0.03, -0.005, 0.0, 0.0], fx=300.0, fy=300.0)
+    rig_path = tmp_path / "lenses.toml"
+    rig_path.write_text(dump_toml(d))
+    log, out = tmp_path / "lenses.mcap", tmp_path / "run.mcap"
+    record(load_scenario("hover", duration=2.0), load_rig(rig_path), 1, log, progress=False)
+    replay(log, out, ReplayOptions(progress=False, workers=False))
+    m = compute(load_run(out))
+    for source, limit in (("rig", 1.0e-3), ("odometry", 1.5e-3), ("fused", 1.0e-3)):
+        got = m["sources"][source]
+        assert got["availability_pct"] > 95, (source, got["availability_pct"])
+        assert got["phases"]["all"]["pos_rmse_m"] < limit, (source, got["phases"]["all"]["pos_rmse_m"])

@@ -54,10 +54,11 @@ def run_check(args: argparse.Namespace) -> int:
     print(f"  volume      {size[0]:.1f} x {size[1]:.1f} x {size[2]:.1f} m")
     for cam in (*rig.cameras, rig.onboard):
         m = cam.model
-        hfov = np.degrees(2 * np.arctan(m.width / 2 / m.fx))
+        edge = m.rays([[-0.5, m.cy], [m.width - 0.5, m.cy]])  # through the lens model (fisheye too)
+        hfov = np.degrees(np.arccos(np.clip(edge[0] @ edge[1], -1.0, 1.0)))
         where = "body" if cam is rig.onboard else "world"
         pos = cam.T_parent_cam[:3, 3]
-        print(f"  camera {cam.name:6s} {m.width}x{m.height} @ {cam.rate_hz:g} Hz, fx {m.fx:.1f}, "
+        print(f"  camera {cam.name:6s} {m.width}x{m.height} @ {cam.rate_hz:g} Hz, fx {m.fx:.1f} {m.distortion_model}, "
               f"HFOV {hfov:.1f} deg, at {np.round(pos, 3).tolist()} ({where})")
     v = rig.vehicle
     print(f"  vehicle     {len(v.markers)} markers (r = {v.marker_radius * 1000:.0f} mm): "
