@@ -170,11 +170,14 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
     """Simulate ``scenario`` on ``rig`` and write ``out`` (MCAP). Returns what was written. ``stop``
     ends it after the block being written: the log is then whole, shorter, and says so in its
     metadata (``uavtrack.record.interrupted``)."""
+    scenario = scenario.for_seed(seed)
+    if scenario.wand is not None:  # the wand is what the cameras see (the embedded rig stays the rig file)
+        rig = wand_rig(rig, scenario)
     for e in scenario.events:
         if e.type == "blind" and e.camera not in [c.name for c in rig.cameras]:
             raise ScenarioError(f"{scenario.source}: events: blind camera {e.camera!r} is not in rig {rig.name!r}")
     probe = scenario.trajectory.sample(np.linspace(0, scenario.duration, 2001))
-    if probe.p_world_body[:, 2].min() < rig.vehicle.rest_height - 1e-6:
+    if scenario.wand is None and probe.p_world_body[:, 2].min() < rig.vehicle.rest_height - 1e-6:
         raise ScenarioError(f"{scenario.source}: trajectory goes below the landed height "
                             f"{rig.vehicle.rest_height} m of rig {rig.name!r}")
     t_start = time.perf_counter()
@@ -256,6 +259,28 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
     return RecordStats(Path(out), written_s, frame_sets, images, time.perf_counter() - t_start, size, interrupted)
 
 
+def wand_rig(rig: Rig, scenario: Scenario) -> Rig:
+    """``rig`` with the scenario's wand as its 'vehicle': markers along body x, the stick a thin
+    ellipsoid along it, no propellers (``Rig.text`` stays the rig file's)."""
+    from dataclasses import replace
+
+    from uavtrack.rig import Marker
+
+    w = scenario.wand
+    assert w is not None
+    for c in w.colours:
+        if c not in rig.colours:
+            raise ScenarioError(f"{scenario.source}: wand colour {c!r} is not a colour of rig {rig.name!r} "
+                                f"({', '.join(rig.colours)})")
+    xs = w.body_x
+    markers = tuple(Marker(n, c, np.array([x, 0.0, 0.0])) for n, c, x in zip(w.names, w.colours, xs))
+    half = float(xs.max() - xs.min()) / 2 + w.marker_radius
+    vehicle = replace(rig.vehicle, markers=markers, marker_radius=w.marker_radius, propellers=(), arm_radius=0.0,
+                      body_radii=np.array([half, max(w.stick_radius, 1e-4), max(w.stick_radius, 1e-4)]),
+                      body_rgb=np.array(w.stick_rgb), rest_height=0.0)
+    return replace(rig, vehicle=vehicle)
+
+
 def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int) -> None:
     from uavtrack import __version__
 
@@ -264,6 +289,9 @@ def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int)
         "scenario": scenario.name,
         "seed": str(seed), "duration_s": repr(scenario.duration),
         "phases": ";".join(f"{a}:{b}:{n}" for a, b, n in scenario.phases),
+        **({"wand": ";".join(f"{n}:{c}:{o!r}" for n, c, o in zip(scenario.wand.names, scenario.wand.colours,
+                                                                 scenario.wand.offsets)),
+            "wand_marker_radius": repr(scenario.wand.marker_radius)} if scenario.wand is not None else {}),
     })
 
 

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.trajectory import LissajousTrajectory, Trajectory, WaypointTrajectory
+from sim.trajectory import LissajousTrajectory, Trajectory, WandTrajectory, WaypointTrajectory
 from uavtrack.config import Table, load_toml
 from uavtrack.errors import ScenarioError
 
+Array = np.ndarray
 BUILTIN_DIR = Path(__file__).resolve().parent / "scenarios"
-PHASES = ("takeoff", "cruise", "landing", "hover", "ground")
+PHASES = ("takeoff", "cruise", "landing", "hover", "ground", "wave", "ground_x", "ground_y")
 EVENT_TYPES = ("blind", "gain_ramp", "flicker", "distractors")
 
 
@@ -52,6 +53,25 @@ class Event:
 
 
 @dataclass(frozen=True)
+class WandSpec:
+    """A calibration wand: markers on a straight stick at ``offsets`` along it [m] (known and
+    asymmetric), each of a rig colour; ``marker_radius`` [m]; the stick a thin ellipsoid."""
+
+    names: tuple[str, ...]
+    colours: tuple[str, ...]
+    offsets: tuple[float, ...]
+    marker_radius: float = 0.0125
+    stick_radius: float = 0.005
+    stick_rgb: tuple[float, float, float] = (30.0, 30.0, 32.0)
+
+    @property
+    def body_x(self) -> Array:
+        """(M,) each marker's position along body x (the wand's centre at the body origin) [m]."""
+        o = np.asarray(self.offsets, float)
+        return o - (o.min() + o.max()) / 2
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     source: str
@@ -63,6 +83,21 @@ class Scenario:
     motion_blur: bool
     blur_exposure_s: float
     text: str = field(repr=False, default="")
+    wand: WandSpec | None = None
+    wand_box: tuple[Array, Array] | None = None  # the wave's box (lo, hi) [m, world]
+
+    def for_seed(self, seed: int) -> "Scenario":
+        """The scenario as recorded with ``seed``: a wand's wave is drawn from it (other
+        scenarios are deterministic and come back unchanged)."""
+        if self.wand is None or self.wand_box is None:
+            return self
+        from dataclasses import replace
+
+        tr = self.trajectory
+        assert isinstance(tr, WandTrajectory)
+        rng = np.random.default_rng([seed, 0x3A4D])
+        return replace(self, trajectory=WandTrajectory(self.duration, *self.wand_box, float(self.wand.body_x.min()),
+                                                       self.wand.marker_radius, rng, ground_s=tr.ground_s))
 
     def phase_at(self, t: float) -> str:
         for t0, t1, name in self.phases:
@@ -119,7 +154,7 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
 
 def parse_scenario(data: dict, source: str, text: str = "", duration: float | None = None) -> Scenario:
     root = Table(data, source, "", ScenarioError)
-    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur"})
+    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur", "wand"})
     dur = root.number("duration_s", positive=True, max=7200.0)
     tr = root.table("trajectory")
     kind = tr.string("type")
@@ -146,8 +181,37 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
             tr.array("phase_deg", (3,), [0, 0, 0]), tr.number("yaw_deg", 0.0),
             tr.number("yaw_amplitude_deg", 0.0), tr.number("yaw_freq_hz", 0.0, min=0.0),
             tr.number("ramp_s", 2.0, positive=True))
+    elif kind == "wand":
+        tr.check_unknown({"type", "min", "max", "ground_s"})
+        lo, hi = tr.array("min", (3,)), tr.array("max", (3,))
+        if np.any(hi <= lo) or lo[2] < 0.1:
+            raise tr.fail("max", "the wave's box must have max > min and min z >= 0.1 m")
+        ground_s = tr.number("ground_s", 2.0, min=0.5, max=30.0)
+        wt = root.table("wand")
+        wt.check_unknown({"marker_radius", "stick_radius", "stick_rgb", "markers"})
+        mk = wt.tables("markers", min_count=3)
+        for m in mk:
+            m.check_unknown({"name", "colour", "offset"})
+        offsets = tuple(m.number("offset", min=0.0, max=3.0) for m in mk)
+        gaps = np.diff(sorted(offsets))
+        if np.any(gaps < 0.05):
+            raise wt.fail("markers", "offsets must be at least 50 mm apart")
+        if np.isclose(gaps[0], gaps[-1], atol=0.02):
+            raise wt.fail("markers", "offsets must be asymmetric (the first and last gaps differ by > 20 mm)")
+        wand = WandSpec(tuple(m.string("name") for m in mk), tuple(m.string("colour") for m in mk), offsets,
+                        wt.number("marker_radius", 0.0125, positive=True, max=0.1),
+                        wt.number("stick_radius", 0.005, min=0.0, max=0.05),
+                        tuple(float(x) for x in wt.array("stick_rgb", (3,), [30, 30, 32])))
+        if len(set(wand.colours)) != len(wand.colours):
+            raise wt.fail("markers", "each wand marker needs a colour of its own (they are told apart by colour)")
+        dur0 = duration if duration is not None else dur
+        try:
+            traj = WandTrajectory(dur0, lo, hi, float(wand.body_x.min()), wand.marker_radius,
+                                  np.random.default_rng([0, 0x3A4D]), ground_s=ground_s)
+        except ValueError as e:
+            raise root.fail("duration_s", str(e)) from None
     else:
-        raise tr.fail("type", f"unknown trajectory type {kind!r} (waypoints, lissajous)")
+        raise tr.fail("type", f"unknown trajectory type {kind!r} (waypoints, lissajous, wand)")
 
     nt = root.table("noise", {})
     nt.check_unknown(set(Noise.__dataclass_fields__))
@@ -179,7 +243,15 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
         if not (duration > 0 and np.isfinite(duration)):
             raise ScenarioError(f"--duration must be > 0, got {duration}")
         dur = float(duration)
+    if kind == "wand":  # the phases follow from the trajectory
+        assert isinstance(traj, WandTrajectory)
+        g = traj.ground_s
+        phases = [(0.0, traj.t_wave, "wave")] + [(traj.t_wave + k * g, min(traj.t_wave + (k + 1) * g, dur), n)
+                                                 for k, n in enumerate(("ground_x", "ground_y", "ground_x", "ground_y"))]
+    elif root.has("wand"):
+        raise root.fail("wand", "only a scenario of trajectory type \"wand\" has a wand")
     return Scenario(
         name=root.string("name"), source=source, duration=dur, trajectory=traj, noise=noise,
         phases=tuple(phases), events=tuple(events), motion_blur=root.boolean("motion_blur", False),
-        blur_exposure_s=0.012 if root.boolean("motion_blur", False) else 0.0, text=text)
+        blur_exposure_s=0.012 if root.boolean("motion_blur", False) else 0.0, text=text,
+        wand=wand if kind == "wand" else None, wand_box=(lo, hi) if kind == "wand" else None)

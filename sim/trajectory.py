@@ -154,3 +154,72 @@ class LissajousTrajectory(Trajectory):
         yaw = self.yaw0 + e * self.yA * ys
         yaw_rate = de * self.yA * ys + e * self.yA * self.yw * np.cos(self.yw * t)
         return p, v, a, yaw, yaw_rate
+
+
+class WandTrajectory(Trajectory):
+    """A calibration wand waved by hand through a volume, then laid on the floor four times.
+
+    The wave (``[0, duration - 4 ground_s]``): a C2 cubic spline through positions every ``knot_s``
+    from a random walk reflected into the box ``[lo, hi]`` (a hand's sweep, ~``speed``), and a C2 rotation
+    spline (``scipy.spatial.transform.RotationSpline``) through orientations from a random walk
+    whose steps turn the wand by ~1.5 rad/s about random axes, so it is seen at every orientation.
+    The ground frame: the wand at rest on the floor, ``ground_s`` at each of four places: along
+    world +x with its first marker (``axis_min``, the wand's most negative body-x marker) over the
+    origin; along +y from the origin; along +x from (``ground_span``, 0); along +y from
+    (0, ``ground_span``): an L whose arms are ``ground_span`` + the wand long (the floor plane and
+    the axes then rest on a lever of ~2 m, not the wand's 0.5 m). Body frame: the wand's axis is
+    body x; its markers' centres are at height ``marker_radius`` above the floor when laid.
+    ``rng`` draws the wave (pass a seeded one).
+    """
+
+    def __init__(self, duration: float, lo: Array, hi: Array, axis_min: float, marker_radius: float,
+                 rng: np.random.Generator, knot_s: float = 1.2, ground_s: float = 2.0, turn_rate: float = 1.5,
+                 speed: float = 1.0, ground_span: float = 1.5):
+        from scipy.interpolate import CubicSpline
+        from scipy.spatial.transform import Rotation, RotationSpline
+
+        self.duration = float(duration)
+        self.ground_s = float(ground_s)
+        self.t_wave = self.duration - 4 * self.ground_s
+        if self.t_wave < 2 * knot_s:
+            raise ValueError("duration too short for a wave and four ground placements")
+        n = int(np.ceil(self.t_wave / knot_s)) + 1
+        knots = np.linspace(0.0, self.t_wave, n)
+        pts = [rng.uniform(lo, hi)]  # a random walk, reflected into the box: ~1 m/s with step ~ speed * knot_s
+        for _ in range(n - 1):
+            q = pts[-1] + rng.normal(size=3) * speed * knot_s / np.sqrt(3)
+            q = np.where(q < lo, 2 * lo - q, np.where(q > hi, 2 * hi - q, q))
+            pts.append(np.clip(q, lo, hi))
+        pts = np.array(pts)
+        self._pos = CubicSpline(knots, pts, bc_type="natural")
+        rots = [Rotation.from_rotvec(rng.normal(size=3) * 0.8)]
+        for _ in range(n - 1):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            rots.append(rots[-1] * Rotation.from_rotvec(axis * turn_rate * (knots[1] - knots[0])))
+        self._rot = RotationSpline(knots, Rotation.concatenate(rots))
+        # laid on the floor: marker axis_min over the origin, along +x, then along +y
+        a, g, r = -axis_min, ground_span, marker_radius
+        self._ground = [np.array([a, 0.0, r]), np.array([0.0, a, r]), np.array([g + a, 0.0, r]), np.array([0.0, g + a, r])]
+        Rz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        self._ground_R = [np.eye(3), Rz, np.eye(3), Rz]
+
+    def placement(self, t: Array) -> NDArray[np.int_]:
+        """-1 while waving, then 0..3: the floor placements (x, y, x further out, y further out)."""
+        t = np.asarray(t, dtype=float)
+        return np.where(t < self.t_wave, -1, np.clip(((t - self.t_wave) // self.ground_s).astype(int), 0, 3))
+
+    def sample(self, t: Array) -> TruthSample:
+        t = np.asarray(t, dtype=float)
+        tw = np.clip(t, 0.0, self.t_wave)
+        p, v, a = self._pos(tw), self._pos(tw, 1), self._pos(tw, 2)
+        R = self._rot(tw).as_matrix()
+        h = 1e-3
+        Rm, Rp = self._rot(np.clip(tw - h, 0, self.t_wave)).as_matrix(), self._rot(np.clip(tw + h, 0, self.t_wave)).as_matrix()
+        w = np.array([so3_log(a_.T @ b_) for a_, b_ in zip(Rm, Rp)]) / (2 * h)
+        pl = self.placement(t)
+        for k in range(4):
+            sel = pl == k
+            p[sel], R[sel] = self._ground[k], self._ground_R[k]
+            v[sel], a[sel], w[sel] = 0.0, 0.0, 0.0
+        return TruthSample(t, p, v, a, R, w)

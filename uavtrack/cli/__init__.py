@@ -18,6 +18,7 @@ Register = Callable[[argparse._SubParsersAction], None]
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from uavtrack.cli import calibrate as calibrate_cmd
     from uavtrack.cli import replay as replay_cmd
     from uavtrack.cli import report as report_cmd
     from uavtrack.cli import rig as rig_cmd
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     rig_cmd.register(sub)
+    calibrate_cmd.register(sub)
     replay_cmd.register(sub)
     report_cmd.register(sub)
     for ep in sorted(entry_points(group="uavtrack.commands"), key=lambda e: e.name):

@@ -1,0 +1,157 @@
+"""Benchmark: wand calibration against the truth (issue: rig calibration). For each seed: record a
+wand log on the true rig, calibrate from a start rig whose cameras are off by ``--start-mm`` and
+``--start-deg`` (random directions, seeded), and measure (a) the *relative* calibration: each
+camera's pose error after aligning the calibrated camera set to the true one by the best rigid
+transform (gauge-free), (b) the *world* alignment: the pose errors as they are (the ground frame's
+work), (c) the reprojection RMS, (d) the calibration's wall time; and, with ``--tracking``, the rig
+RMSE of hover / cruise / landing replayed with the calibrated rig against the true rig. JSON out.
+
+    python benchmarks/calibration.py [--rig rigs/lab.toml] [--seeds 1,2,3] [--duration 60] [--intrinsics] [--tracking]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.rig_tracking import OUT  # noqa: E402
+from uavtrack.config import dump_toml  # noqa: E402
+from uavtrack.core.wand import align_poses  # noqa: E402
+from uavtrack.frames import so3_log  # noqa: E402
+from uavtrack.rig import load_rig  # noqa: E402
+
+
+def perturbed(rig_path: Path, mm: float, deg: float, seed: int, out: Path, focal_pct: float = 0.0) -> Path:
+    """The rig file with each external camera moved by ``mm`` and turned by ``deg`` in random
+    directions (and its focal lengths scaled by 1 +- ``focal_pct`` %)."""
+    from scipy.spatial.transform import Rotation
+
+    d = tomllib.loads(rig_path.read_text())
+    rng = np.random.default_rng([seed, 0x57A7])
+    for c in d["cameras"]:
+        ax = rng.normal(size=3)
+        ax /= np.linalg.norm(ax)
+        c["rotation"] = (Rotation.from_rotvec(np.radians(deg) * ax).as_matrix() @ np.array(c["rotation"])).tolist()
+        dp = rng.normal(size=3)
+        c["position"] = (np.array(c["position"]) + mm * 1e-3 * dp / np.linalg.norm(dp)).tolist()
+        if focal_pct:
+            s = 1 + focal_pct / 100 * rng.choice([-1, 1])
+            c["fx"], c["fy"] = c["fx"] * s, c["fy"] * s
+    out.write_text(dump_toml(d, f"{rig_path.name} perturbed: {mm} mm, {deg} deg, focal {focal_pct} %"))
+    return out
+
+
+def pose_err(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    return (float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 1e3),
+            float(np.degrees(np.linalg.norm(so3_log(T_a[:3, :3].T @ T_b[:3, :3])))))
+
+
+def ensure_wand(rig_path: Path, seed: int, duration: float) -> Path:
+    log = OUT / f"wand_{rig_path.stem}_{duration:g}_{seed}.mcap"
+    if not log.exists():
+        subprocess.run([sys.executable, "-m", "uavtrack.cli", "sim", "record", "--scenario", "wand", "--seed", str(seed),
+                        "--duration", str(duration), "--rig", str(rig_path), "--out", str(log)], check=True,
+                       capture_output=True)
+    return log
+
+
+def rig_rmse(log: Path, rig: Path | None, tag: str) -> tuple[float, float]:
+    """The rig's position RMSE [m] against the truth as it is, and after aligning the trajectory
+    to the truth by the best rigid transform (as evo's alignment does: blind to an error common to
+    the whole rig, such as the world frame's)."""
+    from uavtrack.core.wand import rigid_align
+    from uavtrack.replay import ReplayOptions, replay
+    from uavtrack.report import compute, load_run, truth_at
+
+    out = OUT / f"calrun_{log.stem}_{tag}.mcap"
+    replay(log, out, ReplayOptions(progress=False, rig=str(rig) if rig else None))
+    run = load_run(out)
+    tr = run.sources["rig"]
+    T_ref, ok = truth_at(run.truth, tr.t_ns)
+    A, B = tr.T[ok][:, :3, 3], T_ref[ok][:, :3, 3]
+    R, t = rigid_align(A, B)
+    aligned = float(np.sqrt(np.mean(np.sum((A @ R.T + t - B) ** 2, axis=1))))
+    return float(compute(run)["sources"]["rig"]["phases"]["all"]["pos_rmse_m"]), aligned
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rig", default=str(ROOT / "rigs" / "lab.toml"))
+    ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--start-mm", type=float, default=5.0)
+    ap.add_argument("--start-deg", type=float, default=0.5)
+    ap.add_argument("--start-focal-pct", type=float, default=0.0)
+    ap.add_argument("--intrinsics", action="store_true")
+    ap.add_argument("--tracking", action="store_true", help="also replay hover, cruise and landing with the result")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    rig_path = Path(args.rig)
+    truth = load_rig(rig_path)
+    results = []
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        log = ensure_wand(rig_path, seed, args.duration)
+        start = perturbed(rig_path, args.start_mm, args.start_deg, seed, OUT / f"start_{rig_path.stem}_{seed}.toml",
+                          args.start_focal_pct)
+        cal = OUT / f"calibrated_{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "uavtrack.cli", "calibrate", str(log), "--rig", str(start), "--out",
+                            str(cal), "--json", str(cal.with_suffix(".json"))] + (["--intrinsics"] if args.intrinsics else []),
+                           capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode:
+            results.append({"seed": seed, "error": p.stderr.strip()[-300:]})
+            continue
+        got = load_rig(cal)
+        Tt = np.array([c.T_parent_cam for c in truth.cameras])
+        Tg = np.array([got.camera(c.name).T_parent_cam for c in truth.cameras])
+        G = align_poses(Tg, Tt)
+        rel = [pose_err(G @ a, b) for a, b in zip(Tg, Tt)]
+        world = [pose_err(a, b) for a, b in zip(Tg, Tt)]
+        start_rig = load_rig(start)
+        before = [pose_err(start_rig.camera(c.name).T_parent_cam, c.T_parent_cam) for c in truth.cameras]
+        rep = json.loads(cal.with_suffix(".json").read_text())
+        r = {"seed": seed, "rig": rig_path.name, "duration_s": args.duration, "intrinsics": args.intrinsics,
+             "calibrate_wall_s": wall,
+             "start_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, before)},
+             "relative_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, rel)},
+             "world_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, world)},
+             "reprojection_rms_px": {n: c["reprojection_rms_px"] for n, c in rep["cameras"].items()},
+             "wand_length_error_mm": rep["wand_length_error_mm"]}
+        if args.intrinsics:
+            r["focal_error_pct"] = {c.name: 100 * (got.camera(c.name).model.fx / c.model.fx - 1) for c in truth.cameras}
+        if args.tracking:
+            from benchmarks.rig_tracking import ensure_log
+
+            r["tracking"] = {}
+            for sc in ("hover", "cruise", "landing"):
+                lg = ensure_log(sc, 20.0, 1, None if rig_path.resolve() == (ROOT / "rigs" / "lab.toml").resolve()
+                                else str(rig_path))
+                (a, a_al), (b, b_al) = rig_rmse(lg, None, "true"), rig_rmse(lg, cal, f"cal{seed}")
+                (c, c_al) = rig_rmse(lg, start, f"start{seed}")
+                r["tracking"][sc] = {"true_rig_mm": a * 1e3, "calibrated_rig_mm": b * 1e3, "ratio": b / a,
+                                     "start_rig_mm": c * 1e3, "aligned": {"true_rig_mm": a_al * 1e3,
+                                                                          "calibrated_rig_mm": b_al * 1e3,
+                                                                          "start_rig_mm": c_al * 1e3,
+                                                                          "ratio": b_al / a_al}}
+        results.append(r)
+        print(json.dumps(r), file=sys.stderr)
+    out = Path(args.out) if args.out else ROOT / "benchmarks" / "results" / (
+        f"calibration_{rig_path.stem}{'_intrinsics' if args.intrinsics else ''}.json")
+    out.write_text(json.dumps(results, indent=1))
+    print(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""Wand calibration: the pure-math pieces against constructions with known answers (hypothesis),
+the gtsam bundle adjustment on exact synthetic data, and the whole command on a short wand log
+against the truth."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from uavtrack.config import dump_toml
+from uavtrack.core.wand import align_poses, ground_frame, pick_wand, rigid_align, static_segments
+from uavtrack.frames import invert_T, make_T, so3_log
+from uavtrack.rig import DEFAULT_RIG, load_rig
+
+OFFSETS = np.array([0.0, 0.2, 0.5])
+
+
+def _T(rotvec, t) -> np.ndarray:
+    return make_T(Rotation.from_rotvec(rotvec).as_matrix(), t)
+
+
+vec = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=100)
+@given(vec, vec)
+def test_rigid_align_recovers_a_transform(rv, t):
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(10, 3))
+    R = Rotation.from_rotvec(rv * 2).as_matrix()
+    Rg, tg = rigid_align(A, A @ R.T + t)
+    np.testing.assert_allclose(Rg, R, atol=1e-9)
+    np.testing.assert_allclose(tg, t, atol=1e-9)
+
+
+@settings(max_examples=100)
+@given(vec, vec)
+def test_align_poses_recovers_the_gauge(rv, t):
+    rig = load_rig(DEFAULT_RIG)
+    T = np.array([c.T_parent_cam for c in rig.cameras])
+    G = _T(rv, t)
+    np.testing.assert_allclose(align_poses(np.array([G @ x for x in T]), T), invert_T(G), atol=1e-9)
+
+
+@settings(max_examples=100)
+@given(vec, vec, st.floats(0.01, 0.05))
+def test_ground_frame_recovers_the_world(rv, t, r):
+    """Markers laid along world x then y (marker 0 over the origin, centres r above the floor),
+    seen in a frame cal = G^-1 world: the ground frame gives T_world_cal = G back."""
+    G = _T(rv * 3, t * 3)  # T_world_cal
+    Px = np.column_stack([OFFSETS, np.zeros(3), np.full(3, r)])
+    Py = np.column_stack([np.zeros(3), OFFSETS, np.full(3, r)])
+    inv = invert_T(G)
+    to_cal = lambda P: P @ inv[:3, :3].T + inv[:3, 3]  # noqa: E731
+    np.testing.assert_allclose(ground_frame([to_cal(Px), to_cal(Py)], r), G, atol=1e-9)
+    far = [Px + [1.5, 0, 0], Py + [0, 1.5, 0]]  # the L's arms extended
+    np.testing.assert_allclose(ground_frame([to_cal(P) for P in (Px, Py, *far)], r), G, atol=1e-9)
+
+
+@settings(max_examples=100)
+@given(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), st.floats(2.0, 6.0), vec)
+def test_pick_wand_finds_the_wand_among_distractors(x, y, z, rv):
+    K = np.array([[460.0, 0, 320], [0, 460.0, 240], [0, 0, 1]])
+    R = Rotation.from_rotvec(rv * 3).as_matrix()
+    P = np.array([x, y, z]) + (OFFSETS - 0.25)[:, None] * R[:, 0]
+    if np.any(P[:, 2] < 0.5):
+        return
+    uv = (P / P[:, 2:]) @ K.T
+    uv = uv[:, :2]
+    if np.linalg.norm(uv[-1] - uv[0]) < 10:
+        return
+    rng = np.random.default_rng(1)
+    cands = [np.vstack([uv[k], rng.uniform([0, 0], [640, 480], (2, 2))]) for k in range(3)]
+    got = pick_wand(cands, OFFSETS, ratio_tol=0.2)
+    if got is not None:  # a distractor triple can make it ambiguous (None), never a wrong pick
+        np.testing.assert_allclose(got, uv, atol=1e-9)
+
+
+def test_static_segments():
+    t = np.arange(0, 10, 0.1)
+    c = np.zeros((len(t), 3))
+    c[:40] = np.linspace(0, 4, 40)[:, None]  # moving
+    c[40:60] = [1.0, 0, 0]  # still 2 s
+    c[60:70] = np.linspace(1, 2, 10)[:, None]
+    c[70:] = [2.0, 1, 0]  # still 3 s
+    assert static_segments(t, c) == [(40, 60), (70, 100)]
+
+
+def test_bundle_adjustment_recovers_exact_synthetic_data():
+    """Noise-free projections of wands seen by the lab's cameras, from poses off by 5 mm and 0.5
+    deg: the bundle adjustment (anchored on camera 0, scale from the wand lengths) returns the
+    true poses."""
+    from uavtrack.adapters.gtsam_calib import bundle_adjust
+
+    rig = load_rig(DEFAULT_RIG)
+    T = np.array([c.T_parent_cam for c in rig.cameras])
+    K = np.array([c.model.K for c in rig.cameras])
+    rng = np.random.default_rng(3)
+    F, M = 80, 3
+    P = np.empty((F, M, 3))
+    for f in range(F):
+        R = Rotation.random(random_state=f).as_matrix()
+        P[f] = rng.uniform([-1.5, -1.5, 0.5], [1.5, 1.5, 2.0]) + (OFFSETS - 0.25)[:, None] * R[:, 0]
+    cams, pts, uvs = [], [], []
+    for c in range(3):
+        Tcw = invert_T(T[c])
+        pc = P.reshape(-1, 3) @ Tcw[:3, :3].T + Tcw[:3, 3]
+        uv = (pc / pc[:, 2:]) @ K[c].T
+        cams += [c] * len(pc)
+        pts += list(range(len(pc)))
+        uvs.append(uv[:, :2])
+    start = T.copy()
+    for c in (1, 2):
+        start[c] = T[c] @ _T(np.radians(0.5) * np.array([0.6, 0.0, 0.8]), [0.003, -0.004, 0.0])
+    P0 = P + rng.normal(0, 0.01, P.shape)
+    res = bundle_adjust(start, K, np.array(cams), np.array(pts), np.vstack(uvs), P0, OFFSETS, covariances=False)
+    for c in range(3):
+        assert np.linalg.norm(res.T_cal_cam[c][:3, 3] - T[c][:3, 3]) < 1e-6
+        assert np.degrees(np.linalg.norm(so3_log(res.T_cal_cam[c][:3, :3].T @ T[c][:3, :3]))) < 1e-6
+    assert np.abs(res.residuals).max() < 1e-6
+
+
+@pytest.fixture(scope="module")
+def wand_log(tmp_path_factory) -> Path:
+    from sim.record import record
+    from sim.scenarios import load_scenario
+
+    p = tmp_path_factory.mktemp("wand") / "wand.mcap"
+    record(load_scenario("wand", duration=16.0), load_rig(DEFAULT_RIG), 1, p, progress=False)
+    return p
+
+
+def _start_rig(path: Path, mm: float, deg: float) -> Path:
+    d = tomllib.loads(DEFAULT_RIG.read_text())
+    rng = np.random.default_rng(11)
+    for c in d["cameras"]:
+        ax = rng.normal(size=3)
+        ax /= np.linalg.norm(ax)
+        c["rotation"] = (Rotation.from_rotvec(np.radians(deg) * ax).as_matrix() @ np.array(c["rotation"])).tolist()
+        dp = rng.normal(size=3)
+        c["position"] = (np.array(c["position"]) + mm * 1e-3 * dp / np.linalg.norm(dp)).tolist()
+    path.write_text(dump_toml(d))
+    return path
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "uavtrack.cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_calibrate_recovers_a_perturbed_rig(wand_log, tmp_path):
+    """From cameras off by 5 mm and 0.5 deg, 16 s of wand: the calibrated cameras (relative,
+    gauge-free) are over 10x closer in angle, closer in position (its scale, from the wand's
+    lengths, is the weak part: benchmarks/calibration.py), and the ground frame puts the world
+    within 0.3 deg."""
+    start = _start_rig(tmp_path / "start.toml", 5.0, 0.5)
+    out = tmp_path / "cal.toml"
+    r = _cli("calibrate", str(wand_log), "--rig", str(start), "--out", str(out), "--html", str(tmp_path / "r.html"))
+    assert r.returncode == 0, r.stderr
+    truth, got = load_rig(DEFAULT_RIG), load_rig(out)
+    Tt = np.array([c.T_parent_cam for c in truth.cameras])
+    Tg = np.array([got.camera(c.name).T_parent_cam for c in truth.cameras])
+    G = align_poses(Tg, Tt)
+    for a, b in zip(Tg, Tt):
+        rel = G @ a
+        assert np.linalg.norm(rel[:3, 3] - b[:3, 3]) < 4.5e-3
+        assert np.degrees(np.linalg.norm(so3_log(rel[:3, :3].T @ b[:3, :3]))) < 0.04
+        assert np.degrees(np.linalg.norm(so3_log(a[:3, :3].T @ b[:3, :3]))) < 0.3  # the world, from the floor
+    for c in truth.cameras:
+        assert (out.with_name(f"cal_{c.name}.yaml")).exists()
+    assert "reprojection" not in r.stderr and "ground frame: found" in r.stdout
+
+
+def test_calibrate_bad_input_is_one_line(wand_log, tmp_path):
+    d = tomllib.loads(DEFAULT_RIG.read_text())
+    d["cameras"][0]["name"] = "cam9"
+    bad = tmp_path / "names.toml"
+    bad.write_text(dump_toml(d))
+    r = _cli("calibrate", str(wand_log), "--rig", str(bad), "--out", str(tmp_path / "x.toml"))
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "cam9" in r.stderr and "ext1" in r.stderr, r.stderr
+    w = tmp_path / "wand.toml"
+    w.write_text('[wand]\nmarker_radius = 0.025\n[[wand.markers]]\nname="a"\ncolour="red"\noffset=0.0\n'
+                 '[[wand.markers]]\nname="b"\ncolour="green"\noffset=0.25\n[[wand.markers]]\nname="c"\ncolour="blue"\noffset=0.6\n')
+    r = _cli("calibrate", str(wand_log), "--rig", str(DEFAULT_RIG), "--out", str(tmp_path / "x.toml"), "--wand", str(w))
+    import re
+
+    assert r.returncode == 1 and "spacing does not match" in r.stderr, r.stderr
+    assert re.search(r"measured 0 / (199|200|201) / (499|500|501) mm from the first marker, given 0 / 250 / 600", r.stderr)
+    assert not (tmp_path / "x.toml").exists()

@@ -1,0 +1,480 @@
+"""``uavtrack calibrate``: the external cameras' poses (and optionally focal lengths) from a wand log.
+
+1. **Wand observations**: every ``stride``-th image of each external camera is decoded and its
+   blobs of the wand's colours detected (the tracker's detector, linear light when the camera
+   says so); the wand is the combination that is collinear with the right spacing ratios
+   (:func:`uavtrack.core.wand.pick_wand`), in ideal (undistorted) pixels through the start rig's
+   lens model. Images are grouped into frames by stamp.
+2. **Checks before the solve** (one line each): a camera that never sees the wand (its count; or
+   ``--skip-unseen`` keeps its start pose), wand spacing unlike the one given (the spacing measured
+   from the start rig), degenerate motion (the wand's directions span a plane: too few
+   orientations), start-rig camera names missing from the log.
+3. **Bundle adjustment** (:mod:`uavtrack.adapters.gtsam_calib`): from the start rig's poses,
+   Huber loss; the worst ``prune`` share of each camera's observations dropped and the problem solved
+   again (Caliscope's scheme); with ``intrinsics`` the focal lengths and principal points are free
+   and the ideal pixels are recomputed with them before a final solve.
+4. **World frame from the ground frame**: the last run (up to four) of still placements of the wand
+   at right angles: on the floor along x with its first marker over the origin, along y, and
+   along x and y further out (:func:`uavtrack.core.wand.ground_frame`).
+5. **Outputs**: a complete rig file (the start rig with the calibrated cameras), an OpenCV
+   FileStorage YAML per camera, and the report (per camera: observations, reprojection RMS, image
+   coverage, pose standard deviation relative to the anchor camera; wand-length error statistics).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from uavtrack.errors import UavtrackError
+from uavtrack.rig import Rig
+
+Array = NDArray[np.float64]
+MIN_OBSERVATIONS = 40
+
+
+class CalibrationError(UavtrackError):
+    """A wand log or start rig that cannot be calibrated (one line)."""
+
+
+@dataclass(frozen=True)
+class Wand:
+    names: tuple[str, ...]
+    colours: tuple[str, ...]
+    offsets: Array  # (M,) [m] along the wand
+    marker_radius: float
+
+
+def wand_from_meta(meta: dict[str, str], source: str) -> Wand:
+    """The wand a recording declares (metadata ``wand`` = ``name:colour:offset;...``)."""
+    text = meta.get("wand", "")
+    if not text:
+        raise CalibrationError(f"{source}: no wand in the log's metadata (record one with "
+                               f"`uavtrack sim record --scenario wand`, or give --wand FILE.toml)")
+    parts = [p.split(":") for p in text.split(";") if p]
+    try:
+        return Wand(tuple(p[0] for p in parts), tuple(p[1] for p in parts), np.array([float(p[2]) for p in parts]),
+                    float(meta.get("wand_marker_radius", "0.025")))
+    except (IndexError, ValueError):
+        raise CalibrationError(f"{source}: unreadable wand metadata {text!r}") from None
+
+
+def wand_from_toml(path: str | Path) -> Wand:
+    """A ``[wand]`` table as a scenario file has it (markers: name, colour, offset; marker_radius)."""
+    from uavtrack.config import Table, load_toml
+
+    data = load_toml(path, CalibrationError)
+    root = Table(data, str(path), "", CalibrationError)
+    wt = root.table("wand")
+    mk = wt.tables("markers", min_count=3)
+    return Wand(tuple(m.string("name") for m in mk), tuple(m.string("colour") for m in mk),
+                np.array([m.number("offset", min=0.0) for m in mk]), wt.number("marker_radius", 0.025, positive=True))
+
+
+# -- 1. observations --------------------------------------------------------------------------------
+_DET: dict[str, Any] = {}
+
+
+def _det_init(rig_text: str, colours: tuple[str, ...]) -> None:
+    import cv2
+
+    from uavtrack.core.detect import ColourSpec
+    from uavtrack.rig import rig_from_text
+
+    cv2.setNumThreads(1)
+    rig = rig_from_text(rig_text)
+    _DET["rig"] = rig
+    _DET["colours"] = [ColourSpec(c, rig.colours[c].rgb[::-1].astype(float), rig.colours[c].hsv_min,
+                                  rig.colours[c].hsv_max) for c in colours]
+
+
+def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, list[Array]]:
+    """Blobs of each wand colour in one image: (camera index, stamp, [(n_k, 3) distorted px and
+    the blob's equivalent radius])."""
+    from uavtrack.adapters.opencv import decode_jpeg
+    from uavtrack.core.detect import detect_blobs_coarse_to_fine
+
+    ci, t_ns, jpeg = item
+    rig: Rig = _DET["rig"]
+    cam = rig.cameras[ci]
+    img = decode_jpeg(jpeg)
+    if img is None or img.ndim != 3:
+        return ci, t_ns, [np.zeros((0, 3)) for _ in _DET["colours"]]
+    blobs = detect_blobs_coarse_to_fine(img, _DET["colours"], noise_sigma=cam.noise_sigma, linear=cam.linear_lut)
+    return ci, t_ns, [np.array([[*b.uv, b.radius] for b in blobs if b.colour == c.name]).reshape(-1, 3)
+                      for c in _DET["colours"]]
+
+
+@dataclass
+class Observations:
+    """Wand observations: ``t_ns`` (F,) frame stamps; ``uv`` (C, F, M, 2) distorted pixels (NaN
+    where not seen); ``images`` (C,) images examined per camera."""
+
+    t_ns: NDArray[np.int64]
+    uv: Array
+    images: NDArray[np.int_]
+
+
+def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: int | None = None,
+            progress: bool = True) -> Observations:
+    """Detect the wand in every ``stride``-th image of each external camera of ``rig``."""
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    from uavtrack.core.wand import pick_wand
+    from uavtrack.logformat import iter_images
+    from uavtrack.procs import os_threads
+
+    names = [c.name for c in rig.cameras]
+    seen_count = {n: 0 for n in names}
+
+    def items():
+        for im in iter_images(path, set(names)):
+            k = seen_count[im.camera]
+            seen_count[im.camera] += 1
+            if k % stride == 0:
+                yield names.index(im.camera), im.t_ns, im.jpeg
+
+    per: dict[int, dict[int, Array]] = {}
+    n_img = np.zeros(len(names), int)
+    ctx = mp.get_context("fork" if os_threads() == 1 else "spawn")
+    nw = workers or min(2, os.cpu_count() or 1)
+    with ctx.Pool(nw, initializer=_det_init, initargs=(rig.text, wand.colours)) as pool, \
+            tqdm(desc="wand: detecting", unit="image", disable=not progress, leave=False) as bar:
+        for ci, t_ns, cands in pool.imap(_det_task, items(), chunksize=8):
+            bar.update(1)
+            n_img[ci] += 1
+            cam = rig.cameras[ci]
+            ideal = [_ideal(cam.model, c[:, :2]) for c in cands]
+            P = pick_wand(ideal, wand.offsets)
+            if P is None:
+                continue
+            # back to distorted pixels (the ideal ones are recomputed with refined intrinsics later)
+            i = [int(np.argmin(np.linalg.norm(ideal[k] - P[k], axis=1))) for k in range(len(P))]
+            B = np.array([cands[k][i[k]] for k in range(len(P))])
+            # markers whose images touch (the wand pointing at the camera) bias each other's centroids
+            gap = np.linalg.norm(B[:, None, :2] - B[None, :, :2], axis=2) - (B[:, None, 2] + B[None, :, 2])
+            if np.min(gap + np.eye(len(B)) * 1e9) < 3.0:
+                continue
+            per.setdefault(t_ns, {})[ci] = B[:, :2]
+    if not per:
+        raise CalibrationError(f"{path}: the wand was found in no image (colours {', '.join(wand.colours)})")
+    frames = _frames(sorted(per), 1e9 / max(c.rate_hz for c in rig.cameras))
+    uv = np.full((len(names), len(frames), len(wand.offsets), 2), np.nan)
+    t_out = np.empty(len(frames), np.int64)
+    for f, stamps in enumerate(frames):
+        t_out[f] = stamps[0]
+        for t in stamps:
+            for ci, P in per[t].items():
+                uv[ci, f] = P
+    return Observations(t_out, uv, n_img)
+
+
+def _ideal(model, uv: Array) -> Array:  # noqa: ANN001 - a CameraModel
+    if len(uv) == 0:
+        return uv
+    xy = model.pixels_to_normalized(uv)
+    return xy * [model.fx, model.fy] + [model.cx, model.cy]
+
+
+def _frames(stamps: list[int], period_ns: float) -> list[list[int]]:
+    """Stamps grouped into frames: a new frame where a stamp is more than half a period after the
+    frame's first."""
+    out: list[list[int]] = []
+    for t in stamps:
+        if out and t - out[-1][0] < period_ns / 2:
+            out[-1].append(t)
+        else:
+            out.append([t])
+    return out
+
+
+# -- 2-5. the solve ----------------------------------------------------------------------------------
+@dataclass
+class Calibration:
+    rig: Rig  # the calibrated rig
+    T_world_cam: Array  # (C, 4, 4)
+    K: Array  # (C, 3, 3)
+    report: dict = field(default_factory=dict)
+    ground_found: bool = True
+
+
+def _triangulate(T_cal_cam: Array, K: Array, ideal: Array, min_views: int = 2) -> tuple[Array, NDArray[np.bool_]]:
+    """Wand points (F, M, 3) by linear triangulation from the cameras that see them (ideal pixels
+    (C, F, M, 2)); ok (F, M) where at least ``min_views`` saw it."""
+    from uavtrack.core.triangulate import triangulate_linear
+    from uavtrack.frames import invert_T
+
+    C, F, M = ideal.shape[:3]
+    T_cam_cal = np.array([invert_T(T) for T in T_cal_cam])
+    xy = (ideal - K[:, None, None, :2, 2]) / np.array([K[:, 0, 0], K[:, 1, 1]]).T[:, None, None, :]
+    seen = np.all(np.isfinite(xy), axis=3)
+    P = np.full((F, M, 3), np.nan)
+    ok = seen.sum(0) >= min_views
+    for f, m in zip(*np.nonzero(ok)):
+        cs = np.nonzero(seen[:, f, m])[0]
+        P[f, m] = triangulate_linear(T_cam_cal[cs], xy[cs, f, m])
+    return P, ok
+
+
+def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = False, prune: float = 0.025,
+              skip_unseen: bool = False, max_frames: int = 900, sigma_px: float = 0.25,
+              start_table: dict | None = None, progress: Callable[[str], None] | None = None,
+              bias_iterations: int = 3) -> Calibration:
+    """Calibrate the external cameras of ``start`` from wand observations (the module docstring)."""
+    from uavtrack.adapters.gtsam_calib import bundle_adjust
+    from uavtrack.core.wand import ground_frame, static_segments, wand_lengths
+
+    say = progress or (lambda s: None)
+    names = [c.name for c in start.cameras]
+    C, F, M = obs.uv.shape[:3]
+    counts = np.all(np.isfinite(obs.uv), axis=(2, 3)).sum(1)
+    unseen = [(n, int(k)) for n, k in zip(names, counts) if k < MIN_OBSERVATIONS]
+    if unseen and not skip_unseen:
+        raise CalibrationError("cameras that barely see the wand: " + ", ".join(f"{n} ({k} frames)" for n, k in unseen)
+                               + f" (at least {MIN_OBSERVATIONS} needed): calibrate the others with --skip-unseen, or stop")
+    active = [i for i, k in enumerate(counts) if k >= MIN_OBSERVATIONS]
+    if len(active) < 2:
+        raise CalibrationError("fewer than two cameras see the wand: nothing to calibrate")
+    models = [c.model for c in start.cameras]
+    K = np.array([m.K for m in models])
+
+    def ideal_of(K_now: Array) -> Array:
+        out = np.full_like(obs.uv, np.nan)
+        for c in range(C):
+            m = models[c]
+            m_now = type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model)
+            sel = np.all(np.isfinite(obs.uv[c]), axis=2)
+            if np.any(sel):
+                xy = m_now.pixels_to_normalized(obs.uv[c][sel])
+                out[c][sel] = xy * [K_now[c, 0, 0], K_now[c, 1, 1]] + [K_now[c, 0, 2], K_now[c, 1, 2]]
+        return out
+
+    ideal = ideal_of(K)
+    ideal[[c for c in range(C) if c not in active]] = np.nan
+    T = np.array([c.T_parent_cam for c in start.cameras])  # the cal frame starts as the start rig's world
+    P0, ok = _triangulate(T, K, ideal)
+    full = np.all(ok, axis=1)
+    if full.sum() < 20:
+        raise CalibrationError(f"the wand is seen whole by two or more cameras in only {int(full.sum())} frames: "
+                               f"are the start rig's poses within reach of the truth (and its cameras the log's)?")
+    L = wand_lengths(P0[full])
+    want = wand.offsets[1:] - wand.offsets[0]
+    med = np.median(L, axis=0)
+    if np.any(np.abs(med - want) > 0.1 * want):
+        raise CalibrationError("the wand's spacing does not match the observations: measured "
+                               + " / ".join(f"{x * 1e3:.0f}" for x in [0.0, *med]) + " mm from the first marker, given "
+                               + " / ".join(f"{x * 1e3:.0f}" for x in wand.offsets - wand.offsets[0]) + " mm")
+    d = P0[full, -1] - P0[full, 0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    sv = np.linalg.svd(d - d.mean(0) * 0, compute_uv=False) / np.sqrt(len(d))
+    if sv[2] < 0.1:
+        raise CalibrationError(f"degenerate wand motion: its directions span a plane (singular values "
+                               f"{sv[0]:.2f} / {sv[1]:.2f} / {sv[2]:.2f}): wave it at more orientations")
+    # frames for the solve: whole wands seen by two or more cameras, evenly thinned to max_frames
+    use = np.nonzero(full)[0]
+    if len(use) > max_frames:
+        use = use[np.linspace(0, len(use) - 1, max_frames).round().astype(int)]
+    anchor = active[0]
+    keep = np.zeros((C, F, M), bool)
+    keep[:, use] = np.all(np.isfinite(ideal[:, use]), axis=3)
+
+    def solve(ideal_now: Array, K_now: Array, T_now: Array, refine: bool, cov: bool):
+        cs, fs, ms = np.nonzero(keep)
+        fi = {f: i for i, f in enumerate(use)}
+        pidx = np.array([fi[f] * M + m for f, m in zip(fs, ms)])
+        P_init = P0[use]
+        res = bundle_adjust(T_now, K_now, cs, pidx, ideal_now[cs, fs, ms], P_init, wand.offsets, sigma_px=sigma_px,
+                            anchor=anchor, refine_intrinsics=refine, covariances=cov)
+        return res, (cs, fs, ms)
+
+    say("bundle adjustment")
+    res, idx = solve(ideal, K, T, False, False)
+    # prune the worst share of each camera's observations, solve again
+    err = np.linalg.norm(res.residuals, axis=1)
+    cs = idx[0]
+    for c in active:
+        sel = np.nonzero(cs == c)[0]
+        if len(sel) > 20:
+            cut = np.quantile(err[sel], 1 - prune)
+            bad = sel[err[sel] > cut]
+            keep[idx[0][bad], idx[1][bad], idx[2][bad]] = False
+    say("bundle adjustment after pruning")
+    K_now = K
+    bias = np.zeros((C, M, 2))  # each camera's centroid bias per marker (colour) [px], zero mean over markers
+    stretch = np.zeros((C, M))  # and along the wand's image (its neighbours and the rod) [px], zero mean
+
+    def corrected(ideal_now: Array) -> Array:
+        d = ideal_now[:, :, -1] - ideal_now[:, :, 0]
+        u = d / np.linalg.norm(d, axis=2, keepdims=True)  # (C, F, 2) the wand's direction in each image
+        return ideal_now - bias[:, None, :, :] - stretch[:, None, :, None] * u[:, :, None, :]
+
+    for it in range(bias_iterations + 1):
+        if intrinsics and it < 2:  # free focal lengths; the ideal pixels follow the refined intrinsics
+            res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, True, False)
+            K_now = res.K
+            ideal = ideal_of(K_now)
+            ideal[[c for c in range(C) if c not in active]] = np.nan
+        else:
+            res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, intrinsics, False)
+        if it == bias_iterations:
+            break
+        # a coloured sphere under light from above images with its centroid off its centre, by an
+        # amount that depends on its colour: each (camera, marker)'s mean residual, less the mean
+        # over its markers (a common shift is the camera's pose), is taken off its observations
+        cs, fs, ms = idx
+        d = ideal[cs, fs, -1] - ideal[cs, fs, 0]
+        u = d / np.linalg.norm(d, axis=1, keepdims=True)
+        along = np.sum(res.residuals * u, axis=1)
+        for c in active:
+            mr = np.array([np.nanmean(res.residuals[(cs == c) & (ms == m)], axis=0) for m in range(M)])
+            ma = np.array([np.nanmean(along[(cs == c) & (ms == m)]) for m in range(M)])
+            if np.all(np.isfinite(mr)) and np.all(np.isfinite(ma)):
+                bias[c] -= mr - mr.mean(0)
+                stretch[c] -= ma - ma.mean()
+    res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, intrinsics, True)
+    ideal = corrected(ideal)
+    K_now = res.K
+    T_cal = res.T_cal_cam
+    # 4. the ground frame: the last two still placements, from all frames triangulated with the solution
+    P_all, ok_all = _triangulate(T_cal, K_now, ideal)
+    whole = np.all(ok_all, axis=1)
+    fw = np.nonzero(whole)[0]
+    segs = static_segments(obs.t_ns[fw] * 1e-9, np.nanmean(P_all[fw], axis=1))
+    G = None
+    placed = [np.median(P_all[fw[a:b]], axis=0) for a, b in segs]
+    dirs = [(Pm[-1] - Pm[0]) / np.linalg.norm(Pm[-1] - Pm[0]) for Pm in placed]
+    # the last run of still placements alternating at right angles (x, y[, x, y]), the first along x
+    start_i = len(placed) - 1
+    while start_i > 0 and abs(np.dot(dirs[start_i], dirs[start_i - 1])) < 0.5 and len(placed) - start_i < 4:
+        start_i -= 1
+    chosen = placed[start_i:]
+    if len(chosen) >= 2:
+        G = ground_frame(chosen, wand.marker_radius)
+    ground = G is not None
+    if G is None:
+        G = np.eye(4)  # the start rig's world: reported
+    T_world = np.array([G @ Tc for Tc in T_cal])
+    for c in range(C):
+        if c not in active:
+            T_world[c] = start.cameras[c].T_parent_cam
+    # 5. report
+    rep = _report(names, active, res, idx, obs, models, K_now, P_all[whole], wand, counts, sigma_px, ground)
+    rep["gauge"] = {"anchor_camera": names[anchor], "ground_frame_found": ground}
+    rep["centroid_bias_px"] = {n: {wand.names[m]: [float(x) for x in bias[c, m]] for m in range(M)}
+                               for c, n in enumerate(names)}
+    rep["centroid_stretch_px"] = {n: {wand.names[m]: float(stretch[c, m]) for m in range(M)} for c, n in enumerate(names)}
+    rig = _rig_with(start, start_table, T_world, K_now, active, intrinsics)
+    return Calibration(rig, T_world, K_now, rep, ground)
+
+
+def _report(names: list[str], active: list[int], res, idx, obs: Observations, models, K: Array, P_whole: Array,  # noqa: ANN001
+            wand: Wand, counts: NDArray, sigma_px: float, ground: bool) -> dict:
+    from uavtrack.core.wand import wand_lengths
+
+    cs, fs, ms = idx
+    err = res.residuals
+    cams = {}
+    for c, n in enumerate(names):
+        sel = cs == c
+        e = err[sel]
+        uv = obs.uv[c][np.all(np.isfinite(obs.uv[c]), axis=2)]
+        m = models[c]
+        gx, gy = 8, 6
+        cells = np.zeros((gy, gx), bool)
+        if len(uv):
+            ix = np.clip((uv[:, 0] / m.width * gx).astype(int), 0, gx - 1)
+            iy = np.clip((uv[:, 1] / m.height * gy).astype(int), 0, gy - 1)
+            cells[iy, ix] = True
+        cov = res.pose_cov[c]
+        cams[n] = {"calibrated": c in active, "images": int(obs.images[c]), "wand_frames": int(counts[c]),
+                   "observations_used": int(sel.sum()),
+                   "reprojection_rms_px": float(np.sqrt(np.nanmean(np.sum(e ** 2, axis=1)))) if len(e) else None,
+                   "coverage_pct": float(100 * cells.mean()),
+                   "pose_sd_mm": float(1e3 * np.sqrt(np.trace(cov[3:, 3:]))) if np.all(np.isfinite(cov)) else None,
+                   "pose_sd_deg": float(np.degrees(np.sqrt(np.trace(cov[:3, :3])))) if np.all(np.isfinite(cov)) else None,
+                   "focal_px": float(K[c, 0, 0])}
+    Lw = wand_lengths(P_whole) if len(P_whole) else np.zeros((0, len(wand.offsets) - 1))
+    dev = (Lw - (wand.offsets[1:] - wand.offsets[0])) * 1e3
+    return {"cameras": cams, "iterations": res.iterations, "sigma_px": sigma_px,
+            "wand_length_error_mm": {"frames": int(len(dev)), "mean": float(np.mean(dev)) if dev.size else None,
+                                     "rms": float(np.sqrt(np.mean(dev ** 2))) if dev.size else None,
+                                     "p95_abs": float(np.percentile(np.abs(dev), 95)) if dev.size else None},
+            "ground_frame": "found: the world from the wand laid on the floor" if ground else
+                            "not found: the world is the start rig's (no two still placements at right angles)"}
+
+
+def _rig_with(start: Rig, table: dict | None, T_world: Array, K: Array, active: list[int], intrinsics: bool) -> Rig:
+    import tomllib
+
+    from uavtrack.rigfiles import CameraCalibration, merge_calibrations, rig_from_table
+
+    data = table if table is not None else tomllib.loads(start.text)
+    cals = {}
+    for c, cam in enumerate(start.cameras):
+        if c not in active:
+            continue
+        m = cam.model
+        if intrinsics:
+            m = type(m)(m.width, m.height, K[c], m.dist, m.distortion_model)
+        cals[cam.name] = CameraCalibration(m, T_world[c], "world")
+    merged = merge_calibrations(data, cals, add_missing=False)
+    return rig_from_table(merged, "calibrated", f"calibrated by uavtrack calibrate from the start rig {start.source}")
+
+
+# -- outputs --------------------------------------------------------------------------------------
+def table_text(rep: dict) -> str:
+    lines = [f"{'camera':8s} {'images':>7s} {'wand':>6s} {'used':>6s} {'reproj px':>10s} {'cover %':>8s} "
+             f"{'sd mm':>7s} {'sd deg':>7s} {'f px':>9s}"]
+    for n, c in rep["cameras"].items():
+        def f(x: Any, fmt: str) -> str:
+            return format(x, fmt) if x is not None else "-"
+        lines.append(f"{n:8s} {c['images']:7d} {c['wand_frames']:6d} {c['observations_used']:6d} "
+                     f"{f(c['reprojection_rms_px'], '10.3f')} {c['coverage_pct']:8.0f} {f(c['pose_sd_mm'], '7.3f')} "
+                     f"{f(c['pose_sd_deg'], '7.4f')} {c['focal_px']:9.2f}" + ("" if c["calibrated"] else "  (not calibrated)"))
+    w = rep["wand_length_error_mm"]
+    if w["frames"]:
+        lines.append(f"wand length error over {w['frames']} frames: mean {w['mean']:+.3f} mm, rms {w['rms']:.3f} mm, "
+                     f"p95 |e| {w['p95_abs']:.3f} mm")
+    lines.append(f"ground frame: {rep['ground_frame']}; pose sd relative to camera {rep['gauge']['anchor_camera']}")
+    return "\n".join(lines)
+
+
+def write_html(path: str | Path, rep: dict, obs: Observations, names: list[str], sizes: list[tuple[int, int]]) -> None:
+    """The report with plots: each camera's wand observations over its image (coverage)."""
+    import base64
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
+    for c, (ax, n) in enumerate(zip(axes[0], names)):
+        uv = obs.uv[c].reshape(-1, 2)
+        ax.scatter(uv[:, 0], uv[:, 1], s=1, alpha=0.4)
+        w, h = sizes[c]
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_aspect("equal")
+        rms = rep["cameras"][n]["reprojection_rms_px"]
+        ax.set_title(f"{n}: {rep['cameras'][n]['coverage_pct']:.0f} % covered, "
+                     f"{rms:.3f} px" if rms is not None else n)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    img = base64.b64encode(buf.getvalue()).decode()
+    html = ("<html><head><meta charset='utf-8'><title>uavtrack calibration</title></head><body>"
+            "<h1>uavtrack calibration</h1><pre>" + table_text(rep) + "</pre>"
+            f"<h2>Wand observations per camera</h2><img src='data:image/png;base64,{img}'/>"
+            "<h2>JSON</h2><pre>" + json.dumps(rep, indent=1) + "</pre></body></html>")
+    Path(path).write_text(html, encoding="utf-8")
