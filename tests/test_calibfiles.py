@@ -152,7 +152,7 @@ def test_import_renames_adds_and_orders(tmp_path):
     np.testing.assert_allclose(rig.camera("ext4").T_parent_cam, load_rig(DEFAULT_RIG).camera("ext3").T_parent_cam)
 
 
-def test_bad_calibration_files_are_one_line(tmp_path):
+def test_bad_calibration_files_are_one_line(tmp_path, capsys):
     cases = {
         "unknown.yaml": "foo: 1\nbar: [1, 2]\n",
         "notyaml.yaml": "a: [1, 2\n",
@@ -164,12 +164,21 @@ def test_bad_calibration_files_are_one_line(tmp_path):
     want = {"unknown.yaml": "found a YAML mapping with keys bar, foo", "notyaml.yaml": "not valid YAML",
             "uncal.yaml": "uncalibrated", "prism.yaml": "distortion_model 'fov'", "omni.yaml": "omni",
             "nopose.yaml": "has no pose"}
-    for name, text in cases.items():
+    from uavtrack.cli import main
+
+    for i, (name, text) in enumerate(cases.items()):
         (tmp_path / name).write_text(text)
-        r = _cli("rig", "import", str(tmp_path / name), "--out", str(tmp_path / "x.toml"))
-        assert r.returncode == 1, (name, r.stdout)
-        assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
-        assert want[name] in r.stderr, (name, r.stderr)
+        args = ("rig", "import", str(tmp_path / name), "--out", str(tmp_path / "x.toml"))
+        if i == 0:  # through a shell once: one line, exit 1, no traceback
+            r = _cli(*args)
+            assert r.returncode == 1 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+            err = r.stderr
+        else:  # the same handler in this process (the CLI's one-line error path)
+            capsys.readouterr()
+            assert main(list(args)) == 1
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert want[name] in err, (name, err)
         assert not (tmp_path / "x.toml").exists()
     with pytest.raises(RigError, match="file not found"):
         read_calibration(tmp_path / "missing.yaml")

@@ -21,6 +21,7 @@ from uavtrack.frames import invert_T, make_T, so3_log
 from uavtrack.rig import DEFAULT_RIG, load_rig
 
 OFFSETS = np.array([0.0, 0.2, 0.5])
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _T(rotvec, t) -> np.ndarray:
@@ -133,8 +134,11 @@ def wand_log(tmp_path_factory) -> Path:
     from sim.record import record
     from sim.scenarios import load_scenario
 
-    p = tmp_path_factory.mktemp("wand") / "wand.mcap"
-    record(load_scenario("wand", duration=16.0), load_rig(DEFAULT_RIG), 1, p, progress=False)
+    d = tmp_path_factory.mktemp("wand")
+    sc = (ROOT / "sim" / "scenarios" / "wand.toml").read_text().replace("ground_s = 2.0", "ground_s = 1.25")
+    (d / "wand.toml").write_text(sc)
+    p = d / "wand.mcap"  # 9 s of wave, 1.25 s at each of the four floor placements
+    record(load_scenario(str(d / "wand.toml"), duration=14.0), load_rig(DEFAULT_RIG), 1, p, progress=False)
     return p
 
 
@@ -156,13 +160,14 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_calibrate_recovers_a_perturbed_rig(wand_log, tmp_path):
-    """From cameras off by 5 mm and 0.5 deg, 16 s of wand: the calibrated cameras (relative,
+    """From cameras off by 5 mm and 0.5 deg, 9 s of wand: the calibrated cameras (relative,
     gauge-free) are over 10x closer in angle, closer in position (its scale, from the wand's
     lengths, is the weak part: benchmarks/calibration.py), and the ground frame puts the world
     within 0.3 deg."""
     start = _start_rig(tmp_path / "start.toml", 5.0, 0.5)
     out = tmp_path / "cal.toml"
-    r = _cli("calibrate", str(wand_log), "--rig", str(start), "--out", str(out), "--html", str(tmp_path / "r.html"))
+    r = _cli("calibrate", str(wand_log), "--rig", str(start), "--out", str(out), "--html", str(tmp_path / "r.html"),
+             "--stride", "2")
     assert r.returncode == 0, r.stderr
     truth, got = load_rig(DEFAULT_RIG), load_rig(out)
     Tt = np.array([c.T_parent_cam for c in truth.cameras])
@@ -188,7 +193,8 @@ def test_calibrate_bad_input_is_one_line(wand_log, tmp_path):
     w = tmp_path / "wand.toml"
     w.write_text('[wand]\nmarker_radius = 0.025\n[[wand.markers]]\nname="a"\ncolour="red"\noffset=0.0\n'
                  '[[wand.markers]]\nname="b"\ncolour="green"\noffset=0.25\n[[wand.markers]]\nname="c"\ncolour="blue"\noffset=0.6\n')
-    r = _cli("calibrate", str(wand_log), "--rig", str(DEFAULT_RIG), "--out", str(tmp_path / "x.toml"), "--wand", str(w))
+    r = _cli("calibrate", str(wand_log), "--rig", str(DEFAULT_RIG), "--out", str(tmp_path / "x.toml"), "--wand", str(w),
+             "--stride", "4")
     import re
 
     assert r.returncode == 1 and "spacing does not match" in r.stderr, r.stderr

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import pytest
 import numpy as np
 from hypothesis import given, strategies as st
 
@@ -109,3 +110,26 @@ def test_stamps_that_jump_or_go_backwards_are_skipped_and_counted() -> None:
     assert 5050 not in out and 50 not in out  # (sample 10 was the glitch: no stamp 50 is left)
     assert out == sorted(out) and len(out) == 50 - 2 - 2  # the first two on the new clock wait for the third
     assert counts["stamps_jumped"] == 3 and counts["stamps_backwards"] == 1 and counts["clock_jumps"] == 1
+
+
+def test_an_interrupted_close_leaves_no_half_file(tmp_path, monkeypatch):
+    """A second signal while close() writes the summary: abort() must still drop the .part, and
+    nothing is left under the final name (test_cli_hostile's two-signal case under load)."""
+    from uavtrack.adapters.mcaplog import McapLogWriter
+
+    out = tmp_path / "x.mcap"
+    w = McapLogWriter(out)
+    w.write_raw("/mavlink/out", b"\x00" * 10, 1, "mavlink2")
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(w._w, "finish", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        w.close()
+    w.abort()
+    assert not out.exists() and not out.with_name(out.name + ".part").exists()
+    w2 = McapLogWriter(tmp_path / "y.mcap")
+    w2.close()
+    w2.abort()  # after a finished close: the whole file stays
+    assert (tmp_path / "y.mcap").exists()

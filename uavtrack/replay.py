@@ -196,39 +196,47 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
             if c is not None:
                 c.close()
         raise
-    res = ReplayResult(out, missing=missing)
-    if workers is not None:  # the grids are computed here while the workers import
-        workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
-                          grids=[c.model.normalized_grid() for c in rig.cameras],
-                          onboard_grid=rig.onboard.model.normalized_grid())
-    wall0 = time.perf_counter()
-    t_log0: int | None = None
-    clock = [0.0]
-    bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0])
-    run_log = RunLogWriter(writer)
-    run = CompanionRun(Companion(bridge, PbvsController(rig.pad_position, rig.vehicle.rest_height)), run_log,
-                       Mission(o.mission))
-    t_now = [0]
-    bridge.ep.tap = lambda d, data, msgs: run_log.mavlink(t_now[0], d, data, msgs)
-    decode_ms: dict[str, float] = {}  # per camera, since the last frame set
-    stamp_counts: dict[str, int] = {}  # the reader's: messages out of stamp order, stamps far from log time
-    clocks = ClockReport(int(round(1e9 / max(c.rate_hz for c in rig.cameras))))  # the reader's too
-    deferred: dict[str, float] = {}  # stage times of outputs without a frame set: logged with the next one
+    bridge: MavlinkBridge | None = None
+    try:  # set-up: a signal here (the workers still importing) must not leave the .part behind
+        res = ReplayResult(out, missing=missing)
+        if workers is not None:  # the grids are computed here while the workers import
+            workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
+                              grids=[c.model.normalized_grid() for c in rig.cameras],
+                              onboard_grid=rig.onboard.model.normalized_grid())
+        wall0 = time.perf_counter()
+        t_log0: int | None = None
+        clock = [0.0]
+        bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0])
+        run_log = RunLogWriter(writer)
+        run = CompanionRun(Companion(bridge, PbvsController(rig.pad_position, rig.vehicle.rest_height)), run_log,
+                           Mission(o.mission))
+        t_now = [0]
+        bridge.ep.tap = lambda d, data, msgs: run_log.mavlink(t_now[0], d, data, msgs)
+        decode_ms: dict[str, float] = {}  # per camera, since the last frame set
+        stamp_counts: dict[str, int] = {}  # the reader's: messages out of stamp order, stamps far from log time
+        clocks = ClockReport(int(round(1e9 / max(c.rate_hz for c in rig.cameras))))  # the reader's too
+        deferred: dict[str, float] = {}  # stage times of outputs without a frame set: logged with the next one
 
-    def handle(out_: PipelineOutput) -> None:
-        """One pipeline output to the run; its timing with the decode times of the images read since."""
-        if out_.rig is None:
-            deferred.update(out_.timing)
-            run.step(out_, clock[0])
-            return
-        run.step(out_, clock[0], timing={**deferred, "decode_ms": float(sum(decode_ms.values()))})
-        deferred.clear()
-        decode_ms.clear()
-        if on_progress is not None:
-            on_progress(res.log_s)
+        def handle(out_: PipelineOutput) -> None:
+            """One pipeline output to the run; its timing with the decode times of the images read since."""
+            if out_.rig is None:
+                deferred.update(out_.timing)
+                run.step(out_, clock[0])
+                return
+            run.step(out_, clock[0], timing={**deferred, "decode_ms": float(sum(decode_ms.values()))})
+            deferred.clear()
+            decode_ms.clear()
+            if on_progress is not None:
+                on_progress(res.log_s)
 
-    def count(key: str, n: int = 1) -> None:
-        res.counts[key] = res.counts.get(key, 0) + n
+        def count(key: str, n: int = 1) -> None:
+            res.counts[key] = res.counts.get(key, 0) + n
+    except BaseException:
+        writer.abort()
+        for c in (workers, transport, sink, bridge):
+            if c is not None:
+                c.close()
+        raise
     try:
         for name, data in src.attachments.items():  # the rig the run used (resolved: open_log)
             writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")

@@ -51,6 +51,7 @@ class McapLogWriter:
         self._bulk: list = []
         self._bulk_bytes = 0
         self._closed = False
+        self._renamed = False  # the whole file is under its final name
 
     # -- channels ---------------------------------------------------------------------------
     def _schema_proto(self, msg_type: type[Message]) -> int:
@@ -160,15 +161,20 @@ class McapLogWriter:
         os.fsync(self._f.fileno())
         self._f.close()
         os.replace(self.part, self.path)
+        self._renamed = True
         return self.path
 
     def abort(self) -> None:
-        """Drop the partial file; nothing is left under the final name."""
-        if self._closed:
+        """Drop the partial file; nothing is left under the final name. Also after a :meth:`close`
+        that was interrupted (a signal while the summary was written): only a renamed, whole file
+        is kept."""
+        if self._renamed:
             return
         self._closed = True
         try:
             self._f.close()
+        except (OSError, ValueError):  # closed already, or a write interrupted mid-buffer
+            pass
         finally:
             self.part.unlink(missing_ok=True)
 
