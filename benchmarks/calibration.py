@@ -16,7 +16,6 @@ import json
 import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -25,29 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.rig_tracking import OUT  # noqa: E402
-from uavtrack.config import dump_toml  # noqa: E402
+from sim.rigvariants import with_extrinsic_error  # noqa: E402
 from uavtrack.core.wand import align_poses  # noqa: E402
 from uavtrack.frames import so3_log  # noqa: E402
 from uavtrack.rig import load_rig  # noqa: E402
 
 
 def perturbed(rig_path: Path, mm: float, deg: float, seed: int, out: Path, focal_pct: float = 0.0) -> Path:
-    """The rig file with each external camera moved by ``mm`` and turned by ``deg`` in random
-    directions (and its focal lengths scaled by 1 +- ``focal_pct`` %)."""
-    from scipy.spatial.transform import Rotation
-
-    d = tomllib.loads(rig_path.read_text())
-    rng = np.random.default_rng([seed, 0x57A7])
-    for c in d["cameras"]:
-        ax = rng.normal(size=3)
-        ax /= np.linalg.norm(ax)
-        c["rotation"] = (Rotation.from_rotvec(np.radians(deg) * ax).as_matrix() @ np.array(c["rotation"])).tolist()
-        dp = rng.normal(size=3)
-        c["position"] = (np.array(c["position"]) + mm * 1e-3 * dp / np.linalg.norm(dp)).tolist()
-        if focal_pct:
-            s = 1 + focal_pct / 100 * rng.choice([-1, 1])
-            c["fx"], c["fy"] = c["fx"] * s, c["fy"] * s
-    out.write_text(dump_toml(d, f"{rig_path.name} perturbed: {mm} mm, {deg} deg, focal {focal_pct} %"))
+    """The start rig: ``sim.rigvariants.with_extrinsic_error`` written to ``out``."""
+    out.write_text(with_extrinsic_error(rig_path, mm, deg, seed, focal_pct))
     return out
 
 

@@ -38,3 +38,28 @@ def with_clocks(offsets_s: list[float], base: str | Path = DEFAULT_RIG, **keys: 
                 block = f"{head}\n{line}\n{rest}"
         parts[i + 1] = block
     return rig_from_text("[[cameras]]".join(parts), f"{base} (clock variant)")
+
+
+def with_extrinsic_error(base: str | Path, mm: float, deg: float, seed: int, focal_pct: float = 0.0) -> str:
+    """The TOML text of the rig file at ``base`` with each external camera moved by ``mm`` and
+    turned by ``deg`` about random directions (seeded), and its focal lengths scaled by
+    1 +- ``focal_pct`` %: a start rig for ``uavtrack calibrate``."""
+    import tomllib
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from uavtrack.config import dump_toml
+
+    d = tomllib.loads(Path(base).read_text())
+    rng = np.random.default_rng([seed, 0x57A7])
+    for c in d["cameras"]:
+        ax = rng.normal(size=3)
+        ax /= np.linalg.norm(ax)
+        c["rotation"] = (Rotation.from_rotvec(np.radians(deg) * ax).as_matrix() @ np.array(c["rotation"])).tolist()
+        dp = rng.normal(size=3)
+        c["position"] = (np.array(c["position"]) + mm * 1e-3 * dp / np.linalg.norm(dp)).tolist()
+        if focal_pct:
+            s = 1 + focal_pct / 100 * rng.choice([-1, 1])
+            c["fx"], c["fy"] = c["fx"] * s, c["fy"] * s
+    return dump_toml(d, f"{Path(base).name} with extrinsic errors: {mm} mm, {deg} deg, focal {focal_pct} %")

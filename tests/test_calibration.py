@@ -143,15 +143,9 @@ def wand_log(tmp_path_factory) -> Path:
 
 
 def _start_rig(path: Path, mm: float, deg: float) -> Path:
-    d = tomllib.loads(DEFAULT_RIG.read_text())
-    rng = np.random.default_rng(11)
-    for c in d["cameras"]:
-        ax = rng.normal(size=3)
-        ax /= np.linalg.norm(ax)
-        c["rotation"] = (Rotation.from_rotvec(np.radians(deg) * ax).as_matrix() @ np.array(c["rotation"])).tolist()
-        dp = rng.normal(size=3)
-        c["position"] = (np.array(c["position"]) + mm * 1e-3 * dp / np.linalg.norm(dp)).tolist()
-    path.write_text(dump_toml(d))
+    from sim.rigvariants import with_extrinsic_error
+
+    path.write_text(with_extrinsic_error(DEFAULT_RIG, mm, deg, 11))
     return path
 
 
