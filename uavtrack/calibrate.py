@@ -152,7 +152,7 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
             bar.update(1)
             n_img[ci] += 1
             cam = rig.cameras[ci]
-            ideal = [_ideal(cam.model, c[:, :2]) for c in cands]
+            ideal = [cam.model.undistort_pixels(c[:, :2]) for c in cands]
             P = pick_wand(ideal, wand.offsets)
             if P is None:
                 continue
@@ -177,13 +177,6 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
     return Observations(t_out, uv, n_img)
 
 
-def _ideal(model, uv: Array) -> Array:  # noqa: ANN001 - a CameraModel
-    if len(uv) == 0:
-        return uv
-    xy = model.pixels_to_normalized(uv)
-    return xy * [model.fx, model.fy] + [model.cx, model.cy]
-
-
 def _frames(stamps: list[int], period_ns: float) -> list[list[int]]:
     """Stamps grouped into frames: a new frame where a stamp is more than half a period after the
     frame's first."""
@@ -200,8 +193,6 @@ def _frames(stamps: list[int], period_ns: float) -> list[list[int]]:
 @dataclass
 class Calibration:
     rig: Rig  # the calibrated rig
-    T_world_cam: Array  # (C, 4, 4)
-    K: Array  # (C, 3, 3)
     report: dict = field(default_factory=dict)
     ground_found: bool = True
 
@@ -209,7 +200,7 @@ class Calibration:
 def _triangulate(T_cal_cam: Array, K: Array, ideal: Array, min_views: int = 2) -> tuple[Array, NDArray[np.bool_]]:
     """Wand points (F, M, 3) by linear triangulation from the cameras that see them (ideal pixels
     (C, F, M, 2)); ok (F, M) where at least ``min_views`` saw it."""
-    from uavtrack.core.triangulate import triangulate_linear
+    from uavtrack.core.triangulate import triangulate_many
     from uavtrack.frames import invert_T
 
     C, F, M = ideal.shape[:3]
@@ -218,9 +209,10 @@ def _triangulate(T_cal_cam: Array, K: Array, ideal: Array, min_views: int = 2) -
     seen = np.all(np.isfinite(xy), axis=3)
     P = np.full((F, M, 3), np.nan)
     ok = seen.sum(0) >= min_views
-    for f, m in zip(*np.nonzero(ok)):
-        cs = np.nonzero(seen[:, f, m])[0]
-        P[f, m] = triangulate_linear(T_cam_cal[cs], xy[cs, f, m])
+    if np.any(ok):  # the linear step only (iterations=0), equal weights: all points at once
+        pts = np.transpose(np.nan_to_num(xy), (1, 2, 0, 3))[ok]  # (n, C, 2)
+        P[ok] = triangulate_many(T_cam_cal, pts, np.broadcast_to(np.eye(2), pts.shape + (2,)),
+                                 np.transpose(seen, (1, 2, 0))[ok], iterations=0)[0]
     return P, ok
 
 
@@ -253,8 +245,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
             m_now = type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model)
             sel = np.all(np.isfinite(obs.uv[c]), axis=2)
             if np.any(sel):
-                xy = m_now.pixels_to_normalized(obs.uv[c][sel])
-                out[c][sel] = xy * [K_now[c, 0, 0], K_now[c, 1, 1]] + [K_now[c, 0, 2], K_now[c, 1, 2]]
+                out[c][sel] = m_now.undistort_pixels(obs.uv[c][sel])
         return out
 
     ideal = ideal_of(K)
@@ -274,7 +265,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
                                + " / ".join(f"{x * 1e3:.0f}" for x in wand.offsets - wand.offsets[0]) + " mm")
     d = P0[full, -1] - P0[full, 0]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    sv = np.linalg.svd(d - d.mean(0) * 0, compute_uv=False) / np.sqrt(len(d))
+    sv = np.linalg.svd(d, compute_uv=False) / np.sqrt(len(d))  # of the directions' second moment
     if sv[2] < 0.1:
         raise CalibrationError(f"degenerate wand motion: its directions span a plane (singular values "
                                f"{sv[0]:.2f} / {sv[1]:.2f} / {sv[2]:.2f}): wave it at more orientations")
@@ -372,7 +363,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
                                for c, n in enumerate(names)}
     rep["centroid_stretch_px"] = {n: {wand.names[m]: float(stretch[c, m]) for m in range(M)} for c, n in enumerate(names)}
     rig = _rig_with(start, start_table, T_world, K_now, active, intrinsics)
-    return Calibration(rig, T_world, K_now, rep, ground)
+    return Calibration(rig, rep, ground)
 
 
 def _report(names: list[str], active: list[int], res, idx, obs: Observations, models, K: Array, P_whole: Array,  # noqa: ANN001

@@ -115,6 +115,11 @@ class ReplayResult:
         if tau > 10.0:
             out.append(f"the rig's errors are correlated over {tau:.0f} frames (its residuals): successive rig poses "
                        f"are far from independent measurements")
+        bad_in = self.counts.get("input_undecodable", 0) + self.counts.get("input_malformed", 0)
+        if bad_in:
+            out.append(f"{bad_in} input messages could not be used ({self.counts.get('input_undecodable', 0)} "
+                       f"undecodable, {self.counts.get('input_malformed', 0)} malformed): skipped; images among "
+                       f"them are counted as corrupt frames")
         if c.get("stamps_backwards", 0):
             out.append(f"{c['stamps_backwards']} messages whose stamps go backwards (skipped)")
         if c.get("stamps_jumped", 0) or c.get("clock_jumps", 0):
@@ -155,13 +160,6 @@ class ReplayResult:
         more = f" (+{len(self.read.lost_ns) - 8} more)" if len(self.read.lost_ns) > 8 else ""
         return (f"damaged or truncated ({self.read.problem}); read on past it, {self.read.messages} messages "
                 f"recovered" + (f"; lost log time {lost}{more}" if lost else ""))
-
-
-def validate_log(path: str | Path) -> tuple[Rig, dict[str, str], list[str]]:
-    """Check a log is usable before running: returns (rig, recording metadata, what is missing).
-    Raises :class:`LogError` (one line) for an unusable log."""
-    src = open_log(path)
-    return src.rig, src.meta, src.missing
 
 
 def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOptions | None = None,
@@ -325,6 +323,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         workers = None
         res.frame_sets = run.frame_sets
         res.counts.update(stamp_counts)
+        res.counts.update({f"input_{k}": v for k, v in src.counts.items()})
         res.clocks = _clock_summary(clocks, run, res, pipe)
         res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},

@@ -116,9 +116,3 @@ def rig_from_table(data: Mapping[str, Any], source: str, header: str = "") -> Ri
     text = rig_text(data, header)
     return parse_rig(tomllib.loads(text), source, text)
 
-
-def camera_calibrations(rig: Rig) -> dict[str, CameraCalibration]:
-    """Every camera of a rig as a calibration (external: world parent; onboard: body)."""
-    out = {c.name: CameraCalibration(c.model, c.T_parent_cam, "world") for c in rig.cameras}
-    out[rig.onboard.name] = CameraCalibration(rig.onboard.model, rig.onboard.T_parent_cam, "body")
-    return out

@@ -48,6 +48,7 @@ class CalibratedCamera:
     model: CameraModel
     T_ref_cam: Array | None = None
     ref: str = "world"
+    topic: str = ""  # a Kalibr camera's ``rostopic``
 
 
 def detect_format(path: Path, text: str) -> str:
@@ -258,7 +259,7 @@ def _read_kalibr(p: Path, data: dict) -> list[CalibratedCamera]:
             if "T_cn_cnm1" not in c:
                 raise KeyError(f"{k}.T_cn_cnm1")
             T_cam0_prev = T_cam0_prev @ invert_T(_pose(c["T_cn_cnm1"], f"{k}.T_cn_cnm1"))
-        out.append(CalibratedCamera(str(k), model, T_cam0_prev.copy(), "cam0"))
+        out.append(CalibratedCamera(str(k), model, T_cam0_prev.copy(), "cam0", str(c.get("rostopic", ""))))
     if not out:
         raise ValueError("no cameras")
     return out
@@ -291,16 +292,3 @@ def write_kalibr(path: str | Path, cams: list[tuple[str, CameraModel, Array]]) -
 
     Path(path).write_text(yaml.safe_dump(kalibr_camchain_dict(cams), sort_keys=False), encoding="utf-8")
 
-
-def kalibr_names(path: str | Path) -> dict[str, str]:
-    """camN -> the camera name in its ``rostopic`` (its first path element), for the chains uavtrack
-    writes and for drivers that name topics after cameras."""
-    p = Path(path)
-    data = _yaml(p, p.read_text(encoding="utf-8"))
-    out = {}
-    for k, v in (data or {}).items():
-        if isinstance(v, dict) and isinstance(v.get("rostopic"), str):
-            parts = [s for s in v["rostopic"].split("/") if s]
-            if parts:
-                out[str(k)] = parts[0]
-    return out

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from uavtrack.adapters.calibfiles import (FORMATS, CalibratedCamera, kalibr_names, read_calibration, write_kalibr,
-                                          write_opencv, write_ros)
+from uavtrack.adapters.calibfiles import (FORMATS, CalibratedCamera, read_calibration, write_kalibr, write_opencv,
+                                          write_ros)
 from uavtrack.errors import RigError, UavtrackError
 from uavtrack.rig import DEFAULT_RIG, Rig, coverage, load_rig
 from uavtrack.rigfiles import CameraCalibration, load_rig_table, merge_calibrations, rig_from_table
@@ -88,13 +88,14 @@ def import_calibrations(files: list[str], base: Rig, renames: dict[str, str],
     out: dict[str, CameraCalibration] = {}
     for f in files:
         cams = read_calibration(f, fisheye=fisheye)
-        topic_names = kalibr_names(f) if cams and cams[0].ref == "cam0" else {}
         base_names = {c.name for c in (*base.cameras, base.onboard)}
 
         def name_of(c: CalibratedCamera) -> str:
+            """``--name``'s, else the first element of a Kalibr camera's rostopic when the base rig
+            has a camera of that name (drivers name topics after cameras), else the file's."""
             if c.name in renames:
                 return renames[c.name]
-            t = topic_names.get(c.name)
+            t = next((s for s in c.topic.split("/") if s), "")
             return t if t in base_names else c.name
 
         anchor = None

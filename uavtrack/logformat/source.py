@@ -66,6 +66,9 @@ class LogSource:
     attachments: dict[str, bytes]
     missing: list[str]
     notes: list[str] = field(default_factory=list)
+    # what the conversion of a bag could not use, filled as it reads: undecodable (CDR that does
+    # not parse), malformed (decoded but unusable); an image among them becomes an empty frame
+    counts: dict[str, int] = field(default_factory=dict)
     _messages: Callable[[ReadReport], Iterator[LogMessage]] | None = field(default=None, repr=False)
 
     def messages(self, report: ReadReport) -> Iterator[LogMessage]:
@@ -143,7 +146,7 @@ def _open_uavtrack(p: Path, rig_path: str | Path | None) -> LogSource:
     if not is_complete(p):
         missing.append("end of file (truncated or still being written: complete messages are recovered)")
     return LogSource(p, "uavtrack", rig, source, dict(meta), att, missing, notes,
-                     lambda report: read_messages_fast(p, None, report))
+                     _messages=lambda report: read_messages_fast(p, None, report))
 
 
 def _scan_uavtrack(p: Path) -> tuple[dict[str, CameraCalibration], set[str], dict[str, float]]:
@@ -468,7 +471,7 @@ def _open_ros2(p: Path, rig_path: str | Path | None, camera_topics: dict[str, st
         for f in files:
             yield from conv.convert(read_messages_fast(f, None, report))
 
-    return LogSource(p, "ros2", rig, source, meta, att, missing, notes, messages)
+    return LogSource(p, "ros2", rig, source, meta, att, missing, notes, counts=conv.counts, _messages=messages)
 
 
 class _BagConverter:
