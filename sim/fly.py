@@ -81,9 +81,11 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         start: tuple[float, float, float] | None = None, height_steps: list[tuple[float, float]] | None = None,
         blind: list[tuple[str, float, float]] | None = None, kill_bridge_at: float | None = None,
         realtime: bool = False, duration: float | None = None, progress: bool = True,
-        flavour: str = "px4", stop: threading.Event | None = None) -> FlightResult:
+        flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None) -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
-    ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``)."""
+    ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
+    ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
+    same rig with a calibration error, say."""
     out = Path(out)
     blind = list(blind or [])
     cam_names = [c.name for c in rig.cameras]
@@ -109,7 +111,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     now_s = (lambda: time.perf_counter() - wall0) if realtime else (lambda: clock_ns[0] * 1e-9)
     bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s)
     ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0)
-    pipe = Pipeline(rig, fusion=fusion)
+    pipe = Pipeline(believed or rig, fusion=fusion)
     writer = McapLogWriter(out)
     rec = RecordingWriter(writer)
     run_log = RunLogWriter(writer)

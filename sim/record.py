@@ -169,7 +169,8 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
            progress: bool = True, stop: threading.Event | None = None) -> RecordStats:
     """Simulate ``scenario`` on ``rig`` and write ``out`` (MCAP). Returns what was written. ``stop``
     ends it after the block being written: the log is then whole, shorter, and says so in its
-    metadata (``uavtrack.record.interrupted``)."""
+    metadata (``uavtrack.record.interrupted``). ``workers`` render processes (None: min(2, cores));
+    0 renders in this process (a sweep task's one core): the same bytes either way."""
     scenario = scenario.for_seed(seed)
     if scenario.wand is not None:  # the wand is what the cameras see (the embedded rig stays the rig file)
         rig = wand_rig(rig, scenario)
@@ -192,8 +193,9 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         # fork shares the world copy-on-write, but forking a process with other OS threads alive
         # (gtsam's TBB pool, MAVSDK, a server thread) can deadlock a child on a lock one of them held:
         # then spawn fresh workers that build the same (seeded) world themselves
-        use_fork = os_threads() == 1
-        if use_fork:
+        inline = workers == 0
+        use_fork = not inline and os_threads() == 1
+        if use_fork or inline:
             _WORLD = build_world(rig, scenario, seed)
         n_ext = len(rig.cameras)
         cams = [*rig.cameras, rig.onboard]
@@ -209,7 +211,8 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         ctx = mp.get_context("fork" if use_fork else "spawn")
         pool_args = {"initializer": _init_worker, "initargs": (None, None, seed) if use_fork else (rig, scenario, seed)}
         images = 0
-        with ctx.Pool(n_workers, **pool_args) as pool, tqdm(total=len(cam_times[0]), unit="frame set", disable=not progress,
+        pool_cm = _InlinePool() if inline else ctx.Pool(n_workers, **pool_args)
+        with pool_cm as pool, tqdm(total=len(cam_times[0]), unit="frame set", disable=not progress,
                                                desc=f"record {scenario.name}", leave=False) as bar:
             def block_tasks(b: int) -> list[tuple[int, int, int]]:
                 lo, hi = int(b * BLOCK_S * 1e9), int((b + 1) * BLOCK_S * 1e9)
@@ -257,6 +260,28 @@ def record(scenario: Scenario, rig: Rig, seed: int, out: str | Path, workers: in
         cv2.setNumThreads(cv_threads)
     frame_sets = int(np.sum(cam_times[0] <= int(round(written_s * 1e9))))
     return RecordStats(Path(out), written_s, frame_sets, images, time.perf_counter() - t_start, size, interrupted)
+
+
+class _InlineResult:
+    def __init__(self, tasks: list[tuple[int, int, int]]) -> None:
+        self._tasks = tasks
+
+    def get(self) -> list[tuple[int, int, int, bytes, list]]:
+        return [_render_task(t) for t in self._tasks]
+
+
+class _InlinePool:
+    """What :func:`record` uses of a pool, rendering in this process when a result is asked for."""
+
+    def __enter__(self) -> "_InlinePool":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def map_async(self, fn, tasks: list[tuple[int, int, int]], chunksize: int = 1) -> _InlineResult:  # noqa: ANN001
+        assert fn is _render_task
+        return _InlineResult(tasks)
 
 
 def wand_rig(rig: Rig, scenario: Scenario) -> Rig:
@@ -324,7 +349,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (default rigs/lab.toml)")
     p.add_argument("--out", default=None, help="output .mcap (default logs/<scenario>.mcap)")
     p.add_argument("--duration", type=float, default=None, help="override the scenario duration [s]")
-    p.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, cores))")
+    p.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, cores); 0: render in this process)")
     p.set_defaults(func=run_record)
 
 

@@ -5,6 +5,7 @@ the text, key by key, and parsing it again (the parse validates every value)."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -14,6 +15,57 @@ CLOCK_KEYS = ("time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s"
               "readout_s")
 
 
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string
+    raise TypeError(f"cannot write {v!r} as a rig value")
+
+
+def set_camera_keys(text: str, keys: dict[str, object], onboard: dict[str, object] | None = None) -> str:
+    """The rig TOML ``text`` with every key of ``keys`` set in each ``[[cameras]]`` table (one
+    value for all, or a list with one per camera, in their order) and every key of ``onboard`` in
+    the ``[onboard]`` table; a key already there is replaced on its line, a new one goes after the
+    table's header. Only those tables are touched (comments and layout elsewhere stay)."""
+    lines = text.splitlines(keepends=True)
+    heads = [i for i, ln in enumerate(lines) if re.match(r"\s*\[", ln)]
+    n_cams = sum(1 for i in heads if lines[i].strip() == "[[cameras]]")
+    for k, v in keys.items():
+        if isinstance(v, list) and len(v) != n_cams:
+            raise ValueError(f"{k}: {len(v)} values for {n_cams} cameras")
+    if not n_cams and keys:
+        raise ValueError("the rig has no [[cameras]]")
+    out: list[str] = []
+    cam = -1
+    bounds = [*heads, len(lines)]
+    out += lines[: bounds[0]]
+    for a, b in zip(bounds, bounds[1:]):
+        head = lines[a].strip()
+        sec = lines[a:b]
+        if head == "[[cameras]]":
+            cam += 1
+            mine = {k: (v[cam] if isinstance(v, list) else v) for k, v in keys.items()}
+        elif head == "[onboard]":
+            mine = dict(onboard or {})
+        else:
+            mine = {}
+        for k, v in mine.items():
+            line = f"{k} = {_toml_value(v)}\n"
+            for j in range(1, len(sec)):
+                if re.match(rf"\s*{re.escape(k)}\s*=", sec[j]):
+                    sec[j] = line
+                    break
+            else:
+                sec.insert(1, line)
+        out += sec
+    return "".join(out)
+
+
 def with_clocks(offsets_s: list[float], base: str | Path = DEFAULT_RIG, **keys: float | list[float]) -> Rig:
     """The rig at ``base`` with the external cameras' ``time_offset_s`` set to ``offsets_s`` (in
     their order) and every other clock key in ``keys`` set on each of them: one value for all, or
@@ -21,23 +73,19 @@ def with_clocks(offsets_s: list[float], base: str | Path = DEFAULT_RIG, **keys: 
     bad = set(keys) - set(CLOCK_KEYS)
     if bad:
         raise ValueError(f"not clock keys: {', '.join(sorted(bad))}")
-    parts = Path(base).read_text().split("[[cameras]]")
-    if len(offsets_s) > len(parts) - 1:
-        raise ValueError(f"{len(offsets_s)} offsets for {len(parts) - 1} cameras")
+    text = Path(base).read_text()
+    n = text.count("[[cameras]]")
+    if len(offsets_s) > n:
+        raise ValueError(f"{len(offsets_s)} offsets for {n} cameras")
+    offs = [float(o) for o in offsets_s] + [0.0] * (n - len(offsets_s))
     for k, v in keys.items():
-        if isinstance(v, list) and len(v) != len(offsets_s):
-            raise ValueError(f"{k}: {len(v)} values for {len(offsets_s)} cameras")
-    for i, off in enumerate(offsets_s):
-        block = parts[i + 1]
-        mine = {k: (v[i] if isinstance(v, list) else v) for k, v in keys.items()}
-        for k, v in {"time_offset_s": off, **mine}.items():
-            line = f"{k} = {float(v)!r}"
-            block, n = re.subn(rf"(?m)^{k}\s*=.*$", line, block, count=1)
-            if not n:  # the key after the block's first line (its name)
-                head, _, rest = block.partition("\n")
-                block = f"{head}\n{line}\n{rest}"
-        parts[i + 1] = block
-    return rig_from_text("[[cameras]]".join(parts), f"{base} (clock variant)")
+        if isinstance(v, list):
+            if len(v) != len(offsets_s):
+                raise ValueError(f"{k}: {len(v)} values for {len(offsets_s)} cameras")
+            keys[k] = [float(x) for x in v] + [0.0] * (n - len(v))
+        else:
+            keys[k] = float(v)
+    return rig_from_text(set_camera_keys(text, {"time_offset_s": offs, **keys}), f"{base} (clock variant)")
 
 
 def with_extrinsic_error(base: str | Path, mm: float, deg: float, seed: int, focal_pct: float = 0.0) -> str:

@@ -235,6 +235,32 @@ def _landing(run: Run) -> dict | None:
     return None
 
 
+def json_safe(x: object) -> object:
+    """``x`` (nested dicts and lists) with every non-finite float as None: strict JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [json_safe(v) for v in x]
+    return x
+
+
+def parse_bound(item: str, what: str = "METRIC=VALUE") -> tuple[str, float]:
+    """One ``--fail-above`` item, ``NAME=VALUE``, as (name, value); a bad one raises
+    :class:`UavtrackError` with the rule (a finite number for a named metric)."""
+    from uavtrack.errors import UavtrackError
+
+    name, _, val = item.partition("=")
+    try:
+        v = float(val)
+    except ValueError:
+        raise UavtrackError(f"--fail-above: expected {what}, got {item!r}") from None
+    if not name or not math.isfinite(v):
+        raise UavtrackError(f"--fail-above: {item!r}: the bound must be a finite number for a named metric")
+    return name, v
+
+
 def _leaves(x: object, prefix: str) -> Iterator[tuple[str, object]]:
     """Every leaf of a nested dict as (dotted path, value) (lists are not descended into)."""
     if isinstance(x, dict):

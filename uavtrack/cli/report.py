@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
-from uavtrack.errors import UavtrackError
-from uavtrack.report import check_bounds, compute, export_tum, load_run, table, write_html
+from uavtrack.report import check_bounds, compute, export_tum, json_safe, load_run, parse_bound, table, write_html
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,32 +20,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_report)
 
 
-def _json_safe(x):  # noqa: ANN001, ANN202
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def run_report(args: argparse.Namespace) -> int:
-    bounds = {}
-    for b in args.fail_above:
-        name, _, val = b.partition("=")
-        try:
-            bounds[name] = float(val)
-        except ValueError:
-            raise UavtrackError(f"--fail-above: expected METRIC=VALUE, got {b!r}") from None
-        if not name or not math.isfinite(bounds[name]):
-            raise UavtrackError(f"--fail-above: {b!r}: the bound must be a finite number for a named metric")
+    bounds = dict(parse_bound(b) for b in args.fail_above)
     run = load_run(args.log)
     metrics = compute(run)
     print(table(metrics))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(_json_safe(metrics), indent=1))
+        Path(args.json).write_text(json.dumps(json_safe(metrics), indent=1))
         print(f"wrote {args.json}")
     if args.html:
         print(f"wrote {write_html(metrics, run, args.html)}")

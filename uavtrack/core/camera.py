@@ -325,13 +325,30 @@ class CameraModel:
         return out
 
     def normalized_grid(self) -> NDArray[np.float32]:
-        """Undistorted normalised coordinates of every pixel centre, shape (height, width, 2), float32.
+        """Undistorted normalised coordinates of every pixel centre, shape (height, width, 2), float32,
+        read-only.
 
-        Pixel (u, v) has its centre at integer coordinates (OpenCV convention).
+        Pixel (u, v) has its centre at integer coordinates (OpenCV convention). A pure function
+        of the model, memoised (the last few models): the recorder, the tracker and the odometry
+        of one process (a sweep task: both, then the next task) compute a camera's grid once.
         """
-        u, v = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
-        xy = self.pixels_to_normalized(np.column_stack([u.ravel(), v.ravel()]))
-        return xy.reshape(self.height, self.width, 2).astype(np.float32)
+        key = (self.width, self.height, self.distortion_model, np.asarray(self.K, float).tobytes(),
+               np.asarray(self.dist, float).tobytes())
+        g = _GRIDS.get(key)
+        if g is None:
+            u, v = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
+            xy = self.pixels_to_normalized(np.column_stack([u.ravel(), v.ravel()]))
+            g = xy.reshape(self.height, self.width, 2).astype(np.float32)
+            g.flags.writeable = False
+            _GRIDS[key] = g
+            while len(_GRIDS) > _GRIDS_MAX:
+                _GRIDS.pop(next(iter(_GRIDS)))
+        return g
+
+
+# memo of CameraModel.normalized_grid (a pure function of the model; ~2.4 MB per 640x480 grid)
+_GRIDS: dict[tuple, NDArray[np.float32]] = {}
+_GRIDS_MAX = 16
 
 
 def srgb_to_linear(x: NDArray) -> NDArray:
