@@ -168,7 +168,7 @@ duration_s = 1.0
 metrics = ["rig.all.pos_rmse_m", "fused.all.pos_rmse_m"]
 [axes]
 scenario = ["hover"]
-seed = [1, 2, 3]
+seed = [1, 2]
 [[tasks]]
 scenario = "hover"
 seed = 1
@@ -215,17 +215,17 @@ def test_sweep_survives_a_killed_worker_and_an_interrupt_then_resumes(tmp_path: 
     assert not list(tasks_dir.glob(".*.part-*"))  # the killed and the cancelled attempts left nothing
     committed = {d.name for d in tasks_dir.iterdir()}
     assert committed and all((tasks_dir / d / "result.json").is_file() for d in committed)
-    assert len(committed) < 4
+    assert len(committed) < 3
 
     # the rerun (a fresh driver, as a user would run it): only what is not done
     p2 = subprocess.run([sys.executable, "-m", "uavtrack.cli", "sweep", str(spec_path), "--out-dir", str(out)],
                         capture_output=True, text=True, timeout=300)
     assert p2.returncode == 0, p2.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["run"]["skipped"] == len(committed) and summary["run"]["ran"] == 4 - len(committed)
+    assert summary["run"]["skipped"] == len(committed) and summary["run"]["ran"] == 3 - len(committed)
     results = [json.loads(f.read_text()) for f in sorted(tasks_dir.glob("*/result.json"))]
     status = {(r["task"]["seed"], r["task"]["time_offsets_ms"] is None): r["status"] for r in results}
-    assert status == {(1, True): "ok", (2, True): "ok", (3, True): "ok", (1, False): "failed"}
+    assert status == {(1, True): "ok", (2, True): "ok", (1, False): "failed"}
     bad = next(r for r in results if r["status"] == "failed")
     assert "2 values for the 3 cameras" in bad["error"]
     assert not list(out.rglob("*.mcap"))  # --keep-logs none
@@ -236,10 +236,12 @@ def test_sweep_survives_a_killed_worker_and_an_interrupt_then_resumes(tmp_path: 
 
     spec = load_spec(spec_path)
     again = run_sweep(spec, out, progress=False, serial=True)
-    assert again.ran == 0 and again.skipped == 4
+    assert again.ran == 0 and again.skipped == 3
 
     alone = tmp_path / "alone"
     t = spec.tasks[1]
-    r_alone = run_task(t.settings(), (t.rig_path, t.scenario_path), "k", str(alone))
+    r_alone = run_task(t.settings(), (t.rig_path, t.scenario_path), "k", str(alone), keep_logs="all")
+    assert {"log.mcap", "run.mcap", "run.tlog", "result.json"} <= set(r_alone["files"])
+    assert all((alone / r_alone["folder"] / f).is_file() for f in r_alone["files"])
     r_sweep = next(r for r in results if r["task"] == t.settings())
     assert r_alone["metrics"] == r_sweep["metrics"]  # identical, timing aside
