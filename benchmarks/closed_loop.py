@@ -9,6 +9,7 @@
 - real time (``--realtime``): latency from image to setpoint leaving the socket, setpoint rate.
 
     python -m benchmarks.closed_loop [--starts 10] [--seed 1] [--no-realtime]
+    python -m benchmarks.closed_loop --scenario landing_windy --landings-only [--starts 6]   # in weather
     python -m benchmarks.closed_loop --only-realtime 2      # the real-time figures alone, on a quiet machine
 """
 
@@ -44,11 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--starts", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-realtime", action="store_true")
+    ap.add_argument("--scenario", default="landing", help="the landings' scenario (its [wind], noise, events)")
+    ap.add_argument("--landings-only", action="store_true", help="only the landings from seeded starts")
+    ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--only-realtime", type=int, default=0, metavar="N",
                     help="only N real-time landings (run it on a quiet machine: it measures latency)")
     args = ap.parse_args(argv)
     rig = load_rig(DEFAULT_RIG)
-    sc = load_scenario("landing", duration=45.0)
+    sc = load_scenario(args.scenario, duration=45.0)
     if args.only_realtime:
         tmp = Path(tempfile.mkdtemp(prefix="uavtrack_rt_"))
         runs = []
@@ -76,7 +80,10 @@ def main(argv: list[str] | None = None) -> int:
         "xy_error_p95_m": float(np.percentile(err, 95)) if len(err) else None,
         "xy_error_max_m": float(err.max()) if len(err) else None,
         "vz_max_m_s": float(vz.max()) if len(vz) else None,
-        "early_contacts": sum(r["early_contact"] for r in res["landings"])}
+        "early_contacts": sum(r["early_contact"] for r in res["landings"]),
+        "scenario": sc.name, "wind": str(sc.wind) if sc.wind else None}
+    if args.landings_only:
+        return _emit(res, args.out)
     # descent under stress, from the landing scenario's start
     r = _land(rig, sc, args.seed, tmp / "blind1.mcap", blind=[("ext2", 8.0, 45.0)])
     r.pop("height_log")
@@ -101,7 +108,14 @@ def main(argv: list[str] | None = None) -> int:
         r = _land(rig, sc, args.seed, tmp / "realtime.mcap", realtime=True, duration=20.0)
         r.pop("height_log")
         res["realtime"] = r
-    print(json.dumps(res, indent=1, default=str))
+    return _emit(res, args.out)
+
+
+def _emit(res: dict, out: str | None) -> int:
+    text = json.dumps(res, indent=1, default=str)
+    print(text)
+    if out:
+        Path(out).write_text(text)
     return 0
 
 

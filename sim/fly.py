@@ -103,6 +103,10 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ap_tr = UdpTransport(("127.0.0.1", 0), [])
     ap = MockAutopilot(ap_tr, flavour=flavour, rng=np.random.default_rng([seed, 0xA9]), start_world=tuple(p0),
                        start_yaw=yaw0, rest_height=rest)
+    if scenario.wind is not None and not scenario.wind.calm:
+        from sim.wind import WindField
+
+        ap.wind = WindField(scenario.wind, np.random.default_rng([seed, 0x3170]), ground_z_m=float(rig.pad_position[2]))
     br_tr = UdpTransport(("127.0.0.1", 0), [ap_tr.address], learn_peers=False)
     tlog = out.with_suffix(".tlog")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.trajectory import LissajousTrajectory, Trajectory, WandTrajectory, WaypointTrajectory
+from sim.wind import WindSpec, parse_wind
 from uavtrack.config import Table, load_toml
 from uavtrack.errors import ScenarioError
 
@@ -85,6 +86,7 @@ class Scenario:
     text: str = field(repr=False, default="")
     wand: WandSpec | None = None
     wand_box: tuple[Array, Array] | None = None  # the wave's box (lo, hi) [m, world]
+    wind: WindSpec | None = None  # [wind]: weather for the closed loop (sim/wind.py); None: still air
 
     def for_seed(self, seed: int) -> "Scenario":
         """The scenario as recorded with ``seed``: a wand's wave is drawn from it (other
@@ -154,7 +156,7 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
 
 def parse_scenario(data: dict, source: str, text: str = "", duration: float | None = None) -> Scenario:
     root = Table(data, source, "", ScenarioError)
-    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur", "wand"})
+    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur", "wand", "wind"})
     dur = root.number("duration_s", positive=True, max=7200.0)
     tr = root.table("trajectory")
     kind = tr.string("type")
@@ -254,4 +256,5 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
         name=root.string("name"), source=source, duration=dur, trajectory=traj, noise=noise,
         phases=tuple(phases), events=tuple(events), motion_blur=root.boolean("motion_blur", False),
         blur_exposure_s=0.012 if root.boolean("motion_blur", False) else 0.0, text=text,
-        wand=wand if kind == "wand" else None, wand_box=(lo, hi) if kind == "wand" else None)
+        wand=wand if kind == "wand" else None, wand_box=(lo, hi) if kind == "wand" else None,
+        wind=parse_wind(root.table("wind")) if root.has("wind") else None)

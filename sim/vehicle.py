@@ -88,7 +88,9 @@ class VehicleState:
 def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float | None, yaw_rate_cmd: float | None,
          armed: bool, rest_height: float, lim: DynamicsLimits = DynamicsLimits(),
          disturbance: Array | None = None) -> VehicleState:
-    """Advance ``s`` by ``dt`` [s] towards ``v_cmd_world`` (None: motors idle). Returns a new state."""
+    """Advance ``s`` by ``dt`` [s] towards ``v_cmd_world`` (None: motors idle). Returns a new state.
+    ``disturbance`` [m/s^2, world]: an external acceleration (wind drag, ground effect: sim/wind.py)
+    added to the thrust's in the motion; the attitude stays the thrust's (``a_world``)."""
     p, v, a = s.p_world.copy(), s.v_world.copy(), s.a_world.copy()
     yaw, on_ground = s.yaw, s.on_ground
     if not armed or v_cmd_world is None:
@@ -107,8 +109,7 @@ def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float |
             a_des[:2] *= amax / axy
         a_des[2] = np.clip(a_des[2], -G, (lim.thrust_to_weight - 1.0) * G)
         a = a + (a_des - a) * min(dt / lim.tau_att, 1.0)
-    if disturbance is not None and not on_ground:
-        a = a + disturbance
+    a_motion = a + disturbance if disturbance is not None and not on_ground else a
     rate = 0.0
     if armed and not on_ground and (yaw_cmd is not None or yaw_rate_cmd is not None):
         if yaw_cmd is not None:
@@ -117,7 +118,7 @@ def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float |
             rate = float(yaw_rate_cmd)
         mr = np.radians(lim.max_yaw_rate_deg)
         rate = float(np.clip(rate, -mr, mr))
-    v = v + a * dt
+    v = v + a_motion * dt
     p = p + v * dt
     yaw = (yaw + rate * dt + np.pi) % (2 * np.pi) - np.pi
     if p[2] <= rest_height:

@@ -59,7 +59,8 @@ extrinsic_error = [0.0, 0.0]
 
 
 @pytest.mark.parametrize("text, msg", [
-    ("[axes]\nwind = [1.0]", "no wind yet"),
+    ("mode = 'fly'\n[axes]\nwind = [1.0]", "expected a table of mean_speed_m_s"),
+    ("[axes]\nwind = [{mean_speed_m_s = 3.0}]", "closed loop only"),
     ("[axes]\nsky = [1]", "unknown axis 'sky'"),
     ("mode = 'walk'\n[axes]\nseed = [1]", "mode 'walk'"),
     ("[axes]\nrig = ['nope']", "no such rig file"),
@@ -74,6 +75,18 @@ extrinsic_error = [0.0, 0.0]
 def test_bad_specs_are_one_clear_error(text: str, msg: str) -> None:
     with pytest.raises(UavtrackError, match=msg.replace("[", r"\[").replace("]", r"\]")):
         parse_spec(text, "bad.toml")
+
+
+def test_a_wind_axis_sets_the_flights_weather() -> None:
+    from sim.sweep.task import _scenario
+
+    spec = parse_spec("mode = 'fly'\n[axes]\nscenario = ['landing_windy']\n"
+                      "wind = [{mean_speed_m_s = 0.0}, {mean_speed_m_s = 5.0, direction_deg = 90.0, sigma_m_s = 0.3}]",
+                      "s.toml")
+    assert [t.wind for t in spec.tasks] == [(0.0, 0.0, 0.0), (5.0, 90.0, 0.3)] and spec.varying() == ["wind"]
+    w = _scenario(spec.tasks[1]).wind
+    assert w is not None and (w.mean_speed_m_s, w.direction_deg, w.sigma_m_s) == (5.0, 90.0, 0.3)
+    assert _scenario(spec.tasks[0]).wind.calm
 
 
 def test_task_keys_follow_settings_code_and_file_contents(tmp_path: Path) -> None:

@@ -134,6 +134,8 @@ class MockAutopilot:
         self.snapshot: tuple[float, VehicleState] = (self.now, self.state)
         self._history: deque[tuple[float, VehicleState]] = deque([self.snapshot], maxlen=HISTORY_MAX)
         self.on_step: Any = None  # called after every step (the process runner publishes the state)
+        self.wind: Any = None  # a sim.wind.WindField: the weather the vehicle flies in (None: still air)
+        self.air_world = np.zeros(3)  # the air's velocity at the vehicle over the last step [m/s]
 
     # -- what the estimator knows -------------------------------------------------------------------
     @property
@@ -452,7 +454,11 @@ class MockAutopilot:
             self._event("geofence", "geofence breached: hold", mav.MAV_SEVERITY_CRITICAL)
         v_cmd, yaw_cmd, yaw_rate = self._command_velocity()
         prev = self.state
-        self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height, self.limits)
+        dist = None
+        if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
+            dist, self.air_world = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
+        self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height, self.limits,
+                                  disturbance=dist)
         # estimator: IMU-propagated state that drifts unless external vision pulls it back
         self.est.propagate(self.state.p_world - prev.p_world, dt, still=self.state.on_ground and not self.armed)
         if self.est.timed_out(self.now):

@@ -21,8 +21,10 @@ from uavtrack.errors import UavtrackError
 MODES = ("replay", "fly")
 FUSIONS = ("ekf", "graph")
 CHROMA = ("444", "422", "420")
-AXES = ("mode", "scenario", "seed", "rig", "fusion", "extrinsic_error", "time_offsets_ms", "chroma", "noise_scale")
-NOT_YET = {"wind": "the simulated vehicle has no wind yet (issue 20)"}
+AXES = ("mode", "scenario", "seed", "rig", "fusion", "extrinsic_error", "time_offsets_ms", "chroma", "noise_scale",
+        "wind")
+NOT_YET: dict[str, str] = {}
+WIND_KEYS = ("mean_speed_m_s", "direction_deg", "sigma_m_s")
 DEFAULT_METRICS = ("rig.all.pos_rmse_m", "fused.all.pos_rmse_m", "fused.all.yaw_rmse_deg", "fused.all.nees_pos",
                    "rig.availability_pct")
 KEEP_LOGS = ("none", "failed", "all")
@@ -46,6 +48,7 @@ extrinsic_error = [[0.0, 0.0]]     # [mm, deg]: the pipeline's rig has every cam
 # time_offsets_ms = [[0, 0, 0], [0, 5, 11]]  # each external camera's trigger phase (declared in its rig)
 # chroma = ["444", "420"]                    # every camera's JPEG chroma subsampling
 # noise_scale = [1.0, 2.0]                   # image noise times this
+# wind = [{mean_speed_m_s = 3.0, direction_deg = 30.0, sigma_m_s = 0.5}]  # mode "fly" only: the scenario's [wind] with these
 
 # Explicit tasks, added to the product (keys as in [axes], one value each):
 # [[tasks]]
@@ -69,6 +72,7 @@ class Task:
     time_offsets_ms: tuple[float, ...] | None = None
     chroma: str | None = None
     noise_scale: float = 1.0
+    wind: tuple[float, float, float] | None = None  # (mean [m/s], direction [deg], sigma [m/s]); None: the scenario's
     one_process: bool = True  # replay: every stage in the task's process (False: the two worker processes)
     rig_path: str = field(default="", compare=False)
     scenario_path: str = field(default="", compare=False)
@@ -80,6 +84,7 @@ class Task:
         d.pop("scenario_path")
         d["extrinsic_error"] = list(self.extrinsic_error)
         d["time_offsets_ms"] = list(self.time_offsets_ms) if self.time_offsets_ms is not None else None
+        d["wind"] = list(self.wind) if self.wind is not None else None
         return d
 
     def condition(self) -> dict:
@@ -110,6 +115,8 @@ def condition_label(cond: dict, varying: list[str]) -> str:
             parts.append(f"noise x{v:g}")
         elif k == "chroma":
             parts.append(f"chroma {v}")
+        elif k == "wind":
+            parts.append("wind: the scenario's" if v is None else f"wind {v[0]:g} m/s sigma {v[2]:g}")
         else:
             parts.append(str(v))
     return ", ".join(parts) or "all"
@@ -220,9 +227,19 @@ def _task(values: dict, top: dict, source: str, base: Path) -> Task:
     dur = top.get("duration_s")
     if dur is not None:
         dur = _number(dur, "duration_s", source, 0.1)
+    wind = values.get("wind")
+    if wind is not None:
+        if not isinstance(wind, dict) or set(wind) - set(WIND_KEYS):
+            raise _err(source, f"wind {wind!r}: expected a table of {', '.join(WIND_KEYS)}")
+        if mode != "fly":
+            raise _err(source, "wind acts in the closed loop only: give it with mode = \"fly\" (a recording "
+                               "follows its trajectory)")
+        wind = (_number(wind.get("mean_speed_m_s", 0.0), "wind.mean_speed_m_s", source, 0.0),
+                _number(wind.get("direction_deg", 0.0), "wind.direction_deg", source),
+                _number(wind.get("sigma_m_s", 0.0), "wind.sigma_m_s", source, 0.0))
     return Task(mode=mode, scenario=scen, seed=seed, rig=rig, fusion=fusion, duration_s=dur, extrinsic_error=ext_t,
                 time_offsets_ms=offs, chroma=None if chroma is None else str(chroma),
-                noise_scale=_number(values.get("noise_scale", 1.0), "noise_scale", source, 0.0), one_process=one,
+                noise_scale=_number(values.get("noise_scale", 1.0), "noise_scale", source, 0.0), wind=wind, one_process=one,
                 rig_path=_resolve_rig(rig, base, source), scenario_path=_resolve_scenario(scen, base, source))
 
 

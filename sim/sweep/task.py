@@ -94,6 +94,12 @@ def _scenario(task: Task):  # noqa: ANN202
     sc = load_scenario(task.scenario_path, duration=task.duration_s)
     if task.noise_scale != 1.0:
         sc = replace(sc, noise=replace(sc.noise, pixel_scale=sc.noise.pixel_scale * task.noise_scale))
+    if task.wind is not None:
+        from sim.wind import WindSpec
+
+        mean, direction, sigma = task.wind
+        sc = replace(sc, wind=replace(sc.wind or WindSpec(), mean_speed_m_s=mean, direction_deg=direction,
+                                      sigma_m_s=sigma))
     return sc
 
 
@@ -180,6 +186,7 @@ def run_task(settings: dict, paths: tuple[str, str], key: str, tasks_dir: str, k
     ``metrics`` (name -> number), ``timing`` (latencies and seconds: what differs between two
     runs of the same task), ``peak_rss_mib``. Idempotent: a committed folder is returned as is."""
     task = Task(**{"one_process": True, **settings, "extrinsic_error": tuple(settings["extrinsic_error"]),
+                   "wind": None if settings.get("wind") is None else tuple(settings["wind"]),
                    "time_offsets_ms": None if settings["time_offsets_ms"] is None else tuple(settings["time_offsets_ms"])},
                 rig_path=paths[0], scenario_path=paths[1])
     final = Path(tasks_dir) / f"{task.folder}_{key}"

@@ -1,0 +1,109 @@
+"""Weather (sim/wind.py): Dryden turbulence against its spectra, the low-altitude scales, the
+1-cosine gust, ground effect against Cheeseman-Bennett, the [wind] block, and the closed loop
+feeling it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import welch
+
+from sim.scenarios import load_scenario, parse_scenario
+from sim.wind import (FT, DrydenAxis, Gust, WindField, WindSpec, dryden_low_altitude, dryden_psd, ground_effect_ratio,
+                      gust_1cos)
+from uavtrack.errors import ScenarioError
+
+
+@pytest.mark.parametrize("longitudinal, L", [(True, 20.0), (False, 20.0), (False, 3.0)])
+def test_dryden_samples_have_the_model_spectrum_and_variance(longitudinal: bool, L: float) -> None:
+    """Welch PSD of 6000 s of samples within 20 % of the model's in log-spaced bands from half the
+    corner frequency to 1/5 of Nyquist, and the variance within 10 % (both several standard
+    errors of the estimates; 20000 s give 1-9 % and 0.3-2 %)."""
+    rng = np.random.default_rng(7)
+    V, sigma, fs = 10.0, 0.5, 10.0
+    ax = DrydenAxis(longitudinal, rng)
+    x = np.array([ax.step(1 / fs, V, L, sigma) for _ in range(int(6000 * fs))])
+    assert np.var(x) == pytest.approx(sigma**2, rel=0.10)
+    f, pxx = welch(x, fs=fs, nperseg=4096)
+    model = 2 * np.pi * dryden_psd(2 * np.pi * f, V, L, sigma, longitudinal)  # per Hz, one-sided
+    fc = V / (2 * np.pi * L)
+    edges = np.geomspace(fc / 2, fs / 10, 6)
+    for a, b in zip(edges, edges[1:]):
+        band = (f >= a) & (f < b)
+        assert band.sum() >= 3
+        ratio = pxx[band].mean() / model[band].mean()
+        assert 0.8 < ratio < 1.2, (a, b, ratio)
+
+
+def test_low_altitude_scales_and_intensities_follow_mil_hdbk_1797() -> None:
+    L_uv, L_w, s_uv, s_w = dryden_low_altitude(100 * FT, 1.0)
+    k = 0.177 + 0.000823 * 100
+    assert L_w == pytest.approx(100 * FT) and L_uv == pytest.approx(100 / k**1.2 * FT)
+    assert s_uv == 1.0 and s_w == pytest.approx(k**0.4)
+    assert dryden_low_altitude(0.5, 1.0) == dryden_low_altitude(10 * FT, 1.0)  # held below 10 ft
+    # every PSD integrates to sigma^2
+    w = np.linspace(0, 2000, 400001)
+    for lon in (True, False):
+        assert np.trapezoid(dryden_psd(w, 5.0, 7.0, 0.3, lon), w) == pytest.approx(0.09, rel=0.01)
+
+
+def test_one_minus_cosine_gust() -> None:
+    g = Gust(2.0, 1.0, 5.0, 90.0, vertical_m_s=-1.0)
+    assert np.allclose(gust_1cos(1.99, g), 0) and np.allclose(gust_1cos(3.01, g), 0)
+    assert np.allclose(gust_1cos(2.5, g), [0.0, 5.0, -1.0], atol=1e-12)
+    assert np.allclose(gust_1cos(2.25, g), gust_1cos(2.75, g)) and np.allclose(gust_1cos(2.25, g)[1], 2.5)
+
+
+def test_ground_effect_is_cheeseman_bennett() -> None:
+    R = 0.12
+    for z in (0.06, 0.12, 0.3, 1.0):
+        assert ground_effect_ratio(z, R) == pytest.approx(1 / (1 - (R / (4 * z)) ** 2))
+    assert ground_effect_ratio(0.01, R) == ground_effect_ratio(R / 2, R)  # held below R / 2
+    assert ground_effect_ratio(5.0, R) == pytest.approx(1.0, abs=1e-4) and ground_effect_ratio(0.1, 0.0) == 1.0
+    z = np.linspace(R / 2, 2, 50)
+    assert np.all(np.diff([ground_effect_ratio(x, R) for x in z]) < 0)
+
+
+def test_wind_field_drag_pushes_a_still_vehicle_downwind() -> None:
+    spec = WindSpec(mean_speed_m_s=3.0, direction_deg=90.0, drag_mismatch=0.0, rotor_radius_m=0.0)
+    wf = WindField(spec, np.random.default_rng(0))
+    a, air = wf.acceleration(0.0, np.array([0, 0, 1.5]), np.zeros(3), np.zeros(3))
+    assert np.allclose(air, [0, 3, 0], atol=1e-12) and np.allclose(a, [0, 0.35 * 3, 0], atol=1e-12)
+
+
+def test_wind_block_parses_and_rejects_unknown_keys() -> None:
+    sc = load_scenario("landing_windy")
+    assert sc.wind is not None and sc.wind.mean_speed_m_s == 3.0 and sc.wind.sigma_m_s == 0.5
+    gusty = load_scenario("hover_gusty")
+    assert gusty.wind is not None and len(gusty.wind.gusts) == 3 and max(g.amplitude_m_s for g in gusty.wind.gusts) == 5
+    assert load_scenario("landing").wind is None
+    base = {"name": "x", "duration_s": 5.0, "trajectory": {"type": "waypoints", "waypoints": [[0, 0, 0, 1, 0], [5, 0, 0, 1, 0]]}}
+    with pytest.raises(ScenarioError, match="wind.*unknown key"):
+        parse_scenario({**base, "wind": {"speed": 3}}, "x.toml")
+    with pytest.raises(ScenarioError, match="sigma_m_s"):
+        parse_scenario({**base, "wind": {"sigma_m_s": -1}}, "x.toml")
+
+
+def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: ANN001
+    """A 5 m/s side gust (1-cosine, 1.5 s) while the vehicle holds at 1.0 m: still before it, pushed
+    off by centimetres (rotor drag on the airspeed through the velocity loop), brought back after."""
+    import tomllib
+
+    from sim.fly import fly
+    from uavtrack.report import load_run
+    from uavtrack.rig import DEFAULT_RIG, load_rig
+
+    text = ('name = "g"\nduration_s = 6.0\n[trajectory]\ntype = "waypoints"\n'
+            'waypoints = [[0, 0.3, -0.2, 1.0, 0], [6, 0.3, -0.2, 1.0, 0]]\n'
+            '[wind]\nrotor_radius_m = 0.0\n[[wind.gusts]]\nt0_s = 1.0\nduration_s = 1.5\namplitude_m_s = 5.0\n'
+            'direction_deg = 90.0\n')
+    sc = parse_scenario(tomllib.loads(text), "g.toml", text)
+    out = tmp_path / "g.mcap"
+    r = fly(sc, load_rig(DEFAULT_RIG), 1, out, mission="height", height_steps=[(0.0, 1.0)], progress=False)
+    assert not r.interrupted
+    truth = load_run(out).truth
+    t, dy = truth.t_ns * 1e-9, np.abs(truth.T[:, 1, 3] + 0.2)
+    before, during, after = dy[t < 1.0].max(), dy[(t > 1.0) & (t < 4.0)].max(), dy[t > 5.5].max()
+    assert before < 0.005
+    assert during > 0.1  # a velocity loop without integral action: ~0.3 m at 5 m/s
+    assert after < 0.5 * during
