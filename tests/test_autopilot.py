@@ -255,3 +255,25 @@ def test_height_control_step() -> None:
     assert overshoot <= 0.05, overshoot
     assert t_settle <= 3.0, t_settle
     assert abs(z[-1] - 2.0) <= 0.01
+
+
+@pytest.mark.parametrize("ki", [0.0, 0.4])
+def test_velocity_loop_integral_rejects_a_steady_wind(ki: float) -> None:
+    """Holding in a 3 m/s wind (drag 0.35 /s): without the velocity loop's integral term the
+    vehicle sits downwind by about drag x tau_v / MPC_XY_P; with PX4's MPC_XY_VEL_I_ACC it returns
+    to the hold point."""
+    from sim.wind import WindField, WindSpec
+
+    a, _ = memory_pair()
+    ap = MockAutopilot(a, rng=np.random.default_rng(5), start_world=(0.0, 0.0, 1.5), rest_height=0.1,
+                       params={"MPC_XY_VEL_I_ACC": ki}, estimator_drift=0.0)
+    ap.wind = WindField(WindSpec(mean_speed_m_s=3.0, direction_deg=90.0, drag_mismatch=0.0, rotor_radius_m=0.0),
+                        np.random.default_rng(0))
+    for _ in range(int(40 / DT)):
+        ap.step(DT)
+    y = float(ap.state.p_world[1])
+    if ki == 0.0:
+        expect = 0.35 * 3.0 * ap.limits.tau_v / ap.params["MPC_XY_P"]
+        assert y == pytest.approx(expect, rel=0.25)
+    else:
+        assert abs(y) < 0.01 and ap.vel_i[1] == pytest.approx(-0.35 * 3.0 * ap.limits.tau_v, rel=0.1)

@@ -47,7 +47,7 @@ from sim.autopilot.modes import ModeCodec
 from sim.autopilot.mission import MissionServer
 from sim.autopilot.params import Parameters, param_name
 from sim.autopilot.telemetry import HOME_ALT, Telemetry
-from sim.vehicle import DynamicsLimits, VehicleState, step as vehicle_step
+from sim.vehicle import G, DynamicsLimits, VehicleState, step as vehicle_step
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
 
@@ -136,6 +136,7 @@ class MockAutopilot:
         self.on_step: Any = None  # called after every step (the process runner publishes the state)
         self.wind: Any = None  # a sim.wind.WindField: the weather the vehicle flies in (None: still air)
         self.air_world = np.zeros(3)  # the air's velocity at the vehicle over the last step [m/s]
+        self.vel_i = np.zeros(2)  # the horizontal velocity loop's integral, as a velocity offset [m/s]
 
     # -- what the estimator knows -------------------------------------------------------------------
     @property
@@ -382,6 +383,25 @@ class MockAutopilot:
             self._event("vision", "EKF: fusing external vision")
 
     # -- control and dynamics ---------------------------------------------------------------------
+    def _velocity_integral(self, v_cmd: np.ndarray | None, dt: float) -> np.ndarray | None:
+        """PX4's velocity loop is PID (MPC_XY_VEL_P/I/D_ACC); the vehicle model's is P with gain
+        1 / tau_v. The integral, I * integral of (v_cmd - v), enters as the velocity offset
+        I tau_v * integral that gives the same acceleration; it rejects a steady force (wind drag),
+        bounded by the tilt limit's acceleration, and clears on the ground or disarmed."""
+        ki = self.params["MPC_XY_VEL_I_ACC"]
+        if v_cmd is None or not self.armed or self.state.on_ground or ki <= 0:
+            self.vel_i[:] = 0.0
+            return v_cmd
+        tau = self.limits.tau_v
+        self.vel_i += ki * tau * (v_cmd[:2] - self.state.v_world[:2]) * dt
+        lim = G * np.tan(np.radians(self.limits.max_tilt_deg)) * tau
+        n = float(np.hypot(*self.vel_i))
+        if n > lim:
+            self.vel_i *= lim / n
+        out = np.asarray(v_cmd, float).copy()
+        out[:2] += self.vel_i
+        return out
+
     def _command_velocity(self) -> tuple[np.ndarray | None, float | None, float | None]:
         kp = self.params["MPC_XY_P"]
         if not self.armed:
@@ -453,6 +473,7 @@ class MockAutopilot:
             self.hold_p[2] = min(self.hold_p[2], self.home[2] + 0.95 * self.params["GF_MAX_VER_DIST"])
             self._event("geofence", "geofence breached: hold", mav.MAV_SEVERITY_CRITICAL)
         v_cmd, yaw_cmd, yaw_rate = self._command_velocity()
+        v_cmd = self._velocity_integral(v_cmd, dt)
         prev = self.state
         dist = None
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
