@@ -236,6 +236,7 @@ def test_sweep_survives_a_killed_worker_and_an_interrupt_then_resumes(tmp_path: 
     assert p2.returncode == 0, p2.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["run"]["skipped"] == len(committed) and summary["run"]["ran"] == 3 - len(committed)
+    assert [r["interrupted"] for r in summary["runs"]] == [True, False]  # both invocations, newest last
     results = [json.loads(f.read_text()) for f in sorted(tasks_dir.glob("*/result.json"))]
     status = {(r["task"]["seed"], r["task"]["time_offsets_ms"] is None): r["status"] for r in results}
     assert status == {(1, True): "ok", (2, True): "ok", (1, False): "failed"}

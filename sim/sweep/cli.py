@@ -31,6 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_sweep_cmd)
 
 
+def _previous_runs(path: Path) -> list[dict]:
+    """The ``runs`` of an earlier summary in this folder (a rerun that only skipped keeps the
+    figures of the runs that did the work)."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    runs = old.get("runs") if isinstance(old, dict) else None
+    return [r for r in runs if isinstance(r, dict)] if isinstance(runs, list) else []
+
+
 def run_sweep_cmd(args: argparse.Namespace) -> int:
     from sim.sweep.spec import EXAMPLE, load_spec
 
@@ -72,6 +83,7 @@ def run_sweep_cmd(args: argparse.Namespace) -> int:
                       "task_s_total": ran_s,
                       "tasks_per_hour": oc.ran / oc.wall_s * 3600 if oc.ran and oc.wall_s > 0 else None}
     out.mkdir(parents=True, exist_ok=True)
+    summary["runs"] = _previous_runs(out / "summary.json")[-19:] + [summary["run"]]  # every invocation's, newest last
     R.write_json(summary, out / "summary.json")
     R.write_csv(summary, out / "summary.csv")
     cl = oc.cluster
