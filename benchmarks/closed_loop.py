@@ -48,11 +48,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="landing", help="the landings' scenario (its [wind], noise, events)")
     ap.add_argument("--landings-only", action="store_true", help="only the landings from seeded starts")
     ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--autopilot-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a mock autopilot parameter for the landings (e.g. MPC_XY_VEL_I_ACC=0: no velocity integral)")
     ap.add_argument("--only-realtime", type=int, default=0, metavar="N",
                     help="only N real-time landings (run it on a quiet machine: it measures latency)")
     args = ap.parse_args(argv)
     rig = load_rig(DEFAULT_RIG)
     sc = load_scenario(args.scenario, duration=45.0)
+    ap_params = {k: float(v) for k, _, v in (p.partition("=") for p in args.autopilot_param)} or None
     if args.only_realtime:
         tmp = Path(tempfile.mkdtemp(prefix="uavtrack_rt_"))
         runs = []
@@ -67,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {"landings": []}
     for i in range(args.starts):
         start = (float(rng.uniform(-2.0, 2.0)), float(rng.uniform(-2.0, 2.0)), float(rng.uniform(0.8, 2.2)))
-        r = _land(rig, sc, args.seed + i, tmp / f"land{i}.mcap", start=start)
+        r = _land(rig, sc, args.seed + i, tmp / f"land{i}.mcap", start=start, autopilot_params=ap_params)
         r.pop("height_log")
         res["landings"].append(r)
         print(json.dumps({k: r[k] for k in ("start", "final_state", "touchdown", "early_contact")}), file=sys.stderr)
@@ -81,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         "xy_error_max_m": float(err.max()) if len(err) else None,
         "vz_max_m_s": float(vz.max()) if len(vz) else None,
         "early_contacts": sum(r["early_contact"] for r in res["landings"]),
-        "scenario": sc.name, "wind": str(sc.wind) if sc.wind else None}
+        "scenario": sc.name, "wind": str(sc.wind) if sc.wind else None, "autopilot_params": ap_params}
     if args.landings_only:
         return _emit(res, args.out)
     # descent under stress, from the landing scenario's start

@@ -81,11 +81,13 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         start: tuple[float, float, float] | None = None, height_steps: list[tuple[float, float]] | None = None,
         blind: list[tuple[str, float, float]] | None = None, kill_bridge_at: float | None = None,
         realtime: bool = False, duration: float | None = None, progress: bool = True,
-        flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None) -> FlightResult:
+        flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
+        autopilot_params: dict[str, float] | None = None) -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
-    same rig with a calibration error, say."""
+    same rig with a calibration error, say. ``autopilot_params``: the mock autopilot's parameters
+    that differ from its defaults (e.g. ``{"MPC_XY_VEL_I_ACC": 0.0}``)."""
     out = Path(out)
     blind = list(blind or [])
     cam_names = [c.name for c in rig.cameras]
@@ -102,7 +104,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     # MAVLink over UDP on loopback: the autopilot on an ephemeral port, the bridge talking to it
     ap_tr = UdpTransport(("127.0.0.1", 0), [])
     ap = MockAutopilot(ap_tr, flavour=flavour, rng=np.random.default_rng([seed, 0xA9]), start_world=tuple(p0),
-                       start_yaw=yaw0, rest_height=rest)
+                       start_yaw=yaw0, rest_height=rest, params=autopilot_params)
     if scenario.wind is not None and not scenario.wind.calm:
         from sim.wind import WindField
 

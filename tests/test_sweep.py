@@ -259,3 +259,12 @@ def test_sweep_survives_a_killed_worker_and_an_interrupt_then_resumes(tmp_path: 
     assert all((alone / r_alone["folder"] / f).is_file() for f in r_alone["files"])
     r_sweep = next(r for r in results if r["task"] == t.settings())
     assert r_alone["metrics"] == r_sweep["metrics"]  # identical, timing aside
+
+
+def test_a_tasks_replay_warnings_reach_the_table() -> None:
+    spec = parse_spec("[axes]\nseed = [1, 2]", "s.toml")
+    res = [{"status": "ok", "metrics": {}, "warnings": ["only 20 % of the rig poses come from two or more cameras"]},
+           {"status": "ok", "metrics": {}, "warnings": []}]
+    s = R.aggregate(spec, spec.tasks, res)
+    assert s["conditions"][0]["warned"] == [{"seed": 1, "warning": res[0]["warnings"][0], "n": 1}]
+    assert "1 task(s) with replay warnings, e.g. seed 1: only 20 %" in R.table(s)

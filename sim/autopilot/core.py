@@ -135,7 +135,6 @@ class MockAutopilot:
         self._history: deque[tuple[float, VehicleState]] = deque([self.snapshot], maxlen=HISTORY_MAX)
         self.on_step: Any = None  # called after every step (the process runner publishes the state)
         self.wind: Any = None  # a sim.wind.WindField: the weather the vehicle flies in (None: still air)
-        self.air_world = np.zeros(3)  # the air's velocity at the vehicle over the last step [m/s]
         self.vel_i = np.zeros(2)  # the horizontal velocity loop's integral, as a velocity offset [m/s]
 
     # -- what the estimator knows -------------------------------------------------------------------
@@ -477,7 +476,7 @@ class MockAutopilot:
         prev = self.state
         dist = None
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
-            dist, self.air_world = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
+            dist, _ = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
         self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height, self.limits,
                                   disturbance=dist)
         # estimator: IMU-propagated state that drifts unless external vision pulls it back

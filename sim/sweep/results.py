@@ -50,13 +50,15 @@ def aggregate(spec: SweepSpec, tasks: list[Task], results: list[dict | None], ex
         cond = t.condition()
         label = condition_label(cond, varying)
         g = groups.setdefault(label, {"label": label, "condition": cond, "tasks": 0, "ok": 0, "failures": 0,
-                                      "not_run": 0, "failed": [], "values": {m: [] for m in metrics}})
+                                      "not_run": 0, "failed": [], "warned": [], "values": {m: [] for m in metrics}})
         g["tasks"] += 1
         status = r["status"] if r else "not run"
         if status == "ok":
             g["ok"] += 1
             for m in metrics:
                 g["values"][m].append(r["metrics"].get(m))
+            if r.get("warnings"):
+                g["warned"].append({"seed": t.seed, "warning": r["warnings"][0], "n": len(r["warnings"])})
         elif status == "failed":
             g["failures"] += 1
             g["failed"].append({"seed": t.seed, "error": r.get("error")})
@@ -109,6 +111,9 @@ def table(summary: dict) -> str:
                          f" {s['n']:>3}")
         for f in c["failed"][:3]:
             lines.append(f"  failed seed {f['seed']}: {f['error']}")
+        if c["warned"]:
+            w = c["warned"][0]
+            lines.append(f"  {len(c['warned'])} task(s) with replay warnings, e.g. seed {w['seed']}: {w['warning']}")
     return "\n".join(lines)
 
 

@@ -23,7 +23,6 @@ FUSIONS = ("ekf", "graph")
 CHROMA = ("444", "422", "420")
 AXES = ("mode", "scenario", "seed", "rig", "fusion", "extrinsic_error", "time_offsets_ms", "chroma", "noise_scale",
         "wind")
-NOT_YET: dict[str, str] = {}
 WIND_KEYS = ("mean_speed_m_s", "direction_deg", "sigma_m_s")
 DEFAULT_METRICS = ("rig.all.pos_rmse_m", "fused.all.pos_rmse_m", "fused.all.yaw_rmse_deg", "fused.all.nees_pos",
                    "rig.availability_pct")
@@ -258,8 +257,6 @@ def parse_spec(text: str, source: str, base: Path | None = None) -> SweepSpec:
     if not isinstance(axes_in, dict):
         raise _err(source, "[axes] must be a table")
     for k in list(axes_in) + [k for t in d.get("tasks", []) if isinstance(t, dict) for k in t]:
-        if k in NOT_YET:
-            raise _err(source, f"axis {k!r}: not available: {NOT_YET[k]}")
         if k not in AXES:
             raise _err(source, f"unknown axis {k!r} (known: {', '.join(AXES)})")
     axes = {k: _axis_values(k, v, source) for k, v in axes_in.items()}

@@ -103,9 +103,10 @@ def _scenario(task: Task):  # noqa: ANN202
     return sc
 
 
-def execute(task: Task, folder: Path, stop: threading.Event) -> tuple[dict, dict]:
-    """Run ``task`` writing into ``folder``; (metrics, timings [s]). The metrics are the report's
-    (:func:`uavtrack.report.flatten` names) plus the flight's own for ``fly``; raises on failure."""
+def execute(task: Task, folder: Path, stop: threading.Event) -> tuple[dict, dict, list[str]]:
+    """Run ``task`` writing into ``folder``; (metrics, timings [s], the replay's warnings). The
+    metrics are the report's (:func:`uavtrack.report.flatten` names) plus the flight's own for
+    ``fly``; raises on failure."""
     import cv2
 
     from sim.rigvariants import with_extrinsic_error
@@ -125,6 +126,7 @@ def execute(task: Task, folder: Path, stop: threading.Event) -> tuple[dict, dict
     scenario = _scenario(task)
     run_path = folder / "run.mcap"
     extra: dict[str, float] = {}
+    warnings: list[str] = []
     t0 = time.perf_counter()
     if task.mode == "replay":
         from sim.record import record
@@ -142,6 +144,7 @@ def execute(task: Task, folder: Path, stop: threading.Event) -> tuple[dict, dict
         if r.interrupted:
             raise UavtrackError("stopped while replaying")
         extra["replay.frame_sets"] = float(r.frame_sets)
+        warnings = r.warnings()  # what the replay says is wrong (unsynchronised, dropped IMU, ...)
     else:
         from sim.fly import fly
         from uavtrack.rig import load_rig
@@ -161,7 +164,7 @@ def execute(task: Task, folder: Path, stop: threading.Event) -> tuple[dict, dict
     metrics = compute(load_run(run_path))
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=1, default=lambda x: None))
     timings["report_s"] = time.perf_counter() - t2
-    return {**flatten(metrics), **extra}, timings
+    return {**flatten(metrics), **extra}, timings, warnings
 
 
 def _is_timing(name: str) -> bool:
@@ -197,10 +200,10 @@ def run_task(settings: dict, paths: tuple[str, str], key: str, tasks_dir: str, k
     tmp.mkdir(parents=True)
     stop = stop or threading.Event()
     t0 = time.perf_counter()
-    status, error, metrics, timing = "ok", None, {}, {}
+    status, error, metrics, timing, warnings = "ok", None, {}, {}, []
     with MemoryWatch(memory_mib, stop) as mem:
         try:
-            flat, timing = execute(task, tmp, stop)
+            flat, timing, warnings = execute(task, tmp, stop)
             metrics = {k: v for k, v in flat.items() if not _is_timing(k)}
             timing.update({k: v for k, v in flat.items() if _is_timing(k)})
         except Exception as e:  # a task's failure is a result (the sweep counts it), not a crash
@@ -215,8 +218,8 @@ def run_task(settings: dict, paths: tuple[str, str], key: str, tasks_dir: str, k
                 "error": "stopped", "metrics": {}, "timing": {}, "peak_rss_mib": round(mem.peak_mib, 1)}
     timing["wall_s"] = time.perf_counter() - t0
     result = {"key": key, "folder": final.name, "task": task.settings(), "status": status, "error": error,
-              "metrics": metrics, "timing": timing, "peak_rss_mib": round(mem.peak_mib, 1),
-              "host": socket.gethostname(), "pid": os.getpid(), "node": _ray_node()}
+              "metrics": metrics, "warnings": warnings, "timing": timing,
+              "peak_rss_mib": round(mem.peak_mib, 1), "host": socket.gethostname(), "pid": os.getpid(), "node": _ray_node()}
     if keep_logs == "none" or (keep_logs == "failed" and status == "ok"):
         for f in tmp.iterdir():
             if f.suffix in LOG_SUFFIXES:
