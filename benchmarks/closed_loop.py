@@ -10,6 +10,11 @@
 
     python -m benchmarks.closed_loop [--starts 10] [--seed 1] [--no-realtime]
     python -m benchmarks.closed_loop --scenario landing_windy --landings-only [--starts 6]   # in weather
+    python -m benchmarks.closed_loop --weather [--starts 20] [--jobs 2] --out W.json  # the weather issue's table
+
+``--weather``: 20 landings from seeded starts per condition (calm; 3 m/s mean with turbulence sigma
+0.3 and 0.5 m/s; gusts to 5 m/s, ``landing_gusty``), each counting its aborted attempts, and the
+1 m height step in 3 m/s wind; ``--jobs`` landings at once (one process each).
     python -m benchmarks.closed_loop --only-realtime 2      # the real-time figures alone, on a quiet machine
 """
 
@@ -40,6 +45,103 @@ def _land(rig, sc, seed, out, **kw) -> dict:
             "height_log": r.height_log}
 
 
+def _attempts(events: list) -> int:
+    return 1 + sum(1 for _, k, x in events if k == "controller" and x.startswith("abort "))
+
+
+def _land_job(job: tuple) -> dict:
+    """One landing of the weather table (a process of its own): (condition, i, seed, start, tmp)."""
+    cond, i, seed, start, tmp = job
+    rig = load_rig(DEFAULT_RIG)
+    sc = _condition(cond)
+    r = _land(rig, sc, seed, Path(tmp) / f"{cond}{i}.mcap", start=start)
+    r.pop("height_log")
+    r["attempts"] = _attempts(r["events"])
+    Path(tmp, f"{cond}{i}.mcap").unlink(missing_ok=True)
+    Path(tmp, f"{cond}{i}.tlog").unlink(missing_ok=True)
+    return r
+
+
+WEATHER = ("calm", "wind3_sigma0.3", "wind3_sigma0.5", "gusts5")
+
+
+def _condition(name: str):  # noqa: ANN202 - a sim.scenarios.Scenario
+    from dataclasses import replace
+
+    if name == "calm":
+        return load_scenario("landing", duration=60.0)
+    if name == "gusts5":
+        return load_scenario("landing_gusty", duration=60.0)
+    sc = load_scenario("landing_windy", duration=60.0)  # 3 m/s, sigma 0.5
+    if name == "wind3_sigma0.3":
+        sc = replace(sc, wind=replace(sc.wind, sigma_m_s=0.3))
+    return sc
+
+
+def _summary(runs: list[dict]) -> dict:
+    td = [r["touchdown"] for r in runs if r["touchdown"] and r["final_state"] == "done"]
+    err = np.array([t["xy_error_m"] for t in td])
+    vz = np.array([abs(t["vz_m_s"]) for t in td])
+    att = np.array([r["attempts"] for r in runs])
+    return {"runs": len(runs), "landed": len(td),
+            "xy_error_p50_m": float(np.percentile(err, 50)) if len(err) else None,
+            "xy_error_p95_m": float(np.percentile(err, 95)) if len(err) else None,
+            "xy_error_max_m": float(err.max()) if len(err) else None,
+            "vz_max_m_s": float(vz.max()) if len(vz) else None,
+            "early_contacts": sum(r["early_contact"] for r in runs),
+            "aborts": int(att.sum() - len(att)),
+            "landed_within_2_attempts_pct": 100.0 * sum(r["final_state"] == "done" and r["attempts"] <= 2
+                                                         for r in runs) / max(len(runs), 1),
+            "final_states": {k: sum(r["final_state"] == k for r in runs) for k in sorted({r["final_state"] for r in runs})},
+            "sim_s_median": float(np.median([r["touchdown"]["t_s"] for r in runs if r["touchdown"]]))
+            if td else None}
+
+
+def weather(args: argparse.Namespace) -> int:
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    tmp = Path(tempfile.mkdtemp(prefix="uavtrack_wx_"))
+    conds = args.conditions.split(",") if args.conditions else list(WEATHER)
+    jobs = []
+    for cond in conds:
+        rng = np.random.default_rng(args.seed)  # the same starts in every condition
+        for i in range(args.starts):
+            start = (float(rng.uniform(-2.0, 2.0)), float(rng.uniform(-2.0, 2.0)), float(rng.uniform(0.8, 2.2)))
+            jobs.append((cond, i, args.seed + i, start, str(tmp)))
+    res: dict = {"conditions": {}, "starts": args.starts, "seed": args.seed}
+    runs: dict[str, list] = {c: [] for c in conds}
+    with mp.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:
+        for job, r in zip(jobs, tqdm(pool.imap(_land_job, jobs), total=len(jobs), desc="landings")):
+            r.pop("latency_ms", None)
+            runs[job[0]].append(r)
+    for c in conds:
+        res["conditions"][c] = {"summary": _summary(runs[c]), "landings": [
+            {k: r[k] for k in ("start", "final_state", "touchdown", "early_contact", "attempts", "wall_s")}
+            for r in runs[c]]}
+        print(c, json.dumps(res["conditions"][c]["summary"]), file=sys.stderr)
+    # the height step in 3 m/s wind (turbulence sigma 0.3)
+    from dataclasses import replace
+
+    rig = load_rig(DEFAULT_RIG)
+    hv = load_scenario("hover", duration=14.0)
+    hv = replace(hv, wind=replace(_condition("wind3_sigma0.3").wind))
+    r = fly(hv, rig, args.seed, tmp / "height.mcap", mission="height", start=(0.0, 0.0, 1.0),
+            height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False)
+    res["height_step_wind3"] = _height_step(np.array(r.height_log), 6.0, 1.0, 2.0)
+    return _emit(res, args.out)
+
+
+def _height_step(h: np.ndarray, t_step: float, z0: float, z1: float) -> dict:
+    after = h[h[:, 0] >= t_step]
+    z = after[:, 1]
+    outside = after[np.abs(z - z1) > 0.02 * abs(z1 - z0), 0]
+    return {"from_m": z0, "to_m": z1, "overshoot_pct": float(100 * max(z.max() - z1, 0) / abs(z1 - z0)),
+            "settle_2pct_s": float((outside.max() if len(outside) else t_step) - t_step),
+            "steady_state_error_m": float(abs(np.mean(z[-30:]) - z1))}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--starts", type=int, default=10)
@@ -52,7 +154,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="a mock autopilot parameter for the landings (e.g. MPC_XY_VEL_I_ACC=0: no velocity integral)")
     ap.add_argument("--only-realtime", type=int, default=0, metavar="N",
                     help="only N real-time landings (run it on a quiet machine: it measures latency)")
+    ap.add_argument("--weather", action="store_true", help="the weather table (see above)")
+    ap.add_argument("--conditions", default=None, help=f"with --weather: some of {','.join(WEATHER)}")
+    ap.add_argument("--jobs", type=int, default=2, help="with --weather: landings at once")
     args = ap.parse_args(argv)
+    if args.weather:
+        return weather(args)
     rig = load_rig(DEFAULT_RIG)
     sc = load_scenario(args.scenario, duration=45.0)
     ap_params = {k: float(v) for k, _, v in (p.partition("=") for p in args.autopilot_param)} or None
@@ -100,13 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     # height step
     r = fly(load_scenario("hover", duration=14.0), rig, args.seed, tmp / "height.mcap", mission="height",
             start=(0.0, 0.0, 1.0), height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False)
-    h = np.array(r.height_log)
-    after = h[h[:, 0] >= 6.0]
-    z = after[:, 1]
-    outside = after[np.abs(z - 2.0) > 0.02, 0]
-    res["height_step"] = {"from_m": 1.0, "to_m": 2.0, "overshoot_pct": float(100 * max(z.max() - 2.0, 0) / 1.0),
-                          "settle_2pct_s": float((outside.max() if len(outside) else 6.0) - 6.0),
-                          "steady_state_error_m": float(abs(np.mean(z[-30:]) - 2.0))}
+    res["height_step"] = _height_step(np.array(r.height_log), 6.0, 1.0, 2.0)
     if not args.no_realtime:
         r = _land(rig, sc, args.seed, tmp / "realtime.mcap", realtime=True, duration=20.0)
         r.pop("height_log")

@@ -17,6 +17,8 @@ topics of ``uavtrack.logformat.runlog`` (estimates, commands, timing, events, MA
 from __future__ import annotations
 
 import argparse
+import heapq
+import itertools
 import threading
 import time
 from collections import deque
@@ -32,13 +34,14 @@ from sim.imu import ImuModel
 from sim.record import SUB_EXPOSURES_CAMERA, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
+from sim.wind import WindField, WindSpec
 from uavtrack import __version__
 from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.adapters.mavlink import UdpTransport
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
-from uavtrack.core.servo import PbvsController
+from uavtrack.core.servo import PbvsController, ServoConfig
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
@@ -58,7 +61,8 @@ def _moved(T_world_body: np.ndarray, v_world: np.ndarray, w_world: np.ndarray, d
     return make_T(so3_exp(w_world * dt_s) @ T_world_body[:3, :3], T_world_body[:3, 3] + v_world * dt_s)
 IMU_EVERY = 5  # 200 Hz
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
-                  "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover"}
+                  "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover",
+                  "abort": "cruise", "failed": "hover"}
 
 
 @dataclass
@@ -105,10 +109,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ap_tr = UdpTransport(("127.0.0.1", 0), [])
     ap = MockAutopilot(ap_tr, flavour=flavour, rng=np.random.default_rng([seed, 0xA9]), start_world=tuple(p0),
                        start_yaw=yaw0, rest_height=rest, params=autopilot_params)
-    if scenario.wind is not None and not scenario.wind.calm:
-        from sim.wind import WindField
-
-        ap.wind = WindField(scenario.wind, np.random.default_rng([seed, 0x3170]), ground_z_m=float(rig.pad_position[2]))
+    # the air, still or not: rotor drag and the ground effect act in a calm too (sim/wind.py)
+    ap.wind = WindField(scenario.wind or WindSpec(), np.random.default_rng([seed, 0x3170]),
+                        ground_z_m=float(rig.pad_position[2]))
     br_tr = UdpTransport(("127.0.0.1", 0), [ap_tr.address], learn_peers=False)
     tlog = out.with_suffix(".tlog")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -116,7 +119,10 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     wall0 = time.perf_counter()
     now_s = (lambda: time.perf_counter() - wall0) if realtime else (lambda: clock_ns[0] * 1e-9)
     bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s)
-    ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0)
+    ap.actuation_delay_s = scenario.latency.actuation_s
+    # the controller knows the actuation latency (measured once, as a user would); the image's age it measures
+    ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
+                         ServoConfig(latency_s=scenario.latency.actuation_s))
     pipe = Pipeline(believed or rig, fusion=fusion)
     writer = McapLogWriter(out)
     rec = RecordingWriter(writer)
@@ -147,6 +153,20 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                                         "scenario": scenario.name, "seed": str(seed), "mission": mission,
                                         "fusion": fusion, "realtime": str(realtime), "duration_s": repr(dur),
                                         "pad": ",".join(map(str, rig.pad_position))})
+        arrivals: list = []  # (due_ns, k, camera, stamp_ns, image): frames on their way to the pipeline
+        arrival_k = itertools.count()
+
+        def deliver(cam_name: str, stamp_ns: int, feed: np.ndarray, t_cap: float) -> None:
+            """The pipeline gets a frame (now), and the companion acts on its output."""
+            o = pipe.on_image(cam_name, stamp_ns, feed)
+            if o.rig is not None and kill_bridge_at is not None and t_s >= kill_bridge_at:
+                run.kill_link(t_ns)
+            cmd = run.step(o, now_s(), airborne=not st.on_ground)
+            if cmd is not None and realtime:
+                res.latency_ms.append((time.perf_counter() - t_cap) * 1e3)
+            if o.rig is not None:
+                res.height_log.append((t_s, float(st.p_world[2])))
+
         n_ticks = int(round(dur * 1e9 / TICK_NS))
         bar = tqdm(total=n_ticks // (1_000_000_000 // TICK_NS), unit="sim s", disable=not progress,
                    desc=f"fly {scenario.name}", leave=False)
@@ -187,13 +207,13 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                     continue
                 next_imu = th_ns - th_ns % (IMU_EVERY * TICK_NS) + IMU_EVERY * TICK_NS
                 T_h = make_T(st_h.R_world_body(), st_h.p_world)
-                ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None], st_h.a_world[None],
+                ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None], st_h.a_motion_world()[None],
                                  T_h[None, :3, :3], st_h.w_body()[None])
                 gyro, accel = imu.measure(ts, IMU_EVERY * TICK_NS * 1e-9)
                 rec.imu(th_ns, gyro[0], accel[0])
                 pipe.on_imu(th_ns, gyro[0], accel[0])
                 rec.truth_pose(th_ns, T_h)
-                rec.truth_state(th_ns, st_h.v_world, st_h.a_world, st_h.w_body(), PHASE_OF_STATE.get(ctl.state, ""))
+                rec.truth_state(th_ns, st_h.v_world, st_h.a_motion_world(), st_h.w_body(), PHASE_OF_STATE.get(ctl.state, ""))
             # ground contact bookkeeping (truth)
             if st.on_ground and not prev_on_ground and airborne_once:
                 td = {"t_s": t_s, "xy_error_m": float(np.hypot(*(st.p_world[:2] - rig.pad_position[:2]))),
@@ -205,6 +225,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
             if not st.on_ground:
                 airborne_once = True
             prev_on_ground, last_v = st.on_ground, st.v_world.copy()
+            while arrivals and arrivals[0][0] <= t_ns + TICK_NS // 2:  # delayed frames now due
+                _, _, name_a, stamp_a, feed_a = heapq.heappop(arrivals)
+                deliver(name_a, stamp_a, feed_a, time.perf_counter())
             # cameras due at this tick
             for ci, cam in enumerate(cams):
                 if next_frame[ci] > t_ns + TICK_NS // 2:
@@ -242,14 +265,12 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                                                         scenario.noise.pixel_scale)
                     feed = img
                 t_cap = time.perf_counter()  # the frame exists from here on
-                o = pipe.on_image(cam.name, stamp_ns, feed)
-                if o.rig is not None and kill_bridge_at is not None and t_s >= kill_bridge_at:
-                    run.kill_link(t_ns)
-                cmd = run.step(o, now_s(), airborne=not st.on_ground)
-                if cmd is not None and realtime:
-                    res.latency_ms.append((time.perf_counter() - t_cap) * 1e3)
-                if o.rig is not None:
-                    res.height_log.append((t_s, float(st.p_world[2])))
+                lat = scenario.latency
+                if realtime or lat.image_s <= 0:
+                    deliver(cam.name, stamp_ns, feed, t_cap)
+                else:  # exposure -> estimate: the pipeline gets the frame this much later (lockstep)
+                    d = lat.image_s + (clk.uniform(-lat.image_jitter_s, lat.image_jitter_s) if lat.image_jitter_s else 0.0)
+                    heapq.heappush(arrivals, (t_ns + int(round(d * 1e9)), next(arrival_k), cam.name, stamp_ns, feed))
                 # the log stores the frame as a recording does (off the control path)
                 rec.image(cam.name, stamp_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling, cam.jpeg_restart))
                 if frame_k[ci] % int(round(cam.rate_hz)) == 1:

@@ -73,6 +73,19 @@ class WandSpec:
 
 
 @dataclass(frozen=True)
+class Latency:
+    """A scenario's ``[latency]`` block: the closed loop's delays (``uavtrack fly`` in lockstep).
+    ``image_s``: exposure -> the estimate from it (transfer, driver, processing), plus a uniform
+    +-``image_jitter_s`` per frame; ``actuation_s``: setpoint received -> thrust (the autopilot's
+    inner loops, ESCs, motors). The controller is told ``actuation_s`` (its ``latency_s``; what a
+    user measures once) and measures the image's age itself."""
+
+    image_s: float = 0.0
+    image_jitter_s: float = 0.0
+    actuation_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     source: str
@@ -87,6 +100,7 @@ class Scenario:
     wand: WandSpec | None = None
     wand_box: tuple[Array, Array] | None = None  # the wave's box (lo, hi) [m, world]
     wind: WindSpec | None = None  # [wind]: weather for the closed loop (sim/wind.py); None: still air
+    latency: "Latency" = field(default_factory=lambda: Latency())  # [latency]: the loop's delays (closed loop)
 
     def for_seed(self, seed: int) -> "Scenario":
         """The scenario as recorded with ``seed``: a wand's wave is drawn from it (other
@@ -156,7 +170,8 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
 
 def parse_scenario(data: dict, source: str, text: str = "", duration: float | None = None) -> Scenario:
     root = Table(data, source, "", ScenarioError)
-    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur", "wand", "wind"})
+    root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur", "wand", "wind",
+                      "latency"})
     dur = root.number("duration_s", positive=True, max=7200.0)
     tr = root.table("trajectory")
     kind = tr.string("type")
@@ -257,4 +272,14 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
         phases=tuple(phases), events=tuple(events), motion_blur=root.boolean("motion_blur", False),
         blur_exposure_s=0.012 if root.boolean("motion_blur", False) else 0.0, text=text,
         wand=wand if kind == "wand" else None, wand_box=(lo, hi) if kind == "wand" else None,
-        wind=parse_wind(root.table("wind")) if root.has("wind") else None)
+        wind=parse_wind(root.table("wind")) if root.has("wind") else None,
+        latency=_latency(root.table("latency")) if root.has("latency") else Latency())
+
+
+def _latency(t: Table) -> Latency:
+    t.check_unknown({"image_s", "image_jitter_s", "actuation_s"})
+    lat = Latency(t.number("image_s", 0.0, min=0.0, max=0.5), t.number("image_jitter_s", 0.0, min=0.0, max=0.1),
+                  t.number("actuation_s", 0.0, min=0.0, max=0.5))
+    if lat.image_jitter_s > lat.image_s:
+        raise t.fail("image_jitter_s", f"must not exceed image_s ({lat.image_s} s): an image cannot arrive before its exposure")
+    return lat

@@ -64,6 +64,13 @@ class VehicleState:
     yaw_rate: float = 0.0
     on_ground: bool = True
     w: Array | None = None  # body angular velocity (FLU) over the last step [rad/s]
+    # the external acceleration of the last step (rotor drag, ground effect: sim/wind.py) [m/s^2,
+    # world]; ``a_world`` is the thrust's (it sets the attitude), the motion's is their sum
+    a_ext_world: Array = field(default_factory=lambda: np.zeros(3))
+
+    def a_motion_world(self) -> Array:
+        """The vehicle's acceleration, d v / dt (3,) [m/s^2, world]: thrust's plus the external one."""
+        return self.a_world + self.a_ext_world
 
     def R_world_body(self) -> Array:
         """Attitude from the specific force (thrust direction) and the yaw (flatness); cached."""
@@ -79,10 +86,11 @@ class VehicleState:
         return self.R_world_body().T @ np.array([0.0, 0.0, self.yaw_rate])
 
     def specific_force_body(self) -> Array:
-        """What an accelerometer reads (FLU) [m/s^2]."""
+        """What an accelerometer reads (FLU) [m/s^2]: every non-gravitational force per unit mass,
+        thrust and the aerodynamic ones (rotor drag is why it reads a horizontal component)."""
         if self.on_ground:
             return self.R_world_body().T @ np.array([0.0, 0.0, G])
-        return self.R_world_body().T @ (self.a_world + np.array([0.0, 0.0, G]))
+        return self.R_world_body().T @ (self.a_motion_world() + np.array([0.0, 0.0, G]))
 
 
 def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float | None, yaw_rate_cmd: float | None,
@@ -90,7 +98,8 @@ def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float |
          disturbance: Array | None = None) -> VehicleState:
     """Advance ``s`` by ``dt`` [s] towards ``v_cmd_world`` (None: motors idle). Returns a new state.
     ``disturbance`` [m/s^2, world]: an external acceleration (wind drag, ground effect: sim/wind.py)
-    added to the thrust's in the motion; the attitude stays the thrust's (``a_world``)."""
+    added to the thrust's in the motion; the attitude stays the thrust's (``a_world``), the
+    disturbance is kept as ``a_ext_world`` (an accelerometer feels it)."""
     p, v, a = s.p_world.copy(), s.v_world.copy(), s.a_world.copy()
     yaw, on_ground = s.yaw, s.on_ground
     if not armed or v_cmd_world is None:
@@ -132,5 +141,7 @@ def step(s: VehicleState, dt: float, v_cmd_world: Array | None, yaw_cmd: float |
     if on_ground and (not armed or a[2] <= 0):
         v, a = np.zeros(3), np.zeros(3)
     new = VehicleState(p, v, a, yaw, rate, on_ground)
+    if disturbance is not None and not on_ground:
+        new.a_ext_world = np.asarray(disturbance, float).copy()
     new.w = so3_log(s.R_world_body().T @ new.R_world_body()) / dt if dt > 0 else np.zeros(3)
     return new

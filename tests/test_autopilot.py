@@ -277,3 +277,52 @@ def test_velocity_loop_integral_rejects_a_steady_wind(ki: float) -> None:
         assert y == pytest.approx(expect, rel=0.25)
     else:
         assert abs(y) < 0.01 and ap.vel_i[1] == pytest.approx(-0.35 * 3.0 * ap.limits.tau_v, rel=0.1)
+
+
+def test_a_command_acts_after_the_actuation_delay() -> None:
+    """The plant's setpoint -> thrust delay (a scenario's [latency] actuation_s)."""
+    from sim.autopilot.core import MockAutopilot
+    from uavtrack.adapters.mavlink import UdpTransport
+
+    moved = {}
+    for delay in (0.0, 0.05):
+        tr = UdpTransport(("127.0.0.1", 0), [])
+        ap = MockAutopilot(tr, rng=np.random.default_rng(0), start_world=(0.0, 0.0, 1.0), rest_height=0.05)
+        try:
+            ap.actuation_delay_s = delay
+            ap.armed, ap.mode, ap.hold_p = True, "hold", np.array([0.0, 0.0, 1.0])
+            ap.state.on_ground = False
+            ap._command_velocity = lambda: (np.array([1.0, 0.0, 0.0]), None, 0.0)  # a step at t = 0
+            t = []
+            for _ in range(200):
+                ap.step(0.001)
+                t.append((ap.now - ap.t0, ap.state.a_world[0]))
+            moved[delay] = next(tt for tt, a in t if a > 0.05)
+        finally:
+            ap.close()
+    assert moved[0.05] - moved[0.0] == pytest.approx(0.05, abs=0.0025)
+
+
+@pytest.mark.parametrize("ki", [0.0, 2.0])
+def test_the_vertical_velocity_integral_lands_through_the_ground_effect(ki: float) -> None:
+    """Ground effect adds thrust near the pad: a proportional velocity loop cannot push through it at
+    a slow descent command; PX4's vertical integral (MPC_Z_VEL_I_ACC) does."""
+    from sim.autopilot.core import MockAutopilot
+    from sim.wind import WindField, WindSpec
+    from uavtrack.adapters.mavlink import UdpTransport
+
+    tr = UdpTransport(("127.0.0.1", 0), [])
+    ap = MockAutopilot(tr, rng=np.random.default_rng(0), start_world=(0.0, 0.0, 0.15), rest_height=0.05,
+                       params={"MPC_Z_VEL_I_ACC": ki})
+    try:
+        ap.wind = WindField(WindSpec(), np.random.default_rng(1))
+        ap.armed, ap.mode, ap.hold_p = True, "hold", np.array([0.0, 0.0, 0.15])
+        ap.state.on_ground = False
+        ap._command_velocity = lambda: (np.array([0.0, 0.0, -0.12]), None, 0.0)
+        for _ in range(15000):
+            ap.step(0.001)
+            if ap.state.on_ground:
+                break
+        assert ap.state.on_ground == (ki > 0)
+    finally:
+        ap.close()

@@ -92,15 +92,91 @@ def _descending(ctl: PbvsController, clk: Clock) -> None:
     assert ctl.state == "descend"
 
 
-def test_descend_slows_with_height_and_leaves_for_align_when_drifting(ctl) -> None:
+def test_descend_slows_with_height(ctl) -> None:
     clk = Clock()
     _descending(ctl, clk)
     c = ServoConfig()
     high = run(ctl, clk, above_pad(1.0), 1.0).v_world[2]
     low = run(ctl, clk, above_pad(LANDED + c.final_height + 0.05), 1.0).v_world[2]
     assert -c.v_descent - 1e-9 <= high < low < 0
-    run(ctl, clk, above_pad(0.5, dx=c.descent_tol_xy + 0.01), 0.04)
-    assert ctl.state == "align" and ctl.resume_state == "descend"
+
+
+def test_the_descent_slows_at_the_cone_edge_and_aborts_outside_it_then_retries(ctl) -> None:
+    clk = Clock()
+    _descending(ctl, clk)
+    h = 0.5
+    r = ctl.cone_radius(h - LANDED)
+    full = run(ctl, clk, above_pad(h), 1.0).v_world[2]
+    slowed = run(ctl, clk, above_pad(h, dx=0.75 * r), 1.5).v_world[2]  # inside, past half the cone
+    assert ctl.state == "descend" and full < slowed < 0
+    assert any(t.startswith("descent slowed") for _, t in ctl.events)
+    run(ctl, clk, above_pad(h, dx=1.2 * r), 1.0)
+    assert ctl.state == "abort" and ctl.attempts == 1
+    assert any(t.startswith("abort 1/3: lateral error") for _, t in ctl.events)
+    cmd = run(ctl, clk, above_pad(h), 0.5)
+    assert cmd.v_world[2] > 0.1  # climbs back to the approach point
+    run(ctl, clk, above_pad(ServoConfig().approach_height), 0.1)
+    assert ctl.state == "align" and ctl.events[-1][1] == "abort->align"
+    assert any(t == "retry 2/3" for _, t in ctl.events)
+
+
+def test_after_max_attempts_the_landing_is_given_up_and_never_descends(ctl) -> None:
+    clk = Clock()
+    c = ServoConfig()
+    for k in range(c.max_attempts):
+        if k == 0:
+            _descending(ctl, clk)
+        else:
+            run(ctl, clk, above_pad(c.approach_height), 2.5)
+            assert ctl.state == "descend"
+        run(ctl, clk, above_pad(0.5, dx=0.3), 0.5)  # far outside the cone (0.08 m at 0.44 m)
+        assert ctl.state == "abort"
+        run(ctl, clk, above_pad(c.approach_height), 0.1)
+    assert ctl.state == "failed" and ctl.attempts == c.max_attempts
+    assert "landing given up" in ctl.events[-2][1]
+    for _ in range(60):
+        cmd = ctl.update(clk(), above_pad(c.approach_height), COV, True)
+        assert ctl.state == "failed" and cmd.v_world[2] > -1e-6 and cmd.request == "fly"
+
+
+def _hover_in_wind(cfg: ServoConfig, seconds: float, offset_m_s: float = 0.2, vel=False) -> float:
+    """A vehicle whose velocity is the command minus a steady wind offset (what a proportional
+    velocity loop leaves against a drag force): the lateral error after ``seconds`` [m]."""
+    ctl = PbvsController(PAD, LANDED, cfg=cfg)
+    clk = Clock()
+    p = np.array([PAD[0], PAD[1], PAD[2] + cfg.approach_height])
+    ctl.start_landing(clk(), airborne=True)
+    ctl._go(clk.t, "failed")  # hovers over the approach point with the lateral law, no descent
+    v = np.zeros(3)
+    for _ in range(int(seconds * 30)):
+        cmd = ctl.update(clk(), T_at(*p), COV, True, velocity=v if vel else None)
+        v = cmd.v_world - np.array([offset_m_s, 0.0, 0.0])
+        p = p + v * DT * 1e-9
+    return float(np.hypot(*(p[:2] - PAD[:2])))
+
+
+def test_the_lateral_integral_removes_a_steady_wind_offset() -> None:
+    c = ServoConfig()
+    p_only = _hover_in_wind(ServoConfig(gain_i_xy=0.0), 30.0)
+    assert p_only == pytest.approx(0.2 / c.gain_xy, rel=0.02)  # v = -lambda e leaves e = offset / lambda
+    assert _hover_in_wind(c, 30.0) < 0.002
+    assert _hover_in_wind(c, 30.0, vel=True) < 0.002
+
+
+def test_the_pose_is_predicted_over_the_latency() -> None:
+    c = ServoConfig(accel_max=1e9, gain_i_xy=0.0)
+    out = []
+    for age in (0.0, 0.1):
+        ctl = PbvsController(PAD, LANDED, cfg=c)
+        clk = Clock()
+        ctl.start_landing(clk(), airborne=True)
+        ctl._go(clk.t, "failed")
+        for _ in range(2):  # the first step has no dt (the rate limit holds the setpoint)
+            cmd = ctl.update(clk(), above_pad(c.approach_height), COV, True, velocity=np.array([0.2, 0.0, 0.0]),
+                             age_s=age)
+        out.append(cmd.v_world[0])
+    assert out[0] == pytest.approx(0.0, abs=1e-12)
+    assert out[1] == pytest.approx(-c.gain_xy * 0.2 * 0.1)  # as if 2 cm further along x
 
 
 def test_descend_to_final_to_touchdown_to_done(ctl) -> None:

@@ -84,9 +84,21 @@ def test_wind_block_parses_and_rejects_unknown_keys() -> None:
         parse_scenario({**base, "wind": {"sigma_m_s": -1}}, "x.toml")
 
 
+def test_latency_block_parses_and_refuses_an_image_before_its_exposure() -> None:
+    lat = load_scenario("landing_windy").latency
+    assert (lat.image_s, lat.image_jitter_s, lat.actuation_s) == (0.030, 0.005, 0.020)
+    assert load_scenario("landing").latency.image_s == 0.0
+    base = {"name": "x", "duration_s": 5.0, "trajectory": {"type": "waypoints", "waypoints": [[0, 0, 0, 1, 0], [5, 0, 0, 1, 0]]}}
+    with pytest.raises(ScenarioError, match="image_jitter_s.*before its exposure"):
+        parse_scenario({**base, "latency": {"image_s": 0.01, "image_jitter_s": 0.02}}, "x.toml")
+    with pytest.raises(ScenarioError, match="latency.*unknown key"):
+        parse_scenario({**base, "latency": {"camera_s": 0.01}}, "x.toml")
+
+
 def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: ANN001
     """A 5 m/s side gust (1-cosine, 1.5 s) while the vehicle holds at 1.0 m: still before it, pushed
-    off by centimetres (rotor drag on the airspeed through the velocity loop), brought back after."""
+    off by centimetres (rotor drag on the airspeed through the velocity loops), brought back after
+    (the controller's lateral integral)."""
     import tomllib
 
     from sim.fly import fly
@@ -105,5 +117,29 @@ def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: A
     t, dy = truth.t_ns * 1e-9, np.abs(truth.T[:, 1, 3] + 0.2)
     before, during, after = dy[t < 1.0].max(), dy[(t > 1.0) & (t < 4.0)].max(), dy[t > 5.5].max()
     assert before < 0.005
-    assert during > 0.1  # a velocity loop without integral action: ~0.3 m at 5 m/s
+    assert during > 0.04  # pushed off by centimetres
     assert after < 0.5 * during
+    # the IMU feels the drag (an accelerometer reads every non-gravitational force), so the fused
+    # estimate stays on the truth through the gust (it drifted and gated the rig out when it did not)
+    run = load_run(out)
+    fu = run.sources["fused"]
+    ti = np.searchsorted(truth.t_ns, fu.t_ns).clip(0, len(truth.t_ns) - 1)
+    ok = truth.t_ns[ti] == fu.t_ns
+    err = np.linalg.norm(fu.T[ok, :3, 3] - truth.T[ti[ok], :3, 3], axis=1)
+    tf = fu.t_ns[ok] * 1e-9
+    assert np.percentile(err[(tf > 1.0) & (tf < 4.0)], 95) < 0.003
+
+
+def test_an_accelerometer_reads_the_drag_and_the_attitude_stays_the_thrusts() -> None:
+    from sim.vehicle import G, VehicleState, step
+
+    s0 = VehicleState(np.array([0.0, 0.0, 1.0]), np.zeros(3), np.zeros(3), 0.0, 0.0, False)
+    d = np.array([0.6, -0.3, 0.1])  # rotor drag, ground effect [m/s^2]
+    s1 = step(s0, 0.001, np.zeros(3), 0.0, None, True, 0.05, disturbance=d)
+    s2 = step(s1, 0.001, np.zeros(3), 0.0, None, True, 0.05, disturbance=d)
+    assert np.allclose(s2.a_ext_world, d)
+    assert np.allclose((s2.v_world - s1.v_world) / 0.001, s2.a_motion_world(), atol=1e-9)
+    R = s2.R_world_body()
+    f_thrust = s2.a_world + np.array([0, 0, G])
+    assert np.allclose(R[:, 2], f_thrust / np.linalg.norm(f_thrust))  # body z along the thrust only
+    assert np.allclose(s2.specific_force_body(), R.T @ (s2.a_world + d + np.array([0, 0, G])))

@@ -32,7 +32,10 @@ class Companion:
         else:
             # a rig estimate is external by definition; a fused one while the rig is among its inputs
             external = est.external if isinstance(est, FusedEstimate) else True
-            cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed, external)
+            vel = est.velocity if isinstance(est, FusedEstimate) else None
+            # the estimate's age as the setpoint leaves, on this clock (the controller predicts over it)
+            cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed, external, velocity=vel,
+                             age_s=max(now - est.t_ns * 1e-9, 0.0))
         br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True)
         if self.send_vision and est is not None and est.valid:
             br.send_vision(est.t_ns, est.T_world_body, est.cov)

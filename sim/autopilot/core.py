@@ -93,6 +93,9 @@ class Event:
     text: str
 
 
+VEL_I_ZONE_Z = 0.15  # [m/s]
+
+
 class MockAutopilot:
     """The mock autopilot over any :class:`Transport`. ``rng`` drives the estimator drift."""
 
@@ -135,7 +138,10 @@ class MockAutopilot:
         self._history: deque[tuple[float, VehicleState]] = deque([self.snapshot], maxlen=HISTORY_MAX)
         self.on_step: Any = None  # called after every step (the process runner publishes the state)
         self.wind: Any = None  # a sim.wind.WindField: the weather the vehicle flies in (None: still air)
-        self.vel_i = np.zeros(2)  # the horizontal velocity loop's integral, as a velocity offset [m/s]
+        self.actuation_delay_s = 0.0  # the plant's: a command acts on the thrust this much later [s]
+        self._act_queue: deque = deque()
+        self._act_applied: tuple = (np.zeros(3), None, 0.0)  # what acts until the first command arrives
+        self.vel_i = np.zeros(3)  # the velocity loop's integral, as a velocity offset (world) [m/s]
 
     # -- what the estimator knows -------------------------------------------------------------------
     @property
@@ -383,23 +389,28 @@ class MockAutopilot:
 
     # -- control and dynamics ---------------------------------------------------------------------
     def _velocity_integral(self, v_cmd: np.ndarray | None, dt: float) -> np.ndarray | None:
-        """PX4's velocity loop is PID (MPC_XY_VEL_P/I/D_ACC); the vehicle model's is P with gain
-        1 / tau_v. The integral, I * integral of (v_cmd - v), enters as the velocity offset
-        I tau_v * integral that gives the same acceleration; it rejects a steady force (wind drag),
-        bounded by the tilt limit's acceleration, and clears on the ground or disarmed."""
-        ki = self.params["MPC_XY_VEL_I_ACC"]
-        if v_cmd is None or not self.armed or self.state.on_ground or ki <= 0:
+        """PX4's velocity loop is PID (MPC_XY_VEL_P/I/D_ACC, MPC_Z_VEL_P/I/D_ACC); the vehicle
+        model's is P with gain 1 / tau_v. The integral, I * integral of (v_cmd - v), enters as the
+        velocity offset I tau_v * integral that gives the same acceleration; it rejects a steady
+        force (wind drag horizontally, ground effect and a thrust mismatch vertically), bounded by
+        the tilt limit's acceleration (horizontal) and g / 2 (vertical), and clears on the ground
+        or disarmed. The vertical one integrates only while the error is under VEL_I_ZONE_Z (a
+        step's lag would wind it up and slow the settling; a steady force's error is small)."""
+        ki_xy, ki_z = self.params["MPC_XY_VEL_I_ACC"], self.params["MPC_Z_VEL_I_ACC"]
+        if v_cmd is None or not self.armed or self.state.on_ground or (ki_xy <= 0 and ki_z <= 0):
             self.vel_i[:] = 0.0
             return v_cmd
         tau = self.limits.tau_v
-        self.vel_i += ki * tau * (v_cmd[:2] - self.state.v_world[:2]) * dt
+        err = np.asarray(v_cmd, float) - self.state.v_world
+        self.vel_i[:2] += ki_xy * tau * err[:2] * dt
+        if abs(err[2]) < VEL_I_ZONE_Z:  # conditional integration: a climb's lag does not wind it up
+            self.vel_i[2] += ki_z * tau * err[2] * dt
         lim = G * np.tan(np.radians(self.limits.max_tilt_deg)) * tau
-        n = float(np.hypot(*self.vel_i))
+        n = float(np.hypot(*self.vel_i[:2]))
         if n > lim:
-            self.vel_i *= lim / n
-        out = np.asarray(v_cmd, float).copy()
-        out[:2] += self.vel_i
-        return out
+            self.vel_i[:2] *= lim / n
+        self.vel_i[2] = float(np.clip(self.vel_i[2], -0.5 * G * tau, 0.5 * G * tau))
+        return np.asarray(v_cmd, float) + self.vel_i
 
     def _command_velocity(self) -> tuple[np.ndarray | None, float | None, float | None]:
         kp = self.params["MPC_XY_P"]
@@ -473,6 +484,11 @@ class MockAutopilot:
             self._event("geofence", "geofence breached: hold", mav.MAV_SEVERITY_CRITICAL)
         v_cmd, yaw_cmd, yaw_rate = self._command_velocity()
         v_cmd = self._velocity_integral(v_cmd, dt)
+        if self.actuation_delay_s > 0:  # the command acts on the thrust actuation_delay_s later
+            self._act_queue.append((self.now, v_cmd, yaw_cmd, yaw_rate))
+            while self._act_queue and self._act_queue[0][0] <= self.now - self.actuation_delay_s + 1e-9:
+                self._act_applied = self._act_queue.popleft()[1:]
+            v_cmd, yaw_cmd, yaw_rate = self._act_applied
         prev = self.state
         dist = None
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)

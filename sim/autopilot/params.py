@@ -20,6 +20,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "MPC_LAND_SPEED": 0.5,  # [m/s]
     "MPC_XY_P": 1.0,  # position gain [1/s]
     "MPC_XY_VEL_I_ACC": 0.4,  # horizontal velocity loop's integral gain [1/s^2] (PX4 default): takes out wind
+    "MPC_Z_VEL_I_ACC": 2.0,  # vertical velocity loop's integral gain [1/s^2] (PX4 default): takes out ground effect
     "EKF2_EV_DELAY": 0.0,
     "EKF2_EV_CTRL": 15.0,
     "SYSID_THISMAV": 1.0,
@@ -29,7 +30,7 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "COM_OF_LOSS_T": (0.0, 60.0), "UT_FS_LAND_T": (0.0, 300.0), "COM_DISARM_LAND": (-1.0, 20.0),
     "COM_DISARM_PRFLT": (-1.0, 20.0), "GF_MAX_HOR_DIST": (0.0, 10000.0), "GF_MAX_VER_DIST": (0.0, 10000.0),
     "MIS_TAKEOFF_ALT": (0.0, 100.0), "MPC_LAND_SPEED": (0.1, 10.0), "MPC_XY_P": (0.0, 10.0),
-    "MPC_XY_VEL_I_ACC": (0.0, 60.0),
+    "MPC_XY_VEL_I_ACC": (0.0, 60.0), "MPC_Z_VEL_I_ACC": (0.0, 60.0),
     "EKF2_EV_DELAY": (0.0, 300.0), "EKF2_EV_CTRL": (0.0, 15.0), "SYSID_THISMAV": (1.0, 250.0),
 }
 

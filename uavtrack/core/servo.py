@@ -8,7 +8,24 @@ setpoint is smooth, and wrapped in the landing state machine:
 
     idle -> takeoff -> approach -> align -> descend -> final -> touchdown -> done
                 \\________________ hold (estimate lost / too uncertain) _______/
+                              align <- abort <- (descend, final: outside the cone)
+                                         \\-> failed (after max_attempts aborts: hover, never descend)
     height: hold a commanded height (its own mode, entered with :meth:`PbvsController.command_height`)
+
+Disturbance rejection (wind): a steady force leaves a proportional law with an offset, and the
+autopilot's own velocity integral removes it slowly (PX4's MPC_XY_VEL_I_ACC, ~20 s for a few cm).
+The horizontal law is therefore PI, ``v = -lambda e - k_i int e dt``, the integral being the
+controller's estimate of the velocity offset the wind needs; it integrates only within
+``i_zone_xy`` of the goal and is bounded (conditional-integration anti-windup, Astrom & Hagglund,
+"Advanced PID control", 2006, sec. 3.5). Latency: the pose is predicted over the estimate's age
+when the command leaves (measured by the caller) plus ``latency_s`` (setpoint to actuation), with
+the estimate's velocity: ``p(t + tau) = p + v tau``.
+
+The descent stays inside a cone over the pad: the lateral error allowed at height h above
+touchdown is ``r(h) = cone_r0 + cone_slope h``; the descent slows as the (low-pass filtered)
+lateral error approaches r(h) and stops at it; beyond it (beyond 2 r(h) in the final descent)
+the landing aborts, climbs back to the approach point and retries, at most ``max_attempts`` times.
+Every decision is an event (``events``: state changes "a->b" and the reasons).
 
 The descent speed shrinks with height, ``v_z = -clip(k_h (h - h_final), v_final, v_descent)``,
 so the vehicle arrives at the final-descent height slowly; the final descent is at ``v_final``.
@@ -26,12 +43,14 @@ from numpy.typing import NDArray
 from uavtrack.frames import rpy_from_R
 
 Array = NDArray[np.float64]
-STATES = ("idle", "takeoff", "approach", "align", "descend", "final", "touchdown", "done", "hold", "height")
+STATES = ("idle", "takeoff", "approach", "align", "descend", "final", "touchdown", "done", "hold", "height",
+          "abort", "failed")
+FLYING = ("takeoff", "approach", "align", "descend", "final", "height", "abort", "failed")
 
 
 @dataclass(frozen=True)
 class ServoConfig:
-    gain_xy: float = 0.9  # lambda for x, y [1/s]
+    gain_xy: float = 2.0  # lambda for x, y [1/s]
     gain_z: float = 1.2  # lambda for height [1/s]
     gain_yaw: float = 1.0  # [1/s]
     v_max_xy: float = 0.8  # [m/s]
@@ -48,7 +67,15 @@ class ServoConfig:
     align_tol_yaw: float = np.radians(2.0)
     align_speed_tol: float = 0.05  # [m/s]
     align_time_s: float = 1.0
-    descent_tol_xy: float = 0.05  # leave the descent for align if x, y drift past this [m]
+    gain_i_xy: float = 1.5  # k_i, the lateral integral (disturbance estimate) [1/s^2]
+    i_zone_xy: float = 0.25  # integrate only within this lateral error [m]
+    dist_max: float = 0.8  # bound on the disturbance estimate [m/s]
+    err_filter_s: float = 0.2  # time constant of the low-pass lateral error the decisions use [s]
+    cone_r0: float = 0.03  # the descent cone's radius at touchdown [m]
+    cone_slope: float = 0.12  # its growth per metre of height above touchdown [m/m]
+    max_attempts: int = 3  # landing attempts before giving up (hover at the approach point)
+    latency_s: float = 0.0  # setpoint -> actuation, added to the estimate's measured age [s]
+    latency_max_s: float = 0.3  # predict over at most this [s]
     pos_sigma_max: float = 0.03  # hold when the estimate's position sigma exceeds this [m]
     lost_timeout_s: float = 0.15  # hold after this long without a valid estimate
     resume_time_s: float = 0.5  # good estimates needed before resuming
@@ -64,6 +91,7 @@ class ServoCommand:
     yaw_rate: float  # about world z [rad/s]
     request: str | None = None  # "fly" (armed, in offboard) or "disarm", for the companion
     error: Array = field(default_factory=lambda: np.full(4, np.nan))  # (ex, ey, ez, eyaw) [m, rad]
+    disturbance: Array = field(default_factory=lambda: np.zeros(2))  # the integral's velocity offset (x, y) [m/s]
 
 
 def pbvs_velocity(p_world: Array, yaw: float, p_goal: Array, yaw_goal: float, cfg: ServoConfig) -> tuple[Array, float, Array]:
@@ -111,6 +139,18 @@ class PbvsController:
         self.hold_p: Array | None = None
         self.events: list[tuple[int, str]] = []
         self.mission = "land"
+        self.dist = np.zeros(2)  # disturbance estimate: the lateral integral's velocity offset [m/s]
+        self.e_f: Array | None = None  # low-pass lateral error (x, y) [m]
+        self.attempts = 0  # aborted landing attempts
+        self.slowed = False  # the descent is being slowed by the cone (for the event)
+
+    def cone_radius(self, h_above_touchdown: float) -> float:
+        """The lateral error allowed at this height above touchdown [m]."""
+        return self.cfg.cone_r0 + self.cfg.cone_slope * max(h_above_touchdown, 0.0)
+
+    def note(self, t_ns: int, text: str) -> None:
+        """A decision that is not a state change, as an event."""
+        self.events.append((t_ns, text))
 
     def start_landing(self, t_ns: int, airborne: bool) -> None:
         self._go(t_ns, "approach" if airborne else "takeoff")
@@ -127,13 +167,42 @@ class PbvsController:
             self.events.append((t_ns, f"{self.state}->{state}"))
         self.state = state
         self.since = None
+        self.slowed = False
+
+    def _lateral(self, v_goal: Array, err: Array, dt: float, integrate: bool) -> tuple[Array, float]:
+        """Add the disturbance estimate to ``v_goal`` (x, y), integrating the lateral error when
+        ``integrate`` and within ``i_zone_xy``; update the low-pass error. Returns (v_goal, |e_f|)."""
+        c = self.cfg
+        exy = err[:2]
+        if integrate and np.hypot(*exy) < c.i_zone_xy and dt > 0:
+            self.dist = self.dist - c.gain_i_xy * exy * dt
+            n = float(np.hypot(*self.dist))
+            if n > c.dist_max:
+                self.dist *= c.dist_max / n
+        a = dt / (c.err_filter_s + dt) if dt > 0 else 1.0
+        self.e_f = exy.copy() if self.e_f is None else self.e_f + a * (exy - self.e_f)
+        v = v_goal.copy()
+        v[:2] += self.dist
+        sxy = np.hypot(v[0], v[1])
+        if sxy > c.v_max_xy + c.dist_max:
+            v[:2] *= (c.v_max_xy + c.dist_max) / sxy
+        return v, float(np.hypot(*self.e_f))
+
+    def _abort(self, t_ns: int, why: str) -> None:
+        self.attempts += 1
+        self.note(t_ns, f"abort {self.attempts}/{self.cfg.max_attempts}: {why}")
+        self._go(t_ns, "abort")
 
     def update(self, t_ns: int, T_world_body: Array | None, cov: Array | None, valid: bool,
-               landed: bool = False, external: bool = True) -> ServoCommand:
+               landed: bool = False, external: bool = True, velocity: Array | None = None,
+               age_s: float = 0.0) -> ServoCommand:
         """One control step from the current estimate (world frame; ``cov`` 6x6 over [dtheta, dp]).
 
         ``external``: the estimate is anchored by the external rig now; without it (odometry + IMU
-        only) the controller holds position on the estimate and resumes when the rig is back."""
+        only) the controller holds position on the estimate and resumes when the rig is back.
+        ``velocity`` (3,) [m/s, world]: the estimate's, if it has one (the prediction over the
+        latency and the speed checks use it); ``age_s``: how old the estimate is as the command
+        leaves [s], measured by the caller."""
         c = self.cfg
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
         self.t_ns = t_ns
@@ -148,7 +217,7 @@ class PbvsController:
             self.good_since = None
         request = None
         v_goal, w, err = np.zeros(3), 0.0, np.full(4, np.nan)
-        flying = self.state in ("takeoff", "approach", "align", "descend", "final", "height")
+        flying = self.state in FLYING
         if flying and (self.t_valid is None or (t_ns - self.t_valid) * 1e-9 > c.lost_timeout_s):
             self.resume_state = self.state
             self._go(t_ns, "hold")
@@ -161,15 +230,19 @@ class PbvsController:
                 goal = np.zeros(3)
                 if ok and T_world_body is not None and self.hold_p is not None:  # hold on odometry + IMU
                     goal, w, err = pbvs_velocity(T_world_body[:3, 3], 0.0, self.hold_p, 0.0, c)
+                    goal, _ = self._lateral(goal, err, dt, integrate=False)
                 self.v = rate_limit(self.v, goal, dt, c.accel_max)
-                return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err)
+                return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self.dist.copy())
         if not ok or T_world_body is None:
             self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
-            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err)
+            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self.dist.copy())
         p = T_world_body[:3, 3]
+        if velocity is not None and np.all(np.isfinite(velocity)):  # where the command will act
+            p = p + np.asarray(velocity, float) * min(max(age_s, 0.0) + c.latency_s, c.latency_max_s)
         yaw = float(rpy_from_R(T_world_body[:3, :3])[2])
         h = p[2] - self.pad[2]  # height of the body centre above the pad
         h_land = self.landed_height
+        pad_goal = self.state in ("align", "descend", "final", "abort", "failed")
         if self.state == "idle":
             request = None
         elif self.state == "takeoff":
@@ -190,40 +263,18 @@ class PbvsController:
             goal = np.array([self.pad[0], self.pad[1], max(p[2], self.pad[2] + h_land + c.final_height + 0.1)]) \
                 if self.resume_state else self.pad + np.array([0.0, 0.0, c.approach_height])
             v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
-            aligned = np.hypot(*err[:2]) < c.align_tol_xy and abs(err[3]) < c.align_tol_yaw and \
-                np.linalg.norm(self.v) < c.align_speed_tol + c.gain_z * 0.1
-            if aligned:
-                self.since = self.since if self.since is not None else t_ns
-                if (t_ns - self.since) * 1e-9 >= c.align_time_s:
-                    self.resume_state = None
-                    self._go(t_ns, "descend")
-            else:
-                self.since = None
-        elif self.state == "descend":
+        elif self.state in ("descend", "final"):
             goal = np.array([self.pad[0], self.pad[1], p[2]])
             v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
-            above = h - (h_land + c.final_height)
-            v_goal[2] = -float(np.clip(c.k_height * above, c.v_final, c.v_descent))
-            if np.hypot(*err[:2]) > c.descent_tol_xy:
-                self._go(t_ns, "align")
-                self.resume_state = "descend"
-            elif above <= 0.0:
-                self._go(t_ns, "final")
-        elif self.state == "final":
-            goal = np.array([self.pad[0], self.pad[1], p[2]])
+        elif self.state in ("abort", "failed"):
+            goal = self.pad + np.array([0.0, 0.0, c.approach_height])
             v_goal, w, err = pbvs_velocity(p, yaw, goal, self.pad_yaw, c)
-            v_goal[2] = -c.v_final
-            if landed or h - h_land <= c.touchdown_height:
-                self.since = self.since if self.since is not None else t_ns
-                if landed or (t_ns - self.since) * 1e-9 >= c.touchdown_time_s:
-                    self._go(t_ns, "touchdown")
-            else:
-                self.since = None
         elif self.state == "touchdown":
             v_goal = np.array([0.0, 0.0, -c.v_final])  # keep pressing down until disarmed
             request = "disarm"
             self.v = v_goal
-            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, request, err)
+            self.dist = np.zeros(2)
+            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, request, err, self.dist.copy())
         elif self.state == "height":
             if self.hold_xy is None:
                 self.hold_xy = p[:2].copy()
@@ -232,11 +283,68 @@ class PbvsController:
             v_goal, w, err = pbvs_velocity(p, yaw, goal, yaw, c)
             v_goal[2] = float(np.clip(-c.gain_z * err[2], -c.v_max_up, c.v_max_up))
         elif self.state == "done":
-            return ServoCommand(t_ns, self.state, np.zeros(3), 0.0, None, err)
-        if self.state in ("takeoff", "approach", "align", "descend", "final", "height"):
+            return ServoCommand(t_ns, self.state, np.zeros(3), 0.0, None, err, self.dist.copy())
+        if self.state in FLYING:
+            v_goal, e_lat = self._lateral(v_goal, err, dt, integrate=pad_goal or self.state in ("approach", "height"))
             request = "fly"
+            self._decide(t_ns, v_goal, err, e_lat, h - h_land, velocity, landed)
         self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
-        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err)
+        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err, self.dist.copy())
+
+    def _decide(self, t_ns: int, v_goal: Array, err: Array, e_lat: float, h_td: float,
+                velocity: Array | None, landed: bool) -> None:
+        """The landing's decisions on the low-pass lateral error ``e_lat`` [m] at ``h_td`` [m] above
+        touchdown: when to descend, how fast (``v_goal[2]`` is set here in the descent), when to
+        abort, retry or give up. Mutates ``v_goal``."""
+        c = self.cfg
+        if self.state == "align":
+            speed = float(np.linalg.norm(velocity)) if velocity is not None and np.all(np.isfinite(velocity)) \
+                else float(np.linalg.norm(self.v - np.array([*self.dist, 0.0])))
+            aligned = e_lat < c.align_tol_xy and abs(err[3]) < c.align_tol_yaw and \
+                speed < c.align_speed_tol + c.gain_z * 0.1
+            if aligned:
+                self.since = self.since if self.since is not None else t_ns
+                if (t_ns - self.since) * 1e-9 >= c.align_time_s:
+                    self.resume_state = None
+                    self._go(t_ns, "descend")
+            else:
+                self.since = None
+        elif self.state == "descend":
+            r = self.cone_radius(h_td)
+            above = h_td - c.final_height
+            # full speed inside half the cone, slowing to a stop at its edge
+            slow = float(np.clip(2.0 * (1.0 - e_lat / r), 0.0, 1.0))
+            v_goal[2] = -slow * float(np.clip(c.k_height * above, c.v_final, c.v_descent))
+            if slow < 1.0 and not self.slowed:
+                self.note(t_ns, f"descent slowed: lateral error {e_lat * 100:.1f} cm, cone {r * 100:.1f} cm "
+                                f"at {h_td:.2f} m")
+            self.slowed = slow < 1.0
+            if e_lat > r:
+                self._abort(t_ns, f"lateral error {e_lat * 100:.1f} cm outside the cone {r * 100:.1f} cm at {h_td:.2f} m")
+            elif above <= 0.0:
+                self._go(t_ns, "final")
+        elif self.state == "final":
+            r = self.cone_radius(h_td)
+            v_goal[2] = -c.v_final  # the touchdown speed bound
+            if e_lat > 2.0 * r and not landed:
+                self._abort(t_ns, f"lateral error {e_lat * 100:.1f} cm outside twice the cone {r * 100:.1f} cm "
+                                  f"at {h_td:.2f} m in the final descent")
+            elif landed or h_td <= c.touchdown_height:
+                self.since = self.since if self.since is not None else t_ns
+                if landed or (t_ns - self.since) * 1e-9 >= c.touchdown_time_s:
+                    self._go(t_ns, "touchdown")
+            else:
+                self.since = None
+        elif self.state == "abort":
+            if np.hypot(*err[:2]) < 0.1 and abs(err[2]) < 0.1:
+                if self.attempts >= c.max_attempts:
+                    self.note(t_ns, f"landing given up after {self.attempts} aborted attempts: hovering "
+                                    "at the approach point")
+                    self._go(t_ns, "failed")
+                else:
+                    self.note(t_ns, f"retry {self.attempts + 1}/{c.max_attempts}")
+                    self._go(t_ns, "align")
+                    self.e_f = None
 
     def disarmed(self, t_ns: int) -> None:
         """The autopilot reports disarmed: the landing is done (from touchdown) or aborted."""

@@ -160,11 +160,13 @@ COMMAND_SCHEMA_NAME = "uavtrack.ControlCommand"
 COMMAND_SCHEMA: dict[str, Any] = {
     "type": "object", "title": COMMAND_SCHEMA_NAME,
     "description": "PBVS controller output: state, world-frame velocity setpoint [m/s], yaw rate about world z [rad/s], "
-                   "task error (x, y, z [m], yaw [rad]).",
+                   "task error (x, y, z [m], yaw [rad]), the lateral integral's disturbance estimate "
+                   "(x, y velocity offset [m/s], world).",
     "properties": {
         "timestamp_ns": {"type": "integer"}, "state": {"type": "string"},
         "velocity": {"type": "array", "items": {"type": "number"}}, "yaw_rate": {"type": "number"},
         "error": {"type": "array", "items": {"type": ["number", "null"]}}, "request": {"type": ["string", "null"]},
+        "disturbance": {"type": "array", "items": {"type": "number"}},
     },
 }
 TIMING_SCHEMA_NAME = "uavtrack.StageTiming"
