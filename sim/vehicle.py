@@ -67,13 +67,17 @@ class VehicleState:
     # the external acceleration of the last step (rotor drag, ground effect: sim/wind.py) [m/s^2,
     # world]; ``a_world`` is the thrust's (it sets the attitude), the motion's is their sum
     a_ext_world: Array = field(default_factory=lambda: np.zeros(3))
+    R: Array | None = None  # the attitude when the plant has one (sim/quadrotor.py); None: from flatness
 
     def a_motion_world(self) -> Array:
         """The vehicle's acceleration, d v / dt (3,) [m/s^2, world]: thrust's plus the external one."""
         return self.a_world + self.a_ext_world
 
     def R_world_body(self) -> Array:
-        """Attitude from the specific force (thrust direction) and the yaw (flatness); cached."""
+        """The attitude: the plant's (``R``), else from the specific force (thrust direction) and
+        the yaw (flatness), cached."""
+        if self.R is not None:
+            return self.R
         R = self.__dict__.get("_R")
         if R is None:
             R = self.__dict__["_R"] = _flat_attitude(self.a_world, self.yaw)

@@ -138,7 +138,7 @@ def test_offboard_loss_failsafe_holds_then_lands() -> None:
     assert s.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     s.run(2.0, lambda: s.velocity(vz_ned=-0.8))
     z_air = s.ap.state.p_world[2]
-    assert z_air > 1.0 and s.ap.mode == "offboard"
+    assert z_air > 0.5 and s.ap.mode == "offboard"  # climbing (this seed's plant is 27 % heavy for its motors)
     s.run(1.1)  # link lost: PX4 keeps the last setpoint for COM_OF_LOSS_T, then holds
     assert s.ap.mode == "hold"
     z_hold = s.ap.state.p_world[2]
@@ -257,26 +257,30 @@ def test_height_control_step() -> None:
     assert abs(z[-1] - 2.0) <= 0.01
 
 
+@pytest.mark.parametrize("plant", ["rigid", "kinematic"])
 @pytest.mark.parametrize("ki", [0.0, 0.4])
-def test_velocity_loop_integral_rejects_a_steady_wind(ki: float) -> None:
+def test_velocity_loop_integral_rejects_a_steady_wind(ki: float, plant: str) -> None:
     """Holding in a 3 m/s wind (drag 0.35 /s): without the velocity loop's integral term the
-    vehicle sits downwind by about drag x tau_v / MPC_XY_P; with PX4's MPC_XY_VEL_I_ACC it returns
-    to the hold point."""
+    vehicle sits downwind by drag x wind / (velocity gain x MPC_XY_P) (the velocity gain is
+    MPC_XY_VEL_P_ACC for the rigid plant's cascade, 1 / tau_v for the kinematic one); with PX4's
+    MPC_XY_VEL_I_ACC it returns to the hold point, the integral holding the drag."""
     from sim.wind import WindField, WindSpec
 
     a, _ = memory_pair()
     ap = MockAutopilot(a, rng=np.random.default_rng(5), start_world=(0.0, 0.0, 1.5), rest_height=0.1,
-                       params={"MPC_XY_VEL_I_ACC": ki}, estimator_drift=0.0)
+                       params={"MPC_XY_VEL_I_ACC": ki}, estimator_drift=0.0, plant=plant)
     ap.wind = WindField(WindSpec(mean_speed_m_s=3.0, direction_deg=90.0, drag_mismatch=0.0, rotor_radius_m=0.0),
                         np.random.default_rng(0))
     for _ in range(int(40 / DT)):
         ap.step(DT)
     y = float(ap.state.p_world[1])
+    k_vel = ap.quad.K.vel_p_xy if ap.quad is not None else 1.0 / ap.limits.tau_v
     if ki == 0.0:
-        expect = 0.35 * 3.0 * ap.limits.tau_v / ap.params["MPC_XY_P"]
-        assert y == pytest.approx(expect, rel=0.25)
+        assert y == pytest.approx(0.35 * 3.0 / (k_vel * ap.params["MPC_XY_P"]), rel=0.1)
     else:
-        assert abs(y) < 0.01 and ap.vel_i[1] == pytest.approx(-0.35 * 3.0 * ap.limits.tau_v, rel=0.1)
+        assert abs(y) < 0.01
+        held = ap.quad.K.vel_i_xy * ap.quad.i_v[1] if ap.quad is not None else ap.vel_i[1] / ap.limits.tau_v
+        assert held == pytest.approx(-0.35 * 3.0, rel=0.1)  # [m/s^2]
 
 
 def test_a_command_acts_after_the_actuation_delay() -> None:
@@ -303,17 +307,18 @@ def test_a_command_acts_after_the_actuation_delay() -> None:
     assert moved[0.05] - moved[0.0] == pytest.approx(0.05, abs=0.0025)
 
 
-@pytest.mark.parametrize("ki", [0.0, 2.0])
-def test_the_vertical_velocity_integral_lands_through_the_ground_effect(ki: float) -> None:
+@pytest.mark.parametrize("ki,plant", [(0.0, "kinematic"), (2.0, "kinematic"), (0.0, "rigid"), (2.0, "rigid")])
+def test_the_vertical_velocity_integral_lands_through_the_ground_effect(ki: float, plant: str) -> None:
     """Ground effect adds thrust near the pad: a proportional velocity loop cannot push through it at
-    a slow descent command; PX4's vertical integral (MPC_Z_VEL_I_ACC) does."""
+    a slow descent command; PX4's vertical integral (MPC_Z_VEL_I_ACC) does, and so does the rigid
+    plant's hover-thrust estimate, alone (it takes the extra thrust for a lighter vehicle)."""
     from sim.autopilot.core import MockAutopilot
     from sim.wind import WindField, WindSpec
     from uavtrack.adapters.mavlink import UdpTransport
 
     tr = UdpTransport(("127.0.0.1", 0), [])
     ap = MockAutopilot(tr, rng=np.random.default_rng(0), start_world=(0.0, 0.0, 0.15), rest_height=0.05,
-                       params={"MPC_Z_VEL_I_ACC": ki})
+                       params={"MPC_Z_VEL_I_ACC": ki}, plant=plant)
     try:
         ap.wind = WindField(WindSpec(), np.random.default_rng(1))
         ap.armed, ap.mode, ap.hold_p = True, "hold", np.array([0.0, 0.0, 0.15])
@@ -323,6 +328,6 @@ def test_the_vertical_velocity_integral_lands_through_the_ground_effect(ki: floa
             ap.step(0.001)
             if ap.state.on_ground:
                 break
-        assert ap.state.on_ground == (ki > 0)
+        assert ap.state.on_ground == (ki > 0 or plant == "rigid")
     finally:
         ap.close()

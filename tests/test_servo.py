@@ -156,15 +156,42 @@ def _hover_in_wind(cfg: ServoConfig, seconds: float, offset_m_s: float = 0.2, ve
 
 
 def test_the_lateral_integral_removes_a_steady_wind_offset() -> None:
-    c = ServoConfig()
-    p_only = _hover_in_wind(ServoConfig(gain_i_xy=0.0), 30.0)
+    c = ServoConfig(dob_bandwidth=0.0)
+    p_only = _hover_in_wind(ServoConfig(gain_i_xy=0.0, dob_bandwidth=0.0), 30.0)
     assert p_only == pytest.approx(0.2 / c.gain_xy, rel=0.02)  # v = -lambda e leaves e = offset / lambda
     assert _hover_in_wind(c, 30.0) < 0.002
     assert _hover_in_wind(c, 30.0, vel=True) < 0.002
 
 
+def _hover_in_force(cfg: ServoConfig, seconds: float, d: float = 0.5) -> tuple[float, float]:
+    """An autopilot velocity loop dv/dt = k_v (v_cmd - v) + d under a steady disturbance ``d``
+    [m/s^2] (wind drag), integrated finely: (the lateral error after ``seconds`` [m], the
+    observer's estimate of d)."""
+    ctl = PbvsController(PAD, LANDED, cfg=cfg)
+    clk = Clock()
+    p = np.array([PAD[0], PAD[1], PAD[2] + cfg.approach_height])
+    v = np.zeros(3)
+    ctl.start_landing(clk(), airborne=True)
+    ctl._go(clk.t, "failed")
+    cmd = np.zeros(3)
+    for _ in range(int(seconds * 30)):
+        for _ in range(33):  # 1 ms steps between the 30 Hz estimates
+            v[:2] += (cfg.inner_gain_xy * (cmd[:2] - v[:2]) + np.array([d, 0.0])) * 1e-3
+            p = p + v * 1e-3
+        cmd = ctl.update(clk(), T_at(*p), COV, True, velocity=v.copy()).v_world
+    return float(np.hypot(*(p[:2] - PAD[:2]))), float(ctl.d_acc[0])
+
+
+def test_the_disturbance_observer_finds_the_force_and_cancels_it_faster_than_the_integral() -> None:
+    with_dob, d_hat = _hover_in_force(ServoConfig(gain_i_xy=0.0), 3.0)
+    assert d_hat == pytest.approx(0.5, rel=0.1)
+    assert with_dob < 0.01
+    integral_only, _ = _hover_in_force(ServoConfig(dob_bandwidth=0.0), 3.0)
+    assert integral_only > 3 * with_dob
+
+
 def test_the_pose_is_predicted_over_the_latency() -> None:
-    c = ServoConfig(accel_max=1e9, gain_i_xy=0.0)
+    c = ServoConfig(accel_max=1e9, gain_i_xy=0.0, dob_bandwidth=0.0)
     out = []
     for age in (0.0, 0.1):
         ctl = PbvsController(PAD, LANDED, cfg=c)

@@ -36,7 +36,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ from sim.autopilot.modes import ModeCodec
 from sim.autopilot.mission import MissionServer
 from sim.autopilot.params import Parameters, param_name
 from sim.autopilot.telemetry import HOME_ALT, Telemetry
+from sim.quadrotor import Quadrotor
 from sim.vehicle import G, DynamicsLimits, VehicleState, step as vehicle_step
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
@@ -104,7 +105,7 @@ class MockAutopilot:
                  rest_height: float = 0.1, start_world: tuple[float, float, float] | None = None,
                  start_yaw: float = 0.0, rng: np.random.Generator | None = None, tlog: str | Path | None = None,
                  limits: DynamicsLimits = DynamicsLimits(), params: dict[str, float] | None = None,
-                 estimator_drift: float = 0.02, now: float = 0.0):
+                 estimator_drift: float = 0.02, now: float = 0.0, plant: str = "rigid"):
         self.modes = ModeCodec(flavour)
         self.flavour = flavour
         self.now = now
@@ -142,6 +143,35 @@ class MockAutopilot:
         self._act_queue: deque = deque()
         self._act_applied: tuple = (np.zeros(3), None, 0.0)  # what acts until the first command arrives
         self.vel_i = np.zeros(3)  # the velocity loop's integral, as a velocity offset (world) [m/s]
+        # the plant: "rigid", a force-level quadrotor under PX4's cascade (sim/quadrotor.py), its
+        # mass, motors and inertia off the nominal by a seeded +-20 %; "kinematic", the first-order
+        # velocity tracker of sim/vehicle.py (faster, for tests of the autopilot's logic)
+        if plant not in ("rigid", "kinematic"):
+            raise ValueError(f"plant must be 'rigid' or 'kinematic', got {plant!r}")
+        self.quad: Quadrotor | None = None
+        if plant == "rigid":
+            self.quad = Quadrotor(np.random.default_rng(self.rng.bit_generator.seed_seq.spawn(1)[0]),  # type: ignore[attr-defined]
+                                  rest_height=rest_height)
+            q = self.quad.s
+            q.p = self.state.p_world.copy()
+            cy, sy = np.cos(start_yaw), np.sin(start_yaw)
+            q.R = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+            q.on_ground = self.state.on_ground
+            if not q.on_ground:  # hovering: the rotors carry the plant's weight
+                q.f = np.full(4, self.quad.m * G / 4.0)
+                self.quad.m_hat = self.quad.m / self.quad.k_motor  # it has been flying: the estimate has converged
+            self.state = self._state_of_quad()
+            self.snapshot = (self.now, self.state)
+            self._history = deque([self.snapshot], maxlen=HISTORY_MAX)
+
+    def _state_of_quad(self) -> VehicleState:
+        """The rigid body's state as the rest of the simulation reads it."""
+        assert self.quad is not None
+        q = self.quad.s
+        yaw = float(np.arctan2(q.R[1, 0], q.R[0, 0]))
+        st = VehicleState(q.p.copy(), q.v.copy(), self.quad.a_thrust_world.copy() if not q.on_ground else np.zeros(3),
+                          yaw, float((q.R @ q.w)[2]), q.on_ground, q.w.copy(), self.quad.a_ext_world.copy(), q.R.copy())
+        return st
 
     # -- what the estimator knows -------------------------------------------------------------------
     @property
@@ -483,7 +513,12 @@ class MockAutopilot:
             self.hold_p[2] = min(self.hold_p[2], self.home[2] + 0.95 * self.params["GF_MAX_VER_DIST"])
             self._event("geofence", "geofence breached: hold", mav.MAV_SEVERITY_CRITICAL)
         v_cmd, yaw_cmd, yaw_rate = self._command_velocity()
-        v_cmd = self._velocity_integral(v_cmd, dt)
+        if self.quad is None:
+            v_cmd = self._velocity_integral(v_cmd, dt)
+        else:  # the cascade's own velocity PID; its integral gains are the parameters
+            K = self.quad.K
+            if (K.vel_i_xy, K.vel_i_z) != (self.params["MPC_XY_VEL_I_ACC"], self.params["MPC_Z_VEL_I_ACC"]):
+                self.quad.K = replace(K, vel_i_xy=self.params["MPC_XY_VEL_I_ACC"], vel_i_z=self.params["MPC_Z_VEL_I_ACC"])
         if self.actuation_delay_s > 0:  # the command acts on the thrust actuation_delay_s later
             self._act_queue.append((self.now, v_cmd, yaw_cmd, yaw_rate))
             while self._act_queue and self._act_queue[0][0] <= self.now - self.actuation_delay_s + 1e-9:
@@ -493,8 +528,12 @@ class MockAutopilot:
         dist = None
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
             dist, _ = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
-        self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height, self.limits,
-                                  disturbance=dist)
+        if self.quad is not None:
+            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist)
+            self.state = self._state_of_quad()
+        else:
+            self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height,
+                                      self.limits, disturbance=dist)
         # estimator: IMU-propagated state that drifts unless external vision pulls it back
         self.est.propagate(self.state.p_world - prev.p_world, dt, still=self.state.on_ground and not self.armed)
         if self.est.timed_out(self.now):

@@ -10,18 +10,20 @@ import numpy as np
 from sim.autopilot.core import Event, MockAutopilot
 from sim.vehicle import VehicleState
 
-_FIELDS = 20  # now, p(3), v(3), a(3), yaw, yaw_rate, on_ground, w(3), a_ext(3)
+_FIELDS = 29  # now, p(3), v(3), a(3), yaw, yaw_rate, on_ground, w(3), a_ext(3), R(9)
 
 
 def _pack(now: float, s: VehicleState) -> list[float]:
     w = s.w if s.w is not None else np.zeros(3)
-    return [now, *s.p_world, *s.v_world, *s.a_world, s.yaw, s.yaw_rate, float(s.on_ground), *w, *s.a_ext_world]
+    return [now, *s.p_world, *s.v_world, *s.a_world, s.yaw, s.yaw_rate, float(s.on_ground), *w, *s.a_ext_world,
+            *s.R_world_body().ravel()]
 
 
 def _unpack(x) -> tuple[float, VehicleState]:  # noqa: ANN001
     st = VehicleState(np.array(x[1:4]), np.array(x[4:7]), np.array(x[7:10]), float(x[10]), float(x[11]), bool(x[12]))
     st.w = np.array(x[13:16])
     st.a_ext_world = np.array(x[16:19])
+    st.R = np.array(x[19:28]).reshape(3, 3)
     return float(x[0]), st
 
 

@@ -35,6 +35,7 @@ rate about world z [rad/s]. Times are integer nanoseconds.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,13 +51,13 @@ FLYING = ("takeoff", "approach", "align", "descend", "final", "height", "abort",
 
 @dataclass(frozen=True)
 class ServoConfig:
-    gain_xy: float = 2.0  # lambda for x, y [1/s]
-    gain_z: float = 1.2  # lambda for height [1/s]
+    gain_xy: float = 1.6  # lambda for x, y [1/s] (under the autopilot's velocity loop, MPC_XY_VEL_P_ACC 1.8)
+    gain_z: float = 2.0  # lambda for height [1/s]
     gain_yaw: float = 1.0  # [1/s]
     v_max_xy: float = 0.8  # [m/s]
     v_max_up: float = 1.0
     v_descent: float = 0.4  # fastest descent [m/s]
-    v_final: float = 0.12  # final-descent speed [m/s]
+    v_final: float = 0.2  # final-descent speed [m/s] (the touchdown speed bound; ground effect slows it)
     k_height: float = 0.5  # descent speed per metre above the final height [1/s]
     yaw_rate_max: float = 0.6  # [rad/s]
     accel_max: float = 2.0  # setpoint rate limit [m/s^2]
@@ -67,7 +68,7 @@ class ServoConfig:
     align_tol_yaw: float = np.radians(2.0)
     align_speed_tol: float = 0.05  # [m/s]
     align_time_s: float = 1.0
-    gain_i_xy: float = 1.5  # k_i, the lateral integral (disturbance estimate) [1/s^2]
+    gain_i_xy: float = 0.8  # k_i, the lateral integral (disturbance estimate) [1/s^2]
     i_zone_xy: float = 0.25  # integrate only within this lateral error [m]
     dist_max: float = 0.8  # bound on the disturbance estimate [m/s]
     err_filter_s: float = 0.2  # time constant of the low-pass lateral error the decisions use [s]
@@ -75,6 +76,9 @@ class ServoConfig:
     cone_slope: float = 0.12  # its growth per metre of height above touchdown [m/m]
     max_attempts: int = 3  # landing attempts before giving up (hover at the approach point)
     latency_s: float = 0.0  # setpoint -> actuation, added to the estimate's measured age [s]
+    inner_gain_xy: float = 1.8  # the autopilot's horizontal velocity gain (PX4 MPC_XY_VEL_P_ACC) [1/s]
+    dob_bandwidth: float = 4.0  # the disturbance observer's bandwidth [rad/s] (0: off)
+    dob_max: float = 3.0  # bound on the observed disturbance [m/s^2]
     latency_max_s: float = 0.3  # predict over at most this [s]
     pos_sigma_max: float = 0.03  # hold when the estimate's position sigma exceeds this [m]
     lost_timeout_s: float = 0.15  # hold after this long without a valid estimate
@@ -143,6 +147,9 @@ class PbvsController:
         self.e_f: Array | None = None  # low-pass lateral error (x, y) [m]
         self.attempts = 0  # aborted landing attempts
         self.slowed = False  # the descent is being slowed by the cone (for the event)
+        self.d_acc = np.zeros(2)  # the disturbance observer's acceleration (x, y) [m/s^2, world]
+        self._sent: deque[tuple[int, Array]] = deque(maxlen=64)  # (sent at [ns, estimate clock], v)
+        self._vel_prev: tuple[int, Array] | None = None
 
     def cone_radius(self, h_above_touchdown: float) -> float:
         """The lateral error allowed at this height above touchdown [m]."""
@@ -182,11 +189,38 @@ class PbvsController:
         a = dt / (c.err_filter_s + dt) if dt > 0 else 1.0
         self.e_f = exy.copy() if self.e_f is None else self.e_f + a * (exy - self.e_f)
         v = v_goal.copy()
-        v[:2] += self.dist
+        v[:2] += self.dist - self.d_acc / self.cfg.inner_gain_xy
         sxy = np.hypot(v[0], v[1])
         if sxy > c.v_max_xy + c.dist_max:
             v[:2] *= (c.v_max_xy + c.dist_max) / sxy
         return v, float(np.hypot(*self.e_f))
+
+    def _observe(self, t_ns: int, velocity: Array | None, flying: bool) -> None:
+        """The disturbance observer (Ohishi et al. 1987; Chen et al., "Disturbance-observer-based
+        control and related methods", IEEE TIE 2016): the autopilot's velocity loop is modelled as
+        dv/dt = k_v (v_cmd - v) + d; the measured velocity change over the last step less the
+        model's, low-passed at ``dob_bandwidth``, estimates d, which the command cancels (an
+        offset -d / k_v). The command that acted is the one sent ``latency_s`` before."""
+        c = self.cfg
+        ok = velocity is not None and np.all(np.isfinite(velocity)) and flying and c.dob_bandwidth > 0
+        if not ok:
+            self._vel_prev = None
+            if not flying:
+                self.d_acc = np.zeros(2)
+            return
+        v = np.asarray(velocity, float)
+        if self._vel_prev is not None and t_ns > self._vel_prev[0]:
+            t0, v0 = self._vel_prev
+            h = (t_ns - t0) * 1e-9
+            lag = int(c.latency_s * 1e9)
+            acting = next((u for ts, u in reversed(self._sent) if ts <= t0 - lag), None)
+            if acting is not None and h < 0.2:
+                raw = (v[:2] - v0[:2]) / h - c.inner_gain_xy * (acting[:2] - v0[:2])
+                self.d_acc += (raw - self.d_acc) * (1.0 - np.exp(-c.dob_bandwidth * h))
+                n = float(np.hypot(*self.d_acc))
+                if n > c.dob_max:
+                    self.d_acc *= c.dob_max / n
+        self._vel_prev = (t_ns, v.copy())
 
     def _abort(self, t_ns: int, why: str) -> None:
         self.attempts += 1
@@ -206,6 +240,7 @@ class PbvsController:
         c = self.cfg
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
         self.t_ns = t_ns
+        self._observe(t_ns, velocity, valid and self.state in FLYING)
         ok = bool(valid and T_world_body is not None and np.all(np.isfinite(T_world_body)))
         if ok and cov is not None:
             sig = np.sqrt(max(float(np.max(np.diag(np.asarray(cov))[3:])), 0.0))
@@ -232,6 +267,7 @@ class PbvsController:
                     goal, w, err = pbvs_velocity(T_world_body[:3, 3], 0.0, self.hold_p, 0.0, c)
                     goal, _ = self._lateral(goal, err, dt, integrate=False)
                 self.v = rate_limit(self.v, goal, dt, c.accel_max)
+                self._sent.append((t_ns + int(max(age_s, 0.0) * 1e9), self.v.copy()))
                 return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self.dist.copy())
         if not ok or T_world_body is None:
             self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
@@ -289,6 +325,7 @@ class PbvsController:
             request = "fly"
             self._decide(t_ns, v_goal, err, e_lat, h - h_land, velocity, landed)
         self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
+        self._sent.append((t_ns + int(max(age_s, 0.0) * 1e9), self.v.copy()))
         return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err, self.dist.copy())
 
     def _decide(self, t_ns: int, v_goal: Array, err: Array, e_lat: float, h_td: float,
