@@ -86,7 +86,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         blind: list[tuple[str, float, float]] | None = None, kill_bridge_at: float | None = None,
         realtime: bool = False, duration: float | None = None, progress: bool = True,
         flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
-        autopilot_params: dict[str, float] | None = None) -> FlightResult:
+        autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry") -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
@@ -118,7 +118,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     clock_ns = [0]
     wall0 = time.perf_counter()
     now_s = (lambda: time.perf_counter() - wall0) if realtime else (lambda: clock_ns[0] * 1e-9)
-    bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s)
+    bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s, vision_message=vision_message)
     ap.actuation_delay_s = scenario.latency.actuation_s
     # the controller knows the actuation latency (measured once, as a user would); the image's age it measures
     ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
@@ -334,6 +334,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock (the autopilot in its own process)")
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--vision-message", choices=("odometry", "vision_position_estimate"), default="odometry",
+                   help="how the pose goes to the autopilot (ODOMETRY: pose + velocity, PX4's preference)")
     p.set_defaults(func=run_fly)
 
 
@@ -370,7 +372,7 @@ def run_fly(args: argparse.Namespace) -> int:
     with StopSignals() as sig:
         r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,
                 height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
-                flavour=args.flavour, stop=sig.event)
+                flavour=args.flavour, stop=sig.event, vision_message=args.vision_message)
     print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}{' (interrupted, the log is whole)' if r.interrupted else ''}: "
           f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
           f"{r.frame_sets} frame sets, final state {r.final_state}")

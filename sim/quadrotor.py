@@ -132,13 +132,16 @@ class Quadrotor:
         self.i_v[:] = 0.0
         self.i_w[:] = 0.0
 
-    def control(self, v_sp: Array, yaw_sp: float | None, yaw_rate_sp: float | None, dt: float) -> Array:
-        """Rotor thrust commands (4,) [N, nominal] for the velocity setpoint ``v_sp`` (world)."""
+    def control(self, v_sp: Array, yaw_sp: float | None, yaw_rate_sp: float | None, dt: float,
+                v_meas: Array | None = None) -> Array:
+        """Rotor thrust commands (4,) [N, nominal] for the velocity setpoint ``v_sp`` (world), on
+        the velocity ``v_meas`` the autopilot estimates (default: the true one)."""
         K, s = self.K, self.s
-        e = np.asarray(v_sp, float) - s.v
+        vm = s.v if v_meas is None else np.asarray(v_meas, float)
+        e = np.asarray(v_sp, float) - vm
         if self.v_prev is not None and dt > 0:
-            self.a_f += (np.clip((s.v - self.v_prev) / dt, -50, 50) - self.a_f) * min(dt / 0.02, 1.0)
-        self.v_prev = s.v.copy()
+            self.a_f += (np.clip((vm - self.v_prev) / dt, -50, 50) - self.a_f) * min(dt / 0.02, 1.0)
+        self.v_prev = vm.copy()
         kp = np.array([K.vel_p_xy, K.vel_p_xy, K.vel_p_z])
         ki = np.array([K.vel_i_xy, K.vel_i_xy, K.vel_i_z])
         kd = np.array([K.vel_d_xy, K.vel_d_xy, K.vel_d_z])
@@ -192,10 +195,10 @@ class Quadrotor:
 
     # -- the plant ---------------------------------------------------------------------------------
     def step(self, dt: float, v_sp: Array | None, yaw_sp: float | None, yaw_rate_sp: float | None,
-             armed: bool, a_ext_world: Array | None = None) -> RigidState:
+             armed: bool, a_ext_world: Array | None = None, v_meas: Array | None = None) -> RigidState:
         s = self.s
         if armed and v_sp is not None:
-            f_cmd = self.control(v_sp, yaw_sp, yaw_rate_sp, dt)
+            f_cmd = self.control(v_sp, yaw_sp, yaw_rate_sp, dt, v_meas)
         else:
             f_cmd = np.zeros(4)
             self.reset_integrals()

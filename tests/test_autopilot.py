@@ -19,7 +19,7 @@ from uavtrack.bridge import MavlinkBridge  # noqa: E402
 from uavtrack.companion import Companion  # noqa: E402
 from uavtrack.core.servo import PbvsController  # noqa: E402
 from uavtrack.frames import make_T  # noqa: E402
-from uavtrack.model import PoseEstimate  # noqa: E402
+from uavtrack.model import FusedEstimate, PoseEstimate  # noqa: E402
 
 DT = 1 / 200
 
@@ -171,7 +171,7 @@ def test_geofence_and_vision_reporting() -> None:
     s.run(2.0, vision)
     st_after = [m for m in s.msgs if m.get_type() == "SYS_STATUS"][-1]
     assert st_after.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-    assert np.linalg.norm(s.ap.p_est - s.ap.state.p_world) < 0.01
+    assert np.linalg.norm(s.ap.p_est - s.ap.state.p_world) < 0.03  # EKF2_EVP_NOISE 0.1 m against an IMU drift
 
 
 def test_fuzzed_datagrams_do_not_stop_it() -> None:
@@ -216,7 +216,9 @@ def _truth_flight(start: tuple[float, float, float], seconds: float, setup=None)
             tn = int(round(t * 1e9))
             if setup is not None:
                 setup(ctl, tn, s)
-            est = PoseEstimate(tn, "truth", True, make_T(s.R_world_body(), s.p_world), np.eye(6) * 1e-6, "6dof")
+            # the truth as the pipeline's fused estimate would give it: pose and velocity (ODOMETRY carries both)
+            est = FusedEstimate(tn, "truth", True, make_T(s.R_world_body(), s.p_world), np.eye(6) * 1e-6, "6dof",
+                                velocity=s.v_world.copy(), velocity_cov=np.eye(3) * 1e-4, sources=("imu", "rig"))
             comp.step(t, est)
             log.append((t, *s.p_world, *s.v_world, s.on_ground, ctl.state))
     return ap, ctl, log
@@ -254,7 +256,7 @@ def test_height_control_step() -> None:
     t_settle = (settled.max() if len(settled) else t_step) - t_step
     assert overshoot <= 0.05, overshoot
     assert t_settle <= 3.0, t_settle
-    assert abs(z[-1] - 2.0) <= 0.01
+    assert abs(z[-1] - 2.0) <= 0.02  # within the 2 % band (the autopilot flies on its own velocity estimate)
 
 
 @pytest.mark.parametrize("plant", ["rigid", "kinematic"])
@@ -331,3 +333,93 @@ def test_the_vertical_velocity_integral_lands_through_the_ground_effect(ki: floa
         assert ap.state.on_ground == (ki > 0 or plant == "rigid")
     finally:
         ap.close()
+
+
+def _moving_estimator(delay_s: float, stamped: bool, seconds: float = 6.0, drift: float = 0.02):
+    """The autopilot's estimator on a vehicle moving at 1 m/s along x (accelerating from rest over
+    the first second), fed 30 Hz vision positions ``delay_s`` old, stamped with their time (the
+    delayed-state buffer uses it) or not (taken as current). Returns the last second's mean
+    position error along x [m]."""
+    from sim.autopilot.estimator import PositionEstimator
+
+    rng = np.random.default_rng(3)
+    est = PositionEstimator(np.zeros(3), drift, rng)
+    dt, t, p, v = 0.001, 0.0, np.zeros(3), np.zeros(3)
+    hist, errs = [], []
+    for k in range(int(seconds / dt)):
+        a = np.array([1.0 if t < 1.0 else 0.0, 0.0, 0.0])
+        v = v + a * dt
+        p = p + v * dt
+        t += dt
+        est.propagate(a, dt, still=False)
+        hist.append((t, p.copy()))
+        if k % 33 == 0 and t > delay_s + 0.05:
+            t_m, p_m = next((th, ph) for th, ph in reversed(hist) if th <= t - delay_s)
+            est.vision(p_m, t, 0.01, t_meas=t_m if stamped else None)
+        if t > seconds - 1.0:
+            errs.append(est.p_est[0] - p[0])
+    return float(np.mean(errs))
+
+
+def test_the_estimators_delayed_state_buffer_fuses_late_vision_at_its_own_time() -> None:
+    """EKF2's delayed-state buffer: a 100 ms old position fused at its time leaves no lag; the same
+    taken as current pulls the estimate back towards where the vehicle was."""
+    buffered = _moving_estimator(0.1, stamped=True)
+    as_now = _moving_estimator(0.1, stamped=False)
+    assert abs(buffered) < 0.01
+    assert as_now < -0.02 and abs(as_now) > 3 * abs(buffered)
+
+
+def test_the_estimators_gate_rejects_an_outlier_and_a_lasting_jump_resets_it() -> None:
+    from sim.autopilot.estimator import RESET_AFTER_S, PositionEstimator
+
+    est = PositionEstimator(np.zeros(3), 0.0, np.random.default_rng(0))
+    t = 0.0
+    for _ in range(300):  # still, vision at the origin
+        for _ in range(33):
+            est.propagate(np.zeros(3), 0.001, still=False)
+            t += 0.001
+        assert est.vision(np.zeros(3), t, 0.01) in ("started", "fused")
+    assert est.vision(np.array([1.0, 0.0, 0.0]), t, 0.01) == "rejected"  # one outlier: 1 m at ~0.1 m sigma
+    assert np.allclose(est.p_est, 0, atol=1e-3)
+    # the vision frame jumps by 0.8 m and stays: rejected for RESET_AFTER_S, then followed (a reset)
+    jumped, out = np.array([0.8, 0.0, 0.0]), []
+    t0 = t
+    while t - t0 < RESET_AFTER_S + 0.2:
+        for _ in range(33):
+            est.propagate(np.zeros(3), 0.001, still=False)
+            t += 0.001
+        out.append((t - t0, est.vision(jumped, t, 0.01)))
+    assert all(r == "rejected" for dt, r in out if dt < RESET_AFTER_S - 0.05)
+    assert ("reset" in [r for _, r in out]) and np.allclose(est.p_est, jumped, atol=1e-3) and est.resets == 1
+    # ODOMETRY's reset_counter: a new value is a new frame, followed at once
+    est.vision(jumped, t, 0.01, reset_counter=4)
+    assert est.vision(np.array([0.0, 0.5, 0.0]), t, 0.01, reset_counter=5) == "reset"
+    assert np.allclose(est.p_est, [0.0, 0.5, 0.0], atol=1e-3) and est.resets == 2
+
+
+def test_timesync_carries_the_companions_stamps_onto_the_autopilots_clock() -> None:
+    """The mock asks for the companion's clock (TIMESYNC, as PX4 does), the bridge answers; with
+    its clock 100 s ahead, an ODOMETRY stamped at its exposure lands at the right autopilot time."""
+    a, b = memory_pair()
+    ap = MockAutopilot(a, rng=np.random.default_rng(1), start_world=(0.0, 0.0, 1.0), rest_height=0.1,
+                       estimator_drift=0.0)
+    br = MavlinkBridge(b)
+    seen = []
+    orig = ap.est.vision
+
+    def spy(p, now, sigma=0.1, t_meas=None, *rest):
+        seen.append((now, t_meas))
+        return orig(p, now, sigma, t_meas, *rest)
+
+    ap.est.vision = spy  # type: ignore[method-assign]
+    for k in range(3000):
+        ap.step(0.001)
+        br.tick(ap.now + 100.0)
+        if k % 33 == 0 and k > 2000:  # a pose exposed 40 ms ago, on the companion's clock
+            br.send_vision(int((ap.now + 100.0 - 0.040) * 1e9), make_T(np.eye(3), ap.state.p_world), np.eye(6) * 1e-6,
+                           force=True)
+    assert ap.timesync_offset_ns == pytest.approx(100e9, abs=2e6)
+    late = [now - t for now, t in seen[2:]]
+    assert late and np.allclose(late, 0.040, atol=0.003)
+    assert br.counts["timesync_answered"] >= 2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, strategies as st
 
 from uavtrack.adapters import mavlink as ml
@@ -117,7 +118,7 @@ def test_bridge_retries_then_times_out() -> None:
 
 def test_bridge_vision_covariance_in_ned() -> None:
     a, b = memory_pair()
-    br = MavlinkBridge(b)
+    br = MavlinkBridge(b, vision_message="vision_position_estimate")
     peer = MavEndpoint(a, 1, 1)
     cov = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 4e-6, 9e-6])  # [dtheta, dp] world
     T = make_T(R_from_rpy(0.0, 0.0, 0.0), [1.0, 2.0, 3.0])
@@ -129,3 +130,32 @@ def test_bridge_vision_covariance_in_ned() -> None:
     c = m.covariance
     assert np.allclose([c[0], c[6], c[11]], [4e-6, 1e-6, 9e-6])  # x_ned = y_world, ...
     assert np.allclose([c[15], c[18], c[20]], [2e-4, 1e-4, 3e-4], rtol=1e-6)
+
+
+def test_bridge_odometry_pose_velocity_quality_and_reset_counter() -> None:
+    """ODOMETRY (331) as PX4 takes it: LOCAL_NED pose with the FRD body quaternion, velocity in
+    the child frame (body FRD), both covariances, quality and reset counter, stamped at exposure."""
+    from uavtrack.frames import R_from_quat_xyzw
+
+    a, b = memory_pair()
+    br = MavlinkBridge(b)  # ODOMETRY is the default
+    peer = MavEndpoint(a, 1, 1)
+    cov = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 4e-6, 9e-6])
+    R = R_from_rpy(0.1, -0.2, 0.7)
+    T = make_T(R, [1.0, 2.0, 3.0])
+    v_world = np.array([0.5, -0.3, 0.2])
+    br.tick(0.0)
+    assert br.send_vision(5_000_000_000, T, cov, force=True, velocity=v_world, velocity_cov=np.diag([1e-4, 4e-4, 9e-4]),
+                          quality=50, reset_counter=3)
+    m = [m for m in peer.poll() if m.get_type() == "ODOMETRY"][0]
+    assert m.time_usec == 5_000_000 and m.frame_id == mav.MAV_FRAME_LOCAL_NED and m.child_frame_id == mav.MAV_FRAME_BODY_FRD
+    assert (m.x, m.y, m.z) == (2.0, 1.0, -3.0) and m.quality == 50 and m.reset_counter == 3
+    assert m.estimator_type == mav.MAV_ESTIMATOR_TYPE_VISION
+    w, x, y, z = m.q
+    R_ned_frd = R_from_quat_xyzw([x, y, z, w])
+    assert np.allclose(R_ned_frd, ml.R_ned_frd_from_world_body(R), atol=1e-6)
+    v_ned = R_ned_frd @ np.array([m.vx, m.vy, m.vz])
+    assert np.allclose(v_ned, ml.ned_from_world(v_world), atol=1e-6)
+    Vb = np.diag([m.velocity_covariance[0], m.velocity_covariance[6], m.velocity_covariance[11]])
+    assert np.trace(Vb) == pytest.approx(1e-4 + 4e-4 + 9e-4, rel=1e-4)  # a rotation keeps the trace
+    assert np.allclose([m.pose_covariance[0], m.pose_covariance[6], m.pose_covariance[11]], [4e-6, 1e-6, 9e-6])

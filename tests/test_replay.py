@@ -100,7 +100,7 @@ def test_replay_sends_mavlink_to_the_mock_autopilot(cruise_log: Path, tmp_path: 
         stop.set()
         th.join(5)
         ap.close()
-    assert ap.counts["rx_VISION_POSITION_ESTIMATE"] > 30 and ap.counts["rx_SET_POSITION_TARGET_LOCAL_NED"] > 30
+    assert ap.counts["rx_ODOMETRY"] > 30 and ap.counts["rx_SET_POSITION_TARGET_LOCAL_NED"] > 30
     assert ap.vision_count > 30
     topics = summary_topics(out)
     assert tp.mavlink_decoded("HEARTBEAT") in topics  # the autopilot's heartbeats came back and were logged
@@ -112,7 +112,7 @@ def test_replay_sends_mavlink_to_the_mock_autopilot(cruise_log: Path, tmp_path: 
     types = set()
     while (m := mlog.recv_match()) is not None:
         types.add(m.get_type())
-    assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "VISION_POSITION_ESTIMATE"} <= types
+    assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "ODOMETRY"} <= types
 
 
 def test_watch_redoes_an_interrupted_output(cruise_log: Path, tmp_path: Path) -> None:

@@ -2,8 +2,9 @@
 
 Over any :class:`uavtrack.adapters.mavlink.Transport` (UDP in flight, in-memory in tests) it
 sends a companion HEARTBEAT at 1 Hz, velocity setpoints (SET_POSITION_TARGET_LOCAL_NED,
-velocity + yaw rate, type_mask 0x5C7), the external-vision pose (VISION_POSITION_ESTIMATE with
-its covariance), and commands (arm, disarm, offboard/guided mode, land) with COMMAND_ACK
+velocity + yaw rate, type_mask 0x5C7), the external-vision pose (ODOMETRY with pose, velocity,
+their covariances, quality and reset counter, or VISION_POSITION_ESTIMATE), answers the
+autopilot's TIMESYNC (so it can carry the poses' exposure stamps onto its clock), and commands (arm, disarm, offboard/guided mode, land) with COMMAND_ACK
 handling and retries (3 attempts, 0.5 s apart, what MAVSDK does). It tracks the autopilot's
 HEARTBEAT (mode, armed), EXTENDED_SYS_STATE (landed), LOCAL_POSITION_NED and STATUSTEXT.
 
@@ -25,7 +26,7 @@ from numpy.typing import NDArray
 
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
-from uavtrack.frames import rpy_from_R
+from uavtrack.frames import quat_xyzw_from_R, rpy_from_R
 
 Array = NDArray[np.float64]
 PX4_OFFBOARD = (1, 6, 0)  # DO_SET_MODE params: base (custom enabled), main mode, sub mode
@@ -33,6 +34,7 @@ APM_GUIDED = (1, 4, 0)
 ACK_TIMEOUT_S = 0.5
 RETRIES = 3
 RESEND_AFTER_S = 1.2  # a command answered this recently is not sent again
+VISION_MESSAGES = ("odometry", "vision_position_estimate")
 
 
 @dataclass
@@ -75,7 +77,10 @@ class MavlinkBridge:
     def __init__(self, transport: Transport, sysid: int = 1, compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER,
                  target: tuple[int, int] = (1, 1), signing: SigningConfig | None = None,
                  tlog: str | Path | None = None, clock: Callable[[], float] | None = None,
-                 setpoint_rate_hz: float = 30.0, vision_rate_hz: float = 30.0):
+                 setpoint_rate_hz: float = 30.0, vision_rate_hz: float = 30.0, vision_message: str = "odometry"):
+        if vision_message not in VISION_MESSAGES:
+            raise ValueError(f"vision_message must be one of {VISION_MESSAGES}, got {vision_message!r}")
+        self.vision_message = vision_message
         self.ep = MavEndpoint(transport, sysid, compid, signing, tlog, clock)
         self.target = target
         self.ap = AutopilotView()
@@ -128,6 +133,10 @@ class MavlinkBridge:
                 return
             self.ap.p_world = ml.world_from_ned(pv[:3])
             self.ap.v_world = ml.world_from_ned(pv[3:])
+        elif t == "TIMESYNC":
+            if m.tc1 == 0:  # the autopilot asks for our clock (PX4 carries our stamps onto its own with it)
+                self.ep.send(self.ep.mav.timesync_encode(int(self.now * 1e9), m.ts1))
+                self.counts["timesync_answered"] += 1
         elif t == "STATUSTEXT":
             txt = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
             self.ap.statustext.append((self.now, txt.rstrip("\x00")))
@@ -206,15 +215,22 @@ class MavlinkBridge:
         self.counts["setpoints"] += 1
         return True
 
-    def send_vision(self, t_ns: int, T_world_body: Array, cov: Array, force: bool = False) -> bool:
-        """VISION_POSITION_ESTIMATE: NED position, FRD-in-NED Euler angles, 6x6 covariance
-        (x, y, z, roll, pitch, yaw order, upper-right triangle)."""
+    def send_vision(self, t_ns: int, T_world_body: Array, cov: Array, force: bool = False,
+                    velocity: Array | None = None, velocity_cov: Array | None = None, quality: int = 100,
+                    reset_counter: int = 0) -> bool:
+        """The external-vision pose, stamped at its exposure ``t_ns`` (this clock; the autopilot
+        carries it onto its own through TIMESYNC, which the bridge answers). ``vision_message``
+        "odometry" (PX4's preference): ODOMETRY (331), pose in LOCAL_NED with the body FRD
+        quaternion, velocity in body FRD (MAVLink's child frame) when given, both covariances,
+        ``quality`` 0-100 and ``reset_counter`` (incremented by the caller on every re-anchoring);
+        "vision_position_estimate": NED position, FRD-in-NED Euler angles, 6x6 covariance. The
+        covariances are (x, y, z, roll, pitch, yaw), upper-right triangles, NaN first when unknown."""
         if not force and self.now - self.last_vision_t < 0.5 * self.vision_period:
             return False
         if not np.all(np.isfinite(T_world_body)):
             return False
         p = ml.ned_from_world(T_world_body[:3, 3])
-        r, pi, y = rpy_from_R(ml.R_ned_frd_from_world_body(T_world_body[:3, :3]))
+        R_ned_frd = ml.R_ned_frd_from_world_body(T_world_body[:3, :3])
         c = np.asarray(cov, float)
         # ours is [dtheta, dp] in world axes; MAVLink's is [x, y, z, roll, pitch, yaw] in NED
         P6 = np.zeros((6, 6))
@@ -222,8 +238,25 @@ class MavlinkBridge:
         P6[3:, 3:] = ml.cov_ned_from_world(c[:3, :3])  # small-angle: rotation vector ~ Euler angles
         P6[:3, 3:] = ml.cov_ned_from_world(c[3:, :3])
         P6[3:, :3] = P6[:3, 3:].T
-        self.ep.send(self.ep.mav.vision_position_estimate_encode(t_ns // 1000, *map(float, p), float(r), float(pi),
-                                                                 float(y), ml.urt21(P6), 0))
+        if self.vision_message == "odometry":
+            x, y, z, w = quat_xyzw_from_R(R_ned_frd)
+            v_frd = np.full(3, np.nan)
+            vcov = [float("nan")] + [0.0] * 20
+            if velocity is not None and np.all(np.isfinite(velocity)):
+                v_frd = R_ned_frd.T @ ml.ned_from_world(velocity)
+                if velocity_cov is not None and np.all(np.isfinite(velocity_cov)):
+                    V = np.eye(6) * 1e4  # the angular rates are not sent: no information
+                    V[:3, :3] = R_ned_frd.T @ ml.cov_ned_from_world(np.asarray(velocity_cov, float)) @ R_ned_frd
+                    vcov = ml.urt21(V)
+            self.ep.send(self.ep.mav.odometry_encode(
+                t_ns // 1000, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, *map(float, p),
+                [float(w), float(x), float(y), float(z)], *map(float, v_frd), float("nan"), float("nan"),
+                float("nan"), ml.urt21(P6), vcov, int(reset_counter) & 0xFF, mav.MAV_ESTIMATOR_TYPE_VISION,
+                int(np.clip(quality, 0, 100))))
+        else:
+            r, pi, yw = rpy_from_R(R_ned_frd)
+            self.ep.send(self.ep.mav.vision_position_estimate_encode(t_ns // 1000, *map(float, p), float(r), float(pi),
+                                                                     float(yw), ml.urt21(P6), int(reset_counter) & 0xFF))
         self.last_vision_t = self.now
         self.counts["vision"] += 1
         return True

@@ -38,7 +38,12 @@ class Companion:
                              age_s=max(now - est.t_ns * 1e-9, 0.0))
         br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True)
         if self.send_vision and est is not None and est.valid:
-            br.send_vision(est.t_ns, est.T_world_body, est.cov)
+            fused = isinstance(est, FusedEstimate)
+            # ODOMETRY's quality: 100 anchored by the rig now, 50 on odometry + IMU alone
+            quality = 100 if not fused or est.external else 50
+            br.send_vision(est.t_ns, est.T_world_body, est.cov, velocity=est.velocity if fused else None,
+                           velocity_cov=est.velocity_cov if fused else None, quality=quality,
+                           reset_counter=est.resets if fused else 0)
         if cmd.request == "fly" and br.ap.seen:
             if not br.ap.armed:
                 br.arm()

@@ -30,8 +30,11 @@ class FusedEstimate(PoseEstimate):
     """A fusion back end's estimate (``uavtrack.fusion.contract.FusionBackend.predict``): the pose
     with its 6x6 covariance as :class:`PoseEstimate`, plus the velocity (3,) [m/s, world] with its
     3x3 covariance, the IMU biases (3,) each (accelerometer [m/s^2], gyro [rad/s], body), and
-    which inputs corrected the state recently (``sources``: "imu", "rig", "odometry")."""
+    which inputs corrected the state recently (``sources``: "imu", "rig", "odometry"), and how
+    many times the state has been restarted on the rig (``resets``: re-anchorings, solver resets;
+    ODOMETRY's ``reset_counter``)."""
 
+    resets: int = 0
     velocity: NDArray[np.float64] | None = None
     velocity_cov: NDArray[np.float64] | None = None
     accel_bias: NDArray[np.float64] | None = None

@@ -49,6 +49,7 @@ class ReplayOptions:
     fusion: str = "ekf"
     rate: float | None = None  # None: as fast as possible; 1.0: the recorded rate
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
+    vision_message: str = "odometry"  # or "vision_position_estimate" (uavtrack.bridge.VISION_MESSAGES)
     mission: str = "land"
     # the rig file (None: the log's own); its cameras without calibration come from the log
     rig: str | None = None
@@ -204,7 +205,8 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         wall0 = time.perf_counter()
         t_log0: int | None = None
         clock = [0.0]
-        bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0])
+        bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0],
+                               vision_message=opts.vision_message)
         run_log = RunLogWriter(writer)
         run = CompanionRun(Companion(bridge, PbvsController(rig.pad_position, rig.vehicle.rest_height)), run_log,
                            Mission(o.mission))

@@ -51,6 +51,7 @@ from sim.quadrotor import Quadrotor
 from sim.vehicle import G, DynamicsLimits, VehicleState, step as vehicle_step
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
+from uavtrack.frames import R_from_quat_xyzw
 
 SETPOINT_FRESH_S = 0.5
 MAX_POS_M = 1.0e4  # a position from the network farther than this from the origin is refused
@@ -127,7 +128,7 @@ class MockAutopilot:
         self.takeoff_z: float | None = None
         self.failsafe_t: float | None = None
         self.landed_since: float | None = now
-        self.est = PositionEstimator(self.state.p_world, estimator_drift, self.rng)
+        self.est = PositionEstimator(self.state.p_world, estimator_drift, self.rng, t0=now)
         if not self.state.on_ground:  # started in the air (a scenario's start): armed, holding there
             self.armed, self.mode, self.hold_p, self.landed_since = True, "hold", self.est.p_est.copy(), None
         self.telemetry = Telemetry(self)
@@ -143,6 +144,9 @@ class MockAutopilot:
         self._act_queue: deque = deque()
         self._act_applied: tuple = (np.zeros(3), None, 0.0)  # what acts until the first command arrives
         self.vel_i = np.zeros(3)  # the velocity loop's integral, as a velocity offset (world) [m/s]
+        self.timesync_offset_ns: float | None = None  # the companion's clock minus ours (TIMESYNC)
+        self._timesync_sent: int | None = None
+        self._timesync_next = now
         # the plant: "rigid", a force-level quadrotor under PX4's cascade (sim/quadrotor.py), its
         # mass, motors and inertia off the nominal by a seeded +-20 %; "kinematic", the first-order
         # velocity tracker of sim/vehicle.py (faster, for tests of the autopilot's logic)
@@ -297,10 +301,22 @@ class MockAutopilot:
             if self._for_us(m):
                 self._setpoint(m)
         elif t == "VISION_POSITION_ESTIMATE":
-            self._vision(np.array([m.x, m.y, m.z], float), (m.roll, m.pitch, m.yaw), m.covariance[0])
+            self._vision(np.array([m.x, m.y, m.z], float), (m.roll, m.pitch, m.yaw), m.covariance[0], m.usec)
         elif t == "ODOMETRY":
             if m.frame_id in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
-                self._vision(np.array([m.x, m.y, m.z], float), tuple(m.q), m.pose_covariance[0])
+                self.counts["odometry"] += 1
+                v_world, v_sigma = None, 0.0
+                vel = np.array([m.vx, m.vy, m.vz], float)
+                if int(self.params["EKF2_EV_CTRL"]) & 4 and np.all(np.isfinite(vel)) and np.all(np.isfinite(m.q)) \
+                        and in_range(vel, 100.0):
+                    w, x, y, z = (float(c) for c in m.q)
+                    R_ned_frd = R_from_quat_xyzw([x, y, z, w])
+                    v_ned = R_ned_frd @ vel if m.child_frame_id == mav.MAV_FRAME_BODY_FRD else vel
+                    v_world = ml.world_from_ned(v_ned)
+                    vc = float(m.velocity_covariance[0])
+                    v_sigma = math.sqrt(vc) if math.isfinite(vc) and vc > 0 else 0.0
+                self._vision(np.array([m.x, m.y, m.z], float), tuple(m.q), m.pose_covariance[0], m.time_usec,
+                             int(m.reset_counter), v_world, v_sigma)
             else:
                 self.counts["vision_bad_frame"] += 1
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
@@ -318,6 +334,14 @@ class MockAutopilot:
         elif t in ("HEARTBEAT", "SYSTEM_TIME", "TIMESYNC", "PING"):
             if t == "TIMESYNC" and m.tc1 == 0:
                 self.ep.send(self.ep.mav.timesync_encode(int(self.now * 1e9), m.ts1))
+            elif t == "TIMESYNC" and self._timesync_sent is not None and m.ts1 == self._timesync_sent:
+                # the companion's answer to ours: its clock minus ours, at the round trip's middle
+                now_ns = int(self.now * 1e9)
+                off = m.tc1 - (m.ts1 + now_ns) / 2
+                if now_ns - m.ts1 < 100_000_000:  # a slow round trip says little
+                    self.timesync_offset_ns = off if self.timesync_offset_ns is None else \
+                        self.timesync_offset_ns + 0.2 * (off - self.timesync_offset_ns)
+                self._timesync_sent = None
         else:
             self.counts["ignored"] += 1
 
@@ -403,19 +427,36 @@ class MockAutopilot:
         self.setpoint = sp
         self.counts["setpoints"] += 1
 
-    def _vision(self, p_ned: np.ndarray, attitude: tuple, var_x: float) -> None:
+    def _vision(self, p_ned: np.ndarray, attitude: tuple, var_x: float, usec: int = 0,
+                reset_counter: int | None = None, v_world: np.ndarray | None = None, v_sigma: float = 0.0) -> None:
         """An external-vision position (NED, from VISION_POSITION_ESTIMATE or ODOMETRY): checked
-        (finite, within MAX_POS_M, attitude finite) before it can touch the estimate."""
+        (finite, within MAX_POS_M, attitude finite) before it can touch the estimate. Its time: the
+        stamp ``usec`` (the companion's clock) carried onto ours through TIMESYNC when synced and
+        plausible (within 1 s), else the arrival; less EKF2_EV_DELAY."""
         if not in_range(p_ned, MAX_POS_M) or not all(math.isfinite(float(x)) for x in attitude):
             self.counts["vision_rejected"] += 1
             self.counts["vision_out_of_range"] += 1
             return
         sigma = math.sqrt(var_x) if math.isfinite(var_x) and var_x > 0 else 0.0
-        r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now, sigma)
-        if r == "rejected":
+        t_meas = self.now
+        if usec and self.timesync_offset_ns is not None:
+            t_ap = (int(usec) * 1000 - self.timesync_offset_ns) * 1e-9
+            if abs(t_ap - self.now) <= 1.0:
+                t_meas = t_ap
+            else:
+                self.counts["vision_stamp_implausible"] += 1
+        t_meas -= self.params["EKF2_EV_DELAY"] * 1e-3
+        r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now, sigma, t_meas, reset_counter,
+                            v_world, v_sigma)
+        if r in ("rejected", "late"):
             self.counts["vision_rejected"] += 1
+            if r == "late":
+                self.counts["vision_late"] += 1
         elif r == "started":
             self._event("vision", "EKF: fusing external vision")
+        elif r == "reset":
+            self.counts["vision_resets"] += 1
+            self._event("vision", "EKF: reset to external vision", mav.MAV_SEVERITY_WARNING)
 
     # -- control and dynamics ---------------------------------------------------------------------
     def _velocity_integral(self, v_cmd: np.ndarray | None, dt: float) -> np.ndarray | None:
@@ -528,14 +569,20 @@ class MockAutopilot:
         dist = None
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
             dist, _ = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
-        if self.quad is not None:
-            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist)
+        if self.quad is not None:  # the cascade flies on the estimator's velocity, as PX4's does
+            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist,
+                           v_meas=self.est.v_est if self.est.vision_used else None)
             self.state = self._state_of_quad()
         else:
             self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height,
                                       self.limits, disturbance=dist)
         # estimator: IMU-propagated state that drifts unless external vision pulls it back
-        self.est.propagate(self.state.p_world - prev.p_world, dt, still=self.state.on_ground and not self.armed)
+        self.est.propagate(self.state.a_motion_world() if not self.state.on_ground else np.zeros(3), dt,
+                           still=self.state.on_ground and not self.armed, on_ground=self.state.on_ground)
+        if self.now >= self._timesync_next:  # TIMESYNC to the companion, to carry its stamps onto this clock
+            self._timesync_next = self.now + 1.0
+            self._timesync_sent = int(self.now * 1e9)
+            self.ep.send(self.ep.mav.timesync_encode(0, self._timesync_sent))
         if self.est.timed_out(self.now):
             self._event("vision", "EKF: external vision lost", mav.MAV_SEVERITY_WARNING)
         # landed detection and auto-disarm: COM_DISARM_LAND after a landing, COM_DISARM_PRFLT when

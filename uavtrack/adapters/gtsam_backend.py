@@ -329,4 +329,4 @@ class PoseGraph:
                              velocity_cov=np.asarray(self.P_vel, float).copy(),
                              accel_bias=np.asarray(self.bias.accelerometer(), float).copy(),
                              gyro_bias=np.asarray(self.bias.gyroscope(), float).copy(),
-                             sources=self.pol.sources(t_ns))
+                             sources=self.pol.sources(t_ns), resets=self.counts["reanchored"] + self.counts["graph_reset"])

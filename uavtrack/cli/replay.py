@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", default="max", help="1.0 = the recorded rate, 2.0 = twice as fast, max = as fast as possible")
     p.add_argument("--mavlink", default=None, metavar="udpout:HOST:PORT",
                    help="send the bridge's MAVLink (setpoints, vision, commands) to this endpoint")
+    p.add_argument("--vision-message", choices=("odometry", "vision_position_estimate"), default="odometry",
+                   help="how the pose goes to the autopilot: ODOMETRY (pose + velocity, PX4's preference) or "
+                        "VISION_POSITION_ESTIMATE")
     p.add_argument("--mission", choices=("land", "height"), default="land", help="what the PBVS controller flies")
     p.add_argument("--one-process", action="store_true",
                    help="run every stage in this process (default: rig tracking and odometry in two worker processes, in parallel)")
@@ -53,6 +56,7 @@ def run_replay(args: argparse.Namespace) -> int:
             raise UavtrackError(f"--camera-topic: expected NAME=TOPIC, got {item!r}")
         topics[name] = topic
     opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
+                         vision_message=args.vision_message,
                          workers=not args.one_process, rig=args.rig, camera_topics=topics or None,
                          truth_topic=args.truth_topic)
     if args.mavlink:  # resolved once, at start: a name that does not resolve is one line, before any work

@@ -215,4 +215,5 @@ class PoseEkf:
             x, P = _propagate(x, P, steps, self.policy.imu_noise)
         return FusedEstimate(t_ns, "fused", True, make_T(x.R, x.p), P[np.ix_(POSE_, POSE_)], "ekf",
                              velocity=x.v.copy(), velocity_cov=P[eskf.V_, eskf.V_].copy(),
-                             accel_bias=x.b_a.copy(), gyro_bias=x.b_g.copy(), sources=self.pol.sources(t_ns))
+                             accel_bias=x.b_a.copy(), gyro_bias=x.b_g.copy(), sources=self.pol.sources(t_ns),
+                             resets=self.counts["reanchored"])
