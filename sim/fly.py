@@ -213,7 +213,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 rec.imu(th_ns, gyro[0], accel[0])
                 pipe.on_imu(th_ns, gyro[0], accel[0])
                 rec.truth_pose(th_ns, T_h)
-                rec.truth_state(th_ns, st_h.v_world, st_h.a_motion_world(), st_h.w_body(), PHASE_OF_STATE.get(ctl.state, ""))
+                wind = getattr(ap, "wind", None)
+                rec.truth_state(th_ns, st_h.v_world, st_h.a_motion_world(), st_h.w_body(), PHASE_OF_STATE.get(ctl.state, ""),
+                                wind.last_air if wind is not None and scenario.wind is not None else None)
             # ground contact bookkeeping (truth)
             if st.on_ground and not prev_on_ground and airborne_once:
                 td = {"t_s": t_s, "xy_error_m": float(np.hypot(*(st.p_world[:2] - rig.pad_position[:2]))),

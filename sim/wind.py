@@ -159,6 +159,7 @@ class WindField:
     _axes: list[DrydenAxis] = field(default_factory=list)
     _t_next: float = 0.0
     _turb: Array = field(default_factory=lambda: np.zeros(3))
+    last_air: Array = field(default_factory=lambda: np.zeros(3))  # the air at the vehicle, last step [m/s, world]
 
     def __post_init__(self) -> None:
         self._axes = [DrydenAxis(True, self.rng), DrydenAxis(False, self.rng), DrydenAxis(False, self.rng)]
@@ -190,7 +191,7 @@ class WindField:
         drag on the airspeed and the ground effect's extra thrust (on the thrust the vehicle makes,
         g + a_z)."""
         sp = self.spec
-        air = self.air_velocity(t, p_world, v_world)
+        air = self.last_air = self.air_velocity(t, p_world, v_world)
         rel = np.asarray(v_world, float) - air
         d = -self.drag_scale * np.array([sp.rotor_drag_xy, sp.rotor_drag_xy, sp.rotor_drag_z]) * rel
         ge = ground_effect_ratio(float(p_world[2] - self.ground_z_m), sp.rotor_radius_m) - 1.0

@@ -128,6 +128,13 @@ def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: A
     err = np.linalg.norm(fu.T[ok, :3, 3] - truth.T[ti[ok], :3, 3], axis=1)
     tf = fu.t_ns[ok] * 1e-9
     assert np.percentile(err[(tf > 1.0) & (tf < 4.0)], 95) < 0.003
+    # the air is in the truth (the report plots the lateral error beside it): the gust's 5 m/s peak
+    assert run.truth_air is not None
+    gust = np.hypot(run.truth_air[:, 0], run.truth_air[:, 1])
+    assert gust.max() == pytest.approx(5.0, abs=0.3) and gust[t < 0.9].max() < 0.01
+    from uavtrack.report import plots
+
+    assert "landing_wind" in plots(run)
 
 
 def test_an_accelerometer_reads_the_drag_and_the_attitude_stays_the_thrusts() -> None:

@@ -65,6 +65,7 @@ class Run:
     pad_xy: Array | None
     read: ReadReport
     problems: list[str] = field(default_factory=list)
+    truth_air: Array | None = None  # (N, 3) the air's velocity at the truth's times [m/s, world], NaN unknown
 
 
 def load_run(path: str | Path) -> Run:
@@ -119,7 +120,10 @@ def load_run(path: str | Path) -> Run:
         raise LogError(f"{p}: no estimates and no truth: nothing to report (is this a run log?)")
     if not sources:
         problems.append("no /estimate/* topics: this looks like a recording; run `uavtrack replay` on it first")
-    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems)
+    air = None
+    if truth is not None and rt.truth_air:
+        air = np.array([rt.truth_air.get(int(x), (np.nan, np.nan, np.nan)) for x in truth.t_ns], float)
+    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems, air)
 
 
 def truth_at(truth: Track, t_ns: Array) -> tuple[Array, NDArray[np.bool_]]:
@@ -469,6 +473,25 @@ def plots(run: Run) -> dict[str, bytes]:
         a.hist(n, bins=50, color=colours.get(s))
         a.set(title=f"{s}: |position error|", xlabel="mm")
     save(fig, "histograms")
+    if run.truth_air is not None and run.pad_xy is not None and np.any(np.isfinite(run.truth_air)):
+        # the landing in weather: the lateral error from the pad over the descent, beside the wind
+        t = run.truth.t_ns * 1e-9
+        lat = np.hypot(*(run.truth.T[:, :2, 3] - run.pad_xy).T) * 100
+        near = lat < 30.0  # over the pad (the approach's far part would squash the scale)
+        fig, a1 = plt.subplots(figsize=(12, 4))
+        a1.plot(t[near], lat[near], ".", ms=1.5, color="tab:green", label="lateral error from the pad (truth)")
+        a1.set(xlabel="t [s]", ylabel="lateral error [cm]", title="landing in weather")
+        a1.grid(alpha=0.3)
+        a2 = a1.twinx()
+        a2.plot(t, np.hypot(run.truth_air[:, 0], run.truth_air[:, 1]), lw=0.8, color="tab:gray", label="wind speed")
+        a2.set_ylabel("horizontal wind [m/s]")
+        for t_ev, kind, text in run.events:
+            if kind == "controller" and (text.startswith("abort") or "->descend" in text or "->touchdown" in text):
+                a1.axvline(t_ev * 1e-9, color="tab:red" if text.startswith("abort") else "tab:blue", lw=0.8, alpha=0.7)
+        h1, l1 = a1.get_legend_handles_labels()
+        h2, l2 = a2.get_legend_handles_labels()
+        a1.legend(h1 + h2, l1 + l2, loc="upper right", fontsize=8)
+        save(fig, "landing_wind")
     return pngs
 
 

@@ -65,12 +65,15 @@ class RecordingWriter:
     def truth_pose(self, t_ns: int, T_world_body: NDArray) -> None:
         self.w.write_proto(tp.TRUTH_POSE, fg.pose_in_frame(int(t_ns), "world", T_world_body), int(t_ns))
 
-    def truth_state(self, t_ns: int, v_world: NDArray, a_world: NDArray, w_body: NDArray, phase: str) -> None:
-        self.w.write_json(tp.TRUTH_STATE, {
-            "timestamp_ns": int(t_ns), "velocity": np.asarray(v_world, float).tolist(),
-            "acceleration": np.asarray(a_world, float).tolist(),
-            "angular_velocity_body": np.asarray(w_body, float).tolist(), "phase": phase},
-            int(t_ns), tp.TRUTH_STATE_SCHEMA_NAME, tp.TRUTH_STATE_SCHEMA)
+    def truth_state(self, t_ns: int, v_world: NDArray, a_world: NDArray, w_body: NDArray, phase: str,
+                    air_world: NDArray | None = None) -> None:
+        """``air_world``: the air's velocity at the vehicle [m/s, world] in a closed loop with weather."""
+        rec = {"timestamp_ns": int(t_ns), "velocity": np.asarray(v_world, float).tolist(),
+               "acceleration": np.asarray(a_world, float).tolist(),
+               "angular_velocity_body": np.asarray(w_body, float).tolist(), "phase": phase}
+        if air_world is not None:
+            rec["air_velocity"] = np.asarray(air_world, float).tolist()
+        self.w.write_json(tp.TRUTH_STATE, rec, int(t_ns), tp.TRUTH_STATE_SCHEMA_NAME, tp.TRUTH_STATE_SCHEMA)
 
     def image(self, camera: str, t_ns: int, jpeg: bytes) -> None:
         self.w.write_proto(tp.cam_image(camera), fg.compressed_image(t_ns, camera, jpeg), t_ns)

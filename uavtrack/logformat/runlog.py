@@ -126,6 +126,7 @@ class RunTopics:
 
     truth: list[tuple[int, PQ]] = field(default_factory=list)
     truth_state: dict[int, tuple[float, str]] = field(default_factory=dict)
+    truth_air: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # t_ns -> air velocity (world)
     poses: dict[str, dict[int, PQ]] = field(default_factory=lambda: {s: {} for s in tp.ESTIMATE_SOURCES})
     states: dict[str, list[tuple[int, bool, list | None]]] = field(
         default_factory=lambda: {s: [] for s in tp.ESTIMATE_SOURCES})
@@ -151,6 +152,9 @@ def read_run_topics(path: str | Path, report: ReadReport) -> RunTopics:
         elif m.topic == tp.TRUTH_STATE:
             j = json.loads(m.data)
             out.truth_state[t] = (j["velocity"][2], j.get("phase", ""))
+            air = j.get("air_velocity")
+            if isinstance(air, list) and len(air) == 3:
+                out.truth_air[t] = (float(air[0]), float(air[1]), float(air[2]))
         elif m.topic == tp.TIMING:
             for k, v in json.loads(m.data).items():
                 if k != "timestamp_ns" and isinstance(v, (int, float)):

@@ -123,13 +123,15 @@ TRUTH_STATE_SCHEMA_NAME = "uavtrack.TruthState"
 TRUTH_STATE_SCHEMA: dict[str, Any] = {
     "type": "object",
     "title": TRUTH_STATE_SCHEMA_NAME,
-    "description": "Simulator truth: world-frame velocity and acceleration, body angular velocity, phase label.",
+    "description": "Simulator truth: world-frame velocity and acceleration, body angular velocity, phase label, "
+                   "and in a closed loop with weather the air's velocity at the vehicle (world) [m/s].",
     "properties": {
         "timestamp_ns": {"type": "integer"},
         "velocity": {"type": "array", "items": {"type": "number"}},
         "acceleration": {"type": "array", "items": {"type": "number"}},
         "angular_velocity_body": {"type": "array", "items": {"type": "number"}},
         "phase": {"type": "string"},
+        "air_velocity": {"type": "array", "items": {"type": "number"}},
     },
 }
 MARKERS_SCHEMA_NAME = "uavtrack.MarkerTruth"
