@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from uavtrack.frames import so3_exp
+from uavtrack.frames import rot_z, so3_exp
 
 Array = NDArray[np.float64]
 G = 9.81
@@ -68,8 +68,9 @@ class CascadeGains:
     max_yaw_rate_deg: float = 90.0  # MC_YAWRATE_MAX
 
 
-def _hat(w: Array) -> Array:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+def yaw_of(R: Array) -> float:
+    """The yaw [rad] of R_world_body (its body x's heading; ZYX, as ``uavtrack.frames.rpy_from_R``)."""
+    return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
 def _vee(M: Array) -> Array:
@@ -166,7 +167,7 @@ class Quadrotor:
         z_des = F / np.linalg.norm(F)
         T = float(F @ s.R[:, 2])
         # attitude: body z along the thrust, yaw from the setpoint (or the rate integrated)
-        yaw_now = float(np.arctan2(s.R[1, 0], s.R[0, 0]))
+        yaw_now = yaw_of(s.R)
         if yaw_sp is not None:
             self.yaw_ref = float(yaw_sp)
         else:
@@ -232,8 +233,6 @@ class Quadrotor:
             if s.v[2] <= 0.0:
                 s.v = np.zeros(3)
                 s.w = np.zeros(3)
-                yaw = float(np.arctan2(s.R[1, 0], s.R[0, 0]))
-                cy, sy = np.cos(yaw), np.sin(yaw)
-                s.R = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+                s.R = rot_z(yaw_of(s.R))
                 s.on_ground = True
         return s

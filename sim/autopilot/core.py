@@ -47,11 +47,11 @@ from sim.autopilot.modes import ModeCodec
 from sim.autopilot.mission import MissionServer
 from sim.autopilot.params import Parameters, param_name
 from sim.autopilot.telemetry import HOME_ALT, Telemetry
-from sim.quadrotor import Quadrotor
+from sim.quadrotor import Quadrotor, yaw_of
 from sim.vehicle import G, DynamicsLimits, VehicleState, step as vehicle_step
 from uavtrack.adapters import mavlink as ml
 from uavtrack.adapters.mavlink import MavEndpoint, SigningConfig, Transport, mav
-from uavtrack.frames import R_from_quat_xyzw
+from uavtrack.frames import R_from_quat_xyzw, rot_z
 
 SETPOINT_FRESH_S = 0.5
 MAX_POS_M = 1.0e4  # a position from the network farther than this from the origin is refused
@@ -158,8 +158,7 @@ class MockAutopilot:
                                   rest_height=rest_height)
             q = self.quad.s
             q.p = self.state.p_world.copy()
-            cy, sy = np.cos(start_yaw), np.sin(start_yaw)
-            q.R = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+            q.R = rot_z(start_yaw)
             q.on_ground = self.state.on_ground
             if not q.on_ground:  # hovering: the rotors carry the plant's weight
                 q.f = np.full(4, self.quad.m * G / 4.0)
@@ -172,16 +171,21 @@ class MockAutopilot:
         """The rigid body's state as the rest of the simulation reads it."""
         assert self.quad is not None
         q = self.quad.s
-        yaw = float(np.arctan2(q.R[1, 0], q.R[0, 0]))
-        st = VehicleState(q.p.copy(), q.v.copy(), self.quad.a_thrust_world.copy() if not q.on_ground else np.zeros(3),
-                          yaw, float((q.R @ q.w)[2]), q.on_ground, q.w.copy(), self.quad.a_ext_world.copy(), q.R.copy())
-        return st
+        return VehicleState(q.p.copy(), q.v.copy(), self.quad.a_thrust_world.copy() if not q.on_ground else np.zeros(3),
+                            yaw_of(q.R), float((q.R @ q.w)[2]), q.on_ground, q.w.copy(), self.quad.a_ext_world.copy(),
+                            q.R.copy())
 
     # -- what the estimator knows -------------------------------------------------------------------
     @property
     def p_est(self) -> np.ndarray:
         """The autopilot's own position estimate (world)."""
         return self.est.p_est
+
+    @property
+    def v_est(self) -> np.ndarray:
+        """The velocity the autopilot flies on and reports (world): its estimator's once vision is
+        fused, before that the vehicle's (the mock has no IMU-only velocity worth flying on)."""
+        return self.est.v_est if self.est.vision_used else self.state.v_world
 
     @property
     def vision_count(self) -> int:
@@ -570,8 +574,7 @@ class MockAutopilot:
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
             dist, _ = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
         if self.quad is not None:  # the cascade flies on the estimator's velocity, as PX4's does
-            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist,
-                           v_meas=self.est.v_est if self.est.vision_used else None)
+            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist, v_meas=self.v_est)
             self.state = self._state_of_quad()
         else:
             self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height,

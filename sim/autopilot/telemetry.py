@@ -71,7 +71,7 @@ class Telemetry:
             ap.ep.send(e.attitude_encode(tb, r, p, y, *w))
         elif mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             p = ml.ned_from_world(ap.est.p_est - ap.home)
-            v = ml.ned_from_world(s.v_world)
+            v = ml.ned_from_world(ap.v_est)
             ap.ep.send(e.local_position_ned_encode(tb, *p, *v))
         elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             ap.ep.send(e.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, ap.landed_state()))
@@ -83,7 +83,7 @@ class Telemetry:
             ned = ml.ned_from_world(ap.est.p_est - ap.home)
             lat = HOME_LAT + math.degrees(ned[0] / 6378137.0)
             lon = HOME_LON + math.degrees(ned[1] / (6378137.0 * math.cos(math.radians(HOME_LAT))))
-            v = ml.ned_from_world(s.v_world)
+            v = ml.ned_from_world(ap.v_est)
             hdg = int(math.degrees(ml.yaw_ned_from_world(s.yaw)) % 360 * 100)
             ap.ep.send(e.global_position_int_encode(tb, _i32(lat * 1e7), _i32(lon * 1e7), _i32((HOME_ALT - ned[2]) * 1e3),
                                                     _i32(-ned[2] * 1e3), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),

@@ -95,7 +95,7 @@ class ServoCommand:
     yaw_rate: float  # about world z [rad/s]
     request: str | None = None  # "fly" (armed, in offboard) or "disarm", for the companion
     error: Array = field(default_factory=lambda: np.full(4, np.nan))  # (ex, ey, ez, eyaw) [m, rad]
-    disturbance: Array = field(default_factory=lambda: np.zeros(2))  # the integral's velocity offset (x, y) [m/s]
+    disturbance: Array = field(default_factory=lambda: np.zeros(2))  # the added velocity offset (x, y): integral + observer [m/s]
 
 
 def pbvs_velocity(p_world: Array, yaw: float, p_goal: Array, yaw_goal: float, cfg: ServoConfig) -> tuple[Array, float, Array]:
@@ -189,11 +189,16 @@ class PbvsController:
         a = dt / (c.err_filter_s + dt) if dt > 0 else 1.0
         self.e_f = exy.copy() if self.e_f is None else self.e_f + a * (exy - self.e_f)
         v = v_goal.copy()
-        v[:2] += self.dist - self.d_acc / self.cfg.inner_gain_xy
+        v[:2] += self._offset()
         sxy = np.hypot(v[0], v[1])
         if sxy > c.v_max_xy + c.dist_max:
             v[:2] *= (c.v_max_xy + c.dist_max) / sxy
         return v, float(np.hypot(*self.e_f))
+
+    def _offset(self) -> Array:
+        """The disturbance rejection's velocity offset (x, y) [m/s]: the lateral integral's plus the
+        observer's cancellation, -d / k_v."""
+        return self.dist - self.d_acc / self.cfg.inner_gain_xy
 
     def _observe(self, t_ns: int, velocity: Array | None, flying: bool) -> None:
         """The disturbance observer (Ohishi et al. 1987; Chen et al., "Disturbance-observer-based
@@ -240,6 +245,7 @@ class PbvsController:
         c = self.cfg
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
         self.t_ns = t_ns
+        age_s = max(age_s, 0.0)
         self._observe(t_ns, velocity, valid and self.state in FLYING)
         ok = bool(valid and T_world_body is not None and np.all(np.isfinite(T_world_body)))
         if ok and cov is not None:
@@ -267,14 +273,14 @@ class PbvsController:
                     goal, w, err = pbvs_velocity(T_world_body[:3, 3], 0.0, self.hold_p, 0.0, c)
                     goal, _ = self._lateral(goal, err, dt, integrate=False)
                 self.v = rate_limit(self.v, goal, dt, c.accel_max)
-                self._sent.append((t_ns + int(max(age_s, 0.0) * 1e9), self.v.copy()))
-                return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self.dist.copy())
+                self._sent.append((t_ns + int(age_s * 1e9), self.v.copy()))
+                return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self._offset())
         if not ok or T_world_body is None:
             self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
-            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self.dist.copy())
+            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self._offset())
         p = T_world_body[:3, 3]
         if velocity is not None and np.all(np.isfinite(velocity)):  # where the command will act
-            p = p + np.asarray(velocity, float) * min(max(age_s, 0.0) + c.latency_s, c.latency_max_s)
+            p = p + np.asarray(velocity, float) * min(age_s + c.latency_s, c.latency_max_s)
         yaw = float(rpy_from_R(T_world_body[:3, :3])[2])
         h = p[2] - self.pad[2]  # height of the body centre above the pad
         h_land = self.landed_height
@@ -310,7 +316,7 @@ class PbvsController:
             request = "disarm"
             self.v = v_goal
             self.dist = np.zeros(2)
-            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, request, err, self.dist.copy())
+            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, request, err, self._offset())
         elif self.state == "height":
             if self.hold_xy is None:
                 self.hold_xy = p[:2].copy()
@@ -319,14 +325,14 @@ class PbvsController:
             v_goal, w, err = pbvs_velocity(p, yaw, goal, yaw, c)
             v_goal[2] = float(np.clip(-c.gain_z * err[2], -c.v_max_up, c.v_max_up))
         elif self.state == "done":
-            return ServoCommand(t_ns, self.state, np.zeros(3), 0.0, None, err, self.dist.copy())
+            return ServoCommand(t_ns, self.state, np.zeros(3), 0.0, None, err, self._offset())
         if self.state in FLYING:
             v_goal, e_lat = self._lateral(v_goal, err, dt, integrate=pad_goal or self.state in ("approach", "height"))
             request = "fly"
             self._decide(t_ns, v_goal, err, e_lat, h - h_land, velocity, landed)
         self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
-        self._sent.append((t_ns + int(max(age_s, 0.0) * 1e9), self.v.copy()))
-        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err, self.dist.copy())
+        self._sent.append((t_ns + int(age_s * 1e9), self.v.copy()))
+        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err, self._offset())
 
     def _decide(self, t_ns: int, v_goal: Array, err: Array, e_lat: float, h_td: float,
                 velocity: Array | None, landed: bool) -> None:

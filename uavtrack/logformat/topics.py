@@ -162,8 +162,8 @@ COMMAND_SCHEMA_NAME = "uavtrack.ControlCommand"
 COMMAND_SCHEMA: dict[str, Any] = {
     "type": "object", "title": COMMAND_SCHEMA_NAME,
     "description": "PBVS controller output: state, world-frame velocity setpoint [m/s], yaw rate about world z [rad/s], "
-                   "task error (x, y, z [m], yaw [rad]), the lateral integral's disturbance estimate "
-                   "(x, y velocity offset [m/s], world).",
+                   "task error (x, y, z [m], yaw [rad]), the disturbance rejection's velocity offset "
+                   "(lateral integral + observer; x, y [m/s], world).",
     "properties": {
         "timestamp_ns": {"type": "integer"}, "state": {"type": "string"},
         "velocity": {"type": "array", "items": {"type": "number"}}, "yaw_rate": {"type": "number"},
