@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim.autopilot import MockAutopilot, ProcessAutopilot
+from sim.car import CarPath
 from sim.imu import ImuModel
 from sim.record import SUB_EXPOSURES_CAMERA, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
@@ -42,6 +43,7 @@ from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController, ServoConfig
+from uavtrack.core.target_servo import LAWS, TargetServo, TargetServoConfig
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
@@ -62,7 +64,9 @@ def _moved(T_world_body: np.ndarray, v_world: np.ndarray, w_world: np.ndarray, d
 IMU_EVERY = 5  # 200 Hz
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover",
-                  "abort": "cruise", "failed": "hover"}
+                  "abort": "cruise", "failed": "hover", "search": "hover", "follow": "cruise", "flare": "landing",
+                  "lost": "hover"}
+TARGET_MISSIONS = ("follow", "land_car")
 
 
 @dataclass
@@ -86,13 +90,25 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         blind: list[tuple[str, float, float]] | None = None, kill_bridge_at: float | None = None,
         realtime: bool = False, duration: float | None = None, progress: bool = True,
         flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
-        autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry") -> FlightResult:
+        autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry",
+        servo: str = "pbvs") -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
     same rig with a calibration error, say. ``autopilot_params``: the mock autopilot's parameters
-    that differ from its defaults (e.g. ``{"MPC_XY_VEL_I_ACC": 0.0}``)."""
+    that differ from its defaults (e.g. ``{"MPC_XY_VEL_I_ACC": 0.0}``). Missions "follow" and
+    "land_car" fly on the onboard camera's view of the car of the scenario's ``[car]`` (the rig's
+    ``[target]`` on its roof) with ``servo`` "pbvs" or "ibvs" (uavtrack/core/target_servo.py)."""
     out = Path(out)
+    car: CarPath | None = None
+    if mission in TARGET_MISSIONS:
+        if scenario.car is None:
+            raise UavtrackError(f"--mission {mission}: scenario {scenario.name!r} has no [car] (try follow_car or land_on_car)")
+        if rig.target is None:
+            raise UavtrackError(f"--mission {mission}: rig {rig.name!r} has no [target] (the board on the car; rigs/README.md)")
+        car = CarPath(scenario.car, rig.target.carrier[2])
+        # following a car leaves the lab: the geofence of an outdoor flight (as a user sets it)
+        autopilot_params = {"GF_MAX_HOR_DIST": 1000.0, "GF_MAX_VER_DIST": 30.0, **(autopilot_params or {})}
     blind = list(blind or [])
     cam_names = [c.name for c in rig.cameras]
     for cam, _, _ in blind:
@@ -104,6 +120,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     yaw0 = float(rpy_from_R(s0.R_world_body[0])[2])
     rest = rig.vehicle.rest_height + float(rig.pad_position[2])
     world = build_world(rig, scenario, seed)
+    if car is not None:
+        assert rig.target is not None
+        world.onboard.set_car(rig.target)
     imu = ImuModel(scenario.noise, np.random.default_rng([seed, 0x1A0]))
     # MAVLink over UDP on loopback: the autopilot on an ephemeral port, the bridge talking to it
     ap_tr = UdpTransport(("127.0.0.1", 0), [])
@@ -121,14 +140,24 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     bridge = MavlinkBridge(br_tr, tlog=tlog, clock=now_s, vision_message=vision_message)
     ap.actuation_delay_s = scenario.latency.actuation_s
     # the controller knows the actuation latency (measured once, as a user would); the image's age it measures
-    ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
-                         ServoConfig(latency_s=scenario.latency.actuation_s))
-    pipe = Pipeline(believed or rig, fusion=fusion)
+    ctl: PbvsController | TargetServo
+    if car is not None:
+        ctl = TargetServo(rig.onboard.T_parent_cam, rig.vehicle.rest_height, "land" if mission == "land_car" else "follow",
+                          TargetServoConfig(law=servo, latency_s=scenario.latency.actuation_s))
+        if ap.quad is not None:
+            tgt = rig.target
+            ap.quad.surface = lambda p: car.surface(clock_ns[0] * 1e-9, p, tgt)  # type: ignore[union-attr,arg-type]
+    else:
+        ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
+                             ServoConfig(latency_s=scenario.latency.actuation_s))
+    pipe = Pipeline(believed or rig, fusion=fusion, target=car is not None)
     writer = McapLogWriter(out)
     rec = RecordingWriter(writer)
     run_log = RunLogWriter(writer)
     steps = list(height_steps or [(0.0, float(p0[2]) + 1.0)])
     run = CompanionRun(Companion(bridge, ctl), run_log, Mission(mission, steps if mission == "height" else []))
+    if pipe.target_stage is not None:
+        run.target_predict = pipe.target_stage.filter.predict
     mav_pending: deque = deque()  # traffic to log; the streaming thread may add to it (the writer is ours)
     bridge.ep.tap = lambda d, data, msgs: mav_pending.append((_t_ns(), d, data, msgs))
 
@@ -213,6 +242,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 rec.imu(th_ns, gyro[0], accel[0])
                 pipe.on_imu(th_ns, gyro[0], accel[0])
                 rec.truth_pose(th_ns, T_h)
+                if car is not None:
+                    rec.truth_target(th_ns, car.T_world_pad(th_ns * 1e-9))
                 wind = getattr(ap, "wind", None)
                 rec.truth_state(th_ns, st_h.v_world, st_h.a_motion_world(), st_h.w_body(), PHASE_OF_STATE.get(ctl.state, ""),
                                 wind.last_air if wind is not None and scenario.wind is not None else None)
@@ -220,7 +251,18 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
             if st.on_ground and not prev_on_ground and airborne_once:
                 td = {"t_s": t_s, "xy_error_m": float(np.hypot(*(st.p_world[:2] - rig.pad_position[:2]))),
                       "vz_m_s": float(last_v[2]), "state": ctl.state}
-                if ctl.state not in ("final", "touchdown", "done"):
+                if car is not None:  # on the car: the error from the board's centre, the speeds relative to the roof
+                    assert rig.target is not None
+                    Tp = car.T_world_pad(t_s)
+                    d = Tp[:3, :3].T @ (st.p_world - Tp[:3, 3])
+                    _, _, v_car, _ = car.state(t_s)
+                    hit = car.surface(t_s, st.p_world, rig.target)
+                    td.update(xy_error_m=float(np.hypot(d[0], d[1])), vz_m_s=float(last_v[2] - v_car[2]),
+                              v_xy_rel_m_s=float(np.hypot(*(last_v[:2] - v_car[:2]))),
+                              surface=hit[2] if hit is not None else "ground",
+                              on_board=bool(hit is not None and hit[2] == "roof" and
+                                            max(abs(d[0]), abs(d[1])) <= rig.target.size / 2))
+                if ctl.state not in ("final", "touchdown", "done", "flare"):
                     res.early_contact = True
                 if res.touchdown is None or ctl.state in ("final", "touchdown"):
                     res.touchdown = td
@@ -257,7 +299,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                     poses = [lambda v, T0=T_true, vw=st.v_world.copy(), ww=w_world, j=jit + d:
                              np.array([_moved(T0, vw, ww, j + vi * line) for vi in np.atleast_1d(v)]) for d in subs]
                 if onboard:
-                    img = world.onboard.render(poses, scenario.gain(t_s), rng, scenario.noise.pixel_scale)
+                    pads = [car.T_world_pad(t_s + jit + d) for d in subs] if car is not None else None
+                    img = world.onboard.render(poses, scenario.gain(t_s), rng, scenario.noise.pixel_scale, pads)
                     feed = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
                     mt = None
                 else:
@@ -288,7 +331,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 res.events.append((e.t - ap.t0, "autopilot", e.text))
                 run_log.event(t_ns, "autopilot:" + e.kind, e.text)
             ap_events_seen = len(ap.events)
-            if mission == "land" and ctl.state == "done" and done_at is None:
+            if mission in ("land", "land_car") and ctl.state == "done" and done_at is None:
                 done_at = t_ns
             if done_at is not None and t_ns - done_at > 1_000_000_000:
                 break
@@ -326,7 +369,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default=str(DEFAULT_RIG))
     p.add_argument("--out", default="runs/fly.mcap")
     p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
-    p.add_argument("--mission", choices=("land", "height"), default="land")
+    p.add_argument("--mission", choices=("land", "height", *TARGET_MISSIONS), default="land",
+                   help="land on the pad, hold heights, follow the scenario's car, or land on it")
+    p.add_argument("--servo", choices=LAWS, default="pbvs",
+                   help="follow / land_car: position-based or image-based visual servoing")
     p.add_argument("--start", default=None, help="start position X,Y,Z in the world [m] (default: the scenario's)")
     p.add_argument("--height", action="append", default=None, metavar="T:Z",
                    help="height mission: at T s command height Z m (repeatable; default 1 m above the start)")
@@ -374,13 +420,15 @@ def run_fly(args: argparse.Namespace) -> int:
     with StopSignals() as sig:
         r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,
                 height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
-                flavour=args.flavour, stop=sig.event, vision_message=args.vision_message)
+                flavour=args.flavour, stop=sig.event, vision_message=args.vision_message, servo=args.servo)
     print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}{' (interrupted, the log is whole)' if r.interrupted else ''}: "
           f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
           f"{r.frame_sets} frame sets, final state {r.final_state}")
     if r.touchdown:
         td = r.touchdown
         print(f"touchdown at {td['t_s']:.2f} s: {td['xy_error_m'] * 100:.2f} cm from the pad centre, "
+              + (f"on the {td['surface']}{'' if td.get('on_board') else ' (off the board!)'}, "
+                 f"{td['v_xy_rel_m_s']:.2f} m/s across the roof, " if "surface" in td else "") +
               f"vertical speed {abs(td['vz_m_s']):.2f} m/s" + (" (ground contact before the final descent!)"
                                                                   if r.early_contact else ""))
     if r.latency_ms:

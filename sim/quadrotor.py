@@ -23,6 +23,7 @@ _I 2; MC_ROLL_P 6.5, MC_YAW_P 2.8) with SI rate gains of a ~15 rad/s rate loop.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +107,8 @@ class Quadrotor:
                  gains: CascadeGains = CascadeGains(), rest_height: float = 0.1):
         self.P, self.K = params, gains
         self.rest_height = rest_height
+        # something to land on above the ground: p (3,) -> (its top's height [m], its velocity (3,)) or None
+        self.surface: Callable[[Array], tuple[float, Array] | None] | None = None
         u = rng.uniform(-1.0, 1.0, 3) * params.mismatch
         self.m_nom = params.mass_kg
         self.J_nom = np.array(params.inertia)
@@ -194,6 +197,15 @@ class Quadrotor:
         self.T_cmd = float(np.sum(f))
         return f
 
+    def _floor(self, p: Array) -> tuple[float, Array]:
+        """The body height when resting at ``p`` (the ground's rest height, or a car's roof under
+        it: ``surface``) and the velocity of what it rests on."""
+        if self.surface is not None:
+            hit = self.surface(p)
+            if hit is not None:
+                return float(hit[0]) + self.rest_height, np.asarray(hit[1], float)
+        return self.rest_height, np.zeros(3)
+
     # -- the plant ---------------------------------------------------------------------------------
     def step(self, dt: float, v_sp: Array | None, yaw_sp: float | None, yaw_rate_sp: float | None,
              armed: bool, a_ext_world: Array | None = None, v_meas: Array | None = None) -> RigidState:
@@ -211,8 +223,11 @@ class Quadrotor:
         self.a_thrust_world = s.R[:, 2] * (T / self.m) - G * E3
         ext = np.zeros(3) if a_ext_world is None else np.asarray(a_ext_world, float)
         a = self.a_thrust_world + ext
-        if s.on_ground and a[2] <= 0.0:  # resting: the ground carries the weight
-            s.v = np.zeros(3)
+        floor_z, floor_v = self._floor(s.p)
+        if s.on_ground and a[2] <= 0.0:  # resting: the ground (or a car's roof) carries the weight
+            s.v = floor_v.copy()
+            s.p = s.p + floor_v * dt
+            s.p[2] = floor_z
             s.w = np.zeros(3)
             self.a_ext_world = np.zeros(3)
             if T <= 0.0 or not armed:
@@ -228,10 +243,11 @@ class Quadrotor:
         w_dot = (tau - np.cross(s.w, self.J * s.w)) / self.J
         s.w = s.w + w_dot * dt
         s.R = s.R @ so3_exp(s.w * dt)
-        if s.p[2] <= self.rest_height:  # contact: the legs stop it, it settles level
-            s.p[2] = self.rest_height
-            if s.v[2] <= 0.0:
-                s.v = np.zeros(3)
+        floor_z, floor_v = self._floor(s.p)
+        if s.p[2] <= floor_z:  # contact: the legs stop it, it settles level (on a car: moves with it)
+            s.p[2] = floor_z
+            if s.v[2] - floor_v[2] <= 0.0:
+                s.v = floor_v.copy()
                 s.w = np.zeros(3)
                 s.R = rot_z(yaw_of(s.R))
                 s.on_ground = True

@@ -28,8 +28,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from sim.car import board_texture, car_boxes
 from sim.sensor import Sensor
 from sim.world import GroundTexture
+from uavtrack.core.target import TargetSpec
+from uavtrack.frames import invert_T
 from uavtrack.rig import Camera, Rig
 
 U8 = NDArray[np.uint8]
@@ -404,6 +407,7 @@ class OnboardRenderer:
         self.K_canvas_inv = np.linalg.inv(self.K_canvas)
         self.sensor = (Sensor(self.cam, (m.height, m.width), np.random.default_rng(rng.integers(2**63)))
                        if self.cam.realistic_sensor else None)
+        self.car: tuple[TargetSpec, list[U8], float] | None = None
 
     def _sample(self, T_world_cam: NDArray, level: int, detail: bool = False) -> U8:
         R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
@@ -432,8 +436,66 @@ class OnboardRenderer:
         return cv2.warpPerspective(tex, M, self.canvas, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                    borderMode=cv2.BORDER_WRAP)
 
-    def render_ideal(self, T_world_body: NDArray) -> U8:
-        """Undistorted canvas image of the ground for one body pose."""
+    def set_car(self, target: TargetSpec) -> None:
+        """Draw a car carrying the board of ``target`` (sim/car.py) whenever :meth:`render` is given its pose."""
+        tex, S = board_texture(target)
+        pyr = [tex]
+        while pyr[-1].shape[0] > 32:
+            pyr.append(cv2.pyrDown(pyr[-1]))
+        self.car = (target, pyr, S)
+
+    def _draw_car(self, img: U8, T_world_cam: NDArray, T_world_pad: NDArray) -> None:
+        """The car over the ground in the undistorted canvas: its two boxes' faces that look at the
+        camera as flat-shaded polygons (body, then cabin: painter's order seen from above), then the
+        board on the cabin roof (its texture through the roof's homography, mip-mapped). A face with
+        a corner behind the camera is left out (the car is then mostly out of view)."""
+        assert self.car is not None
+        target, pyr, S = self.car
+        T_cam_pad = invert_T(T_world_cam) @ T_world_pad
+        R, t = T_cam_pad[:3, :3], T_cam_pad[:3, 3]
+        cam_in_pad = -R.T @ t
+        K = self.K_canvas
+        for (lo, hi), shade in zip(car_boxes(target)[::-1], ((70, 95), (80, 110))):
+            for axis in range(3):
+                for side, bound in ((0, lo), (1, hi)):
+                    # the face looks at the camera when the camera is beyond its plane
+                    if (cam_in_pad[axis] - bound[axis]) * (1 if side else -1) <= 0:
+                        continue
+                    a, b = [i for i in range(3) if i != axis]
+                    quad = []
+                    for ua, ub in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                        P = np.empty(3)
+                        P[axis] = bound[axis]
+                        P[a] = (lo, hi)[ua][a]
+                        P[b] = (lo, hi)[ub][b]
+                        quad.append(P)
+                    Xc = np.array(quad) @ R.T + t
+                    if np.any(Xc[:, 2] < 0.05):
+                        continue
+                    uv = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
+                    if np.any(np.abs(uv) > 1e5):
+                        continue
+                    cv2.fillConvexPoly(img, np.round(uv * 16).astype(np.int32), shade[1] if axis == 2 else shade[0],
+                                       cv2.LINE_AA, shift=4)
+        if t[2] <= 0.02 or R[2, 2] > -0.05:  # the roof from below or edge-on
+            return
+        gsd = t[2] / max(-R[2, 2], 1e-3) / self.model.fx
+        lvl = int(np.clip(np.floor(np.log2(max(gsd / (S / pyr[0].shape[0]), 1.0))), 0, len(pyr) - 1))
+        tex = pyr[lvl]
+        s = S / tex.shape[0]
+        A = np.array([[s, 0.0, -S / 2 + 0.5 * s], [0.0, -s, S / 2 - 0.5 * s], [0.0, 0.0, 1.0]])  # texel -> pad (x, y)
+        H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+        cv2.warpPerspective(tex, H, self.canvas, dst=img, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+
+    def render_ideal(self, T_world_body: NDArray, T_world_pad: NDArray | None = None) -> U8:
+        """Undistorted canvas image of the ground (and the car, given its board's pose) for one body pose."""
+        img = self._ground_ideal(T_world_body)
+        if T_world_pad is not None and self.car is not None:
+            img = img.copy()
+            self._draw_car(img, T_world_body @ self.cam.T_parent_cam, T_world_pad)
+        return img
+
+    def _ground_ideal(self, T_world_body: NDArray) -> U8:
         T_world_cam = T_world_body @ self.cam.T_parent_cam
         R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
         w_z = R[2, 2]  # world z of the optical axis
@@ -459,12 +521,15 @@ class OnboardRenderer:
             img = cv2.addWeighted(img, 1 - f, self._sample(T_world_cam, l0 + 1), f, 0)
         return img
 
-    def render(self, poses: list[NDArray], gain: float, rng: np.random.Generator, noise_scale: float = 1.0) -> U8:
-        ideal = self.render_ideal(poses[0])
+    def render(self, poses: list[NDArray], gain: float, rng: np.random.Generator, noise_scale: float = 1.0,
+               pads: list[NDArray] | None = None) -> U8:
+        """``poses``: T_world_body over the exposure; ``pads``: the car's T_world_pad at the same times."""
+        pads = pads if pads is not None else [None] * len(poses)
+        ideal = self.render_ideal(poses[0], pads[0])
         if len(poses) > 1:
             acc = ideal.astype(np.float32)
-            for T in poses[1:]:
-                acc += self.render_ideal(T)
+            for T, Tp in zip(poses[1:], pads[1:]):
+                acc += self.render_ideal(T, Tp)
             ideal = np.clip(acc / len(poses) + 0.5, 0, 255).astype(np.uint8)
         img = cv2.remap(ideal, self.map1, self.map2, cv2.INTER_LINEAR)
         if self.sensor is not None:

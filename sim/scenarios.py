@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.car import CarSpec, parse_car
 from sim.trajectory import LissajousTrajectory, Trajectory, WandTrajectory, WaypointTrajectory
 from sim.wind import WindSpec, parse_wind
 from uavtrack.config import Table, load_toml
@@ -101,6 +102,7 @@ class Scenario:
     wand_box: tuple[Array, Array] | None = None  # the wave's box (lo, hi) [m, world]
     wind: WindSpec | None = None  # [wind]: weather for the closed loop (sim/wind.py); None: still air
     latency: "Latency" = field(default_factory=lambda: Latency())  # [latency]: the loop's delays (closed loop)
+    car: CarSpec | None = None  # [car]: a car carrying the rig's [target] board (sim/car.py); closed loop
 
     def for_seed(self, seed: int) -> "Scenario":
         """The scenario as recorded with ``seed``: a wand's wave is drawn from it (other
@@ -171,7 +173,7 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
 def parse_scenario(data: dict, source: str, text: str = "", duration: float | None = None) -> Scenario:
     root = Table(data, source, "", ScenarioError)
     root.check_unknown({"name", "duration_s", "trajectory", "noise", "phases", "events", "motion_blur", "wand", "wind",
-                      "latency"})
+                      "latency", "car"})
     dur = root.number("duration_s", positive=True, max=7200.0)
     tr = root.table("trajectory")
     kind = tr.string("type")
@@ -273,7 +275,8 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
         blur_exposure_s=0.012 if root.boolean("motion_blur", False) else 0.0, text=text,
         wand=wand if kind == "wand" else None, wand_box=(lo, hi) if kind == "wand" else None,
         wind=parse_wind(root.table("wind")) if root.has("wind") else None,
-        latency=_latency(root.table("latency")) if root.has("latency") else Latency())
+        latency=_latency(root.table("latency")) if root.has("latency") else Latency(),
+        car=parse_car(root.table("car")) if root.has("car") else None)
 
 
 def _latency(t: Table) -> Latency:

@@ -26,7 +26,7 @@ class Companion:
         br, ctl = self.bridge, self.ctl
         br.tick(now)
         t_ns = est.t_ns if est is not None else int(now * 1e9)
-        landed = br.ap.landed and ctl.state in ("final", "touchdown")
+        landed = br.ap.landed and ctl.state in ("final", "touchdown", "flare")
         if est is None:
             cmd = ctl.update(t_ns, None, None, False, landed)
         else:

@@ -48,6 +48,7 @@ PREDICTED_LEVELS = 1  # KLT pyramid levels above full resolution when the search
 # estimate) changes by ~0.004 deg of bias per 33 ms frame: FUSED_TILT_PRIOR_SIGMA for that one
 TILT_PRIOR_SIGMA = 0.05
 FUSED_TILT_PRIOR_SIGMA = 0.01
+MIN_GROUND_FRACTION = 0.3  # below this much static ground in view (a car filling it) the odometry stops
 PRIOR_TAU_S = 2.0  # time constant of the pull of the prior's attitude toward the reference [s]
 
 
@@ -168,6 +169,8 @@ class HomographyOdometry:
         self.frames_since_good = 1
         self.frames_since_realign = 0
         self.counts: Counter[str] = Counter()
+        # where the ground is (255) in this frame: a moving target (a car) masked out by the caller
+        self.mask: NDArray[np.uint8] | None = None
 
     def reset(self, t_ns: int, T_world_body: Array) -> None:
         """Start from a known pose (the keyframe is taken at the next frame)."""
@@ -185,7 +188,7 @@ class HomographyOdometry:
 
     def _new_keyframe(self, t_ns: int, img: NDArray[np.uint8], height: float, source: str) -> None:
         assert self.T_world_cam is not None
-        pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45))
+        pts = cvad.detect_corners(img, self.max_features, min_distance=max(8.0, self.model.width / 45), mask=self.mask)
         R_prior = self.T_world_cam[:3, :3]
         if self.normal_prior != "self":
             R_prior = self.R_corr @ R_prior
@@ -208,7 +211,8 @@ class HomographyOdometry:
 
     def process(self, t_ns: int, img: NDArray[np.uint8] | None, T_world_body_ref: Array | None,
                 ref_source: str = "rig", ref_vertical_ok: bool = True, ref_height_sigma: float = 0.0,
-                ref_tilt_sigma_deg: float | None = None) -> tuple[PoseEstimate, RelativeMotion | None]:
+                ref_tilt_sigma_deg: float | None = None, mask: NDArray[np.uint8] | None = None
+                ) -> tuple[PoseEstimate, RelativeMotion | None]:
         """One onboard frame. ``T_world_body_ref``: the pipeline's current pose estimate (for the
         height that scales the motion, and the vertical); None when there is none (the odometry's own
         height is used, reported as ``height_source = odometry``). ``ref_vertical_ok=False``: the
@@ -216,8 +220,13 @@ class HomographyOdometry:
         levelling uses it, and the odometry's tilt is its own until the reference is good.
         ``ref_height_sigma`` [m]: the reference height's standard deviation (scales the motions'
         translation covariance; at least 1 cm is assumed). ``ref_tilt_sigma_deg``: the tilt prior's
-        standard deviation for this reference (default ``TILT_PRIOR_SIGMA``, set for the rig)."""
+        standard deviation for this reference (default ``TILT_PRIOR_SIGMA``, set for the rig).
+        ``mask`` (H, W) uint8: where the static ground is (255); what moves (a car under the
+        vehicle) is 0, and no corner is taken or tracked there. When less than
+        ``MIN_GROUND_FRACTION`` of the image is ground, the frame gives no motion and the chain
+        restarts from the reference when the ground is back (``mode`` "target_fills_view")."""
         t0 = time.perf_counter()
+        self.mask = mask
         if self.T_world_cam is None:
             return PoseEstimate(t_ns, "odometry", False, mode="uninitialised"), None
         if img is None or img.ndim != 2 or img.shape != (self.model.height, self.model.width):
@@ -225,6 +234,12 @@ class HomographyOdometry:
             return self._pose(t_ns, False, "bad_frame", t0), None
         height, source = self._take_reference(T_world_body_ref, ref_source, ref_vertical_ok, ref_height_sigma,
                                               ref_tilt_sigma_deg)
+        if mask is not None and float(np.count_nonzero(mask)) < MIN_GROUND_FRACTION * mask.size:
+            # the moving target fills the view: no ground to measure; never the target's motion
+            self.counts["target_fills_view"] += 1
+            self.lost = True
+            self.kf = None
+            return self._pose(t_ns, False, "target_fills_view", t0), None
         if self.lost:
             # the chain broke with no reference to restart from: no position until one comes, then
             # a fresh chain from it (never the stale pose)
@@ -396,6 +411,7 @@ class HomographyOdometry:
             H = np.linalg.matrix_power(self.H_step, self.frames_since_good)
             p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev, guess=cvad.apply_homography(H, kf.pts_prev),
                                     levels=PREDICTED_LEVELS)
+            ok = self._on_ground(p1, ok)
             n = int(ok.sum())
             self.counts["predicted_tracking"] += 1
             if n >= self.min_tracks:
@@ -404,10 +420,23 @@ class HomographyOdometry:
                 if motion is not None:
                     return _Fit(motion, n, p1, ok)
         p1, ok = cvad.track_klt(self.prev_img, img, kf.pts_prev)
+        ok = self._on_ground(p1, ok)
         n = int(ok.sum())
         self.counts["full_search"] += 1
         p1 = self._realign(img, p1, ok)
         return _Fit(self._motion(kf, kf.pts_kf[ok], p1[ok], n), n, p1, ok)
+
+    def _on_ground(self, p1: NDArray[np.float32], ok: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Tracks that end on the masked-out target are dropped (``mask``, :meth:`process`)."""
+        if self.mask is None:
+            return ok
+        h, w = self.mask.shape
+        j = np.clip(np.round(p1[:, 1]).astype(int), 0, h - 1)
+        i = np.clip(np.round(p1[:, 0]).astype(int), 0, w - 1)
+        dropped = ok & (self.mask[j, i] == 0)
+        if dropped.any():
+            self.counts["tracks_on_target"] += int(dropped.sum())
+        return ok & ~dropped
 
     def _realign(self, img: NDArray[np.uint8], p1: NDArray[np.float32], ok: NDArray[np.bool_]) -> NDArray[np.float32]:
         """Re-align the chained tracks on the keyframe image through the current warp.

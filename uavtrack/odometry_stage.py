@@ -63,7 +63,7 @@ class OdometryStage:
 
     def step(self, t_ns: int, img: np.ndarray | None, rig: RigState,
              fused: Callable[[int], PoseEstimate] | None, rig_now: PoseEstimate | None = None,
-             initial_pose: tuple[int, np.ndarray] | None = None) -> OdometryStep:
+             initial_pose: tuple[int, np.ndarray] | None = None, mask: np.ndarray | None = None) -> OdometryStep:
         """One onboard frame (grey image, None if it did not decode). ``rig``: the rig tracker's
         state; ``fused(t)``: the fusion's estimate at t (None without a fusion); ``rig_now``: the
         rig pose tracked just before this frame, if any; ``initial_pose``: a known (t_ns,
@@ -95,6 +95,6 @@ class OdometryStage:
                 ref = ref.copy()
                 ref[:3, :3] = f.T_world_body[:3, :3]
             vertical_ok, tilt_sigma = True, FUSED_TILT_PRIOR_SIGMA
-        est, motion = odo.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma)
+        est, motion = odo.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma, mask)
         return OdometryStep(est, motion, kf_before, odo.kf.t_ns if odo.kf is not None else None,
                             (time.perf_counter() - t0) * 1e3)

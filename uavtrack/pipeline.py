@@ -28,6 +28,7 @@ from uavtrack.model import FusedEstimate, PoseEstimate
 from uavtrack.odometry import RelativeMotion
 from uavtrack.odometry_stage import OdometryStage, OdometryStep, needs_fused
 from uavtrack.rig import Rig
+from uavtrack.target_stage import TargetObservation, TargetStage
 
 MAX_DEFERRED = 3  # odometry steps held for the fusion while no rig pose comes
 TIMESHIFT_USE_SIGMA_S = 0.5e-3  # the camera-IMU offset re-times the rig's poses once known this well
@@ -40,6 +41,7 @@ class PipelineOutput:
     odometry: PoseEstimate | None = None
     motion: RelativeMotion | None = None
     fused: FusedEstimate | None = None
+    target: TargetObservation | None = None
     timing: dict[str, float] = field(default_factory=dict)
 
 
@@ -66,13 +68,15 @@ class Pipeline:
 
     def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "level",
                  fusion: str | None = None, odometry_vertical: str = "rig", fuse_odometry: bool = True,
-                 stages_here: bool = True, policy: FusionPolicy | None = None):
+                 stages_here: bool = True, policy: FusionPolicy | None = None, target: bool = False):
         """``odometry_vertical``: where the odometry's tilt prior and levelling take the vertical from:
         "rig" (the rig's pose, default) or "fused" (the fusion's attitude, IMU-propagated, once it is
         initialised; the height still comes from the rig while it has a pose). ``fuse_odometry=False``
         keeps the odometry's motions out of the fusion (the odometry is then measured on its own
         with an IMU + rig attitude, as ``benchmarks/odometry.py --vertical fused`` does). ``policy``:
-        the fusion's rules (default :class:`~uavtrack.fusion.contract.FusionPolicy`)."""
+        the fusion's rules (default :class:`~uavtrack.fusion.contract.FusionPolicy`). ``target``:
+        track the rig's ``[target]`` board in the onboard frames (:mod:`uavtrack.target_stage`;
+        its carrier is masked out of the odometry)."""
         if odometry_vertical not in ("rig", "fused"):
             raise ValueError("odometry_vertical must be 'rig' or 'fused'")
         if odometry_vertical == "fused" and fusion is None:
@@ -94,6 +98,7 @@ class Pipeline:
         # odometry steps held for the fusion until the next rig pose (see fuse_odometry_step)
         self._deferred: list[tuple[int, PipelineOutput, OdometryStep]] = []
         self.correct_timeshift = rig.stamp_errors == "correct"
+        self.target_stage = TargetStage(rig) if target else None
 
     @property
     def rig_state(self) -> RigState:
@@ -163,11 +168,31 @@ class Pipeline:
             assert self.odometry_stage is not None, "stages_here=False: onboard frames go to the workers"
             out = self._track(self.sets.before_onboard(t_ns))
             fused = self.fusion.predict if self.fusion is not None else None
-            step = self.odometry_stage.step(t_ns, img, self.rig_state, fused, out.rig, self.initial_pose)
+            mask, vehicle = None, None
+            if self.target_stage is not None:
+                vehicle = self._vehicle_at(t_ns)
+                mask = self.target_stage.ground_mask(t_ns, vehicle[0] if vehicle else None)
+            step = self.odometry_stage.step(t_ns, img, self.rig_state, fused, out.rig, self.initial_pose, mask)
             out.odometry, out.motion = step.odometry, step.motion
+            if self.target_stage is not None:
+                out.target = self.target_stage.step(t_ns, img, *(vehicle or (None, None)))
+                out.timing["target_ms"] = out.target.ms
             out.timing["odometry_ms"] = step.ms
             self.fuse_odometry_step(out, step)
         return out
+
+    def _vehicle_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The vehicle's pose and covariance at ``t_ns`` for the target stage: the fusion's, else the
+        rig's extrapolated."""
+        if self.fusion is not None and self.fusion.initialised:
+            f = self.fusion.predict(t_ns)
+            if f.valid:
+                return f.T_world_body, f.cov
+        T = self.rig_state.predict(t_ns)
+        last = self.rig_state.last
+        if T is not None and last is not None:
+            return T, last.cov
+        return None
 
     def on_odometry_result(self, step: OdometryStep) -> PipelineOutput:
         """An onboard frame's odometry step run elsewhere (``uavtrack.workers``): fused here as

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from uavtrack.config import Table, load_toml
 from uavtrack.core.camera import DISTORTION_MODELS, CameraModel, srgb_to_linear
+from uavtrack.core.target import TargetSpec
 from uavtrack.errors import RigError
 from uavtrack.frames import invert_T, make_T
 
@@ -139,6 +140,8 @@ class Rig:
     shininess: float = 40.0
     sun: Array = field(default_factory=lambda: np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0]))
     ground_illumination: float = 0.0
+    # a landing target for the onboard camera (uavtrack/core/target.py): a fiducial board, on a carrier
+    target: TargetSpec | None = None
 
     def camera(self, name: str) -> Camera:
         for c in (*self.cameras, self.onboard):
@@ -204,7 +207,8 @@ def _choice(t: Table, key: str, options: tuple[str, ...], default: str) -> str:
 def parse_rig(data: dict, source: str, text: str = "") -> Rig:
     """Validate a parsed rig table (see ``rigs/README.md``)."""
     root = Table(data, source, "", RigError)
-    root.check_unknown({"name", "volume", "lighting", "colours", "vehicle", "pad", "cameras", "onboard", "stamp_errors"})
+    root.check_unknown({"name", "volume", "lighting", "colours", "vehicle", "pad", "cameras", "onboard", "stamp_errors",
+                       "target"})
     vol = root.table("volume")
     vmin, vmax = vol.array("min", (3,)), vol.array("max", (3,))
     if np.any(vmax <= vmin):
@@ -297,7 +301,36 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
         shininess=light.number("shininess", 40.0, min=1.0, max=2000.0),
         sun=sun / np.linalg.norm(sun),
         ground_illumination=light.number("ground_illumination", 0.0, min=0.0, max=0.8),
+        target=_target(root.table("target")) if root.has("target") else None,
     )
+
+
+ARUCO_DICTIONARIES = {"DICT_4X4_50": 50, "DICT_4X4_100": 100, "DICT_4X4_250": 250, "DICT_5X5_50": 50,
+                      "DICT_5X5_100": 100, "DICT_6X6_50": 50, "DICT_6X6_100": 100, "DICT_APRILTAG_36h11": 587}
+
+
+def _target(t: Table) -> TargetSpec:
+    """The ``[target]`` table: a fiducial landing board (uavtrack/core/target.py, rigs/README.md)."""
+    t.check_unknown({"dictionary", "size", "grid", "marker", "centre_marker", "carrier", "pixel_sigma"})
+    d = t.string("dictionary", "DICT_4X4_50")
+    if d not in ARUCO_DICTIONARIES:
+        raise t.fail("dictionary", f"unknown ArUco dictionary {d!r} ({', '.join(ARUCO_DICTIONARIES)})")
+    size = t.number("size", 0.9, positive=True, max=5.0)
+    grid = t.integer("grid", 5, min=1, max=20)
+    marker = t.number("marker", 0.13, positive=True)
+    if marker >= size / grid:
+        raise t.fail("marker", f"must be smaller than a cell ({size / grid:.3f} m): markers need a quiet zone")
+    centre = t.number("centre_marker", 0.07, min=0.0)
+    if centre and (grid % 2 == 0 or centre >= size / grid):
+        raise t.fail("centre_marker", "needs an odd grid (a centre cell) and must fit in it")
+    n = grid * grid - (1 if grid % 2 else 0) + (1 if centre else 0)
+    if n > ARUCO_DICTIONARIES[d]:
+        raise t.fail("grid", f"{n} markers exceed the {ARUCO_DICTIONARIES[d]} of {d}")
+    carrier = t.array("carrier", (3,), [4.2, 1.8, 1.45])
+    if np.any(carrier <= 0) or carrier[0] < size or carrier[1] < size:
+        raise t.fail("carrier", "must be [length, width, height] > 0, at least the board's size across")
+    return TargetSpec(d, size, grid, marker, centre, (float(carrier[0]), float(carrier[1]), float(carrier[2])),
+                      t.number("pixel_sigma", 0.25, positive=True, max=5.0))
 
 
 def load_rig(path: str | Path | None = None) -> Rig:

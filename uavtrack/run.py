@@ -10,16 +10,19 @@ replay reads a log and paces it, fly renders, steps the autopilot and records tr
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController, ServoCommand
+from uavtrack.core.target import TargetState
+from uavtrack.core.target_servo import TargetServo, TargetView
 from uavtrack.logformat import RunLogWriter
 from uavtrack.model import PoseEstimate
 from uavtrack.pipeline import PipelineOutput
 
 START_AT_NS = 1_500_000_000  # the mission starts once the autopilot's estimator is ready [ns of log time]
-MISSIONS = ("land", "height")
+MISSIONS = ("land", "height", "follow", "land_car")
 
 
 @dataclass
@@ -39,7 +42,7 @@ class Mission:
     def decide(self, ctl: PbvsController, t_ns: int, est: PoseEstimate, airborne: bool) -> None:
         """Start the mission once its time has come; command the height steps that are due."""
         if ctl.state == "idle" and t_ns >= self.start_at_ns:
-            if self.kind == "land":
+            if self.kind in ("land", "follow", "land_car"):
                 ctl.start_landing(t_ns, airborne=airborne)
             else:
                 ctl.command_height(t_ns, self.steps[0][1] if self.steps else float(est.T_world_body[2, 3]))
@@ -65,6 +68,9 @@ class CompanionRun:
         self.link_alive = True
         self.events: list[tuple[int, str, str]] = []  # (t_ns, kind, text) written by this run
         self._ctl_events = 0
+        # the target filter's prediction (a target-relative mission): the controller gets it at each step
+        self.target_predict: Callable[[int], TargetState] | None = None
+        self._view: TargetView | None = None
 
     def step(self, out: PipelineOutput, now_s: float, airborne: bool = True,
              timing: dict[str, float] | None = None) -> ServoCommand | None:
@@ -75,6 +81,11 @@ class CompanionRun:
         the link is down)."""
         if out.odometry is not None:
             self.log.estimate(out.odometry)
+        if out.target is not None:
+            self.log.target(out.target)
+            tg = out.target
+            if tg.detected and tg.gate != "rejected" and tg.T_cam_pad is not None:
+                self._view = TargetView(tg.t_ns, tg.xy, tg.X_pad, tg.T_cam_pad)
         if out.rig is None:
             return None
         self.frame_sets += 1
@@ -86,6 +97,8 @@ class CompanionRun:
             self.log.estimate(out.fused)
         est = out.fused if out.fused is not None else out.rig
         t0 = time.perf_counter()
+        if self.target_predict is not None and isinstance(self.ctl, TargetServo):
+            self.ctl.observe(self.target_predict(t), self._view)
         self.mission.decide(self.ctl, t, est, airborne)
         cmd = None
         if self.link_alive:

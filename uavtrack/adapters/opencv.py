@@ -166,3 +166,66 @@ def encode_png(img: NDArray[np.uint8], level: int = 1) -> bytes:
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()
+
+
+_ARUCO_DETECTORS: dict[str, object] = {}
+
+
+def detect_aruco(grey: NDArray[np.uint8], dictionary: str) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """ArUco markers of ``dictionary`` (an OpenCV name, e.g. "DICT_4X4_50") in a grey image:
+    ids (N,) and corners (N, 4, 2) [px, distorted image], each refined to sub-pixel on the image
+    gradient (CORNER_REFINE_SUBPIX; Garrido-Jurado et al., "Automatic generation and detection of
+    highly reliable fiducial markers under occlusion", Pattern Recognition 2014)."""
+    det = _ARUCO_DETECTORS.get(dictionary)
+    if det is None:
+        p = cv2.aruco.DetectorParameters()
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        p.cornerRefinementWinSize = 4
+        p.cornerRefinementMinAccuracy = 0.01
+        p.minMarkerPerimeterRate = 0.03  # markers down to ~12 px across (a 13 cm marker at 4 m)
+        det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), p)
+        _ARUCO_DETECTORS[dictionary] = det
+    corners, ids, _ = det.detectMarkers(grey)  # type: ignore[attr-defined]
+    if ids is None or len(ids) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 4, 2))
+    return ids.ravel().astype(np.int64), np.array([c.reshape(4, 2) for c in corners], np.float64)
+
+
+def pnp_planar(X_pad: NDArray, xy: NDArray, reproj_threshold: float) -> tuple[NDArray, NDArray, NDArray] | None:
+    """``T_cam_pad`` of a planar target (points with z = 0 in the pad frame, (N, 3)) from
+    normalised observations (N, 2): RANSAC over P3P samples (Ke & Roumeliotis' AP3P) for the
+    inliers, IPPE on them (Collins & Bartoli, "Infinitesimal plane-based pose estimation", IJCV
+    2014: the planar pose without P3P's ambiguities), then Levenberg-Marquardt. Fewer than 8
+    points (one marker): IPPE on all. Every inlier must reproject within ``reproj_threshold``
+    (normalised units). Returns (R_cam_pad, t_cam_pad, inlier mask (N,)) or None."""
+    if len(X_pad) < 4:
+        return None
+    X = X_pad.astype(np.float64)
+    x = xy.astype(np.float64).reshape(-1, 1, 2)
+    mask = np.ones(len(X), bool)
+    if len(X) >= 8:
+        try:
+            ok, _, _, inl = cv2.solvePnPRansac(X, x, np.eye(3), None, flags=cv2.SOLVEPNP_AP3P,
+                                               reprojectionError=reproj_threshold, iterationsCount=80,
+                                               confidence=0.999)
+        except cv2.error:
+            ok, inl = False, None
+        if ok and inl is not None and len(inl) >= 4:
+            mask[:] = False
+            mask[inl.ravel()] = True
+    try:
+        ok, rvec, tvec = cv2.solvePnP(X[mask], x[mask], np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        return None
+    if not ok:
+        return None
+    rvec, tvec = cv2.solvePnPRefineLM(X[mask], x[mask], np.eye(3), None, rvec, tvec)
+    R = cv2.Rodrigues(rvec)[0]
+    Xc = X @ R.T + tvec.ravel()
+    if np.any(Xc[mask, 2] <= 0):
+        return None
+    res = np.linalg.norm(Xc[:, :2] / Xc[:, 2:3] - xy, axis=1)
+    mask &= res <= reproj_threshold
+    if mask.sum() < 4:
+        return None
+    return R, tvec.ravel(), mask

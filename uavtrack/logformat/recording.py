@@ -65,6 +65,10 @@ class RecordingWriter:
     def truth_pose(self, t_ns: int, T_world_body: NDArray) -> None:
         self.w.write_proto(tp.TRUTH_POSE, fg.pose_in_frame(int(t_ns), "world", T_world_body), int(t_ns))
 
+    def truth_target(self, t_ns: int, T_world_pad: NDArray) -> None:
+        """The landing board's true pose (a car's roof: sim/car.py)."""
+        self.w.write_proto(tp.TRUTH_TARGET_POSE, fg.pose_in_frame(int(t_ns), "world", T_world_pad), int(t_ns))
+
     def truth_state(self, t_ns: int, v_world: NDArray, a_world: NDArray, w_body: NDArray, phase: str,
                     air_world: NDArray | None = None) -> None:
         """``air_world``: the air's velocity at the vehicle [m/s, world] in a closed loop with weather."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
@@ -25,7 +25,11 @@ from uavtrack.adapters import foxglove as fg
 from uavtrack.adapters.mcaplog import McapLogWriter, ReadReport, read_messages_fast
 from uavtrack.core.servo import ServoCommand
 from uavtrack.logformat import topics as tp
+from uavtrack.frames import so3_log
 from uavtrack.model import FusedEstimate, PoseEstimate
+
+if TYPE_CHECKING:
+    from uavtrack.target_stage import TargetObservation
 
 
 def _clean(x: Any) -> Any:
@@ -92,6 +96,21 @@ class RunLogWriter:
     def _json(self, topic: str, obj: Any, t_ns: int, schema_name: str, schema: dict[str, Any]) -> None:
         self.w.write_json(topic, None, t_ns, schema_name, schema, encoded=encode_json(obj))
 
+    def target(self, obs: "TargetObservation") -> None:
+        """The target stage's view of one onboard frame (``/estimate/target/*``)."""
+        st = obs.state
+        if st.usable:
+            self.w.write_proto(tp.TARGET_POSE, fg.pose_in_frame(obs.t_ns, "world", st.T_world_pad()), obs.t_ns)
+        rel = obs.T_cam_pad
+        self._json(tp.TARGET_STATE, {
+            "timestamp_ns": obs.t_ns, "status": st.status, "detected": obs.detected, "position": st.p_world,
+            "velocity": st.v_world, "yaw": st.yaw, "yaw_rate": st.yaw_rate, "covariance": st.cov.ravel(),
+            "since_detection_s": st.since_detection_s if np.isfinite(st.since_detection_s) else None,
+            "markers": obs.n_markers, "rms_px": obs.rms_px,
+            "t_cam_pad": None if rel is None else rel[:3, 3], "r_cam_pad": None if rel is None else so3_log(rel[:3, :3]),
+            "cov_cam": None if obs.cov_cam is None else obs.cov_cam.ravel(), "gate": obs.gate,
+        }, obs.t_ns, tp.TARGET_SCHEMA_NAME, tp.TARGET_SCHEMA)
+
     def command(self, cmd: ServoCommand) -> None:
         self._json(tp.CONTROL_COMMAND, {
             "timestamp_ns": cmd.t_ns, "state": cmd.state, "velocity": cmd.v_world, "yaw_rate": cmd.yaw_rate,
@@ -132,6 +151,9 @@ class RunTopics:
         default_factory=lambda: {s: [] for s in tp.ESTIMATE_SOURCES})
     timing: dict[str, list[float]] = field(default_factory=dict)
     events: list[tuple[int, str, str]] = field(default_factory=list)
+    truth_target: dict[int, PQ] = field(default_factory=dict)  # t_ns -> the board's true pose
+    target: dict[int, PQ] = field(default_factory=dict)  # t_ns -> the target filter's board pose
+    target_state: list[dict] = field(default_factory=list)  # /estimate/target/state records
 
 
 def _pq(m: PoseInFrame) -> PQ:
@@ -143,7 +165,8 @@ def read_run_topics(path: str | Path, report: ReadReport) -> RunTopics:
     """Read the truth and run topics of a run log (images are skipped: they are in chunks of their
     own). A damaged log gives what was read before the damage (``report`` says so)."""
     out = RunTopics()
-    wanted = {tp.TRUTH_POSE, tp.TRUTH_STATE, tp.TIMING, tp.EVENTS} | {
+    wanted = {tp.TRUTH_POSE, tp.TRUTH_STATE, tp.TIMING, tp.EVENTS, tp.TRUTH_TARGET_POSE, tp.TARGET_POSE,
+              tp.TARGET_STATE} | {
         f(s) for s in tp.ESTIMATE_SOURCES for f in (tp.estimate_pose, tp.estimate_state)}
     for m in read_messages_fast(path, wanted, report):
         t = m.log_time_ns
@@ -155,6 +178,12 @@ def read_run_topics(path: str | Path, report: ReadReport) -> RunTopics:
             air = j.get("air_velocity")
             if isinstance(air, list) and len(air) == 3:
                 out.truth_air[t] = (float(air[0]), float(air[1]), float(air[2]))
+        elif m.topic == tp.TRUTH_TARGET_POSE:
+            out.truth_target[t] = _pq(PoseInFrame.FromString(m.data))
+        elif m.topic == tp.TARGET_POSE:
+            out.target[t] = _pq(PoseInFrame.FromString(m.data))
+        elif m.topic == tp.TARGET_STATE:
+            out.target_state.append(json.loads(m.data))
         elif m.topic == tp.TIMING:
             for k, v in json.loads(m.data).items():
                 if k != "timestamp_ns" and isinstance(v, (int, float)):

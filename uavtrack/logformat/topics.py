@@ -17,6 +17,7 @@ IMU = "/imu"
 TF = "/tf"
 TRUTH_POSE = "/truth/pose"
 TRUTH_STATE = "/truth/state"
+TRUTH_TARGET_POSE = "/truth/target/pose"  # the landing board's pose (a car's roof), foxglove.PoseInFrame, world
 TRUTH_PREFIX = "/truth/"
 TRUTH_MARKERS_PREFIX = "/truth/markers/"
 CAM_PREFIX = "/cam/"
@@ -52,6 +53,8 @@ def is_calibration_topic(topic: str) -> bool:
 # -- run topics ------------------------------------------------------------------------------------
 ESTIMATE_SOURCES = ("rig", "odometry", "fused")
 CONTROL_COMMAND = "/control/command"
+TARGET_POSE = "/estimate/target/pose"  # foxglove.PoseInFrame, world: the target filter's board pose
+TARGET_STATE = "/estimate/target/state"  # JSON uavtrack.TargetState
 TIMING = "/timing"
 EVENTS = "/events"
 MAVLINK_PREFIX = "/mavlink/"
@@ -156,6 +159,28 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
         "mode": {"type": "string"}, "covariance": {"type": "array", "items": {"type": "number"}},
         "velocity": {"type": ["array", "null"], "items": {"type": "number"}},
         "sources": {"type": "array", "items": {"type": "string"}}, "diag": {"type": "object"},
+    },
+}
+TARGET_SCHEMA_NAME = "uavtrack.TargetState"
+TARGET_SCHEMA: dict[str, Any] = {
+    "type": "object", "title": TARGET_SCHEMA_NAME,
+    "description": "The landing target in one onboard frame: the filter's status (unseen, tracking, predicting, "
+                   "lost), board position [m] / velocity [m/s] / yaw [rad] / yaw rate [rad/s] in the world with "
+                   "the 8x8 covariance over [p, v, yaw, yaw_rate]; this frame's detection: markers, reprojection "
+                   "RMS [px], the board's position and rotation vector in the camera [m, rad] with its 6x6 "
+                   "covariance over [dtheta, dt], and the gate's verdict.",
+    "properties": {
+        "timestamp_ns": {"type": "integer"}, "status": {"type": "string"}, "detected": {"type": "boolean"},
+        "position": {"type": "array", "items": {"type": ["number", "null"]}},
+        "velocity": {"type": "array", "items": {"type": ["number", "null"]}},
+        "yaw": {"type": ["number", "null"]}, "yaw_rate": {"type": ["number", "null"]},
+        "covariance": {"type": "array", "items": {"type": ["number", "null"]}},
+        "since_detection_s": {"type": ["number", "null"]}, "markers": {"type": "integer"},
+        "rms_px": {"type": ["number", "null"]},
+        "t_cam_pad": {"type": ["array", "null"], "items": {"type": "number"}},
+        "r_cam_pad": {"type": ["array", "null"], "items": {"type": "number"}},
+        "cov_cam": {"type": ["array", "null"], "items": {"type": "number"}},
+        "gate": {"type": "string"},
     },
 }
 COMMAND_SCHEMA_NAME = "uavtrack.ControlCommand"
