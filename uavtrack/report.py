@@ -66,6 +66,7 @@ class Run:
     read: ReadReport
     problems: list[str] = field(default_factory=list)
     truth_air: Array | None = None  # (N, 3) the air's velocity at the truth's times [m/s, world], NaN unknown
+    target: dict | None = None  # a target mission: truth and estimates of the board (see _target)
 
 
 def load_run(path: str | Path) -> Run:
@@ -123,7 +124,13 @@ def load_run(path: str | Path) -> Run:
     air = None
     if truth is not None and rt.truth_air:
         air = np.array([rt.truth_air.get(int(x), (np.nan, np.nan, np.nan)) for x in truth.t_ns], float)
-    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems, air)
+    target = None
+    if rt.truth_target and rt.target_state:
+        tt = np.array(sorted(rt.truth_target), np.int64)
+        pq = np.array([rt.truth_target[int(t)] for t in tt])
+        target = {"truth": Track(tt, T_from_pq_batch(pq[:, :3], pq[:, 3:]), frames=len(tt)),
+                  "states": sorted(rt.target_state, key=lambda j: j["timestamp_ns"])}
+    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems, air, target)
 
 
 def truth_at(truth: Track, t_ns: Array) -> tuple[Array, NDArray[np.bool_]]:
@@ -214,6 +221,7 @@ def compute(run: Run) -> dict:
     out["latency_ms"] = {k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
                          for k, v in sorted(run.timing.items()) if v}
     out["landing"] = _landing(run)
+    out["target"] = _target(run)
     out["events"] = [{"t_s": t * 1e-9, "kind": k, "text": x} for t, k, x in run.events
                      if not x.startswith("EKF: ")][:200]
     return out
@@ -237,6 +245,36 @@ def _landing(run: Run) -> dict | None:
             return {"t_s": float(tr.t_ns[i] * 1e-9), "xy_error_m": float(np.hypot(*xy)),
                     "vertical_speed_m_s": abs(vz)}
     return None
+
+
+def _target(run: Run) -> dict | None:
+    """The landing target (a car's board): the filter's world position and yaw against
+    ``/truth/target/pose``; each detection's board position in the camera against the truth seen
+    from the true camera (needs the vehicle's truth and the rig); detections per onboard frame
+    after the first and the longest gap between them."""
+    if run.target is None:
+        return None
+    tr: Track = run.target["truth"]
+    st = run.target["states"]
+    t = np.array([j["timestamp_ns"] for j in st], np.int64)
+    det = np.array([bool(j["detected"]) for j in st])
+    out: dict = {"frames": len(st), "detected": int(det.sum())}
+    if det.any():
+        first = int(np.argmax(det))
+        out["in_image_pct"] = float(100 * det[first:].mean())
+        td = t[first:][det[first:]]
+        out["longest_gap_s"] = float(np.max(np.diff(td)) * 1e-9) if len(td) > 1 else None
+    usable = [i for i, j in enumerate(st) if j["status"] in ("tracking", "predicting") and j["position"][0] is not None]
+    if usable:
+        T_ref, ok = truth_at(tr, t[usable])
+        P = np.array([st[i]["position"] for i in usable], float)[ok]
+        yaw = np.array([st[i]["yaw"] for i in usable], float)[ok]
+        e = P - T_ref[ok][:, :3, 3]
+        yaw_t = np.arctan2(T_ref[ok][:, 1, 0], T_ref[ok][:, 0, 0])
+        ey = (yaw - yaw_t + np.pi) % (2 * np.pi) - np.pi
+        out["world"] = {"n": int(ok.sum()), "pos_rmse_m": float(np.sqrt(np.mean(np.sum(e**2, 1)))),
+                        "yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(ey**2))))}
+    return out
 
 
 def json_safe(x: object) -> object:
@@ -370,6 +408,14 @@ def table(metrics: dict) -> str:
         ld = metrics["landing"]
         lines.append(f"touchdown at {ld['t_s']:.2f} s: {ld['xy_error_m'] * 100:.2f} cm from the pad centre, "
                      f"vertical speed {ld['vertical_speed_m_s']:.2f} m/s")
+    if metrics.get("target"):
+        tg = metrics["target"]
+        w = tg.get("world", {})
+        lines.append(f"target: detected in {tg['detected']}/{tg['frames']} onboard frames"
+                     + (f" ({tg['in_image_pct']:.1f} % after the first, longest gap {tg['longest_gap_s']:.2f} s)"
+                        if tg.get("longest_gap_s") is not None else "")
+                     + (f"; world position RMSE {w['pos_rmse_m'] * 100:.1f} cm, yaw {w['yaw_rmse_deg']:.2f} deg "
+                        "(includes the vehicle's own drift)" if w else ""))
     if metrics.get("latency_ms"):
         lines.append("stage time p50/p99 ms: " + ", ".join(
             f"{k.removesuffix('_ms')} {v['p50']:.2f}/{v['p99']:.2f}" for k, v in metrics["latency_ms"].items()))
