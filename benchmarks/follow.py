@@ -27,37 +27,33 @@ CONDITIONS = {"follow_pbvs": ("follow_car", "follow", "pbvs"), "land_pbvs": ("la
               "land_ibvs": ("land_on_car", "land_car", "ibvs")}
 
 
-def _q_R(q) -> np.ndarray:  # (x, y, z, w)
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_quat(q).as_matrix()
-
-
 def _interp(ts: np.ndarray, vals: np.ndarray, t: float) -> np.ndarray:
     i = int(np.clip(np.searchsorted(ts, t), 1, len(ts) - 1))
     return vals[i] if abs(ts[i] - t) < abs(ts[i - 1] - t) else vals[i - 1]
 
 
-def run_one(cond: str, seed: int, keep: str | None = None) -> dict:
+def run_one(cond: str, seed: int, rig_path: str | None = None, keep: str | None = None) -> dict:
     from sim.fly import fly
     from sim.scenarios import load_scenario
     from uavtrack.adapters.mcaplog import ReadReport
     from uavtrack.core.target_servo import TargetServoConfig
-    from uavtrack.frames import invert_T, make_T, so3_log
+    from uavtrack.frames import T_from_pq_batch, invert_T, so3_exp, so3_log
     from uavtrack.logformat.runlog import read_run_topics
     from uavtrack.rig import DEFAULT_RIG, load_rig
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     scen, mission, law = CONDITIONS[cond]
-    rig = load_rig(DEFAULT_RIG)
+    rig = load_rig(rig_path or DEFAULT_RIG)
     with tempfile.TemporaryDirectory() as d:
         out = Path(keep) if keep else Path(d) / "f.mcap"
         r = fly(load_scenario(scen), rig, seed, out, mission=mission, servo=law, progress=False)
         rt = read_run_topics(out, ReadReport())
     tb = np.array([t for t, _ in rt.truth]) * 1e-9
-    Tb = np.array([make_T(_q_R(pq[3:]), np.array(pq[:3])) for _, pq in rt.truth])
+    pq = np.array([x for _, x in rt.truth])
+    Tb = T_from_pq_batch(pq[:, :3], pq[:, 3:])
     tt = np.array(sorted(rt.truth_target)) * 1e-9
-    Tt = np.array([make_T(_q_R(rt.truth_target[k][3:]), np.array(rt.truth_target[k][:3])) for k in sorted(rt.truth_target)])
+    pq = np.array([rt.truth_target[k] for k in sorted(rt.truth_target)])
+    Tt = T_from_pq_batch(pq[:, :3], pq[:, 3:])
     T_bc = rig.onboard.T_parent_cam
     off = np.array(TargetServoConfig().follow_offset)
     if mission == "land_car":
@@ -65,7 +61,7 @@ def run_one(cond: str, seed: int, keep: str | None = None) -> dict:
     states = sorted(rt.target_state, key=lambda j: j["timestamp_ns"])
     t_s = np.array([j["timestamp_ns"] for j in states]) * 1e-9
     det = np.array([bool(j["detected"]) for j in states])
-    res: dict = {"condition": cond, "seed": seed, "final_state": r.final_state, "sim_s": r.sim_s, "wall_s": r.wall_s}
+    res: dict = {"condition": cond, "seed": seed, "rig": rig.name, "final_state": r.final_state, "sim_s": r.sim_s, "wall_s": r.wall_s}
     if det.any():
         first = int(np.argmax(det))
         after = det[first:]
@@ -80,9 +76,7 @@ def run_one(cond: str, seed: int, keep: str | None = None) -> dict:
             T_true = invert_T(T_cam) @ T_pad
             rng_m = float(np.linalg.norm(T_true[:3, 3]))
             if 2.5 <= rng_m <= 3.5:
-                from scipy.spatial.transform import Rotation
-
-                R_est = Rotation.from_rotvec(j["r_cam_pad"]).as_matrix()
+                R_est = so3_exp(np.array(j["r_cam_pad"], float))
                 e = np.concatenate([so3_log(T_true[:3, :3] @ R_est.T), np.array(j["t_cam_pad"]) - T_true[:3, 3]])
                 rel_err.append(np.linalg.norm(e[3:]))
                 # yaw about the board's normal
@@ -146,13 +140,14 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--rig", default=None, help="rig file (default rigs/lab.toml; e.g. rigs/lab_realistic.toml)")
     ap.add_argument("--out", default="benchmarks/results/follow.json")
     a = ap.parse_args()
     conds = a.conditions.split(",")
     tasks = [(c, seed) for c in conds for seed in range(1, a.runs + 1)]
     with ProcessPoolExecutor(a.jobs) as ex:
-        runs = list(ex.map(run_one, *zip(*tasks)))
-    result = {"benchmark": "follow", "runs_per_condition": a.runs, "summary": _summary(runs), "runs": runs}
+        runs = list(ex.map(run_one, *zip(*tasks), [a.rig] * len(tasks)))
+    result = {"benchmark": "follow", "rig": a.rig or "rigs/lab.toml", "runs_per_condition": a.runs, "summary": _summary(runs), "runs": runs}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1, default=float))
     print(json.dumps(result["summary"], indent=1))

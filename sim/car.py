@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.core.target import TargetSpec, layout
+from uavtrack.frames import make_T, rot_z
 
 Array = NDArray[np.float64]
 DT_S = 1e-3
@@ -78,11 +79,7 @@ class CarPath:
 
     def T_world_pad(self, t_s: float) -> Array:
         p, h, _, _ = self.state(t_s)
-        T = np.eye(4)
-        c, s = np.cos(h), np.sin(h)
-        T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-        T[:3, 3] = p + np.array([0.0, 0.0, self.height])
-        return T
+        return make_T(rot_z(h), p + np.array([0.0, 0.0, self.height]))
 
     def surface(self, t_s: float, p_world: Array, target: TargetSpec) -> tuple[float, Array, str] | None:
         """What of the car is under ``p_world``: (its height [m], its velocity (3,) there [m/s],

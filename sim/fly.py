@@ -83,6 +83,7 @@ class FlightResult:
     setpoint_gaps_s: list[float] = field(default_factory=list)
     height_log: list[tuple[float, float]] = field(default_factory=list)
     interrupted: bool = False
+    warnings: list[str] = field(default_factory=list)  # degradations the run saw (printed by the CLI)
 
 
 def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str = "ekf", mission: str = "land",
@@ -346,6 +347,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         res.setpoint_gaps_s = np.diff(sent[sent >= START_AT_NS * 1e-9]).tolist() if len(sent) > 2 else []
         res.sim_s = t_ns * 1e-9
         res.final_state = ctl.state
+        res.warnings = _degradations(pipe)
         writer.metadata(META_FLIGHT, {"touchdown": repr(res.touchdown), "final_state": ctl.state,
                                       "interrupted": str(res.interrupted),
                                             "early_contact": str(res.early_contact)})
@@ -358,6 +360,23 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         ap.close()
     res.wall_s = time.perf_counter() - wall0
     return res
+
+
+def _degradations(pipe: Pipeline) -> list[str]:
+    """What the target stage and the odometry lost in this run, in words (none: nothing lost)."""
+    out = []
+    ts = pipe.target_stage
+    if ts is not None:
+        c, f = ts.counts, ts.filter
+        if c["frames"] and c["detected"] < c["frames"]:
+            out.append(f"target: detected in {c['detected']}/{c['frames']} onboard frames")
+        if c["rejected"] or f.jumps:
+            out.append(f"target: {c['rejected']} detections gated out, {f.jumps} jumps of the vehicle's estimate followed")
+    odo = pipe.odometry_stage.odometry.counts if pipe.odometry_stage is not None else {}
+    if odo.get("target_fills_view"):
+        out.append(f"odometry: stopped for {odo['target_fills_view']} frames while the car filled the view "
+                   "(the vehicle's estimate was IMU only then)")
+    return out
 
 
 # -- CLI -------------------------------------------------------------------------------------------
@@ -435,6 +454,8 @@ def run_fly(args: argparse.Namespace) -> int:
         lat = np.array(r.latency_ms)
         print(f"latency image -> setpoint: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; "
               f"setpoint rate min {1 / max(r.setpoint_gaps_s):.1f} Hz")
+    for w in r.warnings:
+        print(f"warning: {w}")
     for t, kind, text in r.events:
         if kind != "controller" or "hold" in text:
             print(f"  {t:7.2f} s  {kind}: {text}")

@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 from sim.car import CarPath, CarSpec, car_boxes
 from sim.render import OnboardRenderer
 from sim.world import make_ground
-from uavtrack.core.target import (TargetFilter, layout, pad_in_world, pose_jacobian, skew)
+from uavtrack.core.target import TargetFilter, layout, pad_in_world, pose_jacobian
 from uavtrack.core.target_servo import TargetServo, TargetServoConfig, TargetView
-from uavtrack.frames import invert_T, make_T, rot_z, so3_exp, so3_log
+from uavtrack.frames import invert_T, make_T, rot_z, skew, so3_exp, so3_log
 from uavtrack.rig import DEFAULT_RIG, load_rig
 from uavtrack.target_stage import TargetStage
 

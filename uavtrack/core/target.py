@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from uavtrack.frames import make_T, rot_z, skew
+
 Array = NDArray[np.float64]
 
 
@@ -86,10 +88,6 @@ def carrier_box(spec: TargetSpec) -> Array:
     L, W, H = spec.carrier
     xs, ys, zs = (-L / 2, L / 2), (-W / 2, W / 2), (-H, 0.0)
     return np.array([[x, y, z] for x in xs for y in ys for z in zs])
-
-
-def skew(v: Array) -> Array:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def pose_jacobian(R_cam_pad: Array, t_cam_pad: Array, X_pad: Array) -> tuple[Array, Array]:
@@ -197,11 +195,7 @@ class TargetState:
         return self.status in ("tracking", "predicting")
 
     def T_world_pad(self) -> Array:
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        T = np.eye(4)
-        T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-        T[:3, 3] = self.p_world
-        return T
+        return make_T(rot_z(self.yaw), self.p_world)
 
 
 class TargetFilter:

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from uavtrack.core.servo import ServoCommand, rate_limit
 from uavtrack.core.target import TargetState, wrap
-from uavtrack.frames import rpy_from_R
+from uavtrack.frames import rot_z, rpy_from_R
 
 Array = NDArray[np.float64]
 LAWS = ("pbvs", "ibvs")
@@ -106,8 +106,6 @@ class TargetServo:
         self.target: TargetState | None = None
         self.view: TargetView | None = None
         self.hold_p: Array | None = None
-        self.ibvs_error: float = float("nan")  # RMS feature error of the last IBVS step (normalised)
-        self.pad = np.zeros(3)  # the static-pad interface of PbvsController (for the companion's checks)
 
     # -- inputs -----------------------------------------------------------------------------------
     def observe(self, target: TargetState | None, view: TargetView | None) -> None:
@@ -179,7 +177,7 @@ class TargetServo:
         # the target where the command will act
         pt = tg.p_world + tg.v_world * tau
         yaw_t = tg.yaw + tg.yaw_rate * tau
-        Rz = np.array([[np.cos(yaw_t), -np.sin(yaw_t), 0.0], [np.sin(yaw_t), np.cos(yaw_t), 0.0], [0.0, 0.0, 1.0]])
+        Rz = rot_z(yaw_t)
         h_rel = p[2] - pt[2]  # body above the board
         h_td = h_rel - self.landed_height  # above touchdown
         off = np.array(c.follow_offset, float)
@@ -199,7 +197,7 @@ class TargetServo:
         v_ff = tg.v_world.copy()
         v_ff[2] = 0.0
         if c.law == "ibvs" and self.view is not None and len(self.view.xy) >= c.ibvs_min_features:
-            v_fb, w_fb = self._ibvs(T_world_body, off, yaw, yaw_t)
+            v_fb, w_fb = self._ibvs(T_world_body, off, yaw, Rz)
         else:
             v_fb = -np.array([c.gain_xy, c.gain_xy, c.gain_z]) * e
             w_fb = -c.gain_yaw * err[3]
@@ -217,15 +215,15 @@ class TargetServo:
         self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
         return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err)
 
-    def _ibvs(self, T_world_body: Array, off_pad: Array, yaw: float, yaw_t: float) -> tuple[Array, float]:
-        """IBVS in the level virtual camera (module docstring): world velocity (3,) and yaw rate."""
+    def _ibvs(self, T_world_body: Array, off_pad: Array, yaw: float, Rzt: Array) -> tuple[Array, float]:
+        """IBVS in the level virtual camera (module docstring): world velocity (3,) and yaw rate.
+        ``Rzt``: the board's heading (rotation about world z) where the command acts."""
         c = self.cfg
         view = self.view
         assert view is not None
         R_wb = T_world_body[:3, :3]
         R_bc = self.T_body_cam[:3, :3]
-        Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
-        R_w_vc = Rz @ R_bc  # the camera as it would be with the body level
+        R_w_vc = rot_z(yaw) @ R_bc  # the camera as it would be with the body level
         R_w_c = R_wb @ R_bc
         # the board's points in the virtual camera, from the PnP pose (depths) and the observed rays
         P_c = view.X_pad @ view.T_cam_pad[:3, :3].T + view.T_cam_pad[:3, 3]
@@ -234,9 +232,8 @@ class TargetServo:
         Z = P_vc[:, 2]
         # desired: the virtual camera at the goal over the board (pad axes yaw_t), looking down, with
         # the camera's own offset on the body
-        Rzt = np.array([[np.cos(yaw_t), -np.sin(yaw_t), 0.0], [np.sin(yaw_t), np.cos(yaw_t), 0.0], [0.0, 0.0, 1.0]])
         R_w_vc_des = Rzt @ R_bc
-        # board points in the world relative to the board (the pad frame's yaw is yaw_t here)
+        # board points in the world relative to the board (the pad frame's heading is Rzt here)
         X_w = view.X_pad @ Rzt.T
         c_des = Rzt @ off_pad + Rzt @ self.T_body_cam[:3, 3]  # the camera centre, relative to the board
         P_des = (X_w - c_des) @ R_w_vc_des
@@ -253,7 +250,6 @@ class TargetServo:
         L[1::2, 3] = -x
         e = (s - s_des)
         e[~ok] = 0.0
-        self.ibvs_error = float(np.sqrt(np.mean(e[ok] ** 2))) if ok.any() else float("nan")
         lam = np.array([c.gain_xy, c.gain_xy, c.gain_z, c.gain_yaw])
         v_c = -np.linalg.pinv(L) @ e.ravel()
         v_c *= lam
