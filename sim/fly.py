@@ -65,7 +65,7 @@ IMU_EVERY = 5  # 200 Hz
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover",
                   "abort": "cruise", "failed": "hover", "search": "hover", "follow": "cruise", "flare": "landing",
-                  "lost": "hover"}
+                  "lost": "hover", "precland": "landing"}
 TARGET_MISSIONS = ("follow", "land_car")
 
 
@@ -92,14 +92,16 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         realtime: bool = False, duration: float | None = None, progress: bool = True,
         flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
         autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry",
-        servo: str = "pbvs") -> FlightResult:
+        servo: str = "pbvs", landing: str = "companion") -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
     same rig with a calibration error, say. ``autopilot_params``: the mock autopilot's parameters
     that differ from its defaults (e.g. ``{"MPC_XY_VEL_I_ACC": 0.0}``). Missions "follow" and
     "land_car" fly on the onboard camera's view of the car of the scenario's ``[car]`` (the rig's
-    ``[target]`` on its roof) with ``servo`` "pbvs" or "ibvs" (uavtrack/core/target_servo.py)."""
+    ``[target]`` on its roof) with ``servo`` "pbvs" or "ibvs" (uavtrack/core/target_servo.py);
+    ``landing`` "autopilot" hands a land_car landing to the mock's precision landing on the
+    LANDING_TARGET stream (sim/autopilot/precland.py) once over the board."""
     out = Path(out)
     car: CarPath | None = None
     if mission in TARGET_MISSIONS:
@@ -108,8 +110,10 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         if rig.target is None:
             raise UavtrackError(f"--mission {mission}: rig {rig.name!r} has no [target] (the board on the car; rigs/README.md)")
         car = CarPath(scenario.car, rig.target.carrier[2])
-        # following a car leaves the lab: the geofence of an outdoor flight (as a user sets it)
-        autopilot_params = {"GF_MAX_HOR_DIST": 1000.0, "GF_MAX_VER_DIST": 30.0, **(autopilot_params or {})}
+        # following a car leaves the lab: the geofence of an outdoor flight (as a user sets it), and a
+        # precision landing's descent (MPC_LAND_SPEED, to touchdown) gentle enough for a roof
+        autopilot_params = {"GF_MAX_HOR_DIST": 1000.0, "GF_MAX_VER_DIST": 30.0, "MPC_LAND_SPEED": 0.3,
+                            **(autopilot_params or {})}
     blind = list(blind or [])
     cam_names = [c.name for c in rig.cameras]
     for cam, _, _ in blind:
@@ -144,7 +148,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ctl: PbvsController | TargetServo
     if car is not None:
         ctl = TargetServo(rig.onboard.T_parent_cam, rig.vehicle.rest_height, "land" if mission == "land_car" else "follow",
-                          TargetServoConfig(law=servo, latency_s=scenario.latency.actuation_s))
+                          TargetServoConfig(law=servo, latency_s=scenario.latency.actuation_s, landing=landing))
         if ap.quad is not None:
             tgt = rig.target
             ap.quad.surface = lambda p: car.surface(clock_ns[0] * 1e-9, p, tgt)  # type: ignore[union-attr,arg-type]
@@ -263,9 +267,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                               surface=hit[2] if hit is not None else "ground",
                               on_board=bool(hit is not None and hit[2] == "roof" and
                                             max(abs(d[0]), abs(d[1])) <= rig.target.size / 2))
-                if ctl.state not in ("final", "touchdown", "done", "flare"):
+                if ctl.state not in ("final", "touchdown", "done", "flare", "precland"):
                     res.early_contact = True
-                if res.touchdown is None or ctl.state in ("final", "touchdown"):
+                if res.touchdown is None or ctl.state in ("final", "touchdown", "precland"):
                     res.touchdown = td
             if not st.on_ground:
                 airborne_once = True
@@ -392,6 +396,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="land on the pad, hold heights, follow the scenario's car, or land on it")
     p.add_argument("--servo", choices=LAWS, default="pbvs",
                    help="follow / land_car: position-based or image-based visual servoing")
+    p.add_argument("--landing", choices=("companion", "autopilot"), default="companion",
+                   help="land_car: descend by the companion's servo, or hand over to the autopilot's precision "
+                        "landing on LANDING_TARGET (PX4's PLD_* behaviour)")
     p.add_argument("--start", default=None, help="start position X,Y,Z in the world [m] (default: the scenario's)")
     p.add_argument("--height", action="append", default=None, metavar="T:Z",
                    help="height mission: at T s command height Z m (repeatable; default 1 m above the start)")
@@ -439,7 +446,8 @@ def run_fly(args: argparse.Namespace) -> int:
     with StopSignals() as sig:
         r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,
                 height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
-                flavour=args.flavour, stop=sig.event, vision_message=args.vision_message, servo=args.servo)
+                flavour=args.flavour, stop=sig.event, vision_message=args.vision_message, servo=args.servo,
+                landing=args.landing)
     print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}{' (interrupted, the log is whole)' if r.interrupted else ''}: "
           f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
           f"{r.frame_sets} frame sets, final state {r.final_state}")

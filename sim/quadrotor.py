@@ -137,9 +137,10 @@ class Quadrotor:
         self.i_w[:] = 0.0
 
     def control(self, v_sp: Array, yaw_sp: float | None, yaw_rate_sp: float | None, dt: float,
-                v_meas: Array | None = None) -> Array:
+                v_meas: Array | None = None, a_ff: Array | None = None) -> Array:
         """Rotor thrust commands (4,) [N, nominal] for the velocity setpoint ``v_sp`` (world), on
-        the velocity ``v_meas`` the autopilot estimates (default: the true one)."""
+        the velocity ``v_meas`` the autopilot estimates (default: the true one); ``a_ff`` (3,) an
+        acceleration feed-forward [m/s^2, world] added to the velocity PID's output."""
         K, s = self.K, self.s
         vm = s.v if v_meas is None else np.asarray(v_meas, float)
         e = np.asarray(v_sp, float) - vm
@@ -161,6 +162,8 @@ class Quadrotor:
             lim = np.array([a_xy_max, a_xy_max, 0.5 * G]) / np.maximum(ki, 1e-9)
             self.i_v = np.clip(self.i_v, -lim, lim)
         a_sp = kp * e + ki * self.i_v - kd * self.a_f
+        if a_ff is not None and np.all(np.isfinite(a_ff)):
+            a_sp = a_sp + np.asarray(a_ff, float)
         # thrust vector with the tilt limit (vertical first, as PX4 prioritises it)
         a_sp[2] = float(np.clip(a_sp[2], -0.8 * G, (self.P.thrust_to_weight * 0.9 - 1.0) * G))
         F = self.m_hat * (a_sp + G * E3)
@@ -208,10 +211,11 @@ class Quadrotor:
 
     # -- the plant ---------------------------------------------------------------------------------
     def step(self, dt: float, v_sp: Array | None, yaw_sp: float | None, yaw_rate_sp: float | None,
-             armed: bool, a_ext_world: Array | None = None, v_meas: Array | None = None) -> RigidState:
+             armed: bool, a_ext_world: Array | None = None, v_meas: Array | None = None,
+             a_ff: Array | None = None) -> RigidState:
         s = self.s
         if armed and v_sp is not None:
-            f_cmd = self.control(v_sp, yaw_sp, yaw_rate_sp, dt, v_meas)
+            f_cmd = self.control(v_sp, yaw_sp, yaw_rate_sp, dt, v_meas, a_ff)
         else:
             f_cmd = np.zeros(4)
             self.reset_integrals()

@@ -423,3 +423,126 @@ def test_timesync_carries_the_companions_stamps_onto_the_autopilots_clock() -> N
     late = [now - t for now, t in seen[2:]]
     assert late and np.allclose(late, 0.040, atol=0.003)
     assert br.counts["timesync_answered"] >= 2
+
+
+def _precland_flight(target, seconds: float, stop_target_at: float | None = None, params: dict | None = None):
+    """The mock over memory with our bridge as the companion: true pose as ODOMETRY and the target
+    ``target(t)`` (3,) as LANDING_TARGET at 30 Hz, then MAV_CMD_NAV_LAND with precision land mode
+    "required". Returns the autopilot, the bridge and a log (t, p (3), on_ground, target (3))."""
+    a, b = memory_pair()
+    ap = MockAutopilot(a, rng=np.random.default_rng(7), start_world=(0.0, 0.0, 3.0), rest_height=0.1,
+                       params={"COM_DISARM_LAND": 0.5, **(params or {})})
+    clock = [0.0]
+    br = MavlinkBridge(b, clock=lambda: clock[0])
+    t, k, log, asked = 0.0, 0, [], False
+    while t < seconds:
+        ap.step(DT)
+        t += DT
+        clock[0] = t
+        k += 1
+        br.tick(t)
+        if k % 7 == 0:
+            s, tn = ap.state, int(round(t * 1e9))
+            br.send_vision(tn, make_T(s.R_world_body(), s.p_world), np.eye(6) * 1e-6, force=True,
+                           velocity=s.v_world.copy(), velocity_cov=np.eye(3) * 1e-4)
+            if stop_target_at is None or t < stop_target_at:
+                br.send_landing_target(tn, make_T(np.eye(3), target(t)), make_T(s.R_world_body(), s.p_world))
+            if t > 1.5 and not asked and br.ap.seen:
+                asked = br.precision_land()
+        log.append((t, *ap.state.p_world, ap.state.on_ground, *target(t)))
+        if not ap.armed and t > 2.0:
+            break
+    return ap, br, np.array(log, float)
+
+
+def test_precision_landing_lands_on_a_target_moving_at_1_m_s() -> None:
+    """PX4's precland states on LANDING_TARGET (position_valid, LOCAL_NED): horizontal approach
+    within PLD_HACC_RAD, descent over the target at MPC_LAND_SPEED with the moving-target estimator's
+    velocity fed forward, touchdown on it, auto-disarm; AUTO_PRECLAND in the HEARTBEAT."""
+    ap, br, log = _precland_flight(lambda t: np.array([1.0 + 1.0 * t, 0.5, 0.0]), 20.0)
+    texts = [e.text for e in ap.events]
+    order = ["horizontal_approach", "descend_above_target", "done"]
+    idx = [next(i for i, x in enumerate(texts) if f"-> {s}" in x) for s in order]
+    assert idx == sorted(idx), texts
+    assert br.last_result("precision_land") == mav.MAV_RESULT_ACCEPTED
+    assert ap.counts["landing_target"] > 100 and not ap.armed
+    touch = int(np.argmax(log[:, 4] > 0.5))
+    assert touch > 0
+    err = np.hypot(*(log[touch, 1:3] - log[touch, 5:7]))
+    assert err < 0.1, err  # on the target, which moved ~10 m meanwhile
+    assert log[touch, 5] - log[0, 5] > 5.0
+
+
+def test_precision_landing_searches_when_the_target_is_lost_high_and_refuses_other_frames() -> None:
+    """The target lost above PLD_FAPPR_ALT: back to start, a search climbing to PLD_SRCH_ALT; a
+    LANDING_TARGET in another frame is refused with a STATUSTEXT; angle-only ones are counted."""
+    ap, br, log = _precland_flight(lambda t: np.array([0.5, 0.0, 0.0]), 6.0, stop_target_at=2.5,
+                                   params={"PLD_BTOUT": 1.0, "PLD_SRCH_ALT": 5.0})
+    texts = [e.text for e in ap.events]
+    assert any("-> start: target lost" in x for x in texts) and any("-> search" in x for x in texts), texts
+    assert log[-1, 3] > log[int(np.searchsorted(log[:, 0], 4.0)), 3]  # climbing
+    enc = br.ep.mav
+    ap.handle(enc.landing_target_encode(0, 0, mav.MAV_FRAME_BODY_FRD, 0, 0, 1, 0, 0, 0, 0, 1, [1, 0, 0, 0], 2, 1))
+    ap.handle(enc.landing_target_encode(0, 0, mav.MAV_FRAME_LOCAL_NED, 0.1, 0.1, 2, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0))
+    assert ap.counts["landing_target_bad_frame"] == 1 and ap.counts["landing_target_angles_ignored"] == 1
+    assert any("coordinate frame" in e.text for e in ap.events)
+
+
+def test_mavutil_client_enters_precision_landing() -> None:
+    """A standard client (pymavlink mavutil): LANDING_TARGET stream, MAV_CMD_NAV_LAND with
+    param2 = 2 is accepted and the HEARTBEAT reports PX4's AUTO_PRECLAND (main 4, sub 9)."""
+    tr = UdpTransport(("127.0.0.1", 0), [])
+    ap = MockAutopilot(tr, rng=np.random.default_rng(0), start_world=(0.0, 0.0, 2.0))
+    stop = threading.Event()
+    th = threading.Thread(target=ap.serve, args=(stop,), kwargs={"duration": 15.0}, daemon=True)
+    th.start()
+    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{tr.address[1]}", source_system=255)
+    try:
+        c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        assert c.wait_heartbeat(timeout=3) is not None
+        for _ in range(10):
+            c.mav.landing_target_send(0, 0, mav.MAV_FRAME_LOCAL_NED, 0, 0, 2.0, 0, 0, 0.2, 0.1, 0.0, [1, 0, 0, 0],
+                                      mav.LANDING_TARGET_TYPE_VISION_FIDUCIAL, 1)
+            time.sleep(0.03)
+        c.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_LAND, 0, 0, 2, 0, float("nan"), 0, 0, 0)
+        assert _drain(c, "COMMAND_ACK", 2).result == mav.MAV_RESULT_ACCEPTED
+        hb = _drain(c, "HEARTBEAT", 3, lambda m: m.get_srcSystem() == 1 and m.custom_mode == (4 << 16 | 9 << 24))
+        assert hb is not None
+    finally:
+        stop.set()
+        th.join(5)
+        c.close()
+        ap.close()
+    assert ap.counts["landing_target"] >= 5
+
+
+def test_an_acceleration_feed_forward_removes_the_velocity_loops_lag() -> None:
+    """SET_POSITION_TARGET_LOCAL_NED with velocity and acceleration (type mask 0x407): the rigid
+    plant's cascade adds the acceleration to its velocity loop's output, as PX4's does; a ramp of
+    1.5 m/s^2 (a car speeding up) is tracked with a small fraction of the lag without it."""
+    lag = {}
+    for with_a in (False, True):
+        s = Lockstep(start_world=(0.0, 0.0, 2.0))
+        s.run(0.5)
+        assert s.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) in (mav.MAV_RESULT_ACCEPTED,
+                                                                mav.MAV_RESULT_TEMPORARILY_REJECTED)
+        a, t0 = 1.5, s.ap.now
+        errs = []
+
+        def each() -> None:
+            t = s.ap.now - t0
+            v = a * min(t, 2.0)
+            acc = a if t < 2.0 else 0.0
+            s.cl.send(s.cl.mav.set_position_target_local_ned_encode(
+                0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x407 if with_a else 0x5C7, 0, 0, 0, v, 0, 0,
+                acc if with_a else 0, 0, 0, 0, 0))
+            if 1.0 < t < 2.0:
+                errs.append(v - s.ap.state.v_world[1])  # NED north is world y
+        s.run(0.1, each)
+        assert s.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+        t0 = s.ap.now
+        s.run(2.2, each)
+        assert s.ap.mode == "offboard"
+        lag[with_a] = float(np.mean(errs))
+    assert lag[False] > 0.4, lag  # ~ a / MPC_XY_VEL_P_ACC (1.5 / 1.8)
+    assert abs(lag[True]) < 0.25 * lag[False], lag

@@ -136,6 +136,32 @@ def test_odometry_is_not_fused_while_the_precise_rig_is_present(name: str, data)
     assert fu.update_relative(t0 - 1, t1, np.eye(4), np.eye(6) * 1e-6) == "no_clone"
 
 
+@pytest.mark.parametrize("name", BACKENDS)
+def test_odometry_gated_again_and_again_is_fused_inflated(name: str, data) -> None:
+    """With the rig gone the odometry is the only aid: motions that the gate refuses
+    ``odom_inflate_after`` times in a row are then fused with an inflated covariance (a 5 cm
+    disagreement is taken, and later motions agree again), never refused for ever."""
+    imu, meas, cov = data
+    fu = feed(make_fusion(name, WHITE), imu, meas, cov, 30)
+    t0, T0 = meas[29][0], meas[29][2]
+    assert fu.clone_at(t0)
+    j = next(i for i, x in enumerate(imu) if x[0] > t0 + 40_000_000)
+    status = []
+    for t, _, Tt in meas[33:60:3]:
+        while j < len(imu) and imu[j][0] <= t + 40_000_000:
+            fu.add_imu(*imu[j])
+            j += 1
+        T_rel = np.linalg.inv(T0) @ Tt
+        T_rel[:3, 3] += [0.05, 0.0, 0.0]  # the odometry disagrees with the IMU's motion by 5 cm
+        status.append(fu.update_relative(t0, t, T_rel, np.eye(6) * 1e-8))
+    assert status[:3] == ["gated", "gated", "inflated"], status
+    assert set(status[3:]) <= {"ok", "inflated"}, status
+    assert fu.counts["odom_inflated_updates"] >= 1
+    e = fu.predict(meas[57][0])
+    expected = meas[57][2][:3, 3] + T0[:3, :3] @ np.array([0.05, 0.0, 0.0])
+    assert np.linalg.norm(e.T_world_body[:3, 3] - expected) < 0.02
+
+
 def test_both_back_ends_agree(data) -> None:
     """filterpy EKF vs gtsam smoother on the same inputs: the same track within a few sigma."""
     imu, meas, cov = data

@@ -114,6 +114,30 @@ def test_the_target_filter_tracks_a_turning_car_coasts_and_loses_it():
     assert np.linalg.norm(f.predict(t0 + int(0.066e9)).p_world - far[:3, 3]) < 0.02
 
 
+def test_the_target_filter_estimates_a_cars_acceleration_braking_and_turning():
+    """The constant-acceleration model: while the car brakes at 1.5 m/s^2 and while it turns at
+    2 m/s on a 5 m radius (0.8 m/s^2 centripetal), the filter's acceleration is that of the car,
+    within the noise 5 mm detections at 30 Hz leave on it (~0.4 m/s^2 RMS at jerk_sigma 10)."""
+    car = CarPath(CarSpec((0.0, 0.0, 0.0), ((4.0, 3.0, 0.0), (4.0, 0.0, 0.0), (2.0, 2.0, 0.0), (6.0, 2.0, 0.2)),
+                          accel_max=1.5, start_speed=3.0), 1.45)
+    f = TargetFilter()
+    rng = np.random.default_rng(4)
+    cov = np.diag([1e-5, 1e-5, 1e-4, 2.5e-5, 2.5e-5, 4e-5])
+    err_brake, err_turn = [], []
+    for k in range(int(16.0 * 30)):
+        t = k / 30
+        T = car.T_world_pad(t)
+        f.update(int(t * 1e9), make_T(T[:3, :3], T[:3, 3] + rng.normal(0, 0.005, 3)), cov)
+        a_true = (car.state(t + 0.01)[2] - car.state(t - 0.01)[2]) / 0.02
+        a_est = f.predict(int(t * 1e9)).a_world
+        if 4.6 <= t <= 5.4:  # braking from 3 m/s (2 s at 1.5 m/s^2, from 4 s)
+            err_brake.append(np.linalg.norm(a_est[:2] - a_true[:2]))
+        if 13.0 <= t <= 16.0:  # the steady turn
+            err_turn.append(np.linalg.norm(a_est[:2] - a_true[:2]))
+    assert np.sqrt(np.mean(np.square(err_brake))) < 0.5, err_brake  # 5 mm noise at 30 Hz: ~0.4 m/s^2 of it
+    assert np.sqrt(np.mean(np.square(err_turn))) < 0.5, err_turn  # (a velocity-only model: 1.5 and 0.8)
+
+
 def test_pad_in_world_carries_the_vehicle_attitude_through_the_lever_arm():
     T_wb = make_T(rot_z(0.3), np.array([1.0, 2.0, 4.0]))
     T_bc = load_rig(DEFAULT_RIG).onboard.T_parent_cam
@@ -223,3 +247,25 @@ def test_landing_on_a_moving_car(tmp_path: Path, rig):
     td = r.touchdown
     assert td is not None and td["surface"] == "roof" and td["on_board"]
     assert td["xy_error_m"] < 0.05 and abs(td["vz_m_s"]) <= 0.3 and td["v_xy_rel_m_s"] < 0.2
+
+
+def test_the_autopilots_precision_landing_lands_on_the_moving_car(tmp_path: Path, rig):
+    """--landing autopilot: the companion follows until over the board, then the mock's precision
+    landing (PX4's precland on LANDING_TARGET at the camera rate, the moving-target estimator) lands
+    on the car; the run log carries the LANDING_TARGET stream."""
+    from sim.fly import fly
+    from sim.scenarios import load_scenario
+    from uavtrack.adapters.mcaplog import summary_topics
+    from uavtrack.logformat import topics as tp
+
+    out = tmp_path / "pl.mcap"
+    r = fly(load_scenario("land_on_car"), rig, 2, out, mission="land_car", landing="autopilot", duration=21.0,
+            progress=False)
+    assert r.final_state == "done", r.events
+    texts = [t for _, _, t in r.events]
+    assert "follow->precland" in texts and any("-> descend_above_target" in t for t in texts), texts
+    td = r.touchdown
+    assert td is not None and td["surface"] == "roof" and td["on_board"] and td["state"] == "precland"
+    assert td["xy_error_m"] < 0.05 and abs(td["vz_m_s"]) <= 0.35 and td["v_xy_rel_m_s"] < 0.2
+    topics = summary_topics(out)
+    assert topics[tp.mavlink_decoded("LANDING_TARGET")][1] > 100  # ~30 Hz while the board is in view

@@ -190,6 +190,12 @@ class MavlinkBridge:
     def land(self) -> bool:
         return self.command(mav.MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"), float("nan")], "land")
 
+    def precision_land(self) -> bool:
+        """MAV_CMD_NAV_LAND with param2 = 2 (PX4's precision land mode "required", as a mission's
+        land item carries it): the autopilot lands on the LANDING_TARGET stream."""
+        return self.command(mav.MAV_CMD_NAV_LAND, [0.0, 2.0, 0.0, float("nan"), float("nan"), float("nan"), float("nan")],
+                            "precision_land")
+
     def last_result(self, name: str) -> int | None:
         for t, n, r in reversed(self.results):
             if n == name:
@@ -197,22 +203,50 @@ class MavlinkBridge:
         return None
 
     # -- streams ---------------------------------------------------------------------------------
-    def send_velocity(self, v_world: Array, yaw_rate_world: float, force: bool = False) -> bool:
-        """Velocity + yaw-rate setpoint in LOCAL_NED (rate-limited to ``setpoint_rate_hz`` unless ``force``)."""
+    def send_velocity(self, v_world: Array, yaw_rate_world: float, force: bool = False,
+                      a_world: Array | None = None) -> bool:
+        """Velocity + yaw-rate setpoint in LOCAL_NED (rate-limited to ``setpoint_rate_hz`` unless
+        ``force``), with an acceleration feed-forward when ``a_world`` (3,) is given (PX4's offboard
+        adds it to its velocity loop's output)."""
         if not force and self.now - self.last_setpoint_t < 0.5 * self.setpoint_period:
             return False
         v = ml.ned_from_world(v_world)
-        if not np.all(np.isfinite(v)) or not np.isfinite(yaw_rate_world):
+        a = ml.ned_from_world(a_world) if a_world is not None else np.zeros(3)
+        if not np.all(np.isfinite(v)) or not np.isfinite(yaw_rate_world) or not np.all(np.isfinite(a)):
             self.counts["setpoint_nan_refused"] += 1
             return False
+        mask = 0x5C7 if a_world is None else 0x407  # position and yaw ignored (and the acceleration, without one)
         msg = self.ep.mav.set_position_target_local_ned_encode(
-            int(self.now * 1e3) & 0xFFFFFFFF, self.target[0], self.target[1], mav.MAV_FRAME_LOCAL_NED, 0x5C7,
-            0.0, 0.0, 0.0, float(v[0]), float(v[1]), float(v[2]), 0.0, 0.0, 0.0, 0.0, float(-yaw_rate_world))
+            int(self.now * 1e3) & 0xFFFFFFFF, self.target[0], self.target[1], mav.MAV_FRAME_LOCAL_NED, mask,
+            0.0, 0.0, 0.0, float(v[0]), float(v[1]), float(v[2]), float(a[0]), float(a[1]), float(a[2]), 0.0,
+            float(-yaw_rate_world))
         self.ep.send(msg)
         self._last_sp_msg = msg
         self.last_setpoint_t = self.now
         self.setpoint_sent_at.append(self.ep.clock())
         self.counts["setpoints"] += 1
+        return True
+
+    def send_landing_target(self, t_ns: int, T_world_pad: Array, T_world_body: Array | None = None) -> bool:
+        """LANDING_TARGET (149) as PX4 accepts a position: ``position_valid`` = 1, MAV_FRAME_LOCAL_NED
+        (the frame of our ODOMETRY), the pad's position and orientation (NED, FRD-like pad axes:
+        x forward, y right, z down), ``time_usec`` its exposure (carried over by TIMESYNC), type
+        VISION_FIDUCIAL; ``angle_x/y`` and ``distance`` from the camera when the body pose is given."""
+        if not np.all(np.isfinite(T_world_pad)):
+            self.counts["landing_target_nan_refused"] += 1
+            return False
+        p = ml.ned_from_world(T_world_pad[:3, 3])
+        x, y, z, w = quat_xyzw_from_R(ml.R_ned_frd_from_world_body(T_world_pad[:3, :3]))
+        ax = ay = dist = 0.0
+        if T_world_body is not None and np.all(np.isfinite(T_world_body)):
+            d_body = T_world_body[:3, :3].T @ (T_world_pad[:3, 3] - T_world_body[:3, 3])  # FLU
+            dist = float(np.linalg.norm(d_body))
+            if d_body[2] < 0:  # below the body: the angles of a downward camera (x forward, y right)
+                ax, ay = float(np.arctan2(-d_body[1], -d_body[2])), float(np.arctan2(d_body[0], -d_body[2]))
+        self.ep.send(self.ep.mav.landing_target_encode(
+            t_ns // 1000, 0, mav.MAV_FRAME_LOCAL_NED, ax, ay, dist, 0.0, 0.0, *map(float, p),
+            [float(w), float(x), float(y), float(z)], mav.LANDING_TARGET_TYPE_VISION_FIDUCIAL, 1))
+        self.counts["landing_targets"] += 1
         return True
 
     def send_vision(self, t_ns: int, T_world_body: Array, cov: Array, force: bool = False,

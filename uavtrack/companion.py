@@ -3,13 +3,15 @@
 One :meth:`Companion.step` per estimate (each external frame set, 30 Hz): the controller's command
 is streamed as a velocity setpoint (always, so the autopilot may enter offboard), the estimate is
 sent as external vision, and the controller's requests become commands: ``fly`` arms and then
-switches to offboard/guided, ``disarm`` disarms after touchdown. Driven by
+switches to offboard/guided, ``disarm`` disarms after touchdown, ``precland`` hands the landing to
+the autopilot (MAV_CMD_NAV_LAND, precision land mode required). Driven by
 :class:`uavtrack.run.CompanionRun` in ``uavtrack fly`` (closed loop) and ``uavtrack replay``
 (open loop on a recorded log).
 """
 
 from __future__ import annotations
 
+from uavtrack.adapters.mavlink import mav
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.core.servo import PbvsController, ServoCommand
 from uavtrack.model import FusedEstimate, PoseEstimate
@@ -26,7 +28,7 @@ class Companion:
         br, ctl = self.bridge, self.ctl
         br.tick(now)
         t_ns = est.t_ns if est is not None else int(now * 1e9)
-        landed = br.ap.landed and ctl.state in ("final", "touchdown", "flare")
+        landed = br.ap.landed and ctl.state in ("final", "touchdown", "flare", "precland")
         if est is None:
             cmd = ctl.update(t_ns, None, None, False, landed)
         else:
@@ -36,7 +38,7 @@ class Companion:
             # the estimate's age as the setpoint leaves, on this clock (the controller predicts over it)
             cmd = ctl.update(t_ns, est.T_world_body, est.cov, est.valid, landed, external, velocity=vel,
                              age_s=max(now - est.t_ns * 1e-9, 0.0))
-        br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True)
+        br.send_velocity(cmd.v_world, cmd.yaw_rate, force=True, a_world=cmd.a_world)
         if self.send_vision and est is not None and est.valid:
             fused = isinstance(est, FusedEstimate)
             # ODOMETRY's quality: 100 anchored by the rig now, 50 on odometry + IMU alone
@@ -51,6 +53,8 @@ class Companion:
                 br.set_offboard()
         elif cmd.request == "disarm" and br.ap.armed:
             br.disarm()
-        if ctl.state == "touchdown" and br.ap.seen and not br.ap.armed:
+        elif cmd.request == "precland" and br.ap.armed and br.last_result("precision_land") != mav.MAV_RESULT_ACCEPTED:
+            br.precision_land()
+        if ctl.state in ("touchdown", "precland") and br.ap.seen and not br.ap.armed:
             ctl.disarmed(t_ns)
         return cmd

@@ -86,6 +86,8 @@ class CompanionRun:
             tg = out.target
             if tg.detected and tg.gate != "rejected" and tg.T_cam_pad is not None:
                 self._view = TargetView(tg.t_ns, tg.xy, tg.X_pad, tg.T_cam_pad)
+                if tg.T_world_pad is not None and self.link_alive:  # at the camera rate, as PX4 takes it
+                    self.comp.bridge.send_landing_target(tg.t_ns, tg.T_world_pad)
         if out.rig is None:
             return None
         self.frame_sets += 1

@@ -46,6 +46,7 @@ from sim.autopilot.estimator import PositionEstimator
 from sim.autopilot.modes import ModeCodec
 from sim.autopilot.mission import MissionServer
 from sim.autopilot.params import Parameters, param_name
+from sim.autopilot.precland import OPPORTUNISTIC, REQUIRED, LandingTargetEstimator, PrecLand
 from sim.autopilot.telemetry import HOME_ALT, Telemetry
 from sim.quadrotor import Quadrotor, yaw_of
 from sim.vehicle import G, DynamicsLimits, VehicleState, step as vehicle_step
@@ -142,9 +143,14 @@ class MockAutopilot:
         self.wind: Any = None  # a sim.wind.WindField: the weather the vehicle flies in (None: still air)
         self.actuation_delay_s = 0.0  # the plant's: a command acts on the thrust this much later [s]
         self._act_queue: deque = deque()
-        self._act_applied: tuple = (np.zeros(3), None, 0.0)  # what acts until the first command arrives
+        self._act_applied: tuple = (np.zeros(3), None, 0.0, None)  # what acts until the first command arrives
+        self._a_ff: np.ndarray | None = None  # the offboard setpoint's acceleration feed-forward (world)
         self.vel_i = np.zeros(3)  # the velocity loop's integral, as a velocity offset (world) [m/s]
         self.timesync_offset_ns: float | None = None  # the companion's clock minus ours (TIMESYNC)
+        # precision landing on LANDING_TARGET (sim/autopilot/precland.py)
+        self.landing_target: LandingTargetEstimator | None = None
+        self.precland: PrecLand | None = None
+        self.precland_mode = REQUIRED
         self._timesync_sent: int | None = None
         self._timesync_next = now
         # the plant: "rigid", a force-level quadrotor under PX4's cascade (sim/quadrotor.py), its
@@ -227,8 +233,11 @@ class MockAutopilot:
         if mode == "offboard" and not self._setpoint_fresh() and self.flavour == "px4":
             # PX4 enters offboard only while setpoints stream; ArduCopter's GUIDED holds without them
             return mav.MAV_RESULT_TEMPORARILY_REJECTED, "offboard rejected: no setpoint stream"
-        if mode == "land" and not self.armed:
-            return mav.MAV_RESULT_DENIED, "land rejected: disarmed"
+        if mode in ("land", "precland") and not self.armed:
+            return mav.MAV_RESULT_DENIED, f"{mode} rejected: disarmed"
+        if mode == "precland":
+            self.precland = PrecLand(self.params, self.precland_mode)
+            self.precland.start(self.now, self.est.p_est)
         if mode == "takeoff":
             if not self.armed:
                 return mav.MAV_RESULT_DENIED, "takeoff rejected: disarmed"
@@ -323,6 +332,8 @@ class MockAutopilot:
                              int(m.reset_counter), v_world, v_sigma)
             else:
                 self.counts["vision_bad_frame"] += 1
+        elif t == "LANDING_TARGET":
+            self._landing_target(m)
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             if not self._for_us(m):
                 return
@@ -366,6 +377,11 @@ class MockAutopilot:
             self.takeoff_z = self.home[2] + self.rest_height + max(rel, 0.3)
             return r
         if c == mav.MAV_CMD_NAV_LAND:
+            # param2: PX4's precision land mode (0 none, 1 opportunistic, 2 required), as a mission's land item
+            plm = int(p[1]) if math.isfinite(p[1]) else 0
+            if plm in (OPPORTUNISTIC, REQUIRED) and self.flavour == "px4":
+                self.precland_mode = plm
+                return self.set_mode("precland")
             return self.set_mode("land")
         if c == mav.MAV_CMD_DO_SET_MODE:
             mode = self.modes.from_command(p[0], p[1], p[2])
@@ -462,6 +478,33 @@ class MockAutopilot:
             self.counts["vision_resets"] += 1
             self._event("vision", "EKF: reset to external vision", mav.MAV_SEVERITY_WARNING)
 
+    def _landing_target(self, m: Any) -> None:
+        """LANDING_TARGET (149): with position_valid in LOCAL_NED the target's position (checked,
+        its time through TIMESYNC as for vision) goes to the landing-target estimator; another
+        frame is refused with a STATUSTEXT; angle-only reports are counted (sim/autopilot/precland.py)."""
+        if not getattr(m, "position_valid", 0):
+            self.counts["landing_target_angles_ignored"] += 1
+            return
+        if m.frame != mav.MAV_FRAME_LOCAL_NED:
+            self.counts["landing_target_bad_frame"] += 1
+            self._event("reject", f"landing target: coordinate frame {m.frame} unsupported", mav.MAV_SEVERITY_WARNING)
+            return
+        p_ned = np.array([m.x, m.y, m.z], float)
+        if not in_range(p_ned, MAX_POS_M):
+            self.counts["landing_target_out_of_range"] += 1
+            return
+        t_meas = self.now
+        if m.time_usec and self.timesync_offset_ns is not None:
+            t_ap = (int(m.time_usec) * 1000 - self.timesync_offset_ns) * 1e-9
+            if abs(t_ap - self.now) <= 1.0:
+                t_meas = t_ap
+        p = ml.world_from_ned(p_ned) + self.home
+        if self.landing_target is None:
+            self.landing_target = LandingTargetEstimator(self.params["LTEST_ACC_UNC"], self.params["LTEST_MEAS_UNC"],
+                                                         moving=int(self.params["LTEST_MODE"]) == 0)
+        self.landing_target.update(t_meas, p, float(self.est.p_est[2] - p[2]))
+        self.counts["landing_target"] += 1
+
     # -- control and dynamics ---------------------------------------------------------------------
     def _velocity_integral(self, v_cmd: np.ndarray | None, dt: float) -> np.ndarray | None:
         """PX4's velocity loop is PID (MPC_XY_VEL_P/I/D_ACC, MPC_Z_VEL_P/I/D_ACC); the vehicle
@@ -488,7 +531,12 @@ class MockAutopilot:
         return np.asarray(v_cmd, float) + self.vel_i
 
     def _command_velocity(self) -> tuple[np.ndarray | None, float | None, float | None]:
+        """The velocity setpoint (world), yaw and yaw rate the mode commands; an offboard
+        setpoint's acceleration feed-forward goes to the rigid plant's cascade as ``_a_ff`` (added
+        to its velocity loop's output, as PX4's PositionControl adds it), to the kinematic plant
+        as the velocity offset a tau_v that gives the same acceleration."""
         kp = self.params["MPC_XY_P"]
+        self._a_ff = None
         if not self.armed:
             return None, None, None
         if self.mode == "offboard" and (self.setpoint is None or (self.flavour == "ardupilot" and
@@ -508,7 +556,10 @@ class MockAutopilot:
             if sp.v is not None:
                 v += sp.v
             if sp.a is not None:
-                v += sp.a * self.limits.tau_v
+                if self.quad is None:
+                    v += sp.a * self.limits.tau_v
+                else:
+                    self._a_ff = sp.a.copy()
             return v, sp.yaw, sp.yaw_rate
         if self.mode == "takeoff":
             z = self.takeoff_z if self.takeoff_z is not None else self.est.p_est[2] + 1.5
@@ -519,6 +570,12 @@ class MockAutopilot:
                 self.hold_p = np.array([hp[0], hp[1], z])
                 self.set_mode("hold" if self.flavour == "px4" else "offboard")
                 self.hold_p = np.array([hp[0], hp[1], z])
+            return v, None, 0.0
+        if self.mode == "precland" and self.precland is not None:
+            n_ev = len(self.precland.events)
+            v = self.precland.step(self.now, self.est.p_est, self.landing_target, self.home, self.state.on_ground)
+            for text in self.precland.events[n_ev:]:
+                self._event("precland", text)
             return v, None, 0.0
         if self.mode == "land":
             hp = self.hold_p if self.hold_p is not None else self.est.p_est
@@ -551,13 +608,15 @@ class MockAutopilot:
                 self._event("failsafe", "failsafe: on the ground, holding")
             elif self.set_mode("land")[0] == mav.MAV_RESULT_ACCEPTED:
                 self._event("failsafe", "failsafe: landing", mav.MAV_SEVERITY_CRITICAL)
-        if self.armed and not self.state.on_ground and self.outside_fence(self.est.p_est) and self.mode not in ("hold", "land"):
+        if self.armed and not self.state.on_ground and self.outside_fence(self.est.p_est) and \
+                self.mode not in ("hold", "land", "precland"):
             self.set_mode("hold")
             self.hold_p = self.est.p_est.copy()
             self.hold_p[:2] = self.home[:2] + (self.hold_p[:2] - self.home[:2]) * 0.95
             self.hold_p[2] = min(self.hold_p[2], self.home[2] + 0.95 * self.params["GF_MAX_VER_DIST"])
             self._event("geofence", "geofence breached: hold", mav.MAV_SEVERITY_CRITICAL)
         v_cmd, yaw_cmd, yaw_rate = self._command_velocity()
+        a_ff = self._a_ff
         if self.quad is None:
             v_cmd = self._velocity_integral(v_cmd, dt)
         else:  # the cascade's own velocity PID; its integral gains are the parameters
@@ -565,16 +624,16 @@ class MockAutopilot:
             if (K.vel_i_xy, K.vel_i_z) != (self.params["MPC_XY_VEL_I_ACC"], self.params["MPC_Z_VEL_I_ACC"]):
                 self.quad.K = replace(K, vel_i_xy=self.params["MPC_XY_VEL_I_ACC"], vel_i_z=self.params["MPC_Z_VEL_I_ACC"])
         if self.actuation_delay_s > 0:  # the command acts on the thrust actuation_delay_s later
-            self._act_queue.append((self.now, v_cmd, yaw_cmd, yaw_rate))
+            self._act_queue.append((self.now, v_cmd, yaw_cmd, yaw_rate, a_ff))
             while self._act_queue and self._act_queue[0][0] <= self.now - self.actuation_delay_s + 1e-9:
                 self._act_applied = self._act_queue.popleft()[1:]
-            v_cmd, yaw_cmd, yaw_rate = self._act_applied
+            v_cmd, yaw_cmd, yaw_rate, a_ff = self._act_applied
         prev = self.state
         dist = None
         if self.wind is not None:  # rotor drag on the airspeed, ground effect (sim/wind.py)
             dist, _ = self.wind.acceleration(self.now, prev.p_world, prev.v_world, prev.a_world)
         if self.quad is not None:  # the cascade flies on the estimator's velocity, as PX4's does
-            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist, v_meas=self.v_est)
+            self.quad.step(dt, v_cmd, yaw_cmd, yaw_rate, self.armed, dist, v_meas=self.v_est, a_ff=a_ff)
             self.state = self._state_of_quad()
         else:
             self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height,
@@ -597,11 +656,11 @@ class MockAutopilot:
                     self._event("landed", "landed")
             wait = self.params["COM_DISARM_LAND" if self.took_off else "COM_DISARM_PRFLT"]
             if self.armed and self.mode != "takeoff" and wait >= 0 and self.now - self.landed_since > wait and \
-                    (self.mode == "land" or (v_cmd is not None and v_cmd[2] <= 0)):
+                    (self.mode in ("land", "precland") or (v_cmd is not None and v_cmd[2] <= 0)):
                 self.armed = False
                 self.failsafe_t = None
                 self._event("disarm", "disarmed: landed" if self.took_off else "disarmed: not taken off")
-                if self.mode == "land":
+                if self.mode in ("land", "precland"):
                     self.mode = self.modes.after_landing
         else:
             self.landed_since = None
@@ -617,7 +676,7 @@ class MockAutopilot:
     def landed_state(self) -> int:
         if self.state.on_ground:
             return mav.MAV_LANDED_STATE_ON_GROUND
-        if self.mode == "land":
+        if self.mode in ("land", "precland"):
             return mav.MAV_LANDED_STATE_LANDING
         if self.mode == "takeoff":
             return mav.MAV_LANDED_STATE_TAKEOFF

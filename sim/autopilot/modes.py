@@ -8,8 +8,10 @@ import math
 from uavtrack.errors import UavtrackError
 
 PX4_MODES = {"manual": (1, 0), "hold": (4, 3), "takeoff": (4, 2), "land": (4, 6), "offboard": (6, 0),
-             "position": (3, 0), "altitude": (2, 0)}
-APM_MODES = {"manual": 0, "hold": 5, "takeoff": 4, "land": 9, "offboard": 4, "position": 16, "altitude": 2}
+             "position": (3, 0), "altitude": (2, 0), "precland": (4, 9)}
+# ArduCopter lands precisely in LAND itself (PLND_ENABLED): "precland" reports as LAND
+APM_MODES = {"manual": 0, "hold": 5, "takeoff": 4, "land": 9, "offboard": 4, "position": 16, "altitude": 2,
+             "precland": 9}
 FLAVOURS = ("px4", "ardupilot")
 
 

@@ -24,6 +24,16 @@ DEFAULT_PARAMS: dict[str, float] = {
     "EKF2_EV_DELAY": 0.0,
     "EKF2_EV_CTRL": 15.0,
     "SYSID_THISMAV": 1.0,
+    # precision landing (sim/autopilot/precland.py; PX4's defaults)
+    "PLD_BTOUT": 5.0,  # landing target timeout [s]
+    "PLD_HACC_RAD": 0.2,  # horizontal acceptance radius before the descent [m]
+    "PLD_FAPPR_ALT": 0.1,  # final approach height: a target lost below it lands straight down [m]
+    "PLD_SRCH_ALT": 10.0,  # search height above home [m]
+    "PLD_SRCH_TOUT": 10.0,  # search timeout [s]
+    "PLD_MAX_SRCH": 3.0,  # searches before the normal landing
+    "LTEST_MODE": 0.0,  # landing target: 0 moving, 1 stationary
+    "LTEST_ACC_UNC": 10.0,  # the target's acceleration noise [(m/s^2)^2/Hz]
+    "LTEST_MEAS_UNC": 0.005,  # measurement variance at 1 m over it [m^2]
 }
 # the values each parameter may take (PX4's ranges where it has them); a PARAM_SET outside is refused
 PARAM_RANGES: dict[str, tuple[float, float]] = {
@@ -32,6 +42,9 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "MIS_TAKEOFF_ALT": (0.0, 100.0), "MPC_LAND_SPEED": (0.1, 10.0), "MPC_XY_P": (0.0, 10.0),
     "MPC_XY_VEL_I_ACC": (0.0, 60.0), "MPC_Z_VEL_I_ACC": (0.0, 60.0),
     "EKF2_EV_DELAY": (0.0, 300.0), "EKF2_EV_CTRL": (0.0, 15.0), "SYSID_THISMAV": (1.0, 250.0),
+    "PLD_BTOUT": (0.0, 50.0), "PLD_HACC_RAD": (0.0, 10.0), "PLD_FAPPR_ALT": (0.0, 10.0),
+    "PLD_SRCH_ALT": (0.0, 100.0), "PLD_SRCH_TOUT": (0.0, 100.0), "PLD_MAX_SRCH": (0.0, 100.0),
+    "LTEST_MODE": (0.0, 1.0), "LTEST_ACC_UNC": (0.0, 100.0), "LTEST_MEAS_UNC": (0.0, 10.0),
 }
 
 

@@ -48,7 +48,7 @@ class Telemetry:
         tus = int((ap.now - ap.t0) * 1e6)
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if ap.mode in ("offboard", "takeoff", "land", "hold"):
+            if ap.mode in ("offboard", "takeoff", "land", "hold", "precland"):
                 base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED * (ap.mode != "offboard")
             if ap.armed:
                 base |= mav.MAV_MODE_FLAG_SAFETY_ARMED

@@ -36,7 +36,7 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T
-from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, valid_cov
+from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, inflation_to_pass, valid_cov
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -304,10 +304,18 @@ class PoseGraph:
         if self._gate(r, S, "odom_"):
             extra.append(gtsam.BetweenFactorPose3(X(a), X(k), pose3(T_a_1), self._robust(cov_g)))
             status = "ok"
+        elif self.pol.odom_outcome("gated"):  # the only aid, gated again and again: fused inflated
+            kk = inflation_to_pass(r, S, cov_g, self.policy.gate_chi2)
+            # Gaussian: the inflation already is the outlier model (a Huber kernel would discount it again)
+            extra.append(gtsam.BetweenFactorPose3(X(a), X(k), pose3(T_a_1), gtsam.noiseModel.Gaussian.Covariance(cov_g * kk)))
+            status = "inflated"
+            self.counts["odom_inflated_updates"] += 1
         if not self._add_node(t1_ns, pim, pred, extra):
             return "reset"
-        if status == "ok":
-            self.kf_meas[k] = (T_rel, cov)
+        if status in ("ok", "inflated"):
+            self.pol.odom_outcome(status)
+            if status == "ok":  # an inflated motion is no anchor: the next one re-asserts the keyframe's
+                self.kf_meas[k] = (T_rel, cov)
             self.counts["odom_updates"] += 1
             self.pol.last_odom_ns = t1_ns
         return status

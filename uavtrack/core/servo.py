@@ -96,6 +96,7 @@ class ServoCommand:
     request: str | None = None  # "fly" (armed, in offboard) or "disarm", for the companion
     error: Array = field(default_factory=lambda: np.full(4, np.nan))  # (ex, ey, ez, eyaw) [m, rad]
     disturbance: Array = field(default_factory=lambda: np.zeros(2))  # the added velocity offset (x, y): integral + observer [m/s]
+    a_world: Array | None = None  # (3,) acceleration feed-forward [m/s^2, world] (None: none sent)
 
 
 def pbvs_velocity(p_world: Array, yaw: float, p_goal: Array, yaw_goal: float, cfg: ServoConfig) -> tuple[Array, float, Array]:

@@ -15,9 +15,11 @@ respect to a left perturbation [dtheta, dt] of ``T_cam_pad``, sigma from the res
 floor) and inflated for the corners' correlated errors (the four corners of one marker share its
 edge fits).
 
-Target filter: a constant-velocity Kalman filter (Bar-Shalom, Li & Kirubarajan, "Estimation with
-Applications to Tracking and Navigation", 2001, sec. 6.3.2, the discrete white-noise acceleration
-model) on the pad's position, velocity, yaw and yaw rate in the world, updated with each PnP pose
+Target filter: a Kalman filter (Bar-Shalom, Li & Kirubarajan, "Estimation with Applications to
+Tracking and Navigation", 2001) on the pad's position, velocity and acceleration (sec. 6.3.3, the
+discrete Wiener process acceleration model: a car speeds up, brakes and turns, and a follower
+that only knows its velocity lags it by the acceleration times its loop's delay) and its yaw and
+yaw rate (sec. 6.3.2, white-noise acceleration) in the world, updated with each PnP pose
 carried into the world through the vehicle's estimate, gated (Mahalanobis), predicting through
 missed detections, and reporting its status: ``unseen`` (never detected), ``tracking``
 (detected within ``track_timeout_s``), ``predicting`` (coasting), ``lost`` (no detection for
@@ -163,9 +165,9 @@ def wrap(a: float) -> float:
 
 @dataclass
 class TargetFilterConfig:
-    accel_sigma: float = 3.0  # the target's white-noise acceleration [m/s^2] (a car braking, turning)
+    jerk_sigma: float = 10.0  # the target's white-noise jerk [m/s^3] (a car braking, turning)
     yaw_accel_sigma: float = 1.0  # [rad/s^2]
-    vertical_accel_sigma: float = 0.3  # [m/s^2] (a car on level ground)
+    vertical_jerk_sigma: float = 0.3  # [m/s^3] (a car on level ground)
     gate_chi2: float = 18.5  # 4 dof, 99.9 %
     # consecutive gated-out detections after which the filter takes the detection's position (its
     # velocity kept): the vehicle's own estimate jumped (re-anchored on the rig), and the target,
@@ -174,12 +176,20 @@ class TargetFilterConfig:
     track_timeout_s: float = 0.2
     lost_after_s: float = 1.5
     init_velocity_sigma: float = 3.0  # [m/s]
+    init_accel_sigma: float = 1.5  # [m/s^2]
+
+
+# the state's layout: position, velocity, acceleration (world), yaw, yaw rate
+P_, V_, A_, YAW, YAW_RATE = slice(0, 3), slice(3, 6), slice(6, 9), 9, 10
+DIM = 11
+PUBLIC = [0, 1, 2, 3, 4, 5, YAW, YAW_RATE]  # the logged 8x8 block: [p, v, yaw, yaw rate]
 
 
 @dataclass
 class TargetState:
     """The filter's output at ``t_ns``: pad position (3,), velocity (3,), yaw, yaw rate (world),
-    the 8x8 covariance over [p, v, yaw, yaw_rate], its status and how long since a detection."""
+    the 8x8 covariance over [p, v, yaw, yaw_rate], its status, how long since a detection, and the
+    acceleration (3,) [m/s^2, world]."""
 
     t_ns: int
     status: str
@@ -189,6 +199,7 @@ class TargetState:
     yaw_rate: float = float("nan")
     cov: Array = field(default_factory=lambda: np.full((8, 8), np.nan))
     since_detection_s: float = float("inf")
+    a_world: Array = field(default_factory=lambda: np.zeros(3))
 
     @property
     def usable(self) -> bool:
@@ -199,13 +210,12 @@ class TargetState:
 
 
 class TargetFilter:
-    """Constant-velocity filter of the pad in the world (module docstring). State
-    x = [p (3), v (3), yaw, yaw_rate]."""
+    """The pad's filter (module docstring). State x = [p (3), v (3), a (3), yaw, yaw_rate]."""
 
     def __init__(self, cfg: TargetFilterConfig | None = None):
         self.cfg = cfg or TargetFilterConfig()
-        self.x = np.zeros(8)
-        self.P = np.eye(8)
+        self.x = np.zeros(DIM)
+        self.P = np.eye(DIM)
         self.t_ns: int | None = None
         self.t_det: int | None = None
         self.ever = False
@@ -216,15 +226,18 @@ class TargetFilter:
 
     def _F_Q(self, dt: float) -> tuple[Array, Array]:
         c = self.cfg
-        F = np.eye(8)
-        F[0:3, 3:6] = np.eye(3) * dt
-        F[6, 7] = dt
-        Q = np.zeros((8, 8))
-        q1 = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-        for i, s in enumerate((c.accel_sigma, c.accel_sigma, c.vertical_accel_sigma)):
-            idx = np.ix_([i, 3 + i], [i, 3 + i])
-            Q[idx] = q1 * s**2
-        Q[np.ix_([6, 7], [6, 7])] = q1 * c.yaw_accel_sigma**2
+        F = np.eye(DIM)
+        F[P_, V_] = np.eye(3) * dt
+        F[P_, A_] = np.eye(3) * dt**2 / 2
+        F[V_, A_] = np.eye(3) * dt
+        F[YAW, YAW_RATE] = dt
+        Q = np.zeros((DIM, DIM))
+        g3 = np.array([dt**3 / 6, dt**2 / 2, dt])
+        for i, s in enumerate((c.jerk_sigma, c.jerk_sigma, c.vertical_jerk_sigma)):
+            idx = np.ix_([i, 3 + i, 6 + i], [i, 3 + i, 6 + i])
+            Q[idx] = np.outer(g3, g3) * s**2
+        g2 = np.array([dt**2 / 2, dt])
+        Q[np.ix_([YAW, YAW_RATE], [YAW, YAW_RATE])] = np.outer(g2, g2) * c.yaw_accel_sigma**2
         return F, Q
 
     def _predict_to(self, t_ns: int) -> tuple[Array, Array]:
@@ -233,7 +246,7 @@ class TargetFilter:
         dt = max((t_ns - self.t_ns) * 1e-9, 0.0)
         F, Q = self._F_Q(dt)
         x = F @ self.x
-        x[6] = wrap(x[6])
+        x[YAW] = wrap(x[YAW])
         return x, F @ self.P @ F.T + Q
 
     def update(self, t_ns: int, T_world_pad: Array, cov: Array) -> str:
@@ -246,22 +259,25 @@ class TargetFilter:
         R[:3, :3] = cov[3:, 3:]
         R[3, 3] = cov[2, 2]  # yaw ~ rotation about world z
         R[:3, 3] = R[3, :3] = cov[3:, 2]
+        meas = [0, 1, 2, YAW]
+        rest = [3, 4, 5, 6, 7, 8, YAW_RATE]
         st = self.status(t_ns)
         if st in ("unseen", "lost") or self.t_ns is None:
-            self.x = np.zeros(8)
-            self.x[:3], self.x[6] = z[:3], yaw
-            self.P = np.zeros((8, 8))
-            self.P[np.ix_([0, 1, 2, 6], [0, 1, 2, 6])] = R
-            self.P[3:6, 3:6] = np.eye(3) * self.cfg.init_velocity_sigma**2
-            self.P[7, 7] = 1.0
+            self.x = np.zeros(DIM)
+            self.x[P_], self.x[YAW] = z[:3], yaw
+            self.P = np.zeros((DIM, DIM))
+            self.P[np.ix_(meas, meas)] = R
+            self.P[V_, V_] = np.eye(3) * self.cfg.init_velocity_sigma**2
+            self.P[A_, A_] = np.eye(3) * self.cfg.init_accel_sigma**2
+            self.P[YAW_RATE, YAW_RATE] = 1.0
             self.t_ns = self.t_det = t_ns
             self.ever = True
             self.acquisitions += 1
             return "init"
         x, P = self._predict_to(t_ns)
-        H = np.zeros((4, 8))
-        H[0:3, 0:3] = np.eye(3)
-        H[3, 6] = 1.0
+        H = np.zeros((4, DIM))
+        H[0:3, P_] = np.eye(3)
+        H[3, YAW] = 1.0
         y = z - H @ x
         y[3] = wrap(y[3])
         S = H @ P @ H.T + R
@@ -272,12 +288,12 @@ class TargetFilter:
             if self.streak <= self.cfg.reinit_after:
                 return "rejected"
             # a jump of the frame we measure in: take the position and yaw, keep the velocity
-            self.x[:3], self.x[6] = z[:3], yaw
-            self.x[3:6] = x[3:6]
+            self.x = x.copy()
+            self.x[P_], self.x[YAW] = z[:3], yaw
             self.P = P.copy()
-            self.P[np.ix_([0, 1, 2, 6], [0, 1, 2, 6])] = R
-            self.P[np.ix_([0, 1, 2, 6], [3, 4, 5, 7])] = 0.0
-            self.P[np.ix_([3, 4, 5, 7], [0, 1, 2, 6])] = 0.0
+            self.P[np.ix_(meas, meas)] = R
+            self.P[np.ix_(meas, rest)] = 0.0
+            self.P[np.ix_(rest, meas)] = 0.0
             self.t_ns = self.t_det = t_ns
             self.streak = 0
             self.jumps += 1
@@ -285,8 +301,8 @@ class TargetFilter:
         self.streak = 0
         K = P @ H.T @ np.linalg.inv(S)
         self.x = x + K @ y
-        self.x[6] = wrap(self.x[6])
-        I_KH = np.eye(8) - K @ H
+        self.x[YAW] = wrap(self.x[YAW])
+        I_KH = np.eye(DIM) - K @ H
         self.P = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
         self.t_ns = self.t_det = t_ns
         return "ok"
@@ -305,4 +321,5 @@ class TargetFilter:
             return TargetState(t_ns, st)
         x, P = self._predict_to(t_ns)
         age = (t_ns - self.t_det) * 1e-9 if self.t_det is not None else float("inf")
-        return TargetState(t_ns, st, x[:3].copy(), x[3:6].copy(), float(x[6]), float(x[7]), P, age)
+        return TargetState(t_ns, st, x[P_].copy(), x[V_].copy(), float(x[YAW]), float(x[YAW_RATE]),
+                           P[np.ix_(PUBLIC, PUBLIC)], age, x[A_].copy())

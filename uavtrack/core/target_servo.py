@@ -7,6 +7,11 @@ IEEE RAM 2006):
   target, from the target filter (board pose and velocity in the world, uavtrack/core/target.py)
   and the vehicle's estimate, both predicted to when the command acts; ``v = v_target - lambda e``
   (the target's velocity fed forward), yaw towards the board's heading with its yaw rate fed forward.
+  The goal's velocity is the board's plus the follow offset turning with it (w x r), and its
+  acceleration (the filter's, plus the lever's centripetal w x (w x r)) goes with the setpoint as
+  PX4's offboard acceleration feed-forward: a velocity loop of bandwidth k (PX4's MPC_XY_VEL_P_ACC,
+  1.8/s) tracking a car that speeds up at a lags it by a / k in velocity, which no position gain
+  fixes without overshoot.
 - **IBVS** (sec. III): the features are the board corners seen in the last frame (normalised
   coordinates), de-rotated into a virtual camera that is level with the vehicle's yaw (the
   roll and pitch a quadrotor must tilt to move are not the controller's to command: Jabbari,
@@ -17,6 +22,10 @@ IEEE RAM 2006):
   paper with the roll and pitch columns dropped), ``v_c = -lambda L^+ (s - s*)``, depth Z of each
   corner from the PnP pose; plus the target's velocity fed forward (without it IBVS lags a moving
   target by v / lambda).
+
+Both laws add a lateral integral of the position error (PI, conditional integration within
+``i_zone_xy``, bounded): what the feed-forward misses, a curve the filter's acceleration lags and
+a bias between our velocity estimate and the autopilot's, would otherwise stay a steady offset.
 
 States: ``search`` (the target not seen yet: hold, never descend), ``follow`` (hold the offset
 above and behind it), then for a landing ``descend`` (the goal height over the board falls at
@@ -40,20 +49,26 @@ from uavtrack.frames import rot_z, rpy_from_R
 
 Array = NDArray[np.float64]
 LAWS = ("pbvs", "ibvs")
-TARGET_STATES = ("idle", "search", "follow", "descend", "flare", "touchdown", "done", "abort", "lost", "failed")
-TARGET_FLYING = ("search", "follow", "descend", "flare", "abort", "lost", "failed")
+TARGET_STATES = ("idle", "search", "follow", "descend", "flare", "touchdown", "done", "abort", "lost", "failed",
+                 "precland")
+TARGET_FLYING = ("search", "follow", "descend", "flare", "abort", "lost", "failed", "precland")
 
 
 @dataclass(frozen=True)
 class TargetServoConfig:
     law: str = "pbvs"
-    gain_xy: float = 1.2  # lambda [1/s]
+    gain_xy: float = 1.8  # lambda [1/s]
     gain_z: float = 1.5
     gain_yaw: float = 1.2
     v_max_xy: float = 5.0  # beyond the car's speed [m/s]
     v_max_z: float = 1.0
     yaw_rate_max: float = 1.0  # [rad/s]
     accel_max: float = 4.0  # setpoint change limit [m/s^2]
+    gain_i_xy: float = 1.0  # the lateral integral [1/s^2]: what feed-forward misses (curves, velocity biases)
+    i_zone_xy: float = 0.2  # integrates only this close to the goal [m]
+    i_max: float = 0.8  # bound on the integral's velocity offset [m/s]
+    accel_feedforward: bool = True  # send the goal's acceleration with the velocity (PX4 offboard adds it)
+    accel_ff_max: float = 3.0  # [m/s^2]
     follow_offset: tuple[float, float, float] = (-0.5, 0.0, 3.0)  # body goal in the pad frame (behind, above) [m]
     converge_tol_xy: float = 0.15  # following error that counts as converged before a landing [m]
     converge_time_s: float = 1.5
@@ -68,6 +83,9 @@ class TargetServoConfig:
     touchdown_height: float = 0.02  # within this of the landed height over the roof [m]
     touchdown_time_s: float = 0.2
     ibvs_min_features: int = 8
+    # land_car: "companion" descends by this servo; "autopilot" hands the landing, once converged
+    # over the board, to the autopilot's precision landing on the LANDING_TARGET stream
+    landing: str = "companion"
 
 
 @dataclass
@@ -98,6 +116,8 @@ class TargetServo:
     def __post_init__(self) -> None:
         if self.cfg.law not in LAWS:
             raise ValueError(f"law must be one of {LAWS}")
+        if self.cfg.landing not in ("companion", "autopilot"):
+            raise ValueError("landing must be 'companion' or 'autopilot'")
         self.v = np.zeros(3)
         self.t_ns: int | None = None
         self.since: int | None = None
@@ -106,6 +126,7 @@ class TargetServo:
         self.target: TargetState | None = None
         self.view: TargetView | None = None
         self.hold_p: Array | None = None
+        self.i_xy = np.zeros(2)  # the lateral integral's velocity offset (world x, y) [m/s]
 
     # -- inputs -----------------------------------------------------------------------------------
     def observe(self, target: TargetState | None, view: TargetView | None) -> None:
@@ -128,7 +149,7 @@ class TargetServo:
         self._go(t_ns, "search")
 
     def disarmed(self, t_ns: int) -> None:
-        if self.state == "touchdown":
+        if self.state in ("touchdown", "precland"):
             self._go(t_ns, "done")
 
     # -- the step ---------------------------------------------------------------------------------
@@ -156,6 +177,8 @@ class TargetServo:
         if self.state == "touchdown":
             return ServoCommand(t_ns, self.state, np.array([*(tg.v_world[:2] if seen else np.zeros(2)), -c.v_final]),
                                 0.0, "disarm", err)
+        if self.state == "precland":  # the autopilot lands (and handles a loss itself); we only watch
+            return ServoCommand(t_ns, self.state, np.zeros(3), 0.0, "precland", err)
         if not seen:
             if self.state in ("follow", "descend", "flare", "abort"):
                 self.note(t_ns, "target lost: climbing to the follow height, holding")
@@ -174,8 +197,15 @@ class TargetServo:
             self.note(t_ns, f"target acquired at {np.linalg.norm(tg.p_world - p):.2f} m")
             self._go(t_ns, "follow")
             self.hold_p = None
-        # the target where the command will act
-        pt = tg.p_world + tg.v_world * tau
+            self.i_xy[:] = 0.0
+        # the target where the command will act (constant acceleration over tau)
+        a_t = np.asarray(tg.a_world, float).copy()
+        a_t[2] = 0.0
+        an = float(np.linalg.norm(a_t))
+        if an > c.accel_ff_max:
+            a_t *= c.accel_ff_max / an
+        pt = tg.p_world + tg.v_world * tau + 0.5 * a_t * tau**2
+        vt = tg.v_world + a_t * tau
         yaw_t = tg.yaw + tg.yaw_rate * tau
         Rz = rot_z(yaw_t)
         h_rel = p[2] - pt[2]  # body above the board
@@ -191,11 +221,16 @@ class TargetServo:
             off = np.array([0.0, 0.0, self.h_goal])
         elif self.state == "abort":
             off = np.array([0.0, 0.0, c.follow_offset[2]])
-        goal = pt + Rz @ off
+        lever = Rz @ off  # the goal from the board (world): it turns with the car
+        goal = pt + lever
         e = p - goal
         err = np.array([*e, wrap(yaw - yaw_t)])
-        v_ff = tg.v_world.copy()
+        # the goal's own velocity and acceleration: the board's, plus the lever turning at its yaw rate
+        w_t = np.array([0.0, 0.0, tg.yaw_rate])
+        v_ff = vt + np.cross(w_t, lever)
         v_ff[2] = 0.0
+        a_ff = a_t + np.cross(w_t, np.cross(w_t, lever))
+        a_ff[2] = 0.0
         if c.law == "ibvs" and self.view is not None and len(self.view.xy) >= c.ibvs_min_features:
             v_fb, w_fb = self._ibvs(T_world_body, off, yaw, Rz)
         else:
@@ -204,6 +239,15 @@ class TargetServo:
         s = float(np.hypot(v_fb[0], v_fb[1]))
         if s > c.v_max_xy:
             v_fb[:2] *= c.v_max_xy / s
+        # PI on the lateral error, as the pad's PBVS (uavtrack/core/servo.py): a curve's centripetal
+        # acceleration the filter lags, and a bias between our velocity and the autopilot's, leave a
+        # proportional law with a steady offset; conditional integration near the goal (anti-windup)
+        if dt > 0 and float(np.hypot(e[0], e[1])) < c.i_zone_xy:
+            self.i_xy = self.i_xy - c.gain_i_xy * e[:2] * dt
+            n = float(np.hypot(*self.i_xy))
+            if n > c.i_max:
+                self.i_xy *= c.i_max / n
+        v_fb[:2] += self.i_xy
         v_goal = v_ff + v_fb
         v_goal[2] = float(np.clip(v_goal[2], -c.v_max_z, c.v_max_z))
         if self.state == "descend" or self.state == "flare":
@@ -213,7 +257,8 @@ class TargetServo:
         w = float(np.clip(tg.yaw_rate + w_fb, -c.yaw_rate_max, c.yaw_rate_max))
         self._decide(t_ns, err, h_td, landed)
         self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
-        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err)
+        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err,
+                            a_world=a_ff if c.accel_feedforward else None)
 
     def _ibvs(self, T_world_body: Array, off_pad: Array, yaw: float, Rzt: Array) -> tuple[Array, float]:
         """IBVS in the level virtual camera (module docstring): world velocity (3,) and yaw rate.
@@ -265,7 +310,11 @@ class TargetServo:
                 self.since = self.since if self.since is not None else t_ns
                 if (t_ns - self.since) * 1e-9 >= c.converge_time_s:
                     self.h_goal = None
-                    self._go(t_ns, "descend")
+                    if c.landing == "autopilot":
+                        self.note(t_ns, "over the board: the autopilot's precision landing takes over")
+                        self._go(t_ns, "precland")
+                    else:
+                        self._go(t_ns, "descend")
             else:
                 self.since = None
         elif self.state in ("descend", "flare"):

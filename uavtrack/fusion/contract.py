@@ -43,7 +43,8 @@ CHI2_6_999 = 22.458  # chi-square, 6 dof, 99.9 %
 # chi-square gate), "late" (older than the state), "invalid" (NaN or not positive definite),
 # "reanchored" (restarted on a consistently disagreeing precise rig pose), "reset" (the solver
 # failed and restarted from its last good state), "rig" (odometry not fused: the rig is present),
-# "no_clone" (odometry without its keyframe's clone).
+# "no_clone" (odometry without its keyframe's clone), "inflated" (an odometry motion fused with its
+# covariance scaled up after a run of gated ones: FusionPolicy).
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,11 @@ class FusionPolicy:
     odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
     only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
     ``odom_gap_s``: with the rig present, the odometry's scale *is* the rig's height. After
-    ``reanchor_after`` consecutive gated precise rig poses the state restarts on the rig."""
+    ``reanchor_after`` consecutive gated precise rig poses the state restarts on the rig. Outside the
+    rig's view the odometry is the only aid: after ``odom_inflate_after`` consecutive gated motions
+    the next ones are fused with their covariance scaled until the innovation sits at half the gate
+    (status "inflated", counted), since refusing every motion leaves the state on the IMU alone and
+    it diverges (seen following a car out of the rig: 30 s of gated motions, tens of metres off)."""
 
     imu_noise: ImuNoise = ImuNoise(accel=3e-3, gyro=3e-4, accel_walk=3e-4, gyro_walk=3e-5)
     init_velocity_sigma: float = 0.5  # [m/s]
@@ -77,6 +82,7 @@ class FusionPolicy:
     odom_gap_s: float = 0.1
     precise_rig_sigma: float = 0.005  # [m]
     reanchor_after: int = 15
+    odom_inflate_after: int = 3
     sources_window_s: float = 0.1  # an input counts as a recent source this long after it corrected the state
 
 
@@ -110,6 +116,26 @@ class FusionBackend(Protocol):
     def predict(self, t_ns: int) -> FusedEstimate:
         """The state carried to ``t_ns`` with the buffered IMU, without changing the back end;
         ``valid`` is False before initialisation."""
+
+
+def inflation_to_pass(r: Array, S: Array, R: Array, gate_chi2: float) -> float:
+    """The factor k >= 1 on the measurement covariance ``R`` that brings the innovation ``r`` (with
+    its covariance ``S``, which includes ``R``) to half the gate, r^T (S + (k - 1) R)^-1 r =
+    gate / 2 (bisection on log k; the distance falls monotonically in k)."""
+    target = 0.5 * gate_chi2
+
+    def d2(k: float) -> float:
+        return float(r @ np.linalg.solve(S + (k - 1.0) * R, r))
+
+    if d2(1.0) <= target:
+        return 1.0
+    lo, hi = 0.0, 1.0
+    while d2(10.0**hi) > target and hi < 12:
+        lo, hi = hi, hi + 2.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if d2(10.0**mid) > target else (lo, mid)
+    return float(10.0**hi)
 
 
 def inflate(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
@@ -202,6 +228,7 @@ class PolicyState:
     last_precise_rig_ns: int | None = None
     last_odom_ns: int | None = None
     gated_streak: int = 0
+    odom_gated_streak: int = 0
 
     def rig_cov(self, cov: Array, corr_frames: float = 1.0) -> Array:
         """The covariance a rig pose is fused with (the first one too: with its raw covariance the
@@ -231,6 +258,17 @@ class PolicyState:
             if self.gated_streak >= self.policy.reanchor_after:
                 self.gated_streak = 0
                 return True
+        return False
+
+    def odom_outcome(self, status: str) -> bool:
+        """Record an odometry update's status ("ok" or "gated"). True: the motions have been gated
+        ``odom_inflate_after`` times in a row: the back end fuses this one inflated
+        (:func:`inflation_to_pass`)."""
+        if status == "gated":  # (an inflated one keeps the streak: the next gated one is inflated at once)
+            self.odom_gated_streak += 1
+            return self.odom_gated_streak >= self.policy.odom_inflate_after
+        if status == "ok":
+            self.odom_gated_streak = 0
         return False
 
     def odometry_redundant(self, t1_ns: int) -> bool:

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from uavtrack.core import eskf
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
-from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, ImuInterval, PolicyState, valid_cov
+from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, ImuInterval, PolicyState, inflation_to_pass, valid_cov
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -181,8 +181,14 @@ class PoseEkf:
         H[3:6, eskf.P_] = Rct
         H[3:6, 18:21] = -Rct
         H[3:6, 15:18] = Rct @ skew(self.x.p - p_c)
-        res = self._update(r, H, np.asarray(cov_b0, float) * self.policy.odom_cov_inflation, "odom_")
-        if res == "ok":
+        R = np.asarray(cov_b0, float) * self.policy.odom_cov_inflation
+        res = self._update(r, H, R, "odom_")
+        if res in ("ok", "gated") and self.pol.odom_outcome(res):
+            k = inflation_to_pass(r, H @ self.kf.P @ H.T + R, R, self.policy.gate_chi2)
+            if self._update(r, H, R * k, "odom_inflated_") == "ok":
+                res = "inflated"
+                self.pol.odom_outcome(res)
+        if res in ("ok", "inflated"):
             self.pol.last_odom_ns = t1_ns
         return res
 
