@@ -3,7 +3,8 @@
     python -m benchmarks.follow [--runs 10] [--jobs 2] [--out benchmarks/results/follow.json]
 
 Conditions: following the ``follow_car`` path (1-3 m/s, curves, a stop) with PBVS; landing on the
-``land_on_car`` car (1 m/s) with PBVS and with IBVS. Per run, from the flight's log against the
+``land_on_car`` car (1 m/s) with PBVS, with IBVS, and handed to the mock autopilot's precision
+landing on LANDING_TARGET (``--landing autopilot``). Per run, from the flight's log against the
 simulator's truth: the fraction of onboard frames with the board detected after the first
 acquisition and the longest gap; the horizontal following error (the body against the car's
 board plus the follow offset, truth; steady phase: after the first 6 s); the board's position and
@@ -23,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-CONDITIONS = {"follow_pbvs": ("follow_car", "follow", "pbvs"), "land_pbvs": ("land_on_car", "land_car", "pbvs"),
-              "land_ibvs": ("land_on_car", "land_car", "ibvs")}
+CONDITIONS = {"follow_pbvs": ("follow_car", "follow", "pbvs", "companion"),
+              "land_pbvs": ("land_on_car", "land_car", "pbvs", "companion"),
+              "land_ibvs": ("land_on_car", "land_car", "ibvs", "companion"),
+              "land_precland": ("land_on_car", "land_car", "pbvs", "autopilot")}
 
 
 def _interp(ts: np.ndarray, vals: np.ndarray, t: float) -> np.ndarray:
@@ -42,11 +45,12 @@ def run_one(cond: str, seed: int, rig_path: str | None = None, keep: str | None 
     from uavtrack.rig import DEFAULT_RIG, load_rig
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    scen, mission, law = CONDITIONS[cond]
+    scen, mission, law, landing = CONDITIONS[cond]
     rig = load_rig(rig_path or DEFAULT_RIG)
     with tempfile.TemporaryDirectory() as d:
         out = Path(keep) if keep else Path(d) / "f.mcap"
-        r = fly(load_scenario(scen), rig, seed, out, mission=mission, servo=law, progress=False)
+        r = fly(load_scenario(scen), rig, seed, out, mission=mission, servo=law, landing=landing, progress=False,
+                duration=30.0 if landing == "autopilot" else None)
         rt = read_run_topics(out, ReadReport())
     tb = np.array([t for t, _ in rt.truth]) * 1e-9
     pq = np.array([x for _, x in rt.truth])
@@ -104,7 +108,7 @@ def run_one(cond: str, seed: int, rig_path: str | None = None, keep: str | None 
     else:
         res["touchdown"] = r.touchdown
         res["aborts"] = sum(1 for _, k, t in r.events if k == "controller" and t.startswith("abort "))
-        tr = [(t, text) for t, k, text in r.events if k == "controller" and text.endswith("->descend")]
+        tr = [(t, text) for t, k, text in r.events if k == "controller" and (text.endswith("->descend") or text.endswith("->precland"))]
         res["first_descent_s"] = tr[0][0] if tr else None
     return res
 
@@ -131,6 +135,11 @@ def _summary(runs: list[dict]) -> dict:
             s["landed_on_board"] = sum(1 for t in tds if t.get("on_board"))
             s["landed"] = sum(1 for r in rs if r["final_state"] == "done")
             s["aborts"] = sum(r.get("aborts", 0) for r in rs)
+            # convergence: the first descent (over the board for 1.5 s), and the touchdown, from the start
+            fd = [r["first_descent_s"] for r in rs if r.get("first_descent_s") is not None]
+            if fd:
+                s["first_descent_s_median"] = float(np.median(fd))
+            s["touchdown_t_s_median"] = float(np.median([t["t_s"] for t in tds]))
         out[cond] = s
     return out
 

@@ -185,6 +185,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     try:
         rec.header(rig, scenario.text, {"kind": "flight", "version": __version__, "rig": rig.name,
                                         "scenario": scenario.name, "seed": str(seed), "mission": mission,
+                                        "servo": servo if car is not None else "", "landing": landing if car is not None else "",
                                         "fusion": fusion, "realtime": str(realtime), "duration_s": repr(dur),
                                         "pad": ",".join(map(str, rig.pad_position))})
         arrivals: list = []  # (due_ns, k, camera, stamp_ns, image): frames on their way to the pipeline

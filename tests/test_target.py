@@ -247,6 +247,10 @@ def test_landing_on_a_moving_car(tmp_path: Path, rig):
     td = r.touchdown
     assert td is not None and td["surface"] == "roof" and td["on_board"]
     assert td["xy_error_m"] < 0.05 and abs(td["vz_m_s"]) <= 0.3 and td["v_xy_rel_m_s"] < 0.2
+    # the report draws the servoing (the board in the image, the camera's path over it)
+    from uavtrack.report import load_run, plots
+
+    assert plots(load_run(tmp_path / "car.mcap"))["target_servo"][:4] == b"\x89PNG"
 
 
 def test_the_autopilots_precision_landing_lands_on_the_moving_car(tmp_path: Path, rig):

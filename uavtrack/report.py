@@ -450,6 +450,41 @@ def export_tum(run: Run, out_dir: str | Path) -> list[Path]:
 
 
 # -- plots and HTML ---------------------------------------------------------------------------------
+def draw_target_servo(run: Run, ax_img, ax_side, title: str = "") -> bool:  # noqa: ANN001
+    """The servoing on a target as the lecture contrasts IBVS and PBVS: the board centre's image
+    trajectory (normalised coordinates x/z, y/z of each detection's ``t_cam_pad``, coloured by time)
+    on ``ax_img``, and the camera's path relative to the board (truth: along the board's x against
+    the height over it) on ``ax_side``. False when the run has no target detections."""
+    if run.target is None:
+        return False
+    st = [j for j in run.target["states"] if j["detected"] and j.get("t_cam_pad") is not None]
+    if not st:
+        return False
+    t = np.array([j["timestamp_ns"] for j in st], np.int64)
+    c = np.array([j["t_cam_pad"] for j in st], float)
+    ok = c[:, 2] > 0.05
+    sc = ax_img.scatter(c[ok, 0] / c[ok, 2], c[ok, 1] / c[ok, 2], c=(t[ok] - t[0]) * 1e-9, s=3, cmap="viridis")
+    ax_img.plot([0], [0], "+", color="tab:red", ms=12, label="image centre")
+    ax_img.set(xlabel="x / z (camera right)", ylabel="y / z (camera down)", title=f"{title} board centre in the image")
+    ax_img.invert_yaxis()
+    ax_img.set_aspect("equal", adjustable="datalim")
+    ax_img.legend(fontsize=8)
+    ax_img.figure.colorbar(sc, ax=ax_img, label="t [s] from the first detection")
+    tr: Track = run.target["truth"]
+    if run.truth is not None:
+        T_pad, okp = truth_at(tr, run.truth.t_ns)
+        rel = np.einsum("nji,nj->ni", T_pad[:, :3, :3], run.truth.T[:, :3, 3] - T_pad[:, :3, 3])[okp]
+        tt = (run.truth.t_ns[okp] - t[0]) * 1e-9
+        keep = tt >= 0
+        ax_side.scatter(rel[keep, 0], rel[keep, 2], c=tt[keep], s=2, cmap="viridis")
+        ax_side.axhline(0.0, color="k", lw=0.8)
+        ax_side.axvspan(-0.45, 0.45, ymax=0.03, color="tab:gray", alpha=0.5)
+        ax_side.set(xlabel="along the board [m]", ylabel="body over the board [m]",
+                    title=f"{title} camera path relative to the board (truth)")
+        ax_side.grid(alpha=0.3)
+    return True
+
+
 def plots(run: Run) -> dict[str, bytes]:
     """PNG plots: trajectories (top, side), per-axis error vs time (phases shaded, outages marked),
     error histograms."""
@@ -538,6 +573,13 @@ def plots(run: Run) -> dict[str, bytes]:
         h2, l2 = a2.get_legend_handles_labels()
         a1.legend(h1 + h2, l1 + l2, loc="upper right", fontsize=8)
         save(fig, "landing_wind")
+    if run.target is not None:
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 5))
+        servo = next((m["servo"] for m in run.meta.values() if "servo" in m), "")
+        if draw_target_servo(run, a1, a2, servo.upper()):
+            save(fig, "target_servo")
+        else:
+            plt.close(fig)
     return pngs
 
 
