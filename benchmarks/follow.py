@@ -144,6 +144,22 @@ def _summary(runs: list[dict]) -> dict:
     return out
 
 
+def _plot_side_by_side(logs: list[str], png: str) -> None:
+    """The report's target-servo panels (uavtrack.report.draw_target_servo) for each log, one row each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from uavtrack.report import draw_target_servo, load_run
+
+    fig, axes = plt.subplots(len(logs), 2, figsize=(12, 5 * len(logs)), squeeze=False)
+    for row, log in zip(axes, logs):
+        draw_target_servo(load_run(log), row[0], row[1], Path(log).stem.replace("land_", "").upper())
+    fig.savefig(png, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
@@ -151,11 +167,17 @@ def main() -> None:
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
     ap.add_argument("--rig", default=None, help="rig file (default rigs/lab.toml; e.g. rigs/lab_realistic.toml)")
     ap.add_argument("--out", default="benchmarks/results/follow.json")
+    ap.add_argument("--plot", default=None, help="PNG: seed 1's landings by PBVS and by IBVS side by side")
     a = ap.parse_args()
     conds = a.conditions.split(",")
     tasks = [(c, seed) for c in conds for seed in range(1, a.runs + 1)]
+    keep_dir = Path(tempfile.mkdtemp(prefix="follow-"))
+    keeps = [str(keep_dir / f"{c}.mcap") if a.plot and seed == 1 and c in ("land_pbvs", "land_ibvs") else None
+             for c, seed in tasks]
     with ProcessPoolExecutor(a.jobs) as ex:
-        runs = list(ex.map(run_one, *zip(*tasks), [a.rig] * len(tasks)))
+        runs = list(ex.map(run_one, *zip(*tasks), [a.rig] * len(tasks), keeps))
+    if a.plot:
+        _plot_side_by_side([k for k in keeps if k], a.plot)
     result = {"benchmark": "follow", "rig": a.rig or "rigs/lab.toml", "runs_per_condition": a.runs, "summary": _summary(runs), "runs": runs}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1, default=float))
