@@ -27,7 +27,11 @@ import numpy as np
 CONDITIONS = {"follow_pbvs": ("follow_car", "follow", "pbvs", "companion"),
               "land_pbvs": ("land_on_car", "land_car", "pbvs", "companion"),
               "land_ibvs": ("land_on_car", "land_car", "ibvs", "companion"),
-              "land_precland": ("land_on_car", "land_car", "pbvs", "autopilot")}
+              "land_precland": ("land_on_car", "land_car", "pbvs", "autopilot"),
+              # the same landing in a 3 m/s wind with turbulence (not in the default set)
+              "land_pbvs_wind3": ("land_on_car_windy", "land_car", "pbvs", "companion"),
+              "land_ibvs_wind3": ("land_on_car_windy", "land_car", "ibvs", "companion")}
+DEFAULT_CONDITIONS = ("follow_pbvs", "land_pbvs", "land_ibvs", "land_precland")
 
 
 def _interp(ts: np.ndarray, vals: np.ndarray, t: float) -> np.ndarray:
@@ -164,7 +168,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--conditions", default=",".join(DEFAULT_CONDITIONS), help=f"of {', '.join(CONDITIONS)}")
     ap.add_argument("--rig", default=None, help="rig file (default rigs/lab.toml; e.g. rigs/lab_realistic.toml)")
     ap.add_argument("--out", default="benchmarks/results/follow.json")
     ap.add_argument("--plot", default=None, help="PNG: seed 1's landings by PBVS and by IBVS side by side")

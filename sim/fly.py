@@ -149,9 +149,15 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     if car is not None:
         ctl = TargetServo(rig.onboard.T_parent_cam, rig.vehicle.rest_height, "land" if mission == "land_car" else "follow",
                           TargetServoConfig(law=servo, latency_s=scenario.latency.actuation_s, landing=landing))
+        tgt = rig.target
         if ap.quad is not None:
-            tgt = rig.target
             ap.quad.surface = lambda p: car.surface(clock_ns[0] * 1e-9, p, tgt)  # type: ignore[union-attr,arg-type]
+
+        def _roof(p: np.ndarray) -> float | None:  # the ground effect (and turbulence height) over the car
+            hit = car.surface(clock_ns[0] * 1e-9, p, tgt)  # type: ignore[union-attr,arg-type]
+            return float(hit[0]) if hit is not None else None
+
+        ap.wind.surface = _roof
     else:
         ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
                              ServoConfig(latency_s=scenario.latency.actuation_s))

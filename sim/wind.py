@@ -28,6 +28,7 @@ D per axis (horizontal and vertical), as multirotor models use (e.g. Kai, Allibe
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,6 +156,9 @@ class WindField:
     spec: WindSpec
     rng: np.random.Generator
     ground_z_m: float = 0.0
+    # the top of something under the vehicle above the ground (a car's roof): p (3,) -> height [m]
+    # or None; the ground effect and the turbulence's height are over it
+    surface: Callable[[Array], float | None] | None = None
     drag_scale: float = 1.0  # this plant's drag over the nominal (the seeded mismatch)
     _axes: list[DrydenAxis] = field(default_factory=list)
     _t_next: float = 0.0
@@ -164,6 +168,15 @@ class WindField:
     def __post_init__(self) -> None:
         self._axes = [DrydenAxis(True, self.rng), DrydenAxis(False, self.rng), DrydenAxis(False, self.rng)]
         self.drag_scale = 1.0 + self.spec.drag_mismatch * float(self.rng.uniform(-1, 1))
+
+    def height_over_surface(self, p_world: Array) -> float:
+        """The vehicle's height over what is under it: the ground, or ``surface`` where it has one."""
+        z = self.ground_z_m
+        if self.surface is not None:
+            top = self.surface(p_world)
+            if top is not None and top > z:
+                z = float(top)
+        return float(p_world[2] - z)
 
     @property
     def mean(self) -> Array:
@@ -175,7 +188,7 @@ class WindField:
         if sp.sigma_m_s > 0 and t >= self._t_next:
             dt = 1.0 / sp.update_hz
             self._t_next = t + dt
-            L_uv, L_w, s_uv, s_w = dryden_low_altitude(float(p_world[2] - self.ground_z_m), sp.sigma_m_s)
+            L_uv, L_w, s_uv, s_w = dryden_low_altitude(self.height_over_surface(p_world), sp.sigma_m_s)
             V = max(float(np.linalg.norm((self.mean - v_world)[:2])), 1.0)
             u, v, w = (ax.step(dt, V, L, s) for ax, L, s in zip(self._axes, (L_uv, L_uv, L_w), (s_uv, s_uv, s_w)))
             x_dir = _unit(sp.direction_deg) if sp.mean_speed_m_s > 0 else np.array([1.0, 0.0, 0.0])
@@ -194,7 +207,7 @@ class WindField:
         air = self.last_air = self.air_velocity(t, p_world, v_world)
         rel = np.asarray(v_world, float) - air
         d = -self.drag_scale * np.array([sp.rotor_drag_xy, sp.rotor_drag_xy, sp.rotor_drag_z]) * rel
-        ge = ground_effect_ratio(float(p_world[2] - self.ground_z_m), sp.rotor_radius_m) - 1.0
+        ge = ground_effect_ratio(self.height_over_surface(p_world), sp.rotor_radius_m) - 1.0
         d[2] += ge * max(G + float(a_world[2]), 0.0)
         return d, air
 
