@@ -57,7 +57,7 @@ TARGET_FLYING = ("search", "follow", "descend", "flare", "abort", "lost", "faile
 @dataclass(frozen=True)
 class TargetServoConfig:
     law: str = "pbvs"
-    gain_xy: float = 1.8  # lambda [1/s]
+    gain_xy: float = 2.4  # lambda [1/s]
     gain_z: float = 1.5
     gain_yaw: float = 1.2
     v_max_xy: float = 5.0  # beyond the car's speed [m/s]
