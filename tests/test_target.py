@@ -253,23 +253,22 @@ def test_landing_on_a_moving_car(tmp_path: Path, rig):
     assert plots(load_run(tmp_path / "car.mcap"))["target_servo"][:4] == b"\x89PNG"
 
 
-def test_the_autopilots_precision_landing_lands_on_the_moving_car(tmp_path: Path, rig):
-    """--landing autopilot: the companion follows until over the board, then the mock's precision
-    landing (PX4's precland on LANDING_TARGET at the camera rate, the moving-target estimator) lands
-    on the car; the run log carries the LANDING_TARGET stream."""
+def test_the_companion_hands_the_car_landing_to_the_autopilots_precision_landing(tmp_path: Path, rig):
+    """--landing autopilot: the companion follows until over the board, streams LANDING_TARGET at
+    the camera rate and hands over (NAV_LAND, precision mode required); the mock's precland takes
+    the descent over the moving car. (The whole landing on a target moving at 1 m/s:
+    tests/test_autopilot.py; on the car, 10 seeds: benchmarks/follow.py, land_precland.)"""
     from sim.fly import fly
     from sim.scenarios import load_scenario
     from uavtrack.adapters.mcaplog import summary_topics
     from uavtrack.logformat import topics as tp
 
     out = tmp_path / "pl.mcap"
-    r = fly(load_scenario("land_on_car"), rig, 2, out, mission="land_car", landing="autopilot", duration=21.0,
+    r = fly(load_scenario("land_on_car"), rig, 2, out, mission="land_car", landing="autopilot", duration=8.0,
             progress=False)
-    assert r.final_state == "done", r.events
     texts = [t for _, _, t in r.events]
-    assert "follow->precland" in texts and any("-> descend_above_target" in t for t in texts), texts
-    td = r.touchdown
-    assert td is not None and td["surface"] == "roof" and td["on_board"] and td["state"] == "precland"
-    assert td["xy_error_m"] < 0.05 and abs(td["vz_m_s"]) <= 0.35 and td["v_xy_rel_m_s"] < 0.2
+    assert "follow->precland" in texts and "mode precland" in texts, texts
+    assert any("-> descend_above_target" in t for t in texts), texts
+    assert r.touchdown is None  # still descending over the car at 8 s, nothing touched
     topics = summary_topics(out)
-    assert topics[tp.mavlink_decoded("LANDING_TARGET")][1] > 100  # ~30 Hz while the board is in view
+    assert topics[tp.mavlink_decoded("LANDING_TARGET")][1] > 150  # ~30 Hz while the board is in view
