@@ -383,6 +383,10 @@ def _degradations(pipe: Pipeline) -> list[str]:
             out.append(f"target: detected in {c['detected']}/{c['frames']} onboard frames")
         if c["rejected"] or f.jumps:
             out.append(f"target: {c['rejected']} detections gated out, {f.jumps} jumps of the vehicle's estimate followed")
+    fc = pipe.fusion.counts if pipe.fusion is not None else {}
+    if fc.get("odom_inflated_updates"):
+        out.append(f"fusion: {fc['odom_inflated_updates']} odometry motions fused with an inflated covariance after "
+                   f"the gate refused them ({fc.get('odom_gated', 0)} gated): the odometry and the IMU disagreed")
     odo = pipe.odometry_stage.odometry.counts if pipe.odometry_stage is not None else {}
     if odo.get("target_fills_view"):
         out.append(f"odometry: stopped for {odo['target_fills_view']} frames while the car filled the view "

@@ -3,6 +3,7 @@ failsafes, signing, fuzzing; and the PBVS companion flying it in lockstep."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
@@ -33,17 +34,29 @@ def _drain(c: "mavutil.mavfile", want: str, timeout: float, cond=lambda m: True)
     return None
 
 
-def test_mavutil_client_flies_it_over_udp() -> None:
-    """A standard client (pymavlink mavutil) connects, reads telemetry, arms, takes off,
-    switches to offboard, flies a velocity setpoint, lands; the autopilot disarms."""
+@contextlib.contextmanager
+def _served(seconds: float, **kw):
+    """A mock autopilot served on the wall clock over UDP on loopback, and a pymavlink mavutil
+    client (not our code) talking to it: yields (autopilot, client); stops and closes both."""
     tr = UdpTransport(("127.0.0.1", 0), [])
-    ap = MockAutopilot(tr, rng=np.random.default_rng(0), params={"MIS_TAKEOFF_ALT": 1.0, "MPC_LAND_SPEED": 1.0,
-                                                                 "COM_DISARM_LAND": 0.5})
+    ap = MockAutopilot(tr, rng=np.random.default_rng(0), **kw)
     stop = threading.Event()
-    th = threading.Thread(target=ap.serve, args=(stop,), kwargs={"duration": 30.0}, daemon=True)
+    th = threading.Thread(target=ap.serve, args=(stop,), kwargs={"duration": seconds}, daemon=True)
     th.start()
     c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{tr.address[1]}", source_system=255)
     try:
+        yield ap, c
+    finally:
+        stop.set()
+        th.join(5)
+        c.close()
+        ap.close()
+
+
+def test_mavutil_client_flies_it_over_udp() -> None:
+    """A standard client (pymavlink mavutil) connects, reads telemetry, arms, takes off,
+    switches to offboard, flies a velocity setpoint, lands; the autopilot disarms."""
+    with _served(30.0, params={"MIS_TAKEOFF_ALT": 1.0, "MPC_LAND_SPEED": 1.0, "COM_DISARM_LAND": 0.5}) as (ap, c):
         c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         hb = c.wait_heartbeat(timeout=3)
         assert hb is not None and hb.autopilot == mav.MAV_AUTOPILOT_PX4 and hb.type == mav.MAV_TYPE_QUADROTOR
@@ -78,11 +91,6 @@ def test_mavutil_client_flies_it_over_udp() -> None:
         assert _drain(c, "EXTENDED_SYS_STATE", 8, lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND)
         assert _drain(c, "HEARTBEAT", 4, lambda m: m.get_srcSystem() == 1 and
                       not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED) is not None
-    finally:
-        stop.set()
-        th.join(5)
-        c.close()
-        ap.close()
     assert any(e.kind == "landed" for e in ap.events)
 
 
@@ -491,13 +499,7 @@ def test_precision_landing_searches_when_the_target_is_lost_high_and_refuses_oth
 def test_mavutil_client_enters_precision_landing() -> None:
     """A standard client (pymavlink mavutil): LANDING_TARGET stream, MAV_CMD_NAV_LAND with
     param2 = 2 is accepted and the HEARTBEAT reports PX4's AUTO_PRECLAND (main 4, sub 9)."""
-    tr = UdpTransport(("127.0.0.1", 0), [])
-    ap = MockAutopilot(tr, rng=np.random.default_rng(0), start_world=(0.0, 0.0, 2.0))
-    stop = threading.Event()
-    th = threading.Thread(target=ap.serve, args=(stop,), kwargs={"duration": 15.0}, daemon=True)
-    th.start()
-    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{tr.address[1]}", source_system=255)
-    try:
+    with _served(15.0, start_world=(0.0, 0.0, 2.0)) as (ap, c):
         c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         assert c.wait_heartbeat(timeout=3) is not None
         for _ in range(10):
@@ -508,11 +510,6 @@ def test_mavutil_client_enters_precision_landing() -> None:
         assert _drain(c, "COMMAND_ACK", 2).result == mav.MAV_RESULT_ACCEPTED
         hb = _drain(c, "HEARTBEAT", 3, lambda m: m.get_srcSystem() == 1 and m.custom_mode == (4 << 16 | 9 << 24))
         assert hb is not None
-    finally:
-        stop.set()
-        th.join(5)
-        c.close()
-        ap.close()
     assert ap.counts["landing_target"] >= 5
 
 

@@ -94,6 +94,11 @@ class ReplayResult:
         if c.get("imu_dropped", 0):
             out.append(f"{c['imu_dropped']} IMU samples dropped ({c['imu_malformed']} malformed, "
                        f"{c['imu_out_of_order']} out of order or non-finite)")
+        fc = self.counts.get("fusion", {})
+        if fc.get("odom_inflated_updates"):
+            out.append(f"the fusion took {fc['odom_inflated_updates']} odometry motions with an inflated covariance "
+                       f"after its gate refused them ({fc.get('odom_gated', 0)} gated): the odometry and the IMU "
+                       f"disagreed (a moving object in the onboard view, or a wrong odometry scale?)")
         restarts = self.counts.get("odometry", {}).get("chain_restarts", 0)
         if restarts:
             od = self.counts.get("odometry", {})

@@ -238,6 +238,7 @@ class MockAutopilot:
         if mode == "precland":
             self.precland = PrecLand(self.params, self.precland_mode)
             self.precland.start(self.now, self.est.p_est)
+            self.precland_mode = REQUIRED  # AUTO_PRECLAND by DO_SET_MODE next time (a NAV_LAND sets its own)
         if mode == "takeoff":
             if not self.armed:
                 return mav.MAV_RESULT_DENIED, "takeoff rejected: disarmed"
@@ -458,14 +459,7 @@ class MockAutopilot:
             self.counts["vision_out_of_range"] += 1
             return
         sigma = math.sqrt(var_x) if math.isfinite(var_x) and var_x > 0 else 0.0
-        t_meas = self.now
-        if usec and self.timesync_offset_ns is not None:
-            t_ap = (int(usec) * 1000 - self.timesync_offset_ns) * 1e-9
-            if abs(t_ap - self.now) <= 1.0:
-                t_meas = t_ap
-            else:
-                self.counts["vision_stamp_implausible"] += 1
-        t_meas -= self.params["EKF2_EV_DELAY"] * 1e-3
+        t_meas = self._stamp_time(usec, "vision_stamp_implausible") - self.params["EKF2_EV_DELAY"] * 1e-3
         r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now, sigma, t_meas, reset_counter,
                             v_world, v_sigma)
         if r in ("rejected", "late"):
@@ -477,6 +471,16 @@ class MockAutopilot:
         elif r == "reset":
             self.counts["vision_resets"] += 1
             self._event("vision", "EKF: reset to external vision", mav.MAV_SEVERITY_WARNING)
+
+    def _stamp_time(self, usec: int, implausible: str) -> float:
+        """A companion stamp [us] on our clock through TIMESYNC when synced and plausible (within
+        1 s; else counted under ``implausible``), else the arrival time."""
+        if usec and self.timesync_offset_ns is not None:
+            t_ap = (int(usec) * 1000 - self.timesync_offset_ns) * 1e-9
+            if abs(t_ap - self.now) <= 1.0:
+                return t_ap
+            self.counts[implausible] += 1
+        return self.now
 
     def _landing_target(self, m: Any) -> None:
         """LANDING_TARGET (149): with position_valid in LOCAL_NED the target's position (checked,
@@ -493,11 +497,7 @@ class MockAutopilot:
         if not in_range(p_ned, MAX_POS_M):
             self.counts["landing_target_out_of_range"] += 1
             return
-        t_meas = self.now
-        if m.time_usec and self.timesync_offset_ns is not None:
-            t_ap = (int(m.time_usec) * 1000 - self.timesync_offset_ns) * 1e-9
-            if abs(t_ap - self.now) <= 1.0:
-                t_meas = t_ap
+        t_meas = self._stamp_time(m.time_usec, "landing_target_stamp_implausible")
         p = ml.world_from_ned(p_ned) + self.home
         if self.landing_target is None:
             self.landing_target = LandingTargetEstimator(self.params["LTEST_ACC_UNC"], self.params["LTEST_MEAS_UNC"],

@@ -12,8 +12,9 @@ Estimator (PX4's ``landing_target_estimator`` with ``LTEST_MODE`` 0, "moving": t
 while in view, so its observations do not aid the vehicle's own velocity): per axis a Kalman
 filter on the target's position and velocity, white-noise acceleration of density
 ``LTEST_ACC_UNC`` [(m/s^2)^2 / Hz], measurement variance ``LTEST_MEAS_UNC`` [m^2] times the squared
-height above the target (a camera's error grows with range), measurements older than the state
-re-run from their own time. ``LTEST_MODE`` 1 ("stationary") keeps the velocity at zero.
+height above the target (a camera's error grows with range); a report a little older than the
+state (reordered on the link) is fused at the state's time, one older than 0.5 s dropped.
+``LTEST_MODE`` 1 ("stationary") keeps the velocity at zero.
 
 State machine (PX4's ``PrecLandState`` and parameters, PX4 user guide "Precision Landing"):
 
@@ -44,8 +45,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
-PRECLAND_STATES = ("start", "horizontal_approach", "descend_above_target", "final_approach", "search",
-                   "fallback", "done")
 OPPORTUNISTIC, REQUIRED = 1, 2  # MAV_CMD_NAV_LAND param2, PX4's precision land mode
 
 
@@ -83,7 +82,7 @@ class LandingTargetEstimator:
             return
         if t_meas < self.t - 0.5:  # far older than the state: a stale report
             return
-        x, P = self._predict(t_meas - self.t)
+        x, P = self._predict(max(t_meas - self.t, 0.0))  # (a negative step would make Q indefinite)
         for i in range(3):
             S = P[i, 0, 0] + r
             K = P[i, :, 0] / S
@@ -91,7 +90,7 @@ class LandingTargetEstimator:
             P[i] = P[i] - np.outer(K, P[i, 0, :])
         if not self.moving:
             x[:, 1] = 0.0
-        self.x, self.P, self.t = x, P, t_meas
+        self.x, self.P, self.t = x, P, max(self.t, t_meas)
         self.t_meas = t_meas if self.t_meas is None else max(self.t_meas, t_meas)
 
     def at(self, t: float) -> tuple[Array, Array]:
