@@ -31,7 +31,8 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     sc = load_scenario("cruise", duration=4.0)
     out = {}
     for name, rig in (("sync", rig_with([0, 0, 0])), ("async", rig_with([0, 5, 11], CLOCK)),
-                      ("rolling", rig_with([0, 5, 11], {**CLOCK, "readout_s": 0.015}))):
+                      ("rolling", rig_with([0, 5, 11], {**CLOCK, "readout_s": 0.015})),
+                      ("mixed", rig_with([0, 5, 11], {"rate_hz": [30.0, 30.0, 60.0]}))):
         out[name] = tmp_path_factory.mktemp("clocks") / f"{name}.mcap"
         record(sc, rig, 1, out[name], progress=False)
     return out
@@ -68,6 +69,23 @@ def test_unsynchronised_cameras_stay_multi_view_and_accurate(logs: dict[str, Pat
     assert rmse_raw > 1.5 * rmse_async, (rmse_raw, rmse_async)
     stamps = {m.log_time_ns for m in read_messages(logs["async"], {tp.cam_image("ext3")})}
     assert len(stamps) < 121 and any(s % 1_000_000 for s in stamps)  # dropped frames, stamps off the grid
+
+
+def test_cameras_at_different_rates_stay_multi_view(logs: dict[str, Path], tmp_path: Path) -> None:
+    """Two cameras at 30 Hz and one at 60 Hz (offsets 0 / 5 / 11 ms): every 60 Hz frame between the
+    others' takes their last frames (22-28 ms old) moved by the motion model. Before, those were
+    one-camera PnP sets: 50 % multi-view and 7.2 mm RMSE on a 20 s cruise (benchmarks.clocks).
+    Now >= 95 % multi-view at twice the pose rate, within 1.3x the synchronised rig's RMSE,
+    and the replay says what it did (carried_pct) and warns of nothing."""
+    rmse_sync, _ = track(logs["sync"])
+    r = track_against_truth(logs["mixed"])
+    assert r["frame_sets"] > 230  # 60 Hz poses
+    assert r["multi_view_pct"] >= 95.0, r
+    assert r["pos_rmse_m"] <= 1.3 * rmse_sync, (r["pos_rmse_m"], rmse_sync)
+    res = replay(logs["mixed"], tmp_path / "mixed_run.mcap", ReplayOptions(progress=False))
+    assert 40.0 < res.clocks["carried_pct"] < 55.0 and res.clocks["multi_view_pct"] >= 95.0
+    assert not res.warnings(), res.warnings()
+    assert "carried into" in res.clock_line()
 
 
 def test_the_replay_workers_group_and_compensate_as_one_process(logs: dict[str, Path], tmp_path: Path) -> None:

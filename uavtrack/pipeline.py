@@ -145,7 +145,10 @@ class Pipeline:
             # with its errors' correlation time, as the fusion takes it: correlated rig errors (an
             # attitude bias against the IMU's gravity) must not pass for a clock offset
             tau = float(out.rig.diag.get("error_corr_frames", 1.0))
-            self.timeshift.add_pose(out.rig.t_ns * 1e-9, out.rig.T_world_body, out.rig.cov * max(tau, 1.0))
+            if not out.rig.diag.get("cameras_carried"):
+                # a pose with a slower camera's carried frame is timed by the tracker's motion model,
+                # not by its images alone: it says nothing of the cameras' clock
+                self.timeshift.add_pose(out.rig.t_ns * 1e-9, out.rig.T_world_body, out.rig.cov * max(tau, 1.0))
             if self.correct_timeshift and self.timeshift.sigma < TIMESHIFT_USE_SIGMA_S:
                 # the pose shows the body at IMU time t - td: logged and fused there
                 out.rig = replace(out.rig, t_ns=out.rig.t_ns - int(round(self.timeshift.td * 1e9)))

@@ -85,10 +85,11 @@ class ReplayResult:
                        f"ones: {', '.join(f'{k} {v:+.1f} ms' for k, v in und.items())} (the frame sets were grouped "
                        f"by the phases seen; set each camera's time_offset_s in the rig file)")
         rates = c.get("rates_hz", {})
-        if len(set(rates.values())) > 1:
-            out.append(f"cameras at different frame rates ({', '.join(f'{k} {v:g} Hz' for k, v in rates.items())}): "
-                       f"the faster cameras' frames between the others' are tracked from one camera (PnP), "
-                       f"far less accurate than a multi-view pose")
+        if len(set(rates.values())) > 1 and 50.0 <= c.get("multi_view_pct", 100.0) < 90.0 and self.frame_sets:
+            out.append(f"cameras at different frame rates ({', '.join(f'{k} {v:g} Hz' for k, v in rates.items())}) "
+                       f"and only {c['multi_view_pct']:.0f} % of the rig poses from two or more cameras: the "
+                       f"slower cameras' last frames could not be moved to the faster ones' times often enough "
+                       f"(the tracker lost, or frames older than a period: dropped frames?)")
         for cam in c.get("never_shared", []):
             out.append(f"camera {cam}: its frames never overlap another camera's in time")
         if c.get("imu_dropped", 0):
@@ -139,9 +140,11 @@ class ReplayResult:
         c = self.clocks
         td, sd = c.get("camera_imu_offset_ms", (0.0, float("nan")))
         errs = ", ".join(f"{k} {e:+.2f}+-{s:.2f}" for k, (e, s) in c.get("stamp_errors_ms", {}).items())
+        carried = (f"; slower cameras' last frames carried into {c.get('carried_pct', 0.0):.1f} % of the sets"
+                   if len(set(c.get("rates_hz", {}).values())) > 1 else "")
         return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; camera stamp errors (ms) {errs or 'none'}; "
                 f"IMU samples dropped {c.get('imu_dropped', 0)}; stamps backwards {c.get('stamps_backwards', 0)}, "
-                f"jumped {c.get('stamps_jumped', 0)}")
+                f"jumped {c.get('stamps_jumped', 0)}{carried}")
 
     @property
     def speed(self) -> float:
@@ -370,6 +373,7 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
     bad_imu = int(res.counts.get("imu_bad", 0))
     late_imu = int(fus.get("imu_out_of_order", 0) + fus.get("imu_nan", 0))
     return {"multi_view_pct": 100.0 * run.multi_view / run.frame_sets if run.frame_sets else 0.0,
+            "carried_pct": 100.0 * run.carried / run.frame_sets if run.frame_sets else 0.0,
             "offsets_seen_ms": clocks.offsets_ms(), "never_shared": clocks.never_shared(),
             "imu_dropped": bad_imu + late_imu, "imu_malformed": bad_imu, "imu_out_of_order": late_imu,
             "stamps_backwards": int(res.counts.get("stamps_backwards", 0)),
@@ -423,6 +427,7 @@ def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> 
         "lost_s": f"{res.read.lost_s:.3f}",
         "lost_ranges_s": ";".join(f"{a * 1e-9:.3f}:{b * 1e-9:.3f}" for a, b in res.read.lost_ns),
         "multi_view_pct": f"{res.clocks.get('multi_view_pct', 0.0):.2f}",
+        "carried_pct": f"{res.clocks.get('carried_pct', 0.0):.2f}",
         "offsets_seen_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("offsets_seen_ms", {}).items()),
         "imu_dropped": str(res.clocks.get("imu_dropped", 0)),
         "stamps_backwards": str(res.clocks.get("stamps_backwards", 0)),

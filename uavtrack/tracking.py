@@ -44,6 +44,7 @@ PNP_COV_INFLATION = 4.0  # see _solve
 MISSING_FRAMES_FULL = 6  # ROI mode: full-frame search after a marker is missing this many frames
 MOTION_WINDOW = 6  # poses in the motion model's fit (core.motion.fit_motion)
 MOTION_SIGMA0 = (0.3, 0.5)  # the motion model's velocity [m/s] and rate [rad/s] error before it has a record
+CARRY_MARGIN_S = 0.002  # a slower camera's last frame is carried while younger than its period plus this
 
 
 Image = NDArray[np.uint8] | JpegImage  # a decoded BGR image, or a JPEG decoded by regions on demand
@@ -168,6 +169,11 @@ class RigTracker:
         # its prediction errors (see _accept): the uncertainty of moving an observation in time
         self.motion_ms = np.square(MOTION_SIGMA0)
         self._set_dt: dict[int, float] = {}  # camera index -> its stamp minus the set's time [s]
+        # each camera's last frame: (its stamp [ns], its refined blobs), carried into the sets of
+        # faster cameras between its frames (see process)
+        self._recent: dict[int, tuple[int, list[Blob]]] = {}
+        self._carried: set[int] = set()  # the cameras carried into the set being tracked
+        self._stamp_ns: dict[int, int] = {}  # the set's cameras with an image: their stamps [ns]
         self._motion: MotionState | None = None  # the motion model at the set being tracked
         # each camera's constant stamp error, estimated online from the residuals (core.clockcal)
         self.stamp_errors = StampErrorEstimate(len(self.cams))
@@ -276,11 +282,7 @@ class RigTracker:
         search's blobs when there is no prediction."""
         cam = self.cams[ci]
         m = cam.model
-        uvp = depth = None
-        if T_pred is not None:  # the prediction, projected once
-            pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
-            depth = np.maximum(pc[:, 2], 0.3)
-            uvp = m.project(pc)
+        uvp, depth = self._projected(ci, T_pred)
         if self.roi_tracking and uvp is not None:
             ok = np.all(np.isfinite(uvp), axis=1)
             if ok.any():
@@ -303,6 +305,33 @@ class RigTracker:
                 return _Search("roi", uvp, depth, seg, None)
         return _Search("full", uvp, depth, None, self._full_search(ci, img))
 
+    def _projected(self, ci: int, T_pred: NDArray | None) -> tuple[NDArray | None, NDArray | None]:
+        """The predicted markers in camera ci: pixels (M, 2) and depths (M,) [m, at least 0.3], or
+        (None, None) without a prediction."""
+        if T_pred is None:
+            return None, None
+        pc = transform_points(self.T_cam_world[ci] @ T_pred, self.X_body)
+        return self.cams[ci].model.project(pc), np.maximum(pc[:, 2], 0.3)
+
+    def _carries(self, ci: int, t_ns: int, fresh_rate: float) -> bool:
+        """Whether camera ci, which has no image in this set, takes part with its last frame: when it
+        runs slower than a camera that has (two at 30 Hz and one at 60 Hz: the 60 Hz camera's
+        frames between the others'), its last frame is younger than its frame period (plus
+        ``CARRY_MARGIN_S``) and the motion model can move that frame's observations to the set's
+        time (:meth:`_moved_to_set_time`, with the model's error over the gap in their covariance).
+        A camera at the set's own rate that misses a frame (a drop) is not carried: the others
+        are as fresh. A carried frame adds nothing to the noise, stamp-error and common-mode
+        estimates (its residuals were counted in its own set)."""
+        rec = self._recent.get(ci)
+        cam = self.cams[ci]
+        if rec is None or self._motion is None or not self.motion_compensation or cam.rate_hz >= fresh_rate:
+            return False
+        age_s = (t_ns - rec[0]) * 1e-9
+        if not 0.0 < age_s <= 1.0 / cam.rate_hz + CARRY_MARGIN_S:
+            return False
+        self._set_dt[ci] = -age_s
+        return True
+
     def _full_search(self, ci: int, img: Image) -> list[Blob]:
         whole = _whole(img)
         if whole is None:
@@ -311,12 +340,13 @@ class RigTracker:
         return detect_blobs_coarse_to_fine(whole, self.colours, noise_sigma=self.cams[ci].noise_sigma,
                                            linear=self.linear[ci])
 
-    def _candidates(self, ci: int, img: Image, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
-        """Candidates per marker in camera ci from its refined blobs, and the search mode used."""
+    def _candidates(self, ci: int, img: Image | None, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
+        """Candidates per marker in camera ci from its refined blobs, and the search mode used
+        ("carried": ``blobs`` are its last frame's, ``img`` None)."""
         cam = self.cams[ci]
         m = cam.model
         uvp, depth, mode = sr.uvp, sr.depth, sr.mode
-        if mode == "roi":
+        if mode == "roi" and img is not None:
             found = {b.colour for b in blobs}
             in_view = m.in_image(uvp, 2.0) if len(found) < len(self.colours) else None
             if in_view is not None and any(c.name not in found for c, v in zip(self.colours, in_view) if v):
@@ -330,6 +360,8 @@ class RigTracker:
                     self.miss_streak[ci] = 0
             else:
                 self.miss_streak[ci] = 0
+        if mode != "carried" and ci in self._stamp_ns:
+            self._recent[ci] = (self._stamp_ns[ci], blobs)
         per_marker: list[list[_Cand]] = [[] for _ in self.markers]
         if not blobs:
             return per_marker, mode
@@ -440,14 +472,21 @@ class RigTracker:
         T_pred = None if self._motion is None else self._motion.T_world_body
         self._set_dt = {ci: (stamps[c.name] - t_ns) * 1e-9 for ci, c in enumerate(self.cams)
                         if stamps and c.name in stamps}
+        self._stamp_ns = {ci: stamps[c.name] if stamps and c.name in stamps else t_ns
+                          for ci, c in enumerate(self.cams) if c.name in images}
         n_m = len(self.markers)
         cands: list[list[list[_Cand]]] = [[[] for _ in self.cams] for _ in range(n_m)]
         diag: dict = {"search": {}, "missing_images": []}
         searches: dict[int, tuple[Image, _Search]] = {}
+        self._carried = set()
+        fresh_rate = max((c.rate_hz for c in self.cams if c.name in images), default=0.0)
         for ci, cam in enumerate(self.cams):
             if cam.name in self.disabled:
                 diag["missing_images"].append(cam.name)
                 self.counts["bad_calibration"] += 1
+                continue
+            if cam.name not in images and self._carries(ci, t_ns, fresh_rate):
+                self._carried.add(ci)
                 continue
             img = images.get(cam.name)
             if img is None or img.ndim != 3 or img.shape[:2] != (cam.model.height, cam.model.width):
@@ -462,6 +501,14 @@ class RigTracker:
             blobs = refined.get(ci, []) if sr.mode == "roi" else sr.blobs
             per_marker, mode = self._candidates(ci, img, sr, blobs)
             diag["search"][self.cams[ci].name] = mode
+            for mi in range(n_m):
+                cands[mi][ci] = per_marker[mi]
+        for ci in sorted(self._carried):
+            uvp, depth = self._projected(ci, T_pred)
+            per_marker, _ = self._candidates(ci, None, _Search("carried", uvp, depth, None, None),
+                                             self._recent[ci][1])
+            diag["search"][self.cams[ci].name] = "carried"
+            self.counts["carried_frames"] += 1
             for mi in range(n_m):
                 cands[mi][ci] = per_marker[mi]
         # correspondence and triangulation, marker by marker
@@ -507,7 +554,9 @@ class RigTracker:
         if fit is None:
             self.counts["singular_refinement"] += 1
             return PoseEstimate(t_ns, "rig", False, mode="rejected", diag={"reason": "singular"})
-        cov = self._with_common_mode(fit, used, learn=mode == "6dof" and len(fit.cams_used) >= 2)
+        # a carried frame's residuals were learnt from in its own set
+        fresh = not any(c.cam in self._carried for v in used.values() for c in v)
+        cov = self._with_common_mode(fit, used, learn=mode == "6dof" and len(fit.cams_used) >= 2 and fresh)
         if mode == "yaw" and len(fit.cams_used) < 2:
             cov = cov + np.diag([1.0, 1.0, 0, 0, 0, 0])  # roll/pitch unobservable from 2 markers
         if mode in ("6dof", "yaw") and len(idx) < 3 and len(fit.cams_used) == 1:
@@ -519,6 +568,7 @@ class RigTracker:
             cov = cov * PNP_COV_INFLATION
         T = fit.T
         diag = {"markers": len(used), "triangulated": len(idx), "cameras_used": fit.cams_used,
+                "cameras_carried": sorted(self.cams[ci].name for ci in self._carried if self.cams[ci].name in fit.cams_used),
                 "observations": fit.n_obs, "reproj_rms_px": fit.rms_px, "chi2": fit.chi2}
         gate = REPROJ_GATE_PX * float(np.sqrt(max(np.mean(self.noise.factor), 1.0)))
         if not np.all(np.isfinite(T)) or not np.all(np.isfinite(cov)) or fit.rms_px > gate:
@@ -528,7 +578,7 @@ class RigTracker:
         if too_fast:
             self.counts["rejected_dynamics"] += 1
             return PoseEstimate(t_ns, "rig", False, T, cov, "rejected", dict(diag, reason=too_fast))
-        if mode == "6dof" and len(fit.cams_used) >= 2:
+        if mode == "6dof" and len(fit.cams_used) >= 2 and fresh:
             self._learn_stamp_errors(T, used, fit.rms_px)
             self._learn_noise(T, used)
         return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
@@ -743,12 +793,19 @@ class RigTracker:
     def _accept(self, est: PoseEstimate) -> None:
         """Take a valid pose into the motion model: its prediction error over the gap from the last
         pose updates the model's velocity and rate error (a running mean square of error / gap,
-        per axis); the velocity and rate the other stages read are the refit's at the new pose."""
+        per axis); the velocity and rate the other stages read are the refit's at the new pose.
+        A pose with carried frames is the last pose but stays out of the model."""
         if not est.valid:
             return
         T = est.T_world_body
+        if est.diag.get("cameras_carried"):
+            # its carried observations were moved by the motion model itself: fed back into the
+            # model's fit, their errors would grow from set to set (an oscillating velocity, 10 mm
+            # poses on cruise). The model and its error record stay the fresh sets'
+            self.last = est
+            return
         if self.last is not None and self.last.valid and self._history:
-            dt = (est.t_ns - self.last.t_ns) * 1e-9
+            dt = (est.t_ns - self._history[-1][0]) * 1e-9  # from the model's last pose
             if 0 < dt <= LOST_AFTER_S:
                 pred = self._motion  # the model this set was tracked with: its prediction at est.t_ns
                 if pred is not None and len(self._history) >= 3:
