@@ -68,7 +68,8 @@ class Pipeline:
 
     def __init__(self, rig: Rig, roi_tracking: bool = True, keyframes: bool = True, normal_prior: str = "level",
                  fusion: str | None = None, odometry_vertical: str = "rig", fuse_odometry: bool = True,
-                 stages_here: bool = True, policy: FusionPolicy | None = None, target: bool = False):
+                 stages_here: bool = True, policy: FusionPolicy | None = None, target: bool = False,
+                 refine_extrinsics: bool = False):
         """``odometry_vertical``: where the odometry's tilt prior and levelling take the vertical from:
         "rig" (the rig's pose, default) or "fused" (the fusion's attitude, IMU-propagated, once it is
         initialised; the height still comes from the rig while it has a pose). ``fuse_odometry=False``
@@ -76,7 +77,8 @@ class Pipeline:
         with an IMU + rig attitude, as ``benchmarks/odometry.py --vertical fused`` does). ``policy``:
         the fusion's rules (default :class:`~uavtrack.fusion.contract.FusionPolicy`). ``target``:
         track the rig's ``[target]`` board in the onboard frames (:mod:`uavtrack.target_stage`;
-        its carrier is masked out of the odometry)."""
+        its carrier is masked out of the odometry). ``refine_extrinsics``: the tracker refines the
+        cameras' extrinsics as it tracks (``RigTracker``)."""
         if odometry_vertical not in ("rig", "fused"):
             raise ValueError("odometry_vertical must be 'rig' or 'fused'")
         if odometry_vertical == "fused" and fusion is None:
@@ -85,7 +87,7 @@ class Pipeline:
         self.fuse_odometry = fuse_odometry
         self.rig = rig
         self.fusion: FusionBackend | None = make_fusion(fusion, policy)
-        self.tracker = RigTracker(rig, roi_tracking=roi_tracking) if stages_here else None
+        self.tracker = RigTracker(rig, roi_tracking=roi_tracking, refine_extrinsics=refine_extrinsics) if stages_here else None
         self.odometry_stage = (OdometryStage(rig, keyframes, normal_prior, odometry_vertical) if stages_here
                                else None)
         self._rig_state = RigState()  # with the stages elsewhere: taken from their results

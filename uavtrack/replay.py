@@ -57,6 +57,9 @@ class ReplayOptions:
     truth_topic: str | None = None  # ROS 2 bags: a geometry_msgs/PoseStamped topic holding the truth
     progress: bool = True
     workers: bool = True  # rig tracking and odometry in worker processes (uavtrack.workers)
+    # refine the cameras' extrinsics from the tracked vehicle while tracking; the refined rig is
+    # written next to the output (refined_rig_path)
+    refine_extrinsics: bool = False
 
 
 @dataclass
@@ -70,6 +73,8 @@ class ReplayResult:
     missing: list[str] = field(default_factory=list)
     counts: dict = field(default_factory=dict)
     clocks: dict = field(default_factory=dict)  # see _clock_summary
+    extrinsics: dict | None = None  # the last extrinsic update of --refine-extrinsics (RigTracker)
+    refined_rig: Path | None = None  # where the refined rig was written
 
     def warnings(self) -> list[str]:
         """What the run's clocks and inputs suggest is wrong, one line each, with the likely cause."""
@@ -146,6 +151,22 @@ class ReplayResult:
                 f"IMU samples dropped {c.get('imu_dropped', 0)}; stamps backwards {c.get('stamps_backwards', 0)}, "
                 f"jumped {c.get('stamps_jumped', 0)}{carried}")
 
+    def extrinsics_line(self) -> str:
+        """The refined extrinsics in one line: each camera's correction [mm, deg] with its sigma,
+        and where the rig was written."""
+        e = self.extrinsics
+        if not e or self.refined_rig is None:
+            return "extrinsics: not refined (too few frames with two or more cameras); no rig written"
+        parts = []
+        for name, v in e.items():
+            if name == "frames":
+                continue
+            x, sd = np.asarray(v["correction"]), np.asarray(v["sigma"])
+            parts.append(f"{name} {np.linalg.norm(x[3:]) * 1e3:.2f} mm +-{np.linalg.norm(sd[3:]) * 1e3:.2f}, "
+                         f"{np.degrees(np.linalg.norm(x[:3])):.3f} deg +-{np.degrees(np.linalg.norm(sd[:3])):.3f}"
+                         + ("" if v.get("used", True) else " (not significant: not used)"))
+        return f"extrinsics refined over {e['frames']} frames: {'; '.join(parts)}; wrote {self.refined_rig}"
+
     @property
     def speed(self) -> float:
         return self.log_s / self.wall_s if self.wall_s > 0 else float("nan")
@@ -187,7 +208,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
     try:
         src = src_given or open_log(inp, o.rig, o.camera_topics, o.truth_topic)
         rig, meta, missing = src.rig, src.meta, src.missing
-        pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None)
+        pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None, refine_extrinsics=o.refine_extrinsics)
         if o.mavlink:
             try:
                 host, port = resolve_endpoint(*parse_endpoint(o.mavlink))  # once, at start: a bad name fails here
@@ -209,7 +230,8 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         if workers is not None:  # the grids are computed here while the workers import
             workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
                               grids=[c.model.normalized_grid() for c in rig.cameras],
-                              onboard_grid=rig.onboard.model.normalized_grid())
+                              onboard_grid=rig.onboard.model.normalized_grid(),
+                              refine_extrinsics=o.refine_extrinsics)
         wall0 = time.perf_counter()
         t_log0: int | None = None
         clock = [0.0]
@@ -339,6 +361,9 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
         res.wall_s = time.perf_counter() - wall0
+        if o.refine_extrinsics:
+            res.extrinsics = run.extrinsics
+            res.refined_rig = _write_refined_rig(rig, run.extrinsics, out, inp)
         _finish(writer, res)
     except KeyboardInterrupt:
         # stop now (a second signal): no waiting for the workers; the output keeps what was done,
@@ -416,6 +441,30 @@ def _stamp_errors_ms(pipe: Pipeline) -> dict[str, tuple[float, float]]:
         return {}
     names = [c.name for c in pipe.rig.cameras]
     return {n: (float(e) * 1e3, float(sd) * 1e3) for n, e, sd in zip(names, st.stamp_errors_s, st.stamp_sigma_s)}
+
+
+def refined_rig_path(out: Path) -> Path:
+    """Where ``--refine-extrinsics`` writes the refined rig: ``OUT.rig.toml`` beside ``OUT.mcap``."""
+    return out.with_suffix(".rig.toml")
+
+
+def _write_refined_rig(rig: Rig, update: dict | None, out: Path, inp: Path) -> Path | None:
+    """The rig with the tracker's last extrinsic corrections, written (whole or not at all) to
+    :func:`refined_rig_path`; None when the tracker made no update (too few multi-camera frames)."""
+    from uavtrack.rigfiles import with_extrinsic_corrections
+
+    if not update:
+        return None
+    # a camera whose correction never became significant keeps the given rig's extrinsics
+    corr = {c.name: update[c.name]["correction"] for c in rig.cameras
+            if c.name in update and update[c.name].get("used", True)}
+    new = with_extrinsic_corrections(rig, corr, f"extrinsics refined by uavtrack replay --refine-extrinsics over "
+                                                f"{update['frames']} frames of {inp.name} (world held at the given rig's on average)")
+    path = refined_rig_path(out)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(new.text)
+    tmp.replace(path)
+    return path
 
 
 def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> None:

@@ -67,6 +67,7 @@ class Run:
     problems: list[str] = field(default_factory=list)
     truth_air: Array | None = None  # (N, 3) the air's velocity at the truth's times [m/s, world], NaN unknown
     target: dict | None = None  # a target mission: truth and estimates of the board (see _target)
+    extrinsics: list[tuple[int, dict]] = field(default_factory=list)  # replay --refine-extrinsics updates
 
 
 def load_run(path: str | Path) -> Run:
@@ -130,7 +131,8 @@ def load_run(path: str | Path) -> Run:
         pq = np.array([rt.truth_target[int(t)] for t in tt])
         target = {"truth": Track(tt, T_from_pq_batch(pq[:, :3], pq[:, 3:]), frames=len(tt)),
                   "states": sorted(rt.target_state, key=lambda j: j["timestamp_ns"])}
-    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems, air, target)
+    return Run(p, meta, truth, phase, vz_arr, sources, rt.timing, rt.events, rest, pad, rep, problems, air, target,
+               rt.extrinsics)
 
 
 def truth_at(truth: Track, t_ns: Array) -> tuple[Array, NDArray[np.bool_]]:
@@ -573,6 +575,29 @@ def plots(run: Run) -> dict[str, bytes]:
         h2, l2 = a2.get_legend_handles_labels()
         a1.legend(h1 + h2, l1 + l2, loc="upper right", fontsize=8)
         save(fig, "landing_wind")
+    if run.extrinsics:
+        # replay --refine-extrinsics: each camera's correction over the run (world frame, relative to
+        # the given rig), with its 1-sigma band
+        t = np.array([t for t, _ in run.extrinsics]) * 1e-9
+        cams = [k for k in run.extrinsics[-1][1] if k != "frames"]
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
+        for k, cam in enumerate(cams):
+            x = np.array([u[cam]["correction"] for _, u in run.extrinsics if cam in u])
+            sd = np.array([u[cam]["sigma"] for _, u in run.extrinsics if cam in u])
+            tc = t[[cam in u for _, u in run.extrinsics]]
+            for j, lab in enumerate("xyz"):
+                col = plt.cm.tab10(3 * k + j)
+                a1.plot(tc, np.degrees(x[:, j]), color=col, label=f"{cam} d{lab}")
+                a1.fill_between(tc, np.degrees(x[:, j] - sd[:, j]), np.degrees(x[:, j] + sd[:, j]), color=col, alpha=0.2)
+                a2.plot(tc, x[:, 3 + j] * 1e3, color=col, label=f"{cam} {lab}")
+                a2.fill_between(tc, (x[:, 3 + j] - sd[:, 3 + j]) * 1e3, (x[:, 3 + j] + sd[:, 3 + j]) * 1e3, color=col,
+                                alpha=0.2)
+        a1.set(ylabel="rotation correction [deg]", title="extrinsics refined while tracking (world frame, from the given rig)")
+        a2.set(ylabel="translation correction [mm]", xlabel="t [s]")
+        for a in (a1, a2):
+            a.grid(alpha=0.3)
+            a.legend(fontsize=7, ncol=len(cams), loc="upper right")
+        save(fig, "extrinsics")
     if run.target is not None:
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 5))
         servo = next((m["servo"] for m in run.meta.values() if "servo" in m), "")

@@ -116,3 +116,15 @@ def rig_from_table(data: Mapping[str, Any], source: str, header: str = "") -> Ri
     text = rig_text(data, header)
     return parse_rig(tomllib.loads(text), source, text)
 
+
+
+def with_extrinsic_corrections(rig: Rig, corrections: Mapping[str, Any], header: str) -> Rig:
+    """``rig`` with each named external camera moved by its correction (6,) [dtheta rad, dp m]
+    (world frame: ``uavtrack.core.extrinsics.apply_correction`` of its ``T_world_cam``); the rest
+    of the rig file as it was."""
+    from uavtrack.core.extrinsics import apply_correction
+
+    cals = {c.name: CameraCalibration(c.model, apply_correction(c.T_parent_cam, np.asarray(corrections[c.name], float)),
+                                      "world")
+            for c in rig.cameras if c.name in corrections}
+    return rig_from_table(merge_calibrations(tomllib.loads(rig.text), cals, add_missing=False), rig.source, header)

@@ -66,6 +66,7 @@ class CompanionRun:
         self.frame_sets = 0
         self.multi_view = 0  # frame sets whose rig pose came from two or more cameras (6-DoF)
         self.carried = 0  # frame sets whose rig pose used a slower camera's last frame (tracking.RigTracker)
+        self.extrinsics: dict | None = None  # the tracker's last extrinsic update (refine_extrinsics)
         self.link_alive = True
         self.events: list[tuple[int, str, str]] = []  # (t_ns, kind, text) written by this run
         self._ctl_events = 0
@@ -96,6 +97,8 @@ class CompanionRun:
             self.multi_view += 1
         if out.rig.valid and out.rig.diag.get("cameras_carried"):
             self.carried += 1
+        if "extrinsics" in out.rig.diag:
+            self.extrinsics = out.rig.diag["extrinsics"]
         t = out.rig.t_ns
         self.log.estimate(out.rig)
         if out.fused is not None:

@@ -23,6 +23,7 @@ from uavtrack.adapters import opencv as cvad
 from uavtrack.adapters.jpeg import JpegImage
 from uavtrack.core.camera import CameraModel
 from uavtrack.core.clockcal import StampErrorEstimate
+from uavtrack.core.extrinsics import ExtrinsicRefiner, FrameObservation, apply_correction
 from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments,
                                   segment_blobs)
 from uavtrack.core.motion import MotionState, fit_motion
@@ -44,6 +45,8 @@ PNP_COV_INFLATION = 4.0  # see _solve
 MISSING_FRAMES_FULL = 6  # ROI mode: full-frame search after a marker is missing this many frames
 MOTION_WINDOW = 6  # poses in the motion model's fit (core.motion.fit_motion)
 MOTION_SIGMA0 = (0.3, 0.5)  # the motion model's velocity [m/s] and rate [rad/s] error before it has a record
+REFINE_MIN_FRAMES = 60  # frames in the extrinsic refinement before the cameras first move
+REFINE_EVERY = 30  # frames between its updates
 CARRY_MARGIN_S = 0.002  # a slower camera's last frame is carried while younger than its period plus this
 
 
@@ -127,13 +130,15 @@ class RigTracker:
 
     def __init__(self, rig: Rig, roi_tracking: bool = True, roi_margin_px: float = 18.0,
                  grids: list[NDArray[np.float32]] | None = None, motion_compensation: bool = True,
-                 apply_stamp_errors: bool | None = None):
+                 apply_stamp_errors: bool | None = None, refine_extrinsics: bool = False):
         """``grids``: the cameras' undistortion grids (``CameraModel.normalized_grid``) when already
         computed (another tracker's ``grids``). ``motion_compensation``: move every observation to
         its frame set's time (camera stamps, rolling-shutter rows); off only to measure its effect.
         The cameras' constant stamp errors are always estimated (``stamp_errors``);
         ``apply_stamp_errors`` also takes them off the stamps as they are learnt (None: as the rig
-        file's ``stamp_errors`` says)."""
+        file's ``stamp_errors`` says). ``refine_extrinsics``: refine the cameras' extrinsics from
+        the tracked body's own observations as it flies (:class:`~uavtrack.core.extrinsics.ExtrinsicRefiner`,
+        the world held at the start rig's on average) and track with them (``extrinsics``)."""
         self.rig = rig
         self.cams = list(rig.cameras)
         self.T_cam_world = np.array([c.T_cam_parent for c in self.cams])
@@ -184,6 +189,10 @@ class RigTracker:
         self._applied = np.zeros(len(self.cams))  # the stamp errors taken off the set being tracked
         self.apply_stamp_errors = rig.stamp_errors == "correct" if apply_stamp_errors is None else apply_stamp_errors
         self.counts: Counter[str] = Counter()
+        self.T_world_cam_start = np.array([invert_T(T) for T in self.T_cam_world])
+        self.refiner = ExtrinsicRefiner(self.T_world_cam_start) if refine_extrinsics else None
+        self._refine_since = 0  # frames added since the last solve
+        self._x_used = np.zeros((len(self.cams), 6))  # the corrections T_cam_world has (refiner.x once significant)
 
     # -- calibration updates ------------------------------------------------------------------
     def set_calibration(self, camera: str, model: CameraModel) -> bool:
@@ -581,7 +590,45 @@ class RigTracker:
         if mode == "6dof" and len(fit.cams_used) >= 2 and fresh:
             self._learn_stamp_errors(T, used, fit.rms_px)
             self._learn_noise(T, used)
+            if self.refiner is not None:
+                upd = self._refine_extrinsics(T, used)
+                if upd is not None:
+                    diag["extrinsics"] = upd
         return PoseEstimate(t_ns, "rig", True, T, cov, mode, diag)
+
+    def _refine_extrinsics(self, T: NDArray, used: dict[int, list[_Cand]]) -> dict | None:
+        """This fit's observations into the extrinsic refinement; every ``REFINE_EVERY`` frames
+        used (after ``REFINE_MIN_FRAMES``) the cameras move to the new estimate. Returns the update
+        ({camera: {"correction": [dtheta rad, dp m] (6,), "sigma": (6,)}, "frames": n}, world
+        frame, relative to the start rig) when there was one."""
+        assert self.refiner is not None
+        obs = [FrameObservation(ci, np.array([mi for mi, _ in lst]), np.array([c.xy for _, c in lst]),
+                                np.array([c.cov for _, c in lst]))
+               for ci, lst in sorted(self._by_camera(used).items())]
+        if not self.refiner.add_frame(T, self.X_body, obs, self._x_used):
+            self.counts["extrinsic_frames_skipped"] += 1
+            return None
+        self._refine_since += 1
+        if self.refiner.frames < REFINE_MIN_FRAMES or self._refine_since < REFINE_EVERY:
+            return None
+        self._refine_since = 0
+        try:
+            x = self.refiner.solve()
+            sd = self.refiner.sigma
+            use = self.refiner.significant() | np.any(self._x_used != 0, axis=1)  # once used, always
+        except np.linalg.LinAlgError:
+            return None
+        self._x_used[use] = x[use]
+        self.T_cam_world = np.array([invert_T(apply_correction(Tw, e)) for Tw, e in zip(self.T_world_cam_start, self._x_used)])
+        self.counts["extrinsic_updates"] += 1
+        return {"frames": self.refiner.frames,
+                **{c.name: {"correction": x[ci].tolist(), "sigma": sd[ci].tolist(), "used": bool(use[ci])}
+                   for ci, c in enumerate(self.cams)}}
+
+    @property
+    def extrinsics(self) -> NDArray:
+        """The cameras' ``T_world_cam`` (C, 4, 4) the tracker uses (refined, with ``refine_extrinsics``)."""
+        return np.array([invert_T(T) for T in self.T_cam_world])
 
     def _with_common_mode(self, fit: "_PoseFit", used: dict[int, list[_Cand]], learn: bool) -> NDArray:
         """The fit's covariance with the errors its cameras share across their markers

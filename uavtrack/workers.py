@@ -55,6 +55,7 @@ class RigConfig:
     rig_text: str
     roi_tracking: bool = True
     grids: list | None = None
+    refine_extrinsics: bool = False
 
 
 @dataclass(frozen=True)
@@ -205,7 +206,8 @@ def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - c
         cfg = inq.get()  # imported while the parent checked the log; the rig and grids come now
         if not isinstance(cfg, RigConfig):
             return
-        tracker = RigTracker(rig_from_text(cfg.rig_text, "rig"), roi_tracking=cfg.roi_tracking, grids=cfg.grids)
+        tracker = RigTracker(rig_from_text(cfg.rig_text, "rig"), roi_tracking=cfg.roi_tracking, grids=cfg.grids,
+                             refine_extrinsics=cfg.refine_extrinsics)
         while isinstance(job := inq.get(), FrameSetJob):
             t1 = time.perf_counter()
             # decoded lazily: only the rows of the search regions when the JPEG allows it
@@ -313,11 +315,12 @@ class TrackingWorkers:
         self._closing = False  # close() has begun
 
     def configure(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
-                  grids: list | None = None, onboard_grid: np.ndarray | None = None) -> None:
+                  grids: list | None = None, onboard_grid: np.ndarray | None = None,
+                  refine_extrinsics: bool = False) -> None:
         """The rig (TOML text), tracking options and, when the caller has them, the cameras'
         undistortion grids (``RigTracker.grids``, ``HomographyOdometry.grid``), which the workers
         would otherwise compute again."""
-        self._rig_in.put(RigConfig(rig_text, roi_tracking, grids))
+        self._rig_in.put(RigConfig(rig_text, roi_tracking, grids, refine_extrinsics))
         self._stream.put(OdometryConfig(rig_text, vertical, has_fusion, onboard_grid))
         self.configured = True
 

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how the pose goes to the autopilot: ODOMETRY (pose + velocity, PX4's preference) or "
                         "VISION_POSITION_ESTIMATE")
     p.add_argument("--mission", choices=("land", "height"), default="land", help="what the PBVS controller flies")
+    p.add_argument("--refine-extrinsics", action="store_true",
+                   help="refine the external cameras' extrinsics from the tracked vehicle while tracking (the world "
+                        "held at the given rig's on average) and write the refined rig to OUT.rig.toml")
     p.add_argument("--one-process", action="store_true",
                    help="run every stage in this process (default: rig tracking and odometry in two worker processes, in parallel)")
     p.set_defaults(func=run_replay)
@@ -58,7 +61,7 @@ def run_replay(args: argparse.Namespace) -> int:
     opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
                          vision_message=args.vision_message,
                          workers=not args.one_process, rig=args.rig, camera_topics=topics or None,
-                         truth_topic=args.truth_topic)
+                         truth_topic=args.truth_topic, refine_extrinsics=args.refine_extrinsics)
     if args.mavlink:  # resolved once, at start: a name that does not resolve is one line, before any work
         try:
             resolve_endpoint(*parse_endpoint(args.mavlink))
@@ -94,6 +97,8 @@ def run_replay(args: argparse.Namespace) -> int:
           f"({r.clocks.get('multi_view_pct', 0.0):.1f} % multi-view), {r.log_s:.1f} s of log "
           f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")
     print(r.clock_line())
+    if args.refine_extrinsics:
+        print(r.extrinsics_line())
     for w in r.warnings():
         print(f"uavtrack: warning: {inp}: {w}")
     if not r.read.complete:

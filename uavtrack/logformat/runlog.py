@@ -154,6 +154,9 @@ class RunTopics:
     truth_target: dict[int, PQ] = field(default_factory=dict)  # t_ns -> the board's true pose
     target: dict[int, PQ] = field(default_factory=dict)  # t_ns -> the target filter's board pose
     target_state: list[dict] = field(default_factory=list)  # /estimate/target/state records
+    # the rig tracker's extrinsic updates (replay --refine-extrinsics): (t_ns, the rig state's diag
+    # "extrinsics": {"frames": n, camera: {"correction": (6,), "sigma": (6,)}})
+    extrinsics: list[tuple[int, dict]] = field(default_factory=list)
 
 
 def _pq(m: PoseInFrame) -> PQ:
@@ -201,4 +204,7 @@ def read_run_topics(path: str | Path, report: ReadReport) -> RunTopics:
             else:
                 j = json.loads(m.data)
                 out.states[src].append((t, bool(j.get("valid")), j.get("covariance")))
+                ext = (j.get("diag") or {}).get("extrinsics") if src == "rig" else None
+                if isinstance(ext, dict):
+                    out.extrinsics.append((t, ext))
     return out
