@@ -76,7 +76,11 @@ def test_cameras_at_different_rates_stay_multi_view(logs: dict[str, Path], tmp_p
     others' takes their last frames (22-28 ms old) moved by the motion model. Before, those were
     one-camera PnP sets: 50 % multi-view and 7.2 mm RMSE on a 20 s cruise (benchmarks.clocks).
     Now >= 95 % multi-view at twice the pose rate, within 1.3x the synchronised rig's RMSE,
-    and the replay says what it did (carried_pct) and warns of nothing."""
+    and the replay says what it did (carried_pct) and warns of nothing. With a rig file that does
+    not declare the offsets, the grouper learns the phases modulo the shortest period (before:
+    every image a set of its own) and the replay names them."""
+    from uavtrack.adapters.mcaplog import McapLogWriter, read_attachments
+
     rmse_sync, _ = track(logs["sync"])
     r = track_against_truth(logs["mixed"])
     assert r["frame_sets"] > 230  # 60 Hz poses
@@ -86,6 +90,17 @@ def test_cameras_at_different_rates_stay_multi_view(logs: dict[str, Path], tmp_p
     assert 40.0 < res.clocks["carried_pct"] < 55.0 and res.clocks["multi_view_pct"] >= 95.0
     assert not res.warnings(), res.warnings()
     assert "carried into" in res.clock_line()
+    undeclared = tmp_path / "mixed_undeclared.mcap"
+    w = McapLogWriter(undeclared)
+    for name, d in read_attachments(logs["mixed"]).items():
+        w.attach(name, rig_with([0, 0, 0], {"rate_hz": [30.0, 30.0, 60.0]}).text.encode() if name == "rig.toml" else d,
+                 "application/toml")
+    for m in read_messages(logs["mixed"]):
+        w.write_copy(m)
+    w.close()
+    ru = replay(undeclared, tmp_path / "mixed_u_run.mcap", ReplayOptions(progress=False))
+    assert ru.clocks["multi_view_pct"] > 90.0 and ru.clocks["carried_pct"] > 40.0, ru.clocks
+    assert "cameras not synchronised as the rig file says?" in " ".join(ru.warnings())
 
 
 def test_the_replay_workers_group_and_compensate_as_one_process(logs: dict[str, Path], tmp_path: Path) -> None:

@@ -11,9 +11,9 @@ pose. Each image keeps its own stamp (``FrameSet.stamps``):
 the set's time is their mean, and the tracker moves each camera's observations to it.
 
 Offsets nobody declared (a camera's constant stamp error, free-running cameras) would split the
-sets: with a common frame rate the grouper also learns each camera's phase from its stamps (the
-median, over its last frames, of its offset-corrected stamp minus the first camera's latest, within
-half a period) and groups by the declared offset plus the learnt phase (``learnt``, ns). A
+sets: when the rates are whole multiples of the lowest (one rate, or 30 and 60 Hz) the grouper
+also learns each camera's phase from its stamps (the median, over its last frames, of its
+offset-corrected stamp minus the first camera's latest, within half the shortest period) and groups by the declared offset plus the learnt phase (``learnt``, ns). A
 synchronised rig's phases are exactly 0 and its rule stays the exact stamp.
 """
 
@@ -141,14 +141,17 @@ def group_frame_sets(images: Iterable[tuple[str, int, T]], external: Iterable[st
 
 def grouper_for(cameras: Iterable) -> FrameSetGrouper:
     """The grouper for a rig's external cameras (``uavtrack.rig.Camera``): their known offsets and,
-    when they differ, a tolerance of half the shortest frame period; phases learnt when the cameras
-    share one frame rate."""
+    when they differ or the cameras run at different rates, a tolerance of half the shortest frame
+    period; phases learnt modulo the shortest period when every rate is a whole multiple of the
+    lowest (one rate; 30 and 60 Hz: a camera's stamps then keep one phase against any other's
+    within the shortest period; 25 and 30 Hz drift through each other and have none)."""
     cams = list(cameras)
     offsets = {c.name: int(round(c.time_offset_s * 1e9)) for c in cams}
-    tol = int(0.5e9 / max(c.rate_hz for c in cams)) if len(set(offsets.values())) > 1 else 0
-    rates = {c.rate_hz for c in cams}
-    period = int(round(1e9 / rates.pop())) if len(rates) == 1 else None
-    return FrameSetGrouper([c.name for c in cams], offsets, tol, period)
+    rates = sorted({float(c.rate_hz) for c in cams})
+    shortest = int(round(1e9 / rates[-1]))
+    tol = shortest // 2 if len(set(offsets.values())) > 1 or len(rates) > 1 else 0
+    multiples = all(abs(r / rates[0] - round(r / rates[0])) < 1e-6 for r in rates)
+    return FrameSetGrouper([c.name for c in cams], offsets, tol, shortest if multiples else None)
 
 
 class ClockReport:
