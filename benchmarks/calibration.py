@@ -4,7 +4,9 @@ wand log on the true rig, calibrate from a start rig whose cameras are off by ``
 camera's pose error after aligning the calibrated camera set to the true one by the best rigid
 transform (gauge-free), (b) the *world* alignment: the pose errors as they are (the ground frame's
 work), (c) the reprojection RMS, (d) the calibration's wall time; and, with ``--tracking``, the rig
-RMSE of hover / cruise / landing replayed with the calibrated rig against the true rig. JSON out.
+RMSE of hover / cruise / landing replayed with the calibrated rig against the true rig; with an
+unsynchronised rig (``benchmarks/rigs/lab_unsynchronised.toml``: known offsets and stamp errors
+only the simulator knows), the estimated stamp errors against the true ones. JSON out.
 
     python benchmarks/calibration.py [--rig rigs/lab.toml] [--seeds 1,2,3] [--duration 60] [--intrinsics] [--tracking]
 """
@@ -114,6 +116,12 @@ def main() -> None:
              "world_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, world)},
              "reprojection_rms_px": {n: c["reprojection_rms_px"] for n, c in rep["cameras"].items()},
              "wand_length_error_mm": rep["wand_length_error_mm"]}
+        if rep.get("stamp_errors_ms"):  # unsynchronised cameras: the estimate against the simulator's truth
+            e_true = np.array([c.stamp_error_s for c in truth.cameras]) * 1e3
+            r["stamp_errors_ms"] = {c.name: {"estimated": rep["stamp_errors_ms"][c.name]["error"],
+                                             "sigma": rep["stamp_errors_ms"][c.name]["sigma"],
+                                             "true": float(e - e_true.mean())}
+                                    for c, e in zip(truth.cameras, e_true) if c.name in rep["stamp_errors_ms"]}
         if args.intrinsics:
             r["focal_error_pct"] = {c.name: 100 * (got.camera(c.name).model.fx / c.model.fx - 1) for c in truth.cameras}
         if args.tracking:

@@ -4,6 +4,7 @@ against the truth."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import tomllib
@@ -129,17 +130,22 @@ def test_bundle_adjustment_recovers_exact_synthetic_data():
     assert np.abs(res.residuals).max() < 1e-6
 
 
-@pytest.fixture(scope="module")
-def wand_log(tmp_path_factory) -> Path:
+def _record_wand(tmp_path_factory, rig) -> Path:  # noqa: ANN001
+    """9 s of wave, 1.25 s at each of the four floor placements, seen by ``rig``."""
     from sim.record import record
     from sim.scenarios import load_scenario
 
     d = tmp_path_factory.mktemp("wand")
     sc = (ROOT / "sim" / "scenarios" / "wand.toml").read_text().replace("ground_s = 2.0", "ground_s = 1.25")
     (d / "wand.toml").write_text(sc)
-    p = d / "wand.mcap"  # 9 s of wave, 1.25 s at each of the four floor placements
-    record(load_scenario(str(d / "wand.toml"), duration=14.0), load_rig(DEFAULT_RIG), 1, p, progress=False)
+    p = d / "wand.mcap"
+    record(load_scenario(str(d / "wand.toml"), duration=14.0), rig, 1, p, progress=False)
     return p
+
+
+@pytest.fixture(scope="module")
+def wand_log(tmp_path_factory) -> Path:
+    return _record_wand(tmp_path_factory, load_rig(DEFAULT_RIG))
 
 
 def _start_rig(path: Path, mm: float, deg: float) -> Path:
@@ -194,3 +200,33 @@ def test_calibrate_bad_input_is_one_line(wand_log, tmp_path):
     assert r.returncode == 1 and "spacing does not match" in r.stderr, r.stderr
     assert re.search(r"measured 0 / (199|200|201) / (499|500|501) mm from the first marker, given 0 / 250 / 600", r.stderr)
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_calibrate_times_unsynchronised_cameras_by_their_stamps(tmp_path_factory, tmp_path):
+    """Cameras 0 / 5 / 11 ms apart (declared) with constant stamp errors +2 / -4 / +3 ms nobody
+    declared: each wand observation is moved to its frame's time along its image velocity, the
+    stamp errors (relative to each other) are estimated within 0.3 ms, the reprojection RMS is
+    that of a synchronised rig and the cameras' rotations come out as well. Without the timing
+    the same 60 s log gave 0.17-0.27 px and 0.022-0.032 deg (see the calibration note)."""
+    from sim.rigvariants import with_clocks, with_extrinsic_error
+
+    rig = with_clocks([0.0, 0.005, 0.011], stamp_error_s=[0.002, -0.004, 0.003])
+    log = _record_wand(tmp_path_factory, rig)
+    truth_path = tmp_path / "truth.toml"
+    truth_path.write_text(rig.text)
+    start = tmp_path / "start.toml"
+    start.write_text(with_extrinsic_error(truth_path, 5.0, 0.5, 11))
+    out, js = tmp_path / "cal.toml", tmp_path / "cal.json"
+    r = _cli("calibrate", str(log), "--rig", str(start), "--out", str(out), "--json", str(js), "--stride", "2")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(js.read_text())
+    true_rel = np.array([2.0, -4.0, 3.0]) - 1.0 / 3.0
+    got = np.array([rep["stamp_errors_ms"][c]["error"] for c in ("ext1", "ext2", "ext3")])
+    assert np.all(np.abs(got - true_rel) < 0.3), (got, true_rel)
+    assert max(c["reprojection_rms_px"] for c in rep["cameras"].values()) < 0.15
+    assert "stamp errors" in r.stdout
+    Tt = np.array([c.T_parent_cam for c in rig.cameras])
+    Tg = np.array([load_rig(out).camera(c.name).T_parent_cam for c in rig.cameras])
+    G = align_poses(Tg, Tt)
+    for a, b in zip(Tg, Tt):
+        assert np.degrees(np.linalg.norm(so3_log((G @ a)[:3, :3].T @ b[:3, :3]))) < 0.04

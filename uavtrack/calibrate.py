@@ -13,6 +13,12 @@
    Huber loss; the worst ``prune`` share of each camera's observations dropped and the problem solved
    again (Caliscope's scheme); with ``intrinsics`` the focal lengths and principal points are free
    and the ideal pixels are recomputed with them before a final solve.
+   Unsynchronised cameras (stamps that differ within a frame): each observation is moved to its
+   frame's time (the mean of its images' stamps) along its own image velocity (its camera's
+   track: :func:`image_velocities`; where that is not known, at a gap or a jump between floor
+   placements, the observation is not used), from its stamp less its camera's constant stamp
+   error, which the residuals along the velocities estimate at each bias iteration (zero mean
+   over the cameras; reported with its sigma).
 4. **World frame from the ground frame**: the last run (up to four) of still placements of the wand
    at right angles: on the floor along x with its first marker over the origin, along y, and
    along x and y further out (:func:`uavtrack.core.wand.ground_frame`).
@@ -114,11 +120,13 @@ def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, list[Array]]:
 @dataclass
 class Observations:
     """Wand observations: ``t_ns`` (F,) frame stamps; ``uv`` (C, F, M, 2) distorted pixels (NaN
-    where not seen); ``images`` (C,) images examined per camera."""
+    where not seen); ``images`` (C,) images examined per camera; ``t_cam`` (C, F) each image's own
+    stamp [ns] (-1 where the camera has none in the frame: unsynchronised cameras differ)."""
 
     t_ns: NDArray[np.int64]
     uv: Array
     images: NDArray[np.int_]
+    t_cam: NDArray[np.int64] | None = None
 
 
 def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: int | None = None,
@@ -169,12 +177,14 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
     frames = _frames(sorted(per), 1e9 / max(c.rate_hz for c in rig.cameras))
     uv = np.full((len(names), len(frames), len(wand.offsets), 2), np.nan)
     t_out = np.empty(len(frames), np.int64)
+    t_cam = np.full((len(names), len(frames)), -1, np.int64)
     for f, stamps in enumerate(frames):
         t_out[f] = stamps[0]
         for t in stamps:
             for ci, P in per[t].items():
                 uv[ci, f] = P
-    return Observations(t_out, uv, n_img)
+                t_cam[ci, f] = t
+    return Observations(t_out, uv, n_img, t_cam)
 
 
 def _frames(stamps: list[int], period_ns: float) -> list[list[int]]:
@@ -250,6 +260,31 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
 
     ideal = ideal_of(K)
     ideal[[c for c in range(C) if c not in active]] = np.nan
+    # unsynchronised cameras (stamps that differ within a frame): each observation is moved to its
+    # frame's time (the mean of its images' stamps) along its own image velocity, from its stamp
+    # less its camera's constant stamp error (estimated below from the residuals along the
+    # velocities, zero mean over the cameras); an observation whose velocity is not known (a gap,
+    # a jump between the floor placements) is not used
+    t_cam = obs.t_cam if obs.t_cam is not None else np.tile(obs.t_ns, (C, 1))
+    seen_t = t_cam >= 0
+    t_ref = np.where(seen_t, t_cam, 0).sum(0) / np.maximum(seen_t.sum(0), 1)  # (F,) [ns]
+    dt_stamp = np.where(seen_t, (t_cam - t_ref) * 1e-9, 0.0)  # (C, F) [s]
+    timed = bool(np.any(np.abs(dt_stamp) > 1e-4))
+    vel = np.zeros_like(ideal)
+    unknown = np.zeros((C, F), bool)
+    if timed:
+        vel = image_velocities(ideal, t_cam)
+        unknown = np.any(~np.isfinite(vel), axis=(2, 3)) & (np.abs(dt_stamp) > 2e-4)
+        ideal[unknown] = np.nan
+        vel = np.nan_to_num(vel)
+    stamp_err = np.zeros(C)  # [s]
+    stamp_sd = np.full(C, np.nan)
+
+    def timed_ideal(ideal_now: Array) -> Array:
+        return ideal_now - vel * (dt_stamp - stamp_err[:, None])[:, :, None, None]
+
+    ideal_raw = ideal
+    ideal = timed_ideal(ideal_raw)
     T = np.array([c.T_parent_cam for c in start.cameras])  # the cal frame starts as the start rig's world
     P0, ok = _triangulate(T, K, ideal)
     full = np.all(ok, axis=1)
@@ -297,6 +332,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
             cut = np.quantile(err[sel], 1 - prune)
             bad = sel[err[sel] > cut]
             keep[idx[0][bad], idx[1][bad], idx[2][bad]] = False
+    keep &= keep.sum(axis=0) >= 2  # a marker left in one view after pruning is not a wand point any more
     say("bundle adjustment after pruning")
     K_now = K
     bias = np.zeros((C, M, 2))  # each camera's centroid bias per marker (colour) [px], zero mean over markers
@@ -307,16 +343,22 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
         u = d / np.linalg.norm(d, axis=2, keepdims=True)  # (C, F, 2) the wand's direction in each image
         return ideal_now - bias[:, None, :, :] - stretch[:, None, :, None] * u[:, :, None, :]
 
-    for it in range(bias_iterations + 1):
+    timed_extra = 3 if timed else 0  # iterations for the stamp errors (the points absorb part of each step)
+    for it in range(bias_iterations + timed_extra + 1):
         if intrinsics and it < 2:  # free focal lengths; the ideal pixels follow the refined intrinsics
             res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, True, False)
             K_now = res.K
-            ideal = ideal_of(K_now)
-            ideal[[c for c in range(C) if c not in active]] = np.nan
+            ideal_raw = ideal_of(K_now)
+            ideal_raw[[c for c in range(C) if c not in active]] = np.nan
+            ideal_raw[unknown] = np.nan
+            ideal = timed_ideal(ideal_raw)
         else:
             res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, intrinsics, False)
-        if it == bias_iterations:
+        if it == bias_iterations + timed_extra:
             break
+        if timed:
+            stamp_err, stamp_sd = _stamp_errors(res.residuals, idx, vel, stamp_err, active, sigma_px)
+            ideal = timed_ideal(ideal_raw)
         # a coloured sphere under light from above images with its centroid off its centre, by an
         # amount that depends on its colour: each (camera, marker)'s mean residual, less the mean
         # over its markers (a common shift is the camera's pose), is taken off its observations
@@ -362,8 +404,56 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     rep["centroid_bias_px"] = {n: {wand.names[m]: [float(x) for x in bias[c, m]] for m in range(M)}
                                for c, n in enumerate(names)}
     rep["centroid_stretch_px"] = {n: {wand.names[m]: float(stretch[c, m]) for m in range(M)} for c, n in enumerate(names)}
+    rep["stamp_errors_ms"] = ({n: {"error": float(stamp_err[c] * 1e3), "sigma": float(stamp_sd[c] * 1e3)}
+                               for c, n in enumerate(names) if c in active} if timed else {})
     rig = _rig_with(start, start_table, T_world, K_now, active, intrinsics)
     return Calibration(rig, rep, ground)
+
+
+def image_velocities(ideal: Array, t_cam: NDArray[np.int64], max_gap_s: float = 0.2) -> Array:
+    """Each wand observation's image velocity (C, F, M, 2) [px/s] from its own camera's track: the
+    central difference of its neighbouring frames over their stamps ``t_cam`` (C, F) [ns]; NaN
+    where a neighbour is missing (beyond ``max_gap_s``) or where the backward and forward
+    differences disagree (by more than half the larger plus 30 px/s: a jump, e.g. the wand moved
+    between its floor placements, or a mislabelled marker). Against the simulator's truth on a
+    60 s wand log: median error 0.6-0.8 px/s at ~50-70 px/s; the jumps gave up to 19000 px/s."""
+    C, F = t_cam.shape
+    ok = np.all(np.isfinite(ideal), axis=(2, 3)) & (t_cam >= 0)
+    t = t_cam * 1e-9
+    out = np.full(ideal.shape, np.nan)
+    for c in range(C):
+        for f in np.nonzero(ok[c])[0]:
+            if not (0 < f < F - 1 and ok[c, f - 1] and ok[c, f + 1]):
+                continue
+            ta, tb = t[c, f] - t[c, f - 1], t[c, f + 1] - t[c, f]
+            if not (0 < ta < max_gap_s and 0 < tb < max_gap_s):
+                continue
+            vb = (ideal[c, f] - ideal[c, f - 1]) / ta
+            vf = (ideal[c, f + 1] - ideal[c, f]) / tb
+            big = np.maximum(np.linalg.norm(vb, axis=1), np.linalg.norm(vf, axis=1))
+            if np.all(np.linalg.norm(vf - vb, axis=1) <= 0.5 * big + 30.0):
+                out[c, f] = (ideal[c, f + 1] - ideal[c, f - 1]) / (ta + tb)
+    return out
+
+
+def _stamp_errors(residuals: Array, idx: tuple, vel: Array, err: Array, active: list[int], sigma_px: float
+                  ) -> tuple[Array, Array]:
+    """Each camera's constant stamp error [s] updated from the bundle adjustment's residuals along
+    the observations' image velocities (a residual r = u (e_true - e_used): the least-squares step
+    sum u.r / sum |u|^2), the mean over the active cameras taken off (a common error is the
+    frames' time, not the geometry's); and its sigma from ``sigma_px``."""
+    cs, fs, ms = idx
+    u = vel[cs, fs, ms]
+    new = err.copy()
+    sd = np.full(len(err), np.nan)
+    for c in active:
+        sel = (cs == c) & np.all(np.isfinite(residuals), axis=1)
+        uu = float(np.sum(u[sel] * u[sel]))
+        if uu > 0:
+            new[c] += float(np.sum(u[sel] * residuals[sel])) / uu
+            sd[c] = sigma_px / np.sqrt(uu)
+    new[active] -= np.mean(new[active])
+    return new, sd
 
 
 def _report(names: list[str], active: list[int], res, idx, obs: Observations, models, K: Array, P_whole: Array,  # noqa: ANN001
@@ -434,6 +524,9 @@ def table_text(rep: dict) -> str:
     if w["frames"]:
         lines.append(f"wand length error over {w['frames']} frames: mean {w['mean']:+.3f} mm, rms {w['rms']:.3f} mm, "
                      f"p95 |e| {w['p95_abs']:.3f} mm")
+    if rep.get("stamp_errors_ms"):
+        lines.append("cameras' stamp errors (unsynchronised; zero mean over the cameras): " + ", ".join(
+            f"{n} {e['error']:+.3f}+-{e['sigma']:.3f} ms" for n, e in rep["stamp_errors_ms"].items()))
     lines.append(f"ground frame: {rep['ground_frame']}; pose sd relative to camera {rep['gauge']['anchor_camera']}")
     return "\n".join(lines)
 
