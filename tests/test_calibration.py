@@ -230,3 +230,35 @@ def test_calibrate_times_unsynchronised_cameras_by_their_stamps(tmp_path_factory
     G = align_poses(Tg, Tt)
     for a, b in zip(Tg, Tt):
         assert np.degrees(np.linalg.norm(so3_log((G @ a)[:3, :3].T @ b[:3, :3]))) < 0.04
+
+
+def test_calibrate_without_start_extrinsics_initialises_from_the_wand(wand_log, tmp_path):
+    """A start rig with intrinsics only: the cameras are placed from pairwise essential matrices of
+    the wand points (scaled by the wand's length) and the solve reaches what a perturbed start does
+    (60 s wand: identical to 0.003 mm); a rig where only some cameras lack extrinsics is one line."""
+    data = tomllib.loads(Path(DEFAULT_RIG).read_text())
+    for c in data["cameras"]:
+        c.pop("position")
+        c.pop("rotation")
+    start = tmp_path / "no_extrinsics.toml"
+    start.write_text(dump_toml(data, "lab.toml without extrinsics"))
+    out = tmp_path / "cal.toml"
+    r = _cli("calibrate", str(wand_log), "--rig", str(start), "--out", str(out), "--stride", "2")
+    assert r.returncode == 0, r.stderr
+    assert "initialised from essential matrices" in r.stdout and "ground frame: found" in r.stdout
+    truth, got = load_rig(DEFAULT_RIG), load_rig(out)
+    Tt = np.array([c.T_parent_cam for c in truth.cameras])
+    Tg = np.array([got.camera(c.name).T_parent_cam for c in truth.cameras])
+    G = align_poses(Tg, Tt)
+    for a, b in zip(Tg, Tt):
+        rel = G @ a
+        assert np.linalg.norm(rel[:3, 3] - b[:3, 3]) < 4.5e-3
+        assert np.degrees(np.linalg.norm(so3_log(rel[:3, :3].T @ b[:3, :3]))) < 0.04
+        assert np.degrees(np.linalg.norm(so3_log(a[:3, :3].T @ b[:3, :3]))) < 0.3
+    data2 = tomllib.loads(Path(DEFAULT_RIG).read_text())
+    del data2["cameras"][1]["position"]
+    partial = tmp_path / "partial.toml"
+    partial.write_text(dump_toml(data2, "one camera without a position"))
+    r2 = _cli("calibrate", str(wand_log), "--rig", str(partial), "--out", str(tmp_path / "p.toml"))
+    assert r2.returncode == 1 and "ext2 have no position / rotation" in r2.stderr and "Traceback" not in r2.stderr
+    assert len(r2.stderr.strip().splitlines()) == 1

@@ -9,7 +9,9 @@
    ``--skip-unseen`` keeps its start pose), wand spacing unlike the one given (the spacing measured
    from the start rig), degenerate motion (the wand's directions span a plane: too few
    orientations), start-rig camera names missing from the log.
-3. **Bundle adjustment** (:mod:`uavtrack.adapters.gtsam_calib`): from the start rig's poses,
+3. **Bundle adjustment** (:mod:`uavtrack.adapters.gtsam_calib`): from the start rig's poses (a
+   start rig without extrinsics: from pairwise essential matrices of the wand points, scaled by
+   its length, :func:`essential_initialisation`),
    Huber loss; the worst ``prune`` share of each camera's observations dropped and the problem solved
    again (Caliscope's scheme); with ``intrinsics`` the focal lengths and principal points are free
    and the ideal pixels are recomputed with them before a final solve.
@@ -229,8 +231,10 @@ def _triangulate(T_cal_cam: Array, K: Array, ideal: Array, min_views: int = 2) -
 def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = False, prune: float = 0.025,
               skip_unseen: bool = False, max_frames: int = 900, sigma_px: float = 0.25,
               start_table: dict | None = None, progress: Callable[[str], None] | None = None,
-              bias_iterations: int = 3) -> Calibration:
-    """Calibrate the external cameras of ``start`` from wand observations (the module docstring)."""
+              bias_iterations: int = 3, initialise: bool = False) -> Calibration:
+    """Calibrate the external cameras of ``start`` from wand observations (the module docstring).
+    ``initialise``: the start rig has no extrinsics: the cameras' first poses come from pairwise
+    essential matrices of the wand points (:func:`essential_initialisation`)."""
     from uavtrack.adapters.gtsam_calib import bundle_adjust
     from uavtrack.core.wand import ground_frame, static_segments, wand_lengths
 
@@ -286,6 +290,9 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     ideal_raw = ideal
     ideal = timed_ideal(ideal_raw)
     T = np.array([c.T_parent_cam for c in start.cameras])  # the cal frame starts as the start rig's world
+    if initialise:
+        say("initial poses from essential matrices")
+        T = essential_initialisation(ideal, K, active, wand.offsets)
     P0, ok = _triangulate(T, K, ideal)
     full = np.all(ok, axis=1)
     if full.sum() < 20:
@@ -408,6 +415,51 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
                                for c, n in enumerate(names) if c in active} if timed else {})
     rig = _rig_with(start, start_table, T_world, K_now, active, intrinsics)
     return Calibration(rig, rep, ground)
+
+
+def essential_initialisation(ideal: Array, K: Array, active: list[int], offsets: Array, min_frames: int = 20,
+                             threshold_px: float = 1.0) -> Array:
+    """First camera poses ``T_cal_cam`` (C, 4, 4) without any start extrinsics: the cal frame is the
+    first active camera's; every other camera is placed from the camera already placed with which
+    it shares the most whole-wand frames (breadth first) by the essential matrix of their
+    wand points (:func:`uavtrack.adapters.opencv.essential_pose`, RANSAC at ``threshold_px``), its
+    baseline scaled so the triangulated wands have their known length (median). Cameras that
+    share too few frames with any placed one keep the identity (the solve will say they are off)."""
+    from uavtrack.adapters.opencv import essential_pose
+    from uavtrack.core.triangulate import triangulate_many
+    from uavtrack.frames import invert_T, make_T
+
+    C, F, M = ideal.shape[:3]
+    xy = (ideal - K[:, None, None, :2, 2]) / np.array([K[:, 0, 0], K[:, 1, 1]]).T[:, None, None, :]
+    whole = np.all(np.isfinite(xy), axis=(2, 3))  # (C, F)
+    T = np.tile(np.eye(4), (C, 1, 1))
+    placed = [active[0]]
+    todo = [c for c in active[1:]]
+    length = float(offsets[-1] - offsets[0])
+    while todo:
+        best = max(((a, c, int(np.sum(whole[a] & whole[c]))) for a in placed for c in todo), key=lambda x: x[2])
+        a, c, n = best
+        if n < min_frames:
+            break
+        fs = np.nonzero(whole[a] & whole[c])[0]
+        x1, x2 = xy[a, fs].reshape(-1, 2), xy[c, fs].reshape(-1, 2)
+        thr = threshold_px / float(np.mean([K[a, 0, 0], K[c, 0, 0]]))
+        sol = essential_pose(x1, x2, thr)
+        todo.remove(c)
+        if sol is None:
+            continue
+        R, t, _ = sol
+        T_c_a = make_T(R, t)  # X_c = R X_a + t, unit baseline
+        # triangulate the wand in camera a's frame with the unit baseline, scale to its length
+        pts = np.stack([x1, x2], axis=1)
+        P = triangulate_many(np.array([np.eye(4), T_c_a]), pts, np.broadcast_to(np.eye(2), pts.shape + (2,)),
+                             np.ones(pts.shape[:2], bool), iterations=0)[0].reshape(len(fs), M, 3)
+        L = np.linalg.norm(P[:, -1] - P[:, 0], axis=1)
+        s = length / float(np.median(L[np.isfinite(L)])) if np.any(np.isfinite(L)) else 1.0
+        T_c_a[:3, 3] *= s
+        T[c] = T[a] @ invert_T(T_c_a)  # T_cal_c = T_cal_a T_a_c
+        placed.append(c)
+    return T
 
 
 def image_velocities(ideal: Array, t_cam: NDArray[np.int64], max_gap_s: float = 0.2) -> Array:

@@ -229,3 +229,20 @@ def pnp_planar(X_pad: NDArray, xy: NDArray, reproj_threshold: float) -> tuple[ND
     if mask.sum() < 4:
         return None
     return R, tvec.ravel(), mask
+
+
+def essential_pose(x1: NDArray, x2: NDArray, threshold: float) -> tuple[NDArray, NDArray, NDArray[np.bool_]] | None:
+    """The relative pose of two calibrated views from normalised image points x1, x2 (N, 2): R (3,
+    3), t (3,) unit length, with X2 = R X1 + t (camera 1 to camera 2), and the inlier mask (N,);
+    RANSAC on the essential matrix (Nister's five-point solver) with ``threshold`` in normalised
+    units, the chirality check of ``cv2.recoverPose``. None when too few points or no solution."""
+    if len(x1) < 8:
+        return None
+    a, b = np.ascontiguousarray(x1, np.float64), np.ascontiguousarray(x2, np.float64)
+    E, mask = cv2.findEssentialMat(a, b, np.eye(3), method=cv2.RANSAC, prob=0.9999, threshold=threshold)
+    if E is None or E.shape != (3, 3):
+        return None
+    n, R, t, mask2 = cv2.recoverPose(E, a, b, np.eye(3), mask=mask)
+    if n < 8:
+        return None
+    return R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12), mask2.ravel() > 0

@@ -38,7 +38,22 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".toml":
         raise UavtrackError(f"{out}: the calibrated rig must end in .toml")
-    start = load_rig(args.rig)
+    table = load_rig_table(args.rig)
+    cams = [c for c in table.get("cameras", []) if isinstance(c, dict)]
+    no_pose = [str(c.get("name", "?")) for c in cams if "position" not in c or "rotation" not in c]
+    initialise = bool(cams) and len(no_pose) == len(cams)
+    if no_pose and not initialise:
+        raise UavtrackError(f"{args.rig}: cameras {', '.join(no_pose)} have no position / rotation: give every "
+                            f"external camera's extrinsics (a rough start) or none (initialised from the wand)")
+    if initialise:  # parsed with placeholder poses; the calibration places the cameras itself
+        from uavtrack.rigfiles import rig_from_table
+
+        placeholder = {**table, "cameras": [{**c, "position": [0.0, 0.0, 0.0],
+                                             "rotation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}
+                                            for c in cams]}
+        start = rig_from_table(placeholder, str(args.rig))
+    else:
+        start = load_rig(args.rig)
     log = Path(args.log)
     in_log = sorted(c for c in (tp.camera_of_image_topic(t) for t in summary_topics(log)) if c)
     missing = [c.name for c in start.cameras if c.name not in in_log]
@@ -50,10 +65,11 @@ def run(args: argparse.Namespace) -> int:
         if c not in start.colours:
             raise UavtrackError(f"wand colour {c!r} is not a colour of the start rig ({', '.join(start.colours)})")
     print(f"{log.name}: wand {' / '.join(f'{o * 1e3:.0f}' for o in wand.offsets)} mm "
-          f"({', '.join(wand.colours)}); start rig {args.rig}")
+          f"({', '.join(wand.colours)}); start rig {args.rig}"
+          + (" (no extrinsics: initialised from essential matrices of the wand)" if initialise else ""))
     obs = observe(log, start, wand, stride=args.stride)
     cal = calibrate(obs, start, wand, intrinsics=args.intrinsics, skip_unseen=args.skip_unseen,
-                    start_table=load_rig_table(args.rig), progress=lambda s: print(f"  {s} ...", flush=True))
+                    start_table=table, progress=lambda s: print(f"  {s} ...", flush=True), initialise=initialise)
     tmp = out.with_name(out.name + ".part")
     tmp.write_text(cal.rig.text, encoding="utf-8")
     os.replace(tmp, out)
