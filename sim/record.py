@@ -316,7 +316,8 @@ def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int)
         "phases": ";".join(f"{a}:{b}:{n}" for a, b, n in scenario.phases),
         **({"wand": ";".join(f"{n}:{c}:{o!r}" for n, c, o in zip(scenario.wand.names, scenario.wand.colours,
                                                                  scenario.wand.offsets)),
-            "wand_marker_radius": repr(scenario.wand.marker_radius)} if scenario.wand is not None else {}),
+            "wand_marker_radius": repr(scenario.wand.marker_radius),
+            "wand_stick_radius": repr(scenario.wand.stick_radius)} if scenario.wand is not None else {}),
     })
 
 

@@ -96,3 +96,27 @@ def test_grid_lookup_matches_newton_undistortion():
         grid = g if cam is m else cam.normalized_grid()
         err = cam.normalized_to_pixels(cam.lookup_normalized(grid, uv)) - uv
         assert np.abs(err).max() < 1e-3  # float32 grid, bilinear: far below the centroid noise
+
+
+def test_sphere_centre_from_its_silhouette_against_ray_sampling() -> None:
+    """The silhouette of a sphere, sampled densely by rays on the normalised plane, has its area
+    centroid where sphere_centre_normalized says: the centre's projection magnified by
+    1 / (1 - r^2 / Z^2) (here 4e-5 .. 3e-4 of the radius from the principal point)."""
+    from uavtrack.core.camera import sphere_centre_normalized
+
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        C = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-1.0, 1.0), rng.uniform(1.5, 4.0)])
+        r = 0.025
+        c = C[:2] / C[2]
+        g = np.linspace(-1.2 * r / C[2], 1.2 * r / C[2], 2001)
+        X, Y = np.meshgrid(c[0] + g, c[1] + g)
+        d = np.stack([X, Y, np.ones_like(X)], -1)
+        hit = (d @ C) ** 2 - (d * d).sum(-1) * (C @ C - r * r) >= 0  # the ray meets the sphere
+        centroid = np.array([X[hit].mean(), Y[hit].mean()])
+        shift = np.linalg.norm(centroid - c)
+        assert shift > 0.9 * np.linalg.norm(c) * r * r / C[2] ** 2  # the effect is there
+        got = sphere_centre_normalized(centroid, [C[2]], r)[0]
+        assert np.linalg.norm(got - c) < 0.01 * shift
+    # unknown depth: unchanged
+    assert np.array_equal(sphere_centre_normalized([[0.3, 0.2]], [np.nan], r), [[0.3, 0.2]])

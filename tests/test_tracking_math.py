@@ -182,3 +182,47 @@ def test_fill_holes_agrees_with_scipy() -> None:
     for _ in range(500):
         m = rng.random((int(rng.integers(1, 14)), int(rng.integers(1, 14)))) < 0.6
         assert np.array_equal(fill_holes(m), ndimage.binary_fill_holes(m))
+
+
+def _shaded_marker(rng: np.random.Generator, c: np.ndarray, R: float, ang: float, rod_hw: float, ss: int = 8,
+                   size: int = 48) -> np.ndarray:
+    """A red sphere of radius R [px] centred at c (pixel centres at integers), lit from the image's
+    top (shade 0.6 .. 1.0), with a dark rod of half-width ``rod_hw`` leaving it along ``ang`` on one
+    side (a wand's end marker); supersampled ss x ss, grey noise 1."""
+    g = (np.arange(size * ss) + 0.5) / ss - 0.5
+    X, Y = np.meshgrid(g, g)
+    dx, dy = X - c[0], Y - c[1]
+    inside = dx * dx + dy * dy <= R * R
+    img = np.empty(X.shape + (3,))
+    img[:] = (120, 115, 110)
+    t, off = dx * np.cos(ang) + dy * np.sin(ang), np.abs(-dx * np.sin(ang) + dy * np.cos(ang))
+    img[(t > 0) & (off < rod_hw) & ~inside] = (30, 30, 32)
+    img[inside] = np.array([40.0, 40.0, 220.0]) * (0.6 + 0.4 * (1 - dy[inside] / R) / 2)[:, None]
+    out = img.reshape(size, ss, size, ss, 3).mean((1, 3)) + rng.normal(0, 1.0, (size, size, 3))
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def test_a_rod_through_a_marker_no_longer_pulls_its_centroid():
+    """refine_centroid's band: a dark rod leaving a marker pulls the coverage-weighted centroid
+    toward it (the rod's pixels read as covered); with the band the pull is at least 3x smaller,
+    and without a rod the band changes nothing on average (synthetic shaded spheres, random
+    sizes, sub-pixel positions and rod directions)."""
+    col = ColourSpec("red", np.array([40.0, 40.0, 220.0]), np.array([170, 90, 40]), np.array([8, 255, 255]))
+    rng = np.random.default_rng(3)
+    for rod_hw in (0.0, 2.0):
+        err: dict[bool, list[float]] = {False: [], True: []}
+        for _ in range(80):
+            R, ang = rng.uniform(4, 10), rng.uniform(0, 2 * np.pi)
+            c = np.array([24.0, 24.0]) + rng.uniform(-0.5, 0.5, 2)
+            img = _shaded_marker(rng, c, R, ang, rod_hw)
+            sg = segment_blobs(img, [col])
+            assert sg is not None and len(sg.masks) == 1
+            d = np.array([np.cos(ang), np.sin(ang)])
+            for band in (False, True):
+                b = refine_centroid(img, sg.masks[0], *sg.corners[0], col, band=(d, 0.4 * R + 1.0) if band else None)
+                err[band].append(float((b.uv - c) @ d))
+        plain, banded = np.mean(err[False]), np.mean(err[True])
+        if rod_hw == 0.0:
+            assert abs(plain) < 0.002 and abs(banded) < 0.003 and np.std(err[True]) < 0.015
+        else:
+            assert plain > 0.03 and abs(banded) < plain / 3

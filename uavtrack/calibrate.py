@@ -57,6 +57,12 @@ class Wand:
     colours: tuple[str, ...]
     offsets: Array  # (M,) [m] along the wand
     marker_radius: float
+    stick_radius: float | None = None  # the rod's [m]; None: not known (at most 0.4 x marker_radius)
+
+    @property
+    def stick_ratio(self) -> float:
+        """The rod's radius over the markers' (how wide a band its crossing of an outline takes)."""
+        return 0.4 if self.stick_radius is None else self.stick_radius / self.marker_radius
 
 
 def wand_from_meta(meta: dict[str, str], source: str) -> Wand:
@@ -68,13 +74,15 @@ def wand_from_meta(meta: dict[str, str], source: str) -> Wand:
     parts = [p.split(":") for p in text.split(";") if p]
     try:
         return Wand(tuple(p[0] for p in parts), tuple(p[1] for p in parts), np.array([float(p[2]) for p in parts]),
-                    float(meta.get("wand_marker_radius", "0.025")))
+                    float(meta.get("wand_marker_radius", "0.025")),
+                    float(meta["wand_stick_radius"]) if "wand_stick_radius" in meta else None)
     except (IndexError, ValueError):
         raise CalibrationError(f"{source}: unreadable wand metadata {text!r}") from None
 
 
 def wand_from_toml(path: str | Path) -> Wand:
-    """A ``[wand]`` table as a scenario file has it (markers: name, colour, offset; marker_radius)."""
+    """A ``[wand]`` table as a scenario file has it (markers: name, colour, offset; marker_radius,
+    stick_radius)."""
     from uavtrack.config import Table, load_toml
 
     data = load_toml(path, CalibrationError)
@@ -82,14 +90,15 @@ def wand_from_toml(path: str | Path) -> Wand:
     wt = root.table("wand")
     mk = wt.tables("markers", min_count=3)
     return Wand(tuple(m.string("name") for m in mk), tuple(m.string("colour") for m in mk),
-                np.array([m.number("offset", min=0.0) for m in mk]), wt.number("marker_radius", 0.025, positive=True))
+                np.array([m.number("offset", min=0.0) for m in mk]), wt.number("marker_radius", 0.025, positive=True),
+                wt.number("stick_radius", 0.4 * wt.number("marker_radius", 0.025, positive=True), min=0.0))
 
 
 # -- 1. observations --------------------------------------------------------------------------------
 _DET: dict[str, Any] = {}
 
 
-def _det_init(rig_text: str, colours: tuple[str, ...]) -> None:
+def _det_init(rig_text: str, colours: tuple[str, ...], offsets: Array, stick_ratio: float) -> None:
     import cv2
 
     from uavtrack.core.detect import ColourSpec
@@ -98,15 +107,18 @@ def _det_init(rig_text: str, colours: tuple[str, ...]) -> None:
     cv2.setNumThreads(1)
     rig = rig_from_text(rig_text)
     _DET["rig"] = rig
+    _DET["offsets"] = offsets
+    _DET["stick_ratio"] = stick_ratio
     _DET["colours"] = [ColourSpec(c, rig.colours[c].rgb[::-1].astype(float), rig.colours[c].hsv_min,
                                   rig.colours[c].hsv_max) for c in colours]
 
 
-def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, list[Array]]:
-    """Blobs of each wand colour in one image: (camera index, stamp, [(n_k, 3) distorted px and
-    the blob's equivalent radius])."""
+def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, Array | None]:
+    """The wand in one image: (camera index, stamp, (M, 3) its markers' distorted pixels and
+    equivalent radii, or None where it is not found unambiguously)."""
     from uavtrack.adapters.opencv import decode_jpeg
-    from uavtrack.core.detect import detect_blobs_coarse_to_fine
+    from uavtrack.core.detect import detect_blobs_coarse_to_fine, refine_centroid, segment_blobs
+    from uavtrack.core.wand import pick_wand
 
     ci, t_ns, jpeg = item
     rig: Rig = _DET["rig"]
@@ -115,8 +127,39 @@ def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, list[Array]]:
     if img is None or img.ndim != 3:
         return ci, t_ns, [np.zeros((0, 3)) for _ in _DET["colours"]]
     blobs = detect_blobs_coarse_to_fine(img, _DET["colours"], noise_sigma=cam.noise_sigma, linear=cam.linear_lut)
-    return ci, t_ns, [np.array([[*b.uv, b.radius] for b in blobs if b.colour == c.name]).reshape(-1, 3)
-                      for c in _DET["colours"]]
+    cands = [np.array([[*b.uv, b.radius] for b in blobs if b.colour == c.name]).reshape(-1, 3) for c in _DET["colours"]]
+    ideal = [cam.model.undistort_pixels(c[:, :2]) for c in cands]
+    P = pick_wand(ideal, _DET["offsets"])
+    if P is None:
+        return ci, t_ns, None
+    i = [int(np.argmin(np.linalg.norm(ideal[k] - P[k], axis=1))) for k in range(len(P))]
+    B = np.array([cands[k][i[k]] for k in range(len(P))])
+    # each marker's centroid again with the stick's crossings of its outline left out
+    # (refine_centroid's band): the stick's direction in the image, a half-width of 0.4 of the
+    # marker's image radius (the rod's proportion where it is thicker) and one pixel of fringe: a
+    # rod thins toward the wand's ends and wobbles in the image, and a wider band costs nothing
+    # (its pixels take their coverage from the marker's light)
+    d = B[-1, :2] - B[0, :2]
+    d /= max(float(np.linalg.norm(d)), 1e-9)
+    for k, c in enumerate(_DET["colours"]):
+        u, v, rad = B[k]
+        pad = int(np.ceil(rad)) + 4
+        sg = segment_blobs(img, [c], roi=(int(u) - pad, int(v) - pad, int(u) + pad + 2, int(v) + pad + 2),
+                           noise_sigma=cam.noise_sigma, linear=cam.linear_lut)
+        if sg is None or not sg.masks:
+            return ci, t_ns, None
+        best = None
+        for m, (x0, y0) in zip(sg.masks, sg.corners):
+            ys, xs = np.nonzero(m)
+            dist = np.hypot(xs.mean() + x0 + sg.offset[0] - u, ys.mean() + y0 + sg.offset[1] - v)
+            if best is None or dist < best[0]:
+                best = (dist, m, x0 + sg.offset[0], y0 + sg.offset[1])
+        b = refine_centroid(img, best[1], best[2], best[3], c, noise_sigma=cam.noise_sigma, linear=cam.linear_lut,
+                            band=(d, max(0.4, _DET["stick_ratio"]) * rad + 1.0))
+        if b is None or np.hypot(*(b.uv - B[k, :2])) > 1.0:
+            return ci, t_ns, None
+        B[k, :2] = b.uv
+    return ci, t_ns, B
 
 
 @dataclass
@@ -138,7 +181,6 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
 
     from tqdm import tqdm
 
-    from uavtrack.core.wand import pick_wand
     from uavtrack.logformat import iter_images
     from uavtrack.procs import os_threads
 
@@ -156,20 +198,14 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
     n_img = np.zeros(len(names), int)
     ctx = mp.get_context("fork" if os_threads() == 1 else "spawn")
     nw = workers or min(2, os.cpu_count() or 1)
-    with ctx.Pool(nw, initializer=_det_init, initargs=(rig.text, wand.colours)) as pool, \
+    with ctx.Pool(nw, initializer=_det_init, initargs=(rig.text, wand.colours, wand.offsets, wand.stick_ratio)) as pool, \
             tqdm(desc="wand: detecting", unit="image", disable=not progress, leave=False) as bar:
-        for ci, t_ns, cands in pool.imap(_det_task, items(), chunksize=8):
+        for ci, t_ns, B in pool.imap(_det_task, items(), chunksize=8):
             bar.update(1)
             n_img[ci] += 1
-            cam = rig.cameras[ci]
-            ideal = [cam.model.undistort_pixels(c[:, :2]) for c in cands]
-            P = pick_wand(ideal, wand.offsets)
-            if P is None:
+            if B is None:
                 continue
-            # back to distorted pixels (the ideal ones are recomputed with refined intrinsics later)
-            i = [int(np.argmin(np.linalg.norm(ideal[k] - P[k], axis=1))) for k in range(len(P))]
-            B = np.array([cands[k][i[k]] for k in range(len(P))])
-            # markers whose images touch (the wand pointing at the camera) bias each other's centroids
+            # distorted pixels (the ideal ones are recomputed with refined intrinsics later); markers whose images touch (the wand pointing at the camera) bias each other's centroids
             gap = np.linalg.norm(B[:, None, :2] - B[None, :, :2], axis=2) - (B[:, None, 2] + B[None, :, 2])
             if np.min(gap + np.eye(len(B)) * 1e9) < 3.0:
                 continue
@@ -236,7 +272,9 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     ``initialise``: the start rig has no extrinsics: the cameras' first poses come from pairwise
     essential matrices of the wand points (:func:`essential_initialisation`)."""
     from uavtrack.adapters.gtsam_calib import bundle_adjust
+    from uavtrack.core.camera import sphere_centre_normalized
     from uavtrack.core.wand import ground_frame, static_segments, wand_lengths
+    from uavtrack.frames import invert_T
 
     say = progress or (lambda s: None)
     names = [c.name for c in start.cameras]
@@ -252,14 +290,21 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     models = [c.model for c in start.cameras]
     K = np.array([m.K for m in models])
 
+    depth: Array | None = None  # (C, F, M) each marker's depth in each camera [m], once triangulated
+
     def ideal_of(K_now: Array) -> Array:
+        """Ideal pixels of the markers' centres: undistorted, and each silhouette's centroid moved
+        to its sphere's projected centre (``sphere_centre_normalized``) once the depths are known."""
         out = np.full_like(obs.uv, np.nan)
         for c in range(C):
             m = models[c]
             m_now = type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model)
             sel = np.all(np.isfinite(obs.uv[c]), axis=2)
             if np.any(sel):
-                out[c][sel] = m_now.undistort_pixels(obs.uv[c][sel])
+                xy = m_now.pixels_to_normalized(obs.uv[c][sel])
+                if depth is not None:
+                    xy = sphere_centre_normalized(xy, depth[c][sel], wand.marker_radius)
+                out[c][sel] = xy * K_now[c, [0, 1], [0, 1]] + K_now[c, :2, 2]
         return out
 
     ideal = ideal_of(K)
@@ -294,6 +339,14 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
         say("initial poses from essential matrices")
         T = essential_initialisation(ideal, K, active, wand.offsets)
     P0, ok = _triangulate(T, K, ideal)
+    # the markers' depths from this first triangulation (the centre correction is ~1e-4 of the
+    # image radius: depths good to centimetres make it exact to ~1e-6), the ideal pixels again
+    T_cam_cal = np.array([invert_T(Tc) for Tc in T])
+    depth = np.einsum("cj,fmj->cfm", T_cam_cal[:, 2, :3], P0) + T_cam_cal[:, 2, 3][:, None, None]
+    ideal_raw = ideal_of(K)
+    ideal_raw[[c for c in range(C) if c not in active]] = np.nan
+    ideal_raw[unknown] = np.nan
+    ideal = timed_ideal(ideal_raw)
     full = np.all(ok, axis=1)
     if full.sum() < 20:
         raise CalibrationError(f"the wand is seen whole by two or more cameras in only {int(full.sum())} frames: "

@@ -362,3 +362,21 @@ def linear_to_srgb(y: NDArray) -> NDArray:
     """Linear light in [0, 1] -> sRGB-encoded values in [0, 1] (clipped)."""
     y = np.clip(np.asarray(y, np.float64), 0.0, 1.0)
     return np.where(y <= 0.0031308, 12.92 * y, 1.055 * y ** (1 / 2.4) - 0.055)
+
+
+def sphere_centre_normalized(xy_silhouette: ArrayLike, depth: ArrayLike, radius: float) -> Array:
+    """The projection of a sphere's centre from the centre of its silhouette (both undistorted,
+    normalised (N, 2)); ``depth`` (N,) is the centre's z in the camera frame [m] (NaN: unchanged).
+
+    Under a pinhole a sphere of radius r centred at C = (X, Y, Z) (camera frame) images as the
+    section of its tangent cone (half-angle asin(r / |C|)) by the plane z = 1: an ellipse centred
+    at (X, Y) Z / (Z^2 - r^2), the centre's projection (X, Y) / Z pushed away from the principal
+    point by the factor 1 / (1 - r^2 / Z^2) (along the radial line the ellipse spans
+    tan(theta +- alpha); half their sum is sin(theta) cos(theta) / (cos^2 theta - sin^2 alpha)).
+    A blob's area centroid is that ellipse's centre, so the projected centre is the centroid
+    scaled by 1 - r^2 / Z^2: 1.6e-4 for a 25 mm marker at 2 m, 0.05-0.1 px at the image's edge,
+    a magnification that wand calibration would otherwise absorb as a scale error of the rig."""
+    xy = np.asarray(xy_silhouette, dtype=float).reshape(-1, 2)
+    z = np.asarray(depth, dtype=float).reshape(-1)
+    s = 1.0 - radius * radius / np.where(np.isfinite(z) & (z > radius), z * z, np.inf)
+    return xy * s[:, None]

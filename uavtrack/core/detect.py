@@ -75,11 +75,12 @@ def colour_mask(hsv: NDArray[np.uint8], c: ColourSpec) -> NDArray[np.uint8]:
 
 
 def colour_coverage(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
-                    shade_range: tuple[float, float] = SHADE_RANGE) -> tuple[NDArray, NDArray, NDArray, float]:
+                    shade_range: tuple[float, float] = SHADE_RANGE, with_shade: bool = False) -> tuple:
     """The colour model's coverage: per-pixel alpha (h, w) (unclipped); the pixels whose implied
     shade a_s / alpha is implausible (h, w) bool (dark grey body, other colours, highlights); of
     those, the too bright ones (h, w) bool (a specular highlight); and the alpha noise per unit
-    pixel noise (inf when the background's colour is the marker's)."""
+    pixel noise (inf when the background's colour is the marker's); ``with_shade``: also a_s (h, w),
+    the marker's light in each pixel (alpha x shade x gain)."""
     a, b = albedo_bgr, -bg_bgr  # d = a_s * a + alpha * b
     aa, ab, bb = a @ a, a @ b, b @ b
     det = aa * bb - ab * ab
@@ -94,12 +95,14 @@ def colour_coverage(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     covered = alpha > 0.15
     bright = covered & (a_s > shade_range[1] * alpha)
     bad = bright | (covered & (a_s < shade_range[0] * alpha))
+    if with_shade:
+        return alpha, bad, bright, float(np.sqrt(pinv[1] @ pinv[1])), a_s
     return alpha, bad, bright, float(np.sqrt(pinv[1] @ pinv[1]))
 
 
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
                     colour: ColourSpec, noise_sigma: float = 2.0, ring: int = 3,
-                    linear: NDArray | None = None) -> Blob | None:
+                    linear: NDArray | None = None, band: tuple[Array, float] | None = None) -> Blob | None:
     """Coverage-weighted centroid of one blob.
 
     ``mask_local`` (h, w) marks the blob's segmented pixels in the box starting at (X0, Y0), which
@@ -112,6 +115,18 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     (:func:`colour_coverage`), except that coverage 1 goes to the mask's holes and too-bright
     pixels (a specular highlight: desaturated, it falls out of the colour box or past the shade
     range) and to interior pixels that the colour model does not call partly covered.
+
+    ``band`` = (d (2,) a unit direction, half-width [px]): a rod through the marker along ``d``
+    (a calibration wand's stick). Where a dark rod leaves the sphere's outline, its fringe pixels
+    mix marker and rod, not marker and background, and the colour model calls them covered: the
+    centroid is pulled toward the rod (an end marker of a wand inward, by 0.01-0.04 px on our
+    wand, which shortens every image of the wand by ~0.1 % and makes a wand-calibrated rig as
+    much too large). With ``band``, the fringe pixels (not interior) within the half-width of the
+    line through the first centroid along ``d`` take their coverage from the marker's own light
+    instead of the contrast with the background (a rod adds little light): a_s over the shade of
+    the outline at that pixel, from the sphere's shading fitted over its interior (linear in the
+    normal: first-order spherical harmonics, Ramamoorthi & Hanrahan 2001), at both ends. On a
+    synthetic shaded marker (tests) a rod's pull of 0.025-0.042 px falls to 0.005-0.010 px.
     """
     H, W = img_bgr.shape[:2]
     h, w_ = mask_local.shape
@@ -133,7 +148,7 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     filled = fill_holes(mask_local)
     inner = interior(filled)
     support = cv2.dilate(filled.view(np.uint8), _K3).astype(bool)
-    alpha, bad, bright, k = colour_coverage(patch, albedo, bg)
+    alpha, bad, bright, k, a_s = colour_coverage(patch, albedo, bg, with_shade=True)
     if not np.isfinite(k):
         return None
     w = np.where(bad, 0.0, np.clip(alpha, 0.0, 1.0)) * support
@@ -145,6 +160,30 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     ys = np.arange(Y0, Y1, dtype=np.float64)
     u = float(w.sum(0) @ xs) / s
     v = float(w.sum(1) @ ys) / s
+    if band is not None:
+        d, hw = np.asarray(band[0], float), float(band[1])
+        off = np.abs((xs[None, :] - u) * -d[1] + (ys[:, None] - v) * d[0])  # distance to the line [px]
+        # the marker's shade as a sphere under smooth light (first-order spherical harmonics):
+        # linear in its normal n = ((x - u) / R, (y - v) / R, sqrt(1 - r^2 / R^2)), fitted to the
+        # interior's implied shade a_s / alpha, and taken on the outline (n_z = 0) at each band pixel
+        R = np.sqrt(s / np.pi)
+        nx, ny = np.broadcast_arrays((xs[None, :] - u) / R, (ys[:, None] - v) / R)
+        rr = np.hypot(nx, ny)
+        good = inner & ~bad & (alpha > 0.5)
+        cut = (off < hw) & support & ~inner
+        if np.count_nonzero(good) >= 6 and np.any(cut):
+            A = np.column_stack([np.ones(np.count_nonzero(good)), nx[good], ny[good],
+                                 np.sqrt(np.clip(1.0 - rr[good] ** 2, 0.0, 1.0))])
+            coef = np.linalg.lstsq(A, a_s[good] / alpha[good], rcond=None)[0]
+            rim = np.maximum(rr, 1e-9)
+            shade_rim = coef[0] + (coef[1] * nx + coef[2] * ny) / rim
+            ok = cut & (shade_rim > 0.05 * coef[0])
+            w[ok] = np.clip(a_s[ok] / shade_rim[ok], 0.0, 1.0)
+        s = float(w.sum())
+        if s < 0.5:
+            return None
+        u = float(w.sum(0) @ xs) / s
+        v = float(w.sum(1) @ ys) / s
     # covariance: alpha noise sigma_a = k * noise_sigma per fringe pixel (0 < w < 1), independent
     m = ((w > 0) & (w < 1)).astype(np.float64)
     dx, dy = xs - u, ys - v
