@@ -2,8 +2,8 @@
 wand log on the true rig, calibrate from a start rig whose cameras are off by ``--start-mm`` and
 ``--start-deg`` (random directions, seeded), and measure (a) the *relative* calibration: each
 camera's pose error after aligning the calibrated camera set to the true one by the best rigid
-transform (gauge-free), (b) the *world* alignment: the pose errors as they are (the ground frame's
-work), (c) the reprojection RMS, (d) the calibration's wall time; and, with ``--tracking``, the rig
+transform (gauge-free), (b) the *world* alignment (the ground frame's work): the pose errors as
+they are, and the world frame's own error (its axes' rotation, its origin's offset), (c) the reprojection RMS, (d) the calibration's wall time; and, with ``--tracking``, the rig
 RMSE of hover / cruise / landing replayed with the calibrated rig against the true rig; with an
 unsynchronised rig (``benchmarks/rigs/lab_unsynchronised.toml``: known offsets and stamp errors
 only the simulator knows), the estimated stamp errors against the true ones. JSON out.
@@ -106,6 +106,12 @@ def main() -> None:
         G = align_poses(Tg, Tt)
         rel = [pose_err(G @ a, b) for a, b in zip(Tg, Tt)]
         world = [pose_err(a, b) for a, b in zip(Tg, Tt)]
+        # the world frame's own error: G maps the calibrated world onto the true one (p_true = R p + t);
+        # its rotation is the axes' error, its translation the origin's (the per-camera world errors
+        # add the rotation times each camera's lever arm: 0.01 deg is 0.8 mm at 4.5 m)
+        G_world = align_poses(Tg, Tt)
+        world_frame = {"deg": float(np.degrees(np.linalg.norm(so3_log(G_world[:3, :3])))),
+                       "origin_mm": float(np.linalg.norm(G_world[:3, 3]) * 1e3)}
         start_rig = load_rig(start)
         before = [pose_err(start_rig.camera(c.name).T_parent_cam, c.T_parent_cam) for c in truth.cameras]
         rep = json.loads(cal.with_suffix(".json").read_text())
@@ -114,6 +120,7 @@ def main() -> None:
              "start_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, before)},
              "relative_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, rel)},
              "world_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, world)},
+             "world_frame_error": world_frame,
              "reprojection_rms_px": {n: c["reprojection_rms_px"] for n, c in rep["cameras"].items()},
              "wand_length_error_mm": rep["wand_length_error_mm"]}
         if rep.get("stamp_errors_ms"):  # unsynchronised cameras: the estimate against the simulator's truth

@@ -98,7 +98,8 @@ def wand_from_toml(path: str | Path) -> Wand:
 _DET: dict[str, Any] = {}
 
 
-def _det_init(rig_text: str, colours: tuple[str, ...], offsets: Array, stick_ratio: float) -> None:
+def _det_init(rig_text: str, colours: tuple[str, ...], offsets: Array, stick_ratio: float,
+              backgrounds: list[NDArray[np.uint8] | None]) -> None:
     import cv2
 
     from uavtrack.core.detect import ColourSpec
@@ -109,6 +110,7 @@ def _det_init(rig_text: str, colours: tuple[str, ...], offsets: Array, stick_rat
     _DET["rig"] = rig
     _DET["offsets"] = offsets
     _DET["stick_ratio"] = stick_ratio
+    _DET["backgrounds"] = backgrounds
     _DET["colours"] = [ColourSpec(c, rig.colours[c].rgb[::-1].astype(float), rig.colours[c].hsv_min,
                                   rig.colours[c].hsv_max) for c in colours]
 
@@ -155,7 +157,7 @@ def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, Array | None]:
             if best is None or dist < best[0]:
                 best = (dist, m, x0 + sg.offset[0], y0 + sg.offset[1])
         b = refine_centroid(img, best[1], best[2], best[3], c, noise_sigma=cam.noise_sigma, linear=cam.linear_lut,
-                            band=(d, max(0.4, _DET["stick_ratio"]) * rad + 1.0))
+                            band=(d, max(0.4, _DET["stick_ratio"]) * rad + 1.0), background=_DET["backgrounds"][ci])
         if b is None or np.hypot(*(b.uv - B[k, :2])) > 1.0:
             return ci, t_ns, None
         B[k, :2] = b.uv
@@ -194,11 +196,13 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
             if k % stride == 0:
                 yield names.index(im.camera), im.t_ns, im.jpeg
 
+    backgrounds = static_backgrounds(path, names)
     per: dict[int, dict[int, Array]] = {}
     n_img = np.zeros(len(names), int)
     ctx = mp.get_context("fork" if os_threads() == 1 else "spawn")
     nw = workers or min(2, os.cpu_count() or 1)
-    with ctx.Pool(nw, initializer=_det_init, initargs=(rig.text, wand.colours, wand.offsets, wand.stick_ratio)) as pool, \
+    with ctx.Pool(nw, initializer=_det_init, initargs=(rig.text, wand.colours, wand.offsets, wand.stick_ratio,
+                                                                  backgrounds)) as pool, \
             tqdm(desc="wand: detecting", unit="image", disable=not progress, leave=False) as bar:
         for ci, t_ns, B in pool.imap(_det_task, items(), chunksize=8):
             bar.update(1)
@@ -223,6 +227,27 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
                 uv[ci, f] = P
                 t_cam[ci, f] = t
     return Observations(t_out, uv, n_img, t_cam)
+
+
+def static_backgrounds(path: str | Path, names: list[str], every: int = 40, min_samples: int = 7
+                       ) -> list[NDArray[np.uint8] | None]:
+    """Each camera's view without the wand: the per-pixel median of every ``every``-th image
+    (the wand covers any one pixel in few of them; the cameras stand still while it is waved).
+    None for a camera with fewer than ``min_samples`` images sampled. The centroids then mix each
+    pixel with its own background (``refine_centroid``'s ``background``)."""
+    from uavtrack.adapters.opencv import decode_jpeg
+    from uavtrack.logformat import iter_images
+
+    samples: dict[str, list[NDArray[np.uint8]]] = {n: [] for n in names}
+    count = {n: 0 for n in names}
+    for im in iter_images(path, set(names)):
+        count[im.camera] += 1
+        if count[im.camera] % every == 1:
+            img = decode_jpeg(im.jpeg)
+            if img is not None and img.ndim == 3 and (not samples[im.camera] or img.shape == samples[im.camera][0].shape):
+                samples[im.camera].append(img)
+    return [np.median(np.stack(samples[n]), axis=0).astype(np.uint8) if len(samples[n]) >= min_samples else None
+            for n in names]
 
 
 def _frames(stamps: list[int], period_ns: float) -> list[list[int]]:

@@ -80,29 +80,45 @@ def colour_coverage(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
     shade a_s / alpha is implausible (h, w) bool (dark grey body, other colours, highlights); of
     those, the too bright ones (h, w) bool (a specular highlight); and the alpha noise per unit
     pixel noise (inf when the background's colour is the marker's); ``with_shade``: also a_s (h, w),
-    the marker's light in each pixel (alpha x shade x gain)."""
-    a, b = albedo_bgr, -bg_bgr  # d = a_s * a + alpha * b
-    aa, ab, bb = a @ a, a @ b, b @ b
-    det = aa * bb - ab * ab
-    if det <= 1e-9 * aa * bb:  # background colour parallel to the marker's: no coverage signal
-        z = np.zeros(patch_bgr.shape[:2])
-        return z, np.ones(z.shape, bool), np.zeros(z.shape, bool), np.inf
-    pinv = np.array([bb * a - ab * b, aa * b - ab * a]) / det  # (2, 3) = (A^T A)^-1 A^T
-    d = patch_bgr - bg_bgr  # float64 by promotion
-    a_s = d @ pinv[0]
-    alpha = d @ pinv[1]
+    the marker's light in each pixel (alpha x shade x gain). ``bg_bgr``: (3,) one background colour,
+    or (h, w, 3) one per pixel (a static camera's background model)."""
+    if np.ndim(bg_bgr) == 3:  # a background per pixel (h, w, 3): the same model pixel by pixel
+        a, b = albedo_bgr, -np.asarray(bg_bgr, np.float64)
+        aa, ab, bb = a @ a, b @ a, np.einsum("ijk,ijk->ij", b, b)
+        det = aa * bb - ab * ab
+        flat = det <= 1e-9 * aa * bb
+        det = np.where(flat, np.inf, det)
+        p0 = (bb[..., None] * a - ab[..., None] * b) / det[..., None]
+        p1 = (aa * b - ab[..., None] * a) / det[..., None]
+        d = patch_bgr - bg_bgr
+        a_s, alpha = np.einsum("ijk,ijk->ij", d, p0), np.einsum("ijk,ijk->ij", d, p1)
+        noise_k = float(np.median(np.sqrt(np.einsum("ijk,ijk->ij", p1, p1))[~flat])) if np.any(~flat) else np.inf
+    else:
+        a, b = albedo_bgr, -bg_bgr  # d = a_s * a + alpha * b
+        aa, ab, bb = a @ a, a @ b, b @ b
+        det = aa * bb - ab * ab
+        if det <= 1e-9 * aa * bb:  # background colour parallel to the marker's: no coverage signal
+            z = np.zeros(patch_bgr.shape[:2])
+            return z, np.ones(z.shape, bool), np.zeros(z.shape, bool), np.inf
+        pinv = np.array([bb * a - ab * b, aa * b - ab * a]) / det  # (2, 3) = (A^T A)^-1 A^T
+        d = patch_bgr - bg_bgr  # float64 by promotion
+        a_s = d @ pinv[0]
+        alpha = d @ pinv[1]
+        flat = False
+        noise_k = float(np.sqrt(pinv[1] @ pinv[1]))
     # implied shade a_s / alpha outside the plausible range, written without a division
     covered = alpha > 0.15
     bright = covered & (a_s > shade_range[1] * alpha)
-    bad = bright | (covered & (a_s < shade_range[0] * alpha))
+    bad = bright | (covered & (a_s < shade_range[0] * alpha)) | flat
     if with_shade:
-        return alpha, bad, bright, float(np.sqrt(pinv[1] @ pinv[1])), a_s
-    return alpha, bad, bright, float(np.sqrt(pinv[1] @ pinv[1]))
+        return alpha, bad, bright, noise_k, a_s
+    return alpha, bad, bright, noise_k
 
 
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
                     colour: ColourSpec, noise_sigma: float = 2.0, ring: int = 3,
-                    linear: NDArray | None = None, band: tuple[Array, float] | None = None) -> Blob | None:
+                    linear: NDArray | None = None, band: tuple[Array, float] | None = None,
+                    background: NDArray[np.uint8] | None = None) -> Blob | None:
     """Coverage-weighted centroid of one blob.
 
     ``mask_local`` (h, w) marks the blob's segmented pixels in the box starting at (X0, Y0), which
@@ -127,6 +143,13 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     the outline at that pixel, from the sphere's shading fitted over its interior (linear in the
     normal: first-order spherical harmonics, Ramamoorthi & Hanrahan 2001), at both ends. On a
     synthetic shaded marker (tests) a rod's pull of 0.025-0.042 px falls to 0.005-0.010 px.
+
+    ``background`` (H, W, 3), the image a static camera sees without the marker (a per-pixel
+    median over many frames): the coverage model then mixes each pixel with its own background
+    instead of the ring's median, which is wrong wherever the marker lies over an edge of the
+    scene (a wand laid on a patterned floor: 0.05-0.08 px per still placement). Used only where
+    the ring agrees with the model (median absolute difference within 3 noise sigmas and 4 grey
+    levels: the light, the exposure or the scene has not changed).
     """
     H, W = img_bgr.shape[:2]
     h, w_ = mask_local.shape
@@ -143,8 +166,14 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     bg = np.partition(ring_px, k, axis=0)[k].astype(np.float64)  # per-channel (upper) median
     patch = outer[iy0:iy0 + h, ix0:ix0 + w_]
     albedo = colour.albedo_bgr
+    if background is not None:
+        bouter = background[oY0:oY1, oX0:oX1]
+        if np.median(np.abs(bouter[frame].astype(np.int16) - ring_px)) <= max(4.0, 3.0 * noise_sigma):
+            bg = bouter[iy0:iy0 + h, ix0:ix0 + w_]
     if linear is not None:
         bg, patch, albedo = linear[bg.astype(np.intp)], linear[patch], np.interp(albedo, np.arange(256), linear)
+    else:
+        bg = bg.astype(np.float64)
     filled = fill_holes(mask_local)
     inner = interior(filled)
     support = cv2.dilate(filled.view(np.uint8), _K3).astype(bool)
