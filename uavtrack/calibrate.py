@@ -16,7 +16,7 @@
    again (Caliscope's scheme); with ``intrinsics`` the focal lengths and principal points are free
    and the ideal pixels are recomputed with them before a final solve.
    Unsynchronised cameras (stamps that differ within a frame): each observation is moved to its
-   frame's time (the mean of its images' stamps) along its own image velocity (its camera's
+   frame's time (the mean of its images' stamps) along its own image track (velocity and acceleration: its camera's
    track: :func:`image_velocities`; where that is not known, at a gap or a jump between floor
    placements, the observation is not used), from its stamp less its camera's constant stamp
    error, which the residuals along the velocities estimate at each bias iteration (zero mean
@@ -345,17 +345,19 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     dt_stamp = np.where(seen_t, (t_cam - t_ref) * 1e-9, 0.0)  # (C, F) [s]
     timed = bool(np.any(np.abs(dt_stamp) > 1e-4))
     vel = np.zeros_like(ideal)
+    acc = np.zeros_like(ideal)
     unknown = np.zeros((C, F), bool)
     if timed:
-        vel = image_velocities(ideal, t_cam)
+        vel, acc = image_velocities(ideal, t_cam)
         unknown = np.any(~np.isfinite(vel), axis=(2, 3)) & (np.abs(dt_stamp) > 2e-4)
         ideal[unknown] = np.nan
-        vel = np.nan_to_num(vel)
+        vel, acc = np.nan_to_num(vel), np.nan_to_num(acc)
     stamp_err = np.zeros(C)  # [s]
     stamp_sd = np.full(C, np.nan)
 
     def timed_ideal(ideal_now: Array) -> Array:
-        return ideal_now - vel * (dt_stamp - stamp_err[:, None])[:, :, None, None]
+        dt = (dt_stamp - stamp_err[:, None])[:, :, None, None]  # each observation's time after its frame's
+        return ideal_now - vel * dt + 0.5 * acc * dt * dt
 
     ideal_raw = ideal
     ideal = timed_ideal(ideal_raw)
@@ -421,7 +423,9 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     say("bundle adjustment after pruning")
     K_now = K
     bias = np.zeros((C, M, 2))  # each camera's centroid bias per marker (colour) [px], zero mean over markers
-    stretch = np.zeros((C, M))  # and along the wand's image (its neighbours and the rod) [px], zero mean
+    stretch = np.zeros((C, M))  # and along the wand's image, its observable part only (below) [px]
+
+    null = np.linalg.qr(np.column_stack([np.ones(M), wand.offsets - wand.offsets.mean()]))[0]  # (M, 2)
 
     def corrected(ideal_now: Array) -> Array:
         d = ideal_now[:, :, -1] - ideal_now[:, :, 0]
@@ -456,7 +460,11 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
             ma = np.array([np.nanmean(along[(cs == c) & (ms == m)]) for m in range(M)])
             if np.all(np.isfinite(mr)) and np.all(np.isfinite(ma)):
                 bias[c] -= mr - mr.mean(0)
-                stretch[c] -= ma - ma.mean()
+                # only the part of the along-wand residuals that no change of scale explains: a
+                # pattern constant or linear in the markers' offsets lengthens or moves the wand's
+                # image, which the rig's scale and the points absorb (left in, these iterations
+                # walked the scale: +266 / -52 / -255 ppm after 0 / 3 / 6 of them)
+                stretch[c] -= ma - null @ (null.T @ ma)
     res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, intrinsics, True)
     ideal = corrected(ideal)
     K_now = res.K
@@ -540,17 +548,21 @@ def essential_initialisation(ideal: Array, K: Array, active: list[int], offsets:
     return T
 
 
-def image_velocities(ideal: Array, t_cam: NDArray[np.int64], max_gap_s: float = 0.2) -> Array:
-    """Each wand observation's image velocity (C, F, M, 2) [px/s] from its own camera's track: the
-    central difference of its neighbouring frames over their stamps ``t_cam`` (C, F) [ns]; NaN
-    where a neighbour is missing (beyond ``max_gap_s``) or where the backward and forward
-    differences disagree (by more than half the larger plus 30 px/s: a jump, e.g. the wand moved
-    between its floor placements, or a mislabelled marker). Against the simulator's truth on a
-    60 s wand log: median error 0.6-0.8 px/s at ~50-70 px/s; the jumps gave up to 19000 px/s."""
+def image_velocities(ideal: Array, t_cam: NDArray[np.int64], max_gap_s: float = 0.2) -> tuple[Array, Array]:
+    """Each wand observation's image velocity and acceleration (C, F, M, 2) [px/s, px/s^2] from
+    its own camera's track: the central differences of its neighbouring frames over their stamps
+    ``t_cam`` (C, F) [ns]; NaN where a neighbour is missing (beyond ``max_gap_s``) or where the
+    backward and forward differences disagree (by more than half the larger plus 30 px/s: a jump,
+    e.g. the wand moved between its floor placements, or a mislabelled marker). Against the
+    simulator's truth on a 60 s wand log: median velocity error 0.6-0.8 px/s at ~50-70 px/s; the
+    jumps gave up to 19000 px/s. With the acceleration the step to the frame's time follows the
+    markers' arcs (a wand turning at 1.5 rad/s), not their tangents: second order, ~10 ppm of the
+    rig's scale at offsets of 5-11 ms."""
     C, F = t_cam.shape
     ok = np.all(np.isfinite(ideal), axis=(2, 3)) & (t_cam >= 0)
     t = t_cam * 1e-9
-    out = np.full(ideal.shape, np.nan)
+    vel = np.full(ideal.shape, np.nan)
+    acc = np.full(ideal.shape, np.nan)
     for c in range(C):
         for f in np.nonzero(ok[c])[0]:
             if not (0 < f < F - 1 and ok[c, f - 1] and ok[c, f + 1]):
@@ -562,8 +574,10 @@ def image_velocities(ideal: Array, t_cam: NDArray[np.int64], max_gap_s: float = 
             vf = (ideal[c, f + 1] - ideal[c, f]) / tb
             big = np.maximum(np.linalg.norm(vb, axis=1), np.linalg.norm(vf, axis=1))
             if np.all(np.linalg.norm(vf - vb, axis=1) <= 0.5 * big + 30.0):
-                out[c, f] = (ideal[c, f + 1] - ideal[c, f - 1]) / (ta + tb)
-    return out
+                # the parabola through the three samples: its slope and curvature at the middle one
+                acc[c, f] = 2.0 * (vf - vb) / (ta + tb)
+                vel[c, f] = (vb * tb + vf * ta) / (ta + tb)
+    return vel, acc
 
 
 def _stamp_errors(residuals: Array, idx: tuple, vel: Array, err: Array, active: list[int], sigma_px: float
@@ -592,6 +606,10 @@ def _report(names: list[str], active: list[int], res, idx, obs: Observations, mo
 
     cs, fs, ms = idx
     err = res.residuals
+    # the a-posteriori variance factor (chi^2 per degree of freedom, the points and poses few
+    # against the observations): the marginals scaled by it are the poses' uncertainty at the noise
+    # the residuals show, not at the solve's assumed sigma_px
+    var_factor = float(np.nanmean(np.sum(err ** 2, axis=1)) / (2.0 * sigma_px ** 2)) if len(err) else 1.0
     cams = {}
     for c, n in enumerate(names):
         sel = cs == c
@@ -604,7 +622,7 @@ def _report(names: list[str], active: list[int], res, idx, obs: Observations, mo
             ix = np.clip((uv[:, 0] / m.width * gx).astype(int), 0, gx - 1)
             iy = np.clip((uv[:, 1] / m.height * gy).astype(int), 0, gy - 1)
             cells[iy, ix] = True
-        cov = res.pose_cov[c]
+        cov = res.pose_cov[c] * var_factor
         cams[n] = {"calibrated": c in active, "images": int(obs.images[c]), "wand_frames": int(counts[c]),
                    "observations_used": int(sel.sum()),
                    "reprojection_rms_px": float(np.sqrt(np.nanmean(np.sum(e ** 2, axis=1)))) if len(e) else None,
@@ -614,7 +632,8 @@ def _report(names: list[str], active: list[int], res, idx, obs: Observations, mo
                    "focal_px": float(K[c, 0, 0])}
     Lw = wand_lengths(P_whole) if len(P_whole) else np.zeros((0, len(wand.offsets) - 1))
     dev = (Lw - (wand.offsets[1:] - wand.offsets[0])) * 1e3
-    return {"cameras": cams, "iterations": res.iterations, "sigma_px": sigma_px,
+    return {"cameras": cams, "iterations": res.iterations, "sigma_px": sigma_px, "variance_factor": var_factor,
+            "pose_sd_gauge": f"relative to {names[active[0]]} (held fixed), scaled by the variance factor",
             "wand_length_error_mm": {"frames": int(len(dev)), "mean": float(np.mean(dev)) if dev.size else None,
                                      "rms": float(np.sqrt(np.mean(dev ** 2))) if dev.size else None,
                                      "p95_abs": float(np.percentile(np.abs(dev), 95)) if dev.size else None},

@@ -199,7 +199,7 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
         nx, ny = np.broadcast_arrays((xs[None, :] - u) / R, (ys[:, None] - v) / R)
         rr = np.hypot(nx, ny)
         good = inner & ~bad & (alpha > 0.5)
-        cut = (off < hw) & support & ~inner
+        cut = (off < hw) & support & (rr > 1.0 - 1.0 / R)  # within a pixel of the outline, or past it
         if np.count_nonzero(good) >= 6 and np.any(cut):
             A = np.column_stack([np.ones(np.count_nonzero(good)), nx[good], ny[good],
                                  np.sqrt(np.clip(1.0 - rr[good] ** 2, 0.0, 1.0))])
