@@ -89,7 +89,8 @@ def main() -> None:
     results = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         log = ensure_wand(rig_path, seed, args.duration)
-        start = perturbed(rig_path, args.start_mm, args.start_deg, seed, OUT / f"start_{rig_path.stem}_{seed}.toml",
+        tag = f"_f{args.start_focal_pct:g}" if args.start_focal_pct else ""  # its own file: runs share OUT
+        start = perturbed(rig_path, args.start_mm, args.start_deg, seed, OUT / f"start_{rig_path.stem}_{seed}{tag}.toml",
                           args.start_focal_pct)
         cal = OUT / f"calibrated_{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
         t0 = time.perf_counter()
