@@ -181,6 +181,8 @@ def test_calibrate_recovers_a_perturbed_rig(wand_log, tmp_path):
     for c in truth.cameras:
         assert (out.with_name(f"cal_{c.name}.yaml")).exists()
     assert "reprojection" not in r.stderr and "ground frame: found" in r.stdout
+    # lab.toml's cameras see the 25 mm markers ~2-3 px in radius: the report says the rod's pull stays
+    assert "warning: wand markers under 3 px in radius in ext1" in r.stdout
 
 
 def test_calibrate_bad_input_is_one_line(wand_log, tmp_path):

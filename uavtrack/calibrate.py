@@ -45,6 +45,10 @@ from uavtrack.rig import Rig
 
 Array = NDArray[np.float64]
 MIN_OBSERVATIONS = 40
+# the rod-aware centroid (core/detect.refine_centroid's band) needs a marker image with an interior to
+# fit its shading on: smaller ones keep the rod's pull, which the wand's lengths turn into the rig's
+# scale (a far camera seeing markers ~2 px in radius: +230-300 ppm on benchmarks/calibration.py)
+SMALL_MARKER_PX = 3.0
 
 
 class CalibrationError(UavtrackError):
@@ -168,12 +172,14 @@ def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, Array | None]:
 class Observations:
     """Wand observations: ``t_ns`` (F,) frame stamps; ``uv`` (C, F, M, 2) distorted pixels (NaN
     where not seen); ``images`` (C,) images examined per camera; ``t_cam`` (C, F) each image's own
-    stamp [ns] (-1 where the camera has none in the frame: unsynchronised cameras differ)."""
+    stamp [ns] (-1 where the camera has none in the frame: unsynchronised cameras differ); ``radius``
+    (C, F, M) the blobs' equivalent radii [px] (NaN where not seen)."""
 
     t_ns: NDArray[np.int64]
     uv: Array
     images: NDArray[np.int_]
     t_cam: NDArray[np.int64] | None = None
+    radius: Array | None = None
 
 
 def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: int | None = None,
@@ -213,20 +219,21 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
             gap = np.linalg.norm(B[:, None, :2] - B[None, :, :2], axis=2) - (B[:, None, 2] + B[None, :, 2])
             if np.min(gap + np.eye(len(B)) * 1e9) < 3.0:
                 continue
-            per.setdefault(t_ns, {})[ci] = B[:, :2]
+            per.setdefault(t_ns, {})[ci] = B
     if not per:
         raise CalibrationError(f"{path}: the wand was found in no image (colours {', '.join(wand.colours)})")
     frames = _frames(sorted(per), 1e9 / max(c.rate_hz for c in rig.cameras))
     uv = np.full((len(names), len(frames), len(wand.offsets), 2), np.nan)
+    radius = np.full(uv.shape[:3], np.nan)
     t_out = np.empty(len(frames), np.int64)
     t_cam = np.full((len(names), len(frames)), -1, np.int64)
     for f, stamps in enumerate(frames):
         t_out[f] = stamps[0]
         for t in stamps:
             for ci, P in per[t].items():
-                uv[ci, f] = P
+                uv[ci, f], radius[ci, f] = P[:, :2], P[:, 2]
                 t_cam[ci, f] = t
-    return Observations(t_out, uv, n_img, t_cam)
+    return Observations(t_out, uv, n_img, t_cam, radius)
 
 
 def static_backgrounds(path: str | Path, names: list[str], every: int = 40, min_samples: int = 7
@@ -623,13 +630,16 @@ def _report(names: list[str], active: list[int], res, idx, obs: Observations, mo
             iy = np.clip((uv[:, 1] / m.height * gy).astype(int), 0, gy - 1)
             cells[iy, ix] = True
         cov = res.pose_cov[c] * var_factor
+        rads = obs.radius[c][np.isfinite(obs.radius[c])] if obs.radius is not None else np.zeros(0)
         cams[n] = {"calibrated": c in active, "images": int(obs.images[c]), "wand_frames": int(counts[c]),
                    "observations_used": int(sel.sum()),
                    "reprojection_rms_px": float(np.sqrt(np.nanmean(np.sum(e ** 2, axis=1)))) if len(e) else None,
                    "coverage_pct": float(100 * cells.mean()),
                    "pose_sd_mm": float(1e3 * np.sqrt(np.trace(cov[3:, 3:]))) if np.all(np.isfinite(cov)) else None,
                    "pose_sd_deg": float(np.degrees(np.sqrt(np.trace(cov[:3, :3])))) if np.all(np.isfinite(cov)) else None,
-                   "focal_px": float(K[c, 0, 0])}
+                   "focal_px": float(K[c, 0, 0]),
+                   "marker_radius_px_median": float(np.median(rads)) if len(rads) else None,
+                   "small_markers_pct": float(100 * np.mean(rads < SMALL_MARKER_PX)) if len(rads) else None}
     Lw = wand_lengths(P_whole) if len(P_whole) else np.zeros((0, len(wand.offsets) - 1))
     dev = (Lw - (wand.offsets[1:] - wand.offsets[0])) * 1e3
     return {"cameras": cams, "iterations": res.iterations, "sigma_px": sigma_px, "variance_factor": var_factor,
@@ -677,6 +687,13 @@ def table_text(rep: dict) -> str:
         lines.append("cameras' stamp errors (unsynchronised; zero mean over the cameras): " + ", ".join(
             f"{n} {e['error']:+.3f}+-{e['sigma']:.3f} ms" for n, e in rep["stamp_errors_ms"].items()))
     lines.append(f"ground frame: {rep['ground_frame']}; pose sd relative to camera {rep['gauge']['anchor_camera']}")
+    small = {n: c["small_markers_pct"] for n, c in rep["cameras"].items()
+             if c.get("small_markers_pct") is not None and c["small_markers_pct"] >= 25.0}
+    if small:
+        lines.append("warning: wand markers under " f"{SMALL_MARKER_PX:g} px in radius in "
+                     + ", ".join(f"{n} ({p:.0f} % of them)" for n, p in small.items())
+                     + ": the rod's pull on them is not corrected and shortens the wand's images, so expect the rig "
+                       "a few 0.01 % too large; wave the wand nearer those cameras or use larger markers")
     return "\n".join(lines)
 
 
