@@ -94,6 +94,14 @@ def test_static_segments():
     c[60:70] = np.linspace(1, 2, 10)[:, None]
     c[70:] = [2.0, 1, 0]  # still 3 s
     assert static_segments(t, c) == [(40, 60), (70, 100)]
+    # the same with a still wand's centre jittering by 2 mm per axis (a noisy camera's triangulation):
+    # the threshold follows the jitter (a fixed 2 mm found nothing)
+    rng = np.random.default_rng(5)
+    noisy = c + rng.normal(0.0, 0.002, c.shape)
+    assert static_segments(t, noisy, still_m=0.002) == []
+    got = static_segments(t, noisy)
+    assert [(a, b) for a, b in got if b - a >= 15] == got and len(got) == 2
+    assert abs(got[0][0] - 40) <= 5 and abs(got[0][1] - 60) <= 5 and abs(got[1][0] - 70) <= 5 and got[1][1] == 100
 
 
 def test_bundle_adjustment_recovers_exact_synthetic_data():

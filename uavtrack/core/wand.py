@@ -111,13 +111,23 @@ def wand_lengths(P: Array) -> Array:
     return np.linalg.norm(P[:, 1:] - P[:, :1], axis=2)
 
 
-def static_segments(t_s: Array, centre: Array, still_m: float = 0.002, min_s: float = 1.0) -> list[tuple[int, int]]:
+def static_segments(t_s: Array, centre: Array, still_m: float | None = None, min_s: float = 1.0
+                    ) -> list[tuple[int, int]]:
     """Index ranges [i0, i1) over which the wand's centre (F, 3) stays within ``still_m`` of the
-    range's median for at least ``min_s`` (times t_s (F,) sorted): the placements on the floor."""
-    out, i, n = [], 0, len(t_s)
+    range's median for at least ``min_s`` (times t_s (F,) sorted): the placements on the floor.
+    ``still_m`` None: from the data, 2 mm or three times the triangulation's own jitter, whichever
+    is larger (the 5th percentile of the frame-to-frame steps, which the still frames make; on
+    lab_realistic.toml the still wand's centre jitters by 1-6 mm, and a fixed 2 mm found one
+    placement of four)."""
+    n = len(t_s)
+    if still_m is None:
+        steps = np.linalg.norm(np.diff(centre, axis=0), axis=1)
+        steps = steps[np.isfinite(steps)]
+        still_m = max(0.002, 3.0 * float(np.percentile(steps, 5))) if len(steps) else 0.002
+    out, i = [], 0
     while i < n:
         j = i + 1
-        while j < n and np.linalg.norm(centre[j] - centre[i]) < still_m:
+        while j < n and np.linalg.norm(centre[j] - np.median(centre[i:j], axis=0)) < still_m:
             j += 1
         if t_s[j - 1] - t_s[i] >= min_s:
             out.append((i, j))
