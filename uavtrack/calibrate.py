@@ -341,29 +341,33 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
 
     ideal = ideal_of(K)
     ideal[[c for c in range(C) if c not in active]] = np.nan
-    # unsynchronised cameras (stamps that differ within a frame): each observation is moved to its
-    # frame's time (the mean of its images' stamps) along its own image velocity, from its stamp
-    # less its camera's constant stamp error (estimated below from the residuals along the
+    # unsynchronised cameras (stamps that differ within a frame) and rolling shutters (a marker's
+    # row is exposed after the image's stamp): each observation is moved to its frame's time (the
+    # mean of its images' stamps) along its own image velocity, from its stamp (plus its row's
+    # delay) less its camera's constant stamp error (estimated below from the residuals along the
     # velocities, zero mean over the cameras); an observation whose velocity is not known (a gap,
     # a jump between the floor placements) is not used
     t_cam = obs.t_cam if obs.t_cam is not None else np.tile(obs.t_ns, (C, 1))
     seen_t = t_cam >= 0
     t_ref = np.where(seen_t, t_cam, 0).sum(0) / np.maximum(seen_t.sum(0), 1)  # (F,) [ns]
     dt_stamp = np.where(seen_t, (t_cam - t_ref) * 1e-9, 0.0)  # (C, F) [s]
-    timed = bool(np.any(np.abs(dt_stamp) > 1e-4))
+    # a rolling shutter exposes each marker at its row's time: stamp + row x line delay (rig.py)
+    line = np.array([c.line_delay_s for c in start.cameras])  # (C,) [s per row]
+    dt_obs = dt_stamp[:, :, None] + line[:, None, None] * np.nan_to_num(obs.uv[..., 1])  # (C, F, M) [s]
+    timed = bool(np.any(np.abs(dt_obs) > 1e-4))
     vel = np.zeros_like(ideal)
     acc = np.zeros_like(ideal)
     unknown = np.zeros((C, F), bool)
     if timed:
         vel, acc = image_velocities(ideal, t_cam)
-        unknown = np.any(~np.isfinite(vel), axis=(2, 3)) & (np.abs(dt_stamp) > 2e-4)
+        unknown = np.any(~np.isfinite(vel), axis=(2, 3)) & (np.max(np.abs(dt_obs), axis=2) > 2e-4)
         ideal[unknown] = np.nan
         vel, acc = np.nan_to_num(vel), np.nan_to_num(acc)
     stamp_err = np.zeros(C)  # [s]
     stamp_sd = np.full(C, np.nan)
 
     def timed_ideal(ideal_now: Array) -> Array:
-        dt = (dt_stamp - stamp_err[:, None])[:, :, None, None]  # each observation's time after its frame's
+        dt = (dt_obs - stamp_err[:, None, None])[..., None]  # each observation's time after its frame's
         return ideal_now - vel * dt + 0.5 * acc * dt * dt
 
     ideal_raw = ideal
@@ -500,7 +504,9 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
             T_world[c] = start.cameras[c].T_parent_cam
     # 5. report
     rep = _report(names, active, res, idx, obs, models, K_now, P_all[whole], wand, counts, sigma_px, ground)
-    rep["gauge"] = {"anchor_camera": names[anchor], "ground_frame_found": ground}
+    rep["gauge"] = {"anchor_camera": names[anchor], "ground_frame_found": ground,
+                    "ground_placements": len(chosen) if ground else 0,
+                    "ground_placement_frames": [int(b - a) for a, b in segs[len(segs) - len(chosen):]] if ground else []}
     rep["centroid_bias_px"] = {n: {wand.names[m]: [float(x) for x in bias[c, m]] for m in range(M)}
                                for c, n in enumerate(names)}
     rep["centroid_stretch_px"] = {n: {wand.names[m]: float(stretch[c, m]) for m in range(M)} for c, n in enumerate(names)}
