@@ -15,7 +15,8 @@
    Huber loss; the worst ``prune`` share of each camera's observations dropped and the problem solved
    again (Caliscope's scheme); with ``intrinsics`` the focal lengths and principal points are free
    and the ideal pixels are recomputed with them before a final solve.
-   Unsynchronised cameras (stamps that differ within a frame): each observation is moved to its
+   Unsynchronised cameras (stamps that differ within a frame) and rolling shutters (each marker
+   exposed at its row's time, ``Camera.line_delay_s``): each observation is moved to its
    frame's time (the mean of its images' stamps) along its own image track (velocity and acceleration: its camera's
    track: :func:`image_velocities`; where that is not known, at a gap or a jump between floor
    placements, the observation is not used), from its stamp less its camera's constant stamp
