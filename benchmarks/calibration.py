@@ -3,7 +3,8 @@ wand log on the true rig, calibrate from a start rig whose cameras are off by ``
 ``--start-deg`` (random directions, seeded), and measure (a) the *relative* calibration: each
 camera's pose error after aligning the calibrated camera set to the true one by the best rigid
 transform (gauge-free), (b) the *world* alignment (the ground frame's work): the pose errors as
-they are, and the world frame's own error (its axes' rotation, its origin's offset), (c) the reprojection RMS, (d) the calibration's wall time; and, with ``--tracking``, the rig
+they are, and the world frame's own error (its axes' rotation, its origin's offset), (c) the
+reprojection RMS, (d) the calibration's wall time; and, with ``--tracking``, the rig
 RMSE of hover / cruise / landing replayed with the calibrated rig against the true rig; with an
 unsynchronised rig (``benchmarks/rigs/lab_unsynchronised.toml``: known offsets and stamp errors
 only the simulator knows), the estimated stamp errors against the true ones. JSON out.
@@ -41,6 +42,15 @@ def perturbed(rig_path: Path, mm: float, deg: float, seed: int, out: Path, focal
 def pose_err(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return (float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 1e3),
             float(np.degrees(np.linalg.norm(so3_log(T_a[:3, :3].T @ T_b[:3, :3])))))
+
+
+def scale_ppm(got: Path | str, truth: Path | str) -> float:
+    """The calibrated camera set's scale against the truth's: the RMS distance of the camera
+    centres from their mean, over the truth's, less 1 [ppm] (what a rigid alignment cannot take out)."""
+    t, g = load_rig(truth), load_rig(got)
+    A = np.array([g.camera(c.name).T_parent_cam[:3, 3] for c in t.cameras])
+    B = np.array([c.T_parent_cam[:3, 3] for c in t.cameras])
+    return float(1e6 * (np.sqrt(((A - A.mean(0)) ** 2).sum() / ((B - B.mean(0)) ** 2).sum()) - 1))
 
 
 def ensure_wand(rig_path: Path, seed: int, duration: float) -> Path:
@@ -110,9 +120,8 @@ def main() -> None:
         # the world frame's own error: G maps the calibrated world onto the true one (p_true = R p + t);
         # its rotation is the axes' error, its translation the origin's (the per-camera world errors
         # add the rotation times each camera's lever arm: 0.01 deg is 0.8 mm at 4.5 m)
-        G_world = align_poses(Tg, Tt)
-        world_frame = {"deg": float(np.degrees(np.linalg.norm(so3_log(G_world[:3, :3])))),
-                       "origin_mm": float(np.linalg.norm(G_world[:3, 3]) * 1e3)}
+        world_frame = {"deg": float(np.degrees(np.linalg.norm(so3_log(G[:3, :3])))),
+                       "origin_mm": float(np.linalg.norm(G[:3, 3]) * 1e3)}
         start_rig = load_rig(start)
         before = [pose_err(start_rig.camera(c.name).T_parent_cam, c.T_parent_cam) for c in truth.cameras]
         rep = json.loads(cal.with_suffix(".json").read_text())
@@ -122,6 +131,7 @@ def main() -> None:
              "relative_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, rel)},
              "world_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, world)},
              "world_frame_error": world_frame,
+             "scale_ppm": scale_ppm(cal, rig_path),
              "reprojection_rms_px": {n: c["reprojection_rms_px"] for n, c in rep["cameras"].items()},
              "wand_length_error_mm": rep["wand_length_error_mm"]}
         if rep.get("stamp_errors_ms"):  # unsynchronised cameras: the estimate against the simulator's truth

@@ -277,8 +277,8 @@ def test_calibrate_without_start_extrinsics_initialises_from_the_wand(wand_log, 
 def test_the_centroid_bias_iterations_converge_instead_of_walking_the_scale(wand_log, tmp_path):
     """The along-wand centroid terms are estimated only in their observable part: a pattern
     constant or linear in the markers' offsets is what the points and the rig's scale absorb, and
-    estimating it too made each bias iteration move the rig's scale (+266 / -52 / -255 ppm after
-    0 / 3 / 6 iterations on a 60 s wand). Two and five iterations now give the same cameras."""
+    estimating it too made each bias iteration move the rig's scale, so the result depended on the
+    iteration count. Two and five iterations now give the same cameras."""
     from uavtrack.adapters.mcaplog import read_metadata
     from uavtrack.calibrate import calibrate, observe, wand_from_meta
     from uavtrack.logformat import topics as tp
@@ -292,5 +292,5 @@ def test_the_centroid_bias_iterations_converge_instead_of_walking_the_scale(wand
         rig = calibrate(obs, start, wand, bias_iterations=n).rig
         centres.append(np.array([c.T_parent_cam[:3, 3] for c in rig.cameras]))
     spread = np.linalg.norm(centres[0] - centres[0].mean(0), axis=1)
-    assert np.abs(centres[1] - centres[0]).max() < 2e-4  # 0.2 mm (the walk was ~0.65 mm per iteration)
-    assert np.abs(np.linalg.norm(centres[1] - centres[1].mean(0), axis=1) / spread - 1).max() < 3e-5  # 30 ppm (was ~270 over three iterations)
+    assert np.abs(centres[1] - centres[0]).max() < 2e-4  # 0.2 mm
+    assert np.abs(np.linalg.norm(centres[1] - centres[1].mean(0), axis=1) / spread - 1).max() < 3e-5  # 30 ppm of scale

@@ -17,8 +17,8 @@
    and the ideal pixels are recomputed with them before a final solve.
    Unsynchronised cameras (stamps that differ within a frame) and rolling shutters (each marker
    exposed at its row's time, ``Camera.line_delay_s``): each observation is moved to its
-   frame's time (the mean of its images' stamps) along its own image track (velocity and acceleration: its camera's
-   track: :func:`image_velocities`; where that is not known, at a gap or a jump between floor
+   frame's time (the mean of its images' stamps) along its own image track (velocity and
+   acceleration from its camera's track: :func:`image_velocities`; where that is not known, at a gap or a jump between floor
    placements, the observation is not used), from its stamp less its camera's constant stamp
    error, which the residuals along the velocities estimate at each bias iteration (zero mean
    over the cameras; reported with its sigma).
@@ -132,7 +132,7 @@ def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, Array | None]:
     cam = rig.cameras[ci]
     img = decode_jpeg(jpeg)
     if img is None or img.ndim != 3:
-        return ci, t_ns, [np.zeros((0, 3)) for _ in _DET["colours"]]
+        return ci, t_ns, None  # a corrupt frame: no wand in it
     blobs = detect_blobs_coarse_to_fine(img, _DET["colours"], noise_sigma=cam.noise_sigma, linear=cam.linear_lut)
     cands = [np.array([[*b.uv, b.radius] for b in blobs if b.colour == c.name]).reshape(-1, 3) for c in _DET["colours"]]
     ideal = [cam.model.undistort_pixels(c[:, :2]) for c in cands]
@@ -141,11 +141,11 @@ def _det_task(item: tuple[int, int, bytes]) -> tuple[int, int, Array | None]:
         return ci, t_ns, None
     i = [int(np.argmin(np.linalg.norm(ideal[k] - P[k], axis=1))) for k in range(len(P))]
     B = np.array([cands[k][i[k]] for k in range(len(P))])
-    # each marker's centroid again with the stick's crossings of its outline left out
-    # (refine_centroid's band): the stick's direction in the image, a half-width of 0.4 of the
-    # marker's image radius (the rod's proportion where it is thicker) and one pixel of fringe: a
-    # rod thins toward the wand's ends and wobbles in the image, and a wider band costs nothing
-    # (its pixels take their coverage from the marker's light)
+    # each marker's centroid again, against the camera's static background and with the rod's
+    # crossings of its outline given coverage from the marker's own light (refine_centroid's band):
+    # the rod's direction in the image, a half-width of 0.4 of the marker's image radius (or the
+    # declared rod's proportion where larger) and one pixel of fringe (a rod thins toward the
+    # wand's ends and wobbles in the image; a wider band costs little)
     d = B[-1, :2] - B[0, :2]
     d /= max(float(np.linalg.norm(d)), 1e-9)
     for k, c in enumerate(_DET["colours"]):
@@ -216,7 +216,8 @@ def observe(path: str | Path, rig: Rig, wand: Wand, stride: int = 2, workers: in
             n_img[ci] += 1
             if B is None:
                 continue
-            # distorted pixels (the ideal ones are recomputed with refined intrinsics later); markers whose images touch (the wand pointing at the camera) bias each other's centroids
+            # distorted pixels (the ideal ones are recomputed with refined intrinsics later); markers
+            # whose images touch (the wand pointing at the camera) bias each other's centroids
             gap = np.linalg.norm(B[:, None, :2] - B[None, :, :2], axis=2) - (B[:, None, 2] + B[None, :, 2])
             if np.min(gap + np.eye(len(B)) * 1e9) < 3.0:
                 continue
@@ -474,8 +475,8 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
                 bias[c] -= mr - mr.mean(0)
                 # only the part of the along-wand residuals that no change of scale explains: a
                 # pattern constant or linear in the markers' offsets lengthens or moves the wand's
-                # image, which the rig's scale and the points absorb (left in, these iterations
-                # walked the scale: +266 / -52 / -255 ppm after 0 / 3 / 6 of them)
+                # image, which the rig's scale and the points absorb (left in, each iteration moved
+                # the scale, and the result depended on their count)
                 stretch[c] -= ma - null @ (null.T @ ma)
     res, idx = solve(corrected(ideal), K_now, res.T_cal_cam, intrinsics, True)
     ideal = corrected(ideal)

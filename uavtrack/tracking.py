@@ -380,7 +380,8 @@ class RigTracker:
         col_idx = np.array([self.colour_index[b.colour] for b in blobs])
         if depth is not None:
             # a sphere's outline is centred off its centre's projection by 1 / (1 - r^2 / Z^2)
-            # (core/camera.sphere_centre_normalized): hover / cruise / landing 1-3 % better
+            # (core/camera.sphere_centre_normalized): hover / cruise / landing 1-3 % better (the true rig's
+            # RMSE in benchmarks/calibration.py --tracking)
             xy = sphere_centre_normalized(xy, depth[col_idx], self.rig.vehicle.marker_radius)
             # a blob smaller than the marker's expected disc is partly hidden (by the airframe or
             # another marker) and its centroid is pulled away from the centre: trust it less

@@ -135,19 +135,20 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     ``band`` = (d (2,) a unit direction, half-width [px]): a rod through the marker along ``d``
     (a calibration wand's stick). Where a dark rod leaves the sphere's outline, its fringe pixels
     mix marker and rod, not marker and background, and the colour model calls them covered: the
-    centroid is pulled toward the rod (an end marker of a wand inward, by 0.01-0.04 px on our
-    wand, which shortens every image of the wand by ~0.1 % and makes a wand-calibrated rig as
-    much too large). With ``band``, the fringe pixels (not interior) within the half-width of the
-    line through the first centroid along ``d`` take their coverage from the marker's own light
-    instead of the contrast with the background (a rod adds little light): a_s over the shade of
-    the outline at that pixel, from the sphere's shading fitted over its interior (linear in the
-    normal: first-order spherical harmonics, Ramamoorthi & Hanrahan 2001), at both ends. On a
-    synthetic shaded marker (tests) a rod's pull of 0.025-0.042 px falls to 0.005-0.010 px.
+    centroid is pulled toward the rod (a wand's end markers inward, which shortens every image of
+    the wand and makes a wand-calibrated rig too large). With ``band``, the pixels within the
+    half-width of the line through the first centroid along ``d`` and within a pixel of the
+    outline or past it take their coverage from the marker's own light instead of the contrast
+    with the background (a rod adds little light): a_s over the shade of the outline at that
+    pixel, from the sphere's shading fitted over its interior (linear in the normal: first-order
+    spherical harmonics, Ramamoorthi & Hanrahan 2001), at both ends. The fit needs six interior
+    pixels: a marker under ~3 px in radius keeps its pull. On synthetic shaded markers 4-10 px in
+    radius (tests) a rod's pull of 0.025-0.042 px falls to 0.005-0.010 px.
 
     ``background`` (H, W, 3), the image a static camera sees without the marker (a per-pixel
     median over many frames): the coverage model then mixes each pixel with its own background
     instead of the ring's median, which is wrong wherever the marker lies over an edge of the
-    scene (a wand laid on a patterned floor: 0.05-0.08 px per still placement). Used only where
+    scene (a wand laid still on a patterned floor: a bias that no averaging removes). Used only where
     the ring agrees with the model (median absolute difference within 3 noise sigmas and 4 grey
     levels: the light, the exposure or the scene has not changed).
     """
