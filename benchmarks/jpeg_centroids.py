@@ -7,7 +7,7 @@ projected centre with the tracker's detector (the camera's transfer curve undone
 ``gamma = "srgb"``; ``jpeg_not_linearised``: without that) and reports the RMS, the mean (bias) overall and per colour, and the p99.
 JSON out.
 
-    python benchmarks/jpeg_centroids.py [--rig rigs/lab_realistic.toml] [--scenario cruise] [--step 7] [--seed 1]
+    python benchmarks/jpeg_centroids.py [--rig rigs/lab_realistic.toml] [--scenario cruise] [--step 7] [--seed 1] [--sphere]
 """
 
 from __future__ import annotations
@@ -26,16 +26,18 @@ from benchmarks.rig_tracking import add_rig_argument, rigs_of  # noqa: E402
 from sim.record import T_world_body_at, build_world
 from sim.scenarios import load_scenario
 from uavtrack.adapters.jpeg import encode_jpeg
-from uavtrack.core.detect import ColourSpec, detect_blobs
+from uavtrack.core.detect import ColourSpec, detect_blobs, refine_spheres
 from uavtrack.frames import transform_points
 from uavtrack.rig import Rig, load_rig
 
-def measure(rig: Rig, scenario: str, step: int, seed: int) -> dict:
+def measure(rig: Rig, scenario: str, step: int, seed: int, sphere: bool = False) -> dict:
     sc = load_scenario(scenario)
     world = build_world(rig, sc, seed)
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
     variants = ["raw", "jpeg"] + (["jpeg_420"] if rig.cameras[0].jpeg_sampling != "420" else []) + \
         (["jpeg_not_linearised"] if rig.cameras[0].gamma == "srgb" else [])
+    if sphere:  # each variant also through the sphere model (core/spherefit.py) over its coverage blob
+        variants = variants + [v + "_sphere" for v in variants]
     errs: dict[str, list] = {k: [] for k in variants}
     by_colour: dict[str, dict[str, list]] = {k: {c: [] for c in cols} for k in variants}
     missed = {k: 0 for k in variants}
@@ -46,7 +48,7 @@ def measure(rig: Rig, scenario: str, step: int, seed: int) -> dict:
             img, truth = ren.render([T], 1.0, False, np.random.default_rng([seed, ci, k]))
             cam = rig.cameras[ci]
             uv = cam.model.project_world(cam.T_cam_parent, transform_points(T, rig.vehicle.marker_positions_body))
-            for name in variants:
+            for name in [v for v in variants if not v.endswith("_sphere")]:
                 if name == "raw":
                     im = img
                 else:
@@ -66,6 +68,13 @@ def measure(rig: Rig, scenario: str, step: int, seed: int) -> dict:
                     e = min((b.uv - uv[i] for b in bl), key=np.linalg.norm)
                     errs[name].append(e)
                     by_colour[name][mk.colour].append(e)
+                    if sphere:
+                        c420 = name == "jpeg_420" or (name.startswith("jpeg") and cam.jpeg_sampling == "420")
+                        lin = None if name == "jpeg_not_linearised" else cam.linear_lut
+                        bs = refine_spheres([(im, (0, 0), bl)], cols, [lin], [c420])[0]
+                        e = min((b.uv - uv[i] for b in bs), key=np.linalg.norm)
+                        errs[name + "_sphere"].append(e)
+                        by_colour[name + "_sphere"][mk.colour].append(e)
     out: dict = {}
     for name, e in errs.items():
         e = np.array(e).reshape(-1, 2)
@@ -83,14 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="cruise")
     ap.add_argument("--step", type=int, default=7, help="use every step-th frame")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--sphere", action="store_true", help="also the sphere-model centroid (centroid = \"sphere\")")
     args = ap.parse_args(argv)
     results = []
     for path, _ in rigs_of(args):
         rig = load_rig(path)
         res = {"benchmark": "jpeg_centroids", "rig": rig.name, "scenario": args.scenario, "seed": args.seed,
-               "highlights": measure(rig, args.scenario, args.step, args.seed)}
+               "highlights": measure(rig, args.scenario, args.step, args.seed, args.sphere)}
         if rig.specular > 0:
-            res["no_highlights"] = measure(dataclasses.replace(rig, specular=0.0), args.scenario, args.step, args.seed)
+            res["no_highlights"] = measure(dataclasses.replace(rig, specular=0.0), args.scenario, args.step, args.seed,
+                                          args.sphere)
         results.append(res)
     print(json.dumps(results, indent=1))
     return 0

@@ -13,6 +13,7 @@ stage with ROI tracking and with full-frame search, decoding timed separately. J
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -27,7 +28,8 @@ from sim.scenarios import load_scenario
 from uavtrack.adapters.mcaplog import read_attachments, read_metadata
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.logformat import frame_sets_of, load_marker_truth, load_rig_from_log, load_truth
-from uavtrack.core.detect import ColourSpec, detect_blobs
+from uavtrack.adapters.jpeg import JpegImage, chroma_subsampled
+from uavtrack.core.detect import ColourSpec, detect_blobs, refine_spheres
 from uavtrack.core.metrics import nees, pose_errors, summary
 from uavtrack.core.rigidfit import Observation, fisher_information
 from uavtrack.frames import transform_points
@@ -66,20 +68,30 @@ def ensure_log(name: str, duration: float | None, seed: int, rig_path: str | Non
     return p
 
 
-def run_tracker(log: Path, roi: bool):
-    rig = load_rig_from_log(log)
+def with_centroid(rig, centroid: str | None):
+    """The rig with every camera's ``centroid`` set (None: as the rig says)."""
+    if centroid is None:
+        return rig
+    return dataclasses.replace(rig, cameras=[dataclasses.replace(c, centroid=centroid) for c in rig.cameras])
+
+
+def run_tracker(log: Path, roi: bool, centroid: str | None = None):
+    rig = with_centroid(load_rig_from_log(log), centroid)
     tr = RigTracker(rig, roi_tracking=roi)
     out, decode_ms = [], []
     for t, imgs, stamps in frame_sets_of(log, rig):
         t0 = time.perf_counter()
-        dec = {k: decode_jpeg(v) for k, v in imgs.items()}
+        dec = {k: JpegImage(v) for k, v in imgs.items()}
+        for im in dec.values():
+            im.array()  # decoded here, timed apart from the stage (the JPEG's chroma sampling stays known)
         decode_ms.append((time.perf_counter() - t0) * 1e3)
         out.append(tr.process(t, dec, stamps))
     return rig, out, decode_ms, tr.counts
 
 
 def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
-    """Measured per-axis RMS [px] of blob centroids vs projected truth (visible, unoccluded markers)."""
+    """Measured RMS [px] of blob centroids vs projected truth (visible, unoccluded markers), with
+    each camera's centroid (``centroid = "sphere"``: the sphere model over the coverage blob)."""
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
     errs = []
     for k, (t, imgs, _) in enumerate(frame_sets_of(log, rig)):
@@ -89,13 +101,17 @@ def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
         for name, jpeg in imgs.items():
             cam = rig.camera(name)
             img = decode_jpeg(jpeg)
+            sphere = cam.centroid == "sphere"
             uv = cam.model.project_world(cam.T_cam_parent, transform_points(T, rig.vehicle.marker_positions_body))
             for i, mk in enumerate(rig.vehicle.markers):
                 info = vis.get((name, t), [{}] * len(rig.vehicle.markers))[i]
                 if info.get("visible_fraction", 0) < 0.999 or not info.get("in_frame"):
                     continue
                 x, y = np.round(uv[i]).astype(int)
-                bl = detect_blobs(img, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13))
+                bl = detect_blobs(img, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13),
+                                  noise_sigma=cam.noise_sigma, linear=cam.linear_lut)
+                if bl and sphere:
+                    bl = refine_spheres([(img, (0, 0), bl)], cols, [cam.linear_lut], [chroma_subsampled(jpeg)])[0]
                 if bl:
                     errs.append(min((b.uv - uv[i] for b in bl), key=np.linalg.norm))
     e = np.array(errs)
@@ -121,9 +137,10 @@ def crlb_position(rig, T: np.ndarray, seen: dict[str, list[int]], sigma_px: floa
     return float(np.sqrt(np.trace(C[3:, 3:])))
 
 
-def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_path: str | None = None) -> dict:
+def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_path: str | None = None,
+             centroid: str | None = None) -> dict:
     log = ensure_log(name, duration, seed, rig_path)
-    rig, ests, decode_ms, counts = run_tracker(log, roi=True)
+    rig, ests, decode_ms, counts = run_tracker(log, roi=True, centroid=centroid)
     truth = load_truth(log)
     vis = load_marker_truth(log)
     sc = tomllib.loads(read_attachments(log)["scenario.toml"].decode())
@@ -188,7 +205,7 @@ def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_pat
     res["stage_ms_roi_p99"] = float(np.nanpercentile(ms, 99))
     res["decode_ms_per_frame_set_median"] = float(np.median(decode_ms))
     if timing:
-        _, full, _, _ = run_tracker(log, roi=False)
+        _, full, _, _ = run_tracker(log, roi=False, centroid=centroid)
         msf = np.array([e.diag.get("ms", np.nan) for e in full])
         res["stage_ms_full_median"] = float(np.nanmedian(msf))
         res["stage_ms_full_p99"] = float(np.nanpercentile(msf, 99))
@@ -202,10 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     add_rig_argument(ap)
     ap.add_argument("--no-timing", action="store_true", help="skip the full-frame timing run")
+    ap.add_argument("--centroid", choices=("coverage", "sphere"), default=None,
+                    help="every camera's marker centroid (default: as the recorded rig says)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)  # the speed figures are for one core
     results = [dict(evaluate(n, args.duration, args.seed, timing=(n == "cruise" and not args.no_timing),
-                             rig_path=path), rig=name)
+                             rig_path=path, centroid=args.centroid), rig=name, centroid=args.centroid or "rig")
                for path, name in rigs_of(args) for n in args.scenarios.split(",")]
     print(json.dumps(results, indent=1, default=float))
     return 0

@@ -65,6 +65,9 @@ class Camera:
     psf_sigma_px: float = 0.0  # Gaussian optics blur [px]
     motion_blur: bool = False  # integrate the vehicle's motion over exposure_s
     jpeg_restart: bool = True  # restart markers tiling the MCU rows (False: plain baseline JPEG)
+    # the pipeline's marker centroid: "coverage" (colour-coverage moments, core/detect.py) or
+    # "sphere" (a shaded sphere with its highlight fitted to luma and chroma, core/spherefit.py)
+    centroid: str = "coverage"
 
     @property
     def linear_lut(self) -> Array | None:
@@ -152,7 +155,7 @@ class Rig:
 
 _CAMERA_KEYS = {"name", "width", "height", "fx", "fy", "cx", "cy", "distortion", "distortion_model", "rate_hz", "exposure_s",
                 "time_offset_s", "time_jitter_s", "stamp_noise_s", "stamp_error_s", "drop_rate", "readout_s", "noise_sigma", "jpeg_quality", "jpeg_sampling", "position", "rotation",
-                "gamma", "vignetting", "full_well_e", "psf_sigma_px", "motion_blur", "jpeg_restart"}
+                "gamma", "vignetting", "full_well_e", "psf_sigma_px", "motion_blur", "jpeg_restart", "centroid"}
 
 
 def _camera(t: Table) -> Camera:
@@ -194,6 +197,7 @@ def _camera(t: Table) -> Camera:
         psf_sigma_px=t.number("psf_sigma_px", 0.0, min=0.0, max=3.0),
         motion_blur=t.boolean("motion_blur", False),
         jpeg_restart=t.boolean("jpeg_restart", True),
+        centroid=_choice(t, "centroid", ("coverage", "sphere"), "coverage"),
     )
 
 

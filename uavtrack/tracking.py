@@ -24,7 +24,7 @@ from uavtrack.adapters.jpeg import JpegImage
 from uavtrack.core.camera import CameraModel, sphere_centre_normalized
 from uavtrack.core.clockcal import StampErrorEstimate
 from uavtrack.core.extrinsics import ExtrinsicRefiner, FrameObservation, apply_correction
-from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments,
+from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coarse_to_fine, refine_segments, refine_spheres,
                                   segment_blobs)
 from uavtrack.core.motion import MotionState, fit_motion
 from uavtrack.core.noise import CommonModeNoise, ResidualCorrelation, VarianceFactors
@@ -151,6 +151,7 @@ class RigTracker:
                                    rig.colours[m.colour].hsv_min, rig.colours[m.colour].hsv_max)
                         for m in self.markers]
         self.colour_index = {c.name: i for i, c in enumerate(self.colours)}
+        self._colour_by_name = {c.name: c for c in self.colours}
         self.f_xy = np.array([[c.model.fx, c.model.fy] for c in self.cams])
         self.linear = [c.linear_lut for c in self.cams]  # the cameras' transfer curves inverted (gamma)
         self.roi_tracking = roi_tracking
@@ -313,6 +314,28 @@ class RigTracker:
                                             offset=(x0, y0), linear=self.linear[ci])
                 return _Search("roi", uvp, depth, seg, None)
         return _Search("full", uvp, depth, None, self._full_search(ci, img))
+
+    def _sphere_centroids(self, searches: dict, refined: dict[int, list[Blob]]) -> None:
+        """The centroids of the cameras whose rig entry says ``centroid = "sphere"`` from the sphere
+        model (:func:`uavtrack.core.detect.refine_spheres`), all such cameras in one batch; in place."""
+        todo = [ci for ci in refined if self.cams[ci].centroid == "sphere" and refined[ci]]
+        if not todo:
+            return
+        regions, lin, c420, keep = [], [], [], []
+        for ci in todo:
+            img, sr = searches[ci]
+            if sr.mode == "roi":
+                region, off = sr.segments.sub, sr.segments.offset
+            else:
+                region, off = _whole(img), (0, 0)
+            if region is None:
+                continue
+            regions.append((region, off, refined[ci]))
+            lin.append(self.linear[ci])
+            c420.append(bool(getattr(img, "chroma_420", False)))
+            keep.append(ci)
+        for ci, blobs in zip(keep, refine_spheres(regions, self._colour_by_name, lin, c420)):
+            refined[ci] = blobs
 
     def _projected(self, ci: int, T_pred: NDArray | None) -> tuple[NDArray | None, NDArray | None]:
         """The predicted markers in camera ci: pixels (M, 2) and depths (M,) [m, at least 0.3], or
@@ -511,7 +534,11 @@ class RigTracker:
         roi_ci = [ci for ci, (_, sr) in searches.items() if sr.segments is not None]
         refined = dict(zip(roi_ci, refine_segments([searches[ci][1].segments for ci in roi_ci])))
         for ci, (img, sr) in searches.items():
-            blobs = refined.get(ci, []) if sr.mode == "roi" else sr.blobs
+            if sr.mode != "roi":
+                refined[ci] = sr.blobs
+        self._sphere_centroids(searches, refined)
+        for ci, (img, sr) in searches.items():
+            blobs = refined.get(ci, [])
             per_marker, mode = self._candidates(ci, img, sr, blobs)
             diag["search"][self.cams[ci].name] = mode
             for mi in range(n_m):

@@ -124,6 +124,30 @@ def _layout(data: bytes) -> _Layout | None:
     return _Layout(sof, end, h, w, per_row, dri * 8, starts + end, stops + end)
 
 
+def chroma_subsampled(data: bytes) -> bool:
+    """Whether a JPEG's chroma is 4:2:0 (the luma component sampled 2x2 against one-sample chroma
+    components, read from its SOF segment); False for anything else or a damaged header."""
+    i, n_data = 2, len(data)
+    if n_data < 4 or data[:2] != b"\xff\xd8":
+        return False
+    try:
+        while i + 4 <= n_data:
+            while data[i] == 0xFF and data[i + 1] == 0xFF:
+                i += 1
+            if data[i] != 0xFF:
+                return False
+            m = data[i + 1]
+            if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):
+                nc = data[i + 9]
+                return nc == 3 and data[i + 11] == 0x22 and data[i + 14] == 0x11 and data[i + 17] == 0x11
+            if m == 0xDA:
+                return False
+            i += 2 + struct.unpack_from(">H", data, i + 2)[0]
+    except (IndexError, struct.error):
+        return False
+    return False
+
+
 class JpegImage:
     """A JPEG decoded lazily: :meth:`crop` decodes only the restart intervals the region needs
     when the file allows it (:attr:`banded`), :meth:`array` the whole image (once). ``decode_ms`` adds up
@@ -135,6 +159,7 @@ class JpegImage:
         self._layout = _layout(data)
         self._full: NDArray[np.uint8] | None = None
         self._decoded = False
+        self.chroma_420 = chroma_subsampled(data)  # the model-based centroid compares chroma at half resolution
         self.decode_ms = (time.perf_counter() - t0) * 1e3  # the header and marker scan count as decoding
         if self._layout is not None:
             self.shape: tuple[int, ...] = (self._layout.height, self._layout.width, 3)

@@ -477,3 +477,75 @@ def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[Colour
         if not any(u.colour == b.colour and np.linalg.norm(u.uv - b.uv) < 1.0 for u in uniq):
             uniq.append(b)
     return uniq
+
+
+SPHERE_MAX_RADIUS_PX = 10.0  # larger markers keep the coverage centroid (it is exact there; the fit's cost grows as R^2)
+
+
+def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[Blob]]],
+                   colours: dict[str, ColourSpec], linear: list[NDArray | None], chroma_420: list[bool],
+                   pad: int = 2) -> list[list[Blob]]:
+    """The blobs of several regions with their centroids from the sphere model
+    (:func:`uavtrack.core.spherefit.fit_spheres`), fitted in batches of one transfer curve and
+    chroma sampling. ``regions``: per region, the image (or a crop of it), the crop's top-left
+    corner in the whole image (x, y) (the JPEG's chroma blocks start at even whole-image
+    coordinates) and its coverage blobs (whole-image pixels); ``linear``, ``chroma_420``: per region,
+    the camera's transfer curve inverted (None: linear codes) and whether the JPEG had 4:2:0 chroma.
+    The pixels the colour model calls neither this marker nor background are left out of the fit.
+    A blob keeps its coverage centroid where the fit fails, leaves its bounds, moves it more than a
+    pixel or its patch leaves the region, and when its radius is over ``SPHERE_MAX_RADIUS_PX``; its
+    covariance stays the coverage one (see below).
+
+    Measured (``python benchmarks/jpeg_centroids.py --rig rigs/lab_realistic.toml --sphere`` and
+    ``python -m benchmarks.rig_tracking --rig rigs/lab_realistic.toml --centroid sphere``; the README's
+    known gaps): better centroids against the projected truth, yet a worse tracked pose on a
+    recorded hover, so it is not the default."""
+    from uavtrack.core.spherefit import fit_spheres, patch_origin
+
+    out = [list(b) for _, _, b in regions]
+    groups: dict[tuple[bool, bool], list[tuple[int, int]]] = {}
+    for ri, (_, _, blobs) in enumerate(regions):
+        for bi, b in enumerate(blobs):
+            if b.radius <= SPHERE_MAX_RADIUS_PX and b.colour in colours:
+                groups.setdefault((linear[ri] is not None, chroma_420[ri]), []).append((ri, bi))
+    for (srgb, c420), members in groups.items():
+        hh = int(np.ceil(max(max(regions[ri][2][bi].radius, 1.0) for ri, bi in members))) + pad
+        n = 2 * hh + 2
+        P, XY, U, R, USE, idx = [], [], [], [], [], []
+        for ri, bi in members:
+            img, (ox, oy), blobs = regions[ri]
+            b = blobs[bi]
+            x0, y0 = patch_origin(b.uv[0], b.uv[1], hh)
+            lx, ly = x0 - ox, y0 - oy
+            if lx < 0 or ly < 0 or lx + n > img.shape[1] or ly + n > img.shape[0]:
+                continue
+            pt = img[ly:ly + n, lx:lx + n]
+            lut = linear[ri]
+            L = lut[pt] if lut is not None else pt.astype(np.float64)
+            edge = np.concatenate([L[:2].reshape(-1, 3), L[-2:].reshape(-1, 3), L[:, :2].reshape(-1, 3), L[:, -2:].reshape(-1, 3)])
+            bg = np.median(edge, axis=0)
+            alb = colours[b.colour].albedo_bgr
+            alb = np.interp(alb, np.arange(256), lut) if lut is not None else alb
+            _, bad, bright, k = colour_coverage(L, alb, bg)
+            if not np.isfinite(k):
+                continue
+            R0 = max(b.radius, 1.0)
+            d0 = np.hypot(np.arange(x0, x0 + n)[None, :] - b.uv[0], np.arange(y0, y0 + n)[:, None] - b.uv[1])
+            use = (~bad | (bright & (d0 < R0 + 0.5))) & (d0 <= R0 + pad + 1)
+            P.append(pt)
+            XY.append((x0, y0))
+            U.append(b.uv)
+            R.append(R0)
+            USE.append(use)
+            idx.append((ri, bi))
+        if not P:
+            continue
+        f = fit_spheres(np.array(P), np.array(XY), np.array(U), np.array(R), np.array(USE), srgb, c420, iterations=8)
+        for j, (ri, bi) in enumerate(idx):
+            b = out[ri][bi]
+            if not f.ok[j] or np.linalg.norm(f.uv[j] - b.uv) > 1.0:
+                continue
+            # the coverage covariance is kept: the fit's own (sigma^2 (J^T W J)^-1) tracked the realistic
+            # rig's hover worse, and less consistently, in a trial
+            out[ri][bi] = Blob(b.colour, f.uv[j].copy(), b.cov, b.area, b.n_pixels, b.radius)
+    return out
