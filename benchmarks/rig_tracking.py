@@ -165,6 +165,12 @@ def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_pat
         nr, npos = nees(np.array([valid[i][0].T_world_body for i in six]), np.array([valid[i][1] for i in six]),
                         np.array([valid[i][0].cov for i in six]))
         res["nees_rot"], res["nees_pos"] = float(np.mean(nr)), float(np.mean(npos))
+    if six:  # the multi-camera poses alone (a few one-camera PnP poses can dominate the RMSE)
+        n6 = np.linalg.norm(errs["pos"][six], axis=1)
+        res["pos_rmse_6dof_m"] = float(np.sqrt(np.mean(n6**2)))
+        res["pos_max_6dof_m"] = float(n6.max())
+    if valid:
+        res["pos_median_m"] = float(np.median(np.linalg.norm(errs["pos"], axis=1)))
     res["availability_2cams_3markers"] = float(np.mean([r[0].valid for r in eligible])) if eligible else float("nan")
     res["availability_all"] = float(np.mean([r[0].valid for r in rows]))
     cr = [crlb_position(rig, r[1], {k: v for k, v in r[2].items() if k in r[0].diag.get("cameras_used", [])},

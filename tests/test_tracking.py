@@ -109,3 +109,41 @@ def test_nan_calibration_disables_the_camera_until_a_valid_one_arrives(cruise_lo
             assert "ext2" in e.diag.get("cameras_used", [])
     assert tr.counts["bad_calibration"] == 10 and tr.counts["bad_calibration_message"] == 1
     assert all(e.valid for e in ests)
+
+
+def test_a_wrong_triangulation_keeps_the_other_cameras():
+    """Three markers triangulated, one of them 6 cm off (camera 0 saw a wrong blob for it): the
+    rigid fit fails, and the pose comes from the prediction refined over all three cameras with the
+    wrong view dropped, not from PnP on one camera's three markers (an exact, unchecked P3P)."""
+    from uavtrack.core.detect import Blob
+    from uavtrack.frames import make_T, R_from_rpy, transform_points
+    from uavtrack.rig import load_rig
+    from uavtrack.tracking import _Cand
+
+    rig = load_rig()
+    T = make_T(R_from_rpy(0.05, -0.03, 0.4), np.array([0.2, -0.1, 1.2]))
+    for with_pred in (True, False):
+        tr = RigTracker(rig)
+        pw = transform_points(T, tr.X_body)
+        used = {}
+        for mi in range(3):
+            views = []
+            for ci, cam in enumerate(tr.cams):
+                pc = transform_points(tr.T_cam_world[ci], pw[mi:mi + 1])[0]
+                xy = pc[:2] / pc[2]
+                if mi == 0 and ci == 0:
+                    xy = xy + 8.0 / cam.model.fx  # 8 px off
+                s = 0.2 / cam.model.fx
+                views.append(_Cand(ci, Blob("x", np.zeros(2), np.eye(2), 10.0, 10, 2.0), xy, s * s * np.eye(2),
+                                   np.zeros(2), 1.5))
+            used[mi] = views
+        tri = pw[:3].copy()
+        tri[0] += [0.06, 0.0, 0.0]
+        T_pred = make_T(R_from_rpy(0.05, -0.03, 0.41), np.array([0.203, -0.098, 1.197])) if with_pred else None
+        est = tr._solve(1_000_000_000, [0, 1, 2], tri, used, T_pred)
+        if with_pred:
+            assert est.valid and est.mode == "6dof" and len(est.diag["cameras_used"]) == 3
+            assert np.linalg.norm(est.T_world_body[:3, 3] - T[:3, 3]) < 1e-3
+            assert tr.counts["dropped_observations"] == 1
+        else:  # no prediction to start from: the single-camera fallback, flagged as such
+            assert est.mode in ("pnp", "rejected", "lost")

@@ -4,8 +4,10 @@ Per camera: blob detection (ROI around the markers predicted from the last pose,
 to a full-frame search when a marker is missing), undistortion of the centroids. Across cameras:
 per marker, the combination of one candidate per camera (distractors give several) with the most
 views and the lowest reprojection error wins, the rest are rejected. Then the pose: Kabsch on
->= 3 triangulated markers, the planar yaw fit on 2, PnP on the best single view when no marker
-is seen twice; all followed by the multi-view reprojection refinement (``core.rigidfit``), and
+>= 3 triangulated markers, the planar yaw fit on 2, the prediction when three or more
+triangulations do not fit the body and two cameras see it, PnP on the best single view when no
+marker is seen twice; all followed by the multi-view reprojection refinement (``core.rigidfit``),
+which drops the observations it does not explain one at a time (never down to one camera), and
 gates on reprojection error, rigid-body consistency and the vehicle's dynamics limits.
 """
 
@@ -740,7 +742,8 @@ class RigTracker:
                       T_pred: NDArray | None) -> tuple[NDArray | None, str, list[int]]:
         """(T0, mode, triangulated markers kept): Kabsch on >= 3 triangulated markers (the farthest
         from the rigid fit dropped while over RIGID_GATE_M), the planar yaw fit on 2 (tilt from the
-        prediction), else PnP on the best single view."""
+        prediction), else PnP on the best single view; when three or more do not fit the body and a
+        prediction exists, the prediction (the views of two or more cameras kept for the refinement)."""
         idx, P = list(tri_idx), tri_p
         if len(idx) >= 3:
             R, p = kabsch(self.X_body[idx], P)
@@ -754,6 +757,12 @@ class RigTracker:
                 res = np.linalg.norm(self.X_body[idx] @ R.T + p - P, axis=1)
             if res.max() <= RIGID_GATE_M:
                 return make_T(R, p), "6dof", idx
+            if T_pred is not None and len(self._by_camera(used)) >= 2:
+                # three triangulations that do not fit the body (one of them wrong): the prediction
+                # starts the multi-view refinement, which drops what it does not explain; PnP on one
+                # camera would throw the other cameras away (exact P3P poses 0.15 m off on
+                # lab_realistic's cruise)
+                return T_pred.copy(), "6dof", []
         if len(idx) == 2:
             tilt = np.eye(3)
             if T_pred is not None:
@@ -773,14 +782,22 @@ class RigTracker:
         except np.linalg.LinAlgError:
             return None
         errs = self._obs_errors_px(T, used)
-        n_obs = len(errs)
-        bad = [(mi, c) for mi, c, e in errs if e > c.gate_px]
-        if bad and n_obs - len(bad) >= 3:
-            for mi, c in bad:
-                used[mi] = [x for x in used[mi] if x is not c]
-                if not used[mi]:
-                    used.pop(mi)
-            self.counts["dropped_observations"] += len(bad)
+        # the worst observation over its gate dropped and the pose refitted, one at a time (an
+        # error spreads over the others in the first fit: dropping every one over its gate at once
+        # could leave one camera's three markers, an exact P3P 0.15 m off on lab_realistic's cruise)
+        n_cams = len({c.cam for _, c, _ in errs})
+        for _ in range(len(errs)):
+            bad = [(e / c.gate_px, mi, c) for mi, c, e in errs if e > c.gate_px]
+            if not bad:
+                break
+            _, mi, c = max(bad, key=lambda b: b[0])
+            rest = [x for _, x, _ in errs if x is not c]
+            if len(rest) < 3 or len({x.cam for x in rest}) < min(n_cams, 2):
+                break  # the pose keeps them; the reprojection gate judges it
+            used[mi] = [x for x in used[mi] if x is not c]
+            if not used[mi]:
+                used.pop(mi)
+            self.counts["dropped_observations"] += 1
             try:
                 T, cov, chi2 = refine_pose(T, self.X_body, self._observations(used))
             except np.linalg.LinAlgError:

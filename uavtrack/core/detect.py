@@ -491,7 +491,8 @@ def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[
     corner in the whole image (x, y) (the JPEG's chroma blocks start at even whole-image
     coordinates) and its coverage blobs (whole-image pixels); ``linear``, ``chroma_420``: per region,
     the camera's transfer curve inverted (None: linear codes) and whether the JPEG had 4:2:0 chroma.
-    The pixels the colour model calls neither this marker nor background are left out of the fit.
+    The pixels the colour model calls neither this marker nor background are left out of the fit,
+    and so are their neighbours (they mix that object in).
     A blob keeps its coverage centroid where the fit fails, leaves its bounds, moves it more than a
     pixel or its patch leaves the region, and when its radius is over ``SPHERE_MAX_RADIUS_PX``; its
     covariance stays the coverage one (see below).
@@ -499,7 +500,7 @@ def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[
     Measured (``python benchmarks/jpeg_centroids.py --rig rigs/lab_realistic.toml --sphere`` and
     ``python -m benchmarks.rig_tracking --rig rigs/lab_realistic.toml --centroid sphere``; the README's
     known gaps): better centroids against the projected truth, yet a worse tracked pose on a
-    recorded hover, so it is not the default."""
+    recorded hover, mixed elsewhere, at six times the stage's CPU, so it is not the default."""
     from uavtrack.core.spherefit import fit_spheres, patch_origin
 
     out = [list(b) for _, _, b in regions]
@@ -531,7 +532,10 @@ def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[
                 continue
             R0 = max(b.radius, 1.0)
             d0 = np.hypot(np.arange(x0, x0 + n)[None, :] - b.uv[0], np.arange(y0, y0 + n)[:, None] - b.uv[1])
-            use = (~bad | (bright & (d0 < R0 + 0.5))) & (d0 <= R0 + pad + 1)
+            # airframe or another marker, not this model's, and the pixels they mix into (without
+            # this guard lab_realistic's recorded hover tracked worse)
+            other = cv2.dilate((bad & ~(bright & (d0 < R0 + 0.5))).view(np.uint8), _K3).astype(bool)
+            use = ~other & (d0 <= R0 + pad + 1)
             P.append(pt)
             XY.append((x0, y0))
             U.append(b.uv)
