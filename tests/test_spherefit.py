@@ -134,3 +134,21 @@ def test_the_tracker_runs_on_sphere_centroids(cruise_log) -> None:
                         np.array([truth.T_world_body[truth.index_at(x.t_ns)] for x in ok]))
         rmse[mode] = float(np.sqrt(np.mean(np.sum(e["pos"] ** 2, 1))))
     assert rmse["sphere"] < 1.5e-3 and rmse["sphere"] < 1.5 * rmse["coverage"], rmse
+
+
+def test_degenerate_patches_keep_their_blobs() -> None:
+    """A flat image, a saturated one and a blob at the border: no exception, no NaN; a blob the
+    fit cannot place keeps its coverage centroid."""
+    from uavtrack.core.detect import Blob
+
+    col = ColourSpec("blue", ALBEDO_RGB[::-1].copy(), np.array([105, 120, 50]), np.array([128, 255, 255]))
+    lut = 255.0 * srgb_to_linear(np.arange(256) / 255.0)
+    for fill in (0, 128, 255):
+        img = np.full((40, 40, 3), fill, np.uint8)
+        blobs = [Blob("blue", np.array([20.2, 19.7]), np.eye(2) * 0.01, 20.0, 20, 2.5),
+                 Blob("blue", np.array([1.0, 1.0]), np.eye(2) * 0.01, 20.0, 20, 2.5)]
+        for c420 in (False, True):
+            out = refine_spheres([(img, (0, 0), blobs)], {"blue": col}, [lut], [c420])[0]
+            assert len(out) == 2 and all(np.all(np.isfinite(b.uv)) for b in out)
+            assert np.array_equal(out[1].uv, blobs[1].uv)  # its patch leaves the image
+            assert np.linalg.norm(out[0].uv - blobs[0].uv) <= 1.0

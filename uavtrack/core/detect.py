@@ -544,7 +544,12 @@ def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[
             idx.append((ri, bi))
         if not P:
             continue
-        f = fit_spheres(np.array(P), np.array(XY), np.array(U), np.array(R), np.array(USE), srgb, c420, iterations=8)
+        try:
+            with np.errstate(all="ignore"):
+                f = fit_spheres(np.array(P), np.array(XY), np.array(U), np.array(R), np.array(USE), srgb, c420,
+                                iterations=8)
+        except np.linalg.LinAlgError:  # a degenerate batch: every blob keeps its coverage centroid
+            continue
         for j, (ri, bi) in enumerate(idx):
             b = out[ri][bi]
             if not f.ok[j] or np.linalg.norm(f.uv[j] - b.uv) > 1.0:
