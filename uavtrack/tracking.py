@@ -535,9 +535,7 @@ class RigTracker:
         # the ROI candidates of all cameras refined in one batch
         roi_ci = [ci for ci, (_, sr) in searches.items() if sr.segments is not None]
         refined = dict(zip(roi_ci, refine_segments([searches[ci][1].segments for ci in roi_ci])))
-        for ci, (img, sr) in searches.items():
-            if sr.mode != "roi":
-                refined[ci] = sr.blobs
+        refined.update({ci: sr.blobs for ci, (_, sr) in searches.items() if sr.mode != "roi"})
         self._sphere_centroids(searches, refined)
         for ci, (img, sr) in searches.items():
             blobs = refined.get(ci, [])
@@ -762,6 +760,7 @@ class RigTracker:
                 # starts the multi-view refinement, which drops what it does not explain; PnP on one
                 # camera would throw the other cameras away (exact P3P poses 0.15 m off on
                 # lab_realistic's cruise)
+                self.counts["rigid_misfit_from_prediction"] += 1
                 return T_pred.copy(), "6dof", []
         if len(idx) == 2:
             tilt = np.eye(3)
@@ -782,9 +781,10 @@ class RigTracker:
         except np.linalg.LinAlgError:
             return None
         errs = self._obs_errors_px(T, used)
-        # the worst observation over its gate dropped and the pose refitted, one at a time (an
-        # error spreads over the others in the first fit: dropping every one over its gate at once
-        # could leave one camera's three markers, an exact P3P 0.15 m off on lab_realistic's cruise)
+        # the worst observation over its gate dropped and the pose refitted, one at a time: a wrong
+        # view spreads its error over the others in the first fit (notably one started from the
+        # prediction, see _initial_pose), so dropping every view over its gate at once can take good
+        # ones with it, down to a single camera
         n_cams = len({c.cam for _, c, _ in errs})
         for _ in range(len(errs)):
             bad = [(e / c.gate_px, mi, c) for mi, c, e in errs if e > c.gate_px]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import struct
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -75,22 +76,35 @@ class _Layout:
     stops: NDArray[np.int64]
 
 
+def _segments(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """The header segments of a JPEG, (offset, marker, length) each, from the first after SOI to
+    SOS (the scan's header) included. ValueError for a file that is not a JPEG or is cut short;
+    IndexError or struct.error may come from a damaged segment."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG")
+    i = 2
+    while i < len(data):
+        while data[i] == 0xFF and data[i + 1] == 0xFF:  # fill bytes
+            i += 1
+        if data[i] != 0xFF:
+            raise ValueError("not a marker")
+        m = data[i + 1]
+        ln = struct.unpack_from(">H", data, i + 2)[0]
+        yield i, m, ln
+        if m == 0xDA:
+            return
+        i += 2 + ln
+    raise ValueError("no scan")
+
+
 def _layout(data: bytes) -> _Layout | None:
     """Where each restart interval's data is, or None when the JPEG cannot be decoded by regions
     exactly (see the module docstring)."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        return None
-    i, n_data = 2, len(data)
-    sof = dri = -1
+    n_data = len(data)
+    sof = dri = end = -1
     h = w = 0
     try:
-        while True:
-            while data[i] == 0xFF and data[i + 1] == 0xFF:  # fill bytes
-                i += 1
-            if data[i] != 0xFF:
-                return None
-            m = data[i + 1]
-            ln = struct.unpack_from(">H", data, i + 2)[0]
+        for i, m, ln in _segments(data):
             if m in _SOF_BASELINE:
                 sof = i
                 h, w, nc = struct.unpack_from(">HHB", data, i + 5)
@@ -105,10 +119,9 @@ def _layout(data: bytes) -> _Layout | None:
                     return None  # not one interleaved scan of all components
                 end = i + 2 + ln
                 break
-            i += 2 + ln
-            if i >= n_data:
-                return None
-    except (IndexError, struct.error):
+    except (IndexError, ValueError, struct.error):
+        return None
+    if end < 0:
         return None
     rows, mcus = -(-h // 8), -(-w // 8)
     if h == 0 or w == 0 or dri <= 0 or mcus % dri or not data.endswith(b"\xff\xd9"):
@@ -127,23 +140,11 @@ def _layout(data: bytes) -> _Layout | None:
 def chroma_subsampled(data: bytes) -> bool:
     """Whether a JPEG's chroma is 4:2:0 (the luma component sampled 2x2 against one-sample chroma
     components, read from its SOF segment); False for anything else or a damaged header."""
-    i, n_data = 2, len(data)
-    if n_data < 4 or data[:2] != b"\xff\xd8":
-        return False
     try:
-        while i + 4 <= n_data:
-            while data[i] == 0xFF and data[i + 1] == 0xFF:
-                i += 1
-            if data[i] != 0xFF:
-                return False
-            m = data[i + 1]
+        for i, m, _ in _segments(data):
             if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):
-                nc = data[i + 9]
-                return nc == 3 and data[i + 11] == 0x22 and data[i + 14] == 0x11 and data[i + 17] == 0x11
-            if m == 0xDA:
-                return False
-            i += 2 + struct.unpack_from(">H", data, i + 2)[0]
-    except (IndexError, struct.error):
+                return data[i + 9] == 3 and data[i + 11] == 0x22 and data[i + 14] == 0x11 and data[i + 17] == 0x11
+    except (IndexError, ValueError, struct.error):
         return False
     return False
 

@@ -479,7 +479,7 @@ def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[Colour
     return uniq
 
 
-SPHERE_MAX_RADIUS_PX = 10.0  # larger markers keep the coverage centroid (it is exact there; the fit's cost grows as R^2)
+SPHERE_MAX_RADIUS_PX = 10.0  # larger markers keep the coverage centroid (the fit's cost grows as R^2; not measured above)
 
 
 def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[Blob]]],
@@ -532,8 +532,7 @@ def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[
                 continue
             R0 = max(b.radius, 1.0)
             d0 = np.hypot(np.arange(x0, x0 + n)[None, :] - b.uv[0], np.arange(y0, y0 + n)[:, None] - b.uv[1])
-            # airframe or another marker, not this model's, and the pixels they mix into (without
-            # this guard lab_realistic's recorded hover tracked worse)
+            # airframe or another marker, not this model's, and the pixels they mix into
             other = cv2.dilate((bad & ~(bright & (d0 < R0 + 0.5))).view(np.uint8), _K3).astype(bool)
             use = ~other & (d0 <= R0 + pad + 1)
             P.append(pt)
@@ -554,7 +553,7 @@ def refine_spheres(regions: list[tuple[NDArray[np.uint8], tuple[int, int], list[
             b = out[ri][bi]
             if not f.ok[j] or np.linalg.norm(f.uv[j] - b.uv) > 1.0:
                 continue
-            # the coverage covariance is kept: the fit's own (sigma^2 (J^T W J)^-1) tracked the realistic
-            # rig's hover worse, and less consistently, in a trial
+            # the coverage covariance is kept: the fit's own, sigma^2 (J^T W J)^-1, is not yet checked
+            # against the truth (the tracker's variance factors scale either from the residuals)
             out[ri][bi] = Blob(b.colour, f.uv[j].copy(), b.cov, b.area, b.n_pixels, b.radius)
     return out

@@ -109,11 +109,11 @@ def _enc(L: Array, srgb: bool) -> tuple[Array, Array]:
     return E, dE
 
 
-def _residuals(p: Array, g: dict, jac: bool) -> tuple[Array, Array | None]:
+def _residuals(p: Array, geo: dict, jac: bool) -> tuple[Array, Array | None]:
     """Residuals (N, m) [code values] of the model at parameters p (N, P) against the patches
-    described by ``g`` (see :func:`fit_spheres`), and with ``jac`` their Jacobian (N, m, P)."""
-    xs, ys, Yo, Co, okY, okC = g["xs"], g["ys"], g["Yo"], g["Co"], g["okY"], g["okC"]
-    srgb, chroma_420, cw = g["srgb"], g["chroma_420"], g["cw"]
+    described by ``geo`` (:func:`geometry`), and with ``jac`` their Jacobian (N, m, P)."""
+    xs, ys, Yo, Co, okY, okC = geo["xs"], geo["ys"], geo["Yo"], geo["Co"], geo["okY"], geo["okC"]
+    srgb, chroma_420, cw = geo["srgb"], geo["chroma_420"], geo["cw"]
     N, P = p.shape
     u, v, R, s = p[:, 0, None, None], p[:, 1, None, None], p[:, 2, None, None], p[:, 3, None, None]
     A, g, B0 = p[:, None, None, 4:7], p[:, 7:9], p[:, None, None, 9:12]
@@ -238,15 +238,7 @@ def fit_spheres(patches: NDArray[np.uint8], x0y0: NDArray, uv0: Array, R0: Array
         z2 = (r / (sigma * cauchy_scale)) ** 2
         return np.sum(np.log1p(z2), axis=1) * cauchy_scale ** 2 + np.sum(priors(p)[0] ** 2, axis=1)
 
-    def valid(p: Array) -> NDArray[np.bool_]:
-        m = (p[:, 18] >= 0) & np.all(np.abs(p[:, 19:21]) <= 0.9, axis=1)
-        return m & np.all((p[:, :4] >= lo) & (p[:, :4] <= hi), axis=1)
-
-
-    def residuals(p: Array, jac: bool) -> tuple[Array, Array | None]:
-        return _residuals(p, geo, jac)
-
-    r, J = residuals(p, True)
+    r, J = _residuals(p, geo, True)
     nz = np.concatenate([okY.reshape(N, -1), np.repeat(okC.reshape(N, 1, -1), 2, 1).reshape(N, -1)], axis=1) > 0
     sigma = max(0.5, 1.4826 * float(np.median(np.abs(r[nz])))) if nz.any() else 1.0
     c0 = cost(r, sigma, p)
@@ -266,7 +258,7 @@ def fit_spheres(patches: NDArray[np.uint8], x0y0: NDArray, uv0: Array, R0: Array
         pn[:, 18] = np.maximum(pn[:, 18], 0.0)
         pn[:, 19:21] = np.clip(pn[:, 19:21], -0.9, 0.9)
         pn[:, :4] = np.clip(pn[:, :4], lo, hi)
-        rn, Jn = residuals(pn, True)
+        rn, Jn = _residuals(pn, geo, True)
         cn = cost(rn, sigma, pn)
         better = cn < c0
         p = np.where(better[:, None], pn, p)
