@@ -50,11 +50,12 @@ def _attempts(events: list) -> int:
 
 
 def _land_job(job: tuple) -> dict:
-    """One landing of the weather table (a process of its own): (condition, i, seed, start, tmp)."""
-    cond, i, seed, start, tmp = job
+    """One landing of the weather table (a process of its own): (condition, i, seed, start, tmp,
+    autopilot parameters or None)."""
+    cond, i, seed, start, tmp, ap_params = job
     rig = load_rig(DEFAULT_RIG)
     sc = _condition(cond)
-    r = _land(rig, sc, seed, Path(tmp) / f"{cond}{i}.mcap", start=start)
+    r = _land(rig, sc, seed, Path(tmp) / f"{cond}{i}.mcap", start=start, autopilot_params=ap_params)
     r.pop("height_log")
     r["attempts"] = _attempts(r["events"])
     Path(tmp, f"{cond}{i}.mcap").unlink(missing_ok=True)
@@ -104,13 +105,14 @@ def weather(args: argparse.Namespace) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="uavtrack_wx_"))
     conds = args.conditions.split(",") if args.conditions else list(WEATHER)
+    ap_params = {k: float(v) for k, _, v in (p.partition("=") for p in args.autopilot_param)} or None
     jobs = []
     for cond in conds:
         rng = np.random.default_rng(args.seed)  # the same starts in every condition
         for i in range(args.starts):
             start = (float(rng.uniform(-2.0, 2.0)), float(rng.uniform(-2.0, 2.0)), float(rng.uniform(0.8, 2.2)))
-            jobs.append((cond, i, args.seed + i, start, str(tmp)))
-    res: dict = {"conditions": {}, "starts": args.starts, "seed": args.seed}
+            jobs.append((cond, i, args.seed + i, start, str(tmp), ap_params))
+    res: dict = {"conditions": {}, "starts": args.starts, "seed": args.seed, "autopilot_params": ap_params}
     runs: dict[str, list] = {c: [] for c in conds}
     with mp.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:
         for job, r in zip(jobs, tqdm(pool.imap(_land_job, jobs), total=len(jobs), desc="landings")):
@@ -128,7 +130,7 @@ def weather(args: argparse.Namespace) -> int:
     hv = load_scenario("hover", duration=14.0)
     hv = replace(hv, wind=replace(_condition("wind3_sigma0.3").wind))
     r = fly(hv, rig, args.seed, tmp / "height.mcap", mission="height", start=(0.0, 0.0, 1.0),
-            height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False)
+            height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False, autopilot_params=ap_params)
     res["height_step_wind3"] = _height_step(np.array(r.height_log), 6.0, 1.0, 2.0)
     return _emit(res, args.out)
 

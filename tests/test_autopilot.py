@@ -406,6 +406,28 @@ def test_the_estimators_gate_rejects_an_outlier_and_a_lasting_jump_resets_it() -
     assert np.allclose(est.p_est, [0.0, 0.5, 0.0], atol=1e-3) and est.resets == 2
 
 
+def test_the_vision_noise_floor_is_ekf2_evp_noise() -> None:
+    """A fix reported at 1 mm is fused with max(1 mm, EKF2_EVP_NOISE): the posterior variance is
+    the Kalman update's for that noise, and the autopilot passes its parameter's value."""
+    from sim.autopilot.estimator import PositionEstimator
+
+    for floor in (0.1, 0.01):
+        est = PositionEstimator(np.zeros(3), 0.0, np.random.default_rng(0))
+        est.propagate(np.zeros(3), 0.001, still=False)
+        est.vision(np.zeros(3), est.t, 0.001, min_sigma=0.05)  # started: P = 0.05^2
+        P0 = est.var
+        assert est.vision(np.full(3, 0.002), est.t, 0.001, min_sigma=floor) == "fused"
+        assert est.var == pytest.approx(P0 * floor**2 / (P0 + floor**2), rel=1e-9)
+    a, _ = memory_pair()
+    ap = MockAutopilot(a, rng=np.random.default_rng(1), start_world=(0.0, 0.0, 1.0), estimator_drift=0.0)
+    ap.params["EKF2_EVP_NOISE"] = 0.02
+    used = []
+    orig = ap.est.vision
+    ap.est.vision = lambda *x, **kw: used.append(kw["min_sigma"]) or orig(*x, **kw)  # type: ignore[method-assign]
+    ap._vision(np.zeros(3), (0.0, 0.0, 0.0), 1e-6)
+    assert used == [0.02]
+
+
 def test_timesync_carries_the_companions_stamps_onto_the_autopilots_clock() -> None:
     """The mock asks for the companion's clock (TIMESYNC, as PX4 does), the bridge answers; with
     its clock 100 s ahead, an ODOMETRY stamped at its exposure lands at the right autopilot time."""
@@ -416,9 +438,9 @@ def test_timesync_carries_the_companions_stamps_onto_the_autopilots_clock() -> N
     seen = []
     orig = ap.est.vision
 
-    def spy(p, now, sigma=0.1, t_meas=None, *rest):
+    def spy(p, now, sigma=0.1, t_meas=None, *rest, **kw):
         seen.append((now, t_meas))
-        return orig(p, now, sigma, t_meas, *rest)
+        return orig(p, now, sigma, t_meas, *rest, **kw)
 
     ap.est.vision = spy  # type: ignore[method-assign]
     for k in range(3000):

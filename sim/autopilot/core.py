@@ -461,7 +461,8 @@ class MockAutopilot:
         sigma = math.sqrt(var_x) if math.isfinite(var_x) and var_x > 0 else 0.0
         t_meas = self._stamp_time(usec, "vision_stamp_implausible") - self.params["EKF2_EV_DELAY"] * 1e-3
         r = self.est.vision(ml.world_from_ned(p_ned) + self.home, self.now, sigma, t_meas, reset_counter,
-                            v_world, v_sigma)
+                            v_world, v_sigma, min_sigma=self.params["EKF2_EVP_NOISE"],
+                            min_vel_sigma=self.params["EKF2_EVV_NOISE"], gate_sigma=self.params["EKF2_EVP_GATE"])
         if r in ("rejected", "late"):
             self.counts["vision_rejected"] += 1
             if r == "late":

@@ -23,6 +23,7 @@ from collections import deque
 
 import numpy as np
 
+# defaults of the parameters (sim/autopilot/params.py) that the autopilot passes per fix
 VISION_GATE_SIGMA = 5.0  # PX4 EKF2_EVP_GATE
 VISION_MIN_SIGMA_M = 0.1  # PX4 EKF2_EVP_NOISE: the least noise assumed of a vision position
 VISION_MIN_VEL_SIGMA = 0.1  # PX4 EKF2_EVV_NOISE [m/s]
@@ -94,15 +95,18 @@ class PositionEstimator:
 
     # -- vision ------------------------------------------------------------------------------------
     def vision(self, p_world: np.ndarray, now: float, sigma: float = VISION_MIN_SIGMA_M, t_meas: float | None = None,
-               reset_counter: int | None = None, v_world: np.ndarray | None = None, v_sigma: float = 0.0) -> str:
+               reset_counter: int | None = None, v_world: np.ndarray | None = None, v_sigma: float = 0.0,
+               min_sigma: float = VISION_MIN_SIGMA_M, min_vel_sigma: float = VISION_MIN_VEL_SIGMA,
+               gate_sigma: float = VISION_GATE_SIGMA) -> str:
         """One external-vision position (world) measured at ``t_meas`` (default ``now``) on this
-        clock, its noise ``sigma`` [m] as reported (at least VISION_MIN_SIGMA_M is used), and
-        optionally its velocity ``v_world`` with ``v_sigma`` [m/s] (EKF2_EV_CTRL's velocity bit; at
-        least VISION_MIN_VEL_SIGMA). Returns "started", "fused", "reset", "late" or "rejected"."""
+        clock, its noise ``sigma`` [m] as reported (at least ``min_sigma``, EKF2_EVP_NOISE, is
+        used), and optionally its velocity ``v_world`` with ``v_sigma`` [m/s] (EKF2_EV_CTRL's
+        velocity bit; at least ``min_vel_sigma``, EKF2_EVV_NOISE); ``gate_sigma`` is EKF2_EVP_GATE.
+        Returns "started", "fused", "reset", "late" or "rejected"."""
         if not np.all(np.isfinite(p_world)):
             return "rejected"
         z = np.asarray(p_world, float)
-        r2 = max(sigma if math.isfinite(sigma) else 0.0, VISION_MIN_SIGMA_M) ** 2
+        r2 = max(sigma if math.isfinite(sigma) else 0.0, min_sigma) ** 2
         jumped = reset_counter is not None and self.reset_counter is not None and reset_counter != self.reset_counter
         if reset_counter is not None:
             self.reset_counter = reset_counter
@@ -119,7 +123,7 @@ class PositionEstimator:
             t_k, p_k, v_k, b_k, P_k = self.t, self.p_est, self.v_est, self.b_est, self.P
         y = z - p_k
         S = P_k[0, 0] + r2
-        gated = bool(np.any(np.abs(y) > VISION_GATE_SIGMA * math.sqrt(S)))
+        gated = bool(np.any(np.abs(y) > gate_sigma * math.sqrt(S)))
         if jumped or (not self.vision_used and not gated):
             p_k, P_k = z.copy(), self._reset_P(P_k, r2)  # start on vision, or restart on a new frame
             kind = "reset" if self.vision_used else "started"
@@ -139,10 +143,10 @@ class PositionEstimator:
             P_k = P_k - np.outer(K, P_k[0, :])
             kind = "fused"
             if v_world is not None and np.all(np.isfinite(v_world)):
-                rv2 = max(v_sigma if math.isfinite(v_sigma) else 0.0, VISION_MIN_VEL_SIGMA) ** 2
+                rv2 = max(v_sigma if math.isfinite(v_sigma) else 0.0, min_vel_sigma) ** 2
                 yv = np.asarray(v_world, float) - v_k
                 Sv = P_k[1, 1] + rv2
-                if not np.any(np.abs(yv) > VISION_GATE_SIGMA * math.sqrt(Sv)):
+                if not np.any(np.abs(yv) > gate_sigma * math.sqrt(Sv)):
                     Kv = P_k[:, 1] / Sv
                     p_k, v_k, b_k = p_k + Kv[0] * yv, v_k + Kv[1] * yv, b_k + Kv[2] * yv
                     P_k = P_k - np.outer(Kv, P_k[1, :])

@@ -23,6 +23,9 @@ DEFAULT_PARAMS: dict[str, float] = {
     "MPC_Z_VEL_I_ACC": 2.0,  # vertical velocity loop's integral gain [1/s^2] (PX4 default): takes out ground effect
     "EKF2_EV_DELAY": 0.0,
     "EKF2_EV_CTRL": 15.0,
+    "EKF2_EVP_NOISE": 0.1,  # the least noise assumed of a vision position [m] (PX4 default; a floor on the reported)
+    "EKF2_EVV_NOISE": 0.1,  # the same for a vision velocity [m/s]
+    "EKF2_EVP_GATE": 5.0,  # the vision innovation gate [standard deviations]
     "SYSID_THISMAV": 1.0,
     # precision landing (sim/autopilot/precland.py; PX4's defaults)
     "PLD_BTOUT": 5.0,  # landing target timeout [s]
@@ -41,7 +44,8 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "COM_DISARM_PRFLT": (-1.0, 20.0), "GF_MAX_HOR_DIST": (0.0, 10000.0), "GF_MAX_VER_DIST": (0.0, 10000.0),
     "MIS_TAKEOFF_ALT": (0.0, 100.0), "MPC_LAND_SPEED": (0.1, 10.0), "MPC_XY_P": (0.0, 10.0),
     "MPC_XY_VEL_I_ACC": (0.0, 60.0), "MPC_Z_VEL_I_ACC": (0.0, 60.0),
-    "EKF2_EV_DELAY": (0.0, 300.0), "EKF2_EV_CTRL": (0.0, 15.0), "SYSID_THISMAV": (1.0, 250.0),
+    "EKF2_EV_DELAY": (0.0, 300.0), "EKF2_EV_CTRL": (0.0, 15.0),
+    "EKF2_EVP_NOISE": (0.01, 10.0), "EKF2_EVV_NOISE": (0.01, 10.0), "EKF2_EVP_GATE": (1.0, 10.0), "SYSID_THISMAV": (1.0, 250.0),
     "PLD_BTOUT": (0.0, 50.0), "PLD_HACC_RAD": (0.0, 10.0), "PLD_FAPPR_ALT": (0.0, 10.0),
     "PLD_SRCH_ALT": (0.0, 100.0), "PLD_SRCH_TOUT": (0.0, 100.0), "PLD_MAX_SRCH": (0.0, 100.0),
     "LTEST_MODE": (0.0, 1.0), "LTEST_ACC_UNC": (0.0, 100.0), "LTEST_MEAS_UNC": (0.0, 10.0),
