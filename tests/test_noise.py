@@ -8,7 +8,7 @@ import pytest
 
 from uavtrack.core.metrics import autocorrelation_time, nees_test
 from uavtrack.core.noise import ResidualCorrelation, VarianceFactors
-from uavtrack.core.rigidfit import Observation, common_mode_terms, refine_pose
+from uavtrack.core.rigidfit import Observation, common_mode_terms, redundancy_numbers, refine_pose
 from uavtrack.fusion.contract import FusionPolicy, PolicyState
 from uavtrack.frames import make_T, so3_exp, so3_log, transform_points
 from uavtrack.rig import load_rig
@@ -25,6 +25,63 @@ def test_variance_factors_find_the_true_scale() -> None:
         dof = 2 * n * red / (2 * n.sum())
         vf.update(np.arange(3), 6.25 * rng.chisquare(dof), n)
     assert vf.factor == pytest.approx(6.25, rel=0.1)
+
+
+def test_variance_components_separate_a_factor_from_a_floor() -> None:
+    """Errors drawn with covariance 1.5 C_d + 0.04 px^2 I, C_d's sigma from 0.05 to 0.8 px as a
+    detector's model gives them: the factor and the floor converge there (each observation
+    whitened by the current estimate, redundancy 2: the errors seen in full)."""
+    rng = np.random.default_rng(2)
+    vf = VarianceFactors(2, window=3000.0)
+    for _ in range(3000):
+        sd = rng.uniform(0.05, 0.8, size=8)
+        cam = np.repeat([0, 1], 4)
+        Cd = sd[:, None, None] ** 2 * np.eye(2)
+        F = np.broadcast_to(np.eye(2), (8, 2, 2))
+        true_sd = np.sqrt(1.5 * sd**2 + 0.04)
+        e = rng.normal(size=(8, 2)) * true_sd[:, None]
+        a, b = vf.factor[cam], vf.floor_px2[cam]
+        C = a[:, None, None] * Cd + b[:, None, None] * F
+        chi2 = np.einsum("na,nab,nb->n", e, np.linalg.inv(C), e)
+        Ci = np.linalg.inv(C)
+        vf.update_observations(cam, chi2, np.full(8, 2.0), 0.5 * np.einsum("nab,nba->n", Ci, Cd),
+                               0.5 * np.einsum("nab,nba->n", Ci, F))
+    assert vf.factor == pytest.approx(1.5, rel=0.1)
+    assert vf.floor_px2 == pytest.approx(0.04, rel=0.15)
+
+
+def test_redundancy_numbers_are_each_observations_expected_chi2() -> None:
+    """Three cameras, one four times more precise: the redundancy numbers sum to 2K - 6, the precise
+    camera's are the smallest (the fit leans on it), and each is the mean chi2 of its residual
+    over noise draws refitted (Monte Carlo, 400 fits)."""
+    rig = load_rig()
+    X = rig.vehicle.marker_positions_body
+    T = make_T(so3_exp(np.array([0.05, -0.03, 0.4])), np.array([0.3, -0.2, 1.2]))
+    rng = np.random.default_rng(4)
+    sig = [0.4 / 460, 0.4 / 460, 0.1 / 460]
+    clean = []
+    for cam, s in zip(rig.cameras, sig):
+        pc = transform_points(cam.T_cam_parent @ T, X)
+        clean.append(Observation(cam.T_cam_parent, np.arange(len(X)), pc[:, :2] / pc[:, 2:3],
+                                 np.tile(np.eye(2) * s**2, (len(X), 1, 1))))
+    _, cov, _ = refine_pose(T, X, clean)
+    red = redundancy_numbers(T, X, clean, cov)
+    K = 3 * len(X)
+    assert red.sum() == pytest.approx(2 * K - 6, rel=1e-9)
+    n = len(X)
+    assert red[2 * n:].max() < red[:2 * n].min()
+    chi2 = np.zeros(K)
+    for _ in range(400):
+        noisy = [Observation(o.T_cam_world, o.marker_idx, o.xy + rng.normal(size=o.xy.shape) * s, o.cov)
+                 for o, s in zip(clean, sig)]
+        Tf, _, _ = refine_pose(T, X, noisy)
+        pw = transform_points(Tf, X)
+        k = 0
+        for o, s in zip(noisy, sig):
+            pc = transform_points(o.T_cam_world, pw)
+            chi2[k:k + n] += np.sum((pc[:, :2] / pc[:, 2:3] - o.xy) ** 2, axis=1) / s**2
+            k += n
+    assert chi2 / 400 == pytest.approx(red, abs=0.25)
 
 
 def test_residual_correlation_time_of_an_ar1_process() -> None:

@@ -406,6 +406,7 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             # cameras of the rig that sent no image (an extra camera in the rig file) have no estimate
             "stamp_errors_ms": {k: v for k, v in _stamp_errors_ms(pipe).items() if k in clocks.offsets_ms()},
             "centroid_noise_x": _noise_factors(pipe),
+            "centroid_floor_px": _noise_floors(pipe),
             "rig_error_corr_frames": float(pipe.rig_state.error_corr_frames),
             "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
             "rates_hz": {cam.name: cam.rate_hz for cam in pipe.rig.cameras},
@@ -431,6 +432,15 @@ def _noise_factors(pipe: Pipeline) -> dict[str, float]:
     if st.noise_factors is None:
         return {}
     return {c.name: float(np.sqrt(f)) for c, f in zip(pipe.rig.cameras, st.noise_factors)}
+
+
+def _noise_floors(pipe: Pipeline) -> dict[str, float]:
+    """Each external camera's centroid noise floor [px] (sigma per axis) that its residuals show
+    beyond the detector's model (the tracker's variance components)."""
+    st = pipe.rig_state
+    if st.noise_floor_px2 is None:
+        return {}
+    return {c.name: float(np.sqrt(f)) for c, f in zip(pipe.rig.cameras, st.noise_floor_px2)}
 
 
 def _stamp_errors_ms(pipe: Pipeline) -> dict[str, tuple[float, float]]:

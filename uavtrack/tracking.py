@@ -30,8 +30,8 @@ from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coars
                                   segment_blobs)
 from uavtrack.core.motion import MotionState, fit_motion
 from uavtrack.core.noise import CommonModeNoise, ResidualCorrelation, VarianceFactors
-from uavtrack.core.rigidfit import (Observation, common_mode_terms, kabsch, refine_pose, time_offset_information,
-                                    whitening_2x2, yaw_fit)
+from uavtrack.core.rigidfit import (Observation, common_mode_terms, fisher_information, kabsch, redundancy_numbers,
+                                     refine_pose, time_offset_information, whitening_2x2, yaw_fit)
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
 from uavtrack.frames import R_from_rpy, invert_T, make_T, rotation_angle, rpy_from_R, so3_log, transform_points
@@ -67,6 +67,8 @@ class _Cand:
     cov: NDArray  # (2, 2) normalised
     u: NDArray  # (2,) image velocity [normalised / s] (zero without a motion model)
     gate_px: float  # its reprojection gate: REPROJ_GATE_PX widened by the time correction's uncertainty
+    cov_model: NDArray | None = None  # (2, 2) the detector's covariance (normalised), before the noise components
+    cov_floor: NDArray | None = None  # (2, 2) a floor of 1 px^2 here (normalised)
 
 
 @dataclass(frozen=True)
@@ -118,10 +120,11 @@ class RigState:
     # each external camera's estimated constant stamp error and its sigma (n,) [s] (core.clockcal)
     stamp_errors_s: NDArray | None = None
     stamp_sigma_s: NDArray | None = None
-    # each external camera's centroid variance factor from the residuals (core.noise), and the
-    # correlation time of the rig's errors [frame sets]
+    # each external camera's centroid variance factor and floor [px^2] from the residuals
+    # (core.noise), and the correlation time of the rig's errors [frame sets]
     noise_factors: NDArray | None = None
     error_corr_frames: float = 1.0
+    noise_floor_px2: NDArray | None = None
 
     def predict(self, t_ns: int) -> NDArray | None:
         return predict_pose(self.last, self.velocity, t_ns)
@@ -226,7 +229,8 @@ class RigTracker:
     def state(self) -> RigState:
         """A copy of the state the odometry and the fusion read."""
         return RigState(self.last, self.velocity.copy(), self.omega.copy(), self.stamp_errors.e.copy(),
-                        self.stamp_errors.sigma, self.noise.factor.copy(), self.residual_corr.tau)
+                        self.stamp_errors.sigma, self.noise.factor.copy(), self.residual_corr.tau,
+                        self.noise.floor_px2.copy())
 
     def predict(self, t_ns: int) -> NDArray | None:
         """``T_world_body`` (4, 4) at ``t_ns`` by the motion model, or None while lost."""
@@ -415,12 +419,15 @@ class RigTracker:
             cov_px = cov_px * (1.0 + (np.clip(1.0 - ratio, 0.0, None) / 0.08) ** 2)[:, None, None]
         cov = m.normalized_cov(xy, cov_px)
         xy, cov, u, add_px = self._moved_to_set_time(ci, uv, xy, cov, col_idx)
-        # the residuals' variance factor: the covariances as the data show them, the gates with them
-        f = float(self.noise.factor[ci])
-        cov = cov * f
-        gate = np.sqrt(REPROJ_GATE_PX**2 * max(f, 1.0) + 9.0 * add_px)
+        # the residuals' variance components (a factor on the detector's model and a floor in
+        # pixels): the covariances as the data show them, the gates with them
+        f, floor = float(self.noise.factor[ci]), float(self.noise.floor_px2[ci])
+        cov_floor = m.normalized_cov(xy, np.broadcast_to(np.eye(2), (len(xy), 2, 2)))
+        cov_model, cov = cov, cov * f + floor * cov_floor
+        gate = np.sqrt(REPROJ_GATE_PX**2 * max(f, 1.0) + 9.0 * (add_px + floor))
         for k, b in enumerate(blobs):
-            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k], u[k], float(gate[k])))
+            per_marker[col_idx[k]].append(_Cand(ci, b, xy[k], cov[k], u[k], float(gate[k]), cov_model[k],
+                                                cov_floor[k]))
         for mi, lst in enumerate(per_marker):
             if len(lst) > 1:
                 if uvp is not None and np.all(np.isfinite(uvp[mi])):
@@ -684,33 +691,45 @@ class RigTracker:
         return fit.cov + sum(sc * Bc @ Bc.T for sc, Bc in zip(s, B))
 
     def _learn_noise(self, T: NDArray, used: dict[int, list[_Cand]]) -> None:
-        """The set's residuals into each camera's variance factor (:class:`~uavtrack.core.noise.VarianceFactors`):
-        per camera, the chi2 of its observations under the covariances they were fitted with,
-        times the factor those had (the detector's model alone)."""
+        """The set's residuals into each camera's variance components
+        (:class:`~uavtrack.core.noise.VarianceFactors`): per observation, the chi2 of its residual
+        under the covariance it was fitted with, its redundancy number from the fit's hat matrix,
+        and how much of that covariance is the detector's model and how much the floor."""
         by_cam = self._by_camera(used)
         if len(by_cam) < 2:
             return
         cams = np.array(sorted(by_cam))
         pw = transform_points(T, self.X_body)
-        chi2, n = np.zeros(len(cams)), np.zeros(len(cams), int)
-        keys, white = [], []
-        for k, ci in enumerate(cams):
+        keys, white, cam_k, cmod, cflo, cfit = [], [], [], [], [], []
+        for ci in cams:
             lst = by_cam[ci]
             Tc = self.T_cam_world[ci]
             pc = pw[[mi for mi, _ in lst]] @ Tc[:3, :3].T + Tc[:3, 3]
             if np.any(pc[:, 2] <= 0):
                 return
             r = pc[:, :2] / pc[:, 2:3] - np.array([c.xy for _, c in lst])
+            C = np.array([c.cov for _, c in lst])
             try:
-                w = np.einsum("nab,nb->na", whitening_2x2(np.array([c.cov for _, c in lst])), r)
+                w = np.einsum("nab,nb->na", whitening_2x2(C), r)
             except np.linalg.LinAlgError:
                 return
             white.append(w)  # (n, 2), unit covariance
-            chi2[k] = float(np.sum(w * w))
-            n[k] = len(lst)
+            cfit.append(C)
+            cmod += [c.cov_model if c.cov_model is not None else c.cov for _, c in lst]
+            cflo += [c.cov_floor if c.cov_floor is not None else np.zeros((2, 2)) for _, c in lst]
+            cam_k += [int(ci)] * len(lst)
             keys += [(int(ci), mi) for mi, _ in lst]
-        self.noise.update(cams, chi2 * self.noise.factor[cams], n)
-        self.residual_corr.update(keys, np.concatenate(white))
+        obs = self._observations(used)
+        try:
+            red = redundancy_numbers(T, self.X_body, obs, np.linalg.inv(fisher_information(T, self.X_body, obs)))
+        except np.linalg.LinAlgError:
+            return
+        W = np.concatenate(white)
+        Cinv = np.linalg.inv(np.concatenate(cfit))
+        alpha = 0.5 * np.einsum("nab,nba->n", Cinv, np.array(cmod))
+        beta = 0.5 * np.einsum("nab,nba->n", Cinv, np.array(cflo))
+        self.noise.update_observations(np.array(cam_k), np.sum(W * W, axis=1), red, alpha, beta)
+        self.residual_corr.update(keys, W)
         self._learned = True
 
     def _learn_stamp_errors(self, T: NDArray, used: dict[int, list[_Cand]], rms_px: float) -> None:

@@ -26,49 +26,123 @@ Array = NDArray[np.float64]
 
 
 class VarianceFactors:
-    """Per-camera variance factors sigma0^2 (n_cams,), from the fits' residuals.
+    """Per-camera variance components from the fits' residuals: a factor a_c on the detector's
+    covariances and an additive floor b_c [px^2] (isotropic, in pixels), so that an observation's
+    covariance is a_c C_detector + b_c I (n_cams,) each.
 
-    ``window``: the exponential window [frame sets]; ``prior_dof``: the weight of the prior
-    factor 1 in degrees of freedom (the factor starts at the detector's model and moves off it as
-    residuals arrive); ``clip``: one set's factor counts at most this much (a gross outlier that
-    the gates let through must not inflate the noise of the next seconds); ``bounds``: the range
-    of the factor. It never goes below 1 (the detector's model): residuals miss the part of the
-    errors the pose absorbs, so residuals smaller than the model predicts are no evidence of less
-    noise (on lab.toml a factor of ~0.7 took the cruise position NEES from 3.7 to 4.9).
+    Two components because real centroid errors are not proportional to the detector's white-noise
+    model: a large, well-lit blob's model variance is small, but its centroid still carries the
+    biases of JPEG, chroma subsampling, highlights and the airframe's edges, which are about the
+    same in pixels for every blob (on lab_realistic's hover, errors of 0.07-0.15 px against model
+    sigmas from 0.09 to 0.85 px). One factor can only fit their average, which leaves the precise
+    observations overconfident and the fit leaning on them. The components are estimated as in
+    variance component estimation (Foerstner, AVN 1979; Koch 1999, sec. 3.6): under covariances
+    C = a C_d + b F, each observation's residual chi2 has the expectation r_k (a alpha_k + b beta_k),
+    with r_k its redundancy number (:func:`uavtrack.core.rigidfit.redundancy_numbers`) and alpha_k,
+    beta_k = tr(C_cur^-1 C_d,k) / 2, tr(C_cur^-1 F_k) / 2 under the covariances it was fitted
+    with; a_c and b_c solve the least-squares problem over an exponential window of frame sets.
+
+    ``window``: the exponential window [frame sets]; ``prior_dof``: the weight of the prior (a, b)
+    = (1, 0) (the components start at the detector's model and move off it as residuals arrive);
+    ``clip``: one observation's chi2 counts at most this many times its expectation (a gross
+    outlier that the gates let through must not inflate the noise of the next seconds);
+    ``bounds``: the range of the factor; ``floor_max_px``: the largest floor. The factor never
+    goes below 1 (the detector's model): residuals miss the part of the errors the pose absorbs,
+    so residuals smaller than the model predicts are no evidence of less noise (on lab.toml a
+    factor of ~0.7 took the cruise position NEES from 3.7 to 4.9).
     """
 
     def __init__(self, n_cams: int, window: float = 300.0, prior_dof: float = 20.0, clip: float = 25.0,
-                 bounds: tuple[float, float] = (1.0, 400.0)):
+                 bounds: tuple[float, float] = (1.0, 400.0), floor_max_px: float = 5.0):
         self.lam = 1.0 - 1.0 / window
         self.prior_dof = prior_dof
         self.clip = clip
         self.bounds = bounds
-        self.chi2 = np.full(n_cams, prior_dof)  # windowed sums: residual chi2 under the detector's model
-        self.dof = np.full(n_cams, prior_dof)  # and the degrees of freedom it had
+        self.floor_max_px2 = floor_max_px**2
+        # windowed normal equations of the (a, b) least-squares problem per camera (the data's), and
+        # the windowed sums of r_k and r_k beta_k, which scale the prior on b
+        self.M = np.zeros((n_cams, 2, 2))
+        self.y = np.zeros((n_cams, 2))
+        self.sum_r = np.zeros(n_cams)
+        self.sum_rb = np.zeros(n_cams)
+        self._a = np.ones(n_cams)
+        self._b = np.zeros(n_cams)
 
     @property
     def factor(self) -> Array:
-        """sigma0^2 per camera (n_cams,)."""
-        return np.clip(self.chi2 / self.dof, *self.bounds)
+        """a_c, the factor on the detector's covariances, per camera (n_cams,)."""
+        return self._a.copy()
 
-    def update(self, cams: NDArray, chi2_model: Array, n_obs: NDArray, n_params: int = 6) -> None:
-        """One fit: for each camera in ``cams`` (k,), its residuals' chi2 (k,) under the detector's
-        covariances (without the factor) and its number of 2D observations (k,). The fit's
-        redundancy 2N - n_params is shared among the cameras by their share 2 n_c / 2N (each camera's
-        expected chi2 is 2 n_c (1 - n_params / 2N) on average over the geometry)."""
+    @property
+    def floor_px2(self) -> Array:
+        """b_c, the additive floor [px^2] per camera (n_cams,)."""
+        return self._b.copy()
+
+    def _decay(self) -> None:
+        self.M *= self.lam
+        self.y *= self.lam
+        self.sum_r *= self.lam
+        self.sum_rb *= self.lam
+
+    def _solve(self, cams: NDArray) -> None:
+        """(a, b) per camera from its normal equations with the prior, within a in ``bounds``, b in
+        [0, floor max]: the unconstrained solution, or on an active bound the other component's
+        best value. The prior is ``prior_dof`` pseudo-observations a = 1 and b beta_mean = 0, with
+        beta_mean the data's mean beta (so that it weighs as much as that many observations would,
+        whatever the pixels' scale against the detector's model)."""
+        lo, hi = self.bounds
+        for c in np.unique(cams):
+            beta_mean = self.sum_rb[c] / self.sum_r[c] if self.sum_r[c] > 0 else 0.0
+            M = self.M[c] + self.prior_dof * np.diag([1.0, beta_mean**2 + 1e-12])
+            y = self.y[c] + np.array([self.prior_dof, 0.0])
+            try:
+                a, b = np.linalg.solve(M, y)
+            except np.linalg.LinAlgError:
+                a, b = y[0] / max(M[0, 0], 1e-12), 0.0
+            if not (lo <= a <= hi):
+                a = float(np.clip(a, lo, hi))
+                b = (y[1] - M[1, 0] * a) / max(M[1, 1], 1e-12)
+            if not (0.0 <= b <= self.floor_max_px2):
+                b = float(np.clip(b, 0.0, self.floor_max_px2))
+                a = float(np.clip((y[0] - M[0, 1] * b) / max(M[0, 0], 1e-12), lo, hi))
+            self._a[c], self._b[c] = a, b
+
+    def update(self, cams: NDArray, chi2_model: Array, n_obs: NDArray, n_params: int = 6,
+               redundancy: Array | None = None) -> None:
+        """One fit, per camera: for each camera in ``cams`` (k,), its residuals' chi2 (k,) under the
+        detector's covariances (without the factor, no floor) and its number of 2D observations
+        (k,); the factor alone. Each camera's expected chi2 is its redundancy, given as
+        ``redundancy`` (k,), or, without, the fit's 2N - n_params shared by the cameras' share
+        2 n_c / 2N (right on average over the geometry, not for a camera the fit leans on)."""
         n_obs = np.asarray(n_obs, float)
         N2 = 2.0 * n_obs.sum()
         red = N2 - n_params
         if red <= 0:
             return
-        dof = 2.0 * n_obs * red / N2
-        per = np.minimum(np.asarray(chi2_model, float) / np.maximum(dof, 1e-9), self.clip * self.factor[cams])
-        self.chi2 *= self.lam
-        self.dof *= self.lam
-        self.chi2 += self.prior_dof * (1 - self.lam)  # the prior's weight stays prior_dof
-        self.dof += self.prior_dof * (1 - self.lam)
-        self.chi2[cams] += per * dof
-        self.dof[cams] += dof
+        dof = 2.0 * n_obs * red / N2 if redundancy is None else np.maximum(np.asarray(redundancy, float), 1e-3)
+        ratio = np.minimum(np.asarray(chi2_model, float) / dof, self.clip * self._a[cams])
+        self._decay()
+        for c, r, q in zip(cams, dof, ratio):
+            self.M[c, 0, 0] += r
+            self.y[c, 0] += r * q
+            self.sum_r[c] += r
+        self._solve(np.asarray(cams))
+
+    def update_observations(self, cam: NDArray, chi2: Array, redundancy: Array, alpha: Array, beta: Array) -> None:
+        """One fit, per observation k (K,): its camera, its residual's chi2 under the covariance it
+        was fitted with (a C_d + b F), its redundancy number, alpha_k = tr(C^-1 C_d) / 2 and
+        beta_k = tr(C^-1 F) / 2 (F: the floor of 1 px^2 in the fit's units). Each observation is
+        one equation chi2_k / r_k = a alpha_k + b beta_k, weighted by r_k (its information)."""
+        r = np.maximum(np.asarray(redundancy, float), 1e-3)
+        q = np.minimum(np.asarray(chi2, float) / r, self.clip)
+        self._decay()
+        for c, rk, qk, ak, bk in zip(cam, r, q, alpha, beta):
+            v = np.array([ak, bk])
+            self.M[c] += rk * np.outer(v, v)
+            self.y[c] += rk * qk * v
+            self.sum_r[c] += rk
+            self.sum_rb[c] += rk * bk
+        self._solve(np.asarray(cam))
 
 
 class ResidualCorrelation:
