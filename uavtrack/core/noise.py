@@ -1,4 +1,4 @@
-"""Observation noise estimated from the data: per-camera variance factors from reprojection residuals.
+"""Observation noise estimated from the data: per-camera variance components from reprojection residuals.
 
 The centroid covariances the detector gives (:mod:`uavtrack.core.detect`) follow a white-noise
 model of the pixels; real images add what that model leaves out (JPEG, chroma subsampling,
@@ -7,12 +7,14 @@ is the a-posteriori variance factor (variance component estimation; Foerstner, "
 Schaetzung von Varianz- und Kovarianzkomponenten", AVN 1979; Koch, *Parameter Estimation and
 Hypothesis Testing in Linear Models*, 1999, sec. 3.6): for a least-squares fit with n
 observations and u unknowns, E[r^T C^-1 r] = (n - u) sigma0^2 when C is right up to the factor
-sigma0^2. Each camera's factor is estimated from its share of the residuals, over an exponential
-window of frame sets, and multiplies that camera's observation covariances.
+sigma0^2. Each camera has two components, a factor on the detector's covariances and an additive
+floor in pixels (:class:`VarianceFactors`), estimated over an exponential window of frame sets from
+each observation's residual and its redundancy number (how much of its error the residual can
+show: small for a camera the fit leans on).
 
 Residuals see only the part of a bias that the pose cannot absorb; a constant per-marker bias
-shows in them (markers disagree), which is why the factor covers it on average over the
-geometry, and why it should be estimated over many frames, not one.
+shows in them in part (markers disagree), which is why the components cover it on average over
+the geometry, and why they are estimated over many frames, not one.
 
 Pure arrays: no I/O, no clocks.
 """
