@@ -30,7 +30,7 @@ from uavtrack.core.detect import (Blob, ColourSpec, Segments, detect_blobs_coars
                                   segment_blobs)
 from uavtrack.core.motion import MotionState, fit_motion
 from uavtrack.core.noise import CommonModeNoise, ResidualCorrelation, VarianceFactors
-from uavtrack.core.rigidfit import (Observation, common_mode_terms, fisher_information, kabsch, redundancy_numbers,
+from uavtrack.core.rigidfit import (Observation, common_mode_terms, kabsch, redundancy_numbers,
                                      refine_pose, time_offset_information, whitening_2x2, yaw_fit)
 from uavtrack.core.triangulate import triangulate, triangulate_many
 from uavtrack.errors import RigError
@@ -721,7 +721,7 @@ class RigTracker:
             keys += [(int(ci), mi) for mi, _ in lst]
         obs = self._observations(used)
         try:
-            red = redundancy_numbers(T, self.X_body, obs, np.linalg.inv(fisher_information(T, self.X_body, obs)))
+            red = redundancy_numbers(T, self.X_body, obs)
         except np.linalg.LinAlgError:
             return
         W = np.concatenate(white)

@@ -135,16 +135,16 @@ class VarianceFactors:
         was fitted with (a C_d + b F), its redundancy number, alpha_k = tr(C^-1 C_d) / 2 and
         beta_k = tr(C^-1 F) / 2 (F: the floor of 1 px^2 in the fit's units). Each observation is
         one equation chi2_k / r_k = a alpha_k + b beta_k, weighted by r_k (its information)."""
+        cam = np.asarray(cam)
         r = np.maximum(np.asarray(redundancy, float), 1e-3)
         q = np.minimum(np.asarray(chi2, float) / r, self.clip)
+        V = np.stack([np.asarray(alpha, float), np.asarray(beta, float)], axis=1)  # (K, 2)
         self._decay()
-        for c, rk, qk, ak, bk in zip(cam, r, q, alpha, beta):
-            v = np.array([ak, bk])
-            self.M[c] += rk * np.outer(v, v)
-            self.y[c] += rk * qk * v
-            self.sum_r[c] += rk
-            self.sum_rb[c] += rk * bk
-        self._solve(np.asarray(cam))
+        np.add.at(self.M, cam, r[:, None, None] * V[:, :, None] * V[:, None, :])
+        np.add.at(self.y, cam, (r * q)[:, None] * V)
+        np.add.at(self.sum_r, cam, r)
+        np.add.at(self.sum_rb, cam, r * V[:, 1])
+        self._solve(cam)
 
 
 class ResidualCorrelation:

@@ -172,15 +172,18 @@ def time_offset_information(T_world_body: Array, X_body: Array, obs: list[Observ
     return 0.5 * (H + H.T), U.T @ r, float(r @ r)
 
 
-def redundancy_numbers(T_world_body: Array, X_body: Array, obs: list[Observation], cov: Array) -> Array:
+def redundancy_numbers(T_world_body: Array, X_body: Array, obs: list[Observation], cov: Array | None = None) -> Array:
     """Each observation's redundancy number r_k = 2 - tr(H_kk) (K,), with H = J (J^T J)^-1 J^T the
-    whitened hat matrix of the fit (``cov`` (6, 6) = (J^T J)^-1, whitened J), in the order of ``obs``.
+    whitened hat matrix of the fit (``cov`` (6, 6) = (J^T J)^-1, whitened J; computed here when
+    None), in the order of ``obs``.
     They sum to 2K - 6 (the fit's redundancy) and say how much of an observation's error its
     residual shows: E[r_k^T C_k^-1 r_k] = r_k under the model (Foerstner, AVN 1979; Foerstner and
     Wrobel, *Photogrammetric Computer Vision*, 2016, sec. 4.6.1). An observation the fit leans on
     (a precise camera, a marker few others see) has a small one: its residuals hide its errors."""
     st = _stack(obs)
     _, J = _residuals_jacobian(T_world_body[:3, :3], T_world_body[:3, 3], X_body, st)
+    if cov is None:
+        cov = np.linalg.inv(J.T @ J)
     h = np.einsum("ia,ab,ib->i", J, cov, J)  # diag of the hat matrix (2K,)
     return 2.0 - h.reshape(-1, 2).sum(axis=1)
 
