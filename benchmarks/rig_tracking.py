@@ -86,7 +86,7 @@ def run_tracker(log: Path, roi: bool, centroid: str | None = None):
             im.array()  # decoded here, timed apart from the stage (the JPEG's chroma sampling stays known)
         decode_ms.append((time.perf_counter() - t0) * 1e3)
         out.append(tr.process(t, dec, stamps))
-    return rig, out, decode_ms, tr.counts
+    return rig, out, decode_ms, tr
 
 
 def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
@@ -140,7 +140,8 @@ def crlb_position(rig, T: np.ndarray, seen: dict[str, list[int]], sigma_px: floa
 def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_path: str | None = None,
              centroid: str | None = None) -> dict:
     log = ensure_log(name, duration, seed, rig_path)
-    rig, ests, decode_ms, counts = run_tracker(log, roi=True, centroid=centroid)
+    rig, ests, decode_ms, tr = run_tracker(log, roi=True, centroid=centroid)
+    counts = tr.counts
     truth = load_truth(log)
     vis = load_marker_truth(log)
     sc = tomllib.loads(read_attachments(log)["scenario.toml"].decode())
@@ -181,6 +182,9 @@ def evaluate(name: str, duration: float | None, seed: int, timing: bool, rig_pat
         res["rmse_over_crlb"] = res["pos_rmse_m"] / res["crlb_pos_rms_m"]
     res["modes"] = {m: sum(1 for r in rows if r[0].mode == m) for m in {r[0].mode for r in rows}}
     res["counts"] = dict(counts)
+    # the variance components the residuals showed, at the end (core/noise.VarianceFactors)
+    res["noise_at_end"] = {c.name: {"factor": float(f), "floor_px": float(np.sqrt(b))}
+                           for c, f, b in zip(rig.cameras, tr.noise.factor, tr.noise.floor_px2)}
     # specials
     if blind:
         def in_blind(t):

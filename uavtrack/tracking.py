@@ -700,7 +700,7 @@ class RigTracker:
             return
         cams = np.array(sorted(by_cam))
         pw = transform_points(T, self.X_body)
-        keys, white, cam_k, cmod, cflo, cfit = [], [], [], [], [], []
+        keys, white, cam_k, cmod, cflo, cfit = [], [], [], [], [], []  # cfit: each whitening L^T
         for ci in cams:
             lst = by_cam[ci]
             Tc = self.T_cam_world[ci]
@@ -708,13 +708,12 @@ class RigTracker:
             if np.any(pc[:, 2] <= 0):
                 return
             r = pc[:, :2] / pc[:, 2:3] - np.array([c.xy for _, c in lst])
-            C = np.array([c.cov for _, c in lst])
             try:
-                w = np.einsum("nab,nb->na", whitening_2x2(C), r)
+                Lt = whitening_2x2(np.array([c.cov for _, c in lst]))
             except np.linalg.LinAlgError:
                 return
-            white.append(w)  # (n, 2), unit covariance
-            cfit.append(C)
+            white.append(np.einsum("nab,nb->na", Lt, r))  # (n, 2), unit covariance
+            cfit.append(Lt)
             cmod += [c.cov_model if c.cov_model is not None else c.cov for _, c in lst]
             cflo += [c.cov_floor if c.cov_floor is not None else np.zeros((2, 2)) for _, c in lst]
             cam_k += [int(ci)] * len(lst)
@@ -725,7 +724,8 @@ class RigTracker:
         except np.linalg.LinAlgError:
             return
         W = np.concatenate(white)
-        Cinv = np.linalg.inv(np.concatenate(cfit))
+        Lt = np.concatenate(cfit)
+        Cinv = np.einsum("nba,nbc->nac", Lt, Lt)  # inv(C) = L L^T
         alpha = 0.5 * np.einsum("nab,nba->n", Cinv, np.array(cmod))
         beta = 0.5 * np.einsum("nab,nba->n", Cinv, np.array(cflo))
         self.noise.update_observations(np.array(cam_k), np.sum(W * W, axis=1), red, alpha, beta)
