@@ -3,8 +3,9 @@
 The replay's reader thread hands each complete external frame set (JPEG bytes) to the rig
 process and each onboard frame (JPEG bytes) to the odometry process as soon as it has read them,
 ahead of the pipeline; it also tells the odometry process where, in log order, each frame set
-falls (``stream``). The rig process decodes (only the restart intervals its search regions
-cover, when the JPEG allows it: ``uavtrack.adapters.jpeg``) and tracks; its results go to the odometry
+falls (``stream``). The rig process decodes (only its search regions: the restart intervals
+they cover, ``uavtrack.adapters.jpeg``, or for a plain JPEG its rows and columns through
+libjpeg-turbo, ``uavtrack.adapters.libjpeg``) and tracks; its results go to the odometry
 process, which takes each one over (the tracker's last pose and velocity are the odometry's
 reference) when the stream reaches it and forwards it, then decodes and runs each onboard frame
 (:class:`uavtrack.odometry_stage.OdometryStage`). The main process reads one ordered stream of rig and
@@ -199,6 +200,7 @@ def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - c
     outq = _Sender(outq_, 8)
     inq = _Receiver(inq_, (outq,))
     from uavtrack.adapters.jpeg import JpegImage
+    from uavtrack.adapters.libjpeg import region_decoder
     from uavtrack.rig import rig_from_text
     from uavtrack.tracking import RigTracker
 
@@ -208,10 +210,12 @@ def _serve_rig(inq_: mp.Queue, outq_: mp.Queue) -> None:  # pragma: no cover - c
             return
         tracker = RigTracker(rig_from_text(cfg.rig_text, "rig"), roi_tracking=cfg.roi_tracking, grids=cfg.grids,
                              refine_extrinsics=cfg.refine_extrinsics)
+        regions = region_decoder()
         while isinstance(job := inq.get(), FrameSetJob):
             t1 = time.perf_counter()
-            # decoded lazily: only the rows of the search regions when the JPEG allows it
-            imgs = {cam: JpegImage(data) for cam, data in job.jpegs.items()}
+            # decoded lazily: only the search regions (restart intervals, or libjpeg-turbo's
+            # partial decompression for plain JPEGs)
+            imgs = {cam: JpegImage(data, regions) for cam, data in job.jpegs.items()}
             bad = [cam for cam, im in imgs.items() if im.shape[0] == 0]
             est = tracker.process(job.t_ns, {cam: (None if cam in bad else im) for cam, im in imgs.items()}, job.stamps)
             dec = {cam: im.decode_ms for cam, im in imgs.items()}

@@ -10,9 +10,11 @@ with the frame size set to the rectangle's, those intervals' data row by row wit
 markers renumbered from RST0, and EOI. With 4:4:4 (or one-component) sampling no decoding step
 crosses an 8-pixel block (no chroma upsampling), so the rectangle decodes to exactly the full
 decode's pixels (checked by ``tests/test_jpeg_band.py``): the rig tracker then decodes only its
-search regions (``python -m benchmarks.jpeg_band_decode``). Any other layout (no restart markers,
-intervals not tiling the rows, subsampled chroma, progressive, damaged markers) falls back to
-decoding the whole image.
+search regions (``python -m benchmarks.jpeg_band_decode``). Any other baseline layout (no restart
+markers, as cameras write them; intervals not tiling the rows; subsampled chroma) decodes by
+regions through libjpeg-turbo's partial decompression when a decoder is given
+(:mod:`uavtrack.adapters.libjpeg`: the rows above a region are entropy-decoded only); what neither
+handles (progressive, damaged headers) is decoded whole.
 
 :class:`JpegImage` is what the tracker is handed instead of a decoded array; the OpenCV calls sit
 here (``cv2.imencode`` / ``cv2.imdecode``).
@@ -29,6 +31,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from uavtrack.adapters.libjpeg import RegionDecoder, canonical_header
 from uavtrack.adapters.opencv import decode_jpeg
 
 SAMPLING = {"444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "422": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
@@ -151,26 +154,45 @@ def chroma_subsampled(data: bytes) -> bool:
 
 class JpegImage:
     """A JPEG decoded lazily: :meth:`crop` decodes only the restart intervals the region needs
-    when the file allows it (:attr:`banded`), :meth:`array` the whole image (once). ``decode_ms`` adds up
-    the decoding time spent so far. A damaged band or image gives None, never an exception."""
+    when the file allows it (:attr:`banded`), or, for a plain baseline JPEG and with a
+    ``regions`` decoder (:mod:`uavtrack.adapters.libjpeg`) that has seen its header decode whole
+    before, only the rows and columns the region needs (:attr:`by_regions`); :meth:`array` the
+    whole image (once). ``decode_ms`` adds up the decoding time spent so far. A damaged band,
+    region or image gives None, never an exception."""
 
-    def __init__(self, data: bytes):
+    def __init__(self, data: bytes, regions: RegionDecoder | None = None):
         t0 = time.perf_counter()
         self.data = data
         self._layout = _layout(data)
         self._full: NDArray[np.uint8] | None = None
         self._decoded = False
         self.chroma_420 = chroma_subsampled(data)  # the model-based centroid compares chroma at half resolution
-        self.decode_ms = (time.perf_counter() - t0) * 1e3  # the header and marker scan count as decoding
+        self._regions: RegionDecoder | None = None
+        self._head: tuple[bytes, int] | None = None
         if self._layout is not None:
+            self.decode_ms = (time.perf_counter() - t0) * 1e3  # the header and marker scan count as decoding
             self.shape: tuple[int, ...] = (self._layout.height, self._layout.width, 3)
-        else:
-            self._decode_all()
-            self.shape = self._full.shape if self._full is not None else (0, 0, 0)
+            return
+        head = canonical_header(data) if regions is not None else None
+        self.decode_ms = (time.perf_counter() - t0) * 1e3
+        if head is not None and regions.trusted(head[0]):
+            self._regions, self._head = regions, (head[0], head[1])
+            self.shape = (head[2], head[3], 3)
+            return
+        self._decode_all()
+        self.shape = self._full.shape if self._full is not None else (0, 0, 0)
+        if head is not None and self._full is not None and self._full.shape[:2] == (head[2], head[3]):
+            regions.trust(head[0])  # a full decoder read this header: later frames with it decode by regions
 
     @property
     def banded(self) -> bool:
+        """Decoded by restart intervals (the recorder's JPEGs)."""
         return self._layout is not None
+
+    @property
+    def by_regions(self) -> bool:
+        """Decoded by regions through libjpeg-turbo's partial decompression (plain JPEGs)."""
+        return self._regions is not None
 
     @property
     def ndim(self) -> int:
@@ -194,6 +216,11 @@ class JpegImage:
         """Pixels [y0:y1, x0:x1] (already clipped to the image) as (y1 - y0, x1 - x0, 3) BGR:
         only the restart intervals that cover them are decoded, when the file allows it."""
         lay = self._layout
+        if self._regions is not None and self._head is not None and not self._decoded:
+            t0 = time.perf_counter()
+            sub = self._regions.decode(self._head[0], memoryview(self.data)[self._head[1]:], x0, y0, x1, y1)
+            self.decode_ms += (time.perf_counter() - t0) * 1e3
+            return sub
         if lay is None or self._decoded:
             full = self.array()
             return None if full is None else full[y0:y1, x0:x1]
