@@ -51,6 +51,7 @@ def test_a_region_of_a_plain_jpeg_decodes_to_exactly_the_whole_decode(h: int, w:
     assert j.shape == (h, w, 3)
     xa, xb = sorted((int(box[0] * (w - 1)), int(box[1] * (w - 1)) + 1))
     ya, yb = sorted((int(box[2] * (h - 1)), int(box[3] * (h - 1)) + 1))
+    xb, yb = max(xb, xa + 1), max(yb, ya + 1)
     crop = j.crop(xa, ya, xb, yb)
     assert crop is not None and np.array_equal(crop, full[ya:yb, xa:xb])
     assert j._full is None  # nothing decoded whole
@@ -112,6 +113,8 @@ def test_damaged_or_cut_scans_give_none_or_pixels_and_the_decoder_keeps_working(
     cut = JpegImage(data[: start + (len(data) - start) // 3], DEC)
     assert cut.by_regions and cut.crop(0, 100, 128, 128) is None  # rows that are not in the file
     assert np.array_equal(cut.crop(0, 0, 128, 16), full[:16])  # rows that are
+    j = JpegImage(data, DEC)  # a region outside the image (a rig file whose size is not the image's)
+    assert j.crop(100, 0, 140, 20) is None and j.crop(0, 120, 20, 130) is None and j.crop(5, 5, 5, 9) is None
     assert not DEC.broken and np.array_equal(JpegImage(data, DEC).crop(7, 7, 99, 99), full[7:99, 7:99])
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 JPEG_LIB_VERSION = 62  # the libjpeg 6.2 ABI libjpeg-turbo builds by default (soname .so.62)
+TRUSTED_MAX = 64  # headers kept (a camera keeps one; a log's few cameras, a handful)
 JCS_EXT_BGR = 8  # libjpeg-turbo's colour-space extension: B, G, R bytes per pixel
 _SOF_BASELINE = (0xC0, 0xC1)
 _KEEP = {0xC0, 0xC1, 0xC4, 0xDB, 0xDD, 0xDA, 0xE0, 0xEE}  # frame, tables, restart, scan, JFIF, Adobe
@@ -194,7 +195,7 @@ class RegionDecoder:
         self._c = _Decompress()
         self._c.err = ctypes.pointer(self._err)
         lib.jpeg_CreateDecompress(ctypes.byref(self._c), JPEG_LIB_VERSION, ctypes.sizeof(_Decompress))
-        self._trusted: set[bytes] = set()
+        self._trusted: dict[bytes, None] = {}  # insertion-ordered: the oldest go first past TRUSTED_MAX
         self._read_scanlines = lib.jpeg_read_scanlines
 
     def _on_error(self, _cinfo: int) -> None:
@@ -209,14 +210,15 @@ class RegionDecoder:
 
     def trust(self, header: bytes) -> None:
         """Admit a canonical header (:func:`canonical_header`) whose image a full decoder read."""
-        if len(self._trusted) < 64:
-            self._trusted.add(header)
+        if len(self._trusted) >= TRUSTED_MAX:
+            del self._trusted[next(iter(self._trusted))]
+        self._trusted[header] = None
 
     def decode(self, header: bytes, scan: memoryview | bytes, x0: int, y0: int, x1: int,
                y1: int) -> NDArray[np.uint8] | None:
-        """Pixels [y0:y1, x0:x1] (inside the image) as (y1 - y0, x1 - x0, 3) BGR of the JPEG
-        ``header`` (trusted) + ``scan`` (the frame's bytes from its scan data on); None if the
-        decoder is broken, the header not trusted, or the region's decoding met damaged data."""
+        """Pixels [y0:y1, x0:x1] as (y1 - y0, x1 - x0, 3) BGR of the JPEG ``header`` (trusted) +
+        ``scan`` (the frame's bytes from its scan data on); None if the decoder is broken, the
+        header not trusted, the region not inside the image, or its decoding met damaged data."""
         if self.broken or header not in self._trusted:
             return None
         lib, c, ref = self._lib, self._c, ctypes.byref(self._c)
@@ -224,6 +226,9 @@ class RegionDecoder:
         self._err.num_warnings = 0
         lib.jpeg_mem_src(ref, buf, len(buf))
         lib.jpeg_read_header(ref, 1)
+        if not (0 <= x0 < x1 <= c.image_width and 0 <= y0 < y1 <= c.image_height):
+            lib.jpeg_abort_decompress(ref)  # libjpeg's crop would raise a fatal error: not asked
+            return None
         c.out_color_space = JCS_EXT_BGR
         lib.jpeg_start_decompress(ref)
         if self.broken or c.output_components != 3:
