@@ -9,19 +9,25 @@ mean over the run) and the rest, the pose error those errors make through the fi
 (checked against the tracker's: the two NEES agree) and each camera's share of it, and the
 variance components (factor, floor) the tracker ended with.
 
+The run's mean position error (a bias every pose shares, which no residual shows) and the NEES
+with it removed; ``--specular 0`` runs the same world without highlights on the spheres.
+
     python -m benchmarks.rig_noise [--rig rigs/lab_realistic.toml] [--scenario hover] [--duration 20]
+                                   [--specular 0]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
-from benchmarks.rig_tracking import ensure_log
+from benchmarks.rig_tracking import OUT, ensure_log
 from uavtrack.adapters.jpeg import JpegImage
 from uavtrack.core.rigidfit import Observation, _residuals_jacobian, _stack
 from uavtrack.frames import so3_log, transform_points
@@ -80,6 +86,19 @@ def _nees(x: np.ndarray, covs: np.ndarray) -> list[float]:
             float(np.mean([a[3:] @ np.linalg.solve(c[3:, 3:], a[3:]) for a, c in zip(x, covs)]))]
 
 
+def with_specular(rig_path: str, specular: float) -> str:
+    """A copy of the rig file (under benchmarks/out/) whose [lighting] ``specular`` is ``specular``."""
+    text = Path(rig_path).read_text()
+    new, n = re.subn(r"(?m)^specular\s*=\s*[0-9.eE+-]+", f"specular = {specular:g}", text)
+    if n != 1:
+        raise SystemExit(f"{rig_path}: no [lighting] specular line to change")
+    out = OUT / f"{Path(rig_path).stem}_specular_{specular:g}.toml"
+    OUT.mkdir(exist_ok=True)
+    if not out.exists() or out.read_text() != new:
+        out.write_text(new)
+    return str(out)
+
+
 def evaluate(rig_path: str, scenario: str, duration: float, seed: int) -> dict:
     log = ensure_log(scenario, duration, seed, rig_path)
     tr, rows = collect(log)
@@ -113,6 +132,17 @@ def evaluate(rig_path: str, scenario: str, duration: float, seed: int) -> dict:
     res["nees_rot_pos"] = {"tracker": _nees(np.array(actual), covs), "linearised": _nees(np.array(lin), covs),
                            "static_part": _nees(np.array(stat), covs),
                            "each_camera_alone": {names[c]: _nees(np.array(v), covs) for c, v in sorted(per_cam.items())}}
+    # the error the run's poses share: a bias the residuals cannot show (every marker's apparent
+    # centre moved the same way in the world moves the body), and the NEES without it
+    e_pos = -np.array(actual)[:, 3:]  # estimate - truth [m, world]
+    bias = e_pos.mean(axis=0)
+    C_pos = covs[:, 3:, 3:]
+    res["position_bias"] = {
+        "mean_error_world_mm": (1e3 * bias).tolist(),
+        "rmse_mm": float(1e3 * np.sqrt(np.mean(np.sum(e_pos ** 2, axis=1)))),
+        "rmse_bias_removed_mm": float(1e3 * np.sqrt(np.mean(np.sum((e_pos - bias) ** 2, axis=1)))),
+        "nees_pos_bias_removed": float(np.mean(np.einsum("ni,nij,nj->n", e_pos - bias, np.linalg.inv(C_pos),
+                                                         e_pos - bias)))}
     res["noise_at_end"] = {n: {"factor": float(f), "floor_px": float(np.sqrt(b))}
                            for n, f, b in zip(names, tr.noise.factor, tr.noise.floor_px2)}
     return res
@@ -124,8 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="hover")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--specular", type=float, default=None,
+                    help="the rig with its [lighting] specular set to this (0: no highlights on the spheres)")
     args = ap.parse_args(argv)
-    json.dump(evaluate(args.rig, args.scenario, args.duration, args.seed), sys.stdout, indent=1)
+    rig = args.rig if args.specular is None else with_specular(args.rig, args.specular)
+    json.dump(evaluate(rig, args.scenario, args.duration, args.seed), sys.stdout, indent=1)
     print()
     return 0
 
