@@ -5,8 +5,8 @@ every byte before it (ITU-T T.81, sec. F.1.2). What can be skipped is everything
 entropy decoding: libjpeg-turbo's ``jpeg_skip_scanlines`` Huffman-decodes the rows above a
 region without the inverse DCT, upsampling or colour conversion, ``jpeg_crop_scanline`` limits
 those to the region's iMCU columns, and decoding stops after the region's last row
-(libjpeg-turbo's libjpeg.txt, "Partial image decompression"). On our 640 x 480 frames that costs
-about a third of a whole decode for a 128 px region in the middle
+(libjpeg-turbo's libjpeg.txt, "Partial image decompression"). On our 640 x 480 frames a 128 x 96
+region in the middle costs a quarter (4:4:4) to a half (4:2:0) of a whole decode, less near the top
 (``python -m benchmarks.jpeg_band_decode``).
 
 OpenCV links its own libjpeg without exposing these calls; the library used here is the
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import glob
 import os
 import struct
@@ -162,8 +163,8 @@ def canonical_header(data: bytes) -> tuple[bytes, int, int, int] | None:
                 h, w, nc = struct.unpack_from(">HHB", data, i + 5)
                 if data[i + 4] != 8 or nc not in (1, 3) or h == 0 or w == 0 or ln != 8 + 3 * nc:
                     return None
-            elif 0xC2 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC) or m in (0xCC, 0xDC, 0xDE, 0xDF):
-                return None  # progressive, lossless, arithmetic, hierarchical
+            elif (0xC2 <= m <= 0xCF and m != 0xC4) or m in (0xDC, 0xDE, 0xDF):
+                return None  # progressive, lossless, arithmetic (and its DAC), hierarchical, DNL
             if m in _KEEP:
                 parts.append(data[i:i + 2 + ln])
             elif not (0xE0 <= m <= 0xEF or m == 0xFE):
@@ -237,7 +238,7 @@ class RegionDecoder:
         W = c.output_width
         # with subsampled chroma, one iMCU column each side: fancy upsampling at a crop's edge sees no
         # neighbour and would differ from the whole decode there (jpeg_skip_scanlines keeps the
-        # rows above exact: no row margin; tests/test_jpeg_band.py)
+        # rows above exact: no row margin; tests/test_libjpeg.py)
         pad = 8 * c.max_h_samp_factor if c.max_h_samp_factor > 1 else 0
         cx0, cx1 = max(0, x0 - pad), min(W, x1 + pad)
         xo, wd = _u(cx0), _u(cx1 - cx0)
@@ -261,13 +262,9 @@ class RegionDecoder:
         return out[:, x0 - xo.value:x1 - xo.value]
 
 
-_DECODER: list[RegionDecoder | None] = []
-
-
+@functools.cache
 def region_decoder() -> RegionDecoder | None:
     """This process's decoder (made on first use), or None without a usable libjpeg-turbo."""
-    if not _DECODER:
-        lib = _load()
-        dec = RegionDecoder(lib) if lib is not None else None
-        _DECODER.append(dec if dec is not None and not dec.broken else None)
-    return _DECODER[0]
+    lib = _load()
+    dec = RegionDecoder(lib) if lib is not None else None
+    return dec if dec is not None and not dec.broken else None
