@@ -184,3 +184,28 @@ def test_bad_bags_are_one_line(vehicle_rig, tmp_path):
     r = subprocess.run([sys.executable, "-m", "uavtrack.cli", "replay", str(no_images), "--rig", str(vehicle_rig),
                         "--out", str(tmp_path / "o.mcap")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_drivers_camera_info_per_image_reaches_the_output_once_a_second(tmp_path):
+    """Camera drivers publish a CameraInfo with every image; a recording has one a second."""
+    from mcap_ros2.writer import Writer
+
+    from sim.ros2msgs import DEFINITIONS
+
+    bag = tmp_path / "info30.mcap"
+    with open(bag, "wb") as f:
+        w = Writer(f)
+        sch = {k: w.register_msgdef(k, v) for k, v in DEFINITIONS.items()}
+        for i in range(90):  # 3 s at 30 Hz
+            t = i * 33_333_333
+            w.write_message("/ext1/camera_info", sch["sensor_msgs/msg/CameraInfo"], _info("ext1_optical_frame"),
+                            log_time=t, publish_time=t)
+            w.write_message("/ext1/image/compressed", sch["sensor_msgs/msg/CompressedImage"], _jpeg("ext1", i),
+                            log_time=t, publish_time=t)
+        w.finish()
+    src = open_log(bag, DEFAULT_RIG)
+    msgs = list(src.messages(ReadReport()))
+    cal = [m.log_time_ns for m in msgs if m.topic == tp.cam_calibration("ext1")]
+    assert len([m for m in msgs if m.topic == tp.cam_image("ext1")]) == 90
+    assert len(cal) == 3 and np.all(np.diff(cal) >= 1_000_000_000)
+    assert src.counts["camera_info_thinned"] == 87

@@ -13,7 +13,8 @@ the uavtrack recording format (docs/log-format.md).
 
 A ROS 2 bag (rosbag2 MCAP: profile ``ros2``, CDR) is converted message by message as it is read:
 ``sensor_msgs/CompressedImage`` and ``sensor_msgs/Image`` (bgr8, rgb8, bayer_rggb8; raw images are
-stored as PNG) to ``/cam/<camera>/image``, ``CameraInfo`` to ``/cam/<camera>/calibration``,
+stored as PNG) to ``/cam/<camera>/image``, ``CameraInfo`` to ``/cam/<camera>/calibration`` (one a
+second per camera: drivers publish one per image),
 ``sensor_msgs/Imu`` to ``/imu`` (rotated into the body frame by the static transforms), a
 ``geometry_msgs/PoseStamped`` topic given as truth to ``/truth/pose``. Times are the messages'
 header stamps; the log time is the recorder's receive time. Cameras are matched to the rig's by
@@ -49,6 +50,7 @@ Array = NDArray[np.float64]
 BODY_FRAMES = ("base_link", "body")
 FRAME_SUFFIXES = ("_optical_frame", "_optical", "_link", "_frame")
 SCAN_NS = 3_000_000_000  # how much of the log the scan reads for calibrations, transforms and rates
+CALIBRATION_PERIOD_NS = 1_000_000_000  # a bag's CameraInfo reach the output's calibration topics at most this often
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 RAW_ENCODINGS = ("bgr8", "rgb8", "bayer_rggb8")
 
@@ -484,6 +486,10 @@ class _BagConverter:
         self.rig, self.cams, self.imu, self.R_body_imu, self.truth = rig, dict(cams), imu, R_body_imu, truth_topic
         self.dec = Ros2Decoder()
         self.counts: dict[str, int] = {}
+        # camera drivers publish a CameraInfo with every image (30 Hz); the output's calibration
+        # topics carry one a second, as a recording's do, and the rest are not even decoded
+        self._info_cam: dict[str, str | None] = {}  # CameraInfo topic -> its camera (None: none of ours)
+        self._info_last: dict[str, int] = {}  # camera -> log time of its last calibration written [ns]
 
     def _count(self, k: str) -> None:
         self.counts[k] = self.counts.get(k, 0) + 1
@@ -502,9 +508,14 @@ class _BagConverter:
                 yield proto_message(tp.TF, fg.frame_transform(m.log_time_ns, "body", o.name, o.T_parent_cam),
                                     m.log_time_ns)
             name = self.cams.get(m.topic)
-            if name is None and m.topic != self.imu and m.topic != self.truth and not (
-                    m.schema_name == "sensor_msgs/msg/CameraInfo"):
+            is_info = m.schema_name == "sensor_msgs/msg/CameraInfo"
+            if name is None and m.topic != self.imu and m.topic != self.truth and not is_info:
                 continue
+            if is_info and m.topic in self._info_cam:
+                known = self._info_cam[m.topic]
+                if known is None or m.log_time_ns - self._info_last[known] < CALIBRATION_PERIOD_NS:
+                    self._count("camera_info_thinned")
+                    continue
             try:
                 msg = self.dec.decode(m)
             except ValueError:
@@ -528,8 +539,10 @@ class _BagConverter:
                     yield proto_message(tp.TRUTH_POSE, fg.pose_in_frame(t, "world", T), t)
                 else:  # a CameraInfo: the calibration topic of the camera whose frame it names
                     cam = next((n for t, n in self.cams.items() if n == _base_name(msg.header.frame_id)), None)
+                    self._info_cam[m.topic] = cam
                     if cam is None:
                         continue
+                    self._info_last[cam] = m.log_time_ns
                     model = CameraModel.from_ros(msg.width, msg.height, msg.distortion_model, list(msg.d),
                                                  list(msg.k), list(msg.p))
                     yield proto_message(tp.cam_calibration(cam), fg.camera_calibration(stamp_ns(msg.header), cam, model),
