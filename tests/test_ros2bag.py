@@ -209,3 +209,22 @@ def test_a_drivers_camera_info_per_image_reaches_the_output_once_a_second(tmp_pa
     assert len([m for m in msgs if m.topic == tp.cam_image("ext1")]) == 90
     assert len(cal) == 3 and np.all(np.diff(cal) >= 1_000_000_000)
     assert src.counts["camera_info_thinned"] == 87
+
+
+def test_the_scan_reads_on_into_a_split_bags_next_file(tmp_path):
+    """rosbag2 splits a recording by size or duration: what the scan looks for (CameraInfo,
+    /tf_static) may first come in the second file."""
+    import yaml
+
+    from uavtrack.adapters.ros2bag import bag_files
+    from uavtrack.logformat.source import _scan_bag
+
+    folder = tmp_path / "split"
+    folder.mkdir()
+    _write_bag(folder / "split_0.mcap", [("/ext1/image/compressed", "sensor_msgs/msg/CompressedImage", _jpeg("ext1", i))
+                                          for i in range(3)])
+    _write_bag(folder / "split_1.mcap", [("/ext1/camera_info", "sensor_msgs/msg/CameraInfo", _info("ext1"))])
+    (folder / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": {
+        "version": 5, "storage_identifier": "mcap", "relative_file_paths": ["split_0.mcap", "split_1.mcap"]}}))
+    sc = _scan_bag(bag_files(folder))
+    assert "ext1" in sc.infos and sc.infos["ext1"][0] == "/ext1/camera_info"

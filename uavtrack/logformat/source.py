@@ -320,11 +320,13 @@ def _scan_bag(files: list[Path]) -> _BagScan:
 
     dec, sc = Ros2Decoder(), _BagScan()
     t0 = None
-    for f in files[:1]:
+    for f in files:  # a bag split by size or duration: the scan goes on into the next file
+        past = False
         for m in read_messages(f):
             t0 = m.log_time_ns if t0 is None else t0
             sc.types.setdefault(m.topic, m.schema_name)
             if m.log_time_ns - t0 > SCAN_NS:
+                past = True
                 break
             if m.schema_name in IMAGE_TYPES or m.schema_name in ("sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/Imu",
                                                                  "tf2_msgs/msg/TFMessage"):
@@ -346,6 +348,8 @@ def _scan_bag(files: list[Path]) -> _BagScan:
                     sc.encodings.setdefault(m.topic, msg.encoding)
             elif m.schema_name == "sensor_msgs/msg/CameraInfo":
                 sc.infos.setdefault(_base_name(msg.header.frame_id), (m.topic, msg))
+        if past:
+            break
     return sc
 
 
