@@ -34,3 +34,29 @@ def test_golden_log_reproduces_its_report(tmp_path: Path) -> None:
     for k, v in w.items():
         assert g[k] == pytest.approx(v, rel=1e-6, abs=1e-12, nan_ok=True), k
     assert got["landing"] == want["landing"]
+
+
+def test_a_rig_with_its_cameras_in_another_order_and_one_more_gives_the_same_run(tmp_path: Path) -> None:
+    """``--rig`` with the golden log's cameras in another order plus a camera the log has no
+    images from (reported missing) gives the golden report's rig and fused figures."""
+    import tomllib
+
+    from uavtrack.config import dump_toml
+    from uavtrack.logformat import load_rig_from_log
+    from uavtrack.logformat import topics as tp
+
+    rig_text = load_rig_from_log(GOLDEN / "hover_short.mcap").text
+    d = tomllib.loads(rig_text)
+    by = {c["name"]: c for c in d["cameras"]}
+    extra = dict(by["ext1"], name="ext4")
+    d["cameras"] = [by["ext3"], extra, by["ext1"], by["ext2"]]
+    rig = tmp_path / "reordered.toml"
+    rig.write_text(dump_toml(d, "the golden log's rig, cameras reordered, one added"))
+    out = tmp_path / "run.mcap"
+    res = replay(GOLDEN / "hover_short.mcap", out, ReplayOptions(progress=False, rig=str(rig)))
+    assert res.missing == [tp.cam_image("ext4")], res.missing  # reported, the rest runs
+    got = compute(load_run(out))["sources"]
+    want = json.loads((GOLDEN / "hover_short.report.json").read_text())["sources"]
+    for src in ("rig", "fused"):
+        for k in ("n", "pos_rmse_m", "yaw_rmse_deg", "nees_pos"):
+            assert got[src]["phases"]["all"][k] == pytest.approx(want[src]["phases"]["all"][k], rel=1e-6), (src, k)
