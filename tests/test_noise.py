@@ -147,3 +147,21 @@ def test_rig_poses_can_be_fused_with_their_measured_correlation_time() -> None:
     assert pol.rig_cov(cov, float("nan")) == pytest.approx(cov)
     fixed = PolicyState(FusionPolicy(rig_cov_inflation=5.0, rig_cov_inflation_rot=100.0))
     assert np.diag(fixed.rig_cov(cov, 12.0)) == pytest.approx([1e-4] * 3 + [5e-6] * 3)
+
+
+def test_a_noise_that_is_a_multiple_of_the_model_is_found_whatever_its_size() -> None:
+    """Errors 4x the detector's variance: the factor converges to 4 with no floor, the prior
+    weighing as ``prior_dof`` observations at any factor (it weighed ~a^2 times more and pulled a
+    factor of 4 to 3.76, the floor taking the rest)."""
+    rng = np.random.default_rng(0)
+    vf = VarianceFactors(1)
+    for _ in range(3000):
+        K = 12
+        sd2 = rng.uniform(0.01, 0.3, K)  # the detector's variances [px^2], isotropic
+        cur = vf.factor[0] * sd2 + vf.floor_px2[0]
+        alpha, beta = sd2 / cur, 1.0 / cur
+        r = np.full(K, (2 * K - 6) / K)
+        chi2 = r * 4.0 * alpha * rng.chisquare(2, K) / 2  # E = r (4 alpha): the residuals' share
+        vf.update_observations(np.zeros(K, int), chi2, r, alpha, beta)
+    assert vf.factor[0] == pytest.approx(4.0, rel=0.02)
+    assert np.sqrt(vf.floor_px2[0]) < 0.03

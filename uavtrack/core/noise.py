@@ -62,10 +62,11 @@ class VarianceFactors:
         self.bounds = bounds
         self.floor_max_px2 = floor_max_px**2
         # windowed normal equations of the (a, b) least-squares problem per camera (the data's), and
-        # the windowed sums of r_k and r_k beta_k, which scale the prior on b
+        # the windowed sums of r_k, r_k alpha_k and r_k beta_k, which scale the priors on a and b
         self.M = np.zeros((n_cams, 2, 2))
         self.y = np.zeros((n_cams, 2))
         self.sum_r = np.zeros(n_cams)
+        self.sum_ra = np.zeros(n_cams)
         self.sum_rb = np.zeros(n_cams)
         self._a = np.ones(n_cams)
         self._b = np.zeros(n_cams)
@@ -84,19 +85,24 @@ class VarianceFactors:
         self.M *= self.lam
         self.y *= self.lam
         self.sum_r *= self.lam
+        self.sum_ra *= self.lam
         self.sum_rb *= self.lam
 
     def _solve(self, cams: NDArray) -> None:
         """(a, b) per camera from its normal equations with the prior, within a in ``bounds``, b in
         [0, floor max]: the unconstrained solution, or on an active bound the other component's
-        best value. The prior is ``prior_dof`` pseudo-observations a = 1 and b beta_mean = 0, with
-        beta_mean the data's mean beta (so that it weighs as much as that many observations would,
-        whatever the pixels' scale against the detector's model)."""
+        best value. The prior is ``prior_dof`` pseudo-observations a alpha_mean = alpha_mean and
+        b beta_mean = 0, with alpha_mean, beta_mean the data's mean alpha and beta: it weighs as
+        much as that many observations would, whatever the pixels' scale against the detector's
+        model and however far the factor already is from 1 (alpha ~ 1 / a: with a plain a = 1 a
+        factor of 4 was pulled to 3.76, the floor taking up the rest)."""
         lo, hi = self.bounds
         for c in np.unique(cams):
-            beta_mean = self.sum_rb[c] / self.sum_r[c] if self.sum_r[c] > 0 else 0.0
-            M = self.M[c] + self.prior_dof * np.diag([1.0, beta_mean**2 + 1e-12])
-            y = self.y[c] + np.array([self.prior_dof, 0.0])
+            has = self.sum_r[c] > 0
+            alpha_mean = self.sum_ra[c] / self.sum_r[c] if has else 1.0
+            beta_mean = self.sum_rb[c] / self.sum_r[c] if has else 0.0
+            M = self.M[c] + self.prior_dof * np.diag([alpha_mean**2, beta_mean**2 + 1e-12])
+            y = self.y[c] + np.array([self.prior_dof * alpha_mean**2, 0.0])
             try:
                 a, b = np.linalg.solve(M, y)
             except np.linalg.LinAlgError:
@@ -128,6 +134,7 @@ class VarianceFactors:
             self.M[c, 0, 0] += r
             self.y[c, 0] += r * q
             self.sum_r[c] += r
+            self.sum_ra[c] += r  # alpha = 1: the chi2 is under the detector's model
         self._solve(np.asarray(cams))
 
     def update_observations(self, cam: NDArray, chi2: Array, redundancy: Array, alpha: Array, beta: Array) -> None:
@@ -143,6 +150,7 @@ class VarianceFactors:
         np.add.at(self.M, cam, r[:, None, None] * V[:, :, None] * V[:, None, :])
         np.add.at(self.y, cam, (r * q)[:, None] * V)
         np.add.at(self.sum_r, cam, r)
+        np.add.at(self.sum_ra, cam, r * V[:, 0])
         np.add.at(self.sum_rb, cam, r * V[:, 1])
         self._solve(cam)
 
