@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uavtrack.adapters.jpeg import JpegImage, encode_jpeg
-from uavtrack.adapters.libjpeg import canonical_header, region_decoder
+from uavtrack.adapters.jpeg import JpegImage, canonical_header, encode_jpeg
+from uavtrack.adapters.libjpeg import region_decoder
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.logformat import frame_sets_of, load_rig_from_log
 from uavtrack.tracking import RigTracker

@@ -31,13 +31,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from uavtrack.adapters.libjpeg import RegionDecoder, canonical_header
+from uavtrack.adapters.libjpeg import RegionDecoder
 from uavtrack.adapters.opencv import decode_jpeg
 
 SAMPLING = {"444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "422": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
             "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
 _MCU_W = {"444": 8, "422": 16, "420": 16}
 _SOF_BASELINE = (0xC0, 0xC1)  # Huffman, sequential (baseline / extended)
+_LIBJPEG_READS = {0xC0, 0xC1, 0xC4, 0xDB, 0xDD, 0xDA, 0xE0, 0xEE}  # frame, tables, restart, scan, JFIF, Adobe
 RESTART_MCUS_MAX = 16  # restart interval: the largest divisor of the MCUs per row up to this (128 px)
 
 
@@ -150,6 +151,41 @@ def chroma_subsampled(data: bytes) -> bool:
     except (IndexError, ValueError, struct.error):
         return False
     return False
+
+
+def canonical_header(data: bytes) -> tuple[bytes, int, int, int] | None:
+    """The header of a single-scan baseline Huffman JPEG as libjpeg reads it: every segment from
+    SOI to the scan header (SOS) included, without the APPn / COM segments libjpeg skips
+    (APP0 JFIF and APP14 Adobe kept), and where the scan's data starts, with the frame's height
+    and width: ``(header, scan_start, height, width)``. None for anything else (progressive,
+    arithmetic, lossless, a scan of fewer than all components, a damaged or cut header). What
+    :class:`uavtrack.adapters.libjpeg.RegionDecoder` trusts and is handed."""
+    parts, sof, n = [b"\xff\xd8"], -1, len(data)
+    h = w = 0
+    try:
+        for i, m, ln in _segments(data):
+            if ln < 2 or i + 2 + ln > n:
+                return None
+            if m in _SOF_BASELINE:
+                if sof >= 0:
+                    return None
+                sof = i
+                h, w, nc = struct.unpack_from(">HHB", data, i + 5)
+                if data[i + 4] != 8 or nc not in (1, 3) or h == 0 or w == 0 or ln != 8 + 3 * nc:
+                    return None
+            elif (0xC2 <= m <= 0xCF and m != 0xC4) or m in (0xDC, 0xDE, 0xDF):
+                return None  # progressive, lossless, arithmetic (and its DAC), hierarchical, DNL
+            if m in _LIBJPEG_READS:
+                parts.append(data[i:i + 2 + ln])
+            elif not (0xE0 <= m <= 0xEF or m == 0xFE):
+                return None  # anything else before the scan: leave it to a full decoder
+            if m == 0xDA:
+                if sof < 0 or data[i + 4] != data[sof + 9]:
+                    return None
+                return b"".join(parts), i + 2 + ln, h, w
+    except (IndexError, ValueError, struct.error):
+        return None
+    return None
 
 
 class JpegImage:

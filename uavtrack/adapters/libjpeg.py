@@ -35,7 +35,6 @@ import ctypes.util
 import functools
 import glob
 import os
-import struct
 from collections.abc import Iterator
 
 import numpy as np
@@ -44,8 +43,6 @@ from numpy.typing import NDArray
 JPEG_LIB_VERSION = 62  # the libjpeg 6.2 ABI libjpeg-turbo builds by default (soname .so.62)
 TRUSTED_MAX = 64  # headers kept (a camera keeps one; a log's few cameras, a handful)
 JCS_EXT_BGR = 8  # libjpeg-turbo's colour-space extension: B, G, R bytes per pixel
-_SOF_BASELINE = (0xC0, 0xC1)
-_KEEP = {0xC0, 0xC1, 0xC4, 0xDB, 0xDD, 0xDA, 0xE0, 0xEE}  # frame, tables, restart, scan, JFIF, Adobe
 
 
 class _ErrorMgr(ctypes.Structure):
@@ -136,49 +133,6 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.jpeg_read_scanlines.argtypes, lib.jpeg_read_scanlines.restype = [D, ctypes.c_void_p, _u], _u
 
 
-def canonical_header(data: bytes) -> tuple[bytes, int, int, int] | None:
-    """The header of a single-scan baseline Huffman JPEG as libjpeg reads it: every segment from
-    SOI to the scan header (SOS) included, without the APPn / COM segments libjpeg skips
-    (APP0 JFIF and APP14 Adobe kept), and where the scan's data starts, with the frame's height
-    and width: ``(header, scan_start, height, width)``. None for anything else (progressive,
-    arithmetic, lossless, a scan of fewer than all components, a damaged or cut header)."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        return None
-    parts, i, sof, n = [b"\xff\xd8"], 2, -1, len(data)
-    h = w = 0
-    try:
-        while i + 4 <= n:
-            while data[i] == 0xFF and data[i + 1] == 0xFF:  # fill bytes
-                i += 1
-            if data[i] != 0xFF:
-                return None
-            m = data[i + 1]
-            ln = struct.unpack_from(">H", data, i + 2)[0]
-            if ln < 2 or i + 2 + ln > n:
-                return None
-            if m in _SOF_BASELINE:
-                if sof >= 0:
-                    return None
-                sof = i
-                h, w, nc = struct.unpack_from(">HHB", data, i + 5)
-                if data[i + 4] != 8 or nc not in (1, 3) or h == 0 or w == 0 or ln != 8 + 3 * nc:
-                    return None
-            elif (0xC2 <= m <= 0xCF and m != 0xC4) or m in (0xDC, 0xDE, 0xDF):
-                return None  # progressive, lossless, arithmetic (and its DAC), hierarchical, DNL
-            if m in _KEEP:
-                parts.append(data[i:i + 2 + ln])
-            elif not (0xE0 <= m <= 0xEF or m == 0xFE):
-                return None  # anything else before the scan: leave it to a full decoder
-            if m == 0xDA:
-                if sof < 0 or data[i + 4] != data[sof + 9]:
-                    return None
-                return b"".join(parts), i + 2 + ln, h, w
-            i += 2 + ln
-    except (IndexError, struct.error):
-        return None
-    return None
-
-
 class RegionDecoder:
     """Decodes rectangles of plain baseline JPEGs (colour, any chroma sampling) through
     libjpeg-turbo's partial decompression, to the pixels a whole decode gives there. One per
@@ -210,15 +164,15 @@ class RegionDecoder:
         return header in self._trusted
 
     def trust(self, header: bytes) -> None:
-        """Admit a canonical header (:func:`canonical_header`) whose image a full decoder read."""
+        """Admit a canonical header (:func:`uavtrack.adapters.jpeg.canonical_header`) whose image a full decoder read."""
         if len(self._trusted) >= TRUSTED_MAX:
             del self._trusted[next(iter(self._trusted))]
         self._trusted[header] = None
 
     def decode(self, header: bytes, scan: memoryview | bytes, x0: int, y0: int, x1: int,
                y1: int) -> NDArray[np.uint8] | None:
-        """Pixels [y0:y1, x0:x1] as (y1 - y0, x1 - x0, 3) BGR of the JPEG ``header`` (trusted) +
-        ``scan`` (the frame's bytes from its scan data on); None if the decoder is broken, the
+        """Pixels [y0:y1, x0:x1] as (y1 - y0, x1 - x0, 3) BGR of the JPEG ``header`` (trusted,
+        :func:`uavtrack.adapters.jpeg.canonical_header`) + ``scan`` (the frame's bytes from its scan data on); None if the decoder is broken, the
         header not trusted, the region not inside the image, or its decoding met damaged data."""
         if self.broken or header not in self._trusted:
             return None
