@@ -164,7 +164,8 @@ class RegionDecoder:
         return header in self._trusted
 
     def trust(self, header: bytes) -> None:
-        """Admit a canonical header (:func:`uavtrack.adapters.jpeg.canonical_header`) whose image a full decoder read."""
+        """Admit a canonical header (:func:`uavtrack.adapters.jpeg.canonical_header`) whose image a
+        full decoder read."""
         if len(self._trusted) >= TRUSTED_MAX:
             del self._trusted[next(iter(self._trusted))]
         self._trusted[header] = None
@@ -172,8 +173,9 @@ class RegionDecoder:
     def decode(self, header: bytes, scan: memoryview | bytes, x0: int, y0: int, x1: int,
                y1: int) -> NDArray[np.uint8] | None:
         """Pixels [y0:y1, x0:x1] as (y1 - y0, x1 - x0, 3) BGR of the JPEG ``header`` (trusted,
-        :func:`uavtrack.adapters.jpeg.canonical_header`) + ``scan`` (the frame's bytes from its scan data on); None if the decoder is broken, the
-        header not trusted, the region not inside the image, or its decoding met damaged data."""
+        :func:`uavtrack.adapters.jpeg.canonical_header`) + ``scan`` (the frame's bytes from its
+        scan data on); None if the decoder is broken, the header not trusted, the region not
+        inside the image, or its decoding met damaged data."""
         if self.broken or header not in self._trusted:
             return None
         lib, c, ref = self._lib, self._c, ctypes.byref(self._c)
