@@ -51,11 +51,19 @@ def _attempts(events: list) -> int:
 
 def _land_job(job: tuple) -> dict:
     """One landing of the weather table (a process of its own): (condition, i, seed, start, tmp,
-    autopilot parameters or None)."""
-    cond, i, seed, start, tmp, ap_params = job
+    autopilot parameters or None, controller settings or None)."""
+    cond, i, seed, start, tmp, ap_params, servo_params, latency_scale = job
     rig = load_rig(DEFAULT_RIG)
     sc = _condition(cond)
-    r = _land(rig, sc, seed, Path(tmp) / f"{cond}{i}.mcap", start=start, autopilot_params=ap_params)
+    if latency_scale != 1.0:  # the loop's delays scaled (a slower camera and autopilot)
+        from dataclasses import replace
+
+        lat = sc.latency
+        sc = replace(sc, latency=replace(lat, image_s=lat.image_s * latency_scale,
+                                          image_jitter_s=lat.image_jitter_s * latency_scale,
+                                          actuation_s=lat.actuation_s * latency_scale))
+    r = _land(rig, sc, seed, Path(tmp) / f"{cond}{i}.mcap", start=start, autopilot_params=ap_params,
+              servo_params=servo_params)
     r.pop("height_log")
     r["attempts"] = _attempts(r["events"])
     Path(tmp, f"{cond}{i}.mcap").unlink(missing_ok=True)
@@ -105,14 +113,19 @@ def weather(args: argparse.Namespace) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="uavtrack_wx_"))
     conds = args.conditions.split(",") if args.conditions else list(WEATHER)
-    ap_params = {k: float(v) for k, _, v in (p.partition("=") for p in args.autopilot_param)} or None
+    ap_params = _params(args.autopilot_param)
+    servo_params = _params(args.servo_param)
+    only = {int(x) for x in args.only_starts.split(",")} if args.only_starts else None
     jobs = []
     for cond in conds:
         rng = np.random.default_rng(args.seed)  # the same starts in every condition
         for i in range(args.starts):
             start = (float(rng.uniform(-2.0, 2.0)), float(rng.uniform(-2.0, 2.0)), float(rng.uniform(0.8, 2.2)))
-            jobs.append((cond, i, args.seed + i, start, str(tmp), ap_params))
-    res: dict = {"conditions": {}, "starts": args.starts, "seed": args.seed, "autopilot_params": ap_params}
+            if only is None or i in only:
+                jobs.append((cond, i, args.seed + i, start, str(tmp), ap_params, servo_params, args.latency_scale))
+    res: dict = {"conditions": {}, "starts": args.starts, "seed": args.seed, "autopilot_params": ap_params,
+                 "servo_params": servo_params, "only_starts": sorted(only) if only else None,
+                 "latency_scale": args.latency_scale}
     runs: dict[str, list] = {c: [] for c in conds}
     with mp.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:
         for job, r in zip(jobs, tqdm(pool.imap(_land_job, jobs), total=len(jobs), desc="landings")):
@@ -123,6 +136,8 @@ def weather(args: argparse.Namespace) -> int:
             {k: r[k] for k in ("start", "final_state", "touchdown", "early_contact", "attempts", "wall_s")}
             for r in runs[c]]}
         print(c, json.dumps(res["conditions"][c]["summary"]), file=sys.stderr)
+    if args.no_height_step:
+        return _emit(res, args.out)
     # the height step in 3 m/s wind (turbulence sigma 0.3)
     from dataclasses import replace
 
@@ -130,9 +145,21 @@ def weather(args: argparse.Namespace) -> int:
     hv = load_scenario("hover", duration=14.0)
     hv = replace(hv, wind=replace(_condition("wind3_sigma0.3").wind))
     r = fly(hv, rig, args.seed, tmp / "height.mcap", mission="height", start=(0.0, 0.0, 1.0),
-            height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False, autopilot_params=ap_params)
+            height_steps=[(0.0, 1.0), (6.0, 2.0)], progress=False, autopilot_params=ap_params,
+            servo_params=servo_params)
     res["height_step_wind3"] = _height_step(np.array(r.height_log), 6.0, 1.0, 2.0)
     return _emit(res, args.out)
+
+
+def _params(items: list[str]) -> dict[str, float] | None:
+    """NAME=VALUE strings as a dict of numbers (None when there are none)."""
+    out = {}
+    for p in items:
+        k, eq, v = p.partition("=")
+        if not eq:
+            raise SystemExit(f"{p!r}: expected NAME=VALUE")
+        out[k.strip()] = float(v)
+    return out or None
 
 
 def _height_step(h: np.ndarray, t_step: float, z0: float, z1: float) -> dict:
@@ -154,6 +181,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--autopilot-param", action="append", default=[], metavar="NAME=VALUE",
                     help="a mock autopilot parameter for the landings (e.g. MPC_XY_VEL_I_ACC=0: no velocity integral)")
+    ap.add_argument("--servo-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a landing controller setting (uavtrack/core/servo.py ServoConfig, e.g. dob_bandwidth=4)")
+    ap.add_argument("--only-starts", default=None, metavar="I,J",
+                    help="with --weather: only these of the seeded starts (0-based; the others still drawn)")
+    ap.add_argument("--latency-scale", type=float, default=1.0,
+                    help="with --weather: the scenarios' [latency] delays times this (the controller told so too)")
+    ap.add_argument("--no-height-step", action="store_true", help="with --weather: skip the height step")
     ap.add_argument("--only-realtime", type=int, default=0, metavar="N",
                     help="only N real-time landings (run it on a quiet machine: it measures latency)")
     ap.add_argument("--weather", action="store_true", help="the weather table (see above)")

@@ -42,7 +42,7 @@ from uavtrack.adapters.mavlink import UdpTransport
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
-from uavtrack.core.servo import PbvsController, ServoConfig
+from uavtrack.core.servo import PbvsController, servo_config
 from uavtrack.core.target_servo import LAWS, TargetServo, TargetServoConfig
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
@@ -92,7 +92,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         realtime: bool = False, duration: float | None = None, progress: bool = True,
         flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
         autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry",
-        servo: str = "pbvs", landing: str = "companion") -> FlightResult:
+        servo: str = "pbvs", landing: str = "companion", servo_params: dict[str, float] | None = None) -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
@@ -101,7 +101,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     "land_car" fly on the onboard camera's view of the car of the scenario's ``[car]`` (the rig's
     ``[target]`` on its roof) with ``servo`` "pbvs" or "ibvs" (uavtrack/core/target_servo.py);
     ``landing`` "autopilot" hands a land_car landing to the mock's precision landing on the
-    LANDING_TARGET stream (sim/autopilot/precland.py) once over the board."""
+    LANDING_TARGET stream (sim/autopilot/precland.py) once over the board. ``servo_params``: pad
+    landing controller settings that differ from :class:`ServoConfig`'s defaults (e.g.
+    ``{"dob_bandwidth": 4.0}``)."""
     out = Path(out)
     car: CarPath | None = None
     if mission in TARGET_MISSIONS:
@@ -160,7 +162,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         ap.wind.surface = _roof
     else:
         ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
-                             ServoConfig(latency_s=scenario.latency.actuation_s))
+                             servo_config(latency_s=scenario.latency.actuation_s, **(servo_params or {})))
     pipe = Pipeline(believed or rig, fusion=fusion, target=car is not None)
     writer = McapLogWriter(out)
     rec = RecordingWriter(writer)

@@ -3,10 +3,12 @@ as unit tests on poses given by hand (no flight)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from uavtrack.core.servo import PbvsController, ServoConfig, pbvs_velocity, rate_limit
+from uavtrack.core.servo import PbvsController, ServoConfig, pbvs_velocity, rate_limit, servo_config
 from uavtrack.frames import R_from_rpy, make_T
 
 PAD = np.array([0.5, -0.2, 0.0])
@@ -163,31 +165,104 @@ def test_the_lateral_integral_removes_a_steady_wind_offset() -> None:
     assert _hover_in_wind(c, 30.0, vel=True) < 0.002
 
 
-def _hover_in_force(cfg: ServoConfig, seconds: float, d: float = 0.5) -> tuple[float, float]:
-    """An autopilot velocity loop dv/dt = k_v (v_cmd - v) + d under a steady disturbance ``d``
-    [m/s^2] (wind drag), integrated finely: (the lateral error after ``seconds`` [m], the
-    observer's estimate of d)."""
+def _one_cosine(t: float, t0: float = 1.0, length: float = 1.5, peak: float = 1.75) -> float:
+    """A 1-cosine gust's force [m/s^2] (a 5 m/s gust's rotor drag, ~0.35 / s x 5 m/s)."""
+    return peak / 2 * (1 - np.cos(2 * np.pi * (t - t0) / length)) if t0 <= t <= t0 + length else 0.0
+
+
+def _hover_in_force(cfg: ServoConfig, seconds: float, force=lambda t: 0.5, delay_s: float = 0.0,  # noqa: ANN001
+                    kv_scale: float = 1.0, tau_tilt: float = 0.0) -> tuple[np.ndarray, float]:
+    """An autopilot velocity loop as PX4's offboard runs it, a = k_v (v_cmd - v) + a_ff, reached
+    through a first-order tilt lag ``tau_tilt``, under a disturbance ``force(t)`` along x [m/s^2]
+    (wind drag), integrated in 1 ms steps; ``kv_scale``: the autopilot's real velocity gain over
+    the controller's ``inner_gain_xy``. The estimates are ``delay_s / 2`` old (the controller told
+    their age) and the commands act ``delay_s / 2`` late (its ``latency_s``). Returns the lateral
+    error track (N, 2) (t [s], x error [m]) at 30 Hz and the observer's final estimate of the force."""
+    lag = int(round(delay_s / 2 / 1e-3))
+    cfg = replace(cfg, latency_s=lag * 1e-3)
     ctl = PbvsController(PAD, LANDED, cfg=cfg)
     clk = Clock()
     p = np.array([PAD[0], PAD[1], PAD[2] + cfg.approach_height])
-    v = np.zeros(3)
+    v, a = np.zeros(3), 0.0
     ctl.start_landing(clk(), airborne=True)
     ctl._go(clk.t, "failed")
-    cmd = np.zeros(3)
+    past_p, past_v, cmds = [p.copy()] * (lag + 1), [v.copy()] * (lag + 1), [(0.0, 0.0)] * (lag + 1)
+    t, track = 0.0, []
     for _ in range(int(seconds * 30)):
         for _ in range(33):  # 1 ms steps between the 30 Hz estimates
-            v[:2] += (cfg.inner_gain_xy * (cmd[:2] - v[:2]) + np.array([d, 0.0])) * 1e-3
+            v_cmd, a_ff = cmds[-lag - 1]
+            a_sp = cfg.inner_gain_xy * kv_scale * (v_cmd - v[0]) + a_ff
+            a = a_sp if tau_tilt == 0 else a + (a_sp - a) * 1e-3 / tau_tilt
+            v[0] += (a + force(t)) * 1e-3
             p = p + v * 1e-3
-        cmd = ctl.update(clk(), T_at(*p), COV, True, velocity=v.copy()).v_world
-    return float(np.hypot(*(p[:2] - PAD[:2]))), float(ctl.d_acc[0])
+            t += 1e-3
+            past_p.append(p.copy())
+            past_v.append(v.copy())
+            cmds.append(cmds[-1])
+        out = ctl.update(clk(), T_at(*past_p[-lag - 1]), COV, True, velocity=past_v[-lag - 1], age_s=lag * 1e-3)
+        cmds[-1] = (float(out.v_world[0]), 0.0 if out.a_world is None else float(out.a_world[0]))
+        past_p, past_v, cmds = past_p[-lag - 40:], past_v[-lag - 40:], cmds[-lag - 40:]
+        track.append((t, p[0] - PAD[0]))
+    return np.array(track), float(ctl.d_acc[0])
 
 
-def test_the_disturbance_observer_finds_the_force_and_cancels_it_faster_than_the_integral() -> None:
-    with_dob, d_hat = _hover_in_force(ServoConfig(gain_i_xy=0.0), 3.0)
+@pytest.mark.parametrize("feedforward", [True, False])
+def test_the_disturbance_observer_finds_the_force_and_cancels_it_faster_than_the_integral(feedforward: bool) -> None:
+    c = ServoConfig(dob_feedforward=feedforward)
+    track, d_hat = _hover_in_force(c, 3.0)
     assert d_hat == pytest.approx(0.5, rel=0.1)
-    assert with_dob < 0.01
-    integral_only, _ = _hover_in_force(ServoConfig(dob_bandwidth=0.0), 3.0)
-    assert integral_only > 3 * with_dob
+    assert abs(track[-1, 1]) < 0.01
+    integral_only, _ = _hover_in_force(replace(c, dob_bandwidth=0.0), 3.0)
+    assert abs(integral_only[-1, 1]) > 3 * abs(track[-1, 1])
+    # the observer is an integral action itself: it settles the steady force exactly, no integral beside it
+    track, _ = _hover_in_force(c, 20.0)
+    assert abs(track[-1, 1]) < 1e-4
+
+
+def test_the_observers_bandwidth_rejects_turbulence_and_keeps_its_margin_to_latency() -> None:
+    """At 2.5 rad/s, where the cascade's disturbance sensitivity peaks, the default bandwidth
+    rejects a fluctuating force clearly better than a third of it; with the loop's delays three
+    times a USB camera and PX4's (0.15 s: half of it told to the controller as the estimates'
+    age, half as the actuation latency) it still settles a steady force."""
+    c = ServoConfig()
+
+    def rms(track: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(track[len(track) // 2:, 1] ** 2)))
+
+    def turbulence(t: float) -> float:
+        return 0.2 * np.cos(2.5 * t)
+
+    fast = rms(_hover_in_force(c, 20.0, turbulence)[0])
+    slow = rms(_hover_in_force(replace(c, dob_bandwidth=c.dob_bandwidth / 3), 20.0, turbulence)[0])
+    none = rms(_hover_in_force(replace(c, dob_bandwidth=0.0), 20.0, turbulence)[0])
+    assert fast < 0.7 * slow < 0.7 * none
+    track, d_hat = _hover_in_force(c, 10.0, delay_s=0.15)
+    assert abs(track[-1, 1]) < 0.005 and d_hat == pytest.approx(0.5, rel=0.1)
+
+
+def test_a_gust_is_rejected_without_ringing_and_the_feed_forward_is_robust_to_the_autopilots_gain() -> None:
+    """A 1-cosine gust (1.5 s, 1.75 m/s^2 of drag) through a 0.08 s tilt lag and 50 ms of delays:
+    pushed off, swung back less than it was pushed and settled (< 1.5 cm) 3 s after the gust, with
+    the observer's cancellation sent as an acceleration; as a velocity offset -d / k_v it is only
+    right for the k_v the controller assumes (an autopilot 30 % softer swings back far more)."""
+    c = ServoConfig()
+    for kv_scale in (1.0, 0.7, 1.3):
+        track, _ = _hover_in_force(c, 8.0, _one_cosine, delay_s=0.05, kv_scale=kv_scale, tau_tilt=0.08)
+        push, back = track[:, 1].max(), -track[:, 1].min()
+        assert 0.03 < push < 0.2 and back < 0.8 * push, (kv_scale, push, back)
+        assert np.abs(track[track[:, 0] > 5.5, 1]).max() < 0.015, kv_scale
+    soft_offset, _ = _hover_in_force(replace(c, dob_feedforward=False), 8.0, _one_cosine, delay_s=0.05,
+                                     kv_scale=0.7, tau_tilt=0.08)
+    soft_ff, _ = _hover_in_force(c, 8.0, _one_cosine, delay_s=0.05, kv_scale=0.7, tau_tilt=0.08)
+    assert -soft_offset[:, 1].min() > 1.5 * -soft_ff[:, 1].min()
+    assert PbvsController(PAD, LANDED, cfg=replace(c, dob_feedforward=False))._a_ff() is None
+
+
+def test_servo_config_takes_numbers_by_name_and_names_what_it_knows() -> None:
+    c = servo_config(dob_bandwidth=4, max_attempts=2.0, latency_s=0.02)
+    assert c.dob_bandwidth == 4.0 and c.max_attempts == 2 and isinstance(c.max_attempts, int) and c.latency_s == 0.02
+    with pytest.raises(ValueError, match="unknown controller setting 'dob_bw'.*dob_bandwidth"):
+        servo_config(dob_bw=4.0)
 
 
 def test_the_pose_is_predicted_over_the_latency() -> None:

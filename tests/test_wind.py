@@ -98,7 +98,7 @@ def test_latency_block_parses_and_refuses_an_image_before_its_exposure() -> None
 def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: ANN001
     """A 5 m/s side gust (1-cosine, 1.5 s) while the vehicle holds at 1.0 m: still before it, pushed
     off by centimetres (rotor drag on the airspeed through the velocity loops), brought back after
-    (the controller's lateral integral)."""
+    without swinging past (the controller's disturbance observer)."""
     import tomllib
 
     from sim.fly import fly
@@ -114,11 +114,16 @@ def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: A
     r = fly(sc, load_rig(DEFAULT_RIG), 1, out, mission="height", height_steps=[(0.0, 1.0)], progress=False)
     assert not r.interrupted
     truth = load_run(out).truth
-    t, dy = truth.t_ns * 1e-9, np.abs(truth.T[:, 1, 3] + 0.2)
-    before, during, after = dy[t < 1.0].max(), dy[(t > 1.0) & (t < 4.0)].max(), dy[t > 5.5].max()
+    t, y = truth.t_ns * 1e-9, truth.T[:, 1, 3] + 0.2
+    dy = np.abs(y)
+    before, push, back, after = dy[t < 1.0].max(), y[(t > 1.0) & (t < 4.0)].max(), -y[t > 1.0].min(), dy[t > 5.5].max()
     assert before < 0.005
-    assert during > 0.04  # pushed off by centimetres
-    assert after < 0.5 * during
+    assert push > 0.03  # pushed off by centimetres
+    # the gust's end does not throw it back further than the gust pushed it (the observer's
+    # cancellation as a feed-forward; with a rate-limited velocity offset and a lateral integral
+    # beside it the vehicle swung -22 cm after a +14 cm push and rang for 4 s)
+    assert back < 0.8 * push
+    assert after < 0.015
     # the IMU feels the drag (an accelerometer reads every non-gravitational force), so the fused
     # estimate stays on the truth through the gust (it drifted and gated the rig out when it did not)
     run = load_run(out)

@@ -14,7 +14,9 @@ setpoint is smooth, and wrapped in the landing state machine:
 
 Disturbance rejection (wind): a steady force leaves a proportional law with an offset, and the
 autopilot's own velocity integral removes it slowly (PX4's MPC_XY_VEL_I_ACC, ~20 s for a few cm).
-The horizontal law is therefore PI, ``v = -lambda e - k_i int e dt``, the integral being the
+With an estimated velocity, a disturbance observer (:meth:`PbvsController._observe`) estimates
+the force and cancels it as an acceleration feed-forward, which is also an integral action; without
+one the horizontal law is PI, ``v = -lambda e - k_i int e dt``, the integral being the
 controller's estimate of the velocity offset the wind needs; it integrates only within
 ``i_zone_xy`` of the goal and is bounded (conditional-integration anti-windup, Astrom & Hagglund,
 "Advanced PID control", 2006, sec. 3.5). Latency: the pose is predicted over the estimate's age
@@ -51,7 +53,10 @@ FLYING = ("takeoff", "approach", "align", "descend", "final", "height", "abort",
 
 @dataclass(frozen=True)
 class ServoConfig:
-    gain_xy: float = 1.6  # lambda for x, y [1/s] (under the autopilot's velocity loop, MPC_XY_VEL_P_ACC 1.8)
+    # lambda for x, y [1/s], under the autopilot's velocity loop (MPC_XY_VEL_P_ACC 1.8): 1.6 over
+    # it rang (damping ~0.4 with the lateral integral, a 5 m/s gust's aftermath +-20 cm for 4 s);
+    # 1.0 with the observer as a feed-forward and no integral beside it: +11 / -6 cm, settled in 3 s
+    gain_xy: float = 1.0
     gain_z: float = 2.0  # lambda for height [1/s]
     gain_yaw: float = 1.0  # [1/s]
     v_max_xy: float = 0.8  # [m/s]
@@ -68,7 +73,10 @@ class ServoConfig:
     align_tol_yaw: float = np.radians(2.0)
     align_speed_tol: float = 0.05  # [m/s]
     align_time_s: float = 1.0
-    gain_i_xy: float = 0.8  # k_i, the lateral integral (disturbance estimate) [1/s^2]
+    # k_i, the lateral integral [1/s^2]: only while the observer is off (no estimated velocity, or
+    # dob_bandwidth 0); the observer's own steady state is an integral action (e = 0 under a steady
+    # force whatever the plant), and the two together wound up
+    gain_i_xy: float = 0.8
     i_zone_xy: float = 0.25  # integrate only within this lateral error [m]
     dist_max: float = 0.8  # bound on the disturbance estimate [m/s]
     err_filter_s: float = 0.2  # time constant of the low-pass lateral error the decisions use [s]
@@ -77,14 +85,39 @@ class ServoConfig:
     max_attempts: int = 3  # landing attempts before giving up (hover at the approach point)
     latency_s: float = 0.0  # setpoint -> actuation, added to the estimate's measured age [s]
     inner_gain_xy: float = 1.8  # the autopilot's horizontal velocity gain (PX4 MPC_XY_VEL_P_ACC) [1/s]
-    dob_bandwidth: float = 4.0  # the disturbance observer's bandwidth [rad/s] (0: off)
+    # the disturbance observer's bandwidth [rad/s] (0: off). Turbulence peaks the cascade's
+    # sensitivity near 2.5 rad/s; 12 rejected it best (3 m/s wind, sigma 0.3, the four worst of 20
+    # landings: 6-11 mm, 17-25 at the former 4 with a velocity offset and an integral) but
+    # oscillated at ~10 rad/s on unsynchronised rolling-shutter cameras in still air (the fused
+    # velocity's lag and the tilt dynamics are outside its model); 6, half that: 8-15 mm
+    # (benchmarks/closed_loop.py --only-starts 1,3,4,10 --servo-param dob_bandwidth=B)
+    dob_bandwidth: float = 6.0
     dob_max: float = 3.0  # bound on the observed disturbance [m/s^2]
+    # cancel it as an acceleration feed-forward (PX4's offboard adds it to its velocity loop's
+    # output), not rate-limited; else as a velocity offset -d / k_v inside the rate-limited command
+    dob_feedforward: bool = True
     latency_max_s: float = 0.3  # predict over at most this [s]
     pos_sigma_max: float = 0.03  # hold when the estimate's position sigma exceeds this [m]
     lost_timeout_s: float = 0.15  # hold after this long without a valid estimate
     resume_time_s: float = 0.5  # good estimates needed before resuming
     touchdown_height: float = 0.015  # within this of the landed height counts as touched down [m]
     touchdown_time_s: float = 0.3
+
+
+def servo_config(**values: float) -> ServoConfig:
+    """A :class:`ServoConfig` from name = value settings (numbers, as a command line gives them;
+    booleans as 0 / 1, counts as whole numbers). An unknown name is a ``ValueError`` naming the
+    known ones."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(ServoConfig)}
+    out: dict[str, float | int | bool] = {}
+    for k, v in values.items():
+        if k not in known:
+            raise ValueError(f"unknown controller setting {k!r} (known: {', '.join(sorted(known))})")
+        kind = type(getattr(ServoConfig, k))
+        out[k] = bool(v) if kind is bool else int(v) if kind is int else float(v)
+    return ServoConfig(**out)  # type: ignore[arg-type]
 
 
 @dataclass
@@ -149,7 +182,8 @@ class PbvsController:
         self.attempts = 0  # aborted landing attempts
         self.slowed = False  # the descent is being slowed by the cone (for the event)
         self.d_acc = np.zeros(2)  # the disturbance observer's acceleration (x, y) [m/s^2, world]
-        self._sent: deque[tuple[int, Array]] = deque(maxlen=64)  # (sent at [ns, estimate clock], v)
+        self.observing = False  # the observer ran at the last step (the lateral integral rests)
+        self._sent: deque[tuple[int, Array]] = deque(maxlen=64)  # (sent at [ns, estimate clock], (v, a_ff) (6,))
         self._vel_prev: tuple[int, Array] | None = None
 
     def cone_radius(self, h_above_touchdown: float) -> float:
@@ -182,7 +216,7 @@ class PbvsController:
         ``integrate`` and within ``i_zone_xy``; update the low-pass error. Returns (v_goal, |e_f|)."""
         c = self.cfg
         exy = err[:2]
-        if integrate and np.hypot(*exy) < c.i_zone_xy and dt > 0:
+        if integrate and not self.observing and np.hypot(*exy) < c.i_zone_xy and dt > 0:
             self.dist = self.dist - c.gain_i_xy * exy * dt
             n = float(np.hypot(*self.dist))
             if n > c.dist_max:
@@ -197,18 +231,29 @@ class PbvsController:
         return v, float(np.hypot(*self.e_f))
 
     def _offset(self) -> Array:
-        """The disturbance rejection's velocity offset (x, y) [m/s]: the lateral integral's plus the
-        observer's cancellation, -d / k_v."""
-        return self.dist - self.d_acc / self.cfg.inner_gain_xy
+        """The disturbance rejection's velocity offset (x, y) [m/s]: the lateral integral's, plus the
+        observer's cancellation -d / k_v when it is not sent as an acceleration."""
+        return self.dist if self.cfg.dob_feedforward else self.dist - self.d_acc / self.cfg.inner_gain_xy
+
+    def _a_ff(self) -> Array | None:
+        """The observer's cancellation as an acceleration feed-forward, -d (3,) [m/s^2, world], or
+        None (sent as a velocity offset instead, or no observer)."""
+        if not self.cfg.dob_feedforward or self.cfg.dob_bandwidth <= 0:
+            return None
+        return np.array([-self.d_acc[0], -self.d_acc[1], 0.0])
 
     def _observe(self, t_ns: int, velocity: Array | None, flying: bool) -> None:
         """The disturbance observer (Ohishi et al. 1987; Chen et al., "Disturbance-observer-based
         control and related methods", IEEE TIE 2016): the autopilot's velocity loop is modelled as
-        dv/dt = k_v (v_cmd - v) + d; the measured velocity change over the last step less the
-        model's, low-passed at ``dob_bandwidth``, estimates d, which the command cancels (an
-        offset -d / k_v). The command that acted is the one sent ``latency_s`` before."""
+        dv/dt = k_v (v_cmd - v) + a_ff + d; the measured velocity change over the last step less
+        the model's, low-passed at ``dob_bandwidth``, estimates d, which the command cancels: as an
+        acceleration feed-forward a_ff = -d (``dob_feedforward``: exact whatever the autopilot's
+        real velocity gain, and outside the command's rate limit, which slowed the cancellation of
+        a gust's onset and end), or as a velocity offset -d / k_v. The command that acted is the
+        one sent ``latency_s`` before."""
         c = self.cfg
         ok = velocity is not None and np.all(np.isfinite(velocity)) and flying and c.dob_bandwidth > 0
+        self.observing = bool(ok)
         if not ok:
             self._vel_prev = None
             if not flying:
@@ -221,7 +266,7 @@ class PbvsController:
             lag = int(c.latency_s * 1e9)
             acting = next((u for ts, u in reversed(self._sent) if ts <= t0 - lag), None)
             if acting is not None and h < 0.2:
-                raw = (v[:2] - v0[:2]) / h - c.inner_gain_xy * (acting[:2] - v0[:2])
+                raw = (v[:2] - v0[:2]) / h - c.inner_gain_xy * (acting[:2] - v0[:2]) - acting[3:5]
                 self.d_acc += (raw - self.d_acc) * (1.0 - np.exp(-c.dob_bandwidth * h))
                 n = float(np.hypot(*self.d_acc))
                 if n > c.dob_max:
@@ -274,11 +319,10 @@ class PbvsController:
                     goal, w, err = pbvs_velocity(T_world_body[:3, 3], 0.0, self.hold_p, 0.0, c)
                     goal, _ = self._lateral(goal, err, dt, integrate=False)
                 self.v = rate_limit(self.v, goal, dt, c.accel_max)
-                self._sent.append((t_ns + int(age_s * 1e9), self.v.copy()))
-                return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self._offset())
+                return self._command(t_ns, age_s, 0.0, None, err)
         if not ok or T_world_body is None:
             self.v = rate_limit(self.v, np.zeros(3), dt, c.accel_max)
-            return ServoCommand(t_ns, self.state, self.v.copy(), 0.0, None, err, self._offset())
+            return self._command(t_ns, age_s, 0.0, None, err)
         p = T_world_body[:3, 3]
         if velocity is not None and np.all(np.isfinite(velocity)):  # where the command will act
             p = p + np.asarray(velocity, float) * min(age_s + c.latency_s, c.latency_max_s)
@@ -332,8 +376,14 @@ class PbvsController:
             request = "fly"
             self._decide(t_ns, v_goal, err, e_lat, h - h_land, velocity, landed)
         self.v = rate_limit(self.v, v_goal, dt, c.accel_max)
-        self._sent.append((t_ns + int(age_s * 1e9), self.v.copy()))
-        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err, self._offset())
+        return self._command(t_ns, age_s, w, request, err)
+
+    def _command(self, t_ns: int, age_s: float, w: float, request: str | None, err: Array) -> ServoCommand:
+        """The command of a flying state (``self.v``, with the observer's feed-forward), remembered
+        for the observer at the time it leaves."""
+        a = self._a_ff() if self.state in FLYING or self.state == "hold" else None
+        self._sent.append((t_ns + int(age_s * 1e9), np.concatenate([self.v, np.zeros(3) if a is None else a])))
+        return ServoCommand(t_ns, self.state, self.v.copy(), w, request, err, self._offset(), a)
 
     def _decide(self, t_ns: int, v_goal: Array, err: Array, e_lat: float, h_td: float,
                 velocity: Array | None, landed: bool) -> None:

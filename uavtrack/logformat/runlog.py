@@ -114,7 +114,8 @@ class RunLogWriter:
     def command(self, cmd: ServoCommand) -> None:
         self._json(tp.CONTROL_COMMAND, {
             "timestamp_ns": cmd.t_ns, "state": cmd.state, "velocity": cmd.v_world, "yaw_rate": cmd.yaw_rate,
-            "error": cmd.error, "request": cmd.request, "disturbance": cmd.disturbance}, cmd.t_ns, tp.COMMAND_SCHEMA_NAME, tp.COMMAND_SCHEMA)
+            "error": cmd.error, "request": cmd.request, "disturbance": cmd.disturbance,
+            "acceleration": cmd.a_world}, cmd.t_ns, tp.COMMAND_SCHEMA_NAME, tp.COMMAND_SCHEMA)
 
     def timing(self, t_ns: int, stages: Mapping[str, float | None]) -> None:
         self._json(tp.TIMING, {"timestamp_ns": t_ns, **stages}, t_ns, tp.TIMING_SCHEMA_NAME, tp.TIMING_SCHEMA)

@@ -188,12 +188,14 @@ COMMAND_SCHEMA: dict[str, Any] = {
     "type": "object", "title": COMMAND_SCHEMA_NAME,
     "description": "PBVS controller output: state, world-frame velocity setpoint [m/s], yaw rate about world z [rad/s], "
                    "task error (x, y, z [m], yaw [rad]), the disturbance rejection's velocity offset "
-                   "(lateral integral + observer; x, y [m/s], world).",
+                   "(lateral integral, plus the observer's unless sent as an acceleration; x, y [m/s], world), "
+                   "the acceleration feed-forward sent with the velocity (x, y, z [m/s^2], world; null: none).",
     "properties": {
         "timestamp_ns": {"type": "integer"}, "state": {"type": "string"},
         "velocity": {"type": "array", "items": {"type": "number"}}, "yaw_rate": {"type": "number"},
         "error": {"type": "array", "items": {"type": ["number", "null"]}}, "request": {"type": ["string", "null"]},
         "disturbance": {"type": "array", "items": {"type": "number"}},
+        "acceleration": {"type": ["array", "null"], "items": {"type": "number"}},
     },
 }
 TIMING_SCHEMA_NAME = "uavtrack.StageTiming"
