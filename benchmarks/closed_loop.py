@@ -91,12 +91,16 @@ def _summary(runs: list[dict]) -> dict:
     td = [r["touchdown"] for r in runs if r["touchdown"] and r["final_state"] == "done"]
     err = np.array([t["xy_error_m"] for t in td])
     vz = np.array([abs(t["vz_m_s"]) for t in td])
+    tilt = np.array([max(t.get("tilt_deg", 0.0), t.get("tilt_final_max_deg", 0.0)) for t in td])
     att = np.array([r["attempts"] for r in runs])
     return {"runs": len(runs), "landed": len(td),
             "xy_error_p50_m": float(np.percentile(err, 50)) if len(err) else None,
             "xy_error_p95_m": float(np.percentile(err, 95)) if len(err) else None,
             "xy_error_max_m": float(err.max()) if len(err) else None,
             "vz_max_m_s": float(vz.max()) if len(vz) else None,
+            # tip-over: the largest tilt over the final descent and at contact (a quadrotor on skids
+            # tips past ~30-45 deg; PX4's land detector wants < ~8 deg)
+            "tilt_max_deg": float(tilt.max()) if len(tilt) else None,
             "early_contacts": sum(r["early_contact"] for r in runs),
             "aborts": int(att.sum() - len(att)),
             "landed_within_2_attempts_pct": 100.0 * sum(r["final_state"] == "done" and r["attempts"] <= 2

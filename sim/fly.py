@@ -61,6 +61,13 @@ def _moved(T_world_body: np.ndarray, v_world: np.ndarray, w_world: np.ndarray, d
     if dt_s == 0.0:
         return T_world_body
     return make_T(so3_exp(w_world * dt_s) @ T_world_body[:3, :3], T_world_body[:3, 3] + v_world * dt_s)
+
+
+def _tilt(R_world_body: np.ndarray) -> float:
+    """The angle [rad] between the body's z axis and the world's up (the tilt, whatever the yaw)."""
+    return float(np.arccos(np.clip(R_world_body[2, 2], -1.0, 1.0)))
+
+
 IMU_EVERY = 5  # 200 Hz
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover",
@@ -187,6 +194,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     prev_on_ground = ap.state.on_ground
     airborne_once = not prev_on_ground
     last_v = np.zeros(3)
+    last_tilt = 0.0
+    tilt_final_max = 0.0  # the largest tilt [rad] over the final descent and the contact (tip-over check)
     if realtime:  # the autopilot in its own process, as a SITL is: it does not compete for our GIL
         ap = ProcessAutopilot(ap)  # type: ignore[assignment]
         bridge.start_stream(0.036)  # a frame period (33 ms) plus a little: repeats only after a late frame
@@ -264,7 +273,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
             # ground contact bookkeeping (truth)
             if st.on_ground and not prev_on_ground and airborne_once:
                 td = {"t_s": t_s, "xy_error_m": float(np.hypot(*(st.p_world[:2] - rig.pad_position[:2]))),
-                      "vz_m_s": float(last_v[2]), "state": ctl.state}
+                      "vz_m_s": float(last_v[2]), "state": ctl.state,
+                      "tilt_deg": float(np.degrees(last_tilt)),  # the last airborne tick's (the ground levels it)
+                      "tilt_final_max_deg": float(np.degrees(tilt_final_max))}
                 if car is not None:  # on the car: the error from the board's centre, the speeds relative to the roof
                     assert rig.target is not None
                     Tp = car.T_world_pad(t_s)
@@ -282,6 +293,9 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                     res.touchdown = td
             if not st.on_ground:
                 airborne_once = True
+                last_tilt = _tilt(st.R_world_body())
+                if ctl.state in ("final", "flare", "precland", "touchdown"):
+                    tilt_final_max = max(tilt_final_max, last_tilt)
             prev_on_ground, last_v = st.on_ground, st.v_world.copy()
             while arrivals and arrivals[0][0] <= t_ns + TICK_NS // 2:  # delayed frames now due
                 _, _, name_a, stamp_a, feed_a = heapq.heappop(arrivals)
@@ -469,7 +483,8 @@ def run_fly(args: argparse.Namespace) -> int:
         print(f"touchdown at {td['t_s']:.2f} s: {td['xy_error_m'] * 100:.2f} cm from the pad centre, "
               + (f"on the {td['surface']}{'' if td.get('on_board') else ' (off the board!)'}, "
                  f"{td['v_xy_rel_m_s']:.2f} m/s across the roof, " if "surface" in td else "") +
-              f"vertical speed {abs(td['vz_m_s']):.2f} m/s" + (" (ground contact before the final descent!)"
+              f"vertical speed {abs(td['vz_m_s']):.2f} m/s, tilt {td['tilt_deg']:.1f} deg "
+              f"(at most {td['tilt_final_max_deg']:.1f} over the final descent)" + (" (ground contact before the final descent!)"
                                                                   if r.early_contact else ""))
     if r.latency_ms:
         lat = np.array(r.latency_ms)

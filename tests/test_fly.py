@@ -27,6 +27,8 @@ def test_closed_loop_landing_with_an_outage(tmp_path: Path) -> None:
     assert r.final_state == "done", r.events
     assert r.touchdown is not None and not r.early_contact
     assert r.touchdown["xy_error_m"] < 0.03 and abs(r.touchdown["vz_m_s"]) <= 0.3
+    # no tip-over: level at contact and over the final descent (PX4's land detector wants < ~8 deg)
+    assert r.touchdown["tilt_deg"] < 5.0 and r.touchdown["tilt_final_max_deg"] < 8.0, r.touchdown
     texts = [t for _, k, t in r.events if k == "controller"]
     assert any(t.endswith("->hold") for t in texts) and any(t.startswith("hold->") for t in texts)
     gaps = np.array(r.setpoint_gaps_s)
