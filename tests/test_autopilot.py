@@ -428,6 +428,30 @@ def test_the_vision_noise_floor_is_ekf2_evp_noise() -> None:
     assert used == [0.02]
 
 
+def test_sim_acc_noise_is_the_imus_and_zero_is_a_perfect_one() -> None:
+    """SIM_ACC_NOISE (the simulator's accelerometer noise density) drives the autopilot's IMU-only
+    drift: over 3 s of hover without vision the velocity estimate wanders by about
+    noise * sqrt(t) at 0.05 and not at all at 0; the parameter reaches the estimator when set."""
+    drift = {}
+    for noise in (0.05, 0.0):
+        a, _ = memory_pair()
+        ap = MockAutopilot(a, rng=np.random.default_rng(3), start_world=(0.0, 0.0, 1.0),
+                           params={"SIM_ACC_NOISE": noise})
+        assert ap.est.drift == noise
+        worst = 0.0
+        for _ in range(3000):
+            ap.step(0.001)
+            worst = max(worst, float(np.linalg.norm(ap.est.v_est - ap.state.v_world)))  # IMU only
+        drift[noise] = worst
+    assert 0.02 < drift[0.05] < 0.5 and drift[0.0] < 1e-9, drift
+    a, _ = memory_pair()
+    ap = MockAutopilot(a, rng=np.random.default_rng(3), start_world=(0.0, 0.0, 1.0))
+    assert ap.params["SIM_ACC_NOISE"] == 0.02  # the constructor's estimator_drift
+    ap.params["SIM_ACC_NOISE"] = 0.0
+    ap.step(0.001)
+    assert ap.est.drift == 0.0
+
+
 def test_timesync_carries_the_companions_stamps_onto_the_autopilots_clock() -> None:
     """The mock asks for the companion's clock (TIMESYNC, as PX4 does), the bridge answers; with
     its clock 100 s ahead, an ODOMETRY stamped at its exposure lands at the right autopilot time."""

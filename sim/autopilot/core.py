@@ -122,6 +122,8 @@ class MockAutopilot:
         self.limits = limits
         self.counts: Counter[str] = Counter()
         self.params = Parameters(params, sysid, self.counts)
+        if not params or "SIM_ACC_NOISE" not in params:
+            self.params["SIM_ACC_NOISE"] = estimator_drift
         self.mode = self.modes.initial
         self.armed = False
         self.setpoint: Setpoint | None = None
@@ -129,7 +131,7 @@ class MockAutopilot:
         self.takeoff_z: float | None = None
         self.failsafe_t: float | None = None
         self.landed_since: float | None = now
-        self.est = PositionEstimator(self.state.p_world, estimator_drift, self.rng, t0=now)
+        self.est = PositionEstimator(self.state.p_world, self.params["SIM_ACC_NOISE"], self.rng, t0=now)
         if not self.state.on_ground:  # started in the air (a scenario's start): armed, holding there
             self.armed, self.mode, self.hold_p, self.landed_since = True, "hold", self.est.p_est.copy(), None
         self.telemetry = Telemetry(self)
@@ -640,6 +642,7 @@ class MockAutopilot:
             self.state = vehicle_step(self.state, dt, v_cmd, yaw_cmd, yaw_rate, self.armed, self.rest_height,
                                       self.limits, disturbance=dist)
         # estimator: IMU-propagated state that drifts unless external vision pulls it back
+        self.est.drift = self.params["SIM_ACC_NOISE"]
         self.est.propagate(self.state.a_motion_world() if not self.state.on_ground else np.zeros(3), dt,
                            still=self.state.on_ground and not self.armed, on_ground=self.state.on_ground)
         if self.now >= self._timesync_next:  # TIMESYNC to the companion, to carry its stamps onto this clock

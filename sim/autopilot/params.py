@@ -27,6 +27,10 @@ DEFAULT_PARAMS: dict[str, float] = {
     "EKF2_EVV_NOISE": 0.1,  # the same for a vision velocity [m/s]
     "EKF2_EVP_GATE": 5.0,  # the vision innovation gate [standard deviations]
     "SYSID_THISMAV": 1.0,
+    # the simulated accelerometer's white noise (vibration included) [m/s^2/sqrt(Hz)]; its bias walks
+    # at a tenth of it per sqrt(s) (as PX4 SITL's SIM_* parameters: the simulator's, not the EKF's;
+    # 0 flies on a perfect IMU, which shows what the autopilot's velocity estimate costs)
+    "SIM_ACC_NOISE": 0.02,
     # precision landing (sim/autopilot/precland.py; PX4's defaults)
     "PLD_BTOUT": 5.0,  # landing target timeout [s]
     "PLD_HACC_RAD": 0.2,  # horizontal acceptance radius before the descent [m]
@@ -46,6 +50,7 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "MPC_XY_VEL_I_ACC": (0.0, 60.0), "MPC_Z_VEL_I_ACC": (0.0, 60.0),
     "EKF2_EV_DELAY": (0.0, 300.0), "EKF2_EV_CTRL": (0.0, 15.0),
     "EKF2_EVP_NOISE": (0.01, 10.0), "EKF2_EVV_NOISE": (0.01, 10.0), "EKF2_EVP_GATE": (1.0, 10.0), "SYSID_THISMAV": (1.0, 250.0),
+    "SIM_ACC_NOISE": (0.0, 1.0),
     "PLD_BTOUT": (0.0, 50.0), "PLD_HACC_RAD": (0.0, 10.0), "PLD_FAPPR_ALT": (0.0, 10.0),
     "PLD_SRCH_ALT": (0.0, 100.0), "PLD_SRCH_TOUT": (0.0, 100.0), "PLD_MAX_SRCH": (0.0, 100.0),
     "LTEST_MODE": (0.0, 1.0), "LTEST_ACC_UNC": (0.0, 100.0), "LTEST_MEAS_UNC": (0.0, 10.0),
