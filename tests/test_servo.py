@@ -112,7 +112,13 @@ def test_the_descent_slows_at_the_cone_edge_and_aborts_outside_it_then_retries(c
     slowed = run(ctl, clk, above_pad(h, dx=0.75 * r), 1.5).v_world[2]  # inside, past half the cone
     assert ctl.state == "descend" and full < slowed < 0
     assert any(t.startswith("descent slowed") for _, t in ctl.events)
-    run(ctl, clk, above_pad(h, dx=1.2 * r), 1.0)
+    # pushed just past the edge for less than cone_dwell_s (a gust's peak): halted, not aborted
+    c = ServoConfig()
+    cmd = run(ctl, clk, above_pad(h, dx=1.2 * r), 0.7 * c.cone_dwell_s)
+    assert ctl.state == "descend" and abs(cmd.v_world[2]) < 1e-6 and ctl.attempts == 0
+    run(ctl, clk, above_pad(h), 1.0)  # back inside: descending again
+    assert ctl.state == "descend"
+    run(ctl, clk, above_pad(h, dx=1.2 * r), 1.3 * c.cone_dwell_s)  # outside for longer: abort
     assert ctl.state == "abort" and ctl.attempts == 1
     assert any(t.startswith("abort 1/3: lateral error") for _, t in ctl.events)
     cmd = run(ctl, clk, above_pad(h), 0.5)
@@ -171,13 +177,16 @@ def _one_cosine(t: float, t0: float = 1.0, length: float = 1.5, peak: float = 1.
 
 
 def _hover_in_force(cfg: ServoConfig, seconds: float, force=lambda t: 0.5, delay_s: float = 0.0,  # noqa: ANN001
-                    kv_scale: float = 1.0, tau_tilt: float = 0.0) -> tuple[np.ndarray, float]:
+                    kv_scale: float = 1.0, tau_tilt: float = 0.0, state: str = "failed",
+                    keep: list | None = None) -> tuple[np.ndarray, float]:
     """An autopilot velocity loop as PX4's offboard runs it, a = k_v (v_cmd - v) + a_ff, reached
     through a first-order tilt lag ``tau_tilt``, under a disturbance ``force(t)`` along x [m/s^2]
     (wind drag), integrated in 1 ms steps; ``kv_scale``: the autopilot's real velocity gain over
     the controller's ``inner_gain_xy``. The estimates are ``delay_s / 2`` old (the controller told
     their age) and the commands act ``delay_s / 2`` late (its ``latency_s``). Returns the lateral
-    error track (N, 2) (t [s], x error [m]) at 30 Hz and the observer's final estimate of the force."""
+    error track (N, 2) (t [s], x error [m]) at 30 Hz and the observer's final estimate of the force.
+    ``state``: the controller's (default "failed": it hovers at the approach point and never
+    descends); ``keep``: a list the controller is appended to."""
     lag = int(round(delay_s / 2 / 1e-3))
     cfg = replace(cfg, latency_s=lag * 1e-3)
     ctl = PbvsController(PAD, LANDED, cfg=cfg)
@@ -185,7 +194,9 @@ def _hover_in_force(cfg: ServoConfig, seconds: float, force=lambda t: 0.5, delay
     p = np.array([PAD[0], PAD[1], PAD[2] + cfg.approach_height])
     v, a = np.zeros(3), 0.0
     ctl.start_landing(clk(), airborne=True)
-    ctl._go(clk.t, "failed")
+    ctl._go(clk.t, state)
+    if keep is not None:
+        keep.append(ctl)
     past_p, past_v, cmds = [p.copy()] * (lag + 1), [v.copy()] * (lag + 1), [(0.0, 0.0)] * (lag + 1)
     t, track = 0.0, []
     for _ in range(int(seconds * 30)):
@@ -217,6 +228,27 @@ def test_the_disturbance_observer_finds_the_force_and_cancels_it_faster_than_the
     # the observer is an integral action itself: it settles the steady force exactly, no integral beside it
     track, _ = _hover_in_force(c, 20.0)
     assert abs(track[-1, 1]) < 1e-4
+
+
+def test_a_descent_waits_for_a_lull_in_gusty_air_and_not_in_a_steady_wind() -> None:
+    """Aligned over the pad, a steady drag (0.5 m/s^2) does not delay the descent; a gusty one
+    (+-0.6 m/s^2 at 1 Hz: the observer's estimate varies by more than lull_accel) does, with an
+    event, until ``lull_wait_max_s``, then it descends anyway and says so."""
+    c = replace(ServoConfig(), lull_wait_max_s=4.0)
+    keep: list = []
+    _hover_in_force(c, 6.0, state="align", keep=keep)
+    steady = keep[-1]
+    assert ("align->descend" in [t for _, t in steady.events]) and not any("lull" in t for _, t in steady.events)
+    keep = []
+    _hover_in_force(c, 4.0, force=lambda t: 0.5 + 0.6 * np.sin(2 * np.pi * t), state="align", keep=keep)
+    gusty = keep[-1]
+    texts = [t for _, t in gusty.events]
+    assert gusty.state == "align" and any(t.startswith("waiting for a lull") for t in texts), texts
+    assert gusty.disturbance_range(gusty.t_ns) > c.lull_accel
+    keep = []
+    _hover_in_force(c, 9.0, force=lambda t: 0.5 + 0.6 * np.sin(2 * np.pi * t), state="align", keep=keep)
+    texts = [t for _, t in keep[-1].events]
+    assert any(t.startswith("no lull after") for t in texts) and "align->descend" in texts, texts
 
 
 def test_the_observers_bandwidth_rejects_turbulence_and_keeps_its_margin_to_latency() -> None:

@@ -25,8 +25,11 @@ the estimate's velocity: ``p(t + tau) = p + v tau``.
 
 The descent stays inside a cone over the pad: the lateral error allowed at height h above
 touchdown is ``r(h) = cone_r0 + cone_slope h``; the descent slows as the (low-pass filtered)
-lateral error approaches r(h) and stops at it; beyond it (beyond 2 r(h) in the final descent)
-the landing aborts, climbs back to the approach point and retries, at most ``max_attempts`` times.
+lateral error approaches r(h) and halts at it; outside it for ``cone_dwell_s``, or beyond
+``cone_hard`` r(h) at once (2 r(h) in the final descent), the landing aborts, climbs back to the
+approach point and retries, at most ``max_attempts`` times. A descent (the first or a retry)
+starts only in a lull: when the disturbance observer's estimate has varied by less than
+``lull_accel`` over ``lull_window_s`` (or after ``lull_wait_max_s`` aligned, said in an event).
 Every decision is an event (``events``: state changes "a->b" and the reasons).
 
 The descent speed shrinks with height, ``v_z = -clip(k_h (h - h_final), v_final, v_descent)``,
@@ -83,6 +86,20 @@ class ServoConfig:
     cone_r0: float = 0.03  # the descent cone's radius at touchdown [m]
     cone_slope: float = 0.12  # its growth per metre of height above touchdown [m/m]
     max_attempts: int = 3  # landing attempts before giving up (hover at the approach point)
+    # the descent halts at the cone's edge (it cannot come down off the pad); it aborts when the
+    # error stays outside the cone for ``cone_dwell_s`` or at once beyond ``cone_hard`` times it
+    # (twice, as in the final descent). A 5 m/s gust (2-3 s) pushes a halted vehicle 10-13 cm, past
+    # a cone of 8-10 cm at 0.4-0.6 m, for about a second, and it comes back: an immediate abort
+    # there spent every attempt in landing_gusty (gusts every 6 s meet any 4-s descent)
+    cone_dwell_s: float = 1.5
+    cone_hard: float = 2.0
+    # wait for a lull: a descent starts only when the observer's disturbance estimate has varied by
+    # less than ``lull_accel`` [m/s^2] over the last ``lull_window_s`` (a 5 m/s gust on a rotor drag
+    # of 0.35 1/s changes it by ~1.7 m/s^2; turbulence of sigma 0.5 m/s by ~0.4 over 2 s), or
+    # anyway after ``lull_wait_max_s`` aligned (an event says so); 0: no waiting
+    lull_accel: float = 0.7
+    lull_window_s: float = 2.0
+    lull_wait_max_s: float = 20.0
     latency_s: float = 0.0  # setpoint -> actuation, added to the estimate's measured age [s]
     inner_gain_xy: float = 1.8  # the autopilot's horizontal velocity gain (PX4 MPC_XY_VEL_P_ACC) [1/s]
     # the disturbance observer's bandwidth [rad/s] (0: off). Turbulence peaks the cascade's
@@ -181,6 +198,9 @@ class PbvsController:
         self.e_f: Array | None = None  # low-pass lateral error (x, y) [m]
         self.attempts = 0  # aborted landing attempts
         self.slowed = False  # the descent is being slowed by the cone (for the event)
+        self.outside_since: int | None = None  # the descent's error outside the cone since [ns]
+        self.lull_wait: int | None = None  # aligned and waiting for a lull since [ns]
+        self._d_hist: deque[tuple[int, Array]] = deque()  # (t [ns], observer estimate (2,)) of the last lull_window_s
         self.d_acc = np.zeros(2)  # the disturbance observer's acceleration (x, y) [m/s^2, world]
         self.observing = False  # the observer ran at the last step (the lateral integral rests)
         self._sent: deque[tuple[int, Array]] = deque(maxlen=64)  # (sent at [ns, estimate clock], (v, a_ff) (6,))
@@ -189,6 +209,15 @@ class PbvsController:
     def cone_radius(self, h_above_touchdown: float) -> float:
         """The lateral error allowed at this height above touchdown [m]."""
         return self.cfg.cone_r0 + self.cfg.cone_slope * max(h_above_touchdown, 0.0)
+
+    def disturbance_range(self, t_ns: int) -> float:
+        """How much the observer's disturbance estimate varied over the last ``lull_window_s``: the
+        norm of its per-axis range (max - min) [m/s^2]; 0 before it has a full window."""
+        h = self._d_hist
+        if not h or (t_ns - h[0][0]) * 1e-9 < 0.9 * self.cfg.lull_window_s:
+            return 0.0 if not h else float("inf")
+        d = np.array([x for _, x in h])
+        return float(np.linalg.norm(d.max(axis=0) - d.min(axis=0)))
 
     def note(self, t_ns: int, text: str) -> None:
         """A decision that is not a state change, as an event."""
@@ -210,6 +239,8 @@ class PbvsController:
         self.state = state
         self.since = None
         self.slowed = False
+        self.outside_since = None
+        self.lull_wait = None
 
     def _lateral(self, v_goal: Array, err: Array, dt: float, integrate: bool) -> tuple[Array, float]:
         """Add the disturbance estimate to ``v_goal`` (x, y), integrating the lateral error when
@@ -256,6 +287,7 @@ class PbvsController:
         self.observing = bool(ok)
         if not ok:
             self._vel_prev = None
+            self._d_hist.clear()
             if not flying:
                 self.d_acc = np.zeros(2)
             return
@@ -272,6 +304,9 @@ class PbvsController:
                 if n > c.dob_max:
                     self.d_acc *= c.dob_max / n
         self._vel_prev = (t_ns, v.copy())
+        self._d_hist.append((t_ns, self.d_acc.copy()))
+        while (t_ns - self._d_hist[0][0]) * 1e-9 > c.lull_window_s:
+            self._d_hist.popleft()
 
     def _abort(self, t_ns: int, why: str) -> None:
         self.attempts += 1
@@ -399,8 +434,18 @@ class PbvsController:
             if aligned:
                 self.since = self.since if self.since is not None else t_ns
                 if (t_ns - self.since) * 1e-9 >= c.align_time_s:
-                    self.resume_state = None
-                    self._go(t_ns, "descend")
+                    varied = self.disturbance_range(t_ns)
+                    waited = 0.0 if self.lull_wait is None else (t_ns - self.lull_wait) * 1e-9
+                    if c.lull_accel <= 0 or varied < c.lull_accel or waited >= c.lull_wait_max_s:
+                        if c.lull_accel > 0 and varied >= c.lull_accel:
+                            self.note(t_ns, f"no lull after {waited:.1f} s (the disturbance varied {varied:.2f} m/s^2 "
+                                            f"over {c.lull_window_s:.1f} s): descending anyway")
+                        self.resume_state = None
+                        self._go(t_ns, "descend")
+                    elif self.lull_wait is None:
+                        self.lull_wait = t_ns
+                        self.note(t_ns, f"waiting for a lull: the disturbance varied {varied:.2f} m/s^2 over the "
+                                        f"last {c.lull_window_s:.1f} s")
             else:
                 self.since = None
         elif self.state == "descend":
@@ -414,6 +459,11 @@ class PbvsController:
                                 f"at {h_td:.2f} m")
             self.slowed = slow < 1.0
             if e_lat > r:
+                self.outside_since = self.outside_since if self.outside_since is not None else t_ns
+            else:
+                self.outside_since = None
+            if e_lat > c.cone_hard * r or (self.outside_since is not None and
+                                           (t_ns - self.outside_since) * 1e-9 >= c.cone_dwell_s):
                 self._abort(t_ns, f"lateral error {e_lat * 100:.1f} cm outside the cone {r * 100:.1f} cm at {h_td:.2f} m")
             elif above <= 0.0:
                 self._go(t_ns, "final")
