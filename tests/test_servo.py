@@ -331,6 +331,18 @@ def test_descend_to_final_to_touchdown_to_done(ctl) -> None:
     assert np.allclose(cmd.v_world, 0) and cmd.request is None
 
 
+def test_the_final_descent_aborts_beyond_twice_the_cone_only_above_the_commit_height() -> None:
+    c = ServoConfig()
+    for h, aborts in ((c.commit_height + 0.01, True), (c.commit_height - 0.01, False)):
+        ctl, clk = PbvsController(PAD, LANDED), Clock()
+        _descending(ctl, clk)
+        run(ctl, clk, above_pad(LANDED + c.final_height - 0.001), 0.04)
+        assert ctl.state == "final"
+        r = ctl.cone_radius(h)
+        run(ctl, clk, above_pad(LANDED + h, dx=4.0 * r), 0.3)  # a gust's push, far past 2 r
+        assert (ctl.state == "abort") == aborts, (h, ctl.events)
+
+
 def test_the_autopilots_landed_flag_ends_the_final_descent_at_once(ctl) -> None:
     clk = Clock()
     _descending(ctl, clk)

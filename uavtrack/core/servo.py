@@ -27,7 +27,8 @@ The descent stays inside a cone over the pad: the lateral error allowed at heigh
 touchdown is ``r(h) = cone_r0 + cone_slope h``; the descent slows as the (low-pass filtered)
 lateral error approaches r(h) and halts at it; outside it for ``cone_dwell_s``, or beyond
 ``cone_hard`` r(h) at once (2 r(h) in the final descent), the landing aborts, climbs back to the
-approach point and retries, at most ``max_attempts`` times. A descent (the first or a retry)
+approach point and retries, at most ``max_attempts`` times; below ``commit_height`` the final
+descent is committed. A descent (the first or a retry)
 starts only in a lull: when the disturbance observer's estimate has varied by less than
 ``lull_accel`` over ``lull_window_s`` (or after ``lull_wait_max_s`` aligned, said in an event).
 Every decision is an event (``events``: state changes "a->b" and the reasons).
@@ -119,6 +120,10 @@ class ServoConfig:
     resume_time_s: float = 0.5  # good estimates needed before resuming
     touchdown_height: float = 0.015  # within this of the landed height counts as touched down [m]
     touchdown_time_s: float = 0.3
+    # below this above touchdown the final descent is committed: no abort (an abort cannot turn
+    # v_final 0.2 m/s round before contact within the velocity loop's ~0.25 s; one at -3 cm, in a
+    # gust, lifted off a skid that touched, lost the vehicle from view and touched again)
+    commit_height: float = 0.05
 
 
 def servo_config(**values: float) -> ServoConfig:
@@ -470,7 +475,7 @@ class PbvsController:
         elif self.state == "final":
             r = self.cone_radius(h_td)
             v_goal[2] = -c.v_final  # the touchdown speed bound
-            if e_lat > 2.0 * r and not landed:
+            if e_lat > 2.0 * r and not landed and h_td > c.commit_height:
                 self._abort(t_ns, f"lateral error {e_lat * 100:.1f} cm outside twice the cone {r * 100:.1f} cm "
                                   f"at {h_td:.2f} m in the final descent")
             elif landed or h_td <= c.touchdown_height:
