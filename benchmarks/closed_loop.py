@@ -137,7 +137,9 @@ def weather(args: argparse.Namespace) -> int:
             runs[job[0]].append(r)
     for c in conds:
         res["conditions"][c] = {"summary": _summary(runs[c]), "landings": [
-            {k: r[k] for k in ("start", "final_state", "touchdown", "early_contact", "attempts", "wall_s")}
+            {**{k: r[k] for k in ("start", "final_state", "touchdown", "early_contact", "attempts", "wall_s")},
+             # the controller's decisions (aborts, lulls, retries: where the figures above come from)
+             "decisions": [(t, x) for t, k, x in r["events"] if k == "controller"]}
             for r in runs[c]]}
         print(c, json.dumps(res["conditions"][c]["summary"]), file=sys.stderr)
     if args.no_height_step:
@@ -202,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         return weather(args)
     rig = load_rig(DEFAULT_RIG)
     sc = load_scenario(args.scenario, duration=45.0)
-    ap_params = {k: float(v) for k, _, v in (p.partition("=") for p in args.autopilot_param)} or None
+    ap_params = _params(args.autopilot_param)
     if args.only_realtime:
         tmp = Path(tempfile.mkdtemp(prefix="uavtrack_rt_"))
         runs = []

@@ -122,7 +122,7 @@ class MockAutopilot:
         self.limits = limits
         self.counts: Counter[str] = Counter()
         self.params = Parameters(params, sysid, self.counts)
-        if not params or "SIM_ACC_NOISE" not in params:
+        if "SIM_ACC_NOISE" not in (params or {}):
             self.params["SIM_ACC_NOISE"] = estimator_drift
         self.mode = self.modes.initial
         self.armed = False

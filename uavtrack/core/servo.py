@@ -89,15 +89,17 @@ class ServoConfig:
     max_attempts: int = 3  # landing attempts before giving up (hover at the approach point)
     # the descent halts at the cone's edge (it cannot come down off the pad); it aborts when the
     # error stays outside the cone for ``cone_dwell_s`` or at once beyond ``cone_hard`` times it
-    # (twice, as in the final descent). A 5 m/s gust (2-3 s) pushes a halted vehicle 10-13 cm, past
-    # a cone of 8-10 cm at 0.4-0.6 m, for about a second, and it comes back: an immediate abort
-    # there spent every attempt in landing_gusty (gusts every 6 s meet any 4-s descent)
+    # (twice, as in the final descent). A 5 m/s gust (2-3 s) pushes a halted vehicle past a cone of
+    # 8-11 cm at 0.4-0.7 m, and it comes back: an immediate abort there spent every attempt in
+    # landing_gusty, gusts every 6 s meeting any 4-s descent (1 of 20 landed; the abort events in
+    # benchmarks/results/closed_loop_gusts_immediate_abort.json)
     cone_dwell_s: float = 1.5
     cone_hard: float = 2.0
     # wait for a lull: a descent starts only when the observer's disturbance estimate has varied by
     # less than ``lull_accel`` [m/s^2] over the last ``lull_window_s`` (a 5 m/s gust on a rotor drag
-    # of 0.35 1/s changes it by ~1.7 m/s^2; turbulence of sigma 0.5 m/s by ~0.4 over 2 s), or
-    # anyway after ``lull_wait_max_s`` aligned (an event says so); 0: no waiting
+    # of 0.35 1/s changes the drag by ~1.7 m/s^2; turbulence of sigma 0.5 m/s in 3 m/s wind stayed
+    # under it at every descent start of the weather table's 20 landings: none waited), or anyway
+    # after ``lull_wait_max_s`` aligned (an event says so); 0: no waiting
     lull_accel: float = 0.7
     lull_window_s: float = 2.0
     lull_wait_max_s: float = 20.0
@@ -120,9 +122,10 @@ class ServoConfig:
     resume_time_s: float = 0.5  # good estimates needed before resuming
     touchdown_height: float = 0.015  # within this of the landed height counts as touched down [m]
     touchdown_time_s: float = 0.3
-    # below this above touchdown the final descent is committed: no abort (an abort cannot turn
-    # v_final 0.2 m/s round before contact within the velocity loop's ~0.25 s; one at -3 cm, in a
-    # gust, lifted off a skid that touched, lost the vehicle from view and touched again)
+    # below this above touchdown the final descent is committed: no abort (one at -3 cm, in a gust,
+    # lifted off a skid that touched, lost the vehicle from view and touched again: 2 of the 20
+    # landing_gusty landings had ground contact outside the final descent; none with it, but a gust
+    # in those centimetres then lands the vehicle where it pushes it: 62 and 100 mm off in 2 of 20)
     commit_height: float = 0.05
 
 
@@ -217,7 +220,8 @@ class PbvsController:
 
     def disturbance_range(self, t_ns: int) -> float:
         """How much the observer's disturbance estimate varied over the last ``lull_window_s``: the
-        norm of its per-axis range (max - min) [m/s^2]; 0 before it has a full window."""
+        norm of its per-axis range (max - min) [m/s^2]; infinite while the window is not yet full
+        (no lull known), 0 with no estimate at all (the observer off: nothing to wait for)."""
         h = self._d_hist
         if not h or (t_ns - h[0][0]) * 1e-9 < 0.9 * self.cfg.lull_window_s:
             return 0.0 if not h else float("inf")
