@@ -53,10 +53,11 @@ def scale_ppm(got: Path | str, truth: Path | str) -> float:
     return float(1e6 * (np.sqrt(((A - A.mean(0)) ** 2).sum() / ((B - B.mean(0)) ** 2).sum()) - 1))
 
 
-def ensure_wand(rig_path: Path, seed: int, duration: float) -> Path:
-    log = OUT / f"wand_{rig_path.stem}_{duration:g}_{seed}.mcap"
+def ensure_wand(rig_path: Path, seed: int, duration: float, scenario: str = "wand") -> Path:
+    tag = "" if scenario == "wand" else f"{Path(scenario).stem}_"
+    log = OUT / f"wand_{tag}{rig_path.stem}_{duration:g}_{seed}.mcap"
     if not log.exists():
-        subprocess.run([sys.executable, "-m", "uavtrack.cli", "sim", "record", "--scenario", "wand", "--seed", str(seed),
+        subprocess.run([sys.executable, "-m", "uavtrack.cli", "sim", "record", "--scenario", scenario, "--seed", str(seed),
                         "--duration", str(duration), "--rig", str(rig_path), "--out", str(log)], check=True,
                        capture_output=True)
     return log
@@ -90,6 +91,7 @@ def main() -> None:
     ap.add_argument("--start-deg", type=float, default=0.5)
     ap.add_argument("--start-focal-pct", type=float, default=0.0)
     ap.add_argument("--intrinsics", action="store_true")
+    ap.add_argument("--scenario", default="wand", help="the wand scenario (a name or a file; default: wand)")
     ap.add_argument("--tracking", action="store_true", help="also replay hover, cruise and landing with the result")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -98,11 +100,12 @@ def main() -> None:
     truth = load_rig(rig_path)
     results = []
     for seed in [int(s) for s in args.seeds.split(",")]:
-        log = ensure_wand(rig_path, seed, args.duration)
+        log = ensure_wand(rig_path, seed, args.duration, args.scenario)
         tag = f"_f{args.start_focal_pct:g}" if args.start_focal_pct else ""  # its own file: runs share OUT
         start = perturbed(rig_path, args.start_mm, args.start_deg, seed, OUT / f"start_{rig_path.stem}_{seed}{tag}.toml",
                           args.start_focal_pct)
-        cal = OUT / f"calibrated_{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
+        sc_tag = "" if args.scenario == "wand" else f"{Path(args.scenario).stem}_"
+        cal = OUT / f"calibrated_{sc_tag}{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
         t0 = time.perf_counter()
         p = subprocess.run([sys.executable, "-m", "uavtrack.cli", "calibrate", str(log), "--rig", str(start), "--out",
                             str(cal), "--json", str(cal.with_suffix(".json"))] + (["--intrinsics"] if args.intrinsics else []),
@@ -125,7 +128,8 @@ def main() -> None:
         start_rig = load_rig(start)
         before = [pose_err(start_rig.camera(c.name).T_parent_cam, c.T_parent_cam) for c in truth.cameras]
         rep = json.loads(cal.with_suffix(".json").read_text())
-        r = {"seed": seed, "rig": rig_path.name, "duration_s": args.duration, "intrinsics": args.intrinsics,
+        r = {"seed": seed, "rig": rig_path.name, "scenario": args.scenario, "duration_s": args.duration,
+             "intrinsics": args.intrinsics,
              "calibrate_wall_s": wall,
              "start_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, before)},
              "relative_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, rel)},

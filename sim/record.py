@@ -286,7 +286,8 @@ class _InlinePool:
 
 def wand_rig(rig: Rig, scenario: Scenario) -> Rig:
     """``rig`` with the scenario's wand as its 'vehicle': markers along body x, the stick a thin
-    ellipsoid along it, no propellers (``Rig.text`` stays the rig file's)."""
+    capped cylinder along it (to the end markers' centres, or ``stick_overhang`` past them), no
+    propellers (``Rig.text`` stays the rig file's)."""
     from dataclasses import replace
 
     from uavtrack.rig import Marker
@@ -299,10 +300,10 @@ def wand_rig(rig: Rig, scenario: Scenario) -> Rig:
                                 f"({', '.join(rig.colours)})")
     xs = w.body_x
     markers = tuple(Marker(n, c, np.array([x, 0.0, 0.0])) for n, c, x in zip(w.names, w.colours, xs))
-    half = float(xs.max() - xs.min()) / 2 + w.marker_radius
+    half = float(xs.max() - xs.min()) / 2 + w.stick_overhang  # the rod ends at the end markers' centres, or past them
     vehicle = replace(rig.vehicle, markers=markers, marker_radius=w.marker_radius, propellers=(), arm_radius=0.0,
                       body_radii=np.array([half, max(w.stick_radius, 1e-4), max(w.stick_radius, 1e-4)]),
-                      body_rgb=np.array(w.stick_rgb), rest_height=0.0)
+                      body_rgb=np.array(w.stick_rgb), rest_height=0.0, body_cylinder=True)
     return replace(rig, vehicle=vehicle)
 
 
@@ -317,7 +318,8 @@ def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int)
         **({"wand": ";".join(f"{n}:{c}:{o!r}" for n, c, o in zip(scenario.wand.names, scenario.wand.colours,
                                                                  scenario.wand.offsets)),
             "wand_marker_radius": repr(scenario.wand.marker_radius),
-            "wand_stick_radius": repr(scenario.wand.stick_radius)} if scenario.wand is not None else {}),
+            "wand_stick_radius": repr(scenario.wand.stick_radius),
+            "wand_stick_overhang": repr(scenario.wand.stick_overhang)} if scenario.wand is not None else {}),
     })
 
 

@@ -1,6 +1,7 @@
 """Image rendering for the external rig and the onboard camera.
 
-External cameras: each marker is a sphere and the airframe an ellipsoid; every pixel of their
+External cameras: each marker is a sphere and the airframe an ellipsoid (a calibration wand's rod
+a capped cylinder, ``Vehicle.body_cylinder``); every pixel of their
 bounding box is supersampled (4 x 4 rays through the distorted lens model), the rays are
 intersected exactly with the spheres and the ellipsoid (nearest hit wins, so markers are hidden
 by each other and by the body, and by the arms when the rig has them), shaded with hemispherical
@@ -221,6 +222,9 @@ class ExternalRenderer:
                     inv_h = 1.0 / np.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
                     ndh = ((lam * x - c0) * h0 + (lam * y - c1) * h1 + (lam - c2) * h2) * inv_h / v.marker_radius
                     spec = np.maximum(ndh, 0.0) ** self.rig.shininess
+            elif i == nm and v.body_cylinder:  # a wand's rod: a capped cylinder along body x
+                hit, lam, nz = _cylinder_hit(x, y, rows(R_bc, sy0, sy1), rows(o_rows, sy0, sy1) * v.body_radii,
+                                             float(v.body_radii[0]), float(v.body_radii[1]), rows(zr_rows, sy0, sy1))
             elif i == nm:  # the airframe: in body axes scaled to the unit sphere, ray o_e + lam d_e
                 hit, lam, nz = _ellipsoid_hit(x, y, rows(R_bc, sy0, sy1), rows(o_rows, sy0, sy1), inv_r,
                                               rows(zr_rows, sy0, sy1))
@@ -377,6 +381,36 @@ def _ellipsoid_hit(x: NDArray, y: NDArray, A: NDArray, o_e: NDArray, inv_r: NDAr
     nz = ((g0 * zr[:, 0:1] + g1 * zr[:, 1:2] + g2 * zr[:, 2:3])
           / np.maximum(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12))
     return hit, lam, nz
+
+
+def _cylinder_hit(x: NDArray, y: NDArray, A: NDArray, o_b: NDArray, half: float, r: float, zr: NDArray
+                  ) -> tuple[NDArray, NDArray, NDArray]:
+    """Rays d = (x, y, 1) (camera) against a cylinder of radius ``r`` along its x axis from -half to
+    +half, with flat caps: A (k, 3, 3) R_cylinder_cam per supersample row, o_b (k, 3) the camera
+    centre in the cylinder's axes, zr (k, 3) the world z of its axes. Returns (hit, lam, world z of
+    the surface normal) of the nearest surface in front, each shaped like x."""
+    o0, o1, o2 = o_b[:, 0:1], o_b[:, 1:2], o_b[:, 2:3]
+    d0 = A[:, 0, 0, None] * x + A[:, 0, 1, None] * y + A[:, 0, 2, None]
+    d1 = A[:, 1, 0, None] * x + A[:, 1, 1, None] * y + A[:, 1, 2, None]
+    d2 = A[:, 2, 0, None] * x + A[:, 2, 1, None] * y + A[:, 2, 2, None]
+    # the side: (o1 + lam d1)^2 + (o2 + lam d2)^2 = r^2, the nearer root, within the length
+    a = d1 * d1 + d2 * d2
+    b = d1 * o1 + d2 * o2
+    disc = b * b - a * (o1 * o1 + o2 * o2 - r * r)
+    side = (disc >= 0) & (a > 1e-18)
+    lam_s = np.where(side, (-b - np.sqrt(np.where(side, disc, 0.0))) / np.where(side, a, 1.0), 0.0)
+    side &= (lam_s > 0) & (np.abs(o0 + lam_s * d0) <= half)
+    lam = np.where(side, lam_s, np.inf)
+    nz = np.where(side, ((o1 + lam_s * d1) * zr[:, 1:2] + (o2 + lam_s * d2) * zr[:, 2:3]) / r, 0.0)
+    for sgn in (-1.0, 1.0):  # the caps: the planes x = -+half, within the radius
+        ok_d = np.abs(d0) > 1e-18
+        lam_c = np.where(ok_d, (sgn * half - o0) / np.where(ok_d, d0, 1.0), 0.0)
+        yc, zc = o1 + lam_c * d1, o2 + lam_c * d2
+        cap = ok_d & (lam_c > 0) & (yc * yc + zc * zc <= r * r) & (lam_c < lam)
+        lam = np.where(cap, lam_c, lam)
+        nz = np.where(cap, sgn * zr[:, 0:1], nz)
+    hit = np.isfinite(lam)
+    return hit, np.where(hit, lam, 0.0), nz
 
 
 class OnboardRenderer:

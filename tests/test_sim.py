@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim.imu import ImuModel
 from sim.scenarios import builtin_names, load_scenario
@@ -107,3 +109,62 @@ name = "cruise"
     assert s.blinded("ext2", 1.5) and not s.blinded("ext2", 2.5) and not s.blinded("ext1", 1.5)
     assert s.gain(2.0) == pytest.approx(0.75)
     assert s.noise.pixel_scale == 0.5
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-np.pi, np.pi),
+       st.floats(-1.2, 1.2), st.floats(1.5, 4.0))
+def test_the_wand_rods_cylinder_is_hit_where_a_ray_march_finds_it(a, b, c, yaw, pitch, dist):
+    """sim.render._cylinder_hit (a wand's rod: radius r along x from -h to h, flat caps) against
+    marching each ray in 0.05 mm steps: the same rays hit, at the same depth, and the normal's world
+    z is the surface's there."""
+    from scipy.spatial.transform import Rotation
+
+    from sim.render import _cylinder_hit
+
+    h, r = 0.3, 0.02
+    R_body_cam = Rotation.from_euler("zyx", [yaw, pitch, a]).as_matrix()  # the camera's axes in the body
+    o_b = -R_body_cam @ np.array([b * 0.1, c * 0.1, dist])  # the camera centre in the body: the rod in view
+    x, y = np.meshgrid(np.linspace(-0.04, 0.04, 41), np.linspace(-0.04, 0.04, 41))
+    zr = np.array([[0.0, np.sin(a), np.cos(a)]])  # some world z of the body axes (unit)
+    hit, lam, nz = _cylinder_hit(x, y, R_body_cam[None], o_b[None], h, r, zr)
+    assert hit.any()
+    d = np.stack([x, y, np.ones_like(x)], -1) @ R_body_cam.T  # ray directions in the body (lam per unit camera z)
+    t = np.arange(0.0, dist + 1.0, 5e-5)
+    for i, j in [(i, j) for i in range(0, 41, 4) for j in range(0, 41, 4)]:
+        p = o_b + t[:, None] * d[i, j]
+        inside = (np.abs(p[:, 0]) <= h) & (p[:, 1] ** 2 + p[:, 2] ** 2 <= r * r)
+        k = int(np.argmax(inside))
+        if not inside.any():
+            assert not hit[i, j]
+            continue
+        if not hit[i, j]:  # a graze the march catches within a step
+            assert inside.sum() <= 3
+            continue
+        assert lam[i, j] == pytest.approx(t[k], abs=2e-4)
+        q = o_b + lam[i, j] * d[i, j]
+        on_side = abs(np.hypot(q[1], q[2]) - r) < 1e-6
+        n = np.array([0.0, q[1], q[2]]) / r if on_side else np.array([np.sign(q[0]), 0.0, 0.0])
+        assert nz[i, j] == pytest.approx(float(n @ zr[0]), abs=1e-6)
+
+
+def test_a_wands_rod_goes_to_its_end_markers_or_past_them():
+    """The wand's rod is a cylinder from the first marker's centre to the last's (the built-in
+    wand: it ends inside its end markers), or ``stick_overhang`` past each (a rod through every
+    marker); the recording declares it."""
+    from pathlib import Path
+
+    from sim.record import wand_rig
+    from uavtrack.rig import load_rig
+
+    root = Path(__file__).resolve().parents[1]
+    lab = load_rig(root / "rigs" / "lab.toml")
+    for path, overhang in ((root / "sim" / "scenarios" / "wand.toml", 0.0),
+                           (root / "benchmarks" / "scenarios" / "wand_rod_through.toml", 0.06)):
+        sc = load_scenario(str(path))
+        v = wand_rig(lab, sc).vehicle
+        xs = v.marker_positions_body[:, 0]
+        assert v.body_cylinder and sc.wand.stick_overhang == overhang
+        assert v.body_radii[0] == pytest.approx((xs.max() - xs.min()) / 2 + overhang)
+        assert xs.min() + xs.max() == pytest.approx(0.0)  # centred: the rod symmetric about the body origin
+        assert v.body_radii[1] == v.body_radii[2] == pytest.approx(sc.wand.stick_radius)
