@@ -286,8 +286,9 @@ class _InlinePool:
 
 def wand_rig(rig: Rig, scenario: Scenario) -> Rig:
     """``rig`` with the scenario's wand as its 'vehicle': markers along body x, the stick a thin
-    capped cylinder along it (to the end markers' centres, or ``stick_overhang`` past them), no
-    propellers (``Rig.text`` stays the rig file's)."""
+    capped cylinder along them (to the end markers' centres, or ``stick_overhang`` past them; through
+    their centres, or ``stick_offset`` beside them with a post to each), no airframe, no propellers
+    (``Rig.text`` stays the rig file's)."""
     from dataclasses import replace
 
     from uavtrack.rig import Marker
@@ -300,10 +301,17 @@ def wand_rig(rig: Rig, scenario: Scenario) -> Rig:
                                 f"({', '.join(rig.colours)})")
     xs = w.body_x
     markers = tuple(Marker(n, c, np.array([x, 0.0, 0.0])) for n, c, x in zip(w.names, w.colours, xs))
-    half = float(xs.max() - xs.min()) / 2 + w.stick_overhang  # the rod ends at the end markers' centres, or past them
+    rods = []
+    if w.stick_radius > 0:
+        # the rod from the first marker's centre to the last's (or stick_overhang past them), stick_offset
+        # to body -y of the markers' line, with a post from each marker's centre to it when offset
+        y = -w.stick_offset
+        rods.append((np.array([xs.min() - w.stick_overhang, y, 0.0]), np.array([xs.max() + w.stick_overhang, y, 0.0]),
+                     w.stick_radius))
+        if w.stick_offset > 0:
+            rods += [(np.array([x, y, 0.0]), np.array([x, 0.0, 0.0]), w.stick_radius) for x in xs]
     vehicle = replace(rig.vehicle, markers=markers, marker_radius=w.marker_radius, propellers=(), arm_radius=0.0,
-                      body_radii=np.array([half, max(w.stick_radius, 1e-4), max(w.stick_radius, 1e-4)]),
-                      body_rgb=np.array(w.stick_rgb), rest_height=0.0, body_cylinder=True)
+                      body_radii=np.full(3, 1e-4), body_rgb=np.array(w.stick_rgb), rest_height=0.0, rods=tuple(rods))
     return replace(rig, vehicle=vehicle)
 
 
@@ -319,7 +327,8 @@ def _write_header(rec: RecordingWriter, rig: Rig, scenario: Scenario, seed: int)
                                                                  scenario.wand.offsets)),
             "wand_marker_radius": repr(scenario.wand.marker_radius),
             "wand_stick_radius": repr(scenario.wand.stick_radius),
-            "wand_stick_overhang": repr(scenario.wand.stick_overhang)} if scenario.wand is not None else {}),
+            "wand_stick_overhang": repr(scenario.wand.stick_overhang),
+            "wand_stick_offset": repr(scenario.wand.stick_offset)} if scenario.wand is not None else {}),
     })
 
 

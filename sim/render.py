@@ -1,7 +1,7 @@
 """Image rendering for the external rig and the onboard camera.
 
 External cameras: each marker is a sphere and the airframe an ellipsoid (a calibration wand's rod
-a capped cylinder, ``Vehicle.body_cylinder``); every pixel of their
+and posts capped cylinders, ``Vehicle.rods``); every pixel of their
 bounding box is supersampled (4 x 4 rays through the distorted lens model), the rays are
 intersected exactly with the spheres and the ellipsoid (nearest hit wins, so markers are hidden
 by each other and by the body, and by the arms when the rig has them), shaded with hemispherical
@@ -110,6 +110,16 @@ class ExternalRenderer:
                 z /= np.linalg.norm(z)
                 self.arms.append((hub / 2, np.column_stack([x, np.cross(z, x), z]),
                                   np.array([L / 2, v.arm_radius, v.arm_radius])))
+        # capped cylinders (a wand's rod and posts): (centre (3,), R_body_rod (3, 3), half-length, radius)
+        self.rods: list[tuple[NDArray, NDArray, float, float]] = []
+        for p0, p1, r in v.rods:
+            ax = np.asarray(p1, float) - np.asarray(p0, float)
+            L = float(np.linalg.norm(ax))
+            x = ax / max(L, 1e-12)
+            z = np.cross(x, [1.0, 0.0, 0.0] if abs(x[0]) < 0.9 else [0.0, 1.0, 0.0])
+            z /= np.linalg.norm(z)
+            self.rods.append(((np.asarray(p0, float) + np.asarray(p1, float)) / 2, np.column_stack([x, np.cross(z, x), z]),
+                              L / 2, float(r)))
         self.sun_cam = self.T_cam_world[:3, :3] @ rig.sun  # towards the sun, camera frame
 
     def _footprint(self, T_world_body: NDArray) -> tuple[NDArray, NDArray, NDArray] | None:
@@ -118,11 +128,13 @@ class ExternalRenderer:
         (n = M + 1 + arms + discs), or None when something is too close to the camera or behind it."""
         v = self.rig.vehicle
         T_cam_body = self.T_cam_world @ T_world_body
-        extra = np.array([a[0] for a in self.arms] + [hub for hub, _ in v.propellers]).reshape(-1, 3)
+        extra = np.array([a[0] for a in self.arms] + [c for c, _, _, _ in self.rods]
+                         + [hub for hub, _ in v.propellers]).reshape(-1, 3)
         centres = np.vstack([v.marker_positions_body @ T_cam_body[:3, :3].T + T_cam_body[:3, 3], T_cam_body[:3, 3],
                              extra @ T_cam_body[:3, :3].T + T_cam_body[:3, 3]])
         radii = np.concatenate([np.full(len(v.markers), v.marker_radius), [v.body_radii.max()],
-                                [a[2].max() for a in self.arms], [r for _, r in v.propellers]])
+                                [a[2].max() for a in self.arms], [h + r for _, _, h, r in self.rods],
+                                [r for _, r in v.propellers]])
         if np.any(centres[:, 2] <= radii + 0.05):
             return None
         uv = self.model.project(centres)
@@ -183,8 +195,8 @@ class ExternalRenderer:
         def rows(a: NDArray, a0: int, a1: int) -> NDArray:
             return a if len(a) == 1 else a[a0:a1]
 
-        n_arm, n_disc = len(self.arms), len(v.propellers)
-        n_obj = nm + 1 + n_arm  # opaque: markers, body, arms; the discs are translucent, after them
+        n_arm, n_rod, n_disc = len(self.arms), len(self.rods), len(v.propellers)
+        n_obj = nm + 1 + n_arm + n_rod  # opaque: markers, body, arms, rods; the discs are translucent, after them
         # z-buffer over the supersamples: nearest depth, object id (-1: background) and shade
         zbuf = np.full(rx.shape, np.inf, np.float32)
         ibuf = np.full(rx.shape, -1, np.int8)
@@ -222,12 +234,14 @@ class ExternalRenderer:
                     inv_h = 1.0 / np.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
                     ndh = ((lam * x - c0) * h0 + (lam * y - c1) * h1 + (lam - c2) * h2) * inv_h / v.marker_radius
                     spec = np.maximum(ndh, 0.0) ** self.rig.shininess
-            elif i == nm and v.body_cylinder:  # a wand's rod: a capped cylinder along body x
-                hit, lam, nz = _cylinder_hit(x, y, rows(R_bc, sy0, sy1), rows(o_rows, sy0, sy1) * v.body_radii,
-                                             float(v.body_radii[0]), float(v.body_radii[1]), rows(zr_rows, sy0, sy1))
             elif i == nm:  # the airframe: in body axes scaled to the unit sphere, ray o_e + lam d_e
                 hit, lam, nz = _ellipsoid_hit(x, y, rows(R_bc, sy0, sy1), rows(o_rows, sy0, sy1), inv_r,
                                               rows(zr_rows, sy0, sy1))
+            elif i >= nm + 1 + n_arm:  # a rod: a capped cylinder in its own axes (x along it)
+                cr, Rr, hr, rr = self.rods[i - nm - 1 - n_arm]
+                o_b = rows(o_rows, sy0, sy1) * v.body_radii  # camera centre in the body frame
+                A = np.einsum("ji,kjl->kil", Rr, rows(R_bc, sy0, sy1))  # R_rod_body R_body_cam
+                hit, lam, nz = _cylinder_hit(x, y, A, (o_b - cr) @ Rr, hr, rr, rows(zr_rows, sy0, sy1) @ Rr)
             else:  # an arm: the same in the arm's own axes
                 ca, Ra, ra = self.arms[i - nm - 1]
                 inv_ra = 1.0 / ra

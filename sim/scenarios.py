@@ -58,7 +58,8 @@ class Event:
 class WandSpec:
     """A calibration wand: markers on a straight stick at ``offsets`` along it [m] (known and
     asymmetric), each of a rig colour; ``marker_radius`` [m]; the stick a thin cylinder of
-    ``stick_radius`` from the first marker's centre to the last's, or ``stick_overhang`` past each."""
+    ``stick_radius`` from the first marker's centre to the last's, or ``stick_overhang`` past each;
+    through the markers, or ``stick_offset`` beside them with a post from each marker to it."""
 
     names: tuple[str, ...]
     colours: tuple[str, ...]
@@ -67,6 +68,7 @@ class WandSpec:
     stick_radius: float = 0.005
     stick_rgb: tuple[float, float, float] = (30.0, 30.0, 32.0)
     stick_overhang: float = 0.0  # how far the rod (a cylinder) goes on past each end marker's centre [m]
+    stick_offset: float = 0.0  # the rod's distance from the markers' line [m] (0: through them; else a post to each)
 
     @property
     def body_x(self) -> Array:
@@ -209,7 +211,7 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
             raise tr.fail("max", "the wave's box must have max > min and min z >= 0.1 m")
         ground_s = tr.number("ground_s", 2.0, min=0.5, max=30.0)
         wt = root.table("wand")
-        wt.check_unknown({"marker_radius", "stick_radius", "stick_rgb", "stick_overhang", "markers"})
+        wt.check_unknown({"marker_radius", "stick_radius", "stick_rgb", "stick_overhang", "stick_offset", "markers"})
         mk = wt.tables("markers", min_count=3)
         for m in mk:
             m.check_unknown({"name", "colour", "offset"})
@@ -223,7 +225,7 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
                         wt.number("marker_radius", 0.0125, positive=True, max=0.1),
                         wt.number("stick_radius", 0.005, min=0.0, max=0.05),
                         tuple(float(x) for x in wt.array("stick_rgb", (3,), [30, 30, 32])),
-                        wt.number("stick_overhang", 0.0, min=0.0, max=1.0))
+                        wt.number("stick_overhang", 0.0, min=0.0, max=1.0), wt.number("stick_offset", 0.0, min=0.0, max=0.5))
         if len(set(wand.colours)) != len(wand.colours):
             raise wt.fail("markers", "each wand marker needs a colour of its own (they are told apart by colour)")
         dur0 = duration if duration is not None else dur

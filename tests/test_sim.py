@@ -1,12 +1,14 @@
 """Scenarios, trajectories and IMU: truth is smooth, attitude follows acceleration, the IMU reads physics."""
 
+import tomllib
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim.imu import ImuModel
-from sim.scenarios import builtin_names, load_scenario
+from sim.scenarios import builtin_names, load_scenario, parse_scenario
 from sim.trajectory import GRAVITY
 from uavtrack.errors import ScenarioError
 
@@ -148,10 +150,11 @@ def test_the_wand_rods_cylinder_is_hit_where_a_ray_march_finds_it(a, b, c, yaw, 
         assert nz[i, j] == pytest.approx(float(n @ zr[0]), abs=1e-6)
 
 
-def test_a_wands_rod_goes_to_its_end_markers_or_past_them():
+def test_a_wands_rod_goes_to_its_end_markers_or_past_them_or_beside_them():
     """The wand's rod is a cylinder from the first marker's centre to the last's (the built-in
     wand: it ends inside its end markers), or ``stick_overhang`` past each (a rod through every
-    marker); the recording declares it."""
+    marker), or ``stick_offset`` beside them with a post from each marker's centre to it; the
+    recording declares it."""
     from pathlib import Path
 
     from sim.record import wand_rig
@@ -159,12 +162,18 @@ def test_a_wands_rod_goes_to_its_end_markers_or_past_them():
 
     root = Path(__file__).resolve().parents[1]
     lab = load_rig(root / "rigs" / "lab.toml")
-    for path, overhang in ((root / "sim" / "scenarios" / "wand.toml", 0.0),
-                           (root / "benchmarks" / "scenarios" / "wand_rod_through.toml", 0.06)):
-        sc = load_scenario(str(path))
+    sc = load_scenario(str(root / "sim" / "scenarios" / "wand.toml"))
+    text = (root / "sim" / "scenarios" / "wand.toml").read_text()
+    for overhang, offset in ((0.0, 0.0), (0.06, 0.0), (0.0, 0.04)):
+        extra = f"stick_overhang = {overhang}\nstick_offset = {offset}\n"
+        sc = parse_scenario(tomllib.loads(text.replace("[wand]\n", "[wand]\n" + extra)), "wand.toml")
         v = wand_rig(lab, sc).vehicle
         xs = v.marker_positions_body[:, 0]
-        assert v.body_cylinder and sc.wand.stick_overhang == overhang
-        assert v.body_radii[0] == pytest.approx((xs.max() - xs.min()) / 2 + overhang)
-        assert xs.min() + xs.max() == pytest.approx(0.0)  # centred: the rod symmetric about the body origin
-        assert v.body_radii[1] == v.body_radii[2] == pytest.approx(sc.wand.stick_radius)
+        assert (sc.wand.stick_overhang, sc.wand.stick_offset) == (overhang, offset)
+        assert len(v.rods) == (1 if offset == 0 else 1 + len(xs))
+        p0, p1, r = v.rods[0]
+        assert r == pytest.approx(sc.wand.stick_radius)
+        assert np.allclose(p0, [xs.min() - overhang, -offset, 0.0]) and np.allclose(p1, [xs.max() + overhang, -offset, 0.0])
+        for (q0, q1, _), x in zip(v.rods[1:], xs):  # the posts: from the rod to each marker's centre
+            assert np.allclose(q0, [x, -offset, 0.0]) and np.allclose(q1, [x, 0.0, 0.0])
+        assert np.all(v.body_radii < 1e-3)  # no airframe: the rod is the only thing besides the markers

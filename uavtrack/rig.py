@@ -101,7 +101,7 @@ class Marker:
 class Vehicle:
     markers: tuple[Marker, ...]
     marker_radius: float
-    body_radii: Array  # (3,) ellipsoid semi-axes in the body frame [m] (a cylinder: half-length, radius, radius)
+    body_radii: Array  # (3,) ellipsoid semi-axes in the body frame [m]
     body_rgb: Array
     rest_height: float
     max_speed: float
@@ -112,7 +112,8 @@ class Vehicle:
     propellers: tuple[tuple[Array, float], ...] = ()
     propeller_opacity: float = 0.3
     arm_radius: float = 0.0
-    body_cylinder: bool = False  # simulator only: the airframe a capped cylinder along body x (a wand's rod)
+    # simulator only: capped cylinders (end p0 (3,), end p1 (3,) body [m], radius [m]) of the airframe's colour (a wand's rod and posts)
+    rods: tuple[tuple[Array, Array, float], ...] = ()
 
     @property
     def marker_positions_body(self) -> Array:
