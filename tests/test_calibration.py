@@ -53,18 +53,29 @@ def test_align_poses_recovers_the_gauge(rv, t):
 
 
 @settings(max_examples=100)
-@given(vec, vec, st.floats(0.01, 0.05))
-def test_ground_frame_recovers_the_world(rv, t, r):
-    """Markers laid along world x then y (marker 0 over the origin, centres r above the floor),
-    seen in a frame cal = G^-1 world: the ground frame gives T_world_cal = G back."""
+@given(vec, vec, st.floats(0.01, 0.05), st.lists(st.integers(0, 3), min_size=2, max_size=4, unique=True),
+       st.randoms(use_true_random=False))
+def test_ground_frame_recovers_the_world_from_any_placements_in_any_order(rv, t, r, keep, rnd):
+    """Markers laid along world x from the origin, along y from it, along x from (1.5, 0) and along
+    y from (0, 1.5) (marker 0 nearest the origin, centres r above the floor), seen in a frame
+    cal = G^-1 world with the cameras above: the ground frame gives T_world_cal = G back from any
+    of them with at least one along each axis, in any order (a missed first placement once turned
+    the world 180 deg), and None from one axis only."""
     G = _T(rv * 3, t * 3)  # T_world_cal
     Px = np.column_stack([OFFSETS, np.zeros(3), np.full(3, r)])
     Py = np.column_stack([np.zeros(3), OFFSETS, np.full(3, r)])
     inv = invert_T(G)
     to_cal = lambda P: P @ inv[:3, :3].T + inv[:3, 3]  # noqa: E731
-    np.testing.assert_allclose(ground_frame([to_cal(Px), to_cal(Py)], r), G, atol=1e-9)
-    far = [Px + [1.5, 0, 0], Py + [0, 1.5, 0]]  # the L's arms extended
-    np.testing.assert_allclose(ground_frame([to_cal(P) for P in (Px, Py, *far)], r), G, atol=1e-9)
+    up_cal = inv[:3, :3] @ np.array([0.0, 0.0, 1.0])  # towards the cameras, cal axes
+    placements = [Px, Py, Px + [1.5, 0, 0], Py + [0, 1.5, 0]]
+    chosen = [placements[i] for i in keep]
+    rnd.shuffle(chosen)
+    got = ground_frame([to_cal(P) for P in chosen], r, up_cal)
+    if {i % 2 for i in keep} == {0, 1}:
+        assert got is not None
+        np.testing.assert_allclose(got, G, atol=1e-9)
+    else:
+        assert got is None
 
 
 @settings(max_examples=100)

@@ -490,13 +490,16 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     G = None
     placed = [np.median(P_all[fw[a:b]], axis=0) for a, b in segs]
     dirs = [(Pm[-1] - Pm[0]) / np.linalg.norm(Pm[-1] - Pm[0]) for Pm in placed]
-    # the last run of still placements alternating at right angles (x, y[, x, y]), the first along x
+    # the last run of still placements alternating at right angles (x, y[, x, y]; which is which
+    # ground_frame tells from their geometry and the cameras' side of the floor, so a missed one
+    # does not turn the world)
     start_i = len(placed) - 1
     while start_i > 0 and abs(np.dot(dirs[start_i], dirs[start_i - 1])) < 0.5 and len(placed) - start_i < 4:
         start_i -= 1
     chosen = placed[start_i:]
     if len(chosen) >= 2:
-        G = ground_frame(chosen, wand.marker_radius)
+        up = np.mean([T_cal[c][:3, 3] for c in active], axis=0) - np.mean(np.concatenate(chosen), axis=0)
+        G = ground_frame(chosen, wand.marker_radius, up)
     ground = G is not None
     if G is None:
         G = np.eye(4)  # the start rig's world: reported

@@ -75,30 +75,59 @@ def align_poses(T_est: Array, T_ref: Array) -> Array:
     return G
 
 
-def ground_frame(placements: list[Array], marker_radius: float) -> Array:
+def ground_frame(placements: list[Array], marker_radius: float, up: Array) -> Array | None:
     """``T_world_cal`` (4, 4) from the wand laid on the floor: ``placements`` [(M, 3), ...] its
-    marker centres (in ``cal``, in offset order) in the order it was laid: along the world x axis
-    with marker 0 over the origin, along y from the origin, and optionally along x and along y
-    further out (the L's arms extended: ``sim.trajectory.WandTrajectory``). z: the normal of the
-    plane through all the centres, on the side where y turns anticlockwise from x; x: the
-    direction of the line fitted through the x-placements' centres, in that plane; origin: marker 0
-    of the first placement, moved down onto the floor by the marker radius."""
+    marker centres (in ``cal``, in offset order), each along the world x or y axis from the origin
+    or further out along it (``sim.trajectory.WandTrajectory`` lays it along x with marker 0 over
+    the origin, along y from the origin, then along x from (1.5, 0) and along y from (0, 1.5)); any
+    of them may be missing and their order does not matter. ``up`` (3,): a direction that points
+    from the floor to the cameras (cal).
+
+    The placements are labelled by geometry, not by order (a missed first placement used to make
+    the second the x axis: the world 180 deg off): z is the normal of the plane through all the
+    centres, on the cameras' side; each placement's direction runs from marker 0 to marker M-1
+    (away from the origin); the directions fall into two perpendicular groups, and x is the one
+    from which the other turns anticlockwise about z. The x and y axes are the lines fitted through
+    each group's centres (in the plane; x exactly, y made perpendicular to it); the origin is marker
+    0 of the placement laid from it along x (within 0.1 m of where the lines cross), else along y,
+    else where the lines cross, moved down onto the floor by the marker radius (onto the plane
+    first). None: fewer than one placement
+    along each axis, or the placements not at right angles."""
     C = np.concatenate(placements)
     c = C.mean(0)
     _, _, Vt = np.linalg.svd(C - c)
-    z = Vt[2]
-    X = np.concatenate(placements[0::2])
-    Y = np.concatenate(placements[1::2])
-    _, _, Vx = np.linalg.svd(X - X.mean(0))
-    dx = Vx[0] if np.dot(Vx[0], X[-1] - X[0]) > 0 else -Vx[0]
-    dy = Y[-1] - Y[0]
-    if np.dot(np.cross(dx, dy), z) < 0:
-        z = -z
-    x = dx - np.dot(dx, z) * z
-    x /= np.linalg.norm(x)
+    z = Vt[2] if np.dot(Vt[2], up) > 0 else -Vt[2]
+    dirs = [(P[-1] - P[0]) - np.dot(P[-1] - P[0], z) * z for P in placements]
+    dirs = [d / np.linalg.norm(d) for d in dirs]
+    a = [i for i in range(len(dirs)) if np.dot(dirs[i], dirs[0]) > 0.7]  # along the first one
+    b = [i for i in range(len(dirs)) if abs(np.dot(dirs[i], dirs[0])) < 0.3]  # at right angles to it
+    if not a or not b or len(a) + len(b) != len(dirs) or any(np.dot(dirs[i], dirs[b[0]]) < 0.7 for i in b):
+        return None
+    if np.dot(np.cross(dirs[a[0]], dirs[b[0]]), z) < 0:  # the first one is y: swap
+        a, b = b, a
+
+    def line(idx: list[int]) -> tuple[Array, Array]:
+        P = np.concatenate([placements[i] for i in idx])
+        m = P.mean(0)
+        d = np.linalg.svd(P - m)[2][0]
+        d = d - np.dot(d, z) * z
+        d /= np.linalg.norm(d)
+        return m, d if np.dot(d, dirs[idx[0]]) > 0 else -d
+
+    (mx, x), (my, dy) = line(a), line(b)
     y = np.cross(z, x)
-    p0 = placements[0][0]
-    o = p0 - np.dot(p0 - c, z) * z - marker_radius * z  # marker 0's foot on the fitted plane
+    # the origin: the point of the x line closest to the y line (both in the plane: where they cross)
+    w = mx - my
+    den = 1.0 - np.dot(x, dy) ** 2
+    s_x = (np.dot(x, dy) * np.dot(dy, w) - np.dot(x, w)) / den
+    p0 = mx + s_x * x
+    # a placement laid from the origin has marker 0 over it: measured there, not extrapolated (the
+    # x axis' first: averaged with the y one's, the origin came out 0.2-0.3 mm worse on all three
+    # seeds of benchmarks/calibration.py)
+    at0 = [placements[i][0] for i in a + b if np.linalg.norm(placements[i][0] - p0) < 0.1]
+    if at0:
+        p0 = at0[0]
+    o = p0 - np.dot(p0 - c, z) * z - marker_radius * z
     R_cal_world = np.column_stack([x, y, z])
     T = np.eye(4)
     T[:3, :3] = R_cal_world.T
