@@ -10,6 +10,7 @@ unsynchronised rig (``benchmarks/rigs/lab_unsynchronised.toml``: known offsets a
 only the simulator knows), the estimated stamp errors against the true ones. JSON out.
 
     python benchmarks/calibration.py [--rig rigs/lab.toml] [--seeds 1,2,3] [--duration 60] [--intrinsics] [--tracking]
+                                     [--scenario wand|FILE.toml] [--specular S]
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.rig_noise import with_specular  # noqa: E402
 from benchmarks.rig_tracking import OUT  # noqa: E402
 from sim.rigvariants import with_extrinsic_error  # noqa: E402
 from uavtrack.core.wand import align_poses  # noqa: E402
@@ -53,9 +55,13 @@ def scale_ppm(got: Path | str, truth: Path | str) -> float:
     return float(1e6 * (np.sqrt(((A - A.mean(0)) ** 2).sum() / ((B - B.mean(0)) ** 2).sum()) - 1))
 
 
+def scenario_tag(scenario: str) -> str:
+    """What a wand scenario other than the built-in adds to the names of its files under OUT."""
+    return "" if scenario == "wand" else f"{Path(scenario).stem}_"
+
+
 def ensure_wand(rig_path: Path, seed: int, duration: float, scenario: str = "wand") -> Path:
-    tag = "" if scenario == "wand" else f"{Path(scenario).stem}_"
-    log = OUT / f"wand_{tag}{rig_path.stem}_{duration:g}_{seed}.mcap"
+    log = OUT / f"wand_{scenario_tag(scenario)}{rig_path.stem}_{duration:g}_{seed}.mcap"
     if not log.exists():
         subprocess.run([sys.executable, "-m", "uavtrack.cli", "sim", "record", "--scenario", scenario, "--seed", str(seed),
                         "--duration", str(duration), "--rig", str(rig_path), "--out", str(log)], check=True,
@@ -92,11 +98,13 @@ def main() -> None:
     ap.add_argument("--start-focal-pct", type=float, default=0.0)
     ap.add_argument("--intrinsics", action="store_true")
     ap.add_argument("--scenario", default="wand", help="the wand scenario (a name or a file; default: wand)")
+    ap.add_argument("--specular", type=float, default=None,
+                    help="the rig with its [lighting] specular set to this (0: no highlights on the spheres)")
     ap.add_argument("--tracking", action="store_true", help="also replay hover, cruise and landing with the result")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    rig_path = Path(args.rig)
+    rig_path = Path(args.rig if args.specular is None else with_specular(args.rig, args.specular))
     truth = load_rig(rig_path)
     results = []
     for seed in [int(s) for s in args.seeds.split(",")]:
@@ -104,8 +112,7 @@ def main() -> None:
         tag = f"_f{args.start_focal_pct:g}" if args.start_focal_pct else ""  # its own file: runs share OUT
         start = perturbed(rig_path, args.start_mm, args.start_deg, seed, OUT / f"start_{rig_path.stem}_{seed}{tag}.toml",
                           args.start_focal_pct)
-        sc_tag = "" if args.scenario == "wand" else f"{Path(args.scenario).stem}_"
-        cal = OUT / f"calibrated_{sc_tag}{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
+        cal = OUT / f"calibrated_{scenario_tag(args.scenario)}{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
         t0 = time.perf_counter()
         p = subprocess.run([sys.executable, "-m", "uavtrack.cli", "calibrate", str(log), "--rig", str(start), "--out",
                             str(cal), "--json", str(cal.with_suffix(".json"))] + (["--intrinsics"] if args.intrinsics else []),

@@ -697,7 +697,10 @@ def table_text(rep: dict) -> str:
     if rep.get("stamp_errors_ms"):
         lines.append("cameras' stamp errors (unsynchronised; zero mean over the cameras): " + ", ".join(
             f"{n} {e['error']:+.3f}+-{e['sigma']:.3f} ms" for n, e in rep["stamp_errors_ms"].items()))
-    lines.append(f"ground frame: {rep['ground_frame']}; pose sd relative to camera {rep['gauge']['anchor_camera']}")
+    g = rep["gauge"]
+    placed = (f" ({g['ground_placements']} floor placements of {' / '.join(str(n) for n in g['ground_placement_frames'])}"
+              " frames)" if g.get("ground_frame_found") else "")
+    lines.append(f"ground frame: {rep['ground_frame']}{placed}; pose sd relative to camera {g['anchor_camera']}")
     small = {n: c["small_markers_pct"] for n, c in rep["cameras"].items()
              if c.get("small_markers_pct") is not None and c["small_markers_pct"] >= 25.0}
     if small:
