@@ -40,10 +40,13 @@ def _rmse_pos(T, Tt) -> float:
 
 
 def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab",
-             inflation: str = "fixed") -> dict:
+             inflation: str = "fixed", bias_tau_s: float | None = None, markov_rotation: bool = False) -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
-    policy = FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None) if inflation == "measured" else None
+    policy = {"measured": FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None),
+              "markov": FusionPolicy(rig_error_model="markov", rig_bias_tau_s=bias_tau_s,
+                                     rig_markov_rotation=markov_rotation),
+              "white": FusionPolicy(rig_error_model="white")}.get(inflation)
     res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical, policy=policy)
     skip = 30  # the first second (filter start-up)
     rig = res.rig_estimates[skip:]
@@ -52,6 +55,7 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
     Tf = np.array([e.T_world_body for e in fused])
     E = pose_errors(Tf, Tt)
     out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "rig_inflation": inflation, "frames": len(fused),
+                 "rig_bias_tau_s": bias_tau_s, "markov_rotation": markov_rotation,
                  "counts": res.counts.get("fusion", {})}
     out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
     out["fused"] = summary(E)
@@ -153,9 +157,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="the odometry's vertical: the rig's, or the fusion's own attitude (see Pipeline)")
     add_rig_argument(ap)
     ap.add_argument("--duration", type=float, default=None, help="cut every scenario to this length [s]")
-    ap.add_argument("--rig-inflation", default="fixed", choices=["fixed", "measured"],
-                    help="rig covariances inflated by the policy's fixed factors (default) or by the "
-                         "correlation time the tracker measures in its residuals")
+    ap.add_argument("--rig-inflation", default="fixed", choices=["fixed", "measured", "markov", "white"],
+                    help="the rig's errors as the default policy takes them (fixed), as white with the fixed "
+                         "inflation factors (white), inflated by the correlation time the tracker measures in "
+                         "its residuals (measured), or with a Gauss-Markov part in the state (markov)")
+    ap.add_argument("--rig-bias-tau", type=float, default=None,
+                    help="markov: the correlated part's time constant [s] (default: the tracker's measured correlation time)")
+    ap.add_argument("--markov-rotation", action="store_true",
+                    help="markov: the rotation's correlated part in the state too (default: rotation white, inflated)")
     args = ap.parse_args(argv)
     import cv2
 
@@ -165,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in [s for s in args.scenarios.split(",") if s]:
             log = ensure_log(name, args.duration, args.seed, rig_path)
             for b in args.backends.split(","):
-                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, rig_name, args.rig_inflation))
+                results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, rig_name, args.rig_inflation,
+                                                     args.rig_bias_tau, args.markov_rotation))
                 print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):

@@ -34,6 +34,7 @@ from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, UavtrackError
 from uavtrack.framesets import ClockReport, FrameSet, FrameSetGrouper, grouper_for
+from uavtrack.fusion import FusionPolicy
 from uavtrack.logformat import (RunLogWriter, image_from_message, imu_from_message, in_stamp_order, is_imu,
                                 is_truth_or_static)
 from uavtrack.logformat import topics as tp
@@ -47,6 +48,7 @@ from uavtrack.workers import OdometryResult, RigResult, TrackingWorkers
 @dataclass
 class ReplayOptions:
     fusion: str = "ekf"
+    rig_errors: str = "white"  # FusionPolicy.rig_error_model ("markov": EKF only)
     rate: float | None = None  # None: as fast as possible; 1.0: the recorded rate
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
     vision_message: str = "odometry"  # or "vision_position_estimate" (uavtrack.bridge.VISION_MESSAGES)
@@ -208,7 +210,8 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
     try:
         src = src_given or open_log(inp, o.rig, o.camera_topics, o.truth_topic)
         rig, meta, missing = src.rig, src.meta, src.missing
-        pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None, refine_extrinsics=o.refine_extrinsics)
+        pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None, refine_extrinsics=o.refine_extrinsics,
+                        policy=FusionPolicy(rig_error_model=o.rig_errors))
         if o.mavlink:
             try:
                 host, port = resolve_endpoint(*parse_endpoint(o.mavlink))  # once, at start: a bad name fails here

@@ -83,6 +83,9 @@ class PoseGraph:
     def __init__(self, config: GraphConfig | None = None, policy: FusionPolicy | None = None):
         self.cfg = config or GraphConfig()
         self.policy = pol = policy or FusionPolicy()
+        if pol.rig_error_model != "white":
+            raise ValueError(f"the graph back end fuses rig poses as white noise (rig_error_model 'white'), "
+                             f"not {pol.rig_error_model!r}: that model is the EKF's (--fusion ekf)")
         self.pol = PolicyState(pol)
         n = pol.imu_noise  # continuous-time densities, as the EKF's
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(9.80665)

@@ -27,6 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--watch", metavar="DIR", help="daemon: process every new finished log in DIR")
     p.add_argument("--out-dir", default="runs", help="with --watch: where outputs go (default runs/)")
     p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
+    p.add_argument("--rig-errors", choices=("white", "markov"), default="white",
+                   help="how the fusion takes the rig's time-correlated errors: white with fixed inflation factors "
+                        "(default), or markov (EKF only): the correlated part of the position error a Gauss-Markov "
+                        "state, its time constant the tracker's measured one, its share estimated from the poses")
     p.add_argument("--rate", default="max", help="1.0 = the recorded rate, 2.0 = twice as fast, max = as fast as possible")
     p.add_argument("--mavlink", default=None, metavar="udpout:HOST:PORT",
                    help="send the bridge's MAVLink (setpoints, vision, commands) to this endpoint")
@@ -58,7 +62,9 @@ def run_replay(args: argparse.Namespace) -> int:
         if not sep or not name or not topic:
             raise UavtrackError(f"--camera-topic: expected NAME=TOPIC, got {item!r}")
         topics[name] = topic
-    opts = ReplayOptions(fusion=args.fusion, rate=rate, mavlink=args.mavlink, mission=args.mission,
+    if args.rig_errors == "markov" and args.fusion != "ekf":
+        raise UavtrackError("--rig-errors markov is the EKF's (--fusion ekf); the graph fuses rig poses as white")
+    opts = ReplayOptions(fusion=args.fusion, rig_errors=args.rig_errors, rate=rate, mavlink=args.mavlink, mission=args.mission,
                          vision_message=args.vision_message,
                          workers=not args.one_process, rig=args.rig, camera_topics=topics or None,
                          truth_topic=args.truth_topic, refine_extrinsics=args.refine_extrinsics)
@@ -95,7 +101,8 @@ def run_replay(args: argparse.Namespace) -> int:
         r = replay(src, out, opts, sig.event, progress)
     print(f"wrote {out} and {out.with_suffix('.tlog')} ({r.state}): {r.frame_sets} frame sets "
           f"({r.clocks.get('multi_view_pct', 0.0):.1f} % multi-view), {r.log_s:.1f} s of log "
-          f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}")
+          f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}"
+          f"{', rig errors markov' if opts.rig_errors == 'markov' else ''}")
     print(r.clock_line())
     if args.refine_extrinsics:
         print(r.extrinsics_line())

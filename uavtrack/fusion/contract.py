@@ -61,7 +61,12 @@ class FusionPolicy:
     --rig-inflation measured``): the residuals' correlation time (12-30 frames on lab.toml) is far
     shorter than the rig's attitude errors', which are biases the pose absorbs: with it the fused
     rotation NEES is 5-12 on lab.toml against 1.4-4.3 with the fixed factors, and the fused hover
-    and cruise positions 5 % worse, so the fixed factors stay the default. Successive keyframe -> frame
+    and cruise positions 5 % worse, so the fixed factors stay the default. ``rig_error_model =
+    "markov"`` (EKF only) models the position's correlated part instead: a Gauss-Markov state with
+    the measured correlation time (or ``rig_bias_tau_s``), its share estimated online
+    (:class:`RigErrorSplit`, or fixed by ``rig_white_share``); ``rig_markov_rotation`` puts the
+    rotation's there too. Measured mixed against the fixed factors (README, known gaps), so not
+    the default. Successive keyframe -> frame
     odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
     only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
     ``odom_gap_s``: with the rig present, the odometry's scale *is* the rig's height. After
@@ -78,6 +83,13 @@ class FusionPolicy:
     gate_chi2: float = CHI2_6_999
     rig_cov_inflation: float | None = 5.0  # None: the measured correlation time (corr_frames)
     rig_cov_inflation_rot: float | None = 100.0  # None: as the position's
+    # "white": rig errors fused as white, with the inflation above; "markov": a correlated part in
+    # the state (first-order Gauss-Markov, time constant rig_bias_tau_s) plus a white part, their
+    # split estimated from the rig poses' frame-to-frame scatter (:class:`RigErrorSplit`)
+    rig_error_model: str = "white"
+    rig_bias_tau_s: float | None = None  # None: the tracker's measured correlation time (corr_frames)
+    rig_white_share: float | None = None  # None: estimated online
+    rig_markov_rotation: bool = False  # the rotation's correlated part in the state too (else: white, inflated)
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1
     precise_rig_sigma: float = 0.005  # [m]
@@ -217,6 +229,79 @@ class ImuBuffer:
         """Discard the samples up to ``t_ns`` (before a state exists they are of no use)."""
         while self.samples and self.samples[0][0] <= t_ns:
             self.last = self.samples.popleft()[1:]
+
+
+@dataclass
+class RigErrorSplit:
+    """Online split of the rig's pose error covariance ``C`` (the tracker's, per frame) into a white
+    part ``w C`` and a time-correlated part ``(1 - w) C``, per block (rotation, position).
+
+    The rig's error e_k = b_k + v_k: b a first-order Gauss-Markov process (correlated over far more
+    than a frame: background, highlights and chroma bias the centroids alike from frame to frame),
+    v white. Over one frame interval b barely moves, so the measured motion between consecutive rig
+    poses minus the motion the IMU predicts over it, d_k, has covariance
+    E[d d^T] = w (C_k + C_{k-1}) + Q_m, with Q_m the predicted motion's own error (the state's
+    velocity and the IMU's noise over the interval). Each sample gives
+    w_k = (d^T A^-1 d - tr(A^-1 Q_m)) / 3 with A = C_k + C_{k-1} (covariance matching, Mehra 1970,
+    "On the identification of variances and adaptive Kalman filtering", IEEE TAC 15(2)); the
+    estimate is their running mean (window ``window`` samples, started from ``prior`` with weight
+    ``prior_weight``), each sample clipped at +-``clip`` (outliers: a wrong blob, a re-anchoring);
+    a sample whose predicted motion is uncertain (tr(A^-1 Q_m) / 3 above ``max_prediction_share``:
+    the filter's start, a gap) is skipped.
+    What it cannot see: a bias the pose absorbs in every frame alike is in neither part's scatter,
+    so the split takes the tracker's total ``C`` as the truth of the sum."""
+
+    prior: float = 0.5
+    prior_weight: float = 30.0
+    window: float = 300.0
+    clip: float = 10.0
+    max_prediction_share: float = 0.5
+    lo: float = 0.02
+    hi: float = 1.0
+    n: float = 0.0
+    w: Array = field(default_factory=lambda: np.full(2, 0.5))
+
+    def __post_init__(self) -> None:
+        self.w = np.full(2, self.prior)
+        self.n = self.prior_weight
+
+    def add(self, d: Array, A: Array, Q_m: Array) -> None:
+        """One sample: ``d`` (6,) [dtheta, dp] measured minus predicted motion, ``A`` (6, 6) the sum
+        of the two rig covariances, ``Q_m`` (6, 6) the predicted motion's covariance."""
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(A)) and np.all(np.isfinite(Q_m))):
+            return
+        s = np.empty(2)
+        for i, b in enumerate((slice(0, 3), slice(3, 6))):
+            try:
+                Ai = np.linalg.inv(A[b, b])
+            except np.linalg.LinAlgError:
+                return
+            q_m = float(np.trace(Ai @ Q_m[b, b]))
+            if q_m > self.max_prediction_share * 3.0:
+                return  # the predicted motion is too uncertain to tell the rig's scatter (start-up, a gap)
+            s[i] = float(np.clip((float(d[b] @ Ai @ d[b]) - q_m) / 3.0, -self.clip, self.clip))
+        self.n = min(self.n + 1.0, self.window)
+        self.w = self.w + (s - self.w) / self.n
+
+    def shares(self) -> Array:
+        """(2,) the white shares [rotation, position], within [lo, hi]."""
+        return np.clip(self.w, self.lo, self.hi)
+
+    def split(self, cov: Array, bias_floor: float = 0.05, rot_inflation: float | None = None) -> tuple[Array, Array]:
+        """(white covariance, correlated part's stationary covariance) of a rig covariance (6, 6);
+        the correlated part never below ``bias_floor`` of it (a share estimated at 1 still leaves
+        the pose's absorbed biases some room), block-diagonal (rotation, position). With
+        ``rot_inflation`` the rotation block is all white, ``rot_inflation`` times the rig's."""
+        w = self.shares()
+        d_w = np.sqrt(np.r_[[w[0]] * 3, [w[1]] * 3])
+        d_b = np.sqrt(np.maximum(1.0 - np.r_[[w[0]] * 3, [w[1]] * 3], bias_floor))
+        if rot_inflation is not None:  # the rotation fused as white, inflated: no correlated part
+            d_w[:3], d_b[:3] = np.sqrt(rot_inflation), 0.0
+        cov = np.asarray(cov, float)
+        Sigma_b = cov * np.outer(d_b, d_b)
+        Sigma_b[:3, 3:] = Sigma_b[3:, :3] = 0.0  # blocks of their own time constants: a cross term
+        # between them would make the process noise Sigma - Phi Sigma Phi indefinite
+        return cov * np.outer(d_w, d_w), Sigma_b
 
 
 @dataclass

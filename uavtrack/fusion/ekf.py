@@ -1,8 +1,8 @@
 """Fusion, filter back end: an error-state EKF over the IMU, the rig poses and the odometry.
 
 Propagation and the error-state Jacobians are ``core.eskf`` (pure numpy; Sola 2017, sec. 5 and 7);
-the Joseph-form measurement update runs in ``filterpy.kalman.KalmanFilter`` holding the 21-D error
-state (15 + a 6-D clone, reset to zero after each injection). The covariance prediction
+the Joseph-form measurement update runs in ``filterpy.kalman.KalmanFilter`` holding the 27-D error
+state (15 + the rig's correlated error + a 6-D clone, reset to zero after each injection). The covariance prediction
 ``P = F P F^T + Q`` is the same formula as filterpy's ``predict`` and is done by
 :func:`_propagate` so that :meth:`PoseEkf.predict` can carry a copy of the state without moving
 the filter.
@@ -13,6 +13,15 @@ in arrival order costs nothing as long as the IMU is buffered ahead (a replayed 
 them up to 1 s apart). A measurement older than the filter's time is rejected and counted
 (``late``). Gating: Mahalanobis distance of the 6-D residual against the policy's chi-square
 bound. Policy (inflation, when the odometry is fused, re-anchoring): :class:`FusionPolicy`.
+
+Rig errors (``FusionPolicy.rig_error_model``): "white" fuses each rig pose with its covariance
+inflated by fixed factors; "markov" carries the rig's time-correlated error b (6-D, [dtheta, dp]
+world) in the state as a first-order Gauss-Markov process (``rig_bias_tau_s``, stationary
+covariance the correlated share of the tracker's covariance) and fuses each pose as
+z = pose (+) b (+) v with v white (the other share): the classic augmentation for coloured
+measurement noise (Gelb, *Applied Optimal Estimation*, 1974, sec. 4.5; Bryson and Henrikson 1968).
+The split is estimated from the data (:class:`uavtrack.fusion.contract.RigErrorSplit`). A pose
+bias that persists is then not averaged away: the fused covariance keeps it.
 
 Odometry: each relative motion ``T_b0_b1`` (keyframe b0 -> current frame b1) is a between-pose
 measurement through **stochastic cloning** (Roumeliotis & Burdick, ICRA 2002): the pose error at
@@ -30,23 +39,31 @@ from numpy.typing import NDArray
 
 from uavtrack.core import eskf
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
-from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, ImuInterval, PolicyState, inflation_to_pass, valid_cov
+from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit,
+                                     inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
-DIM_AUG = eskf.DIM + 6  # error state + cloned [dtheta, dp] at the odometry keyframe
+DIM_AUG = eskf.DIM + 12  # error state + the rig's correlated error + cloned [dtheta, dp] at the odometry keyframe
 POSE_ = np.r_[6:9, 0:3]  # [dtheta, dp] inside the error state
-CL_ = slice(15, 21)
+B_ = slice(15, 21)  # the rig's correlated error b, [dtheta, dp] world ("markov" model; else zero)
+CL_ = slice(21, 27)
 
 
-def _propagate(x: eskf.Nominal, P: Array, steps: list[ImuInterval], noise: eskf.ImuNoise
-               ) -> tuple[eskf.Nominal, Array]:
-    """Nominal state and error covariance (21, 21) after the IMU ``steps``; the clone block is carried
-    unchanged (its transition is identity, no noise)."""
+def _propagate(x: eskf.Nominal, P: Array, steps: list[ImuInterval], noise: eskf.ImuNoise,
+               tau_s: Array | None = None, Sigma_b: Array | None = None) -> tuple[eskf.Nominal, Array]:
+    """Nominal state and error covariance (27, 27) after the IMU ``steps``; the clone block is carried
+    unchanged (its transition is identity, no noise). With ``tau_s`` (6,) (per component of
+    [dtheta, dp]) and ``Sigma_b`` (6, 6) the rig error block is a Gauss-Markov process:
+    Phi = diag(exp(-dt / tau)), Q = Sigma_b - Phi Sigma_b Phi (stationary at Sigma_b)."""
     F, Q = np.eye(DIM_AUG), np.zeros((DIM_AUG, DIM_AUG))
     for gyro, accel, dt in steps:
         F15, Q15 = eskf.transition(x, accel, dt, noise)
         F[:15, :15], Q[:15, :15] = F15, Q15
+        if tau_s is not None and Sigma_b is not None:
+            phi = np.exp(-dt / tau_s)
+            F[B_, B_] = np.diag(phi)
+            Q[B_, B_] = Sigma_b - np.outer(phi, phi) * Sigma_b
         x = eskf.propagate(x, gyro, accel, dt)
         P = np.dot(np.dot(F, P), F.T) + Q
     return x, P
@@ -65,6 +82,16 @@ class PoseEkf:
         self.t_ns: int | None = None
         self.imu = ImuBuffer()
         self.counts: Counter[str] = Counter()
+        self.markov = self.policy.rig_error_model == "markov"
+        if self.policy.rig_error_model not in ("white", "markov"):
+            raise ValueError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
+        self.split = RigErrorSplit(prior=self.policy.rig_white_share or 0.5)
+        self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
+        self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0  # its correlation time [frames], the rig's frame interval [s]
+        self.Sigma_b: Array | None = None  # its stationary covariance, from the latest rig pose
+        # (t_ns, R, p of the state after the last rig pose, that pose's R, p and raw covariance): the
+        # start of the next frame-to-frame motion sample; None after any other correction
+        self._motion_from: tuple[int, Array, Array, Array, Array, Array] | None = None
 
     @property
     def initialised(self) -> bool:
@@ -77,16 +104,66 @@ class PoseEkf:
     def _propagate_to(self, t_ns: int) -> None:
         """Move the filter to ``t_ns`` (consumes the IMU samples up to it)."""
         assert self.x is not None and self.t_ns is not None
+        t_from = self.t_ns
         steps, self.t_ns = self.imu.intervals(self.t_ns, t_ns, consume=True)
-        self.x, self.kf.P = _propagate(self.x, self.kf.P, steps, self.policy.imu_noise)
+        self.x, self.kf.P = _propagate(self.x, self.kf.P, steps, self.policy.imu_noise, *self._gm())
+        if self.markov:
+            self.b_rig = self.b_rig * np.exp(-(self.t_ns - t_from) * 1e-9 / self.tau_b)
+
+    @property
+    def tau_b(self) -> Array:
+        """(6,) the correlated part's time constants [s], rotation then position: the policy's, or
+        the tracker's measured correlation time (frames) times the rig's frame interval."""
+        tau = self.policy.rig_bias_tau_s
+        if tau is None:
+            tau = max(self._corr_frames, 1.0) * self._rig_dt
+        return np.full(6, tau)
+
+    def _gm(self) -> tuple[Array | None, Array | None]:
+        return (self.tau_b, self.Sigma_b) if self.markov else (None, None)
+
+    def _rig_split(self, cov: Array) -> tuple[Array, Array]:
+        """(white covariance, correlated part's covariance) of a raw rig covariance."""
+        c = self.policy
+        return self.split.split(cov, rot_inflation=None if c.rig_markov_rotation else c.rig_cov_inflation_rot)
+
+    def _motion_sample(self, t_ns: int, T_z: Array, cov: Array) -> None:
+        """Feed :class:`RigErrorSplit` the rig's motion since its previous pose minus the motion the
+        state predicts over it (the state already propagated to ``t_ns``)."""
+        m, x = self._motion_from, self.x
+        if m is None or x is None or self.policy.rig_white_share is not None:
+            return
+        t0, R0, p0, Rz0, pz0, C0 = m
+        dt = (t_ns - t0) * 1e-9
+        if not 0.0 < dt <= 0.1:
+            return
+        d = np.concatenate([so3_log(T_z[:3, :3] @ Rz0.T) - so3_log(x.R @ R0.T),
+                            (T_z[:3, 3] - pz0) - (x.p - p0)])
+        P, n = self.kf.P, self.policy.imu_noise
+        Q_m = np.zeros((6, 6))
+        Q_m[:3, :3] = P[eskf.BG_, eskf.BG_] * dt * dt + np.eye(3) * n.gyro**2 * dt
+        Q_m[3:, 3:] = P[eskf.V_, eskf.V_] * dt * dt + np.eye(3) * n.accel**2 * dt**3 / 3.0
+        if self.Sigma_b is not None:  # the correlated part's own change over dt
+            g = np.sqrt(2.0 * (1.0 - np.exp(-dt / self.tau_b)))
+            Q_m += np.outer(g, g) * self.Sigma_b
+        self.split.add(d, C0 + cov, Q_m)
 
     def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
         if not (np.all(np.isfinite(T_world_body)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        cov_in = self.pol.rig_cov(cov, corr_frames)
+        if self.markov:
+            if np.isfinite(corr_frames):
+                self._corr_frames = float(corr_frames)
+            if self.t_ns is not None and 0 < t_ns - self.t_ns < 2e8 and self._motion_from is not None:
+                self._rig_dt += 0.02 * ((t_ns - self._motion_from[0]) * 1e-9 - self._rig_dt)
+            cov_in, Sigma_b = self._rig_split(cov)
+        else:
+            cov_in, Sigma_b = self.pol.rig_cov(cov, corr_frames), None
         if self.x is None:
-            self._init(t_ns, T_world_body, cov_in)
+            self._init(t_ns, T_world_body, cov_in, Sigma_b)
+            self._motion_from = (t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(),  # type: ignore[union-attr]
+                                 T_world_body[:3, 3].copy(), np.asarray(cov, float))
             return "init"
         assert self.t_ns is not None
         if t_ns < self.t_ns:
@@ -96,19 +173,27 @@ class PoseEkf:
         r, H15 = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
         H = np.zeros((6, DIM_AUG))
         H[:, :15] = H15
+        if self.markov:
+            self._motion_sample(t_ns, T_world_body, np.asarray(cov, float))
+            self.Sigma_b = Sigma_b
+            r = r - self.b_rig
+            H[:, B_] = np.eye(6)
         res = self._update(r, H, cov_in, "")
         if self.pol.rig_outcome(t_ns, res, cov):
-            self._reanchor(t_ns, T_world_body, cov_in)
+            self._reanchor(t_ns, T_world_body, cov_in, Sigma_b)
             return "reanchored"
+        assert self.x is not None
+        self._motion_from = (t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(),
+                             T_world_body[:3, 3].copy(), np.asarray(cov, float))
         return res
 
-    def _reanchor(self, t_ns: int, T_world_body: Array, cov_in: Array) -> None:
+    def _reanchor(self, t_ns: int, T_world_body: Array, cov_in: Array, Sigma_b: Array | None = None) -> None:
         """Restart the pose on the rig, keep the velocity (its uncertainty inflated) and biases."""
         assert self.x is not None
         self.counts["reanchored"] += 1
         v, b_a, b_g = self.x.v, self.x.b_a, self.x.b_g
         Pv, Pb = self.kf.P[3:6, 3:6].copy(), self.kf.P[9:15, 9:15].copy()
-        self._init(t_ns, T_world_body, cov_in)
+        self._init(t_ns, T_world_body, cov_in, Sigma_b)
         assert self.x is not None
         self.x.v, self.x.b_a, self.x.b_g = v, b_a, b_g
         self.kf.P[3:6, 3:6] = Pv + np.eye(3) * 0.1**2
@@ -130,9 +215,10 @@ class PoseEkf:
         self.kf.update(r.reshape(6, 1), R=R, H=H)
         dx = self.kf.x.ravel()
         self.x = eskf.inject(self.x, dx[:15])
+        self.b_rig = self.b_rig + dx[B_]
         if self.clone is not None:
             t_c, R_c, p_c = self.clone
-            self.clone = (t_c, so3_exp(dx[15:18]) @ R_c, p_c + dx[18:21])
+            self.clone = (t_c, so3_exp(dx[21:24]) @ R_c, p_c + dx[24:27])
         self.kf.x = np.zeros((DIM_AUG, 1))
         self.counts[prefix + "updates"] += 1
         return "ok"
@@ -149,8 +235,8 @@ class PoseEkf:
         P = self.kf.P
         P[CL_, :] = 0.0
         P[:, CL_] = 0.0
-        P[CL_, :15] = P[POSE_, :15]
-        P[:15, CL_] = P[:15, POSE_]
+        P[CL_, :21] = P[POSE_, :21]
+        P[:21, CL_] = P[:21, POSE_]
         P[CL_, CL_] = P[np.ix_(POSE_, POSE_)]
         self.kf.P = P
         self.clone = (t_ns, self.x.R.copy(), self.x.p.copy())
@@ -177,10 +263,10 @@ class PoseEkf:
         r = np.concatenate([so3_log(T_b0_b1[:3, :3] @ R_rel.T), T_b0_b1[:3, 3] - p_rel])
         H = np.zeros((6, DIM_AUG))
         H[0:3, eskf.TH_] = Rct
-        H[0:3, 15:18] = -Rct
+        H[0:3, 21:24] = -Rct
         H[3:6, eskf.P_] = Rct
-        H[3:6, 18:21] = -Rct
-        H[3:6, 15:18] = Rct @ skew(self.x.p - p_c)
+        H[3:6, 24:27] = -Rct
+        H[3:6, 21:24] = Rct @ skew(self.x.p - p_c)
         R = np.asarray(cov_b0, float) * self.policy.odom_cov_inflation
         res = self._update(r, H, R, "odom_")
         if res in ("ok", "gated") and self.pol.odom_outcome(res):
@@ -190,12 +276,23 @@ class PoseEkf:
                 self.pol.odom_outcome(res)
         if res in ("ok", "inflated"):
             self.pol.last_odom_ns = t1_ns
+            self._motion_from = None  # the next rig motion sample would see this correction
         return res
 
-    def _init(self, t_ns: int, T: Array, cov: Array) -> None:
+    def _init(self, t_ns: int, T: Array, cov: Array, Sigma_b: Array | None = None) -> None:
+        """Start on a rig pose: ``cov`` its white covariance, ``Sigma_b`` its correlated part's
+        ("markov"; the pose error is then -(b + v), correlated with b by -Sigma_b)."""
         c = self.policy
         self.x = eskf.Nominal(T[:3, 3].copy(), np.zeros(3), T[:3, :3].copy(), np.zeros(3), np.zeros(3))
         P = np.zeros((DIM_AUG, DIM_AUG))
+        if Sigma_b is not None:
+            cov = cov + Sigma_b
+            P[B_, B_] = Sigma_b
+            P[POSE_, B_] = -Sigma_b
+            P[B_, POSE_] = -Sigma_b
+        self.b_rig = np.zeros(6)
+        self.Sigma_b = Sigma_b
+        self._motion_from = None
         P[eskf.TH_, eskf.TH_] = cov[:3, :3]
         P[eskf.P_, eskf.P_] = cov[3:, 3:]
         P[eskf.TH_, eskf.P_] = cov[:3, 3:]
@@ -218,7 +315,7 @@ class PoseEkf:
         x, P = self.x, self.kf.P
         if t_ns > self.t_ns:
             steps, _ = self.imu.intervals(self.t_ns, t_ns, consume=False)
-            x, P = _propagate(x, P, steps, self.policy.imu_noise)
+            x, P = _propagate(x, P, steps, self.policy.imu_noise, *self._gm())
         return FusedEstimate(t_ns, "fused", True, make_T(x.R, x.p), P[np.ix_(POSE_, POSE_)], "ekf",
                              velocity=x.v.copy(), velocity_cov=P[eskf.V_, eskf.V_].copy(),
                              accel_bias=x.b_a.copy(), gyro_bias=x.b_g.copy(), sources=self.pol.sources(t_ns),

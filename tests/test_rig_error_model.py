@@ -1,0 +1,136 @@
+"""The rig's time-correlated errors in the EKF ("markov" rig error model): the online white/correlated
+split against data of a known split, and the filter's consistency on rig poses whose errors are a
+Gauss-Markov process plus white noise (synthetic, truth known, no rendering)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from sim.imu import ImuModel
+from sim.scenarios import load_scenario
+from uavtrack.adapters.gtsam_backend import PoseGraph
+from uavtrack.frames import make_T, so3_exp
+from uavtrack.fusion import FusionPolicy
+from uavtrack.fusion.contract import RigErrorSplit
+from uavtrack.fusion.ekf import PoseEkf
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(0.1, 0.9), st.floats(0.1, 0.9), st.integers(0, 10_000))
+def test_split_recovers_the_white_share(w_rot: float, w_pos: float, seed: int) -> None:
+    """Samples d ~ N(0, w A + Q_m) with A the sum of two rig covariances: the running estimate
+    converges to w per block (Q_m taken off)."""
+    rng = np.random.default_rng(seed)
+    est = RigErrorSplit()
+    for _ in range(3000):
+        L = rng.normal(size=(6, 6)) * 1e-3
+        A = L @ L.T + np.eye(6) * 1e-7
+        Q_m = np.eye(6) * 2e-8
+        W = np.diag(np.sqrt(np.r_[[w_rot] * 3, [w_pos] * 3]))
+        C = W @ A @ W + Q_m
+        est.add(rng.multivariate_normal(np.zeros(6), C), A, Q_m)
+    assert np.allclose(est.shares(), [w_rot, w_pos], atol=0.08)
+    white, corr = est.split(np.eye(6))
+    assert np.allclose(np.diag(white) + np.diag(corr), 1.0, atol=1e-12)
+    assert np.all(corr[:3, 3:] == 0.0)
+
+
+def _gauss_markov_rig(seconds: float, rng: np.random.Generator, tau_s: float, sigma_b: float, sigma_v: float,
+                      sigma_r: float = 2e-3):
+    """IMU at 200 Hz and rig poses at 30 Hz along the cruise trajectory, positions off by a
+    first-order Gauss-Markov error (time constant tau_s, sigma_b per axis) plus white noise
+    (sigma_v); the rig's stated covariance is the total, as a tracker's would be."""
+    sc = load_scenario("cruise", duration=seconds)
+    t_imu = np.arange(0, seconds, 0.005)
+    gyro, accel = ImuModel(sc.noise, rng).measure(sc.trajectory.sample(t_imu), 0.005)
+    dt = 1 / 30
+    t_cam = np.arange(0, seconds, dt)
+    c = sc.trajectory.sample(t_cam)
+    phi = np.exp(-dt / tau_s)
+    b = rng.normal(0, sigma_b, 3)
+    meas = []
+    for i, t in enumerate(t_cam):
+        b = phi * b + rng.normal(0, sigma_b * np.sqrt(1 - phi * phi), 3)
+        R = so3_exp(rng.normal(0, sigma_r, 3)) @ c.R_world_body[i]
+        p = c.p_world_body[i] + b + rng.normal(0, sigma_v, 3)
+        meas.append((int(round(t * 1e9)), make_T(R, p), make_T(c.R_world_body[i], c.p_world_body[i])))
+    cov = np.diag([sigma_r**2] * 3 + [sigma_b**2 + sigma_v**2] * 3)
+    return [(int(round(t * 1e9)), gyro[i], accel[i]) for i, t in enumerate(t_imu)], meas, cov
+
+
+def _run(fu: PoseEkf, imu, meas, cov, corr_frames: float):
+    out, j = [], 0
+    for t, T, Tt in meas:
+        while j < len(imu) and imu[j][0] <= t + 40_000_000:
+            fu.add_imu(*imu[j])
+            j += 1
+        fu.update_pose(t, T, cov, corr_frames)
+        out.append((fu.predict(t), T, Tt))
+    return out[60:]  # after the first 2 s
+
+
+def _scores(res) -> dict:
+    dp = np.array([Tt[:3, 3] - e.T_world_body[:3, 3] for e, _, Tt in res])
+    nees = np.mean([d @ np.linalg.solve(e.cov[3:, 3:], d) for d, (e, _, _) in zip(dp, res)])
+    rig = np.array([T[:3, 3] - Tt[:3, 3] for _, T, Tt in res])
+    return {"nees_pos": float(nees), "rmse": float(np.sqrt(np.mean(np.sum(dp**2, 1)))),
+            "rig_rmse": float(np.sqrt(np.mean(np.sum(rig**2, 1))))}
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_markov_model_is_consistent_where_white_fusion_is_not(seed: int) -> None:
+    """Rig position errors 80 % correlated over 1 s: fused as white the filter averages them away and
+    claims too much (position NEES far above 3; less so with the default policy's fixed 5x);
+    with the correlated part in the state, its time constant from the stated correlation time and
+    the split estimated from the data, the NEES is within the report's band and the fused RMSE is
+    not above the rig's."""
+    imu, meas, cov = _gauss_markov_rig(30.0, np.random.default_rng(seed), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
+    white = _scores(_run(PoseEkf(FusionPolicy(rig_cov_inflation=1.0)), imu, meas, cov, 30.0))
+    inflated = _scores(_run(PoseEkf(), imu, meas, cov, 30.0))
+    ekf = PoseEkf(FusionPolicy(rig_error_model="markov"))
+    markov = _scores(_run(ekf, imu, meas, cov, 30.0))
+    assert white["nees_pos"] > 10.0  # measured 17-26 (seeds 1-3)
+    assert 1.5 <= markov["nees_pos"] <= 4.5, markov  # 2.7-4.0
+    assert markov["nees_pos"] < inflated["nees_pos"]  # 5.0-7.2 with the fixed factor
+    assert markov["rmse"] <= 1.02 * markov["rig_rmse"], markov
+    # the white share of the position errors (1 mm of sqrt(2^2 + 1^2) mm: 0.2) estimated from the
+    # poses; the rotation's errors are all white here
+    sh = ekf.split.shares()
+    assert abs(sh[1] - 0.2) < 0.05 and sh[0] > 0.8, sh
+
+
+def test_graph_refuses_the_markov_model() -> None:
+    with pytest.raises(ValueError, match="EKF"):
+        PoseGraph(policy=FusionPolicy(rig_error_model="markov"))
+    with pytest.raises(ValueError, match="rig_error_model"):
+        PoseEkf(FusionPolicy(rig_error_model="pink"))
+
+
+def test_white_model_unchanged_by_the_extra_state() -> None:
+    """With the default (white) model the correlated-error block stays zero and plays no part:
+    the same poses as a filter whose block was never touched (its covariance rows are zero)."""
+    imu, meas, cov = _gauss_markov_rig(5.0, np.random.default_rng(3), tau_s=1.0, sigma_b=1e-3, sigma_v=1e-3)
+    ekf = PoseEkf()
+    res = _run(ekf, imu, meas, cov, 1.0)
+    assert np.all(ekf.kf.P[15:21, :] == 0.0) and np.all(ekf.b_rig == 0.0)
+    assert all(np.all(np.isfinite(e.T_world_body)) for e, _, _ in res)
+
+
+def test_replay_with_the_markov_model_and_its_refusal_with_the_graph(cruise_log, tmp_path, capsys) -> None:
+    """``uavtrack replay --rig-errors markov`` runs the EKF with the model (its fused poses as good as
+    the rig's on 4 s of cruise); with ``--fusion graph`` it is one line and exit 1, nothing written."""
+    from uavtrack.cli import main
+    from uavtrack.report import compute, load_run
+
+    out = tmp_path / "m.mcap"
+    assert main(["replay", str(cruise_log), "--out", str(out), "--rig-errors", "markov", "--one-process"]) == 0
+    assert "rig errors markov" in capsys.readouterr().out
+    m = compute(load_run(out))
+    rig, fused = m["sources"]["rig"]["phases"]["all"], m["sources"]["fused"]["phases"]["all"]
+    assert fused["pos_rmse_m"] <= 1.02 * rig["pos_rmse_m"] and fused["pos_rmse_m"] < 0.002
+    bad = tmp_path / "g.mcap"
+    assert main(["replay", str(cruise_log), "--out", str(bad), "--rig-errors", "markov", "--fusion", "graph"]) == 1
+    err = capsys.readouterr().err
+    assert "EKF" in err and err.count("\n") == 1 and not bad.exists()
