@@ -40,12 +40,15 @@ def _rmse_pos(T, Tt) -> float:
 
 
 def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab",
-             inflation: str = "fixed", bias_tau_s: float | None = None, markov_rotation: bool = False) -> dict:
+             inflation: str = "fixed", bias_tau_s: float | str | None = None, markov_rotation: bool = False,
+             bias_length_m: float | None = None) -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
     policy = {"measured": FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None),
-              "markov": FusionPolicy(rig_error_model="markov", rig_bias_tau_s=bias_tau_s,
-                                     rig_markov_rotation=markov_rotation),
+              "markov": FusionPolicy(rig_error_model="markov", rig_markov_rotation=markov_rotation,
+                                     rig_bias_length_m=bias_length_m,
+                                     **({} if bias_tau_s is None else
+                                        {"rig_bias_tau_s": None if bias_tau_s == "measured" else float(bias_tau_s)})),
               "white": FusionPolicy(rig_error_model="white")}.get(inflation)
     res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical, policy=policy)
     skip = 30  # the first second (filter start-up)
@@ -55,7 +58,7 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
     Tf = np.array([e.T_world_body for e in fused])
     E = pose_errors(Tf, Tt)
     out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "rig_inflation": inflation, "frames": len(fused),
-                 "rig_bias_tau_s": bias_tau_s, "markov_rotation": markov_rotation,
+                 "rig_bias_tau_s": bias_tau_s, "markov_rotation": markov_rotation, "rig_bias_length_m": bias_length_m,
                  "counts": res.counts.get("fusion", {})}
     out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
     out["fused"] = summary(E)
@@ -161,8 +164,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="the rig's errors as the default policy takes them (fixed), as white with the fixed "
                          "inflation factors (white), inflated by the correlation time the tracker measures in "
                          "its residuals (measured), or with a Gauss-Markov part in the state (markov)")
-    ap.add_argument("--rig-bias-tau", type=float, default=None,
-                    help="markov: the correlated part's time constant [s] (default: the tracker's measured correlation time)")
+    ap.add_argument("--rig-bias-tau", default=None,
+                    help="markov: the correlated part's time term [s], or 'measured' (the tracker's residual "
+                         "correlation time); default the policy's")
+    ap.add_argument("--rig-bias-length", type=float, default=None,
+                    help="markov: the correlated part decorrelates over this distance flown [m] (default: over the "
+                         "policy's change of view angle, from each pose's distance to its cameras)")
     ap.add_argument("--markov-rotation", action="store_true",
                     help="markov: the rotation's correlated part in the state too (default: rotation white, inflated)")
     args = ap.parse_args(argv)
@@ -175,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             log = ensure_log(name, args.duration, args.seed, rig_path)
             for b in args.backends.split(","):
                 results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, rig_name, args.rig_inflation,
-                                                     args.rig_bias_tau, args.markov_rotation))
+                                                     args.rig_bias_tau, args.markov_rotation, args.rig_bias_length))
                 print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):

@@ -13,8 +13,8 @@ from sim.scenarios import load_scenario
 from uavtrack.adapters.gtsam_backend import PoseGraph
 from uavtrack.frames import make_T, so3_exp
 from uavtrack.fusion import FusionPolicy
-from uavtrack.fusion.contract import RigErrorSplit
-from uavtrack.fusion.ekf import PoseEkf
+from uavtrack.fusion.contract import RigErrorSplit, RigView
+from uavtrack.fusion.ekf import B_, PoseEkf, _propagate
 
 
 @settings(max_examples=15, deadline=None)
@@ -89,7 +89,7 @@ def test_markov_model_is_consistent_where_white_fusion_is_not(seed: int) -> None
     imu, meas, cov = _gauss_markov_rig(30.0, np.random.default_rng(seed), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
     white = _scores(_run(PoseEkf(FusionPolicy(rig_cov_inflation=1.0)), imu, meas, cov, 30.0))
     inflated = _scores(_run(PoseEkf(), imu, meas, cov, 30.0))
-    ekf = PoseEkf(FusionPolicy(rig_error_model="markov"))
+    ekf = PoseEkf(FusionPolicy(rig_error_model="markov", rig_bias_tau_s=None))  # tau from corr_frames
     markov = _scores(_run(ekf, imu, meas, cov, 30.0))
     assert white["nees_pos"] > 10.0  # measured 17-26 (seeds 1-3)
     assert 1.5 <= markov["nees_pos"] <= 4.5, markov  # 2.7-4.0
@@ -134,3 +134,46 @@ def test_replay_with_the_markov_model_and_its_refusal_with_the_graph(cruise_log,
     assert main(["replay", str(cruise_log), "--out", str(bad), "--rig-errors", "markov", "--fusion", "graph"]) == 1
     err = capsys.readouterr().err
     assert "EKF" in err and err.count("\n") == 1 and not bad.exists()
+
+
+def test_the_correlated_error_decorrelates_with_time_and_distance_flown() -> None:
+    """One IMU step at 2 m/s over 0.1 s with tau 1 s and length 0.5 m: decay exp(-0.1 - 0.4), and the
+    block's covariance stays stationary at Sigma_b."""
+    from uavtrack.core import eskf
+
+    x = eskf.Nominal(np.zeros(3), np.array([2.0, 0.0, 0.0]), np.eye(3), np.zeros(3), np.zeros(3))
+    Sigma_b = np.diag([1e-6] * 3 + [4e-6] * 3)
+    P = np.zeros((27, 27))
+    P[B_, B_] = Sigma_b
+    steps = [(np.zeros(3), np.array([0.0, 0.0, 9.80665]), 0.1)]
+    _, P1, decay = _propagate(x, P, steps, FusionPolicy().imu_noise, np.full(6, 1.0), Sigma_b, 0.5)
+    assert np.allclose(decay, np.exp(-0.5))
+    assert np.allclose(P1[B_, B_], Sigma_b)
+
+
+def test_other_views_start_a_new_correlated_error_and_pnp_is_fused_white() -> None:
+    """Rig poses from cameras (a, b, c) and then (a, b): the correlated error restarts (its estimate
+    zero, its covariance stationary, uncorrelated with the pose); one-camera PnP poses are fused as
+    white with the fixed factors and give the white/correlated split no sample."""
+    imu, meas, cov = _gauss_markov_rig(4.0, np.random.default_rng(5), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
+    ekf = PoseEkf(FusionPolicy(rig_error_model="markov"))
+    j = 0
+    for k, (t, T, _) in enumerate(meas):
+        while j < len(imu) and imu[j][0] <= t + 40_000_000:
+            ekf.add_imu(*imu[j])
+            j += 1
+        cams = ("a", "b", "c") if k < 60 else ("a", "b")
+        mode = "pnp" if 90 <= k < 95 else "6dof"
+        n_before = ekf.split.n
+        ekf.update_pose(t, T, cov, 30.0, RigView(cams if mode == "6dof" else ("a",), mode, 3.0))
+        if k == 60:
+            assert ekf.counts["rig_views_changed"] == 1
+        if 90 <= k < 96:  # PnP poses, and the first multi-view pose after them, feed no split sample
+            assert ekf.split.n == n_before
+    assert ekf.counts["rig_views_changed"] == 2  # (a,b,c) -> (a,b); after the PnP poses, (a,b) again
+    assert ekf._view_distance == 3.0
+    # the restart itself: estimate zero, stationary covariance, no correlation with the rest
+    assert np.any(ekf.kf.P[B_, :15] != 0.0)
+    ekf._new_bias(ekf.Sigma_b)
+    assert np.all(ekf.b_rig == 0.0) and np.all(ekf.kf.P[B_, :15] == 0.0) and np.all(ekf.kf.P[B_, 21:] == 0.0)
+    assert np.allclose(ekf.kf.P[B_, B_], ekf.Sigma_b)

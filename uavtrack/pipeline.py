@@ -21,7 +21,7 @@ import numpy as np
 from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
-from uavtrack.fusion import FusionBackend, FusionPolicy, make_fusion
+from uavtrack.fusion import FusionBackend, FusionPolicy, RigView, make_fusion
 from uavtrack.fusion.timeshift import CameraImuTimeshift
 from uavtrack.logformat import image_from_message, image_topics, imu_from_message, in_stamp_order, is_imu, load_rig_from_log
 from uavtrack.model import FusedEstimate, PoseEstimate
@@ -86,6 +86,7 @@ class Pipeline:
         self.odometry_vertical = odometry_vertical
         self.fuse_odometry = fuse_odometry
         self.rig = rig
+        self._cam_centres = {c.name: np.asarray(c.T_parent_cam, float)[:3, 3] for c in rig.cameras}
         self.fusion: FusionBackend | None = make_fusion(fusion, policy)
         self.tracker = RigTracker(rig, roi_tracking=roi_tracking, refine_extrinsics=refine_extrinsics) if stages_here else None
         self.odometry_stage = (OdometryStage(rig, keyframes, normal_prior, odometry_vertical) if stages_here
@@ -160,10 +161,18 @@ class Pipeline:
         t1 = time.perf_counter()
         if out.rig.valid:
             out.rig.diag["fusion"] = self.fusion.update_pose(out.rig.t_ns, out.rig.T_world_body, out.rig.cov,
-                                                             out.rig.diag.get("error_corr_frames", 1.0))
+                                                             out.rig.diag.get("error_corr_frames", 1.0),
+                                                             self._view_of(out.rig))
         out.fused = self.fusion.predict(out.rig.t_ns)
         out.timing["fusion_ms"] = (time.perf_counter() - t1) * 1e3
         self._apply_deferred()
+
+    def _view_of(self, est: PoseEstimate) -> RigView:
+        """The views a rig pose rests on (cameras, mode) and their mean distance to the body [m]."""
+        used = tuple(sorted(est.diag.get("cameras_used", ())))
+        p = est.T_world_body[:3, 3]
+        d = [float(np.linalg.norm(self._cam_centres[c] - p)) for c in used if c in self._cam_centres]
+        return RigView(used, est.mode, float(np.mean(d)) if d else float("nan"))
 
     def on_image(self, camera: str, t_ns: int, img: np.ndarray | None) -> PipelineOutput:
         out = PipelineOutput()

@@ -36,7 +36,7 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T
-from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, inflation_to_pass, valid_cov
+from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, RigView, inflation_to_pass, valid_cov
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -225,7 +225,8 @@ class PoseGraph:
             return False
         return True
 
-    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0,
+                    view: RigView | None = None) -> str:
         T, cov = np.asarray(T_world_body, float), np.asarray(cov, float)
         if not (np.all(np.isfinite(T)) and valid_cov(cov)):
             self.counts["invalid"] += 1

@@ -62,11 +62,15 @@ class FusionPolicy:
     shorter than the rig's attitude errors', which are biases the pose absorbs: with it the fused
     rotation NEES is 5-12 on lab.toml against 1.4-4.3 with the fixed factors, and the fused hover
     and cruise positions 5 % worse, so the fixed factors stay the default. ``rig_error_model =
-    "markov"`` (EKF only) models the position's correlated part instead: a Gauss-Markov state with
-    the measured correlation time (or ``rig_bias_tau_s``), its share estimated online
-    (:class:`RigErrorSplit`, or fixed by ``rig_white_share``); ``rig_markov_rotation`` puts the
-    rotation's there too. Measured mixed against the fixed factors (README, known gaps), so not
-    the default. Successive keyframe -> frame
+    "markov"`` (EKF only) models the position's correlated part instead: a Gauss-Markov state that
+    decorrelates as the views change, over the distance flown (``rig_bias_view_angle`` times the
+    pose's distance to its cameras, or ``rig_bias_length_m``) and slowly with time
+    (``rig_bias_tau_s``; None: the residuals' correlation time), restarted when the pose rests on
+    another set of cameras (:class:`RigView`), its share of the rig's covariance estimated online
+    (:class:`RigErrorSplit`, or fixed by ``rig_white_share``); one-camera PnP poses stay white with
+    the fixed factors; ``rig_markov_rotation`` puts the rotation's correlated part in the state too
+    (measured worse on the realistic rig). Measured against the fixed factors in the README's known
+    gaps: not the default. Successive keyframe -> frame
     odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
     only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
     ``odom_gap_s``: with the rig present, the odometry's scale *is* the rig's height. After
@@ -84,11 +88,15 @@ class FusionPolicy:
     rig_cov_inflation: float | None = 5.0  # None: the measured correlation time (corr_frames)
     rig_cov_inflation_rot: float | None = 100.0  # None: as the position's
     # "white": rig errors fused as white, with the inflation above; "markov": a correlated part in
-    # the state (first-order Gauss-Markov, time constant rig_bias_tau_s) plus a white part, their
+    # the state (first-order Gauss-Markov over time and distance flown) plus a white part, their
     # split estimated from the rig poses' frame-to-frame scatter (:class:`RigErrorSplit`)
     rig_error_model: str = "white"
-    rig_bias_tau_s: float | None = None  # None: the tracker's measured correlation time (corr_frames)
+    rig_bias_tau_s: float | None = 60.0  # the time term [s] (None: the tracker's measured correlation time, corr_frames)
     rig_white_share: float | None = None  # None: estimated online
+    rig_bias_length_m: float | None = None  # also decorrelating over this distance flown [m]
+    # ... or over this change of view angle [rad]: the distance flown over the pose's distance to its
+    # cameras (RigView.distance_m; used where given and rig_bias_length_m is None)
+    rig_bias_view_angle: float = 0.17
     rig_markov_rotation: bool = False  # the rotation's correlated part in the state too (else: white, inflated)
     odom_cov_inflation: float = 10.0
     odom_gap_s: float = 0.1
@@ -96,6 +104,17 @@ class FusionPolicy:
     reanchor_after: int = 15
     odom_inflate_after: int = 3
     sources_window_s: float = 0.1  # an input counts as a recent source this long after it corrected the state
+
+
+@dataclass(frozen=True)
+class RigView:
+    """What a rig pose rests on, for a model of its correlated errors: the cameras used and how
+    (``mode``), and the mean distance [m] from the body to those cameras. The pose's centroid biases
+    belong to these views: another set of views is another bias."""
+
+    cameras: tuple[str, ...]
+    mode: str
+    distance_m: float
 
 
 @runtime_checkable
@@ -114,9 +133,12 @@ class FusionBackend(Protocol):
         """Buffer one IMU sample (body rate (3,) rad/s, specific force (3,) m/s^2); NaN and
         out-of-order samples are counted and dropped."""
 
-    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0,
+                    view: RigView | None = None) -> str:
         """A rig pose measured at ``t_ns`` (its exposure time); ``corr_frames``: the correlation time
-        of its errors in frames (the tracker's ``diag["error_corr_frames"]``). Returns a status (see above)."""
+        of its errors in frames (the tracker's ``diag["error_corr_frames"]``); ``view``: the views it
+        rests on (a back end that models correlated errors uses it; others ignore it). Returns a
+        status (see above)."""
 
     def clone_at(self, t_ns: int) -> bool:
         """Keep the pose at ``t_ns`` (an odometry keyframe's time) as the anchor of later motions."""

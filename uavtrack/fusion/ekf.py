@@ -15,13 +15,16 @@ them up to 1 s apart). A measurement older than the filter's time is rejected an
 bound. Policy (inflation, when the odometry is fused, re-anchoring): :class:`FusionPolicy`.
 
 Rig errors (``FusionPolicy.rig_error_model``): "white" fuses each rig pose with its covariance
-inflated by fixed factors; "markov" carries the rig's time-correlated error b (6-D, [dtheta, dp]
-world) in the state as a first-order Gauss-Markov process (``rig_bias_tau_s``, stationary
-covariance the correlated share of the tracker's covariance) and fuses each pose as
-z = pose (+) b (+) v with v white (the other share): the classic augmentation for coloured
-measurement noise (Gelb, *Applied Optimal Estimation*, 1974, sec. 4.5; Bryson and Henrikson 1968).
-The split is estimated from the data (:class:`uavtrack.fusion.contract.RigErrorSplit`). A pose
-bias that persists is then not averaged away: the fused covariance keeps it.
+inflated by fixed factors; "markov" carries the rig's correlated error b (6-D, [dtheta, dp]
+world; the position block unless ``rig_markov_rotation``) in the state as a first-order
+Gauss-Markov process, stationary covariance the correlated share of the tracker's covariance,
+decorrelating at the rate 1 / tau + |v| / L (the centroid biases belong to the views, which change
+as the vehicle moves: L = view angle x the pose's distance to its cameras), restarted when the
+pose rests on another camera set, and fuses each multi-view pose as z = pose (+) b (+) v with v
+white (the other share): the classic augmentation for coloured measurement noise (Gelb, *Applied
+Optimal Estimation*, 1974, sec. 4.5; Bryson and Henrikson 1968). The split is estimated from the
+data (:class:`uavtrack.fusion.contract.RigErrorSplit`). A pose bias that persists is then not
+averaged away: the fused covariance keeps it.
 
 Odometry: each relative motion ``T_b0_b1`` (keyframe b0 -> current frame b1) is a between-pose
 measurement through **stochastic cloning** (Roumeliotis & Burdick, ICRA 2002): the pose error at
@@ -39,7 +42,7 @@ from numpy.typing import NDArray
 
 from uavtrack.core import eskf
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
-from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit,
+from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit, RigView,
                                      inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
@@ -48,25 +51,34 @@ DIM_AUG = eskf.DIM + 12  # error state + the rig's correlated error + cloned [dt
 POSE_ = np.r_[6:9, 0:3]  # [dtheta, dp] inside the error state
 B_ = slice(15, 21)  # the rig's correlated error b, [dtheta, dp] world ("markov" model; else zero)
 CL_ = slice(21, 27)
+MARKOV_MODES = ("6dof",)  # the rig modes whose errors the "markov" model describes
 
 
 def _propagate(x: eskf.Nominal, P: Array, steps: list[ImuInterval], noise: eskf.ImuNoise,
-               tau_s: Array | None = None, Sigma_b: Array | None = None) -> tuple[eskf.Nominal, Array]:
+               tau_s: Array | None = None, Sigma_b: Array | None = None, length_m: float | None = None
+               ) -> tuple[eskf.Nominal, Array, Array]:
     """Nominal state and error covariance (27, 27) after the IMU ``steps``; the clone block is carried
     unchanged (its transition is identity, no noise). With ``tau_s`` (6,) (per component of
     [dtheta, dp]) and ``Sigma_b`` (6, 6) the rig error block is a Gauss-Markov process:
-    Phi = diag(exp(-dt / tau)), Q = Sigma_b - Phi Sigma_b Phi (stationary at Sigma_b)."""
+    Phi = diag(exp(-dt / tau)), Q = Sigma_b - Phi Sigma_b Phi (stationary at Sigma_b); with
+    ``length_m`` it also decorrelates with the distance flown, exp(-|v| dt / length). Returns the
+    state, the covariance and the rig error's total decay factor (6,) over the steps."""
     F, Q = np.eye(DIM_AUG), np.zeros((DIM_AUG, DIM_AUG))
+    decay = np.ones(6)
     for gyro, accel, dt in steps:
         F15, Q15 = eskf.transition(x, accel, dt, noise)
         F[:15, :15], Q[:15, :15] = F15, Q15
         if tau_s is not None and Sigma_b is not None:
-            phi = np.exp(-dt / tau_s)
+            rate = dt / tau_s
+            if length_m is not None:
+                rate = rate + float(np.linalg.norm(x.v)) * dt / length_m
+            phi = np.exp(-rate)
+            decay = decay * phi
             F[B_, B_] = np.diag(phi)
             Q[B_, B_] = Sigma_b - np.outer(phi, phi) * Sigma_b
         x = eskf.propagate(x, gyro, accel, dt)
         P = np.dot(np.dot(F, P), F.T) + Q
-    return x, P
+    return x, P, decay
 
 
 class PoseEkf:
@@ -87,7 +99,10 @@ class PoseEkf:
             raise ValueError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
         self.split = RigErrorSplit(prior=self.policy.rig_white_share or 0.5)
         self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
-        self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0  # its correlation time [frames], the rig's frame interval [s]
+        self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
+        self._decay = np.ones(6)  # the rig error's decay since the last rig pose
+        self._view_key: tuple | None = None  # the views the last rig pose rested on
+        self._view_distance: float | None = None  # their mean distance to the body [m]  # its correlation time [frames], the rig's frame interval [s]
         self.Sigma_b: Array | None = None  # its stationary covariance, from the latest rig pose
         # (t_ns, R, p of the state after the last rig pose, that pose's R, p and raw covariance): the
         # start of the next frame-to-frame motion sample; None after any other correction
@@ -104,11 +119,11 @@ class PoseEkf:
     def _propagate_to(self, t_ns: int) -> None:
         """Move the filter to ``t_ns`` (consumes the IMU samples up to it)."""
         assert self.x is not None and self.t_ns is not None
-        t_from = self.t_ns
         steps, self.t_ns = self.imu.intervals(self.t_ns, t_ns, consume=True)
-        self.x, self.kf.P = _propagate(self.x, self.kf.P, steps, self.policy.imu_noise, *self._gm())
+        self.x, self.kf.P, decay = _propagate(self.x, self.kf.P, steps, self.policy.imu_noise, *self._gm())
         if self.markov:
-            self.b_rig = self.b_rig * np.exp(-(self.t_ns - t_from) * 1e-9 / self.tau_b)
+            self.b_rig = self.b_rig * decay
+            self._decay = self._decay * decay
 
     @property
     def tau_b(self) -> Array:
@@ -119,8 +134,25 @@ class PoseEkf:
             tau = max(self._corr_frames, 1.0) * self._rig_dt
         return np.full(6, tau)
 
-    def _gm(self) -> tuple[Array | None, Array | None]:
-        return (self.tau_b, self.Sigma_b) if self.markov else (None, None)
+    def _gm(self) -> tuple[Array | None, Array | None, float | None]:
+        if not self.markov:
+            return None, None, None
+        L = self.policy.rig_bias_length_m
+        if L is None and self._view_distance is not None:
+            L = self.policy.rig_bias_view_angle * self._view_distance
+        return self.tau_b, self.Sigma_b, L
+
+    def _new_bias(self, Sigma_b: Array | None) -> None:
+        """The correlated error starts afresh (the pose rests on other views): its estimate zero,
+        its covariance the stationary one, uncorrelated with the rest of the state."""
+        P = self.kf.P
+        P[B_, :] = 0.0
+        P[:, B_] = 0.0
+        if Sigma_b is not None:
+            P[B_, B_] = Sigma_b
+        self.kf.P = P
+        self.b_rig = np.zeros(6)
+        self.counts["rig_views_changed"] += 1
 
     def _rig_split(self, cov: Array) -> tuple[Array, Array]:
         """(white covariance, correlated part's covariance) of a raw rig covariance."""
@@ -144,24 +176,31 @@ class PoseEkf:
         Q_m[:3, :3] = P[eskf.BG_, eskf.BG_] * dt * dt + np.eye(3) * n.gyro**2 * dt
         Q_m[3:, 3:] = P[eskf.V_, eskf.V_] * dt * dt + np.eye(3) * n.accel**2 * dt**3 / 3.0
         if self.Sigma_b is not None:  # the correlated part's own change over dt
-            g = np.sqrt(2.0 * (1.0 - np.exp(-dt / self.tau_b)))
+            g = np.sqrt(2.0 * (1.0 - self._decay))
             Q_m += np.outer(g, g) * self.Sigma_b
         self.split.add(d, C0 + cov, Q_m)
 
-    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0) -> str:
+    def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0,
+                    view: RigView | None = None) -> str:
         if not (np.all(np.isfinite(T_world_body)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        if self.markov:
+        # the model is of multi-view poses' errors; a one-camera PnP pose (an outage's) is fused as
+        # white with the fixed factors, and the next multi-view pose starts a new correlated error
+        modelled = self.markov and (view is None or view.mode in MARKOV_MODES)
+        if modelled:
             if np.isfinite(corr_frames):
                 self._corr_frames = float(corr_frames)
             if self.t_ns is not None and 0 < t_ns - self.t_ns < 2e8 and self._motion_from is not None:
                 self._rig_dt += 0.02 * ((t_ns - self._motion_from[0]) * 1e-9 - self._rig_dt)
             cov_in, Sigma_b = self._rig_split(cov)
+            if view is not None and np.isfinite(view.distance_m) and view.distance_m > 0:
+                self._view_distance = float(view.distance_m)
         else:
             cov_in, Sigma_b = self.pol.rig_cov(cov, corr_frames), None
         if self.x is None:
             self._init(t_ns, T_world_body, cov_in, Sigma_b)
+            self._view_key = None if view is None else (view.cameras, view.mode)
             self._motion_from = (t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(),  # type: ignore[union-attr]
                                  T_world_body[:3, 3].copy(), np.asarray(cov, float))
             return "init"
@@ -173,18 +212,25 @@ class PoseEkf:
         r, H15 = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
         H = np.zeros((6, DIM_AUG))
         H[:, :15] = H15
-        if self.markov:
-            self._motion_sample(t_ns, T_world_body, np.asarray(cov, float))
+        key = None if view is None else (view.cameras, view.mode)
+        if modelled:
+            if key is not None and self._view_key is not None and key != self._view_key:
+                self._new_bias(Sigma_b)  # other views: another bias, independent of the last
+            else:
+                self._motion_sample(t_ns, T_world_body, np.asarray(cov, float))
             self.Sigma_b = Sigma_b
             r = r - self.b_rig
             H[:, B_] = np.eye(6)
+        self._view_key = key
         res = self._update(r, H, cov_in, "")
         if self.pol.rig_outcome(t_ns, res, cov):
             self._reanchor(t_ns, T_world_body, cov_in, Sigma_b)
             return "reanchored"
         assert self.x is not None
-        self._motion_from = (t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(),
-                             T_world_body[:3, 3].copy(), np.asarray(cov, float))
+        self._motion_from = None if self.markov and not modelled else (
+            t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(), T_world_body[:3, 3].copy(),
+            np.asarray(cov, float))
+        self._decay = np.ones(6)
         return res
 
     def _reanchor(self, t_ns: int, T_world_body: Array, cov_in: Array, Sigma_b: Array | None = None) -> None:
@@ -293,6 +339,7 @@ class PoseEkf:
         self.b_rig = np.zeros(6)
         self.Sigma_b = Sigma_b
         self._motion_from = None
+        self._decay = np.ones(6)
         P[eskf.TH_, eskf.TH_] = cov[:3, :3]
         P[eskf.P_, eskf.P_] = cov[3:, 3:]
         P[eskf.TH_, eskf.P_] = cov[:3, 3:]
@@ -315,7 +362,7 @@ class PoseEkf:
         x, P = self.x, self.kf.P
         if t_ns > self.t_ns:
             steps, _ = self.imu.intervals(self.t_ns, t_ns, consume=False)
-            x, P = _propagate(x, P, steps, self.policy.imu_noise, *self._gm())
+            x, P, _ = _propagate(x, P, steps, self.policy.imu_noise, *self._gm())
         return FusedEstimate(t_ns, "fused", True, make_T(x.R, x.p), P[np.ix_(POSE_, POSE_)], "ekf",
                              velocity=x.v.copy(), velocity_cov=P[eskf.V_, eskf.V_].copy(),
                              accel_bias=x.b_a.copy(), gyro_bias=x.b_g.copy(), sources=self.pol.sources(t_ns),
