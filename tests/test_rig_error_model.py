@@ -127,6 +127,9 @@ def test_replay_with_the_markov_model_and_its_refusal_with_the_graph(cruise_log,
     out = tmp_path / "m.mcap"
     assert main(["replay", str(cruise_log), "--out", str(out), "--rig-errors", "markov", "--one-process"]) == 0
     assert "rig errors markov" in capsys.readouterr().out
+    from uavtrack.adapters.mcaplog import read_metadata
+
+    assert read_metadata(out)["uavtrack"]["rig_errors"] == "markov"
     m = compute(load_run(out))
     rig, fused = m["sources"]["rig"]["phases"]["all"], m["sources"]["fused"]["phases"]["all"]
     assert fused["pos_rmse_m"] <= 1.02 * rig["pos_rmse_m"] and fused["pos_rmse_m"] < 0.002

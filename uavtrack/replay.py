@@ -275,7 +275,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
             writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")
         writer.metadata(tp.META_INPUT, {**meta, "path": str(inp), "format": src.kind})
         writer.metadata(tp.META, {"kind": "replay", "version": __version__, "fusion": o.fusion,
-                                  "input": inp.name, "phases": meta.get("phases", ""),
+                                  "rig_errors": o.rig_errors, "input": inp.name, "phases": meta.get("phases", ""),
                                   "scenario": meta.get("scenario", ""), "rig": rig.name,
                                   "rig_source": src.rig_source})
         # closed here, not by the garbage collector: an exception while it stops (a second signal
