@@ -180,6 +180,8 @@ def _height_step(h: np.ndarray, t_step: float, z0: float, z1: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--starts", type=int, default=10)
+    ap.add_argument("--rig-errors", choices=("white", "markov"), default="white",
+                    help="the fusion's model of the rig's correlated errors (landings from seeded starts)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-realtime", action="store_true")
     ap.add_argument("--scenario", default="landing", help="the landings' scenario (its [wind], noise, events)")
@@ -219,7 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {"landings": []}
     for i in range(args.starts):
         start = (float(rng.uniform(-2.0, 2.0)), float(rng.uniform(-2.0, 2.0)), float(rng.uniform(0.8, 2.2)))
-        r = _land(rig, sc, args.seed + i, tmp / f"land{i}.mcap", start=start, autopilot_params=ap_params)
+        r = _land(rig, sc, args.seed + i, tmp / f"land{i}.mcap", start=start, autopilot_params=ap_params,
+                  rig_errors=args.rig_errors)
         r.pop("height_log")
         res["landings"].append(r)
         print(json.dumps({k: r[k] for k in ("start", "final_state", "touchdown", "early_contact")}), file=sys.stderr)
@@ -233,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         "xy_error_max_m": float(err.max()) if len(err) else None,
         "vz_max_m_s": float(vz.max()) if len(vz) else None,
         "early_contacts": sum(r["early_contact"] for r in res["landings"]),
-        "scenario": sc.name, "wind": str(sc.wind) if sc.wind else None, "autopilot_params": ap_params}
+        "scenario": sc.name, "wind": str(sc.wind) if sc.wind else None, "autopilot_params": ap_params,
+        "rig_errors": args.rig_errors}
     if args.landings_only:
         return _emit(res, args.out)
     # descent under stress, from the landing scenario's start

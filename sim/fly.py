@@ -48,6 +48,7 @@ from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
 from uavtrack.logformat.topics import META_FLIGHT
+from uavtrack.fusion import FusionPolicy
 from uavtrack.pipeline import Pipeline
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 from uavtrack.run import START_AT_NS, CompanionRun, Mission
@@ -99,7 +100,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         realtime: bool = False, duration: float | None = None, progress: bool = True,
         flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
         autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry",
-        servo: str = "pbvs", landing: str = "companion", servo_params: dict[str, float] | None = None) -> FlightResult:
+        servo: str = "pbvs", landing: str = "companion", servo_params: dict[str, float] | None = None,
+        rig_errors: str = "white") -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
@@ -113,6 +115,8 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ``{"dob_bandwidth": 4.0}``)."""
     out = Path(out)
     car: CarPath | None = None
+    if rig_errors == "markov" and fusion != "ekf":
+        raise UavtrackError("--rig-errors markov is the EKF's (--fusion ekf); the graph fuses rig poses as white")
     if mission in TARGET_MISSIONS:
         if scenario.car is None:
             raise UavtrackError(f"--mission {mission}: scenario {scenario.name!r} has no [car] (try follow_car or land_on_car)")
@@ -170,7 +174,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     else:
         ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
                              servo_config(latency_s=scenario.latency.actuation_s, **(servo_params or {})))
-    pipe = Pipeline(believed or rig, fusion=fusion, target=car is not None)
+    pipe = Pipeline(believed or rig, fusion=fusion, target=car is not None, policy=FusionPolicy(rig_error_model=rig_errors))
     writer = McapLogWriter(out)
     rec = RecordingWriter(writer)
     run_log = RunLogWriter(writer)
@@ -203,7 +207,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         rec.header(rig, scenario.text, {"kind": "flight", "version": __version__, "rig": rig.name,
                                         "scenario": scenario.name, "seed": str(seed), "mission": mission,
                                         "servo": servo if car is not None else "", "landing": landing if car is not None else "",
-                                        "fusion": fusion, "realtime": str(realtime), "duration_s": repr(dur),
+                                        "fusion": fusion, "rig_errors": rig_errors, "realtime": str(realtime), "duration_s": repr(dur),
                                         "pad": ",".join(map(str, rig.pad_position))})
         arrivals: list = []  # (due_ns, k, camera, stamp_ns, image): frames on their way to the pipeline
         arrival_k = itertools.count()
@@ -419,6 +423,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default=str(DEFAULT_RIG))
     p.add_argument("--out", default="runs/fly.mcap")
     p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
+    p.add_argument("--rig-errors", choices=("white", "markov"), default="white",
+                   help="the fusion's model of the rig's correlated errors (as uavtrack replay's; markov: EKF only)")
     p.add_argument("--mission", choices=("land", "height", *TARGET_MISSIONS), default="land",
                    help="land on the pad, hold heights, follow the scenario's car, or land on it")
     p.add_argument("--servo", choices=LAWS, default="pbvs",
@@ -474,7 +480,7 @@ def run_fly(args: argparse.Namespace) -> int:
         r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,
                 height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
                 flavour=args.flavour, stop=sig.event, vision_message=args.vision_message, servo=args.servo,
-                landing=args.landing)
+                landing=args.landing, rig_errors=args.rig_errors)
     print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}{' (interrupted, the log is whole)' if r.interrupted else ''}: "
           f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
           f"{r.frame_sets} frame sets, final state {r.final_state}")

@@ -11,6 +11,7 @@ from hypothesis import given, settings, strategies as st
 from sim.imu import ImuModel
 from sim.scenarios import load_scenario
 from uavtrack.adapters.gtsam_backend import PoseGraph
+from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, so3_exp
 from uavtrack.fusion import FusionPolicy
 from uavtrack.fusion.contract import RigErrorSplit, RigView
@@ -102,9 +103,9 @@ def test_markov_model_is_consistent_where_white_fusion_is_not(seed: int) -> None
 
 
 def test_graph_refuses_the_markov_model() -> None:
-    with pytest.raises(ValueError, match="EKF"):
+    with pytest.raises(UavtrackError, match="EKF"):
         PoseGraph(policy=FusionPolicy(rig_error_model="markov"))
-    with pytest.raises(ValueError, match="rig_error_model"):
+    with pytest.raises(UavtrackError, match="rig_error_model"):
         PoseEkf(FusionPolicy(rig_error_model="pink"))
 
 
@@ -180,3 +181,14 @@ def test_other_views_start_a_new_correlated_error_and_pnp_is_fused_white() -> No
     ekf._new_bias(ekf.Sigma_b)
     assert np.all(ekf.b_rig == 0.0) and np.all(ekf.kf.P[B_, :15] == 0.0) and np.all(ekf.kf.P[B_, 21:] == 0.0)
     assert np.allclose(ekf.kf.P[B_, B_], ekf.Sigma_b)
+
+
+def test_fly_refuses_the_markov_model_with_the_graph_in_one_line(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "uavtrack.cli", "fly", "--scenario", "landing", "--fusion", "graph",
+                        "--rig-errors", "markov", "--out", str(tmp_path / "f.mcap")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "EKF" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "f.mcap").exists()

@@ -35,6 +35,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
+from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T
 from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, RigView, inflation_to_pass, valid_cov
 from uavtrack.model import FusedEstimate
@@ -84,7 +85,7 @@ class PoseGraph:
         self.cfg = config or GraphConfig()
         self.policy = pol = policy or FusionPolicy()
         if pol.rig_error_model != "white":
-            raise ValueError(f"the graph back end fuses rig poses as white noise (rig_error_model 'white'), "
+            raise UavtrackError(f"the graph back end fuses rig poses as white noise (rig_error_model 'white'), "
                              f"not {pol.rig_error_model!r}: that model is the EKF's (--fusion ekf)")
         self.pol = PolicyState(pol)
         n = pol.imu_noise  # continuous-time densities, as the EKF's

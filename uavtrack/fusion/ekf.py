@@ -41,6 +41,7 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from uavtrack.core import eskf
+from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
 from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit, RigView,
                                      inflation_to_pass, valid_cov)
@@ -96,7 +97,7 @@ class PoseEkf:
         self.counts: Counter[str] = Counter()
         self.markov = self.policy.rig_error_model == "markov"
         if self.policy.rig_error_model not in ("white", "markov"):
-            raise ValueError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
+            raise UavtrackError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
         self.split = RigErrorSplit(prior=self.policy.rig_white_share or 0.5)
         self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
         self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
