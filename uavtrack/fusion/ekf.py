@@ -100,10 +100,11 @@ class PoseEkf:
             raise UavtrackError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
         self.split = RigErrorSplit(prior=self.policy.rig_white_share or 0.5)
         self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
+        # its correlation time [frames] (the tracker's) and the rig's frame interval [s]
         self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
         self._decay = np.ones(6)  # the rig error's decay since the last rig pose
         self._view_key: tuple | None = None  # the views the last rig pose rested on
-        self._view_distance: float | None = None  # their mean distance to the body [m]  # its correlation time [frames], the rig's frame interval [s]
+        self._view_distance: float | None = None  # their mean distance to the body [m]
         self.Sigma_b: Array | None = None  # its stationary covariance, from the latest rig pose
         # (t_ns, R, p of the state after the last rig pose, that pose's R, p and raw covariance): the
         # start of the next frame-to-frame motion sample; None after any other correction
