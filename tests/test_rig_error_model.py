@@ -192,3 +192,16 @@ def test_fly_refuses_the_markov_model_with_the_graph_in_one_line(tmp_path) -> No
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "EKF" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "f.mcap").exists()
+
+
+def test_split_of_a_rig_covariance_follows_the_policy() -> None:
+    """The rotation stays white with its fixed factor (the position's when it has none); a white
+    share fixed by the policy is used as given, 0 included (clipped to the split's floor)."""
+    C = np.eye(6) * 1e-6
+    for k_rot, expect in ((100.0, 100.0), (None, 5.0)):
+        ekf = PoseEkf(FusionPolicy(rig_error_model="markov", rig_cov_inflation_rot=k_rot, rig_white_share=0.3))
+        white, corr = ekf._rig_split(C)
+        assert np.allclose(np.diag(white), np.r_[[expect] * 3, [0.3] * 3] * 1e-6)
+        assert np.allclose(np.diag(corr), np.r_[[0.0] * 3, [0.7] * 3] * 1e-6)
+    ekf = PoseEkf(FusionPolicy(rig_error_model="markov", rig_white_share=0.0))
+    assert np.allclose(ekf.split.shares(), ekf.split.lo)

@@ -98,7 +98,8 @@ class PoseEkf:
         self.markov = self.policy.rig_error_model == "markov"
         if self.policy.rig_error_model not in ("white", "markov"):
             raise UavtrackError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
-        self.split = RigErrorSplit(prior=self.policy.rig_white_share or 0.5)
+        share = self.policy.rig_white_share
+        self.split = RigErrorSplit(prior=0.5 if share is None else share)
         self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
         # its correlation time [frames] (the tracker's) and the rig's frame interval [s]
         self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
@@ -159,7 +160,11 @@ class PoseEkf:
     def _rig_split(self, cov: Array) -> tuple[Array, Array]:
         """(white covariance, correlated part's covariance) of a raw rig covariance."""
         c = self.policy
-        return self.split.split(cov, rot_inflation=None if c.rig_markov_rotation else c.rig_cov_inflation_rot)
+        if c.rig_markov_rotation:
+            return self.split.split(cov)
+        # the rotation white with its fixed factor (None: the position's; that None too: unscaled)
+        k_rot = c.rig_cov_inflation_rot if c.rig_cov_inflation_rot is not None else (c.rig_cov_inflation or 1.0)
+        return self.split.split(cov, rot_inflation=k_rot)
 
     def _motion_sample(self, t_ns: int, T_z: Array, cov: Array) -> None:
         """Feed :class:`RigErrorSplit` the rig's motion since its previous pose minus the motion the
