@@ -48,7 +48,7 @@ from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
 from uavtrack.logformat.topics import META_FLIGHT
-from uavtrack.fusion import FusionPolicy
+from uavtrack.fusion import FusionPolicy, check_rig_error_model
 from uavtrack.pipeline import Pipeline
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 from uavtrack.run import START_AT_NS, CompanionRun, Mission
@@ -115,8 +115,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ``{"dob_bandwidth": 4.0}``)."""
     out = Path(out)
     car: CarPath | None = None
-    if rig_errors == "markov" and fusion != "ekf":
-        raise UavtrackError("--rig-errors markov is the EKF's (--fusion ekf); the graph fuses rig poses as white")
+    check_rig_error_model(fusion, rig_errors)  # before the autopilot and the pipeline start
     if mission in TARGET_MISSIONS:
         if scenario.car is None:
             raise UavtrackError(f"--mission {mission}: scenario {scenario.name!r} has no [car] (try follow_car or land_on_car)")

@@ -35,9 +35,9 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import NDArray
 
-from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T
-from uavtrack.fusion.contract import FusionPolicy, ImuBuffer, PolicyState, RigView, inflation_to_pass, valid_cov
+from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigView, check_rig_error_model,
+                                      inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -84,9 +84,7 @@ class PoseGraph:
     def __init__(self, config: GraphConfig | None = None, policy: FusionPolicy | None = None):
         self.cfg = config or GraphConfig()
         self.policy = pol = policy or FusionPolicy()
-        if pol.rig_error_model != "white":
-            raise UavtrackError(f"the graph back end fuses rig poses as white noise (rig_error_model 'white'), "
-                             f"not {pol.rig_error_model!r}: that model is the EKF's (--fusion ekf)")
+        check_rig_error_model("graph", pol.rig_error_model)
         self.pol = PolicyState(pol)
         n = pol.imu_noise  # continuous-time densities, as the EKF's
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(9.80665)

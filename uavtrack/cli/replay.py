@@ -9,6 +9,7 @@ from tqdm import tqdm
 
 from uavtrack.adapters.mavlink import parse_endpoint, resolve_endpoint
 from uavtrack.errors import UavtrackError
+from uavtrack.fusion import check_rig_error_model
 from uavtrack.logformat.source import open_log
 from uavtrack.replay import ReplayOptions, replay, watch
 from uavtrack.signals import StopSignals
@@ -30,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig-errors", choices=("white", "markov"), default="white",
                    help="how the fusion takes the rig's time-correlated errors: white with fixed inflation factors "
                         "(default), or markov (EKF only): the correlated part of the position error a Gauss-Markov "
-                        "state, its time constant the tracker's measured one, its share estimated from the poses")
+                        "state decorrelating with the distance flown, its share estimated from the poses")
     p.add_argument("--rate", default="max", help="1.0 = the recorded rate, 2.0 = twice as fast, max = as fast as possible")
     p.add_argument("--mavlink", default=None, metavar="udpout:HOST:PORT",
                    help="send the bridge's MAVLink (setpoints, vision, commands) to this endpoint")
@@ -62,8 +63,7 @@ def run_replay(args: argparse.Namespace) -> int:
         if not sep or not name or not topic:
             raise UavtrackError(f"--camera-topic: expected NAME=TOPIC, got {item!r}")
         topics[name] = topic
-    if args.rig_errors == "markov" and args.fusion != "ekf":
-        raise UavtrackError("--rig-errors markov is the EKF's (--fusion ekf); the graph fuses rig poses as white")
+    check_rig_error_model(args.fusion, args.rig_errors)  # before any work starts
     opts = ReplayOptions(fusion=args.fusion, rig_errors=args.rig_errors, rate=rate, mavlink=args.mavlink, mission=args.mission,
                          vision_message=args.vision_message,
                          workers=not args.one_process, rig=args.rig, camera_topics=topics or None,

@@ -12,8 +12,8 @@ process needs neither filterpy nor gtsam.
 from __future__ import annotations
 
 from uavtrack.errors import UavtrackError
-from uavtrack.fusion.contract import (CHI2_6_999, FusionBackend, FusionPolicy, ImuBuffer, PolicyState, RigView, inflate,
-                                     is_precise)
+from uavtrack.fusion.contract import (CHI2_6_999, FusionBackend, FusionPolicy, ImuBuffer, PolicyState, RigView,
+                                     check_rig_error_model, inflate, is_precise)
 
 BACKENDS = ("ekf", "graph")
 
@@ -33,5 +33,5 @@ def make_fusion(name: str | None, policy: FusionPolicy | None = None) -> FusionB
     raise UavtrackError(f"unknown fusion back end {name!r} ({', '.join(BACKENDS)})")
 
 
-__all__ = ["BACKENDS", "CHI2_6_999", "FusionBackend", "FusionPolicy", "ImuBuffer", "PolicyState", "RigView", "inflate",
-           "is_precise", "make_fusion"]
+__all__ = ["BACKENDS", "CHI2_6_999", "FusionBackend", "FusionPolicy", "ImuBuffer", "PolicyState", "RigView",
+           "check_rig_error_model", "inflate", "is_precise", "make_fusion"]

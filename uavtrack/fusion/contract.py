@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.core.eskf import ImuNoise
+from uavtrack.errors import UavtrackError
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -104,6 +105,19 @@ class FusionPolicy:
     reanchor_after: int = 15
     odom_inflate_after: int = 3
     sources_window_s: float = 0.1  # an input counts as a recent source this long after it corrected the state
+
+
+RIG_ERROR_MODELS = ("white", "markov")
+
+
+def check_rig_error_model(backend: str, model: str) -> None:
+    """Refuse a rig error model the back end (``ekf``, ``graph``) does not have: one line
+    (:class:`uavtrack.errors.UavtrackError`), checked by the back ends and, before any work, by the
+    commands that build one."""
+    if model not in RIG_ERROR_MODELS:
+        raise UavtrackError(f"unknown rig_error_model {model!r} ({', '.join(RIG_ERROR_MODELS)})")
+    if model == "markov" and backend != "ekf":
+        raise UavtrackError("--rig-errors markov is the EKF's (--fusion ekf); the graph fuses rig poses as white")
 
 
 @dataclass(frozen=True)
@@ -280,8 +294,8 @@ class RigErrorSplit:
     max_prediction_share: float = 0.5
     lo: float = 0.02
     hi: float = 1.0
-    n: float = 0.0
-    w: Array = field(default_factory=lambda: np.full(2, 0.5))
+    n: float = field(init=False)  # the running mean's current weight
+    w: Array = field(init=False)  # (2,) the running estimate [rotation, position]
 
     def __post_init__(self) -> None:
         self.w = np.full(2, self.prior)

@@ -41,10 +41,9 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from uavtrack.core import eskf
-from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
 from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit, RigView,
-                                     inflation_to_pass, valid_cov)
+                                     check_rig_error_model, inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -95,9 +94,8 @@ class PoseEkf:
         self.t_ns: int | None = None
         self.imu = ImuBuffer()
         self.counts: Counter[str] = Counter()
+        check_rig_error_model("ekf", self.policy.rig_error_model)
         self.markov = self.policy.rig_error_model == "markov"
-        if self.policy.rig_error_model not in ("white", "markov"):
-            raise UavtrackError(f"unknown rig_error_model {self.policy.rig_error_model!r} (white, markov)")
         share = self.policy.rig_white_share
         self.split = RigErrorSplit(prior=0.5 if share is None else share)
         self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
@@ -166,6 +164,12 @@ class PoseEkf:
         k_rot = c.rig_cov_inflation_rot if c.rig_cov_inflation_rot is not None else (c.rig_cov_inflation or 1.0)
         return self.split.split(cov, rot_inflation=k_rot)
 
+    def _motion_start(self, t_ns: int, T_z: Array, cov: Array) -> tuple[int, Array, Array, Array, Array, Array]:
+        """The start of the next frame-to-frame motion sample: the state after the rig pose ``T_z``
+        at ``t_ns``, the pose and its raw covariance."""
+        assert self.x is not None
+        return (t_ns, self.x.R.copy(), self.x.p.copy(), T_z[:3, :3].copy(), T_z[:3, 3].copy(), np.asarray(cov, float))
+
     def _motion_sample(self, t_ns: int, T_z: Array, cov: Array) -> None:
         """Feed :class:`RigErrorSplit` the rig's motion since its previous pose minus the motion the
         state predicts over it (the state already propagated to ``t_ns``)."""
@@ -208,8 +212,7 @@ class PoseEkf:
         if self.x is None:
             self._init(t_ns, T_world_body, cov_in, Sigma_b)
             self._view_key = None if view is None else (view.cameras, view.mode)
-            self._motion_from = (t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(),  # type: ignore[union-attr]
-                                 T_world_body[:3, 3].copy(), np.asarray(cov, float))
+            self._motion_from = self._motion_start(t_ns, T_world_body, cov)
             return "init"
         assert self.t_ns is not None
         if t_ns < self.t_ns:
@@ -234,9 +237,7 @@ class PoseEkf:
             self._reanchor(t_ns, T_world_body, cov_in, Sigma_b)
             return "reanchored"
         assert self.x is not None
-        self._motion_from = None if self.markov and not modelled else (
-            t_ns, self.x.R.copy(), self.x.p.copy(), T_world_body[:3, :3].copy(), T_world_body[:3, 3].copy(),
-            np.asarray(cov, float))
+        self._motion_from = None if self.markov and not modelled else self._motion_start(t_ns, T_world_body, cov)
         self._decay = np.ones(6)
         return res
 
