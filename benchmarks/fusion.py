@@ -39,14 +39,29 @@ def _rmse_pos(T, Tt) -> float:
     return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - Tt[:, :3, 3]) ** 2, axis=1)))) if len(T) else float("nan")
 
 
+def error_structure(e_pos, cov, lags=(1, 10, 30, 300)) -> dict:
+    """How white the rig's position errors are, per world axis: the errors (n, 3) over their stated
+    sigmas (covariances (n, 6, 6)), the share of their variance that changes from one frame to the
+    next (``white_share`` = E[(w_k - w_k-1)^2] / 2 E[w^2], 1 for white errors, 0 for a constant)
+    and their autocorrelation at ``lags`` frames: what the markov rig error model's split and
+    time constants have to describe."""
+    w = np.asarray(e_pos) / np.sqrt(np.asarray(cov)[:, [3, 4, 5], [3, 4, 5]])
+    var = np.mean(w**2, axis=0)
+    out = {"white_share": (np.mean(np.diff(w, axis=0) ** 2, axis=0) / 2 / var).round(3).tolist()}
+    for lag in lags:
+        if lag < len(w):
+            out[f"autocorrelation_{lag}"] = (np.mean(w[:-lag] * w[lag:], axis=0) / var).round(3).tolist()
+    return out
+
+
 def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab",
              inflation: str = "fixed", bias_tau_s: float | str | None = None, markov_rotation: bool = False,
-             bias_length_m: float | None = None) -> dict:
+             bias_length_m: float | None = None, white_share: float | None = None) -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
     policy = {"measured": FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None),
               "markov": FusionPolicy(rig_error_model="markov", rig_markov_rotation=markov_rotation,
-                                     rig_bias_length_m=bias_length_m,
+                                     rig_bias_length_m=bias_length_m, rig_white_share=white_share,
                                      **({} if bias_tau_s is None else
                                         {"rig_bias_tau_s": None if bias_tau_s == "measured" else float(bias_tau_s)})),
               "white": FusionPolicy(rig_error_model="white")}.get(inflation)
@@ -59,6 +74,7 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
     E = pose_errors(Tf, Tt)
     out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "rig_inflation": inflation, "frames": len(fused),
                  "rig_bias_tau_s": bias_tau_s, "markov_rotation": markov_rotation, "rig_bias_length_m": bias_length_m,
+                 "rig_white_share": white_share,
                  "counts": res.counts.get("fusion", {})}
     out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
     out["fused"] = summary(E)
@@ -79,6 +95,7 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
         out["rig_only"] = {k: v for k, v in summary(Er).items() if k.endswith("_deg")}
         r_nr, r_np = nees(Trv, Ttv, np.array([e.cov for e in rv]))
         out["rig_only"]["nees_rot_test"], out["rig_only"]["nees_pos_test"] = nees_test(r_nr), nees_test(r_np)
+        out["rig_only"]["error_structure"] = error_structure(Er["pos"], np.array([e.cov for e in rv]))
         # the fused estimate over the rig's frames (same stamps), against the rig
         by_t = {e.t_ns: e for e in fused}
         pairs = [(by_t[e.t_ns].T_world_body, truth.T_world_body[truth.index_at(e.t_ns)]) for e in rv if e.t_ns in by_t]
@@ -112,6 +129,8 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
         "blind_frames": int(blind.sum()),
         "fused_max_err_blind_m": float(err[blind].max()) if blind.any() else None,
     }
+    modes = np.array([r.mode if r.valid else "lost" for r in rig])
+    out["fused_rmse_by_rig_mode_m"] = {str(m): float(np.sqrt(np.mean(err[modes == m] ** 2))) for m in np.unique(modes)}
     ms = np.array(res.fusion_ms) if res.fusion_ms else np.array([np.nan])
     out["update_ms"] = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99))}
     return out
@@ -170,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rig-bias-length", type=float, default=None,
                     help="markov: the correlated part decorrelates over this distance flown [m] (default: over the "
                          "policy's change of view angle, from each pose's distance to its cameras)")
+    ap.add_argument("--rig-white-share", type=float, default=None,
+                    help="markov: the white share of the rig's covariance fixed (default: estimated online)")
     ap.add_argument("--markov-rotation", action="store_true",
                     help="markov: the rotation's correlated part in the state too (default: rotation white, inflated)")
     args = ap.parse_args(argv)
@@ -182,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             log = ensure_log(name, args.duration, args.seed, rig_path)
             for b in args.backends.split(","):
                 results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, rig_name, args.rig_inflation,
-                                                     args.rig_bias_tau, args.markov_rotation, args.rig_bias_length))
+                                                     args.rig_bias_tau, args.markov_rotation, args.rig_bias_length,
+                                                     args.rig_white_share))
                 print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):
