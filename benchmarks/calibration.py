@@ -9,7 +9,8 @@ RMSE of hover / cruise / landing replayed with the calibrated rig against the tr
 unsynchronised rig (``benchmarks/rigs/lab_unsynchronised.toml``: known offsets and stamp errors
 only the simulator knows), the estimated stamp errors against the true ones. JSON out.
 
-    python benchmarks/calibration.py [--rig rigs/lab.toml] [--seeds 1,2,3] [--duration 60] [--intrinsics] [--tracking]
+    python benchmarks/calibration.py [--rig rigs/lab.toml] [--seeds 1,2,3] [--duration 60] [--intrinsics [--fix-distortion]]
+                                     [--start-focal-pct P] [--start-dist-pct P] [--tracking]
                                      [--scenario wand|FILE.toml] [--specular S]
 """
 
@@ -35,9 +36,26 @@ from uavtrack.frames import so3_log  # noqa: E402
 from uavtrack.rig import load_rig  # noqa: E402
 
 
-def perturbed(rig_path: Path, mm: float, deg: float, seed: int, out: Path, focal_pct: float = 0.0) -> Path:
+def perturbed(rig_path: Path, mm: float, deg: float, seed: int, out: Path, focal_pct: float = 0.0,
+              dist_pct: float = 0.0) -> Path:
     """The start rig: ``sim.rigvariants.with_extrinsic_error`` written to ``out``."""
-    out.write_text(with_extrinsic_error(rig_path, mm, deg, seed, focal_pct))
+    out.write_text(with_extrinsic_error(rig_path, mm, deg, seed, focal_pct, dist_pct))
+    return out
+
+
+def camera_errors_px(truth, got, G: np.ndarray) -> dict[str, dict[str, float]]:  # noqa: ANN001
+    """Per camera, how far the calibrated camera (pose aligned by ``G``, lens and all) projects
+    points that the true camera sees over its whole image at 2 / 4 / 6 m (median and max [px]);
+    and its lens alone against the truth's (``lens_*``: the pixel field, pose ignored)."""
+    from uavtrack.core.lensfit import projection_error_px
+
+    out = {}
+    for c in truth.cameras:
+        g = got.camera(c.name)
+        e = projection_error_px(c.model, np.linalg.inv(c.T_parent_cam), g.model, np.linalg.inv(G @ g.T_parent_cam))
+        lens = projection_error_px(c.model, np.eye(4), g.model, np.eye(4), depths=(1.0,))
+        out[c.name] = {"median": float(np.median(e)), "max": float(np.max(e)),
+                       "lens_median": float(np.median(lens)), "lens_max": float(np.max(lens))}
     return out
 
 
@@ -96,7 +114,10 @@ def main() -> None:
     ap.add_argument("--start-mm", type=float, default=5.0)
     ap.add_argument("--start-deg", type=float, default=0.5)
     ap.add_argument("--start-focal-pct", type=float, default=0.0)
+    ap.add_argument("--start-dist-pct", type=float, default=0.0,
+                    help="the start rig's distortion coefficients each off by this many %% (seeded signs)")
     ap.add_argument("--intrinsics", action="store_true")
+    ap.add_argument("--fix-distortion", action="store_true", help="with --intrinsics: the lens distortion held")
     ap.add_argument("--scenario", default="wand", help="the wand scenario (a name or a file; default: wand)")
     ap.add_argument("--specular", type=float, default=None,
                     help="the rig with its [lighting] specular set to this (0: no highlights on the spheres)")
@@ -110,12 +131,15 @@ def main() -> None:
     for seed in [int(s) for s in args.seeds.split(",")]:
         log = ensure_wand(rig_path, seed, args.duration, args.scenario)
         tag = f"_f{args.start_focal_pct:g}" if args.start_focal_pct else ""  # its own file: runs share OUT
+        tag += f"_d{args.start_dist_pct:g}" if args.start_dist_pct else ""
         start = perturbed(rig_path, args.start_mm, args.start_deg, seed, OUT / f"start_{rig_path.stem}_{seed}{tag}.toml",
-                          args.start_focal_pct)
-        cal = OUT / f"calibrated_{scenario_tag(args.scenario)}{rig_path.stem}_{seed}{'_K' if args.intrinsics else ''}.toml"
+                          args.start_focal_pct, args.start_dist_pct)
+        k_tag = ("_K" + ("fixdist" if args.fix_distortion else "")) if args.intrinsics else ""
+        cal = OUT / f"calibrated_{scenario_tag(args.scenario)}{rig_path.stem}_{seed}{tag}{k_tag}.toml"
+        flags = (["--intrinsics"] if args.intrinsics else []) + (["--fix-distortion"] if args.fix_distortion else [])
         t0 = time.perf_counter()
         p = subprocess.run([sys.executable, "-m", "uavtrack.cli", "calibrate", str(log), "--rig", str(start), "--out",
-                            str(cal), "--json", str(cal.with_suffix(".json"))] + (["--intrinsics"] if args.intrinsics else []),
+                            str(cal), "--json", str(cal.with_suffix(".json"))] + flags,
                            capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if p.returncode:
@@ -136,13 +160,17 @@ def main() -> None:
         before = [pose_err(start_rig.camera(c.name).T_parent_cam, c.T_parent_cam) for c in truth.cameras]
         rep = json.loads(cal.with_suffix(".json").read_text())
         r = {"seed": seed, "rig": rig_path.name, "scenario": args.scenario, "duration_s": args.duration,
-             "intrinsics": args.intrinsics,
+             "intrinsics": args.intrinsics, "distortion_refined": args.intrinsics and not args.fix_distortion,
+             "start_focal_pct": args.start_focal_pct, "start_dist_pct": args.start_dist_pct,
              "calibrate_wall_s": wall,
              "start_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, before)},
              "relative_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, rel)},
              "world_error": {c.name: {"mm": e[0], "deg": e[1]} for c, e in zip(truth.cameras, world)},
              "world_frame_error": world_frame,
              "scale_ppm": scale_ppm(cal, rig_path),
+             "projection_error_px": camera_errors_px(truth, got, G),
+             "start_projection_error_px": camera_errors_px(truth, start_rig, align_poses(
+                 np.array([start_rig.camera(c.name).T_parent_cam for c in truth.cameras]), Tt)),
              "reprojection_rms_px": {n: c["reprojection_rms_px"] for n, c in rep["cameras"].items()},
              "wand_length_error_mm": rep["wand_length_error_mm"]}
         if rep.get("stamp_errors_ms"):  # unsynchronised cameras: the estimate against the simulator's truth
@@ -170,7 +198,9 @@ def main() -> None:
         results.append(r)
         print(json.dumps(r), file=sys.stderr)
     out = Path(args.out) if args.out else ROOT / "benchmarks" / "results" / (
-        f"calibration_{rig_path.stem}{'_intrinsics' if args.intrinsics else ''}.json")
+        f"calibration_{rig_path.stem}{'_intrinsics' if args.intrinsics else ''}"
+        f"{'_fixdist' if args.intrinsics and args.fix_distortion else ''}"
+        f"{f'_dist{args.start_dist_pct:g}' if args.start_dist_pct else ''}.json")
     out.write_text(json.dumps(results, indent=1))
     print(json.dumps(results, indent=1))
 

@@ -88,10 +88,12 @@ def with_clocks(offsets_s: list[float], base: str | Path = DEFAULT_RIG, **keys: 
     return rig_from_text(set_camera_keys(text, {"time_offset_s": offs, **keys}), f"{base} (clock variant)")
 
 
-def with_extrinsic_error(base: str | Path, mm: float, deg: float, seed: int, focal_pct: float = 0.0) -> str:
+def with_extrinsic_error(base: str | Path, mm: float, deg: float, seed: int, focal_pct: float = 0.0,
+                         dist_pct: float = 0.0) -> str:
     """The TOML text of the rig file at ``base`` with each external camera moved by ``mm`` and
-    turned by ``deg`` about random directions (seeded), and its focal lengths scaled by
-    1 +- ``focal_pct`` %: a start rig for ``uavtrack calibrate``."""
+    turned by ``deg`` about random directions (seeded), its focal lengths scaled by
+    1 +- ``focal_pct`` % and each distortion coefficient by 1 +- ``dist_pct`` % (signs seeded
+    per coefficient): a start rig for ``uavtrack calibrate``."""
     import tomllib
 
     import numpy as np
@@ -110,4 +112,8 @@ def with_extrinsic_error(base: str | Path, mm: float, deg: float, seed: int, foc
         if focal_pct:
             s = 1 + focal_pct / 100 * rng.choice([-1, 1])
             c["fx"], c["fy"] = c["fx"] * s, c["fy"] * s
-    return dump_toml(d, f"{Path(base).name} with extrinsic errors: {mm} mm, {deg} deg, focal {focal_pct} %")
+        if dist_pct and "distortion" in c:
+            k = np.array(c["distortion"], float)
+            c["distortion"] = (k * (1 + dist_pct / 100 * rng.choice([-1, 1], len(k)))).tolist()
+    return dump_toml(d, f"{Path(base).name} with extrinsic errors: {mm} mm, {deg} deg, focal {focal_pct} %"
+                        + (f", distortion {dist_pct} %" if dist_pct else ""))

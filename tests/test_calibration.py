@@ -305,3 +305,10 @@ def test_the_centroid_bias_iterations_converge_instead_of_walking_the_scale(wand
     spread = np.linalg.norm(centres[0] - centres[0].mean(0), axis=1)
     assert np.abs(centres[1] - centres[0]).max() < 2e-4  # 0.2 mm
     assert np.abs(np.linalg.norm(centres[1] - centres[1].mean(0), axis=1) / spread - 1).max() < 3e-5  # 30 ppm of scale
+
+
+
+def test_calibrate_fix_distortion_needs_intrinsics(wand_log, tmp_path):
+    r = _cli("calibrate", str(wand_log), "--rig", str(DEFAULT_RIG), "--out", str(tmp_path / "x.toml"), "--fix-distortion")
+    assert r.returncode == 1 and "--fix-distortion goes with --intrinsics" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.toml").exists()

@@ -50,6 +50,10 @@ MIN_OBSERVATIONS = 40
 # fit its shading on: smaller ones keep the rod's pull, which the wand's lengths turn into the rig's
 # scale (a far camera seeing markers ~2 px in radius: +230-300 ppm on benchmarks/calibration.py)
 SMALL_MARKER_PX = 3.0
+# the share of a camera's image (8 x 6 cells) the wand must cover for its distortion to be refined
+# without a warning: on synthetic waves (tests/test_lensfit.py) 62-77 % gave 0.05-0.08 px of
+# projection error over the whole image, 27-33 % 0.16-0.32 px
+LENS_COVER_PCT = 60.0
 
 
 class CalibrationError(UavtrackError):
@@ -301,12 +305,16 @@ def _triangulate(T_cal_cam: Array, K: Array, ideal: Array, min_views: int = 2) -
 def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = False, prune: float = 0.025,
               skip_unseen: bool = False, max_frames: int = 900, sigma_px: float = 0.25,
               start_table: dict | None = None, progress: Callable[[str], None] | None = None,
-              bias_iterations: int = 3, initialise: bool = False) -> Calibration:
+              bias_iterations: int = 3, initialise: bool = False, distortion: bool = True) -> Calibration:
     """Calibrate the external cameras of ``start`` from wand observations (the module docstring).
     ``initialise``: the start rig has no extrinsics: the cameras' first poses come from pairwise
-    essential matrices of the wand points (:func:`essential_initialisation`)."""
+    essential matrices of the wand points (:func:`essential_initialisation`). With ``intrinsics``
+    and ``distortion`` every distortion coefficient is refined too, with the lenses' K and the
+    poses, the points eliminated (:func:`uavtrack.core.lensfit.fit_lenses`), before the bundle
+    adjustment's iterations."""
     from uavtrack.adapters.gtsam_calib import bundle_adjust
     from uavtrack.core.camera import sphere_centre_normalized
+    from uavtrack.core.lensfit import distorted_shift, fit_lenses, projection_error_px
     from uavtrack.core.wand import ground_frame, static_segments, wand_lengths
     from uavtrack.frames import invert_T
 
@@ -321,7 +329,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     active = [i for i, k in enumerate(counts) if k >= MIN_OBSERVATIONS]
     if len(active) < 2:
         raise CalibrationError("fewer than two cameras see the wand: nothing to calibrate")
-    models = [c.model for c in start.cameras]
+    models = [c.model for c in start.cameras]  # the lenses: their distortion refined with ``distortion``
     K = np.array([m.K for m in models])
 
     depth: Array | None = None  # (C, F, M) each marker's depth in each camera [m], once triangulated
@@ -435,6 +443,35 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     keep &= keep.sum(axis=0) >= 2  # a marker left in one view after pruning is not a wand point any more
     say("bundle adjustment after pruning")
     K_now = K
+    lens_log: list[dict[str, float]] = []
+    if intrinsics and distortion:
+        # every lens with the poses, the points eliminated (core/lensfit.fit_lenses), on the distorted
+        # pixels of the observations kept, the corrections made on ideal pixels carried through each lens
+        say("lenses")
+        sel = np.zeros((C, F, M), bool)
+        sel[:, use] = keep[:, use]
+        fr, mk = np.nonzero(sel.any(axis=0))
+        targets = np.full((C, len(fr), 2), np.nan)
+        for c in active:
+            s_c = sel[c, fr, mk]
+            m_c = type(models[c])(models[c].width, models[c].height, K_now[c], models[c].dist, models[c].distortion_model)
+            uv_d = obs.uv[c, fr[s_c], mk[s_c]]
+            shift = ideal[c, fr[s_c], mk[s_c]] - m_c.undistort_pixels(uv_d)
+            targets[c, s_c] = uv_d + distorted_shift(m_c, uv_d, shift)
+        before = [type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model) for c, m in enumerate(models)]
+        fit = fit_lenses(before, res.T_cal_cam, targets, active, anchor, sigma_px=sigma_px)
+        for c in active:
+            models[c] = fit.models[c]
+        K_now = np.array([m.K for m in models])
+        lens_log.append({names[c]: float(np.max(projection_error_px(fit.models[c], np.eye(4), before[c], np.eye(4),
+                                                                    depths=(1.0,)))) for c in active})
+        say(f"lenses: reprojection {fit.rms_px:.3f} px after {fit.evaluations} evaluations; the distortion moved the "
+            f"image by up to {max(lens_log[-1].values()):.2f} px")
+        res = type(res)(fit.T_cal_cam, K_now, res.points, res.residuals, res.pose_cov, res.iterations, res.error)
+        ideal_raw = ideal_of(K_now)
+        ideal_raw[[c for c in range(C) if c not in active]] = np.nan
+        ideal_raw[unknown] = np.nan
+        ideal = timed_ideal(ideal_raw)
     bias = np.zeros((C, M, 2))  # each camera's centroid bias per marker (colour) [px], zero mean over markers
     stretch = np.zeros((C, M))  # and along the wand's image, its observable part only (below) [px]
 
@@ -517,7 +554,19 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     rep["centroid_stretch_px"] = {n: {wand.names[m]: float(stretch[c, m]) for m in range(M)} for c, n in enumerate(names)}
     rep["stamp_errors_ms"] = ({n: {"error": float(stamp_err[c] * 1e3), "sigma": float(stamp_sd[c] * 1e3)}
                                for c, n in enumerate(names) if c in active} if timed else {})
-    rig = _rig_with(start, start_table, T_world, K_now, active, intrinsics)
+    if intrinsics:
+        rep["lens"] = {n: {"distortion_model": models[c].distortion_model,
+                           "start": [float(x) for x in start.cameras[c].model.dist],
+                           "calibrated": [float(x) for x in models[c].dist],
+                           "refined": bool(distortion),
+                           "moved_px_max": float(np.max(projection_error_px(
+                               type(models[c])(models[c].width, models[c].height, K_now[c], models[c].dist,
+                                               models[c].distortion_model), np.eye(4),
+                               start.cameras[c].model, np.eye(4), depths=(1.0,))))}
+                       for c, n in enumerate(names) if c in active}
+        rep["lens_moved_px"] = lens_log[0] if lens_log else {}
+    lenses = [type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model) for c, m in enumerate(models)]
+    rig = _rig_with(start, start_table, T_world, lenses, active, intrinsics)
     return Calibration(rig, rep, ground)
 
 
@@ -662,7 +711,7 @@ def _report(names: list[str], active: list[int], res, idx, obs: Observations, mo
                             "not found: the world is the start rig's (no two still placements at right angles)"}
 
 
-def _rig_with(start: Rig, table: dict | None, T_world: Array, K: Array, active: list[int], intrinsics: bool) -> Rig:
+def _rig_with(start: Rig, table: dict | None, T_world: Array, lenses: list, active: list[int], intrinsics: bool) -> Rig:
     import tomllib
 
     from uavtrack.rigfiles import CameraCalibration, merge_calibrations, rig_from_table
@@ -672,9 +721,7 @@ def _rig_with(start: Rig, table: dict | None, T_world: Array, K: Array, active: 
     for c, cam in enumerate(start.cameras):
         if c not in active:
             continue
-        m = cam.model
-        if intrinsics:
-            m = type(m)(m.width, m.height, K[c], m.dist, m.distortion_model)
+        m = lenses[c] if intrinsics else cam.model
         cals[cam.name] = CameraCalibration(m, T_world[c], "world")
     merged = merge_calibrations(data, cals, add_missing=False)
     return rig_from_table(merged, "calibrated", f"calibrated by uavtrack calibrate from the start rig {start.source}")
@@ -701,6 +748,13 @@ def table_text(rep: dict) -> str:
     placed = (f" ({g['ground_placements']} floor placements of {' / '.join(str(n) for n in g['ground_placement_frames'])}"
               " frames)" if g.get("ground_frame_found") else "")
     lines.append(f"ground frame: {rep['ground_frame']}{placed}; pose sd relative to camera {g['anchor_camera']}")
+    thin = {n: c["coverage_pct"] for n, c in rep["cameras"].items()
+            if c["calibrated"] and rep.get("lens", {}).get(n, {}).get("refined") and c["coverage_pct"] < LENS_COVER_PCT}
+    if thin:
+        lines.append("warning: the lens distortion was refined from a wand that covers only "
+                     + ", ".join(f"{p:.0f} % of {n}'s image" for n, p in thin.items())
+                     + ": beyond that it is extrapolated; wave the wand into every camera's corners, or keep a "
+                       "checkerboard calibration's distortion with --fix-distortion")
     small = {n: c["small_markers_pct"] for n, c in rep["cameras"].items()
              if c.get("small_markers_pct") is not None and c["small_markers_pct"] >= 25.0}
     if small:

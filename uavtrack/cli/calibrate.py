@@ -11,11 +11,15 @@ from uavtrack.errors import UavtrackError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="the external cameras' poses (and focal lengths) from a wand log")
+    p = sub.add_parser("calibrate", help="the external cameras' poses (and intrinsics) from a wand log")
     p.add_argument("log", help="a wand recording (.mcap; `uavtrack sim record --scenario wand`)")
     p.add_argument("--rig", required=True, help="the start rig: intrinsics and rough extrinsics, vehicle and settings")
     p.add_argument("--out", required=True, help="the calibrated rig file to write (plus OUT_<camera>.yaml, OpenCV)")
-    p.add_argument("--intrinsics", action="store_true", help="refine each camera's focal length and principal point too")
+    p.add_argument("--intrinsics", action="store_true",
+                   help="refine each camera's focal lengths, principal point and lens distortion too")
+    p.add_argument("--fix-distortion", action="store_true",
+                   help="with --intrinsics: keep the start rig's distortion coefficients (focal lengths and principal "
+                        "points only)")
     p.add_argument("--html", help="write the report with plots here")
     p.add_argument("--json", help="write the report as JSON here")
     p.add_argument("--wand", help="a TOML file with the wand's [wand] table (default: the log's metadata)")
@@ -35,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.stride < 1:
         raise UavtrackError("--stride must be >= 1")
+    if args.fix_distortion and not args.intrinsics:
+        raise UavtrackError("--fix-distortion goes with --intrinsics (without it nothing of the lens is refined)")
     out = Path(args.out)
     if out.suffix != ".toml":
         raise UavtrackError(f"{out}: the calibrated rig must end in .toml")
@@ -68,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
           f"({', '.join(wand.colours)}); start rig {args.rig}"
           + (" (no extrinsics: initialised from essential matrices of the wand)" if initialise else ""))
     obs = observe(log, start, wand, stride=args.stride)
-    cal = calibrate(obs, start, wand, intrinsics=args.intrinsics, skip_unseen=args.skip_unseen,
+    cal = calibrate(obs, start, wand, intrinsics=args.intrinsics, distortion=not args.fix_distortion,
+                    skip_unseen=args.skip_unseen,
                     start_table=table, progress=lambda s: print(f"  {s} ...", flush=True), initialise=initialise)
     tmp = out.with_name(out.name + ".part")
     tmp.write_text(cal.rig.text, encoding="utf-8")

@@ -203,8 +203,10 @@ class CameraModel:
             res = self.distort(xy) - xy_d
             if np.max(np.abs(res), initial=0.0) < tol:
                 break
-            J = self._distort_jacobian(xy)
-            xy = xy - np.linalg.solve(J, res[:, :, None])[:, :, 0]
+            J = self._distort_jacobian(xy)  # its 2 x 2 systems in closed form (a batched solve is slower)
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+            xy = xy - np.column_stack([J[:, 1, 1] * res[:, 0] - J[:, 0, 1] * res[:, 1],
+                                       J[:, 0, 0] * res[:, 1] - J[:, 1, 0] * res[:, 0]]) / det[:, None]
         return xy
 
     def _undistort_equidistant(self, xy_d: Array, iterations: int, tol: float) -> Array:
