@@ -423,7 +423,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/fly.mcap")
     p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
     p.add_argument("--rig-errors", choices=("white", "markov"), default="white",
-                   help="the fusion's model of the rig's correlated errors (as uavtrack replay's; markov: EKF only)")
+                   help="the fusion's model of the rig's correlated errors (as uavtrack replay's)")
     p.add_argument("--mission", choices=("land", "height", *TARGET_MISSIONS), default="land",
                    help="land on the pad, hold heights, follow the scenario's car, or land on it")
     p.add_argument("--servo", choices=LAWS, default="pbvs",

@@ -102,9 +102,27 @@ def test_markov_model_is_consistent_where_white_fusion_is_not(seed: int) -> None
     assert abs(sh[1] - 0.2) < 0.05 and sh[0] > 0.8, sh
 
 
-def test_graph_refuses_the_markov_model() -> None:
-    with pytest.raises(UavtrackError, match="EKF"):
-        PoseGraph(policy=FusionPolicy(rig_error_model="markov"))
+def test_graph_markov_model_agrees_with_the_ekf() -> None:
+    """The graph's version of the model (a chain of Point3 variables joined by Gauss-Markov factors,
+    each rig pose a factor on its pose and its chain variable) on the same 80 %-correlated rig
+    errors: consistent as the EKF's (position NEES within the band; 2.66 / 3.98 / 3.31 against the
+    EKF's 2.67 / 4.04 / 3.40 on seeds 1-3 over 30 s), its fused RMSE below the rig's, the same
+    white share estimated, and the two back ends' poses within 0.5 mm of each other (0.35-0.37 mm
+    RMS, a tenth of their errors: the graph starts its chain a pose later and relinearises)."""
+    imu, meas, cov = _gauss_markov_rig(20.0, np.random.default_rng(1), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
+    pol = FusionPolicy(rig_error_model="markov", rig_bias_tau_s=None)
+    graph = PoseGraph(policy=pol)
+    g_res = _run(graph, imu, meas, cov, 30.0)
+    e_res = _run(PoseEkf(pol), imu, meas, cov, 30.0)
+    g, white = _scores(g_res), _scores(_run(PoseGraph(), imu, meas, cov, 30.0))
+    assert 1.5 <= g["nees_pos"] <= 4.5 and g["nees_pos"] < white["nees_pos"], (g, white)
+    assert g["rmse"] <= 1.02 * g["rig_rmse"], g
+    assert abs(graph.split.shares()[1] - 0.2) < 0.05
+    a = np.array([e.T_world_body[:3, 3] for e, _, _ in g_res])
+    b = np.array([e.T_world_body[:3, 3] for e, _, _ in e_res])
+    assert np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))) < 5e-4
+    with pytest.raises(UavtrackError, match="position"):
+        PoseGraph(policy=FusionPolicy(rig_error_model="markov", rig_markov_rotation=True))
     with pytest.raises(UavtrackError, match="rig_error_model"):
         PoseEkf(FusionPolicy(rig_error_model="pink"))
 
@@ -119,25 +137,22 @@ def test_white_model_unchanged_by_the_extra_state() -> None:
     assert all(np.all(np.isfinite(e.T_world_body)) for e, _, _ in res)
 
 
-def test_replay_with_the_markov_model_and_its_refusal_with_the_graph(cruise_log, tmp_path, capsys) -> None:
-    """``uavtrack replay --rig-errors markov`` runs the EKF with the model (its fused poses as good as
-    the rig's on 4 s of cruise); with ``--fusion graph`` it is one line and exit 1, nothing written."""
+def test_replay_with_the_markov_model_on_both_back_ends(cruise_log, tmp_path, capsys) -> None:
+    """``uavtrack replay --rig-errors markov`` runs the model in the EKF and in the graph (their fused
+    poses as good as the rig's on 4 s of cruise) and records it in the output's metadata."""
+    from uavtrack.adapters.mcaplog import read_metadata
     from uavtrack.cli import main
     from uavtrack.report import compute, load_run
 
-    out = tmp_path / "m.mcap"
-    assert main(["replay", str(cruise_log), "--out", str(out), "--rig-errors", "markov", "--one-process"]) == 0
-    assert "rig errors markov" in capsys.readouterr().out
-    from uavtrack.adapters.mcaplog import read_metadata
-
-    assert read_metadata(out)["uavtrack"]["rig_errors"] == "markov"
-    m = compute(load_run(out))
-    rig, fused = m["sources"]["rig"]["phases"]["all"], m["sources"]["fused"]["phases"]["all"]
-    assert fused["pos_rmse_m"] <= 1.02 * rig["pos_rmse_m"] and fused["pos_rmse_m"] < 0.002
-    bad = tmp_path / "g.mcap"
-    assert main(["replay", str(cruise_log), "--out", str(bad), "--rig-errors", "markov", "--fusion", "graph"]) == 1
-    err = capsys.readouterr().err
-    assert "EKF" in err and err.count("\n") == 1 and not bad.exists()
+    for backend in ("ekf", "graph"):
+        out = tmp_path / f"m_{backend}.mcap"
+        assert main(["replay", str(cruise_log), "--out", str(out), "--rig-errors", "markov", "--fusion", backend,
+                     "--one-process"]) == 0
+        assert "rig errors markov" in capsys.readouterr().out
+        assert read_metadata(out)["uavtrack"]["rig_errors"] == "markov"
+        m = compute(load_run(out))
+        rig, fused = m["sources"]["rig"]["phases"]["all"], m["sources"]["fused"]["phases"]["all"]
+        assert fused["pos_rmse_m"] <= 1.02 * rig["pos_rmse_m"] and fused["pos_rmse_m"] < 0.002, (backend, fused, rig)
 
 
 def test_the_correlated_error_decorrelates_with_time_and_distance_flown() -> None:
@@ -155,25 +170,36 @@ def test_the_correlated_error_decorrelates_with_time_and_distance_flown() -> Non
     assert np.allclose(P1[B_, B_], Sigma_b)
 
 
+def _views_changing(fu, check) -> None:  # noqa: ANN001
+    """4 s of rig poses from cameras (a, b, c), from (a, b) after 2 s, with five one-camera PnP poses
+    at 3 s; ``check(k, before)`` after each pose, ``before`` the split's sample count and the chain
+    variables made (the graph's n_q) before it."""
+    imu, meas, cov = _gauss_markov_rig(4.0, np.random.default_rng(5), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
+    j = 0
+    for k, (t, T, _) in enumerate(meas):
+        while j < len(imu) and imu[j][0] <= t + 40_000_000:
+            fu.add_imu(*imu[j])
+            j += 1
+        cams = ("a", "b", "c") if k < 60 else ("a", "b")
+        mode = "pnp" if 90 <= k < 95 else "6dof"
+        before = (fu.split.n, getattr(fu, "n_q", 0))
+        fu.update_pose(t, T, cov, 30.0, RigView(cams if mode == "6dof" else ("a",), mode, 3.0))
+        check(k, before)
+
+
 def test_other_views_start_a_new_correlated_error_and_pnp_is_fused_white() -> None:
     """Rig poses from cameras (a, b, c) and then (a, b): the correlated error restarts (its estimate
     zero, its covariance stationary, uncorrelated with the pose); one-camera PnP poses are fused as
     white with the fixed factors and give the white/correlated split no sample."""
-    imu, meas, cov = _gauss_markov_rig(4.0, np.random.default_rng(5), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
     ekf = PoseEkf(FusionPolicy(rig_error_model="markov"))
-    j = 0
-    for k, (t, T, _) in enumerate(meas):
-        while j < len(imu) and imu[j][0] <= t + 40_000_000:
-            ekf.add_imu(*imu[j])
-            j += 1
-        cams = ("a", "b", "c") if k < 60 else ("a", "b")
-        mode = "pnp" if 90 <= k < 95 else "6dof"
-        n_before = ekf.split.n
-        ekf.update_pose(t, T, cov, 30.0, RigView(cams if mode == "6dof" else ("a",), mode, 3.0))
+
+    def check(k: int, before: tuple) -> None:
         if k == 60:
             assert ekf.counts["rig_views_changed"] == 1
         if 90 <= k < 96:  # PnP poses, and the first multi-view pose after them, feed no split sample
-            assert ekf.split.n == n_before
+            assert ekf.split.n == before[0]
+
+    _views_changing(ekf, check)
     assert ekf.counts["rig_views_changed"] == 2  # (a,b,c) -> (a,b); after the PnP poses, (a,b) again
     assert ekf._view_distance == 3.0
     # the restart itself: estimate zero, stationary covariance, no correlation with the rest
@@ -183,15 +209,21 @@ def test_other_views_start_a_new_correlated_error_and_pnp_is_fused_white() -> No
     assert np.allclose(ekf.kf.P[B_, B_], ekf.Sigma_b)
 
 
-def test_fly_refuses_the_markov_model_with_the_graph_in_one_line(tmp_path) -> None:
-    import subprocess
-    import sys
+def test_graph_starts_a_new_chain_on_other_views_and_fuses_pnp_white() -> None:
+    """The graph's chain of the correlated error restarts where the poses rest on another camera set
+    (a new variable with the stationary prior, no Gauss-Markov factor to the last), and one-camera
+    PnP poses are fused as plain pose priors with the fixed factors: no chain variable, no split
+    sample."""
+    g = PoseGraph(policy=FusionPolicy(rig_error_model="markov"))
 
-    r = subprocess.run([sys.executable, "-m", "uavtrack.cli", "fly", "--scenario", "landing", "--fusion", "graph",
-                        "--rig-errors", "markov", "--out", str(tmp_path / "f.mcap")],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and "EKF" in r.stderr and "Traceback" not in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "f.mcap").exists()
+    def check(k: int, before: tuple) -> None:
+        if 90 <= k < 95:
+            assert g.n_q == before[1] and g.split.n == before[0]
+
+    _views_changing(g, check)
+    # the first chain at the second pose, (a,b,c) -> (a,b), and (a,b) again after the PnP poses
+    assert g.counts["rig_views_changed"] == 3, g.counts
+    assert g.n_q == 120 - 1 - 5 and np.all(np.isfinite(g.b_est))
 
 
 def test_split_of_a_rig_covariance_follows_the_policy() -> None:

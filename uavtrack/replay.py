@@ -48,7 +48,7 @@ from uavtrack.workers import OdometryResult, RigResult, TrackingWorkers
 @dataclass
 class ReplayOptions:
     fusion: str = "ekf"
-    rig_errors: str = "white"  # FusionPolicy.rig_error_model ("markov": EKF only)
+    rig_errors: str = "white"  # FusionPolicy.rig_error_model ("markov": both back ends)
     rate: float | None = None  # None: as fast as possible; 1.0: the recorded rate
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
     vision_message: str = "odometry"  # or "vision_position_estimate" (uavtrack.bridge.VISION_MESSAGES)

@@ -14,6 +14,17 @@ the EKF: only while the rig is lost or imprecise). ``IncrementalFixedLagSmoother
 marginalises everything older than ``lag_s``: memory and time per update are bounded, whatever
 the length of the log.
 
+Rig errors (``FusionPolicy.rig_error_model``), as the EKF's: "white" fuses each rig pose as a prior
+with its covariance inflated by fixed factors; "markov" adds the rig's correlated position error b
+(world) as a chain of ``Point3`` variables Q(j), one per fused multi-view rig pose, joined by
+first-order Gauss-Markov factors b_j = phi b_{j-1} + w (phi the EKF's decay over the time and the
+distance flown between them, w ~ N(0, (1 - phi^2) Sigma_b)), the chain started afresh (a prior
+N(0, Sigma_b)) where the pose rests on another camera set and continued from a prior where its last
+variable leaves the window; each such pose is a factor on X(k) and Q(j), z = (R, p + b) (+) v with
+v white (the split's other share, :class:`uavtrack.fusion.contract.RigErrorSplit`, estimated from
+the rig's frame-to-frame motion against the preintegrated IMU's). Both factors are ``CustomFactor``
+(Python callbacks: ~15 ms of the graph's time per rig frame against ~3 ms white).
+
 Gating: before a prior or between factor is added, its Mahalanobis distance against the
 IMU-predicted state (covariance: the last node's marginal plus the preintegration's) is checked
 against the chi-square 99.9 % bound; NaN / non-positive-definite covariances are refused. An
@@ -32,15 +43,24 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, Q, V, X
 from numpy.typing import NDArray
 
 from uavtrack.frames import make_T
-from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigView, check_rig_error_model,
-                                      inflation_to_pass, valid_cov)
+from uavtrack.errors import UavtrackError
+from uavtrack.frames import so3_log
+from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigErrorSplit, RigView,
+                                      check_rig_error_model, inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
+
+
+def _blk3(S_pos: Array) -> Array:
+    """A (6, 6) [rotation, position] covariance with only its position block ``S_pos`` (3, 3)."""
+    out = np.zeros((6, 6))
+    out[3:, 3:] = S_pos
+    return out
 
 
 def _blk(R: Array) -> Array:
@@ -69,6 +89,49 @@ def T_of(p: "gtsam.Pose3") -> Array:
     return make_T(p.rotation().matrix(), p.translation())
 
 
+MARKOV_MODES = ("6dof",)  # the rig modes whose errors the "markov" model describes (as the EKF's)
+
+
+def rig_bias_factor(kx: int, kq: int, T_z: Array, noise: "gtsam.noiseModel.Base") -> "gtsam.CustomFactor":
+    """A rig pose ``T_z`` measuring the pose X(kx) and the rig's correlated position error Q(kq)
+    (Point3, world): z = (R, p + b) (+) v. Error [Log(R_z^T R); R_z^T (p + b - p_z)], the first-order
+    form of PriorFactorPose3's Logmap in its tangent [omega, v] (``noise`` from
+    :func:`cov_gtsam_from_world` at R_z); Jacobians to first order in the residual (Pose3's
+    retraction R Exp(w), p + R v)."""
+    R_z, p_z = np.asarray(T_z[:3, :3], float), np.asarray(T_z[:3, 3], float)
+
+    def err(this: "gtsam.CustomFactor", v: "gtsam.Values", H: list | None) -> Array:
+        pose = v.atPose3(this.keys()[0])
+        b = v.atPoint3(this.keys()[1])
+        R = pose.rotation().matrix()
+        e = np.concatenate([so3_log(R_z.T @ R), R_z.T @ (np.asarray(pose.translation()) + b - p_z)])
+        if H is not None:
+            Hx = np.zeros((6, 6))
+            Hx[:3, :3] = np.eye(3)
+            Hx[3:, 3:] = R_z.T @ R
+            Hb = np.zeros((6, 3))
+            Hb[3:, :] = R_z.T
+            H[0], H[1] = Hx, Hb
+        return e
+
+    return gtsam.CustomFactor(noise, [kx, kq], err)
+
+
+def gauss_markov_factor(k0: int, k1: int, phi: float, Sigma: Array) -> "gtsam.CustomFactor":
+    """b1 = phi b0 + w, w ~ N(0, (1 - phi^2) Sigma): a first-order Gauss-Markov step of the rig's
+    correlated error (stationary covariance ``Sigma`` (3, 3)) between Q(k0) and Q(k1)."""
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(Sigma, float) * max(1.0 - phi * phi, 1e-9)
+                                                 + np.eye(3) * 1e-14)
+
+    def err(this: "gtsam.CustomFactor", v: "gtsam.Values", H: list | None) -> Array:
+        b0, b1 = v.atPoint3(this.keys()[0]), v.atPoint3(this.keys()[1])
+        if H is not None:
+            H[0], H[1] = -phi * np.eye(3), np.eye(3)
+        return np.asarray(b1) - phi * np.asarray(b0)
+
+    return gtsam.CustomFactor(noise, [k0, k1], err)
+
+
 @dataclass(frozen=True)
 class GraphConfig:
     """The smoother's own settings; everything the EKF shares is in :class:`FusionPolicy`."""
@@ -85,7 +148,25 @@ class PoseGraph:
         self.cfg = config or GraphConfig()
         self.policy = pol = policy or FusionPolicy()
         check_rig_error_model("graph", pol.rig_error_model)
+        if pol.rig_error_model == "markov" and pol.rig_markov_rotation:
+            raise UavtrackError("the graph's markov model is of the position's correlated errors only "
+                                "(rig_markov_rotation is the EKF's)")
         self.pol = PolicyState(pol)
+        # "markov": the rig's correlated position error, a chain of Point3 variables Q(j) joined by
+        # Gauss-Markov factors (the EKF's state block B_, as a graph)
+        self.markov = pol.rig_error_model == "markov"
+        self.split = RigErrorSplit(prior=0.5 if pol.rig_white_share is None else pol.rig_white_share)
+        self.q: int | None = None  # the chain's latest variable Q(q)
+        self.q_t: int | None = None  # its time
+        self.n_q = 0  # variables made so far (keys)
+        self.b_est = np.zeros(3)  # its estimate [m, world] and marginal covariance
+        self.P_b = np.zeros((3, 3))
+        self.Sigma_b: Array | None = None  # the correlated part's stationary covariance (3, 3)
+        self._view_key: tuple | None = None
+        self._view_distance: float | None = None
+        self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
+        # (t_ns, the state's pose after the last modelled rig pose, that pose and its raw covariance)
+        self._motion_from: tuple[int, Array, Array, Array] | None = None
         n = pol.imu_noise  # continuous-time densities, as the EKF's
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(9.80665)
         p.setAccelerometerCovariance(np.eye(3) * n.accel**2)
@@ -143,6 +224,8 @@ class PoseGraph:
         self.node_t = {0: t_ns}
         self.clone_k = self.clone_t = None
         self.kf_meas = {}
+        self.q = self.q_t = None  # the rig's correlated error starts afresh at the next modelled pose
+        self._motion_from = None
         P = cov_gtsam_from_world(cov, T[:3, :3])
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.PriorFactorPose3(X(0), pose3(T), gtsam.noiseModel.Gaussian.Covariance(P)))
@@ -172,6 +255,9 @@ class PoseGraph:
             self.nav = gtsam.NavState(pose, vel)
             self.P_pose = self.smoother.marginalCovariance(X(self.k))
             self.P_vel = self.smoother.marginalCovariance(V(self.k))
+            if self.q is not None and Q(self.q) in stamps:  # the rig's correlated error just added
+                self.b_est = np.asarray(est.atPoint3(Q(self.q)), float)
+                self.P_b = np.asarray(self.smoother.marginalCovariance(Q(self.q)), float)
         except RuntimeError as e:  # IndeterminantLinearSystemException and friends
             self.counts["graph_reset"] += 1
             self.counts[f"graph_error:{type(e).__name__}"] += 1
@@ -192,7 +278,8 @@ class PoseGraph:
         pred = pim.predict(self.nav, self.bias)
         return self.k + 1, pim, pred
 
-    def _add_node(self, t_ns: int, pim, pred: gtsam.NavState, extra: list) -> bool:
+    def _add_node(self, t_ns: int, pim, pred: gtsam.NavState, extra: list,
+                  extra_points: dict[int, Array] | None = None) -> bool:
         k = self.k + 1
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
@@ -202,11 +289,15 @@ class PoseGraph:
         vals.insert(X(k), pred.pose())
         vals.insert(V(k), pred.velocity())
         vals.insert(B(k), self.bias)
+        stamps = {X(k): t_ns, V(k): t_ns, B(k): t_ns}
+        for key, val in (extra_points or {}).items():
+            vals.insert(key, np.asarray(val, float))
+            stamps[key] = t_ns
         P_prev = self.P_pose + pim.preintMeasCov()[:6, :6]
         self.k = k
         self.t_ns = t_ns
         self.node_t[k] = t_ns
-        ok = self._update(graph, vals, {X(k): t_ns, V(k): t_ns, B(k): t_ns})
+        ok = self._update(graph, vals, stamps)
         if not ok:
             self._reset(pred, t_ns, P_prev)
         for old in [n for n in self.node_t if self.node_t[n] < t_ns - self.cfg.lag_s * 1e9 * 0.9]:
@@ -230,10 +321,25 @@ class PoseGraph:
         if not (np.all(np.isfinite(T)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        cov_in = self.pol.rig_cov(cov, corr_frames)
+        modelled = self.markov and (view is None or view.mode in MARKOV_MODES)
+        Sigma_p: Array | None = None
+        if modelled:
+            if np.isfinite(corr_frames):
+                self._corr_frames = float(corr_frames)
+            if self._motion_from is not None and 0 < t_ns - self._motion_from[0] < 2e8:
+                self._rig_dt += 0.02 * ((t_ns - self._motion_from[0]) * 1e-9 - self._rig_dt)
+            k_rot = (self.policy.rig_cov_inflation_rot if self.policy.rig_cov_inflation_rot is not None
+                     else (self.policy.rig_cov_inflation or 1.0))
+            cov_in, Sigma_b6 = self.split.split(cov, rot_inflation=k_rot)
+            Sigma_p = Sigma_b6[3:, 3:]
+            if view is not None and np.isfinite(view.distance_m) and view.distance_m > 0:
+                self._view_distance = float(view.distance_m)
+        else:
+            cov_in = self.pol.rig_cov(cov, corr_frames)
         if self.smoother is None:
-            self._init(t_ns, T, cov_in)
+            self._init(t_ns, T, cov_in if Sigma_p is None else cov_in + _blk3(Sigma_p))
             self.pol.started(t_ns)
+            self._view_key = None if view is None else (view.cameras, view.mode)
             return "init"
         assert self.t_ns is not None
         if t_ns <= self.t_ns:
@@ -244,6 +350,15 @@ class PoseGraph:
         # innovation in the predicted pose's tangent
         r = gtsam.Pose3.Logmap(pred.pose().between(pose3(T)))
         S = self.P_pose + pim.preintMeasCov()[:6, :6] + cov_g
+        chain: tuple | None = None  # ("new" | "step", phi, the bias predicted, its covariance)
+        if modelled and Sigma_p is not None:
+            chain = self._chain_step(t_ns, view, Sigma_p, np.asarray(pred.velocity(), float))
+            _, _, b_pred, P_bpred = chain
+            R_p = pred.pose().rotation().matrix()
+            r = r - np.r_[np.zeros(3), R_p.T @ b_pred]
+            S = S + _blk3(R_p.T @ P_bpred @ R_p)
+            if chain[0] == "step":
+                self._motion_sample(t_ns, T, cov, pim, pred, chain[1])
         status = "ok" if self._gate(r, S, "") else "gated"
         if status == "gated" and self.pol.rig_outcome(t_ns, status, cov):
             # we are the one that is wrong: restart on the rig pose, keeping velocity and biases
@@ -253,13 +368,82 @@ class PoseGraph:
             self._init(t_ns, T, cov_in, np.asarray(pred.velocity()), P_v)
             self.pol.started(t_ns)
             return "reanchored"
-        extra = [gtsam.PriorFactorPose3(X(k), pose3(T), self._robust(cov_g))] if status == "ok" else []
-        if not self._add_node(t_ns, pim, pred, extra):
+        points: dict[int, Array] = {}
+        if status == "ok" and chain is not None:
+            kind, phi, b_pred, _ = chain
+            j = self.n_q
+            self.n_q += 1
+            extra = [rig_bias_factor(X(k), Q(j), T, self._robust(cov_g))]
+            if kind == "new":  # another bias, independent of the last: its stationary prior
+                extra.append(gtsam.PriorFactorPoint3(Q(j), np.zeros(3), gtsam.noiseModel.Gaussian.Covariance(
+                    Sigma_p + np.eye(3) * 1e-14)))
+                self.counts["rig_views_changed"] += 1
+            elif self.q is not None:
+                extra.append(gauss_markov_factor(Q(self.q), Q(j), phi, Sigma_p))
+            else:  # the chain's last variable left the window: its estimate carried as a prior
+                extra.append(gtsam.PriorFactorPoint3(Q(j), b_pred, gtsam.noiseModel.Gaussian.Covariance(
+                    chain[3] + np.eye(3) * 1e-14)))
+            points[Q(j)] = b_pred
+            self.q, self.q_t, self.Sigma_b = j, t_ns, Sigma_p
+        elif status == "ok":
+            extra = [gtsam.PriorFactorPose3(X(k), pose3(T), self._robust(cov_g))]
+        else:
+            extra = []
+        if not self._add_node(t_ns, pim, pred, extra, points):
             return "reset"
+        if self.markov:  # a PnP pose's views too: the next multi-view pose starts a new chain (as the EKF)
+            self._view_key = None if view is None else (view.cameras, view.mode)
         if status == "ok":
             self.counts["updates"] += 1
             self.pol.rig_outcome(t_ns, status, cov)
+            self._motion_from = ((t_ns, T_of(self.nav.pose()), T, np.asarray(cov, float)) if modelled and self.nav
+                                 is not None else None)
         return status
+
+    def _chain_step(self, t_ns: int, view: RigView | None, Sigma_p: Array, v: Array) -> tuple:
+        """The rig's correlated error at ``t_ns``: ("new", 0, zero, Sigma_p) where the pose rests on
+        other views than the last (or no chain yet), else ("step", phi, phi b, phi^2 P_b + (1 - phi^2)
+        Sigma_p) with phi the decay since the chain's last variable: exp(-(dt / tau + |v| dt / L))
+        (the EKF's rates: ``tau`` the policy's rig_bias_tau_s or the tracker's correlation time,
+        ``L`` its view angle times the pose's distance to its cameras)."""
+        key = None if view is None else (view.cameras, view.mode)
+        if self.q_t is None or (key is not None and self._view_key is not None and key != self._view_key):
+            if self.q is not None or self.q_t is not None:
+                self.q = self.q_t = None
+            return ("new", 0.0, np.zeros(3), Sigma_p)
+        dt = (t_ns - self.q_t) * 1e-9
+        tau = self.policy.rig_bias_tau_s
+        if tau is None:
+            tau = max(self._corr_frames, 1.0) * self._rig_dt
+        L = self.policy.rig_bias_length_m
+        if L is None and self._view_distance is not None:
+            L = self.policy.rig_bias_view_angle * self._view_distance
+        rate = dt / tau + (float(np.linalg.norm(v)) * dt / L if L else 0.0)
+        phi = float(np.exp(-rate))
+        if self.q is not None and self.q_t < t_ns - self.cfg.lag_s * 1e9 * 0.9:
+            self.q = None  # its variable is leaving the smoother's window: continue from a prior
+        return ("step", phi, phi * self.b_est, phi * phi * self.P_b + (1.0 - phi * phi) * Sigma_p)
+
+    def _motion_sample(self, t_ns: int, T_z: Array, cov: Array, pim, pred: "gtsam.NavState", phi: float) -> None:
+        """Feed :class:`RigErrorSplit` the rig's motion since its previous pose minus the motion the
+        IMU predicts over it (as the EKF does), the prediction's covariance from the
+        preintegration's and the velocity's."""
+        m = self._motion_from
+        if m is None or self.policy.rig_white_share is not None:
+            return
+        t0, T_x0, T_z0, C0 = m
+        dt = (t_ns - t0) * 1e-9
+        if not 0.0 < dt <= 0.1:
+            return
+        T_p = T_of(pred.pose())
+        d = np.concatenate([so3_log(T_z[:3, :3] @ T_z0[:3, :3].T) - so3_log(T_p[:3, :3] @ T_x0[:3, :3].T),
+                            (T_z[:3, 3] - T_z0[:3, 3]) - (T_p[:3, 3] - T_x0[:3, 3])])
+        C_pim = cov_world_from_gtsam(np.asarray(pim.preintMeasCov())[:6, :6], T_x0[:3, :3])
+        Q_m = C_pim.copy()
+        Q_m[3:, 3:] += np.asarray(self.P_vel) * dt * dt
+        if self.Sigma_b is not None:  # the correlated part's own change over dt
+            Q_m[3:, 3:] += 2.0 * (1.0 - phi) * self.Sigma_b
+        self.split.add(d, C0 + cov, Q_m)
 
     def clone_at(self, t_ns: int) -> bool:
         """Make a node at an odometry keyframe time (the anchor of its between factors)."""

@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
     p.add_argument("--rig-errors", choices=("white", "markov"), default="white",
                    help="how the fusion takes the rig's time-correlated errors: white with fixed inflation factors "
-                        "(default), or markov (EKF only): the correlated part of the position error a Gauss-Markov "
+                        "(default), or markov: the correlated part of the position error a Gauss-Markov "
                         "state decorrelating with the distance flown, its share estimated from the poses")
     p.add_argument("--rate", default="max", help="1.0 = the recorded rate, 2.0 = twice as fast, max = as fast as possible")
     p.add_argument("--mavlink", default=None, metavar="udpout:HOST:PORT",

@@ -63,14 +63,15 @@ class FusionPolicy:
     shorter than the rig's attitude errors', which are biases the pose absorbs: with it the fused
     rotation NEES is 5-12 on lab.toml against 1.4-4.3 with the fixed factors, and the fused hover
     and cruise positions 5 % worse, so the fixed factors stay the default. ``rig_error_model =
-    "markov"`` (EKF only) models the position's correlated part instead: a Gauss-Markov state that
+    "markov"`` (both back ends: the EKF's state block, the graph's chain of Point3 variables) models
+    the position's correlated part instead: a Gauss-Markov process that
     decorrelates as the views change, over the distance flown (``rig_bias_view_angle`` times the
     pose's distance to its cameras, or ``rig_bias_length_m``) and slowly with time
     (``rig_bias_tau_s``; None: the residuals' correlation time), restarted when the pose rests on
     another set of cameras (:class:`RigView`), its share of the rig's covariance estimated online
     (:class:`RigErrorSplit`, or fixed by ``rig_white_share``); one-camera PnP poses stay white with
     the fixed factors; ``rig_markov_rotation`` puts the rotation's correlated part in the state too
-    (measured worse on the realistic rig). Measured against the fixed factors in the README's known
+    (EKF only; measured worse on the realistic rig). Measured against the fixed factors in the README's known
     gaps: not the default. Successive keyframe -> frame
     odometry motions share their keyframe's tracks, hence their own factor. The odometry is fused
     only while no precise rig pose (position sigma <= ``precise_rig_sigma``) is younger than
@@ -116,8 +117,8 @@ def check_rig_error_model(backend: str, model: str) -> None:
     commands that build one."""
     if model not in RIG_ERROR_MODELS:
         raise UavtrackError(f"unknown rig_error_model {model!r} ({', '.join(RIG_ERROR_MODELS)})")
-    if model == "markov" and backend != "ekf":
-        raise UavtrackError("--rig-errors markov is the EKF's (--fusion ekf); the graph fuses rig poses as white")
+    if backend not in ("ekf", "graph"):
+        raise UavtrackError(f"unknown fusion back end {backend!r} (ekf, graph)")
 
 
 @dataclass(frozen=True)
