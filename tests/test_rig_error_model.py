@@ -108,7 +108,7 @@ def test_graph_markov_model_agrees_with_the_ekf() -> None:
     errors: consistent as the EKF's (position NEES within the band; 2.66 / 3.98 / 3.31 against the
     EKF's 2.67 / 4.04 / 3.40 on seeds 1-3 over 30 s), its fused RMSE below the rig's, the same
     white share estimated, and the two back ends' poses within 0.5 mm of each other (0.35-0.37 mm
-    RMS, a tenth of their errors: the graph starts its chain a pose later and relinearises)."""
+    RMS, a tenth of their errors; the graph relinearises, the EKF does not)."""
     imu, meas, cov = _gauss_markov_rig(20.0, np.random.default_rng(1), tau_s=1.0, sigma_b=2e-3, sigma_v=1e-3)
     pol = FusionPolicy(rig_error_model="markov", rig_bias_tau_s=None)
     graph = PoseGraph(policy=pol)
@@ -221,9 +221,10 @@ def test_graph_starts_a_new_chain_on_other_views_and_fuses_pnp_white() -> None:
             assert g.n_q == before[1] and g.split.n == before[0]
 
     _views_changing(g, check)
-    # the first chain at the second pose, (a,b,c) -> (a,b), and (a,b) again after the PnP poses
+    # the first chain at the first pose (correlated with it), (a,b,c) -> (a,b), and (a,b) again
+    # after the PnP poses; a chain variable for every multi-view pose
     assert g.counts["rig_views_changed"] == 3, g.counts
-    assert g.n_q == 120 - 1 - 5 and np.all(np.isfinite(g.b_est))
+    assert g.n_q == 120 - 5 and np.all(np.isfinite(g.b_est))
 
 
 def test_split_of_a_rig_covariance_follows_the_policy() -> None:

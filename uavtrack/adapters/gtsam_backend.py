@@ -212,7 +212,11 @@ class PoseGraph:
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
                                               gtsam.noiseModel.Gaussian.Covariance(cov_g))
 
-    def _init(self, t_ns: int, T: Array, cov: Array, v: Array | None = None, P_v: Array | None = None) -> None:
+    def _init(self, t_ns: int, T: Array, cov: Array, v: Array | None = None, P_v: Array | None = None,
+              Sigma_p: Array | None = None) -> None:
+        """Start (again) on the pose ``T`` with covariance ``cov``; with ``Sigma_p`` (3, 3) ("markov":
+        ``cov`` the pose's white part) the pose is X = z - b - v with the chain's first variable b
+        ~ N(0, Sigma_p): the start's error correlated with the next poses' as theirs are."""
         c = self.policy
         v0 = np.zeros(3) if v is None else np.asarray(v, float)
         v_noise = (gtsam.noiseModel.Isotropic.Sigma(3, c.init_velocity_sigma) if P_v is None
@@ -228,15 +232,27 @@ class PoseGraph:
         self._motion_from = None
         P = cov_gtsam_from_world(cov, T[:3, :3])
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.PriorFactorPose3(X(0), pose3(T), gtsam.noiseModel.Gaussian.Covariance(P)))
+        vals = gtsam.Values()
+        stamps = {X(0): t_ns, V(0): t_ns, B(0): t_ns}
+        if Sigma_p is None:
+            graph.add(gtsam.PriorFactorPose3(X(0), pose3(T), gtsam.noiseModel.Gaussian.Covariance(P)))
+        else:
+            j = self.n_q
+            self.n_q += 1
+            graph.add(rig_bias_factor(X(0), Q(j), T, gtsam.noiseModel.Gaussian.Covariance(P)))
+            graph.add(gtsam.PriorFactorPoint3(Q(j), np.zeros(3), gtsam.noiseModel.Gaussian.Covariance(
+                Sigma_p + np.eye(3) * 1e-14)))
+            vals.insert(Q(j), np.zeros(3))
+            stamps[Q(j)] = t_ns
+            self.q, self.q_t, self.Sigma_b = j, t_ns, Sigma_p
+            self.counts["rig_views_changed"] += 1
         graph.add(gtsam.PriorFactorVector(V(0), v0, v_noise))
         graph.add(gtsam.PriorFactorConstantBias(B(0), self.bias, gtsam.noiseModel.Diagonal.Sigmas(
             np.r_[[c.init_accel_bias_sigma] * 3, [c.init_gyro_bias_sigma] * 3])))
-        vals = gtsam.Values()
         vals.insert(X(0), pose3(T))
         vals.insert(V(0), v0)
         vals.insert(B(0), self.bias)
-        if not self._update(graph, vals, {X(0): t_ns, V(0): t_ns, B(0): t_ns}):
+        if not self._update(graph, vals, stamps):
             self.smoother = self.nav = None  # start again at the next rig pose
             return
         self.imu.drop_through(t_ns)
@@ -337,9 +353,11 @@ class PoseGraph:
         else:
             cov_in = self.pol.rig_cov(cov, corr_frames)
         if self.smoother is None:
-            self._init(t_ns, T, cov_in if Sigma_p is None else cov_in + _blk3(Sigma_p))
+            self._init(t_ns, T, cov_in, Sigma_p=Sigma_p)
             self.pol.started(t_ns)
             self._view_key = None if view is None else (view.cameras, view.mode)
+            if Sigma_p is not None and self.smoother is not None:
+                self._motion_from = (t_ns, T_of(self.nav.pose()), T, np.asarray(cov, float))
             return "init"
         assert self.t_ns is not None
         if t_ns <= self.t_ns:
@@ -365,7 +383,7 @@ class PoseGraph:
             self.counts["reanchored"] += 1
             self.t_ns = t_ns
             P_v = np.asarray(self.P_vel) + np.eye(3) * 0.1**2
-            self._init(t_ns, T, cov_in, np.asarray(pred.velocity()), P_v)
+            self._init(t_ns, T, cov_in, np.asarray(pred.velocity()), P_v, Sigma_p)
             self.pol.started(t_ns)
             return "reanchored"
         points: dict[int, Array] = {}
