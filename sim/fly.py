@@ -48,7 +48,7 @@ from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
 from uavtrack.logformat.topics import META_FLIGHT
-from uavtrack.fusion import FusionPolicy, check_rig_error_model
+from uavtrack.fusion import FusionPolicy, rig_gate_warning
 from uavtrack.pipeline import Pipeline
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 from uavtrack.run import START_AT_NS, CompanionRun, Mission
@@ -115,7 +115,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ``{"dob_bandwidth": 4.0}``)."""
     out = Path(out)
     car: CarPath | None = None
-    check_rig_error_model(fusion, rig_errors)  # before the autopilot and the pipeline start
+    policy = FusionPolicy(rig_error_model=rig_errors)  # checked before the autopilot and the pipeline start
     if mission in TARGET_MISSIONS:
         if scenario.car is None:
             raise UavtrackError(f"--mission {mission}: scenario {scenario.name!r} has no [car] (try follow_car or land_on_car)")
@@ -173,7 +173,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     else:
         ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height, 0.0,
                              servo_config(latency_s=scenario.latency.actuation_s, **(servo_params or {})))
-    pipe = Pipeline(believed or rig, fusion=fusion, target=car is not None, policy=FusionPolicy(rig_error_model=rig_errors))
+    pipe = Pipeline(believed or rig, fusion=fusion, target=car is not None, policy=policy)
     writer = McapLogWriter(out)
     rec = RecordingWriter(writer)
     run_log = RunLogWriter(writer)
@@ -403,6 +403,9 @@ def _degradations(pipe: Pipeline) -> list[str]:
         if c["rejected"] or f.jumps:
             out.append(f"target: {c['rejected']} detections gated out, {f.jumps} jumps of the vehicle's estimate followed")
     fc = pipe.fusion.counts if pipe.fusion is not None else {}
+    gate = rig_gate_warning(dict(fc), pipe.fusion is not None and pipe.fusion.policy.rig_error_model == "markov")
+    if gate:
+        out.append(gate)
     if fc.get("odom_inflated_updates"):
         out.append(f"fusion: {fc['odom_inflated_updates']} odometry motions fused with an inflated covariance after "
                    f"the gate refused them ({fc.get('odom_gated', 0)} gated): the odometry and the IMU disagreed")

@@ -206,3 +206,18 @@ def test_imu_intervals_midpoint_rule(rates, start_off, span) -> None:
     steps2, _ = b.intervals(t_from, t_to, consume=True)
     assert [s[2] for s in steps2] == [s[2] for s in steps]
     assert all(t > t_to for t, _, _ in b.samples)
+
+
+def test_rig_gate_warning_names_refused_rig_poses_and_reanchorings() -> None:
+    """A run whose fusion re-anchored on the rig, or whose gate refused over 2 % (and 10) of the rig
+    poses, says so in one line (uavtrack fly's landing from its own start, seed 1: 15 of 450 and
+    one re-anchoring after touchdown, white; 95 of 750 and six with --rig-errors markov); a few
+    refusals (a lab run's 0-8 of 600) say nothing."""
+    from uavtrack.fusion import rig_gate_warning
+
+    assert rig_gate_warning({"gated": 8, "updates": 592}) is None
+    assert rig_gate_warning({}) is None
+    w = rig_gate_warning({"gated": 15, "updates": 435, "reanchored": 1})
+    assert w is not None and "15 of 450 rig poses" in w and "1 times" in w and "markov" not in w
+    assert rig_gate_warning({"gated": 20, "updates": 580}) is not None  # 3.3 %, no re-anchoring
+    assert "white share" in rig_gate_warning({"gated": 95, "updates": 655, "reanchored": 6}, markov=True)

@@ -201,7 +201,7 @@ def test_other_views_start_a_new_correlated_error_and_pnp_is_fused_white() -> No
 
     _views_changing(ekf, check)
     assert ekf.counts["rig_views_changed"] == 2  # (a,b,c) -> (a,b); after the PnP poses, (a,b) again
-    assert ekf._view_distance == 3.0
+    assert ekf.rig_errors.view_distance == 3.0
     # the restart itself: estimate zero, stationary covariance, no correlation with the rest
     assert np.any(ekf.kf.P[B_, :15] != 0.0)
     ekf._new_bias(ekf.Sigma_b)
@@ -233,7 +233,7 @@ def test_split_of_a_rig_covariance_follows_the_policy() -> None:
     C = np.eye(6) * 1e-6
     for k_rot, expect in ((100.0, 100.0), (None, 5.0)):
         ekf = PoseEkf(FusionPolicy(rig_error_model="markov", rig_cov_inflation_rot=k_rot, rig_white_share=0.3))
-        white, corr = ekf._rig_split(C)
+        white, corr = ekf.rig_errors.split_cov(C)
         assert np.allclose(np.diag(white), np.r_[[expect] * 3, [0.3] * 3] * 1e-6)
         assert np.allclose(np.diag(corr), np.r_[[0.0] * 3, [0.7] * 3] * 1e-6)
     ekf = PoseEkf(FusionPolicy(rig_error_model="markov", rig_white_share=0.0))

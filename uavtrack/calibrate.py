@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -314,7 +314,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     adjustment's iterations."""
     from uavtrack.adapters.gtsam_calib import bundle_adjust
     from uavtrack.core.camera import sphere_centre_normalized
-    from uavtrack.core.lensfit import distorted_shift, fit_lenses, projection_error_px
+    from uavtrack.core.lensfit import distorted_shift, fit_lenses
     from uavtrack.core.wand import ground_frame, static_segments, wand_lengths
     from uavtrack.frames import invert_T
 
@@ -340,7 +340,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
         out = np.full_like(obs.uv, np.nan)
         for c in range(C):
             m = models[c]
-            m_now = type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model)
+            m_now = replace(m, K=K_now[c])
             sel = np.all(np.isfinite(obs.uv[c]), axis=2)
             if np.any(sel):
                 xy = m_now.pixels_to_normalized(obs.uv[c][sel])
@@ -443,7 +443,7 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     keep &= keep.sum(axis=0) >= 2  # a marker left in one view after pruning is not a wand point any more
     say("bundle adjustment after pruning")
     K_now = K
-    lens_log: list[dict[str, float]] = []
+    lens_moved: dict[str, float] = {}  # how far the lens fit moved each lens (its image, max) [px]
     if intrinsics and distortion:
         # every lens with the poses, the points eliminated (core/lensfit.fit_lenses), on the distorted
         # pixels of the observations kept, the corrections made on ideal pixels carried through each lens
@@ -452,21 +452,19 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
         sel[:, use] = keep[:, use]
         fr, mk = np.nonzero(sel.any(axis=0))
         targets = np.full((C, len(fr), 2), np.nan)
+        before = [replace(m, K=K_now[c]) for c, m in enumerate(models)]
         for c in active:
             s_c = sel[c, fr, mk]
-            m_c = type(models[c])(models[c].width, models[c].height, K_now[c], models[c].dist, models[c].distortion_model)
             uv_d = obs.uv[c, fr[s_c], mk[s_c]]
-            shift = ideal[c, fr[s_c], mk[s_c]] - m_c.undistort_pixels(uv_d)
-            targets[c, s_c] = uv_d + distorted_shift(m_c, uv_d, shift)
-        before = [type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model) for c, m in enumerate(models)]
+            shift = ideal[c, fr[s_c], mk[s_c]] - before[c].undistort_pixels(uv_d)
+            targets[c, s_c] = uv_d + distorted_shift(before[c], uv_d, shift)
         fit = fit_lenses(before, res.T_cal_cam, targets, active, anchor, sigma_px=sigma_px)
         for c in active:
             models[c] = fit.models[c]
+            lens_moved[names[c]] = _lens_moved_px(fit.models[c], before[c])
         K_now = np.array([m.K for m in models])
-        lens_log.append({names[c]: float(np.max(projection_error_px(fit.models[c], np.eye(4), before[c], np.eye(4),
-                                                                    depths=(1.0,)))) for c in active})
         say(f"lenses: reprojection {fit.rms_px:.3f} px after {fit.evaluations} evaluations; the distortion moved the "
-            f"image by up to {max(lens_log[-1].values()):.2f} px")
+            f"image by up to {max(lens_moved.values()):.2f} px")
         res = type(res)(fit.T_cal_cam, K_now, res.points, res.residuals, res.pose_cov, res.iterations, res.error)
         ideal_raw = ideal_of(K_now)
         ideal_raw[[c for c in range(C) if c not in active]] = np.nan
@@ -554,20 +552,25 @@ def calibrate(obs: Observations, start: Rig, wand: Wand, intrinsics: bool = Fals
     rep["centroid_stretch_px"] = {n: {wand.names[m]: float(stretch[c, m]) for m in range(M)} for c, n in enumerate(names)}
     rep["stamp_errors_ms"] = ({n: {"error": float(stamp_err[c] * 1e3), "sigma": float(stamp_sd[c] * 1e3)}
                                for c, n in enumerate(names) if c in active} if timed else {})
+    lenses = [replace(m, K=K_now[c]) for c, m in enumerate(models)]  # K refined after the lens fit too
     if intrinsics:
-        rep["lens"] = {n: {"distortion_model": models[c].distortion_model,
+        rep["lens"] = {n: {"distortion_model": lenses[c].distortion_model,
                            "start": [float(x) for x in start.cameras[c].model.dist],
-                           "calibrated": [float(x) for x in models[c].dist],
+                           "calibrated": [float(x) for x in lenses[c].dist],
                            "refined": bool(distortion),
-                           "moved_px_max": float(np.max(projection_error_px(
-                               type(models[c])(models[c].width, models[c].height, K_now[c], models[c].dist,
-                                               models[c].distortion_model), np.eye(4),
-                               start.cameras[c].model, np.eye(4), depths=(1.0,))))}
+                           "moved_px_max": _lens_moved_px(lenses[c], start.cameras[c].model)}
                        for c, n in enumerate(names) if c in active}
-        rep["lens_moved_px"] = lens_log[0] if lens_log else {}
-    lenses = [type(m)(m.width, m.height, K_now[c], m.dist, m.distortion_model) for c, m in enumerate(models)]
-    rig = _rig_with(start, start_table, T_world, lenses, active, intrinsics)
+        rep["lens_moved_px"] = lens_moved
+    rig = _rig_with(start, start_table, T_world, lenses, active)
     return Calibration(rig, rep, ground)
+
+
+def _lens_moved_px(a, b) -> float:  # noqa: ANN001
+    """How far lens ``a`` puts any pixel of its image from where lens ``b`` does (K and distortion,
+    the same ray) [px]."""
+    from uavtrack.core.lensfit import projection_error_px
+
+    return float(np.max(projection_error_px(a, np.eye(4), b, np.eye(4), depths=(1.0,))))
 
 
 def essential_initialisation(ideal: Array, K: Array, active: list[int], offsets: Array, min_frames: int = 20,
@@ -711,7 +714,9 @@ def _report(names: list[str], active: list[int], res, idx, obs: Observations, mo
                             "not found: the world is the start rig's (no two still placements at right angles)"}
 
 
-def _rig_with(start: Rig, table: dict | None, T_world: Array, lenses: list, active: list[int], intrinsics: bool) -> Rig:
+def _rig_with(start: Rig, table: dict | None, T_world: Array, lenses: list, active: list[int]) -> Rig:
+    """The start rig with each active camera's lens (``lenses``, (C,), the start's unless refined)
+    and pose ``T_world`` (C, 4, 4)."""
     import tomllib
 
     from uavtrack.rigfiles import CameraCalibration, merge_calibrations, rig_from_table
@@ -721,8 +726,7 @@ def _rig_with(start: Rig, table: dict | None, T_world: Array, lenses: list, acti
     for c, cam in enumerate(start.cameras):
         if c not in active:
             continue
-        m = lenses[c] if intrinsics else cam.model
-        cals[cam.name] = CameraCalibration(m, T_world[c], "world")
+        cals[cam.name] = CameraCalibration(lenses[c], T_world[c], "world")
     merged = merge_calibrations(data, cals, add_missing=False)
     return rig_from_table(merged, "calibrated", f"calibrated by uavtrack calibrate from the start rig {start.source}")
 

@@ -34,7 +34,7 @@ from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
 from uavtrack.errors import LogError, UavtrackError
 from uavtrack.framesets import ClockReport, FrameSet, FrameSetGrouper, grouper_for
-from uavtrack.fusion import FusionPolicy
+from uavtrack.fusion import FusionPolicy, rig_gate_warning
 from uavtrack.logformat import (RunLogWriter, image_from_message, imu_from_message, in_stamp_order, is_imu,
                                 is_truth_or_static)
 from uavtrack.logformat import topics as tp
@@ -77,6 +77,7 @@ class ReplayResult:
     clocks: dict = field(default_factory=dict)  # see _clock_summary
     extrinsics: dict | None = None  # the last extrinsic update of --refine-extrinsics (RigTracker)
     refined_rig: Path | None = None  # where the refined rig was written
+    rig_errors: str = "white"  # the fusion's rig error model (ReplayOptions.rig_errors)
 
     def warnings(self) -> list[str]:
         """What the run's clocks and inputs suggest is wrong, one line each, with the likely cause."""
@@ -103,6 +104,9 @@ class ReplayResult:
             out.append(f"{c['imu_dropped']} IMU samples dropped ({c['imu_malformed']} malformed, "
                        f"{c['imu_out_of_order']} out of order or non-finite)")
         fc = self.counts.get("fusion", {})
+        gate = rig_gate_warning(fc, self.rig_errors == "markov")
+        if gate:
+            out.append(gate)
         if fc.get("odom_inflated_updates"):
             out.append(f"the fusion took {fc['odom_inflated_updates']} odometry motions with an inflated covariance "
                        f"after its gate refused them ({fc.get('odom_gated', 0)} gated): the odometry and the IMU "
@@ -229,7 +233,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         raise
     bridge: MavlinkBridge | None = None
     try:  # set-up: a signal here (the workers still importing) must not leave the .part behind
-        res = ReplayResult(out, missing=missing)
+        res = ReplayResult(out, missing=missing, rig_errors=o.rig_errors)
         if workers is not None:  # the grids are computed here while the workers import
             workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
                               grids=[c.model.normalized_grid() for c in rig.cameras],

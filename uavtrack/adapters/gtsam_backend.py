@@ -49,8 +49,8 @@ from numpy.typing import NDArray
 from uavtrack.frames import make_T
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import so3_log
-from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigErrorSplit, RigView,
-                                      check_rig_error_model, inflation_to_pass, valid_cov)
+from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigErrorSplit, RigErrorState, RigView,
+                                      inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -87,9 +87,6 @@ def pose3(T: Array) -> "gtsam.Pose3":
 
 def T_of(p: "gtsam.Pose3") -> Array:
     return make_T(p.rotation().matrix(), p.translation())
-
-
-MARKOV_MODES = ("6dof",)  # the rig modes whose errors the "markov" model describes (as the EKF's)
 
 
 def rig_bias_factor(kx: int, kq: int, T_z: Array, noise: "gtsam.noiseModel.Base") -> "gtsam.CustomFactor":
@@ -147,7 +144,6 @@ class PoseGraph:
     def __init__(self, config: GraphConfig | None = None, policy: FusionPolicy | None = None):
         self.cfg = config or GraphConfig()
         self.policy = pol = policy or FusionPolicy()
-        check_rig_error_model("graph", pol.rig_error_model)
         if pol.rig_error_model == "markov" and pol.rig_markov_rotation:
             raise UavtrackError("the graph's markov model is of the position's correlated errors only "
                                 "(rig_markov_rotation is the EKF's)")
@@ -155,7 +151,7 @@ class PoseGraph:
         # "markov": the rig's correlated position error, a chain of Point3 variables Q(j) joined by
         # Gauss-Markov factors (the EKF's state block B_, as a graph)
         self.markov = pol.rig_error_model == "markov"
-        self.split = RigErrorSplit(prior=0.5 if pol.rig_white_share is None else pol.rig_white_share)
+        self.rig_errors = RigErrorState(pol)  # the split, correlation time, frame interval, views' distance
         self.q: int | None = None  # the chain's latest variable Q(q)
         self.q_t: int | None = None  # its time
         self.n_q = 0  # variables made so far (keys)
@@ -163,8 +159,6 @@ class PoseGraph:
         self.P_b = np.zeros((3, 3))
         self.Sigma_b: Array | None = None  # the correlated part's stationary covariance (3, 3)
         self._view_key: tuple | None = None
-        self._view_distance: float | None = None
-        self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
         # (t_ns, the state's pose after the last modelled rig pose, that pose and its raw covariance)
         self._motion_from: tuple[int, Array, Array, Array] | None = None
         n = pol.imu_noise  # continuous-time densities, as the EKF's
@@ -337,19 +331,13 @@ class PoseGraph:
         if not (np.all(np.isfinite(T)) and valid_cov(cov)):
             self.counts["invalid"] += 1
             return "invalid"
-        modelled = self.markov and (view is None or view.mode in MARKOV_MODES)
+        modelled = self.rig_errors.modelled(view)
         Sigma_p: Array | None = None
         if modelled:
-            if np.isfinite(corr_frames):
-                self._corr_frames = float(corr_frames)
-            if self._motion_from is not None and 0 < t_ns - self._motion_from[0] < 2e8:
-                self._rig_dt += 0.02 * ((t_ns - self._motion_from[0]) * 1e-9 - self._rig_dt)
-            k_rot = (self.policy.rig_cov_inflation_rot if self.policy.rig_cov_inflation_rot is not None
-                     else (self.policy.rig_cov_inflation or 1.0))
-            cov_in, Sigma_b6 = self.split.split(cov, rot_inflation=k_rot)
+            m = self._motion_from
+            interval = (t_ns - m[0]) * 1e-9 if m is not None and 0 < t_ns - m[0] < 2e8 else None
+            cov_in, Sigma_b6 = self.rig_errors.observe(cov, corr_frames, view, interval)
             Sigma_p = Sigma_b6[3:, 3:]
-            if view is not None and np.isfinite(view.distance_m) and view.distance_m > 0:
-                self._view_distance = float(view.distance_m)
         else:
             cov_in = self.pol.rig_cov(cov, corr_frames)
         if self.smoother is None:
@@ -418,6 +406,10 @@ class PoseGraph:
                                  is not None else None)
         return status
 
+    @property
+    def split(self) -> RigErrorSplit:
+        return self.rig_errors.split
+
     def _chain_step(self, t_ns: int, view: RigView | None, Sigma_p: Array, v: Array) -> tuple:
         """The rig's correlated error at ``t_ns``: ("new", 0, zero, Sigma_p) where the pose rests on
         other views than the last (or no chain yet), else ("step", phi, phi b, phi^2 P_b + (1 - phi^2)
@@ -426,17 +418,11 @@ class PoseGraph:
         ``L`` its view angle times the pose's distance to its cameras)."""
         key = None if view is None else (view.cameras, view.mode)
         if self.q_t is None or (key is not None and self._view_key is not None and key != self._view_key):
-            if self.q is not None or self.q_t is not None:
-                self.q = self.q_t = None
+            self.q = self.q_t = None
             return ("new", 0.0, np.zeros(3), Sigma_p)
         dt = (t_ns - self.q_t) * 1e-9
-        tau = self.policy.rig_bias_tau_s
-        if tau is None:
-            tau = max(self._corr_frames, 1.0) * self._rig_dt
-        L = self.policy.rig_bias_length_m
-        if L is None and self._view_distance is not None:
-            L = self.policy.rig_bias_view_angle * self._view_distance
-        rate = dt / tau + (float(np.linalg.norm(v)) * dt / L if L else 0.0)
+        L = self.rig_errors.length()
+        rate = dt / self.rig_errors.time_constant() + (float(np.linalg.norm(v)) * dt / L if L else 0.0)
         phi = float(np.exp(-rate))
         if self.q is not None and self.q_t < t_ns - self.cfg.lag_s * 1e9 * 0.9:
             self.q = None  # its variable is leaving the smoother's window: continue from a prior

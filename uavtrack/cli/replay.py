@@ -9,7 +9,6 @@ from tqdm import tqdm
 
 from uavtrack.adapters.mavlink import parse_endpoint, resolve_endpoint
 from uavtrack.errors import UavtrackError
-from uavtrack.fusion import check_rig_error_model
 from uavtrack.logformat.source import open_log
 from uavtrack.replay import ReplayOptions, replay, watch
 from uavtrack.signals import StopSignals
@@ -63,7 +62,6 @@ def run_replay(args: argparse.Namespace) -> int:
         if not sep or not name or not topic:
             raise UavtrackError(f"--camera-topic: expected NAME=TOPIC, got {item!r}")
         topics[name] = topic
-    check_rig_error_model(args.fusion, args.rig_errors)  # before any work starts
     opts = ReplayOptions(fusion=args.fusion, rig_errors=args.rig_errors, rate=rate, mavlink=args.mavlink, mission=args.mission,
                          vision_message=args.vision_message,
                          workers=not args.one_process, rig=args.rig, camera_topics=topics or None,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from uavtrack.errors import UavtrackError
 from uavtrack.fusion.contract import (CHI2_6_999, FusionBackend, FusionPolicy, ImuBuffer, PolicyState, RigView,
-                                     check_rig_error_model, inflate, is_precise)
+                                     inflate, is_precise, rig_gate_warning)
 
 BACKENDS = ("ekf", "graph")
 
@@ -34,4 +34,4 @@ def make_fusion(name: str | None, policy: FusionPolicy | None = None) -> FusionB
 
 
 __all__ = ["BACKENDS", "CHI2_6_999", "FusionBackend", "FusionPolicy", "ImuBuffer", "PolicyState", "RigView",
-           "check_rig_error_model", "inflate", "is_precise", "make_fusion"]
+           "inflate", "is_precise", "make_fusion", "rig_gate_warning"]

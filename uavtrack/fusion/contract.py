@@ -107,18 +107,14 @@ class FusionPolicy:
     odom_inflate_after: int = 3
     sources_window_s: float = 0.1  # an input counts as a recent source this long after it corrected the state
 
+    def __post_init__(self) -> None:
+        if self.rig_error_model not in RIG_ERROR_MODELS:  # one line (UavtrackError), where the policy is made
+            raise UavtrackError(f"unknown rig_error_model {self.rig_error_model!r} ({', '.join(RIG_ERROR_MODELS)})")
+
 
 RIG_ERROR_MODELS = ("white", "markov")
 
 
-def check_rig_error_model(backend: str, model: str) -> None:
-    """Refuse a rig error model the back end (``ekf``, ``graph``) does not have: one line
-    (:class:`uavtrack.errors.UavtrackError`), checked by the back ends and, before any work, by the
-    commands that build one."""
-    if model not in RIG_ERROR_MODELS:
-        raise UavtrackError(f"unknown rig_error_model {model!r} ({', '.join(RIG_ERROR_MODELS)})")
-    if backend not in ("ekf", "graph"):
-        raise UavtrackError(f"unknown fusion back end {backend!r} (ekf, graph)")
 
 
 @dataclass(frozen=True)
@@ -339,6 +335,81 @@ class RigErrorSplit:
         Sigma_b[:3, 3:] = Sigma_b[3:, :3] = 0.0  # blocks of their own time constants: a cross term
         # between them would make the process noise Sigma - Phi Sigma Phi indefinite
         return cov * np.outer(d_w, d_w), Sigma_b
+
+
+def rig_gate_warning(counts: dict, markov: bool = False) -> str | None:
+    """A back end's ``counts`` in words where it refused the rig: any re-anchoring on it, or its gate
+    refusing more than 2 % (and at least 10) of the rig poses; None otherwise. The odometry (fused
+    only while the rig is lost or imprecise) then carries the estimate: a degradation no error
+    shows. ``markov``: the run used the "markov" rig error model (said in the line)."""
+    gated, reanchored, ok = counts.get("gated", 0), counts.get("reanchored", 0), counts.get("updates", 0)
+    if not reanchored and (gated < 10 or gated <= 0.02 * (gated + ok)):
+        return None
+    return (f"fusion: its gate refused {gated} of {gated + ok} rig poses and it re-anchored on the rig {reanchored} "
+            f"times: the IMU's prediction and the rig disagreed (a contact or an unmodelled force"
+            + ("; --rig-errors markov fuses the rig with the white share of its covariance only, a tighter gate)"
+               if markov else ")"))
+
+
+MARKOV_MODES = ("6dof",)  # the rig modes whose errors the "markov" model describes
+
+
+class RigErrorState:
+    """What the "markov" model (:attr:`FusionPolicy.rig_error_model`) keeps of the rig's poses,
+    the same for both back ends: the white / correlated split (:class:`RigErrorSplit`), the
+    tracker's correlation time [frames], the rig's frame interval [s] and the mean distance of the
+    last pose's cameras [m]; from them each pose's covariance split and the correlated part's
+    decay scales, over time (:meth:`time_constant`) and over the distance flown (:meth:`length`)."""
+
+    def __init__(self, policy: FusionPolicy):
+        self.policy = policy
+        share = policy.rig_white_share
+        self.split = RigErrorSplit(prior=0.5 if share is None else share)
+        self.corr_frames = 1.0
+        self.rig_dt = 1.0 / 30.0
+        self.view_distance: float | None = None
+
+    def modelled(self, view: RigView | None) -> bool:
+        """Whether a pose resting on ``view`` is fused with the model (multi-view poses; a
+        one-camera PnP pose is fused white with the fixed factors)."""
+        return self.policy.rig_error_model == "markov" and (view is None or view.mode in MARKOV_MODES)
+
+    def observe(self, cov: Array, corr_frames: float, view: RigView | None, interval_s: float | None
+                ) -> tuple[Array, Array]:
+        """A modelled pose with raw covariance ``cov``: remember its correlation time, the frame
+        interval since the last one (``interval_s``, None: not a frame's) and its views' distance;
+        return its (white covariance, correlated part's stationary covariance) (6, 6)."""
+        if np.isfinite(corr_frames):
+            self.corr_frames = float(corr_frames)
+        if interval_s is not None:
+            self.rig_dt += 0.02 * (interval_s - self.rig_dt)
+        if view is not None and np.isfinite(view.distance_m) and view.distance_m > 0:
+            self.view_distance = float(view.distance_m)
+        return self.split_cov(cov)
+
+    def split_cov(self, cov: Array) -> tuple[Array, Array]:
+        """(white covariance, correlated part's stationary covariance) (6, 6) of a raw rig
+        covariance, at the split's current shares."""
+        c = self.policy
+        if c.rig_markov_rotation:
+            return self.split.split(cov)
+        # the rotation white with its fixed factor (None: the position's; that None too: unscaled)
+        k_rot = c.rig_cov_inflation_rot if c.rig_cov_inflation_rot is not None else (c.rig_cov_inflation or 1.0)
+        return self.split.split(cov, rot_inflation=k_rot)
+
+    def time_constant(self) -> float:
+        """The correlated part's time constant [s]: the policy's, or the tracker's measured
+        correlation time times the rig's frame interval."""
+        tau = self.policy.rig_bias_tau_s
+        return max(self.corr_frames, 1.0) * self.rig_dt if tau is None else tau
+
+    def length(self) -> float | None:
+        """The distance flown [m] over which it decorrelates: the policy's, or its view angle times
+        the views' distance (None before any is known)."""
+        L = self.policy.rig_bias_length_m
+        if L is None and self.view_distance is not None:
+            L = self.policy.rig_bias_view_angle * self.view_distance
+        return L
 
 
 @dataclass

@@ -42,8 +42,9 @@ from numpy.typing import NDArray
 
 from uavtrack.core import eskf
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
-from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit, RigView,
-                                     check_rig_error_model, inflation_to_pass, valid_cov)
+from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit, RigErrorState,
+                                     RigView,
+                                     inflation_to_pass, valid_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -51,7 +52,6 @@ DIM_AUG = eskf.DIM + 12  # error state + the rig's correlated error + cloned [dt
 POSE_ = np.r_[6:9, 0:3]  # [dtheta, dp] inside the error state
 B_ = slice(15, 21)  # the rig's correlated error b, [dtheta, dp] world ("markov" model; else zero)
 CL_ = slice(21, 27)
-MARKOV_MODES = ("6dof",)  # the rig modes whose errors the "markov" model describes
 
 
 def _propagate(x: eskf.Nominal, P: Array, steps: list[ImuInterval], noise: eskf.ImuNoise,
@@ -94,16 +94,11 @@ class PoseEkf:
         self.t_ns: int | None = None
         self.imu = ImuBuffer()
         self.counts: Counter[str] = Counter()
-        check_rig_error_model("ekf", self.policy.rig_error_model)
         self.markov = self.policy.rig_error_model == "markov"
-        share = self.policy.rig_white_share
-        self.split = RigErrorSplit(prior=0.5 if share is None else share)
+        self.rig_errors = RigErrorState(self.policy)  # the split, correlation time, frame interval, views' distance
         self.b_rig = np.zeros(6)  # the rig's correlated error, nominal ("markov")
-        # its correlation time [frames] (the tracker's) and the rig's frame interval [s]
-        self._corr_frames, self._rig_dt = 1.0, 1.0 / 30.0
         self._decay = np.ones(6)  # the rig error's decay since the last rig pose
         self._view_key: tuple | None = None  # the views the last rig pose rested on
-        self._view_distance: float | None = None  # their mean distance to the body [m]
         self.Sigma_b: Array | None = None  # its stationary covariance, from the latest rig pose
         # (t_ns, R, p of the state after the last rig pose, that pose's R, p and raw covariance): the
         # start of the next frame-to-frame motion sample; None after any other correction
@@ -127,21 +122,19 @@ class PoseEkf:
             self._decay = self._decay * decay
 
     @property
+    def split(self) -> RigErrorSplit:
+        return self.rig_errors.split
+
+    @property
     def tau_b(self) -> Array:
-        """(6,) the correlated part's time constants [s], rotation then position: the policy's, or
-        the tracker's measured correlation time (frames) times the rig's frame interval."""
-        tau = self.policy.rig_bias_tau_s
-        if tau is None:
-            tau = max(self._corr_frames, 1.0) * self._rig_dt
-        return np.full(6, tau)
+        """(6,) the correlated part's time constants [s], rotation then position
+        (:meth:`RigErrorState.time_constant`)."""
+        return np.full(6, self.rig_errors.time_constant())
 
     def _gm(self) -> tuple[Array | None, Array | None, float | None]:
         if not self.markov:
             return None, None, None
-        L = self.policy.rig_bias_length_m
-        if L is None and self._view_distance is not None:
-            L = self.policy.rig_bias_view_angle * self._view_distance
-        return self.tau_b, self.Sigma_b, L
+        return self.tau_b, self.Sigma_b, self.rig_errors.length()
 
     def _new_bias(self, Sigma_b: Array | None) -> None:
         """The correlated error starts afresh (the pose rests on other views): its estimate zero,
@@ -154,15 +147,6 @@ class PoseEkf:
         self.kf.P = P
         self.b_rig = np.zeros(6)
         self.counts["rig_views_changed"] += 1
-
-    def _rig_split(self, cov: Array) -> tuple[Array, Array]:
-        """(white covariance, correlated part's covariance) of a raw rig covariance."""
-        c = self.policy
-        if c.rig_markov_rotation:
-            return self.split.split(cov)
-        # the rotation white with its fixed factor (None: the position's; that None too: unscaled)
-        k_rot = c.rig_cov_inflation_rot if c.rig_cov_inflation_rot is not None else (c.rig_cov_inflation or 1.0)
-        return self.split.split(cov, rot_inflation=k_rot)
 
     def _motion_start(self, t_ns: int, T_z: Array, cov: Array) -> tuple[int, Array, Array, Array, Array, Array]:
         """The start of the next frame-to-frame motion sample: the state after the rig pose ``T_z``
@@ -198,15 +182,11 @@ class PoseEkf:
             return "invalid"
         # the model is of multi-view poses' errors; a one-camera PnP pose (an outage's) is fused as
         # white with the fixed factors, and the next multi-view pose starts a new correlated error
-        modelled = self.markov and (view is None or view.mode in MARKOV_MODES)
+        modelled = self.rig_errors.modelled(view)
         if modelled:
-            if np.isfinite(corr_frames):
-                self._corr_frames = float(corr_frames)
-            if self.t_ns is not None and 0 < t_ns - self.t_ns < 2e8 and self._motion_from is not None:
-                self._rig_dt += 0.02 * ((t_ns - self._motion_from[0]) * 1e-9 - self._rig_dt)
-            cov_in, Sigma_b = self._rig_split(cov)
-            if view is not None and np.isfinite(view.distance_m) and view.distance_m > 0:
-                self._view_distance = float(view.distance_m)
+            frame = self.t_ns is not None and 0 < t_ns - self.t_ns < 2e8 and self._motion_from is not None
+            interval = (t_ns - self._motion_from[0]) * 1e-9 if frame and self._motion_from is not None else None
+            cov_in, Sigma_b = self.rig_errors.observe(cov, corr_frames, view, interval)
         else:
             cov_in, Sigma_b = self.pol.rig_cov(cov, corr_frames), None
         if self.x is None:
