@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from sim.autopilot import MockAutopilot, ProcessAutopilot
 from sim.car import CarPath
-from sim.imu import ImuModel
+from sim.imu import ImuModel, interval_sample
 from sim.record import SUB_EXPOSURES_CAMERA, build_world
 from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
@@ -70,6 +70,7 @@ def _tilt(R_world_body: np.ndarray) -> float:
 
 
 IMU_EVERY = 5  # 200 Hz
+IMU_PERIOD_NS = IMU_EVERY * TICK_NS
 PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", "align": "cruise", "hold": "hover",
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover",
                   "abort": "cruise", "failed": "hover", "search": "hover", "follow": "cruise", "flare": "landing",
@@ -197,6 +198,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     prev_on_ground = ap.state.on_ground
     airborne_once = not prev_on_ground
     last_v = np.zeros(3)
+    imu_prev: tuple[int, np.ndarray, np.ndarray] | None = None  # the last IMU sample's time [ns], velocity, attitude
     last_tilt = 0.0
     tilt_final_max = 0.0  # the largest tilt [rad] over the final descent and the contact (tip-over check)
     if realtime:  # the autopilot in its own process, as a SITL is: it does not compete for our GIL
@@ -262,11 +264,18 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                     continue
                 next_imu = th_ns - th_ns % (IMU_EVERY * TICK_NS) + IMU_EVERY * TICK_NS
                 T_h = make_T(st_h.R_world_body(), st_h.p_world)
-                ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None], st_h.a_motion_world()[None],
-                                 T_h[None, :3, :3], st_h.w_body()[None])
+                if imu_prev is None:
+                    ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None],
+                                     st_h.a_motion_world()[None], T_h[None, :3, :3], st_h.w_body()[None])
+                    t_imu = th_ns
+                else:  # the interval's mean motion, a contact's impulse included, stamped at its middle
+                    ts = interval_sample(imu_prev[0] * 1e-9, imu_prev[1], imu_prev[2], th_ns * 1e-9, st_h.v_world,
+                                         T_h[:3, :3])
+                    t_imu = (imu_prev[0] + th_ns) // 2
+                imu_prev = (th_ns, st_h.v_world.copy(), T_h[:3, :3].copy())
                 gyro, accel = imu.measure(ts, IMU_EVERY * TICK_NS * 1e-9)
-                rec.imu(th_ns, gyro[0], accel[0])
-                pipe.on_imu(th_ns, gyro[0], accel[0])
+                rec.imu(t_imu, gyro[0], accel[0])
+                pipe.on_imu(t_imu, gyro[0], accel[0])
                 rec.truth_pose(th_ns, T_h)
                 if car is not None:
                     rec.truth_target(th_ns, car.T_world_pad(th_ns * 1e-9))
@@ -342,8 +351,11 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                     feed = img
                 t_cap = time.perf_counter()  # the frame exists from here on
                 lat = scenario.latency
-                if realtime or lat.image_s <= 0:
+                if realtime:
                     deliver(cam.name, stamp_ns, feed, t_cap)
+                elif lat.image_s <= 0:  # no later than the IMU sample whose interval holds its exposure
+                    due = -(-(t_ns + IMU_PERIOD_NS // 2) // IMU_PERIOD_NS) * IMU_PERIOD_NS  # 2.5-7.5 ms on
+                    heapq.heappush(arrivals, (due, next(arrival_k), cam.name, stamp_ns, feed))
                 else:  # exposure -> estimate: the pipeline gets the frame this much later (lockstep)
                     d = lat.image_s + (clk.uniform(-lat.image_jitter_s, lat.image_jitter_s) if lat.image_jitter_s else 0.0)
                     heapq.heappush(arrivals, (t_ns + int(round(d * 1e9)), next(arrival_k), cam.name, stamp_ns, feed))

@@ -8,6 +8,7 @@ from numpy.typing import NDArray
 
 from sim.scenarios import Noise
 from sim.trajectory import GRAVITY, TruthSample
+from uavtrack.frames import so3_exp, so3_log
 
 
 class ImuModel:
@@ -31,3 +32,23 @@ class ImuModel:
         gyro = truth.w_body + gw + self.rng.normal(0, nz.gyro_sigma, (n, 3))
         accel = f_body + aw + self.rng.normal(0, nz.accel_sigma, (n, 3))
         return gyro, accel
+
+
+def interval_sample(t0_s: float, v0_world: NDArray, R0_world_body: NDArray, t1_s: float, v1_world: NDArray,
+                    R1_world_body: NDArray) -> TruthSample:
+    """The truth an IMU integrates over one sample interval [t0, t1], as one sample that belongs to
+    the interval's middle (the caller stamps it there): the mean acceleration (v1 - v0) / dt (3,)
+    [m/s^2, world], the mean body rate log(R0^T R1) / dt (3,) [rad/s, body FLU] and the attitude
+    at the middle (the specific force's frame, to second order). A real IMU reports its samples
+    so (PX4's delta velocities and angles from the sensor's FIFO): a step change of velocity (a
+    ground contact, whose impulse lasts less than a sample) is in the sample's mean, where an
+    instantaneous acceleration at t1 misses it. Stamped at t1 instead of the middle, the mean
+    lags by half an interval (2.5 ms at 200 Hz). ``v*`` (3,); ``R*`` (3, 3) body -> world."""
+    dt = t1_s - t0_s
+    if dt <= 0.0:
+        raise ValueError(f"IMU interval must be positive, got {dt} s")
+    w = so3_log(R0_world_body.T @ R1_world_body) / dt
+    R_mid = R0_world_body @ so3_exp(0.5 * dt * w)
+    a = (np.asarray(v1_world, float) - np.asarray(v0_world, float)) / dt
+    return TruthSample(np.array([t1_s]), np.zeros((1, 3)), np.asarray(v1_world, float)[None], a[None], R_mid[None],
+                       w[None])

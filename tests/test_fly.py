@@ -47,6 +47,12 @@ def test_closed_loop_landing_with_an_outage(tmp_path: Path) -> None:
             T = fg.T_from_pose_in_frame(PoseInFrame.FromString(m.data))
             errs.append(np.linalg.norm(T[:3, 3] - truth.T_world_body[truth.index_at(m.log_time_ns)][:3, 3]))
     assert len(errs) >= 40 and max(errs) < 0.02
+    # on the pad after touchdown the fused height stays on the rig's: the IMU's samples carry the
+    # contact's impulse (sim/imu.interval_sample; 16 mm off, NEES ~260, when they missed it)
+    from uavtrack.report import compute, load_run
+
+    ground = compute(load_run(out))["sources"]["fused"]["phases"]["ground"]
+    assert ground["pos_rmse_m"] < 2e-3, ground
 
 
 def test_closed_loop_with_unsynchronised_rolling_shutter_cameras(tmp_path: Path) -> None:

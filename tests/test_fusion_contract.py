@@ -193,19 +193,38 @@ def test_imu_intervals_midpoint_rule(rates, start_off, span) -> None:
     assert len(b.samples) == n_before
     assert t_reached == t_to  # the newest sample is held over a remainder
     assert sum(dt for _, _, dt in steps) == pytest.approx((t_to - t_from) * 1e-9, abs=1e-12)
-    # the rule: the mean of the two samples over each interval that ends at a sample up to t_to, and
-    # the latest such sample held over the remainder (a later sample is not looked ahead to)
+    # the rule: the mean of the two samples over every part of an interval, the remainder's
+    # included when the sample after t_to has come; past the newest sample it is held
     got = sum(g[0] * dt for g, _, dt in steps)
     want = 0.0
     k_last = int(np.searchsorted(ts, t_to, side="right")) - 1
     for k in range(1, k_last + 1):
         overlap = max(0, ts[k] - max(t_from, ts[k - 1]))
         want += 0.5 * (rates[k - 1] + rates[k]) * overlap * 1e-9
-    want += rates[k_last] * (t_to - max(t_from, ts[k_last])) * 1e-9
+    held = rates[k_last] if k_last + 1 >= len(rates) else 0.5 * (rates[k_last] + rates[k_last + 1])
+    want += held * (t_to - max(t_from, ts[k_last])) * 1e-9
     assert got == pytest.approx(want, abs=1e-9)
     steps2, _ = b.intervals(t_from, t_to, consume=True)
     assert [s[2] for s in steps2] == [s[2] for s in steps]
     assert all(t > t_to for t, _, _ in b.samples)
+
+
+@given(st.lists(st.floats(-50, 50), min_size=4, max_size=30), st.lists(st.integers(1, 140_000_000), min_size=1,
+                                                                         max_size=12))
+def test_imu_integral_does_not_depend_on_where_measurements_split_it(rates, cuts) -> None:
+    """Integrated in one go or in pieces split at the measurements' times (consumed each time), the
+    samples' integral is the same while they cover the span: a one-sample impulse (a touchdown)
+    counts once (the held earlier sample counted it up to twice)."""
+    ts = np.arange(len(rates)) * 5_000_000
+    t_end = int(ts[-1])
+    whole, _ = _buffer(ts, rates).intervals(0, t_end, consume=True)
+    b = _buffer(ts, rates)
+    pieces, t = [], 0
+    for c in sorted({min(c, t_end) for c in cuts} | {t_end}):
+        if c > t:
+            steps, t = b.intervals(t, c, consume=True)
+            pieces += steps
+    assert sum(g[0] * dt for g, _, dt in pieces) == pytest.approx(sum(g[0] * dt for g, _, dt in whole), abs=1e-9)
 
 
 def test_rig_gate_warning_names_refused_rig_poses_and_reanchorings() -> None:

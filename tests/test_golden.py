@@ -57,6 +57,10 @@ def test_a_rig_with_its_cameras_in_another_order_and_one_more_gives_the_same_run
     assert res.missing == [tp.cam_image("ext4")], res.missing  # reported, the rest runs
     got = compute(load_run(out))["sources"]
     want = json.loads((GOLDEN / "hover_short.report.json").read_text())["sources"]
-    for src in ("rig", "fused"):
+    # the rig's figures to the digit; the fused ones within 1e-3: with a camera that never sends, a
+    # frame set closes on the next frame instead of its last image, and the fusion has by then more
+    # often the IMU sample after the pose (the mean over an interval split by a pose needs it,
+    # contract.ImuBuffer; fused RMSE 0.470052 against 0.470024 mm; the order alone changes nothing)
+    for src, rel in (("rig", 1e-6), ("fused", 1e-3)):
         for k in ("n", "pos_rmse_m", "yaw_rmse_deg", "nees_pos"):
-            assert got[src]["phases"]["all"][k] == pytest.approx(want[src]["phases"]["all"][k], rel=1e-6), (src, k)
+            assert got[src]["phases"]["all"][k] == pytest.approx(want[src]["phases"]["all"][k], rel=rel), (src, k)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.imu import ImuModel
+from sim.imu import ImuModel, interval_sample
 from sim.scenarios import builtin_names, load_scenario, parse_scenario
 from sim.trajectory import GRAVITY
 from uavtrack.errors import ScenarioError
@@ -66,6 +66,30 @@ def test_imu_at_rest_reads_gravity_up_and_zero_rate():
     assert np.allclose(accel.mean(0), [0, 0, GRAVITY], atol=0.1)
     assert np.allclose(gyro.mean(0), 0, atol=0.01)
     assert 0.5 * s.noise.accel_sigma < accel.std(0).mean() < 2 * s.noise.accel_sigma
+
+
+@settings(max_examples=30, deadline=None)
+@given(t0=st.floats(1.0, 40.0), name=st.sampled_from(["cruise", "aggressive", "landing"]))
+def test_interval_imu_sample_is_the_midpoint_motion_of_a_smooth_flight(t0, name):
+    """The mean motion over 5 ms (what the closed loop's IMU reports, stamped at the interval's
+    middle) is the trajectory's acceleration, body rate and attitude at the middle, to O(dt^2)."""
+    tr = load_scenario(name).trajectory.sample(np.array([t0, t0 + 0.0025, t0 + 0.005]))
+    s = interval_sample(t0, tr.v_world[0], tr.R_world_body[0], t0 + 0.005, tr.v_world[2], tr.R_world_body[2])
+    assert np.allclose(s.a_world[0], tr.a_world[1], atol=2e-3)
+    assert np.allclose(s.w_body[0], tr.w_body[1], atol=2e-3)
+    assert np.allclose(s.R_world_body[0], tr.R_world_body[1], atol=2e-5)
+
+
+def test_interval_imu_sample_carries_a_contact_impulse():
+    """A touchdown stops the vehicle within one dynamics step: the interval's mean acceleration
+    integrates to the whole velocity change (an instantaneous sample would read free descent),
+    and the snap to level is in the mean body rate."""
+    R0 = np.array([[1.0, 0, 0], [0, np.cos(0.02), -np.sin(0.02)], [0, np.sin(0.02), np.cos(0.02)]])
+    s = interval_sample(12.0, np.array([0.01, 0.0, -0.17]), R0, 12.005, np.zeros(3), np.eye(3))
+    assert np.allclose(s.a_world[0] * 0.005, [-0.01, 0.0, 0.17])
+    assert np.allclose(s.w_body[0] * 0.005, [-0.02, 0.0, 0.0])
+    with pytest.raises(ValueError):
+        interval_sample(1.0, np.zeros(3), np.eye(3), 1.0, np.zeros(3), np.eye(3))
 
 
 def test_unknown_and_bad_scenarios_fail_with_one_line(tmp_path):

@@ -216,7 +216,11 @@ class ImuBuffer:
 
     A sample is the rate and force at its stamp; over the interval between two samples the back
     ends integrate their mean (midpoint rule), and past the newest sample the newest value is
-    held. ``last`` is the latest sample at or before the integrated time."""
+    held. Every part of an interval takes the same mean, however the measurements' times split
+    it, so that the integral over the interval does not depend on them (holding the earlier
+    sample over the part before a split, as this did, counted a touchdown's one-sample impulse
+    up to twice: 1.4x measured in the closed loop, a fused height 8 mm off on the pad). ``last``
+    is the latest sample at or before the integrated time."""
 
     samples: deque[tuple[int, Array, Array]] = field(default_factory=deque)
     last: tuple[Array, Array] | None = None
@@ -237,8 +241,10 @@ class ImuBuffer:
         up to ``t_to`` (the integrated time moves there); otherwise the buffer is unchanged."""
         out: list[ImuInterval] = []
         t, last, n = t_from, self.last, 0
+        nxt: tuple[Array, Array] | None = None  # the first sample after t_to, when it has come
         for ts, g, a in self.samples:
             if ts > t_to:
+                nxt = (g, a)
                 break
             n += 1
             if ts <= t:
@@ -250,7 +256,10 @@ class ImuBuffer:
                 out.append((g, a, (ts - t) * 1e-9))
             t, last = ts, (g, a)
         if t_to > t and last is not None:
-            out.append((last[0], last[1], (t_to - t) * 1e-9))
+            if nxt is not None:  # part of an interval whose end has come: its mean
+                out.append((0.5 * (last[0] + nxt[0]), 0.5 * (last[1] + nxt[1]), (t_to - t) * 1e-9))
+            else:  # past the newest sample: held
+                out.append((last[0], last[1], (t_to - t) * 1e-9))
             t = t_to
         if consume:
             for _ in range(n):
