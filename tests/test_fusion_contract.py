@@ -229,9 +229,10 @@ def test_imu_integral_does_not_depend_on_where_measurements_split_it(rates, cuts
 
 def test_rig_gate_warning_names_refused_rig_poses_and_reanchorings() -> None:
     """A run whose fusion re-anchored on the rig, or whose gate refused over 2 % (and 10) of the rig
-    poses, says so in one line (uavtrack fly's landing from its own start, seed 1: 15 of 450 and
-    one re-anchoring after touchdown, white; 95 of 750 and six with --rig-errors markov); a few
-    refusals (a lab run's 0-8 of 600) say nothing."""
+    poses, says so in one line (uavtrack fly's landing from its own start, seed 1, while the
+    simulated IMU missed the touchdown's impulse: 15 of 450 and one re-anchoring after touchdown,
+    white; 95 of 750 and six with --rig-errors markov); a few refusals (a lab run's 0-8 of 600)
+    say nothing."""
     from uavtrack.fusion import rig_gate_warning
 
     assert rig_gate_warning({"gated": 8, "updates": 592}) is None
