@@ -13,7 +13,9 @@ from uavtrack.frames import make_T, so3_exp
 from uavtrack.fusion.timeshift import CameraImuTimeshift
 
 
-def run(scenario: str, td_true: float, seconds: float = 10.0, seed: int = 4) -> CameraImuTimeshift:
+def run(scenario: str, td_true: float, seconds: float = 10.0, seed: int = 4, imu_lead_s: float = 0.05
+        ) -> CameraImuTimeshift:
+    """Poses at 30 Hz, each given after the IMU samples up to ``imu_lead_s`` past its stamp."""
     sc = load_scenario(scenario, duration=seconds + 1.0)
     rng = np.random.default_rng(seed)
     imu = ImuModel(sc.noise, np.random.default_rng([seed, 1]))
@@ -25,7 +27,7 @@ def run(scenario: str, td_true: float, seconds: float = 10.0, seed: int = 4) -> 
     est = CameraImuTimeshift()
     k = 0
     for i, t in enumerate(t_cam):
-        while k < len(t_imu) and t_imu[k] <= t + 0.05:
+        while k < len(t_imu) and t_imu[k] <= t + imu_lead_s:
             est.add_imu(t_imu[k], gyro[k], accel[k])
             k += 1
         noise = rng.multivariate_normal(np.zeros(6), cov)
@@ -54,3 +56,14 @@ def test_a_synchronised_rig_gives_zero_not_half_an_imu_period() -> None:
     half IMU period (2.5 ms) a zero-order hold delays the integrated trajectory by."""
     est = run("aggressive", 0.0)
     assert abs(est.td) < 0.2e-3
+
+
+@pytest.mark.parametrize("td_true", [0.0, 0.00137])
+def test_poses_ahead_of_the_imu_wait_for_it(td_true: float) -> None:
+    """A replay reads a log in time order: a pose comes before the IMU samples after its stamp. The
+    estimate must not integrate past the newest sample to meet it (held, an acceleration's change
+    read as a clock offset: replays of closed-loop logs said -19 to -29 +- 0.6 ms for a true 0);
+    it holds the pose until the IMU reaches it, and gives the estimate of an IMU ahead."""
+    late, ahead = run("aggressive", td_true, imu_lead_s=-0.002), run("aggressive", td_true)
+    assert abs(late.td - td_true) < 0.2e-3 and abs(late.td - ahead.td) < 0.05e-3, (late.td, ahead.td)
+    assert late.updates >= ahead.updates - 1

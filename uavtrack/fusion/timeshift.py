@@ -15,10 +15,18 @@ in td.
 What informs td is the body's motion changing (acceleration, rotation rate): on a gentle flight
 its sigma stays near a millisecond, and says so.
 
+A pose whose time t - td_hat is past the newest IMU sample waits (up to ``MAX_PENDING``) until a
+sample reaches it: integrated past the newest sample with that sample held, a change of the
+acceleration (a take-off) reads as a clock offset, and a negative estimate then moves the poses
+further past the IMU (replays of closed-loop logs, which read a pose before the IMU samples after
+its stamp, said -19 to -29 +- 0.6 ms for a true 0).
+
 Pure math: arrays in, arrays out.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +40,7 @@ DIM = eskf.DIM + 1
 TD_ = 15  # index of td in the error state
 PRIOR_SIGMA_S = 0.01  # prior std of td [s]
 GATE_CHI2 = 30.0  # a rig pose whose innovation exceeds this (6 dof) is not used
+MAX_PENDING = 64  # poses waiting for the IMU to reach them (the oldest dropped beyond)
 
 
 def _propagate_mid(x: eskf.Nominal, gyro: Array, accel: Array, dt: float) -> eskf.Nominal:
@@ -54,8 +63,11 @@ class CameraImuTimeshift:
         self.t: float | None = None  # the filter's IMU time [s]
         self._imu: list[tuple[float, Array, Array]] = []  # samples not yet integrated past
         self._held: tuple[float, Array, Array] | None = None  # the newest sample at or before self.t
+        self._newest: float | None = None  # the newest IMU sample's time [s]
+        self._pending: deque[tuple[float, Array, Array]] = deque()  # poses the IMU has not reached
         self.updates = 0
         self.gated = 0
+        self.dropped = 0  # poses dropped from a full queue
 
     @property
     def sigma(self) -> float:
@@ -64,9 +76,12 @@ class CameraImuTimeshift:
 
     def add_imu(self, t_s: float, gyro: Array, accel: Array) -> None:
         """One IMU sample (body rate [rad/s], specific force [m/s^2]) at IMU time ``t_s``, in time order."""
-        if self._imu and t_s <= self._imu[-1][0]:
+        if self._newest is not None and t_s <= self._newest:
             return
         self._imu.append((float(t_s), np.asarray(gyro, float), np.asarray(accel, float)))
+        self._newest = float(t_s)
+        while self._pending and self._pending[0][0] - self.td <= self._newest:
+            self._update(*self._pending.popleft())
 
     def _advance(self, t: float) -> None:
         assert self.x is not None and self.t is not None
@@ -97,9 +112,19 @@ class CameraImuTimeshift:
 
     def add_pose(self, t_s: float, T_world_body: Array, cov: Array) -> str:
         """A rig pose stamped ``t_s`` [s] with its covariance (6, 6) over [dtheta, dp]: "init",
-        "ok", "gated", or "skipped" (before the filter's time, or no IMU yet)."""
+        "ok", "gated", "skipped" (before the filter's time, or no IMU yet) or "pending" (past the
+        newest IMU sample: used when a sample reaches it, in order)."""
         if not (np.all(np.isfinite(T_world_body)) and np.all(np.isfinite(cov))):
             return "skipped"
+        if self.x is not None and (self._pending or self._newest is None or t_s - self.td > self._newest):
+            self._pending.append((float(t_s), np.asarray(T_world_body, float), np.asarray(cov, float)))
+            if len(self._pending) > MAX_PENDING:
+                self._pending.popleft()
+                self.dropped += 1
+            return "pending"
+        return self._update(t_s, T_world_body, cov)
+
+    def _update(self, t_s: float, T_world_body: Array, cov: Array) -> str:
         tau = t_s - self.td
         if self.x is None:
             while self._imu and self._imu[0][0] <= tau:
