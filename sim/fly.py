@@ -2,8 +2,11 @@
 
 Lockstep (default): one simulated clock at 1 kHz. Each tick the autopilot steps (it reads the
 bridge's datagrams, flies its dynamics, sends telemetry); IMU samples are made at 200 Hz from the
-vehicle state; each camera renders at its frame times (rounded to the tick) from the vehicle's true
-pose; the pipeline gets the camera's raw frame (the log stores it as JPEG, as a recording does);
+vehicle state, each the mean motion over its 5 ms interval stamped at its middle (a touchdown's
+impulse included: :func:`sim.imu.interval_sample`); each camera renders at its frame times
+(rounded to the tick) from the vehicle's true pose; the pipeline gets the camera's raw frame (the
+log stores it as JPEG, as a recording does) the scenario's ``[latency]`` after exposure, or
+without one once the IMU sample over the exposure has come (2.5-7.5 ms);
 every external frame set gives a fused estimate, the companion turns it into a setpoint and sends
 it over UDP on loopback. Deterministic for a seed. ``realtime=True`` runs the autopilot in its own
 process on the wall clock and the loop paced to it, and measures the latency from image capture to
