@@ -202,6 +202,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     airborne_once = not prev_on_ground
     last_v = np.zeros(3)
     imu_prev: tuple[int, np.ndarray, np.ndarray] | None = None  # the last IMU sample's time [ns], velocity, attitude
+    imu_delay_ns = int(round(scenario.latency.imu_s * 1e9))
     last_tilt = 0.0
     tilt_final_max = 0.0  # the largest tilt [rad] over the final descent and the contact (tip-over check)
     if realtime:  # the autopilot in its own process, as a SITL is: it does not compete for our GIL
@@ -270,11 +271,11 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 if imu_prev is None:
                     ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None],
                                      st_h.a_motion_world()[None], T_h[None, :3, :3], st_h.w_body()[None])
-                    t_imu = th_ns
+                    t_imu = th_ns + imu_delay_ns
                 else:  # the interval's mean motion, a contact's impulse included, stamped at its middle
                     ts = interval_sample(imu_prev[0] * 1e-9, imu_prev[1], imu_prev[2], th_ns * 1e-9, st_h.v_world,
                                          T_h[:3, :3])
-                    t_imu = (imu_prev[0] + th_ns) // 2
+                    t_imu = (imu_prev[0] + th_ns) // 2 + imu_delay_ns  # [latency] imu_s: a filter's delay
                 imu_prev = (th_ns, st_h.v_world.copy(), T_h[:3, :3].copy())
                 gyro, accel = imu.measure(ts, IMU_EVERY * TICK_NS * 1e-9)
                 rec.imu(t_imu, gyro[0], accel[0])

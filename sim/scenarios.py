@@ -82,12 +82,14 @@ class Latency:
     """A scenario's ``[latency]`` block: the closed loop's delays (``uavtrack fly`` in lockstep).
     ``image_s``: exposure -> the estimate from it (transfer, driver, processing), plus a uniform
     +-``image_jitter_s`` per frame; ``actuation_s``: setpoint received -> thrust (the autopilot's
-    inner loops, ESCs, motors). The controller is told ``actuation_s`` (its ``latency_s``; what a
+    inner loops, ESCs, motors); ``imu_s``: each IMU sample stamped this much after the motion it
+    reports (a real IMU's filter delay, undeclared to the pipeline). The controller is told ``actuation_s`` (its ``latency_s``; what a
     user measures once) and measures the image's age itself."""
 
     image_s: float = 0.0
     image_jitter_s: float = 0.0
     actuation_s: float = 0.0
+    imu_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -285,9 +287,9 @@ def parse_scenario(data: dict, source: str, text: str = "", duration: float | No
 
 
 def _latency(t: Table) -> Latency:
-    t.check_unknown({"image_s", "image_jitter_s", "actuation_s"})
+    t.check_unknown({"image_s", "image_jitter_s", "actuation_s", "imu_s"})
     lat = Latency(t.number("image_s", 0.0, min=0.0, max=0.5), t.number("image_jitter_s", 0.0, min=0.0, max=0.1),
-                  t.number("actuation_s", 0.0, min=0.0, max=0.5))
+                  t.number("actuation_s", 0.0, min=0.0, max=0.5), t.number("imu_s", 0.0, min=0.0, max=0.02))
     if lat.image_jitter_s > lat.image_s:
         raise t.fail("image_jitter_s", f"must not exceed image_s ({lat.image_s} s): an image cannot arrive before its exposure")
     return lat

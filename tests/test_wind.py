@@ -93,6 +93,29 @@ def test_latency_block_parses_and_refuses_an_image_before_its_exposure() -> None
         parse_scenario({**base, "latency": {"image_s": 0.01, "image_jitter_s": 0.02}}, "x.toml")
     with pytest.raises(ScenarioError, match="latency.*unknown key"):
         parse_scenario({**base, "latency": {"camera_s": 0.01}}, "x.toml")
+    assert parse_scenario({**base, "latency": {"imu_s": 0.004}}, "x.toml").latency.imu_s == 0.004
+    with pytest.raises(ScenarioError, match="imu_s"):
+        parse_scenario({**base, "latency": {"imu_s": 0.05}}, "x.toml")
+
+
+def test_an_imu_delay_stamps_the_closed_loops_imu_late(tmp_path) -> None:  # noqa: ANN001
+    """[latency] imu_s: each IMU sample of the closed loop is stamped that much after the middle of
+    the 5 ms interval whose mean motion it reports (undeclared to the pipeline)."""
+    from dataclasses import replace
+
+    from sim.fly import fly
+    from sim.scenarios import Latency
+    from uavtrack.adapters.mcaplog import read_messages
+    from uavtrack.logformat import topics as tp
+    from uavtrack.logformat.recording import imu_from_message
+    from uavtrack.rig import DEFAULT_RIG, load_rig
+
+    sc = load_scenario("landing")
+    for d_s, out in ((0.0, tmp_path / "a.mcap"), (0.004, tmp_path / "b.mcap")):
+        fly(replace(sc, latency=Latency(imu_s=d_s)), load_rig(DEFAULT_RIG), 1, out, duration=0.3, progress=False)
+        t = np.array([imu_from_message(m).t_ns for m in read_messages(out, {tp.IMU})][1:])
+        assert len(t) > 40 and np.all(np.diff(t) == 5_000_000)
+        assert np.all(t % 5_000_000 == (2_500_000 + int(d_s * 1e9)) % 5_000_000), t[:3]
 
 
 def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: ANN001
