@@ -266,7 +266,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 th_ns = int(round((t_h - ap.t0) * 1e9))
                 if th_ns < next_imu:
                     continue
-                next_imu = th_ns - th_ns % (IMU_EVERY * TICK_NS) + IMU_EVERY * TICK_NS
+                next_imu = th_ns - th_ns % IMU_PERIOD_NS + IMU_PERIOD_NS
                 T_h = make_T(st_h.R_world_body(), st_h.p_world)
                 if imu_prev is None:
                     ts = TruthSample(np.array([th_ns * 1e-9]), st_h.p_world[None], st_h.v_world[None],
@@ -277,7 +277,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                                          T_h[:3, :3])
                     t_imu = (imu_prev[0] + th_ns) // 2 + imu_delay_ns  # [latency] imu_s: a filter's delay
                 imu_prev = (th_ns, st_h.v_world.copy(), T_h[:3, :3].copy())
-                gyro, accel = imu.measure(ts, IMU_EVERY * TICK_NS * 1e-9)
+                gyro, accel = imu.measure(ts, IMU_PERIOD_NS * 1e-9)
                 rec.imu(t_imu, gyro[0], accel[0])
                 pipe.on_imu(t_imu, gyro[0], accel[0])
                 rec.truth_pose(th_ns, T_h)

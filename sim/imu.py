@@ -43,7 +43,8 @@ def interval_sample(t0_s: float, v0_world: NDArray, R0_world_body: NDArray, t1_s
     so (PX4's delta velocities and angles from the sensor's FIFO): a step change of velocity (a
     ground contact, whose impulse lasts less than a sample) is in the sample's mean, where an
     instantaneous acceleration at t1 misses it. Stamped at t1 instead of the middle, the mean
-    lags by half an interval (2.5 ms at 200 Hz). ``v*`` (3,); ``R*`` (3, 3) body -> world."""
+    lags by half an interval (2.5 ms at 200 Hz). ``v*`` (3,); ``R*`` (3, 3) body -> world. The
+    sample's position is not known here and is left zero (:class:`ImuModel` does not read it)."""
     dt = t1_s - t0_s
     if dt <= 0.0:
         raise ValueError(f"IMU interval must be positive, got {dt} s")
