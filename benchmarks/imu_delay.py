@@ -3,6 +3,10 @@ the pipeline is not told: a scenario's ``[latency] imu_s``), seeded flights, JSO
 
     python -m benchmarks.imu_delay [--seeds 1,2,3] [--delays 0,0.0025,0.005] [--jobs 2] [--out F.json]
 
+The pipeline estimates the onboard camera's offset from the IMU and takes it off once it is
+shown (the rig's ``onboard_imu_offset``, default "correct"); ``--onboard-imu-offset report``
+measures the flights without that.
+
 Per flight: the landing on the pad (``landing``, the rig in view) and on the car (``land_on_car``,
 the onboard camera alone, PBVS): how the flight ended, aborted attempts, the touchdown's error and
 time, and the fused position RMSE against the truth (``uavtrack report``'s).
@@ -18,7 +22,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 
-def flight(kind: str, seed: int, delay_s: float, folder: str) -> dict:
+def flight(kind: str, seed: int, delay_s: float, folder: str, onboard: str = "correct") -> dict:
     """One seeded flight with the IMU's stamps ``delay_s`` late: ``kind`` "pad" or "car"."""
     from dataclasses import replace
 
@@ -30,16 +34,19 @@ def flight(kind: str, seed: int, delay_s: float, folder: str) -> dict:
     sc = load_scenario("land_on_car" if kind == "car" else "landing")
     sc = replace(sc, latency=replace(sc.latency, imu_s=delay_s))
     out = Path(folder) / f"{kind}_{seed}_{delay_s:g}.mcap"
+    rig = replace(load_rig(DEFAULT_RIG), onboard_imu_offset=onboard)
     if kind == "car":
-        r = fly(sc, load_rig(DEFAULT_RIG), seed, out, mission="land_car", duration=22.0, progress=False)
+        r = fly(sc, rig, seed, out, mission="land_car", duration=22.0, progress=False)
     else:
-        r = fly(sc, load_rig(DEFAULT_RIG), seed, out, duration=20.0, progress=False)
+        r = fly(sc, rig, seed, out, duration=20.0, progress=False)
     td = r.touchdown or {}
     fused = compute(load_run(out))["sources"]["fused"]["phases"]["all"]
     return {"kind": kind, "seed": seed, "imu_delay_s": delay_s, "final_state": r.final_state,
             "aborts": sum(1 for _, k, t in r.events if k == "controller" and t.startswith("abort")),
             "touchdown_xy_error_m": td.get("xy_error_m"), "touchdown_t_s": td.get("t_s"),
-            "on_board": td.get("on_board"), "fused_pos_rmse_m": fused["pos_rmse_m"]}
+            "on_board": td.get("on_board"), "fused_pos_rmse_m": fused["pos_rmse_m"],
+            # the onboard camera's offset from the IMU as the pipeline found it (td, sigma, taken off [ms], shown)
+            "onboard_imu_offset_ms": r.onboard_imu_offset_ms}
 
 
 def main() -> None:
@@ -47,12 +54,14 @@ def main() -> None:
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--delays", default="0,0.0025,0.005", help="IMU stamp delays [s]")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--onboard-imu-offset", choices=("correct", "report"), default="correct",
+                    help="the rig's onboard_imu_offset: take the estimated offset off, or only report it")
     ap.add_argument("--out", default=None, help="JSON file (default: stdout only)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     delays = [float(d) for d in args.delays.split(",")]
     with tempfile.TemporaryDirectory() as folder, ProcessPoolExecutor(args.jobs) as pool:
-        futs = [pool.submit(flight, k, s, d, folder) for k in ("pad", "car") for d in delays for s in seeds]
+        futs = [pool.submit(flight, k, s, d, folder, args.onboard_imu_offset) for k in ("pad", "car") for d in delays for s in seeds]
         runs = [f.result() for f in futs]
     summary = {}
     for k in ("pad", "car"):
@@ -63,7 +72,7 @@ def main() -> None:
                                      "aborts": sum(r["aborts"] for r in rs),
                                      "fused_pos_rmse_m_max": max(r["fused_pos_rmse_m"] for r in rs),
                                      "touchdown_xy_error_m_max": max((r["touchdown_xy_error_m"] for r in ok), default=None)}
-    res = {"benchmark": "imu_delay", "seeds": seeds, "delays_s": delays, "summary": summary, "runs": runs}
+    res = {"benchmark": "imu_delay", "onboard_imu_offset": args.onboard_imu_offset, "seeds": seeds, "delays_s": delays, "summary": summary, "runs": runs}
     text = json.dumps(res, indent=1)
     print(text)
     if args.out:

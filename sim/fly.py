@@ -53,6 +53,7 @@ from uavtrack.logformat import RecordingWriter, RunLogWriter
 from uavtrack.logformat.topics import META_FLIGHT
 from uavtrack.fusion import FusionPolicy, rig_gate_warning
 from uavtrack.pipeline import Pipeline
+from uavtrack.replay import onboard_imu_offset_ms, onboard_offset_warning
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
 from uavtrack.run import START_AT_NS, CompanionRun, Mission
 from uavtrack.signals import StopSignals
@@ -96,6 +97,8 @@ class FlightResult:
     height_log: list[tuple[float, float]] = field(default_factory=list)
     interrupted: bool = False
     warnings: list[str] = field(default_factory=list)  # degradations the run saw (printed by the CLI)
+    # the onboard camera's offset from the IMU at the end: (td, sigma, taken off [ms], shown)
+    onboard_imu_offset_ms: tuple[float, float, float, bool] | None = None
 
 
 def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str = "ekf", mission: str = "land",
@@ -394,6 +397,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         res.sim_s = t_ns * 1e-9
         res.final_state = ctl.state
         res.warnings = _degradations(pipe)
+        res.onboard_imu_offset_ms = onboard_imu_offset_ms(pipe)
         writer.metadata(META_FLIGHT, {"touchdown": repr(res.touchdown), "final_state": ctl.state,
                                       "interrupted": str(res.interrupted),
                                             "early_contact": str(res.early_contact)})
@@ -422,6 +426,9 @@ def _degradations(pipe: Pipeline) -> list[str]:
     gate = rig_gate_warning(dict(fc), pipe.fusion is not None and pipe.fusion.policy.rig_error_model == "markov")
     if gate:
         out.append(gate)
+    ob = onboard_offset_warning(*onboard_imu_offset_ms(pipe))
+    if ob:
+        out.append(ob)
     if fc.get("odom_inflated_updates"):
         out.append(f"fusion: {fc['odom_inflated_updates']} odometry motions fused with an inflated covariance after "
                    f"the gate refused them ({fc.get('odom_gated', 0)} gated): the odometry and the IMU disagreed")

@@ -34,6 +34,7 @@ def test_default_rig_loads():
     ('colour = "yellow"', 'colour = "purple"', "vehicle.markers[3].colour", "unknown colour"),
     ('cx = 321.5', 'cx = "middle"', "cameras[0].cx", "must be a number"),
     ('name = "lab"', 'name = "lab"\nbogus = 1', "bogus", "unknown key"),
+    ('name = "lab"', 'name = "lab"\nonboard_imu_offset = "fix"', "onboard_imu_offset", "correct"),
 ])
 def test_bad_rig_names_file_key_problem(tmp_path, old, new, key, problem):
     assert old in TEXT

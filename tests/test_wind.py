@@ -118,6 +118,39 @@ def test_an_imu_delay_stamps_the_closed_loops_imu_late(tmp_path) -> None:  # noq
         assert np.all(t % 5_000_000 == (2_500_000 + int(d_s * 1e9)) % 5_000_000), t[:3]
 
 
+def test_an_imu_stamped_late_is_found_and_taken_off_on_the_car(tmp_path) -> None:  # noqa: ANN001
+    """The car mission (onboard camera alone) with the IMU stamped 5 ms late: untreated, the fused
+    attitude lags the body by 5 ms, the board's position in the world swings with the vehicle's
+    tilt rate and the servo loop that follows it rocks the vehicle (roll / pitch rates 1.1 / 1.4
+    rad/s RMS after 3 s, seed 2). The onboard camera's offset from the IMU is found from the gyro
+    against the odometry's rotations, said, and taken off: the vehicle stays steady."""
+    import json
+    from dataclasses import replace
+
+    from mcap.reader import make_reader
+
+    from sim.fly import fly
+    from uavtrack.logformat import topics as tp
+    from uavtrack.rig import DEFAULT_RIG, load_rig
+
+    sc = load_scenario("land_on_car")
+    sc = replace(sc, latency=replace(sc.latency, imu_s=0.005))
+    out = tmp_path / "car.mcap"
+    r = fly(sc, load_rig(DEFAULT_RIG), 2, out, mission="land_car", duration=6.0, progress=False)
+    said = [w for w in r.warnings if w.startswith("the onboard camera's stamps are")]
+    assert len(said) == 1 and "early" in said[0] and "re-timed" in said[0], r.warnings
+    td_ms = float(said[0].split("are ")[1].split(" +-")[0])
+    assert 4.0 < td_ms < 5.5, said
+    w = []
+    with open(out, "rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=[tp.TRUTH_STATE]):
+            j = json.loads(m.data)
+            if j["timestamp_ns"] > 3_000_000_000:
+                w.append(j["angular_velocity_body"][:2])
+    rms = np.sqrt((np.array(w) ** 2).mean(axis=0))
+    assert len(w) > 400 and np.all(rms < 0.5), rms
+
+
 def test_the_closed_loop_feels_a_gust_and_recovers(tmp_path) -> None:  # noqa: ANN001
     """A 5 m/s side gust (1-cosine, 1.5 s) while the vehicle holds at 1.0 m: still before it, pushed
     off by centimetres (rotor drag on the airspeed through the velocity loops), brought back after

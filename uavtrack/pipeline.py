@@ -22,7 +22,7 @@ from uavtrack.adapters.mcaplog import ReadReport, read_messages
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionBackend, FusionPolicy, RigView, make_fusion
-from uavtrack.fusion.timeshift import CameraImuTimeshift
+from uavtrack.fusion.timeshift import CameraImuTimeshift, GyroTimeshift
 from uavtrack.logformat import image_from_message, image_topics, imu_from_message, in_stamp_order, is_imu, load_rig_from_log
 from uavtrack.model import FusedEstimate, PoseEstimate
 from uavtrack.odometry import RelativeMotion
@@ -98,8 +98,15 @@ class Pipeline:
         # the cameras' clock against the IMU's, estimated beside the fusion (fusion/timeshift.py);
         # with the rig's stamp_errors = "correct" the rig's poses are re-timed by it once known
         self.timeshift = CameraImuTimeshift()
-        # odometry steps held for the fusion until the next rig pose (see fuse_odometry_step)
-        self._deferred: list[tuple[int, PipelineOutput, OdometryStep]] = []
+        # the onboard camera's clock against the IMU's, from the gyro and the odometry's rotations;
+        # with the rig's onboard_imu_offset = "correct" (default) the odometry's motions and the
+        # fused poses the onboard stages read are re-timed by it once it is shown to exist
+        self.onboard_timeshift = GyroTimeshift()
+        self.correct_onboard = rig.onboard_imu_offset == "correct"
+        self._kf_imu_ns: dict[int, int] = {}  # an odometry keyframe's stamp -> the IMU time it was cloned at
+        # odometry steps held for the fusion until the next rig pose (see fuse_odometry_step), with
+        # their times on the IMU's clock: (t, out, step, (t0, t1) of the motion, the new keyframe's)
+        self._deferred: list[tuple[int, PipelineOutput, OdometryStep, tuple[int, int] | None, int | None]] = []
         self.correct_timeshift = rig.stamp_errors == "correct"
         self.target_stage = TargetStage(rig) if target else None
 
@@ -109,6 +116,7 @@ class Pipeline:
 
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
         self.timeshift.add_imu(t_ns * 1e-9, gyro, accel)
+        self.onboard_timeshift.add_imu(t_ns * 1e-9, gyro)
         if self.fusion is not None:
             self.fusion.add_imu(t_ns, gyro, accel)
 
@@ -186,7 +194,8 @@ class Pipeline:
             if self.target_stage is not None:
                 vehicle = self._vehicle_at(t_ns)
                 mask = self.target_stage.ground_mask(t_ns, vehicle[0] if vehicle else None)
-            step = self.odometry_stage.step(t_ns, img, self.rig_state, fused, out.rig, self.initial_pose, mask)
+            step = self.odometry_stage.step(t_ns, img, self.rig_state, self.fused_for_onboard if fused else None,
+                                            out.rig, self.initial_pose, mask)
             out.odometry, out.motion = step.odometry, step.motion
             if self.target_stage is not None:
                 out.target = self.target_stage.step(t_ns, img, *(vehicle or (None, None)))
@@ -199,7 +208,7 @@ class Pipeline:
         """The vehicle's pose and covariance at ``t_ns`` for the target stage: the fusion's, else the
         rig's extrapolated."""
         if self.fusion is not None and self.fusion.initialised:
-            f = self.fusion.predict(t_ns)
+            f = self.fused_for_onboard(t_ns)
             if f.valid:
                 return f.T_world_body, f.cov
         T = self.rig_state.predict(t_ns)
@@ -207,6 +216,20 @@ class Pipeline:
         if T is not None and last is not None:
             return T, last.cov
         return None
+
+    @property
+    def onboard_shift_ns(self) -> int:
+        """What the onboard camera's stamps are moved by onto the IMU's clock [ns] (IMU time =
+        stamp - this): the gyro-estimated offset once shown to exist, with ``correct_onboard``."""
+        return int(round(self.onboard_timeshift.correction * 1e9)) if self.correct_onboard else 0
+
+    def fused_for_onboard(self, t_ns: int) -> FusedEstimate:
+        """The fused estimate at the onboard frame stamped ``t_ns``, taken at the IMU time the frame
+        shows (stamped ``t_ns``): the odometry's vertical and the target's vehicle pose."""
+        assert self.fusion is not None
+        s = self.onboard_shift_ns
+        est = self.fusion.predict(t_ns - s)
+        return replace(est, t_ns=t_ns) if s else est
 
     def on_odometry_result(self, step: OdometryStep) -> PipelineOutput:
         """An onboard frame's odometry step run elsewhere (``uavtrack.workers``): fused here as
@@ -228,21 +251,34 @@ class Pipeline:
         later onboard frame (a camera exposing after that frame, the set's time their mean): so a
         step is held until the next rig pose, then fused before or after it by time (at most
         ``MAX_DEFERRED`` are held, for when the rig has no poses)."""
+        m = step.motion
+        if m is not None:
+            self.onboard_timeshift.add_motion(m.t0_ns * 1e-9, m.t1_ns * 1e-9, m.T_b0_b1[:3, :3], m.cov[:3, :3])
         if self.fusion is None or not self.fuse_odometry:
             return
-        t = step.motion.t1_ns if step.motion is not None else (step.new_keyframe or 0)
-        self._deferred.append((t, out, step))
+        s = self.onboard_shift_ns
+        times = None if m is None else (self._kf_imu_ns.get(m.t0_ns, m.t0_ns - s), m.t1_ns - s)
+        kf = step.new_keyframe
+        kf_imu = None
+        if kf is not None:
+            kf_imu = kf - s
+            self._kf_imu_ns[kf] = kf_imu
+            while len(self._kf_imu_ns) > 16:
+                self._kf_imu_ns.pop(next(iter(self._kf_imu_ns)))
+        t = times[1] if times is not None else (kf_imu or 0)
+        self._deferred.append((t, out, step, times, kf_imu))
         while len(self._deferred) > MAX_DEFERRED:
             self._apply_odometry(*self._deferred.pop(0))
 
-    def _apply_odometry(self, t: int, out: PipelineOutput, step: OdometryStep) -> None:
+    def _apply_odometry(self, t: int, out: PipelineOutput, step: OdometryStep, times: tuple[int, int] | None,
+                        kf_imu: int | None) -> None:
         assert self.fusion is not None
         t1 = time.perf_counter()
-        if out.motion is not None:
-            out.motion.diag["fusion"] = self.fusion.update_relative(
-                out.motion.t0_ns, out.motion.t1_ns, out.motion.T_b0_b1, out.motion.cov)
-        if step.new_keyframe is not None:
-            self.fusion.clone_at(step.new_keyframe)
+        if out.motion is not None and times is not None:
+            out.motion.diag["fusion"] = self.fusion.update_relative(times[0], times[1], out.motion.T_b0_b1,
+                                                                    out.motion.cov)
+        if kf_imu is not None:
+            self.fusion.clone_at(kf_imu)
         out.timing["fusion_odom_ms"] = (time.perf_counter() - t1) * 1e3
 
     def _apply_deferred(self, up_to_ns: int | None = None) -> None:

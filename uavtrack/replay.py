@@ -98,6 +98,9 @@ class ReplayResult:
                        f"and only {c['multi_view_pct']:.0f} % of the rig poses from two or more cameras: the "
                        f"slower cameras' last frames could not be moved to the faster ones' times often enough "
                        f"(the tracker lost, or frames older than a period: dropped frames?)")
+        ob = onboard_offset_warning(*c["onboard_imu_offset_ms"]) if "onboard_imu_offset_ms" in c else None
+        if ob:
+            out.append(ob)
         for cam in c.get("never_shared", []):
             out.append(f"camera {cam}: its frames never overlap another camera's in time")
         if c.get("imu_dropped", 0):
@@ -153,7 +156,9 @@ class ReplayResult:
         errs = ", ".join(f"{k} {e:+.2f}+-{s:.2f}" for k, (e, s) in c.get("stamp_errors_ms", {}).items())
         carried = (f"; slower cameras' last frames carried into {c.get('carried_pct', 0.0):.1f} % of the sets"
                    if len(set(c.get("rates_hz", {}).values())) > 1 else "")
-        return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; camera stamp errors (ms) {errs or 'none'}; "
+        ob = c.get("onboard_imu_offset_ms", (0.0, float("nan"), 0.0, False))
+        return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; onboard camera-IMU offset {ob[0]:+.2f}+-{ob[1]:.2f} "
+                f"ms ({'taken off' if ob[2] else 'not shown' if not ob[3] else 'shown, not taken off'}); camera stamp errors (ms) {errs or 'none'}; "
                 f"IMU samples dropped {c.get('imu_dropped', 0)}; stamps backwards {c.get('stamps_backwards', 0)}, "
                 f"jumped {c.get('stamps_jumped', 0)}{carried}")
 
@@ -330,7 +335,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
                     assert workers is not None
                     if pipe.needs_fused_for_odometry(item.t_ns):
                         assert pipe.fusion is not None
-                        workers.send_fused(pipe.fusion.predict(item.t_ns))
+                        workers.send_fused(pipe.fused_for_onboard(item.t_ns))
                     r = workers.result()
                     if not isinstance(r, OdometryResult) or r.t_ns != item.t_ns:
                         raise UavtrackError("tracking workers out of step with the log")  # a bug, not bad input
@@ -416,8 +421,27 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             "centroid_floor_px": _noise_floors(pipe),
             "rig_error_corr_frames": float(pipe.rig_state.error_corr_frames),
             "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
+            "onboard_imu_offset_ms": onboard_imu_offset_ms(pipe),
             "rates_hz": {cam.name: cam.rate_hz for cam in pipe.rig.cameras},
             "undeclared_offsets_ms": _undeclared(clocks.offsets_ms(), pipe.rig, clocks.period)}
+
+
+def onboard_imu_offset_ms(pipe: Pipeline) -> tuple[float, float, float, bool]:
+    """The onboard camera's offset from the IMU (``GyroTimeshift``): (td, sigma, taken off [ms],
+    shown to exist): a frame stamped t shows the body at IMU time t - td."""
+    g = pipe.onboard_timeshift
+    return (g.td * 1e3, g.sigma * 1e3, pipe.onboard_shift_ns * 1e-6, g.shown)
+
+
+def onboard_offset_warning(td_ms: float, sd_ms: float, applied_ms: float, shown: bool) -> str | None:
+    """One line when the onboard camera's offset from the IMU was shown to exist (None otherwise)."""
+    if not shown and not applied_ms:
+        return None
+    side = "late" if td_ms > 0 else "early"
+    what = ("the odometry's motions and the onboard stages' poses were re-timed by it" if applied_ms else
+            "not taken off (the rig's onboard_imu_offset = \"report\"): set it to \"correct\"")
+    return (f"the onboard camera's stamps are {abs(td_ms):.2f} +- {sd_ms:.2f} ms {side} against the IMU's "
+            f"(its rotations against the gyro's; an IMU stamped late reads as early): {what}")
 
 
 def _undeclared(seen_ms: dict[str, float], rig: Rig, period_ns: int) -> dict[str, float]:
@@ -499,6 +523,8 @@ def _finish(writer: McapLogWriter, res: ReplayResult, aborted: bool = False) -> 
         "stamps_backwards": str(res.clocks.get("stamps_backwards", 0)),
         "stamps_jumped": str(res.clocks.get("stamps_jumped", 0)), "clock_jumps": str(res.clocks.get("clock_jumps", 0)),
         "camera_imu_offset_ms": "{:.3f}+-{:.3f}".format(*res.clocks.get("camera_imu_offset_ms", (0.0, 10.0))),
+        "onboard_imu_offset_ms": "{:.3f}+-{:.3f};applied:{:.3f}".format(
+            *res.clocks.get("onboard_imu_offset_ms", (0.0, 10.0, 0.0, False))[:3]),
         "undeclared_offsets_ms": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("undeclared_offsets_ms", {}).items()),
         "stamp_errors_ms": ";".join(f"{k}:{e:.3f}+-{sd:.3f}" for k, (e, sd) in res.clocks.get("stamp_errors_ms", {}).items()),
         "centroid_noise_x": ";".join(f"{k}:{v:.2f}" for k, v in res.clocks.get("centroid_noise_x", {}).items()),

@@ -138,6 +138,10 @@ class Rig:
     # the external cameras' constant stamp errors (uavtrack/core/clockcal.py): "report" estimates
     # them and says so; "correct" also takes them off the stamps as they are learnt
     stamp_errors: str = "report"
+    # the onboard camera's offset from the IMU, estimated from the gyro against the odometry's
+    # rotations (uavtrack/fusion/timeshift.GyroTimeshift): "correct" (default) takes it off once it is
+    # shown to exist; "report" only says it
+    onboard_imu_offset: str = "correct"
     # simulator only (rigs/README.md): a sun for the markers' specular highlights (Blinn-Phong,
     # strength ``specular`` of full scale, exponent ``shininess``) and a slow illumination field
     # over the ground (relative amplitude ``ground_illumination``)
@@ -214,6 +218,7 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
     """Validate a parsed rig table (see ``rigs/README.md``)."""
     root = Table(data, source, "", RigError)
     root.check_unknown({"name", "volume", "lighting", "colours", "vehicle", "pad", "cameras", "onboard", "stamp_errors",
+                        "onboard_imu_offset",
                        "target"})
     vol = root.table("volume")
     vmin, vmax = vol.array("min", (3,)), vol.array("max", (3,))
@@ -303,6 +308,7 @@ def parse_rig(data: dict, source: str, text: str = "") -> Rig:
         pad_size=pad.number("size", positive=True),
         text=text,
         stamp_errors=_choice(root, "stamp_errors", ("report", "correct"), "report"),
+        onboard_imu_offset=_choice(root, "onboard_imu_offset", ("correct", "report"), "correct"),
         specular=light.number("specular", 0.0, min=0.0, max=1.0),
         shininess=light.number("shininess", 40.0, min=1.0, max=2000.0),
         sun=sun / np.linalg.norm(sun),

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.core import eskf
-from uavtrack.frames import so3_exp
+from uavtrack.frames import so3_exp, so3_log
 
 Array = NDArray[np.float64]
 
@@ -168,3 +168,206 @@ class CameraImuTimeshift:
         self.td += float(dx[TD_])
         self.updates += 1
         return "ok"
+
+
+# -- a body-fixed camera's clock against the IMU, from the gyro ---------------------------------------
+GYRO_PRIOR_SIGMA_S = 0.01  # prior std of the onboard camera's offset [s]
+GYRO_BIAS_SIGMA = 0.01  # prior std of the gyro bias [rad/s]
+GYRO_BIAS_WALK = 3e-5  # [rad/s/sqrt(s)]
+GYRO_TD_WALK = 1e-5  # the offset's random walk [s/sqrt(s)]: a clock that may drift slowly
+GYRO_NOISE = 3e-4  # gyro white noise [rad/s/sqrt(Hz)]
+GYRO_GATE_CHI2 = 30.0  # an increment whose innovation exceeds this (3 dof) is not used
+GYRO_MAX_SPAN_S = 0.5  # longer increments (the odometry lost in between) are not used
+GYRO_KEEP_S = 2.0  # IMU history kept [s]
+GYRO_RATE_SAMPLES = 6  # samples in the line each end's rate is extrapolated from
+GYRO_WAIT_S = 0.05  # an increment waits for this much IMU past its end (the rate's samples after it)
+GYRO_NIS_ALPHA = 0.02  # the measurement noise's scale follows the innovations' mean NIS over ~50 increments
+GYRO_USE_SIGMA_S = 0.5e-3  # the offset is taken off once known this well ...
+GYRO_USE_SIGNIFICANCE = 3.0  # ... and this many sigmas from zero (held while above half of it)
+
+
+class GyroTimeshift:
+    """The offset ``td`` [s] of a body-fixed camera (the onboard camera) against the IMU, from the
+    camera's frame-to-frame rotations (the odometry's) and the integrated gyro: a frame stamped t
+    shows the body at IMU time t - td (the convention of :class:`CameraImuTimeshift`).
+
+    Over an increment between frames stamped t0 and t1 the gyro, integrated over IMU time
+    [t0 - td, t1 - td] with the bias taken off (the :class:`~uavtrack.fusion.contract.ImuBuffer`'s
+    rule: each interval's mean rate), gives R_g; the camera gives R_c (body frame b0). The residual
+    r = log(R_g^T R_c) (3,) [rad] moves with td as w1 - R_g^T w0 (the body rates at the ends: a
+    shift of the window adds the rotation at one end and removes it at the other) and with the
+    bias as -dt: a Kalman filter on [td, b_g (3)] (Li and Mourikis, IJRR 2014, and VINS-Mono's
+    online td, reduced to the rotation, which the gyro measures without gravity or velocity).
+    What informs td is the body's rate changing between frames; on a still vehicle sigma stays
+    near its prior and says so. The measurement noise is the camera's rotation covariance scaled per
+    axis by the innovations' running normalised square (at least 1), so ``sigma`` follows the
+    residuals.
+
+    The rates at the ends are extrapolated from samples outside the increment's integral (see
+    :meth:`_rate`), so an increment waits until ``GYRO_WAIT_S`` of IMU past its end has come, and
+    their noise is taken off J by regression calibration (see :meth:`_update`). Pure math: arrays
+    in, arrays out."""
+
+    def __init__(self, prior_sigma_s: float = GYRO_PRIOR_SIGMA_S):
+        self.x = np.zeros(4)  # [td, b_g]
+        self.P = np.diag([prior_sigma_s**2] + [GYRO_BIAS_SIGMA**2] * 3)
+        self.prior_sigma = prior_sigma_s
+        self.t: float | None = None  # the last update's time [s]
+        self.scale = np.ones(3)  # the measurement noise's scale per axis (running normalised innovation, >= 1)
+        self.gyro_var: Array | None = None  # the gyro's sample variance per axis [(rad/s)^2], from the rate fits
+        self.j2: Array | None = None  # the running mean square of J per axis [(rad/s)^2]
+        self._n_fits = 0
+        self._n_j = 0
+        self._imu: deque[tuple[float, Array]] = deque()
+        self._ts = np.zeros(0)  # the samples' times, at an update
+        self._pending: deque[tuple[float, float, Array, Array]] = deque()
+        self._prev: tuple[float, float, Array, Array] | None = None  # the last motion (t0, t1, R, cov)
+        self.updates = 0
+        self.gated = 0
+        # td shown to exist: known within GYRO_USE_SIGMA_S and GYRO_USE_SIGNIFICANCE sigmas from zero
+        # (held while over half that), after the last update
+        self.shown = False
+
+    @property
+    def td(self) -> float:
+        return float(self.x[0])
+
+    @property
+    def sigma(self) -> float:
+        """Standard deviation of ``td`` [s]."""
+        return float(np.sqrt(self.P[0, 0]))
+
+    @property
+    def correction(self) -> float:
+        """The offset to take off the camera's stamps [s]: ``td`` once shown to exist (``shown``),
+        else 0."""
+        return self.td if self.shown else 0.0
+
+    def add_imu(self, t_s: float, gyro: Array) -> None:
+        """One gyro sample [rad/s, body] at IMU time ``t_s``, in time order."""
+        if self._imu and t_s <= self._imu[-1][0]:
+            return
+        g = np.asarray(gyro, float)
+        if not np.all(np.isfinite(g)):
+            return
+        self._imu.append((float(t_s), g))
+        while len(self._imu) > 2 and self._imu[1][0] < t_s - GYRO_KEEP_S:
+            self._imu.popleft()
+        while self._pending and self._pending[0][1] - self.td + GYRO_WAIT_S < t_s:
+            self._update(*self._pending.popleft())
+
+    def add_motion(self, t0_s: float, t1_s: float, R_b0_b1: Array, cov_rot_b0: Array) -> None:
+        """The camera's body rotation from ``t0_s`` to ``t1_s`` (its stamps) with its covariance (3, 3)
+        [rad^2, left perturbation in b0]; successive motions from one keyframe are differenced into
+        frame-to-frame increments."""
+        R = np.asarray(R_b0_b1, float)
+        C = np.asarray(cov_rot_b0, float)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(C))) or t1_s <= t0_s:
+            return
+        prev, self._prev = self._prev, (t0_s, t1_s, R, C)
+        if prev is not None and prev[0] == t0_s and prev[1] < t1_s:
+            # between the two motions' ends, b1 of the previous to b1 of this; their keyframe's error cancels
+            inc = (prev[1], t1_s, prev[2].T @ R, prev[2].T @ (C + prev[3]) @ prev[2])
+        else:
+            inc = (t0_s, t1_s, R, C)
+        if inc[1] - inc[0] > GYRO_MAX_SPAN_S:
+            return
+        self._pending.append(inc)
+        if len(self._pending) > MAX_PENDING:
+            self._pending.popleft()
+        while self._pending and self._imu and self._pending[0][1] - self.td + GYRO_WAIT_S < self._imu[-1][0]:
+            self._update(*self._pending.popleft())
+
+    def _rate(self, tau: float, side: int) -> tuple[Array, float] | None:
+        """The body rate at IMU time ``tau`` [rad/s], a line fitted to ``GYRO_RATE_SAMPLES`` samples
+        before (``side`` -1) or after (+1) the two that bracket ``tau``, extrapolated to it: none of
+        the samples the increment's integral weighs at that end, whose noise would otherwise be in
+        both the residual and its Jacobian (a bias of about minus half a sample period where the
+        rate hardly changes: -4 ms on a hover). With the extrapolation's variance per unit sample
+        variance; the fit's residuals update the gyro's sample variance ``gyro_var``. None without
+        the samples."""
+        ts = self._ts
+        i = int(np.searchsorted(ts, tau, side="right"))  # ts[i-1] <= tau < ts[i]
+        lo, hi = (i - 1 - GYRO_RATE_SAMPLES, i - 1) if side < 0 else (i + 1, i + 1 + GYRO_RATE_SAMPLES)
+        if lo < 0 or hi > len(ts):
+            return None
+        t = ts[lo:hi] - tau
+        g = np.array([self._imu[k][1] for k in range(lo, hi)])
+        A = np.stack([np.ones_like(t), t], axis=1)
+        coef, *_ = np.linalg.lstsq(A, g, rcond=None)
+        res = g - A @ coef
+        var = (res**2).sum(axis=0) / (len(t) - 2)
+        self._n_fits += 1
+        w = max(GYRO_NIS_ALPHA, 1.0 / self._n_fits)  # a running mean until it has ~1 / alpha fits, then forgetting
+        self.gyro_var = var if self.gyro_var is None else (1 - w) * self.gyro_var + w * var
+        return coef[0], float(np.linalg.inv(A.T @ A)[0, 0])
+
+    def _integrate(self, a: float, b: float, bias: Array) -> Array | None:
+        """The gyro's rotation over IMU time [a, b] (each interval's mean rate), or None when the
+        samples do not cover it."""
+        ts = self._ts
+        if not len(ts) or ts[0] > a or ts[-1] < b:
+            return None
+        R = np.eye(3)
+        k = max(int(np.searchsorted(ts, a, side="right")) - 1, 0)  # ts[k] <= a
+        while k + 1 < len(ts) and ts[k] < b:
+            lo, hi = max(ts[k], a), min(ts[k + 1], b)
+            if hi > lo:
+                R = R @ so3_exp((0.5 * (self._imu[k][1] + self._imu[k + 1][1]) - bias) * (hi - lo))
+            k += 1
+        return R
+
+    def _update(self, t0: float, t1: float, R_c: Array, C: Array) -> None:
+        td, bias = self.x[0], self.x[1:]
+        a, b = t0 - td, t1 - td
+        self._ts = np.array([t for t, _ in self._imu])
+        R_g = self._integrate(a, b, bias)
+        if R_g is None:
+            return
+        if self.t is not None and t1 > self.t:
+            dt = t1 - self.t
+            self.P[0, 0] += GYRO_TD_WALK**2 * dt
+            self.P[1:, 1:] += np.eye(3) * GYRO_BIAS_WALK**2 * dt
+        self.t = t1 if self.t is None else max(self.t, t1)
+        span = b - a
+        e0, e1 = self._rate(a, -1), self._rate(b, +1)
+        if e0 is None or e1 is None or self.gyro_var is None:
+            return
+        r = so3_log(R_g.T @ R_c)
+        J = (e1[0] - bias) - R_g.T @ (e0[0] - bias)  # r moves with td as this
+        # the rates' own noise is in J: regression calibration (Carroll et al., "Measurement Error
+        # in Nonlinear Models", ch. 4) takes E[J | J measured] = lambda J, lambda its signal's share
+        # of its variance per axis (the running mean square less the noise), so that gyro noise
+        # between the frames of a smooth flight is not taken for information on td
+        n2 = self.gyro_var * (e0[1] + e1[1])
+        self._n_j += 1
+        w = max(GYRO_NIS_ALPHA, 1.0 / self._n_j)
+        self.j2 = J**2 if self.j2 is None else (1 - w) * self.j2 + w * J**2
+        signal = np.maximum(self.j2 - n2, 0.0)
+        J = J * signal / (signal + n2 + 1e-30)
+        H = np.zeros((3, 4))
+        H[:, 0] = -J  # the error e = td_true - td_hat: r = H e + v
+        H[:, 1:] = -span * np.eye(3)
+        sq = np.sqrt(self.scale)
+        Rn = sq[:, None] * (R_c.T @ C @ R_c) * sq[None, :] + np.eye(3) * GYRO_NOISE**2 * span
+        S = H @ self.P @ H.T + Rn
+        try:
+            d2 = float(r @ np.linalg.solve(S, r))
+            K = np.linalg.solve(S, H @ self.P).T
+        except np.linalg.LinAlgError:
+            return
+        if not np.isfinite(d2):
+            return
+        # each axis's scale follows its normalised squared innovation (an outlier's capped at the
+        # gate), so a camera covariance too small for its residuals is scaled until they pass
+        d_ax = np.minimum(r**2 / np.diag(S), GYRO_GATE_CHI2 / 3.0)
+        self.scale = np.maximum(1.0, self.scale * (1 + GYRO_NIS_ALPHA * (d_ax - 1)))
+        if d2 > GYRO_GATE_CHI2:
+            self.gated += 1
+            return
+        self.x = self.x + K @ r
+        IKH = np.eye(4) - K @ H
+        self.P = IKH @ self.P @ IKH.T + K @ Rn @ K.T
+        self.updates += 1
+        k = GYRO_USE_SIGNIFICANCE * (0.5 if self.shown else 1.0)
+        self.shown = self.sigma < GYRO_USE_SIGMA_S and abs(self.td) > k * self.sigma
