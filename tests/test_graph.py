@@ -155,6 +155,43 @@ def test_graph_resets_after_a_solver_failure() -> None:
     assert res and e.max() < 0.005  # carried on from the last good state
 
 
+def test_a_collapsed_marginal_does_not_reach_the_estimate() -> None:
+    """iSAM2 once returned a pose marginal of 4e-20 (lab_realistic's fov_exit, the rig back after
+    3 s out of view): the estimate stands and the previous marginal stands in, so the fused
+    covariance stays sane (NEES ~1e12 at that pose before) and the attitude is not restarted from
+    the IMU's prediction (which left it 3 deg off at 0.1 deg sigma)."""
+    rng = np.random.default_rng(3)
+    imu, meas, cov = synthetic(4.0, rng)
+    g = PoseGraph()
+    run_backend(g, imu, meas[:60], cov)
+
+    class Collapsing:  # the smoother, except that its next marginal has collapsed
+        def __init__(self, inner):
+            self.inner, self.left = inner, 1
+
+        def marginalCovariance(self, key):
+            m = self.inner.marginalCovariance(key)
+            if self.left and m.shape == (6, 6):
+                self.left -= 1
+                return m * 1e-16
+            return m
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+    before = g.P_pose.copy()
+    g.smoother = Collapsing(g.smoother)
+    res = run_backend(g, imu, meas[60:61], cov)
+    assert g.counts["graph_marginal_collapsed"] == 1 and g.counts["graph_reset"] == 0
+    np.testing.assert_allclose(g.P_pose, before)
+    e, Tt = res[0]
+    assert np.linalg.eigvalsh(e.cov).min() > 1e-10
+    assert np.linalg.norm(e.T_world_body[:3, 3] - Tt[:3, 3]) < 0.005
+    out = run_backend(g, imu, meas[61:], cov)
+    r, p = nees(out)
+    assert r < 10 and p < 10
+
+
 def test_graph_on_a_rendered_log_matches_the_ekf(cruise_log: Path) -> None:
     a = run_log(cruise_log, fusion="ekf").fused_estimates
     b = run_log(cruise_log, fusion="graph").fused_estimates

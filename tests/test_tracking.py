@@ -147,3 +147,35 @@ def test_a_wrong_triangulation_keeps_the_other_cameras():
             assert tr.counts["dropped_observations"] == 1
         else:  # no prediction to start from: the single-camera fallback, flagged as such
             assert est.mode in ("pnp", "rejected", "lost")
+
+
+def test_three_markers_in_one_view_need_a_prediction():
+    """One camera sees three markers, nothing triangulated: P3P fits up to four poses exactly, so
+    nothing checks the blobs' labels or the branch. With a prediction it picks the branch and the
+    dynamics gate checks it; without one (re-acquiring after 0.5 s out of view) no pose is made
+    (lab_realistic's fov_exit had one 7.6 m off at 8 cm sigma)."""
+    from uavtrack.core.detect import Blob
+    from uavtrack.frames import make_T, R_from_rpy, transform_points
+    from uavtrack.rig import load_rig
+    from uavtrack.tracking import _Cand
+
+    rig = load_rig()
+    T = make_T(R_from_rpy(0.05, -0.03, 0.4), np.array([0.2, -0.1, 1.2]))
+    for with_pred in (True, False):
+        tr = RigTracker(rig)
+        pw = transform_points(T, tr.X_body)
+        ci = 0
+        cam = tr.cams[ci]
+        used = {}
+        for mi in range(3):
+            pc = transform_points(tr.T_cam_world[ci], pw[mi:mi + 1])[0]
+            s = 0.2 / cam.model.fx
+            used[mi] = [_Cand(ci, Blob("x", np.zeros(2), np.eye(2), 10.0, 10, 2.0), pc[:2] / pc[2], s * s * np.eye(2),
+                              np.zeros(2), 1.5)]
+        T_pred = make_T(R_from_rpy(0.06, -0.02, 0.41), np.array([0.21, -0.09, 1.19])) if with_pred else None
+        est = tr._solve(1_000_000_000, [], np.zeros((0, 3)), used, T_pred)
+        if with_pred:
+            assert est.valid and est.mode == "pnp"
+            assert np.linalg.norm(est.T_world_body[:3, 3] - T[:3, 3]) < 1e-3
+        else:
+            assert not est.valid and est.mode == "lost" and tr.counts["p3p_without_prediction"] == 1

@@ -6,9 +6,11 @@ per marker, the combination of one candidate per camera (distractors give severa
 views and the lowest reprojection error wins, the rest are rejected. Then the pose: Kabsch on
 >= 3 triangulated markers, the planar yaw fit on 2, the prediction when three or more
 triangulations do not fit the body and two cameras see it, PnP on the best single view when no
-marker is seen twice; all followed by the multi-view reprojection refinement (``core.rigidfit``),
-which drops the observations it does not explain one at a time (never down to one camera), and
-gates on reprojection error, rigid-body consistency and the vehicle's dynamics limits.
+marker is seen twice (four or more markers, or three with a prediction to pick the P3P branch and
+gate it: an exact three-point fit with neither is not made); all followed by the multi-view
+reprojection refinement (``core.rigidfit``), which drops the observations it does not explain one
+at a time (never down to one camera), and gates on reprojection error, rigid-body consistency and
+the vehicle's dynamics limits.
 """
 
 from __future__ import annotations
@@ -865,6 +867,13 @@ class RigTracker:
             r = cvad.pnp_ransac(X, xy)
             if r is not None:
                 sols = [r]
+        elif T_pred is None:
+            # three markers in one view fit up to four poses exactly: nothing checks the blobs' labels
+            # or picks the branch, and with no prediction nothing gates it (lab_realistic's fov_exit,
+            # re-acquiring after 0.5 s out of view: a pose 7.6 m off at 8 cm sigma); wait for a 4th
+            # marker or a second camera
+            self.counts["p3p_without_prediction"] += 1
+            return None, "lost"
         else:
             sols = cvad.p3p(X, xy)
         if not sols:
@@ -872,8 +881,6 @@ class RigTracker:
         Ts = [T_world_cam @ make_T(R, t) for R, t in sols]
         if T_pred is not None and len(Ts) > 1:
             Ts.sort(key=lambda T: np.linalg.norm(T[:3, 3] - T_pred[:3, 3]) + rotation_angle(T[:3, :3] @ T_pred[:3, :3].T))
-        elif len(Ts) > 1:
-            Ts.sort(key=lambda T: -T[2, 2])  # no prior: the most upright solution
         # keep only the best camera's observations for a single-view fit
         for mi in list(used):
             used[mi] = [c for c in used[mi] if c.cam == best]

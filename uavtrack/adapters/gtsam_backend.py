@@ -29,7 +29,12 @@ Gating: before a prior or between factor is added, its Mahalanobis distance agai
 IMU-predicted state (covariance: the last node's marginal plus the preintegration's) is checked
 against the chi-square 99.9 % bound; NaN / non-positive-definite covariances are refused. An
 ``IndeterminantLinearSystemException`` (or any gtsam failure) resets the smoother from the last
-good state, with a diagnostic count.
+good state, with a diagnostic count. A marginal covariance of the newest pose that has collapsed
+(an eigenvalue under ``MIN_MARGINAL_VAR``: iSAM2 returned one of 4e-20 once, on the realistic
+rig's ``fov_exit`` as the rig came back after 3 s out of view, which made that estimate's NEES
+1e12) is replaced by the previous node's, the estimate kept (``graph_marginal_collapsed``;
+restarting the smoother there from the IMU's prediction left the attitude 3 deg off at 0.1 deg
+sigma for the rest of the run).
 
 Covariances: ours are over [dtheta, dp] as left perturbations in the world frame; gtsam's Pose3
 tangent is [omega, v] on the right, in the body frame: ``omega = R^T dtheta``, ``v = R^T dp``
@@ -54,6 +59,9 @@ from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigE
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
+# no pose of ours is known to better than a micrometre or a microradian: a marginal under this
+# (its smallest eigenvalue) is a numerical collapse, not information
+MIN_MARGINAL_VAR = 1e-12
 
 
 def _blk3(S_pos: Array) -> Array:
@@ -263,7 +271,11 @@ class PoseGraph:
             vel = est.atVector(V(self.k))
             self.bias = est.atConstantBias(B(self.k))
             self.nav = gtsam.NavState(pose, vel)
-            self.P_pose = self.smoother.marginalCovariance(X(self.k))
+            P_pose = np.asarray(self.smoother.marginalCovariance(X(self.k)), float)
+            if np.all(np.isfinite(P_pose)) and np.linalg.eigvalsh(0.5 * (P_pose + P_pose.T)).min() >= MIN_MARGINAL_VAR:
+                self.P_pose = P_pose
+            else:  # the estimate stands; the previous node's marginal stands in for the collapsed one
+                self.counts["graph_marginal_collapsed"] += 1
             self.P_vel = self.smoother.marginalCovariance(V(self.k))
             if self.q is not None and Q(self.q) in stamps:  # the rig's correlated error just added
                 self.b_est = np.asarray(est.atPoint3(Q(self.q)), float)

@@ -182,8 +182,11 @@ GYRO_KEEP_S = 2.0  # IMU history kept [s]
 GYRO_RATE_SAMPLES = 6  # samples in the line each end's rate is extrapolated from
 GYRO_WAIT_S = 0.05  # an increment waits for this much IMU past its end (the rate's samples after it)
 GYRO_NIS_ALPHA = 0.02  # the measurement noise's scale follows the innovations' mean NIS over ~50 increments
-GYRO_USE_SIGMA_S = 0.5e-3  # the offset is taken off once known this well ...
-GYRO_USE_SIGNIFICANCE = 3.0  # ... and this many sigmas from zero (held while above half of it)
+GYRO_USE_SIGMA_S = 0.5e-3  # the offset is taken off once known this well, ...
+GYRO_USE_SIGNIFICANCE = 4.0  # ... this many sigmas from zero ...
+GYRO_USE_MIN_S = 1e-3  # ... and at least this large (held while over half of both): closed-loop flights
+# with no offset read 0.3-0.5 ms at 3.2-3.4 sigma in a car landing's descent and 1.6 ms at 3.4 sigma in
+# a following flight's first seconds (benchmarks/follow.py, seed 9): model error, not a clock
 
 
 class GyroTimeshift:
@@ -224,8 +227,8 @@ class GyroTimeshift:
         self._prev: tuple[float, float, Array, Array] | None = None  # the last motion (t0, t1, R, cov)
         self.updates = 0
         self.gated = 0
-        # td shown to exist: known within GYRO_USE_SIGMA_S and GYRO_USE_SIGNIFICANCE sigmas from zero
-        # (held while over half that), after the last update
+        # td shown to exist (after the last update): known within GYRO_USE_SIGMA_S, GYRO_USE_SIGNIFICANCE
+        # sigmas and GYRO_USE_MIN_S from zero (held while over half of both)
         self.shown = False
 
     @property
@@ -369,5 +372,6 @@ class GyroTimeshift:
         IKH = np.eye(4) - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ Rn @ K.T
         self.updates += 1
-        k = GYRO_USE_SIGNIFICANCE * (0.5 if self.shown else 1.0)
-        self.shown = self.sigma < GYRO_USE_SIGMA_S and abs(self.td) > k * self.sigma
+        h = 0.5 if self.shown else 1.0
+        self.shown = self.sigma < GYRO_USE_SIGMA_S and abs(self.td) > h * max(GYRO_USE_SIGNIFICANCE * self.sigma,
+                                                                              GYRO_USE_MIN_S)
