@@ -40,7 +40,8 @@ from sim.scenarios import Scenario, builtin_names, load_scenario
 from sim.trajectory import TruthSample
 from sim.wind import WindField, WindSpec
 from uavtrack import __version__
-from uavtrack.adapters.jpeg import encode_jpeg
+from uavtrack.adapters.jpeg import JpegImage, encode_jpeg
+from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.adapters.mavlink import UdpTransport
 from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
@@ -108,7 +109,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         flavour: str = "px4", stop: threading.Event | None = None, believed: Rig | None = None,
         autopilot_params: dict[str, float] | None = None, vision_message: str = "odometry",
         servo: str = "pbvs", landing: str = "companion", servo_params: dict[str, float] | None = None,
-        rig_errors: str = "white") -> FlightResult:
+        rig_errors: str = "white", frames: str = "jpeg") -> FlightResult:
     """Fly ``mission`` ("land" or "height") from the scenario's start pose (or ``start``). ``stop``
     ends the flight at the next tick with a whole log (metadata ``uavtrack.flight.interrupted``).
     ``rig`` is the world's (rendering, truth); ``believed`` (default ``rig``) the pipeline's: the
@@ -119,7 +120,11 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
     ``landing`` "autopilot" hands a land_car landing to the mock's precision landing on the
     LANDING_TARGET stream (sim/autopilot/precland.py) once over the board. ``servo_params``: pad
     landing controller settings that differ from :class:`ServoConfig`'s defaults (e.g.
-    ``{"dob_bandwidth": 4.0}``)."""
+    ``{"dob_bandwidth": 4.0}``). ``frames``: what the pipeline is fed, "jpeg" (default: each
+    camera's JPEG, as the log stores it and a replay reads it; the external ones decoded by the
+    tracker where it searches) or "raw" (the rendered image, without compression: a diagnostic)."""
+    if frames not in ("jpeg", "raw"):
+        raise UavtrackError(f"frames must be 'jpeg' or 'raw', not {frames!r}")
     out = Path(out)
     car: CarPath | None = None
     policy = FusionPolicy(rig_error_model=rig_errors)  # checked before the autopilot and the pipeline start
@@ -348,14 +353,20 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 if onboard:
                     pads = [car.T_world_pad(t_s + jit + d) for d in subs] if car is not None else None
                     img = world.onboard.render(poses, scenario.gain(t_s), rng, scenario.noise.pixel_scale, pads)
-                    feed = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
                     mt = None
                 else:
                     blinded = scenario.blinded(cam.name, t_s) or any(
                         c in ("all", cam.name) and a <= t_s <= b for c, a, b in blind)
                     img, mt = world.external[ci].render(poses, scenario.gain(t_s), blinded, rng,
                                                         scenario.noise.pixel_scale)
-                    feed = img
+                # the camera's JPEG, as a recording stores it and a replay reads it
+                jpeg = encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling, cam.jpeg_restart)
+                if frames == "raw":  # the rendered image itself (no compression: a diagnostic)
+                    feed = img if not onboard or img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                elif onboard:
+                    feed = decode_jpeg(jpeg, grey=True)
+                else:  # decoded by the tracker where it searches, as the replay's rig worker does
+                    feed = JpegImage(jpeg)
                 t_cap = time.perf_counter()  # the frame exists from here on
                 lat = scenario.latency
                 if realtime:
@@ -366,8 +377,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
                 else:  # exposure -> estimate: the pipeline gets the frame this much later (lockstep)
                     d = lat.image_s + (clk.uniform(-lat.image_jitter_s, lat.image_jitter_s) if lat.image_jitter_s else 0.0)
                     heapq.heappush(arrivals, (t_ns + int(round(d * 1e9)), next(arrival_k), cam.name, stamp_ns, feed))
-                # the log stores the frame as a recording does (off the control path)
-                rec.image(cam.name, stamp_ns, encode_jpeg(img, cam.jpeg_quality, cam.jpeg_sampling, cam.jpeg_restart))
+                rec.image(cam.name, stamp_ns, jpeg)
                 if frame_k[ci] % int(round(cam.rate_hz)) == 1:
                     rec.calibration(cam.name, stamp_ns, cam.model)
                 if mt is not None:
@@ -450,6 +460,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fusion", choices=("ekf", "graph"), default="ekf")
     p.add_argument("--rig-errors", choices=("white", "markov"), default="white",
                    help="the fusion's model of the rig's correlated errors (as uavtrack replay's)")
+    p.add_argument("--frames", choices=("jpeg", "raw"), default="jpeg",
+                   help="what the pipeline is fed: each camera's JPEG (default, as the log stores it) or the "
+                        "rendered image (no compression; a diagnostic)")
     p.add_argument("--mission", choices=("land", "height", *TARGET_MISSIONS), default="land",
                    help="land on the pad, hold heights, follow the scenario's car, or land on it")
     p.add_argument("--servo", choices=LAWS, default="pbvs",
@@ -505,7 +518,7 @@ def run_fly(args: argparse.Namespace) -> int:
         r = fly(scenario, rig, args.seed, out, fusion=args.fusion, mission=args.mission, start=start,
                 height_steps=steps, blind=blind, kill_bridge_at=args.kill_bridge_at, realtime=args.realtime,
                 flavour=args.flavour, stop=sig.event, vision_message=args.vision_message, servo=args.servo,
-                landing=args.landing, rig_errors=args.rig_errors)
+                landing=args.landing, rig_errors=args.rig_errors, frames=args.frames)
     print(f"wrote {r.path} and {r.path.with_suffix('.tlog')}{' (interrupted, the log is whole)' if r.interrupted else ''}: "
           f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s, "
           f"{r.frame_sets} frame sets, final state {r.final_state}")

@@ -72,3 +72,22 @@ def test_closed_loop_with_unsynchronised_rolling_shutter_cameras(tmp_path: Path)
     assert len(stamps) < 0.995 * 16 * 30 and any(s % 1_000_000 for s in stamps)  # drops; stamps off the tick
     rep = compute(load_run(out))["sources"]["rig"]["phases"]["all"]
     assert rep["pos_rmse_m"] < 1e-3, rep["pos_rmse_m"]
+
+
+def test_a_flight_sees_what_a_replay_of_its_log_sees(tmp_path: Path) -> None:
+    """The closed loop feeds the pipeline each camera's JPEG, as its log stores them: the rig's and
+    the odometry's poses of the flight are those of a replay of its log, to the bit (fed the
+    rendered images, as it was, they differed by up to 7 mm: the closed loop saw no compression)."""
+    from uavtrack.pipeline import run_log
+    from uavtrack.report import load_run
+
+    out = tmp_path / "f.mcap"
+    fly(load_scenario("landing"), load_rig(DEFAULT_RIG), 1, out, duration=1.5, progress=False)
+    res = run_log(out)
+    flown = load_run(out)
+    for src, replayed in (("rig", res.rig_estimates), ("odometry", res.odometry_estimates)):
+        a = flown.sources[src]
+        at = {int(t): T for t, T in zip(a.t_ns, a.T)}
+        pairs = [(at[e.t_ns], e.T_world_body) for e in replayed if e.valid and e.t_ns in at]
+        assert len(pairs) >= 0.9 * len(at) and len(pairs) > 30, (src, len(pairs), len(at))
+        assert max(float(np.abs(x - y).max()) for x, y in pairs) < 1e-9, src
