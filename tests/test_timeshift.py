@@ -10,7 +10,7 @@ from sim.imu import ImuModel
 from sim.record import IMU_RATE_HZ
 from sim.scenarios import load_scenario
 from uavtrack.frames import make_T, so3_exp
-from uavtrack.fusion.timeshift import CameraImuTimeshift
+from uavtrack.fusion.timeshift import CameraImuTimeshift, GyroTimeshift
 
 
 def run(scenario: str, td_true: float, seconds: float = 10.0, seed: int = 4, imu_lead_s: float = 0.05
@@ -71,12 +71,11 @@ def test_poses_ahead_of_the_imu_wait_for_it(td_true: float) -> None:
 
 # -- the onboard camera against the gyro (GyroTimeshift) ------------------------------------------
 def gyro_run(scenario: str | None, td_true: float, seconds: float = 10.0, seed: int = 4, rot_sigma: float = 1e-4,
-             keyframe_every: int = 8) -> "GyroTimeshift":
+             keyframe_every: int = 8) -> GyroTimeshift:
     """Camera rotations at 30 Hz from keyframes (every ``keyframe_every`` frames), stamped so that a
     frame stamped t shows the body at IMU time t - td_true, with ``rot_sigma`` [rad] of noise per
     frame; the IMU is the simulator's (noise, bias). ``scenario`` None: the closed loop's wobble,
     body rates of 0.5-1 rad/s at 1.2-2 Hz about roll and pitch."""
-    from uavtrack.fusion.timeshift import GyroTimeshift
     from uavtrack.frames import so3_log
 
     sc = load_scenario(scenario or "hover", duration=seconds + 1.0)
