@@ -7,10 +7,12 @@ stamp error; the per-camera part relative to each other is :mod:`uavtrack.core.c
 filter runs beside the fusion, on the same inputs, so the fusion's contract is untouched: state
 = the 15-dim error state of :mod:`uavtrack.core.eskf` plus td. A rig pose is applied at IMU time
 t - td_hat; its residual's Jacobian with respect to td is -[w_world; v] (rotation and position
-move with the body's angular and linear velocity). The IMU is integrated with the midpoint rule in
-time and with the attitude at the middle of each step for the specific force: a zero-order hold
-delays the integrated trajectory by half a sample (2.5 ms at 200 Hz), which would show up whole
-in td.
+move with the body's angular and linear velocity). The IMU is integrated by the fusion's one rule
+(:class:`~uavtrack.fusion.contract.ImuBuffer`: each interval's mean, held past the newest sample),
+with the attitude at the middle of each step for the specific force: a zero-order hold delays
+the integrated trajectory by half a sample (2.5 ms at 200 Hz), which would show up whole in td.
+(Until session 25 this filter had a rule of its own, the samples interpolated at each step's
+middle.)
 
 What informs td is the body's motion changing (acceleration, rotation rate): on a gentle flight
 its sigma stays near a millisecond, and says so.
@@ -26,13 +28,14 @@ Pure math: arrays in, arrays out.
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, deque
 
 import numpy as np
 from numpy.typing import NDArray
 
 from uavtrack.core import eskf
 from uavtrack.frames import so3_exp, so3_log
+from uavtrack.fusion.contract import ImuBuffer
 
 Array = NDArray[np.float64]
 
@@ -61,8 +64,9 @@ class CameraImuTimeshift:
         self.x: eskf.Nominal | None = None
         self.P = np.zeros((DIM, DIM))
         self.t: float | None = None  # the filter's IMU time [s]
-        self._imu: list[tuple[float, Array, Array]] = []  # samples not yet integrated past
-        self._held: tuple[float, Array, Array] | None = None  # the newest sample at or before self.t
+        # the samples not yet integrated, and the one integration rule (the fusion's: each interval's mean)
+        self._buf = ImuBuffer()
+        self._counts: Counter[str] = Counter()
         self._newest: float | None = None  # the newest IMU sample's time [s]
         self._pending: deque[tuple[float, Array, Array]] = deque()  # poses the IMU has not reached
         self.updates = 0
@@ -78,37 +82,27 @@ class CameraImuTimeshift:
         """One IMU sample (body rate [rad/s], specific force [m/s^2]) at IMU time ``t_s``, in time order."""
         if self._newest is not None and t_s <= self._newest:
             return
-        self._imu.append((float(t_s), np.asarray(gyro, float), np.asarray(accel, float)))
+        self._buf.add(int(round(t_s * 1e9)), gyro, accel, self._counts)
         self._newest = float(t_s)
         while self._pending and self._pending[0][0] - self.td <= self._newest:
             self._update(*self._pending.popleft())
 
     def _advance(self, t: float) -> None:
+        """Propagate the state and covariance to IMU time ``t`` [s] over the buffer's intervals
+        (:meth:`ImuBuffer.intervals`, the fusion's rule), each step's specific force rotated by the
+        attitude at its middle."""
         assert self.x is not None and self.t is not None
-        while self._imu and self._imu[0][0] <= self.t:
-            self._held = self._imu.pop(0)
-        while self.t < t and self._held is not None:
-            t_end = min(self._imu[0][0], t) if self._imu else t
-            dt = t_end - self.t
-            if dt > 0:
-                t0, g0, a0 = self._held
-                if self._imu:  # the samples interpolated at the step's middle
-                    t1, g1, a1 = self._imu[0]
-                    f = ((self.t + t_end) / 2 - t0) / (t1 - t0)
-                    g, a = g0 + f * (g1 - g0), a0 + f * (a1 - a0)
-                else:
-                    g, a = g0, a0
-                F15, Q15 = eskf.transition(self.x, a, dt, self.noise)
-                F = np.eye(DIM)
-                F[:15, :15] = F15
-                self.x = _propagate_mid(self.x, g, a, dt)
-                self.P = F @ self.P @ F.T
-                self.P[:15, :15] += Q15
-            self.t = t_end
-            while self._imu and self._imu[0][0] <= self.t:
-                self._held = self._imu.pop(0)
-            if not self._imu:
-                break
+        steps, reached = self._buf.intervals(int(round(self.t * 1e9)), int(round(t * 1e9)), consume=True)
+        for g, a, dt in steps:
+            if dt <= 0:
+                continue
+            F15, Q15 = eskf.transition(self.x, a, dt, self.noise)
+            F = np.eye(DIM)
+            F[:15, :15] = F15
+            self.x = _propagate_mid(self.x, g, a, dt)
+            self.P = F @ self.P @ F.T
+            self.P[:15, :15] += Q15
+        self.t = max(self.t, reached * 1e-9)
 
     def add_pose(self, t_s: float, T_world_body: Array, cov: Array) -> str:
         """A rig pose stamped ``t_s`` [s] with its covariance (6, 6) over [dtheta, dp]: "init",
@@ -127,9 +121,8 @@ class CameraImuTimeshift:
     def _update(self, t_s: float, T_world_body: Array, cov: Array) -> str:
         tau = t_s - self.td
         if self.x is None:
-            while self._imu and self._imu[0][0] <= tau:
-                self._held = self._imu.pop(0)
-            if self._held is None:
+            self._buf.drop_through(int(round(tau * 1e9)))
+            if self._buf.last is None:
                 return "skipped"
             self.x = eskf.Nominal(T_world_body[:3, 3].copy(), np.zeros(3), T_world_body[:3, :3].copy(),
                                   np.zeros(3), np.zeros(3))
@@ -143,13 +136,13 @@ class CameraImuTimeshift:
             self.t = tau
             return "init"
         assert self.t is not None
-        if tau <= self.t or self._held is None:
+        if tau <= self.t or self._buf.last is None:
             return "skipped"
         self._advance(tau)
         r, H15 = eskf.pose_residual(self.x, T_world_body[:3, :3], T_world_body[:3, 3])
         H = np.zeros((6, DIM))
         H[:, :15] = H15
-        g = self._held[1]
+        g = self._buf.last[0]  # the rate at the pose: the latest sample at or before it
         H[0:3, TD_] = -(self.x.R @ (g - self.x.b_g))
         H[3:6, TD_] = -self.x.v
         S = H @ self.P @ H.T + cov
