@@ -4,9 +4,9 @@ Lockstep (default): one simulated clock at 1 kHz. Each tick the autopilot steps 
 bridge's datagrams, flies its dynamics, sends telemetry); IMU samples are made at 200 Hz from the
 vehicle state, each the mean motion over its 5 ms interval stamped at its middle (a touchdown's
 impulse included: :func:`sim.imu.interval_sample`); each camera renders at its frame times
-(rounded to the tick) from the vehicle's true pose; the pipeline gets the camera's raw frame (the
-log stores it as JPEG, as a recording does) the scenario's ``[latency]`` after exposure, or
-without one once the IMU sample over the exposure has come (2.5-7.5 ms);
+(rounded to the tick) from the vehicle's true pose; the pipeline gets the camera's JPEG (as the
+log stores it; ``frames="raw"``: the rendered frame) the scenario's ``[latency]`` after exposure,
+or without one once the IMU sample over the exposure has come (2.5-7.5 ms);
 every external frame set gives a fused estimate, the companion turns it into a setpoint and sends
 it over UDP on loopback. Deterministic for a seed. ``realtime=True`` runs the autopilot in its own
 process on the wall clock and the loop paced to it, and measures the latency from image capture to
@@ -225,7 +225,7 @@ def fly(scenario: Scenario, rig: Rig, seed: int, out: str | Path, *, fusion: str
         arrivals: list = []  # (due_ns, k, camera, stamp_ns, image): frames on their way to the pipeline
         arrival_k = itertools.count()
 
-        def deliver(cam_name: str, stamp_ns: int, feed: np.ndarray, t_cap: float) -> None:
+        def deliver(cam_name: str, stamp_ns: int, feed: np.ndarray | JpegImage | None, t_cap: float) -> None:
             """The pipeline gets a frame (now), and the companion acts on its output."""
             o = pipe.on_image(cam_name, stamp_ns, feed)
             if o.rig is not None and kill_bridge_at is not None and t_s >= kill_bridge_at:

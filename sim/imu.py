@@ -53,3 +53,55 @@ def interval_sample(t0_s: float, v0_world: NDArray, R0_world_body: NDArray, t1_s
     a = (np.asarray(v1_world, float) - np.asarray(v0_world, float)) / dt
     return TruthSample(np.array([t1_s]), np.zeros((1, 3)), np.asarray(v1_world, float)[None], a[None], R_mid[None],
                        w[None])
+
+
+def camera_gyro_stream(scenario: str | None, td_true: float, seconds: float = 10.0, seed: int = 4,
+                       rot_sigma: float = 1e-4, keyframe_every: int = 8) -> list[tuple]:
+    """A body-fixed camera's rotations and the simulator's gyro, in the order a pipeline gets them:
+    ("imu", t [s], gyro (3,)) at 200 Hz and ("motion", t0, t1, R_b0_b1 (3, 3), cov (3, 3)) at 30 Hz
+    from keyframes every ``keyframe_every`` frames, each after the IMU up to 20 ms past its end. A
+    frame stamped t shows the body at IMU time t - ``td_true``, with ``rot_sigma`` [rad] of noise.
+    ``scenario`` None: the closed loop's wobble (body rates of 0.5-1 rad/s at 1.2-2 Hz about roll
+    and pitch), else that scenario's trajectory. For ``uavtrack.fusion.timeshift.GyroTimeshift``."""
+    from sim.record import IMU_RATE_HZ
+    from sim.scenarios import load_scenario
+
+    sc = load_scenario(scenario or "hover", duration=seconds + 1.0)
+    rng = np.random.default_rng(seed)
+    imu = ImuModel(sc.noise, np.random.default_rng([seed, 1]))
+    t_imu = np.arange(0.0, seconds + 0.5, 1.0 / IMU_RATE_HZ)
+    s = sc.trajectory.sample(t_imu)
+    if scenario is None:
+        fine = np.arange(0.0, seconds + 0.6, 1e-4)
+        w = np.stack([0.8 * np.sin(2 * np.pi * 1.7 * fine), 0.6 * np.sin(2 * np.pi * 1.2 * fine + 1.0),
+                      0.05 * np.sin(2 * np.pi * 0.3 * fine)], axis=1)
+        R = [np.eye(3)]
+        for wi in w[:-1]:
+            R.append(R[-1] @ so3_exp(wi * 1e-4))
+        R_fine = np.array(R)
+
+        def rot(t: NDArray) -> NDArray:
+            return R_fine[np.round(np.asarray(t) / 1e-4).astype(int)]
+
+        s.R_world_body[:] = rot(t_imu)
+        s.w_body[:] = w[np.round(t_imu / 1e-4).astype(int)]
+    else:
+        def rot(t: NDArray) -> NDArray:
+            return sc.trajectory.sample(np.asarray(t)).R_world_body
+
+    gyro, _ = imu.measure(s, 1.0 / IMU_RATE_HZ)
+    t_cam = np.arange(0.05, seconds, 1.0 / 30)
+    R_meas = np.array([so3_exp(rng.normal(0.0, rot_sigma, 3)) @ Ri for Ri in rot(t_cam - td_true)])
+    cov = np.eye(3) * (2 * rot_sigma**2)
+    out: list[tuple] = []
+    k, kf = 0, 0
+    for i, t in enumerate(t_cam):
+        while k < len(t_imu) and t_imu[k] <= t + 0.02:
+            out.append(("imu", t_imu[k], gyro[k]))
+            k += 1
+        if i > 0:
+            out.append(("motion", t_cam[kf], t, R_meas[kf].T @ R_meas[i], cov))
+        if i % keyframe_every == 0:
+            kf = i
+    out.extend(("imu", t_imu[j], gyro[j]) for j in range(k, len(t_imu)))
+    return out

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.imu import ImuModel
+from sim.imu import ImuModel, camera_gyro_stream
 from sim.record import IMU_RATE_HZ
 from sim.scenarios import load_scenario
 from uavtrack.frames import make_T, so3_exp
@@ -70,57 +70,15 @@ def test_poses_ahead_of_the_imu_wait_for_it(td_true: float) -> None:
 
 
 # -- the onboard camera against the gyro (GyroTimeshift) ------------------------------------------
-def gyro_run(scenario: str | None, td_true: float, seconds: float = 10.0, seed: int = 4, rot_sigma: float = 1e-4,
-             keyframe_every: int = 8) -> GyroTimeshift:
-    """Camera rotations at 30 Hz from keyframes (every ``keyframe_every`` frames), stamped so that a
-    frame stamped t shows the body at IMU time t - td_true, with ``rot_sigma`` [rad] of noise per
-    frame; the IMU is the simulator's (noise, bias). ``scenario`` None: the closed loop's wobble,
-    body rates of 0.5-1 rad/s at 1.2-2 Hz about roll and pitch."""
-    from uavtrack.frames import so3_log
-
-    sc = load_scenario(scenario or "hover", duration=seconds + 1.0)
-    rng = np.random.default_rng(seed)
-    imu = ImuModel(sc.noise, np.random.default_rng([seed, 1]))
-    t_imu = np.arange(0.0, seconds + 0.5, 1.0 / IMU_RATE_HZ)
-    if scenario is None:
-        fine = np.arange(0.0, seconds + 0.6, 1e-4)
-        w = np.stack([0.8 * np.sin(2 * np.pi * 1.7 * fine), 0.6 * np.sin(2 * np.pi * 1.2 * fine + 1.0),
-                      0.05 * np.sin(2 * np.pi * 0.3 * fine)], axis=1)
-        R = [np.eye(3)]
-        for wi in w[:-1]:
-            R.append(R[-1] @ so3_exp(wi * 1e-4))
-        R_fine = np.array(R)
-
-        def rot(t: np.ndarray) -> np.ndarray:
-            return R_fine[np.round(np.asarray(t) / 1e-4).astype(int)]
-
-        s = sc.trajectory.sample(t_imu)
-        s.R_world_body[:] = rot(t_imu)
-        s.w_body[:] = w[np.round(t_imu / 1e-4).astype(int)]
-    else:
-        def rot(t: np.ndarray) -> np.ndarray:
-            return sc.trajectory.sample(np.asarray(t)).R_world_body
-
-        s = sc.trajectory.sample(t_imu)
-    gyro, _ = imu.measure(s, 1.0 / IMU_RATE_HZ)
-    t_cam = np.arange(0.05, seconds, 1.0 / 30)
-    R_cam = rot(t_cam - td_true)
-    R_meas = np.array([so3_exp(rng.normal(0.0, rot_sigma, 3)) @ Ri for Ri in R_cam])
-    cov = np.eye(3) * (2 * rot_sigma**2)
+def gyro_run(scenario: str | None, td_true: float, seconds: float = 10.0, seed: int = 4) -> GyroTimeshift:
+    """The estimator over :func:`sim.imu.camera_gyro_stream` (camera rotations at 30 Hz with 0.1
+    mrad of noise, the simulator's gyro; ``scenario`` None: the closed loop's wobble)."""
     est = GyroTimeshift()
-    k, kf = 0, 0
-    for i, t in enumerate(t_cam):
-        while k < len(t_imu) and t_imu[k] <= t + 0.02:
-            est.add_imu(t_imu[k], gyro[k])
-            k += 1
-        if i > 0:
-            est.add_motion(t_cam[kf], t, R_meas[kf].T @ R_meas[i], cov)
-            assert np.all(np.isfinite(so3_log(R_meas[kf].T @ R_meas[i])))
-        if i % keyframe_every == 0:
-            kf = i
-    while k < len(t_imu):
-        est.add_imu(t_imu[k], gyro[k])
-        k += 1
+    for ev in camera_gyro_stream(scenario, td_true, seconds, seed):
+        if ev[0] == "imu":
+            est.add_imu(ev[1], ev[2])
+        else:
+            est.add_motion(*ev[1:])
     return est
 
 

@@ -189,13 +189,12 @@ class Pipeline:
         if camera == self.rig.onboard.name:
             assert self.odometry_stage is not None, "stages_here=False: onboard frames go to the workers"
             out = self._track(self.sets.before_onboard(t_ns))
-            fused = self.fusion.predict if self.fusion is not None else None
             mask, vehicle = None, None
             if self.target_stage is not None:
                 vehicle = self._vehicle_at(t_ns)
                 mask = self.target_stage.ground_mask(t_ns, vehicle[0] if vehicle else None)
-            step = self.odometry_stage.step(t_ns, img, self.rig_state, self.fused_for_onboard if fused else None,
-                                            out.rig, self.initial_pose, mask)
+            fused = self.fused_for_onboard if self.fusion is not None else None
+            step = self.odometry_stage.step(t_ns, img, self.rig_state, fused, out.rig, self.initial_pose, mask)
             out.odometry, out.motion = step.odometry, step.motion
             if self.target_stage is not None:
                 out.target = self.target_stage.step(t_ns, img, *(vehicle or (None, None)))

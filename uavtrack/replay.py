@@ -157,8 +157,9 @@ class ReplayResult:
         carried = (f"; slower cameras' last frames carried into {c.get('carried_pct', 0.0):.1f} % of the sets"
                    if len(set(c.get("rates_hz", {}).values())) > 1 else "")
         ob = c.get("onboard_imu_offset_ms", (0.0, float("nan"), 0.0, False))
-        return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; onboard camera-IMU offset {ob[0]:+.2f}+-{ob[1]:.2f} "
-                f"ms ({'taken off' if ob[2] else 'not shown' if not ob[3] else 'shown, not taken off'}); camera stamp errors (ms) {errs or 'none'}; "
+        ob_use = "taken off" if ob[2] else "shown, not taken off" if ob[3] else "not shown"
+        return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; onboard camera-IMU offset "
+                f"{ob[0]:+.2f}+-{ob[1]:.2f} ms ({ob_use}); camera stamp errors (ms) {errs or 'none'}; "
                 f"IMU samples dropped {c.get('imu_dropped', 0)}; stamps backwards {c.get('stamps_backwards', 0)}, "
                 f"jumped {c.get('stamps_jumped', 0)}{carried}")
 

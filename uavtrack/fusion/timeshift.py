@@ -214,8 +214,10 @@ class GyroTimeshift:
         self.j2: Array | None = None  # the running mean square of J per axis [(rad/s)^2]
         self._n_fits = 0
         self._n_j = 0
-        self._imu: deque[tuple[float, Array]] = deque()
-        self._ts = np.zeros(0)  # the samples' times, at an update
+        # the last GYRO_KEEP_S of gyro samples [ns], integrated by the fusion's one rule (the
+        # accelerometer's slot unused)
+        self._buf = ImuBuffer()
+        self._counts: Counter[str] = Counter()
         self._pending: deque[tuple[float, float, Array, Array]] = deque()
         self._prev: tuple[float, float, Array, Array] | None = None  # the last motion (t0, t1, R, cov)
         self.updates = 0
@@ -241,14 +243,9 @@ class GyroTimeshift:
 
     def add_imu(self, t_s: float, gyro: Array) -> None:
         """One gyro sample [rad/s, body] at IMU time ``t_s``, in time order."""
-        if self._imu and t_s <= self._imu[-1][0]:
-            return
-        g = np.asarray(gyro, float)
-        if not np.all(np.isfinite(g)):
-            return
-        self._imu.append((float(t_s), g))
-        while len(self._imu) > 2 and self._imu[1][0] < t_s - GYRO_KEEP_S:
-            self._imu.popleft()
+        t_ns = int(round(t_s * 1e9))
+        self._buf.add(t_ns, gyro, np.zeros(3), self._counts)
+        self._buf.drop_through(t_ns - int(GYRO_KEEP_S * 1e9))
         while self._pending and self._pending[0][1] - self.td + GYRO_WAIT_S < t_s:
             self._update(*self._pending.popleft())
 
@@ -271,24 +268,24 @@ class GyroTimeshift:
         self._pending.append(inc)
         if len(self._pending) > MAX_PENDING:
             self._pending.popleft()
-        while self._pending and self._imu and self._pending[0][1] - self.td + GYRO_WAIT_S < self._imu[-1][0]:
+        while (self._pending and self._buf.samples
+               and self._pending[0][1] - self.td + GYRO_WAIT_S < self._buf.samples[-1][0] * 1e-9):
             self._update(*self._pending.popleft())
 
-    def _rate(self, tau: float, side: int) -> tuple[Array, float] | None:
+    def _rate(self, ts: Array, gs: Array, tau: float, side: int) -> tuple[Array, float] | None:
         """The body rate at IMU time ``tau`` [rad/s], a line fitted to ``GYRO_RATE_SAMPLES`` samples
         before (``side`` -1) or after (+1) the two that bracket ``tau``, extrapolated to it: none of
         the samples the increment's integral weighs at that end, whose noise would otherwise be in
         both the residual and its Jacobian (a bias of about minus half a sample period where the
         rate hardly changes: -4 ms on a hover). With the extrapolation's variance per unit sample
-        variance; the fit's residuals update the gyro's sample variance ``gyro_var``. None without
-        the samples."""
-        ts = self._ts
+        variance; the fit's residuals update the gyro's sample variance ``gyro_var``. ``ts`` (n,) [s],
+        ``gs`` (n, 3): the samples. None without the samples."""
         i = int(np.searchsorted(ts, tau, side="right"))  # ts[i-1] <= tau < ts[i]
         lo, hi = (i - 1 - GYRO_RATE_SAMPLES, i - 1) if side < 0 else (i + 1, i + 1 + GYRO_RATE_SAMPLES)
         if lo < 0 or hi > len(ts):
             return None
         t = ts[lo:hi] - tau
-        g = np.array([self._imu[k][1] for k in range(lo, hi)])
+        g = gs[lo:hi]
         A = np.stack([np.ones_like(t), t], axis=1)
         coef, *_ = np.linalg.lstsq(A, g, rcond=None)
         res = g - A @ coef
@@ -298,26 +295,22 @@ class GyroTimeshift:
         self.gyro_var = var if self.gyro_var is None else (1 - w) * self.gyro_var + w * var
         return coef[0], float(np.linalg.inv(A.T @ A)[0, 0])
 
-    def _integrate(self, a: float, b: float, bias: Array) -> Array | None:
-        """The gyro's rotation over IMU time [a, b] (each interval's mean rate), or None when the
-        samples do not cover it."""
-        ts = self._ts
+    def _integrate(self, ts: Array, a: float, b: float, bias: Array) -> Array | None:
+        """The gyro's rotation over IMU time [a, b] [s] by :meth:`ImuBuffer.intervals`' rule (each
+        interval's mean rate), or None when the samples (times ``ts`` [s]) do not cover it."""
         if not len(ts) or ts[0] > a or ts[-1] < b:
             return None
         R = np.eye(3)
-        k = max(int(np.searchsorted(ts, a, side="right")) - 1, 0)  # ts[k] <= a
-        while k + 1 < len(ts) and ts[k] < b:
-            lo, hi = max(ts[k], a), min(ts[k + 1], b)
-            if hi > lo:
-                R = R @ so3_exp((0.5 * (self._imu[k][1] + self._imu[k + 1][1]) - bias) * (hi - lo))
-            k += 1
+        for g, _, dt in self._buf.intervals(int(round(a * 1e9)), int(round(b * 1e9)), consume=False)[0]:
+            R = R @ so3_exp((g - bias) * dt)
         return R
 
     def _update(self, t0: float, t1: float, R_c: Array, C: Array) -> None:
         td, bias = self.x[0], self.x[1:]
         a, b = t0 - td, t1 - td
-        self._ts = np.array([t for t, _ in self._imu])
-        R_g = self._integrate(a, b, bias)
+        ts = np.array([t for t, _, _ in self._buf.samples]) * 1e-9
+        gs = np.array([g for _, g, _ in self._buf.samples])
+        R_g = self._integrate(ts, a, b, bias)
         if R_g is None:
             return
         if self.t is not None and t1 > self.t:
@@ -326,7 +319,7 @@ class GyroTimeshift:
             self.P[1:, 1:] += np.eye(3) * GYRO_BIAS_WALK**2 * dt
         self.t = t1 if self.t is None else max(self.t, t1)
         span = b - a
-        e0, e1 = self._rate(a, -1), self._rate(b, +1)
+        e0, e1 = self._rate(ts, gs, a, -1), self._rate(ts, gs, b, +1)
         if e0 is None or e1 is None or self.gyro_var is None:
             return
         r = so3_log(R_g.T @ R_c)
