@@ -56,7 +56,7 @@ from uavtrack.fusion import FusionPolicy, rig_gate_warning
 from uavtrack.pipeline import Pipeline
 from uavtrack.replay import onboard_imu_offset_ms, onboard_offset_warning
 from uavtrack.rig import DEFAULT_RIG, Rig, load_rig
-from uavtrack.run import START_AT_NS, CompanionRun, Mission
+from uavtrack.run import START_AT_NS, TARGET_MISSIONS, CompanionRun, Mission
 from uavtrack.signals import StopSignals
 
 TICK_NS = 1_000_000  # 1 kHz simulation clock
@@ -80,7 +80,6 @@ PHASE_OF_STATE = {"idle": "ground", "takeoff": "takeoff", "approach": "cruise", 
                   "descend": "landing", "final": "landing", "touchdown": "ground", "done": "ground", "height": "hover",
                   "abort": "cruise", "failed": "hover", "search": "hover", "follow": "cruise", "flare": "landing",
                   "lost": "hover", "precland": "landing"}
-TARGET_MISSIONS = ("follow", "land_car")
 
 
 @dataclass

@@ -212,3 +212,39 @@ def test_workers_give_the_sequential_run_while_the_rig_is_lost(cruise_log: Path,
     assert outs[True] == outs[False]
     sources = [d["diag"].get("height_source") for topic, _, d in outs[True] if topic == tp.estimate_state("odometry")]
     assert sources.count("fused") > 10
+
+
+def test_the_mission_comes_from_the_options_else_the_log(tmp_path: Path) -> None:
+    """A replay flies the log's own mission (a flight's metadata) unless told otherwise; a car
+    mission needs the rig's [target], said in one line; the servo law likewise."""
+    from dataclasses import replace
+
+    from uavtrack.errors import UavtrackError
+    from uavtrack.replay import replay_mission
+    from uavtrack.rig import DEFAULT_RIG, load_rig
+
+    rig = load_rig(DEFAULT_RIG)
+    assert replay_mission(ReplayOptions(), {}, rig) == ("land", "pbvs", "companion")
+    flight = {"mission": "land_car", "servo": "ibvs", "landing": "autopilot"}
+    assert replay_mission(ReplayOptions(), flight, rig) == ("land_car", "ibvs", "autopilot")
+    assert replay_mission(ReplayOptions(mission="height"), flight, rig)[0] == "height"
+    assert replay_mission(ReplayOptions(servo="pbvs"), flight, rig)[1] == "pbvs"
+    assert replay_mission(ReplayOptions(), {"mission": "loiter"}, rig)[0] == "land"  # not ours: the default
+    with pytest.raises(UavtrackError, match="no \\[target\\]"):
+        replay_mission(ReplayOptions(), flight, replace(rig, target=None))
+    with pytest.raises(UavtrackError, match="--servo"):
+        replay_mission(ReplayOptions(servo="visual"), {}, rig)
+
+
+def test_a_synchronised_rig_out_of_view_is_not_called_unsynchronised(tmp_path: Path) -> None:
+    """Few multi-view poses with the cameras' frames together in time: the warning names the view,
+    not the clocks; with their phases apart, the clocks."""
+    from uavtrack.replay import ReplayResult
+
+    r = ReplayResult(tmp_path / "o.mcap", frame_sets=100)
+    r.clocks = {"multi_view_pct": 17.0, "offsets_seen_ms": {"ext1": 0.0, "ext2": 0.0, "ext3": 0.2}}
+    (w,) = r.warnings()
+    assert "common view" in w and "not synchronised" not in w
+    r.clocks = {"multi_view_pct": 17.0, "offsets_seen_ms": {"ext1": 0.0, "ext2": 5.0, "ext3": 11.0}}
+    (w,) = r.warnings()
+    assert "not synchronised" in w

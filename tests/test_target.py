@@ -250,7 +250,27 @@ def test_landing_on_a_moving_car(tmp_path: Path, rig):
     # the report draws the servoing (the board in the image, the camera's path over it)
     from uavtrack.report import load_run, plots
 
-    assert plots(load_run(tmp_path / "car.mcap"))["target_servo"][:4] == b"\x89PNG"
+    flown = load_run(tmp_path / "car.mcap")
+    assert plots(flown)["target_servo"][:4] == b"\x89PNG"
+    # a replay of the flight's log runs its target stage (the mission from the log's metadata):
+    # the same detections, the car masked out of the odometry as in the flight (without the mask,
+    # 289 odometry motions were gated and the fused position went metres off)
+    from uavtrack.replay import ReplayOptions, replay
+
+    res = replay(tmp_path / "car.mcap", tmp_path / "replayed.mcap", ReplayOptions(progress=False))
+    assert res.mission == "land_car" and res.counts["target"]["detected"] > 400, res.counts.get("target")
+    assert res.counts["odometry"]["target_fills_view"] > 100
+    assert res.counts["fusion"].get("odom_gated", 0) < 20, res.counts["fusion"]
+    again = load_run(tmp_path / "replayed.mcap")
+    a = {j["timestamp_ns"]: j for j in flown.target["states"]}
+    b = {j["timestamp_ns"]: j for j in again.target["states"]}
+    assert a.keys() == b.keys()
+    seen = [t for t in a if a[t]["detected"]]
+    assert len(seen) > 400 and all(b[t]["detected"] for t in seen)
+    assert max(float(np.abs(np.subtract(a[t]["t_cam_pad"], b[t]["t_cam_pad"])).max()) for t in seen) < 1e-9
+    # in the world through the fused vehicle pose, which the replay fuses in stamp order (the
+    # flight as the images arrived): 1.8 mm at most, against the board's 13 cm RMSE over the run
+    assert max(float(np.abs(np.subtract(a[t]["position"], b[t]["position"])).max()) for t in seen) < 5e-3
 
 
 def test_the_companion_hands_the_car_landing_to_the_autopilots_precision_landing(tmp_path: Path, rig):

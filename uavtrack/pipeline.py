@@ -230,10 +230,28 @@ class Pipeline:
         est = self.fusion.predict(t_ns - s)
         return replace(est, t_ns=t_ns) if s else est
 
-    def on_odometry_result(self, step: OdometryStep) -> PipelineOutput:
+    def onboard_inputs(self, t_ns: int) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray | None]:
+        """With a target, what the onboard frame at ``t_ns`` needs from here when its stages run
+        elsewhere (``uavtrack.workers``), taken when the run reaches it as :meth:`on_image` takes
+        them: the vehicle's pose and covariance (for :meth:`on_odometry_result`) and the carrier's
+        outline in the image (``TargetStage.carrier_hull``, the odometry's mask)."""
+        assert self.target_stage is not None
+        vehicle = self._vehicle_at(t_ns)
+        return vehicle, self.target_stage.carrier_hull(t_ns, vehicle[0] if vehicle else None)
+
+    def on_odometry_result(self, step: OdometryStep, t_ns: int | None = None, target: TargetObservation | None = None,
+                           vehicle: tuple[np.ndarray, np.ndarray] | None = None,
+                           target_ms: float = 0.0) -> PipelineOutput:
         """An onboard frame's odometry step run elsewhere (``uavtrack.workers``): fused here as
-        :meth:`on_image` would."""
+        :meth:`on_image` would. With a target: the board's detection in the frame stamped ``t_ns``
+        there (None: not found) goes to the target filter with ``vehicle`` (from
+        :meth:`onboard_inputs`)."""
         out = PipelineOutput(odometry=step.odometry, motion=step.motion, timing={"odometry_ms": step.ms})
+        if self.target_stage is not None:
+            assert t_ns is not None, "a target run needs the onboard frame's stamp"
+            out.target = self.target_stage.update(t_ns, target, *(vehicle or (None, None)),
+                                                  detect_ms=target_ms)
+            out.timing["target_ms"] = out.target.ms
         self.fuse_odometry_step(out, step)
         return out
 

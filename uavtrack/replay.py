@@ -32,6 +32,7 @@ from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
+from uavtrack.core.target_servo import LAWS, TargetServo, TargetServoConfig
 from uavtrack.errors import LogError, UavtrackError
 from uavtrack.framesets import ClockReport, FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionPolicy, rig_gate_warning
@@ -41,8 +42,11 @@ from uavtrack.logformat import topics as tp
 from uavtrack.logformat.source import LogSource, open_log
 from uavtrack.pipeline import Pipeline, PipelineOutput
 from uavtrack.rig import Rig
-from uavtrack.run import CompanionRun, Mission
+from uavtrack.run import MISSIONS, TARGET_MISSIONS, CompanionRun, Mission
 from uavtrack.workers import OdometryResult, RigResult, TrackingWorkers
+
+
+SYNCHRONISED_MS = 1.0  # cameras whose frames' phases all lie within this are exposed together
 
 
 @dataclass
@@ -52,7 +56,11 @@ class ReplayOptions:
     rate: float | None = None  # None: as fast as possible; 1.0: the recorded rate
     mavlink: str | None = None  # "udpout:HOST:PORT" or None (in-memory sink)
     vision_message: str = "odometry"  # or "vision_position_estimate" (uavtrack.bridge.VISION_MESSAGES)
-    mission: str = "land"
+    # what the controller flies: land, height, or a car mission (follow, land_car: the target stage
+    # tracks the rig's [target] board, and its carrier is masked out of the odometry); None: the
+    # log's own (a flight's metadata), else land
+    mission: str | None = None
+    servo: str | None = None  # a car mission's law (pbvs, ibvs); None: the log's own, else pbvs
     # the rig file (None: the log's own); its cameras without calibration come from the log
     rig: str | None = None
     camera_topics: dict[str, str] | None = None  # ROS 2 bags: camera name -> image topic
@@ -78,14 +86,23 @@ class ReplayResult:
     extrinsics: dict | None = None  # the last extrinsic update of --refine-extrinsics (RigTracker)
     refined_rig: Path | None = None  # where the refined rig was written
     rig_errors: str = "white"  # the fusion's rig error model (ReplayOptions.rig_errors)
+    mission: str = "land"  # the mission flown (ReplayOptions.mission, or the log's)
 
     def warnings(self) -> list[str]:
         """What the run's clocks and inputs suggest is wrong, one line each, with the likely cause."""
         c, out = self.clocks, []
         if c.get("multi_view_pct", 100.0) < 50.0 and self.frame_sets:
-            offs = ", ".join(f"{k} {v:.1f} ms" for k, v in c.get("offsets_seen_ms", {}).items())
-            out.append(f"only {c['multi_view_pct']:.0f} % of the rig poses come from two or more cameras: cameras not "
-                       f"synchronised? offsets seen: {offs} (set each camera's time_offset_s in the rig file)")
+            seen = c.get("offsets_seen_ms", {})
+            offs = ", ".join(f"{k} {v:.1f} ms" for k, v in seen.items())
+            if seen and max(seen.values()) - min(seen.values()) < SYNCHRONISED_MS:
+                # the frames are exposed together: it is the view, not the clocks (a car mission
+                # leaving the rig's volume, cameras blocked)
+                out.append(f"only {c['multi_view_pct']:.0f} % of the frame sets gave a rig pose from two or more "
+                           f"cameras, though the cameras' frames are synchronised (offsets seen: {offs}): the "
+                           f"vehicle out of the cameras' common view, or the markers hidden, for most of the run?")
+            else:
+                out.append(f"only {c['multi_view_pct']:.0f} % of the rig poses come from two or more cameras: cameras "
+                           f"not synchronised? offsets seen: {offs} (set each camera's time_offset_s in the rig file)")
         und = c.get("undeclared_offsets_ms", {})
         if und:
             offs = ", ".join(f"{k} {v:.1f} ms" for k, v in c.get("offsets_seen_ms", {}).items())
@@ -147,6 +164,16 @@ class ReplayResult:
             out.append(f"{c.get('stamps_jumped', 0)} messages whose stamps jump more than a second ahead (skipped); "
                        f"{c.get('clock_jumps', 0)} clock jumps taken as a topic's new clock")
         return out
+
+    def target_line(self) -> str | None:
+        """A car mission's target stage in one line (None without one)."""
+        c = self.counts.get("target")
+        if not c:
+            return None
+        od = self.counts.get("odometry", {})
+        return (f"target: detected in {c['detected']}/{c['frames']} onboard frames, {c['rejected']} gated out, "
+                f"{c['jumps_followed']} jumps of the vehicle's estimate followed; odometry stopped for "
+                f"{od.get('target_fills_view', 0)} frames while the carrier filled the view")
 
     def clock_line(self) -> str:
         """The clocks in one line: the estimated offsets (camera-IMU, each camera's stamp error
@@ -220,8 +247,10 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
     try:
         src = src_given or open_log(inp, o.rig, o.camera_topics, o.truth_topic)
         rig, meta, missing = src.rig, src.meta, src.missing
+        mission, law, landing = replay_mission(o, meta, rig)
+        target = mission in TARGET_MISSIONS
         pipe = Pipeline(rig, fusion=o.fusion, stages_here=workers is None, refine_extrinsics=o.refine_extrinsics,
-                        policy=FusionPolicy(rig_error_model=o.rig_errors))
+                        policy=FusionPolicy(rig_error_model=o.rig_errors), target=target)
         if o.mavlink:
             try:
                 host, port = resolve_endpoint(*parse_endpoint(o.mavlink))  # once, at start: a bad name fails here
@@ -239,20 +268,27 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         raise
     bridge: MavlinkBridge | None = None
     try:  # set-up: a signal here (the workers still importing) must not leave the .part behind
-        res = ReplayResult(out, missing=missing, rig_errors=o.rig_errors)
+        res = ReplayResult(out, missing=missing, rig_errors=o.rig_errors, mission=mission)
         if workers is not None:  # the grids are computed here while the workers import
             workers.configure(rig.text, vertical=pipe.odometry_vertical, has_fusion=pipe.fusion is not None,
                               grids=[c.model.normalized_grid() for c in rig.cameras],
                               onboard_grid=rig.onboard.model.normalized_grid(),
-                              refine_extrinsics=o.refine_extrinsics)
+                              refine_extrinsics=o.refine_extrinsics, target=target)
         wall0 = time.perf_counter()
         t_log0: int | None = None
         clock = [0.0]
         bridge = MavlinkBridge(transport, tlog=out.with_suffix(".tlog"), clock=lambda: clock[0],
                                vision_message=opts.vision_message)
         run_log = RunLogWriter(writer)
-        run = CompanionRun(Companion(bridge, PbvsController(rig.pad_position, rig.vehicle.rest_height)), run_log,
-                           Mission(o.mission))
+        ctl: PbvsController | TargetServo
+        if target:
+            ctl = TargetServo(rig.onboard.T_parent_cam, rig.vehicle.rest_height,
+                              "land" if mission == "land_car" else "follow", TargetServoConfig(law=law, landing=landing))
+        else:
+            ctl = PbvsController(rig.pad_position, rig.vehicle.rest_height)
+        run = CompanionRun(Companion(bridge, ctl), run_log, Mission(mission))
+        if pipe.target_stage is not None:
+            run.target_predict = pipe.target_stage.filter.predict
         t_now = [0]
         bridge.ep.tap = lambda d, data, msgs: run_log.mavlink(t_now[0], d, data, msgs)
         decode_ms: dict[str, float] = {}  # per camera, since the last frame set
@@ -284,7 +320,8 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         for name, data in src.attachments.items():  # the rig the run used (resolved: open_log)
             writer.attach(name, data, "application/toml" if name.endswith(".toml") else "application/octet-stream")
         writer.metadata(tp.META_INPUT, {**meta, "path": str(inp), "format": src.kind})
-        writer.metadata(tp.META, {"kind": "replay", "version": __version__, "fusion": o.fusion,
+        writer.metadata(tp.META, {"kind": "replay", "version": __version__, "fusion": o.fusion, "mission": mission,
+                                  "servo": law if target else "", "landing": landing if target else "",
                                   "rig_errors": o.rig_errors, "input": inp.name, "phases": meta.get("phases", ""),
                                   "scenario": meta.get("scenario", ""), "rig": rig.name,
                                   "rig_source": src.rig_source})
@@ -334,6 +371,10 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
                     writer.write_bulk_copy(m)
                 if item.kind == "odo":  # an onboard frame the odometry worker runs: the fusion's side here
                     assert workers is not None
+                    vehicle = None
+                    if target:  # the carrier's outline for the odometry's mask, from the target filter here
+                        vehicle, hull = pipe.onboard_inputs(item.t_ns)
+                        workers.send_onboard_inputs(item.t_ns, hull)
                     if pipe.needs_fused_for_odometry(item.t_ns):
                         assert pipe.fusion is not None
                         workers.send_fused(pipe.fused_for_onboard(item.t_ns))
@@ -343,7 +384,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
                     decode_ms[rig.onboard.name] = r.decode_ms
                     if r.corrupt:
                         count("corrupt_frames")
-                    handle(pipe.on_odometry_result(r.step))
+                    handle(pipe.on_odometry_result(r.step, item.t_ns, r.target, vehicle, r.target_ms))
                     continue
                 im = image_from_message(m)
                 if im is None or workers is not None:
@@ -370,6 +411,8 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         res.counts.update(stamp_counts)
         res.counts.update({f"input_{k}": v for k, v in src.counts.items()})
         res.clocks = _clock_summary(clocks, run, res, pipe)
+        if pipe.target_stage is not None:
+            res.counts["target"] = {**pipe.target_stage.counts, "jumps_followed": pipe.target_stage.filter.jumps}
         res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
@@ -403,6 +446,22 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         if sink is not None:
             sink.close()
     return res
+
+
+def replay_mission(o: ReplayOptions, meta: dict, rig: Rig) -> tuple[str, str, str]:
+    """The mission a replay flies, and for a car mission its servo law and landing: the options',
+    else the log's (a flight's metadata), else land / pbvs / companion."""
+    mission = o.mission or (meta.get("mission") if meta.get("mission") in MISSIONS else "land")
+    if mission not in MISSIONS:
+        raise UavtrackError(f"--mission: expected one of {', '.join(MISSIONS)}, got {mission!r}")
+    law = o.servo or (meta.get("servo") if meta.get("servo") in LAWS else "pbvs")
+    if law not in LAWS:
+        raise UavtrackError(f"--servo: expected one of {', '.join(LAWS)}, got {law!r}")
+    landing = meta.get("landing") if meta.get("landing") in ("companion", "autopilot") else "companion"
+    if mission in TARGET_MISSIONS and rig.target is None:
+        raise UavtrackError(f"mission {mission}: rig {rig.name!r} has no [target] (the board the onboard camera "
+                            f"tracks; rigs/README.md)")
+    return mission, law, landing
 
 
 def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pipe: Pipeline) -> dict:

@@ -23,6 +23,7 @@ from uavtrack.pipeline import PipelineOutput
 
 START_AT_NS = 1_500_000_000  # the mission starts once the autopilot's estimator is ready [ns of log time]
 MISSIONS = ("land", "height", "follow", "land_car")
+TARGET_MISSIONS = ("follow", "land_car")  # relative to the [target] board (a car's roof)
 
 
 @dataclass

@@ -73,10 +73,27 @@ class TargetStage:
              cov_body: Array | None) -> TargetObservation:
         """One onboard frame (grey; None if it did not decode) with the vehicle's estimate at its
         time (``T_world_body``, ``cov_body`` 6x6 over [dtheta, dp]; None: no estimate, the pose stays
-        camera-relative)."""
+        camera-relative): :meth:`detect` then :meth:`update`."""
+        return self.update(t_ns, self.detect(t_ns, img), T_world_body, cov_body)
+
+    def detect(self, t_ns: int, img: NDArray[np.uint8] | None) -> TargetObservation | None:
+        """The image's side (no state: it runs where the image is, e.g. the replay's odometry
+        worker): the board's camera-relative pose and covariance, or None (not found, or no image)."""
+        t0 = time.perf_counter()
+        obs = self._detect(t_ns, img)
+        if obs is not None:
+            obs.ms = (time.perf_counter() - t0) * 1e3
+        return obs
+
+    def update(self, t_ns: int, obs: TargetObservation | None, T_world_body: Array | None,
+               cov_body: Array | None, detect_ms: float | None = None) -> TargetObservation:
+        """The filter's side: a detection of the frame at ``t_ns`` (:meth:`detect`; None: not seen)
+        carried into the world through the vehicle's estimate and fed to the target filter; the
+        filter's state after it in the returned observation. ``detect_ms``: the detection's time,
+        when it ran elsewhere (kept in ``ms``)."""
         t0 = time.perf_counter()
         self.counts["frames"] += 1
-        obs = self._detect(t_ns, img)
+        ms0 = obs.ms if obs is not None else (detect_ms or 0.0)
         if obs is not None and T_world_body is not None and np.all(np.isfinite(T_world_body)):
             cb = cov_body if cov_body is not None else np.zeros((6, 6))
             assert obs.T_cam_pad is not None and obs.cov_cam is not None
@@ -90,7 +107,7 @@ class TargetStage:
         else:
             self.counts["detected"] += 1
         obs.state = self.filter.predict(t_ns)
-        obs.ms = (time.perf_counter() - t0) * 1e3
+        obs.ms = ms0 + (time.perf_counter() - t0) * 1e3
         self.last = obs
         return obs
 
@@ -117,19 +134,35 @@ class TargetStage:
     def ground_mask(self, t_ns: int, T_world_body: Array | None) -> NDArray[np.uint8] | None:
         """Where the static ground is in the onboard image at ``t_ns`` (255; the carrier 0), from the
         filter's prediction and the vehicle's pose; None while the target is not tracked."""
+        return mask_from_hull(self.carrier_hull(t_ns, T_world_body), self.model.width, self.model.height)
+
+    def carrier_hull(self, t_ns: int, T_world_body: Array | None) -> NDArray[np.int32] | None:
+        """The carrier's outline in the onboard image at ``t_ns`` (K, 1, 2 pixel vertices of its
+        convex hull; (0, 1, 2): tracked but not in view), from the filter's prediction and the
+        vehicle's pose; None while the target is not tracked. What :func:`mask_from_hull` fills:
+        a few vertices, not an image, to send to where the odometry runs."""
         st = self.filter.predict(t_ns)
         if not st.usable or T_world_body is None or not np.all(np.isfinite(T_world_body)):
             return None
         T_cam_pad = invert_T(T_world_body @ self.T_body_cam) @ st.T_world_pad()
         Xc = self.box @ T_cam_pad[:3, :3].T + T_cam_pad[:3, 3]
-        m = self.model
-        mask = np.full((m.height, m.width), 255, np.uint8)
+        none = np.zeros((0, 1, 2), np.int32)
         if np.all(Xc[:, 2] <= 0.05):
-            return mask
+            return none
         Xc[:, 2] = np.maximum(Xc[:, 2], 0.05)  # a corner behind the camera: pushed in front (the hull grows)
-        uv = m.project(Xc)
+        uv = self.model.project(Xc)
         if not np.all(np.isfinite(uv)):
-            return mask
-        hull = cv2.convexHull(np.clip(uv, -1e4, 1e4).astype(np.float32)).astype(np.int32)
-        cv2.fillConvexPoly(mask, hull, 0)
-        return cv2.erode(mask, np.ones((2 * MASK_DILATE_PX + 1,) * 2, np.uint8))
+            return none
+        return cv2.convexHull(np.clip(uv, -1e4, 1e4).astype(np.float32)).astype(np.int32)
+
+
+def mask_from_hull(hull: NDArray[np.int32] | None, width: int, height: int) -> NDArray[np.uint8] | None:
+    """The odometry's ground mask (height, width; 255 ground, 0 the carrier dilated by
+    ``MASK_DILATE_PX``) from :meth:`TargetStage.carrier_hull`; None for None (target not tracked)."""
+    if hull is None:
+        return None
+    mask = np.full((height, width), 255, np.uint8)
+    if len(hull) == 0:
+        return mask
+    cv2.fillConvexPoly(mask, hull, 0)
+    return cv2.erode(mask, np.ones((2 * MASK_DILATE_PX + 1,) * 2, np.uint8))

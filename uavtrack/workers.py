@@ -14,6 +14,11 @@ run is the same as the sequential one. The one input the odometry takes from the
 the fused estimate while the rig is lost (or always, with the fused vertical), is sent by the
 main process when it reaches that frame (:meth:`TrackingWorkers.send_fused`, in the same cases,
 ``uavtrack.odometry_stage.needs_fused``); the odometry process waits for it then, and only then.
+With a target (a car mission, ``uavtrack.target_stage``) the odometry process also detects the
+board in each onboard frame, and takes from the main process, for every onboard frame, the
+carrier's outline to mask out of the odometry's image (:meth:`TrackingWorkers.send_onboard_inputs`:
+the target filter and the vehicle's pose it is projected with live there); the filter's side of
+each detection runs in the main process.
 
 Three processes on two cores (their CPU per frame set: ``python -m benchmarks.replay_speed``).
 Messages between them are the small records below, sent in batches (one pickle, pipe write and
@@ -44,6 +49,7 @@ from uavtrack.tracking import RigState
 
 if TYPE_CHECKING:
     from uavtrack.odometry_stage import OdometryStep
+    from uavtrack.target_stage import TargetObservation
 
 RESULT_TIMEOUT_S = 60.0  # a frame set takes milliseconds: this long without a result is a hang
 
@@ -67,6 +73,16 @@ class OdometryConfig:
     vertical: str = "rig"
     has_fusion: bool = True
     grid: np.ndarray | None = None
+    target: bool = False  # detect the rig's [target] board; each frame waits for its OnboardInputs
+
+
+@dataclass(frozen=True)
+class OnboardInputs:
+    """To the odometry worker, per onboard frame with a target: the carrier's outline in the image
+    (``TargetStage.carrier_hull``: K x 1 x 2 pixels; None while the target is not tracked)."""
+
+    t_ns: int
+    hull: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -130,6 +146,8 @@ class OdometryResult:
     step: "OdometryStep"
     decode_ms: float = 0.0
     corrupt: bool = False
+    target: "TargetObservation | None" = None  # the board's detection (a target run; None: not found)
+    target_ms: float = 0.0
 
 
 class _Batch(list):
@@ -240,6 +258,7 @@ def _serve_odometry(stream_: mp.Queue, rigq_: mp.Queue, fusedq_: mp.Queue,
     from uavtrack.adapters.opencv import decode_jpeg
     from uavtrack.odometry_stage import OdometryStage
     from uavtrack.rig import rig_from_text
+    from uavtrack.target_stage import TargetStage, mask_from_hull
 
     class Stopped(Exception):
         pass
@@ -256,11 +275,21 @@ def _serve_odometry(stream_: mp.Queue, rigq_: mp.Queue, fusedq_: mp.Queue,
             raise Stopped
         return est
 
+    def inputs_at(t_ns: int) -> OnboardInputs:
+        item = fusedq.get()
+        if not isinstance(item, OnboardInputs):  # Stop
+            raise Stopped
+        assert item.t_ns == t_ns, "onboard inputs out of step with the stream"
+        return item
+
     try:
         cfg = stream.get()
         if not isinstance(cfg, OdometryConfig):
             return
-        stage = OdometryStage(rig_from_text(cfg.rig_text, "rig"), vertical=cfg.vertical, grid=cfg.grid)
+        the_rig = rig_from_text(cfg.rig_text, "rig")
+        stage = OdometryStage(the_rig, vertical=cfg.vertical, grid=cfg.grid)
+        target = TargetStage(the_rig) if cfg.target else None  # its detect() only: the filter is the parent's
+        w, h = the_rig.onboard.model.width, the_rig.onboard.model.height
         rig = RigState()
         rig_now: PoseEstimate | None = None  # the sequential pipeline's flushed set: none here
         fused = fused_at if cfg.has_fusion else None
@@ -276,8 +305,15 @@ def _serve_odometry(stream_: mp.Queue, rigq_: mp.Queue, fusedq_: mp.Queue,
                 t1 = time.perf_counter()
                 img = decode_jpeg(item.jpeg, grey=True)
                 dec = (time.perf_counter() - t1) * 1e3
-                step = stage.step(item.t_ns, img, rig, fused, rig_now)
-                outq.put(OdometryResult(item.t_ns, step, dec, img is None))
+                mask, det, det_ms = None, None, 0.0
+                if target is not None:
+                    mask = mask_from_hull(inputs_at(item.t_ns).hull, w, h)
+                step = stage.step(item.t_ns, img, rig, fused, rig_now, mask=mask)
+                if target is not None:
+                    t2 = time.perf_counter()
+                    det = target.detect(item.t_ns, img)
+                    det_ms = (time.perf_counter() - t2) * 1e3
+                outq.put(OdometryResult(item.t_ns, step, dec, img is None, det, det_ms))
         except Stopped:
             pass
         while not isinstance(last := rig_item(), WorkerCounts):
@@ -320,12 +356,13 @@ class TrackingWorkers:
 
     def configure(self, rig_text: str, roi_tracking: bool = True, vertical: str = "rig", has_fusion: bool = True,
                   grids: list | None = None, onboard_grid: np.ndarray | None = None,
-                  refine_extrinsics: bool = False) -> None:
+                  refine_extrinsics: bool = False, target: bool = False) -> None:
         """The rig (TOML text), tracking options and, when the caller has them, the cameras'
         undistortion grids (``RigTracker.grids``, ``HomographyOdometry.grid``), which the workers
-        would otherwise compute again."""
+        would otherwise compute again. ``target``: the odometry worker detects the rig's board, and
+        each onboard frame then waits for :meth:`send_onboard_inputs`."""
         self._rig_in.put(RigConfig(rig_text, roi_tracking, grids, refine_extrinsics))
-        self._stream.put(OdometryConfig(rig_text, vertical, has_fusion, onboard_grid))
+        self._stream.put(OdometryConfig(rig_text, vertical, has_fusion, onboard_grid, target))
         self.configured = True
 
     def submit_frame_set(self, t_ns: int, jpegs: dict[str, bytes], stamps: dict[str, int] | None = None) -> None:
@@ -342,6 +379,11 @@ class TrackingWorkers:
 
     def send_fused(self, est: PoseEstimate) -> None:
         self._fused.put(est)
+
+    def send_onboard_inputs(self, t_ns: int, hull: np.ndarray | None) -> None:
+        """A target run: the carrier's outline for the onboard frame at ``t_ns``, sent when the
+        consumer reaches it (before :meth:`send_fused`, if that frame needs it too)."""
+        self._fused.put(OnboardInputs(t_ns, hull))
 
     def result(self) -> RigResult | OdometryResult:
         """The next submission's result (blocks until the workers have it)."""

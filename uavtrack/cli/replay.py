@@ -8,9 +8,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from uavtrack.adapters.mavlink import parse_endpoint, resolve_endpoint
+from uavtrack.core.target_servo import LAWS
 from uavtrack.errors import UavtrackError
 from uavtrack.logformat.source import open_log
 from uavtrack.replay import ReplayOptions, replay, watch
+from uavtrack.run import MISSIONS
 from uavtrack.signals import StopSignals
 
 
@@ -37,7 +39,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vision-message", choices=("odometry", "vision_position_estimate"), default="odometry",
                    help="how the pose goes to the autopilot: ODOMETRY (pose + velocity, PX4's preference) or "
                         "VISION_POSITION_ESTIMATE")
-    p.add_argument("--mission", choices=("land", "height"), default="land", help="what the PBVS controller flies")
+    p.add_argument("--mission", choices=MISSIONS, default=None,
+                   help="what the controller flies: land or height (PBVS on the pad), follow or land_car (the target "
+                        "stage tracks the rig's [target] board, its carrier masked out of the odometry; the servo on "
+                        "the board); default: the log's own mission (a flight's), else land")
+    p.add_argument("--servo", choices=LAWS, default=None,
+                   help="a car mission's servo law (default: the log's, else pbvs)")
     p.add_argument("--refine-extrinsics", action="store_true",
                    help="refine the external cameras' extrinsics from the tracked vehicle while tracking (the world "
                         "held at the given rig's on average) and write the refined rig to OUT.rig.toml")
@@ -63,6 +70,7 @@ def run_replay(args: argparse.Namespace) -> int:
             raise UavtrackError(f"--camera-topic: expected NAME=TOPIC, got {item!r}")
         topics[name] = topic
     opts = ReplayOptions(fusion=args.fusion, rig_errors=args.rig_errors, rate=rate, mavlink=args.mavlink, mission=args.mission,
+                         servo=args.servo,
                          vision_message=args.vision_message,
                          workers=not args.one_process, rig=args.rig, camera_topics=topics or None,
                          truth_topic=args.truth_topic, refine_extrinsics=args.refine_extrinsics)
@@ -102,6 +110,8 @@ def run_replay(args: argparse.Namespace) -> int:
           f"in {r.wall_s:.1f} s ({r.speed:.2f}x real time), fusion {opts.fusion}"
           f"{', rig errors markov' if opts.rig_errors == 'markov' else ''}")
     print(r.clock_line())
+    if r.target_line():
+        print(r.target_line())
     if args.refine_extrinsics:
         print(r.extrinsics_line())
     for w in r.warnings():
