@@ -33,10 +33,20 @@ from sim.scenarios import load_scenario
 from uavtrack.rig import DEFAULT_RIG, load_rig
 
 
+def _accuracy(out: Path) -> dict:
+    """The flight's rig and fused position RMSE [mm] and mean NEES over the whole run (its report)."""
+    from uavtrack.report import compute, load_run
+
+    src = compute(load_run(out))["sources"]
+    return {k: {"pos_rmse_mm": 1e3 * src[k]["phases"]["all"]["pos_rmse_m"],
+                "nees_pos": src[k]["phases"]["all"].get("nees_pos")} for k in ("rig", "fused") if k in src}
+
+
 def _land(rig, sc, seed, out, **kw) -> dict:
     r = fly(sc, rig, seed, out, progress=False, **kw)
     td = r.touchdown or {}
     return {"start": kw.get("start"), "final_state": r.final_state, "touchdown": td, "early_contact": r.early_contact,
+            "accuracy": _accuracy(out),
             "sim_s": r.sim_s, "wall_s": r.wall_s,
             "events": [(round(t, 2), k, x) for t, k, x in r.events if "vision" not in x][:40],
             "latency_ms": {"p50": float(np.percentile(r.latency_ms, 50)), "p99": float(np.percentile(r.latency_ms, 99))}
@@ -157,6 +167,11 @@ def weather(args: argparse.Namespace) -> int:
     return _emit(res, args.out)
 
 
+def _median(xs: list) -> float | None:
+    v = [x for x in xs if x is not None]
+    return float(np.median(v)) if v else None
+
+
 def _params(items: list[str]) -> dict[str, float] | None:
     """NAME=VALUE strings as a dict of numbers (None when there are none)."""
     out = {}
@@ -183,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rig-errors", choices=("white", "markov"), default="white",
                     help="the fusion's model of the rig's correlated errors (landings from seeded starts)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--rig", default=DEFAULT_RIG, help="the rig file (not with --weather: lab.toml there)")
     ap.add_argument("--no-realtime", action="store_true")
     ap.add_argument("--scenario", default="landing", help="the landings' scenario (its [wind], noise, events)")
     ap.add_argument("--landings-only", action="store_true", help="only the landings from seeded starts")
@@ -203,8 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="with --weather: landings at once")
     args = ap.parse_args(argv)
     if args.weather:
+        if args.rig != DEFAULT_RIG:
+            raise SystemExit("--weather flies rigs/lab.toml; --rig is for the other figures")
         return weather(args)
-    rig = load_rig(DEFAULT_RIG)
+    rig = load_rig(args.rig)
     sc = load_scenario(args.scenario, duration=45.0)
     ap_params = _params(args.autopilot_param)
     if args.only_realtime:
@@ -237,7 +255,9 @@ def main(argv: list[str] | None = None) -> int:
         "vz_max_m_s": float(vz.max()) if len(vz) else None,
         "early_contacts": sum(r["early_contact"] for r in res["landings"]),
         "scenario": sc.name, "wind": str(sc.wind) if sc.wind else None, "autopilot_params": ap_params,
-        "rig_errors": args.rig_errors}
+        "rig_errors": args.rig_errors, "rig": rig.name,
+        "rig_rmse_mm_median": _median([r["accuracy"].get("rig", {}).get("pos_rmse_mm") for r in res["landings"]]),
+        "fused_rmse_mm_median": _median([r["accuracy"].get("fused", {}).get("pos_rmse_mm") for r in res["landings"]])}
     if args.landings_only:
         return _emit(res, args.out)
     # descent under stress, from the landing scenario's start

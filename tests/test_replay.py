@@ -248,3 +248,11 @@ def test_a_synchronised_rig_out_of_view_is_not_called_unsynchronised(tmp_path: P
     r.clocks = {"multi_view_pct": 17.0, "offsets_seen_ms": {"ext1": 0.0, "ext2": 5.0, "ext3": 11.0}}
     (w,) = r.warnings()
     assert "not synchronised" in w
+
+
+def test_a_collapsed_graph_marginal_is_said(tmp_path: Path) -> None:
+    from uavtrack.replay import ReplayResult
+
+    r = ReplayResult(tmp_path / "o.mcap", frame_sets=10, counts={"fusion": {"graph_marginal_collapsed": 2}})
+    (w,) = r.warnings()
+    assert "collapsed 2 times" in w

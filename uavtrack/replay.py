@@ -131,6 +131,10 @@ class ReplayResult:
             out.append(f"the fusion took {fc['odom_inflated_updates']} odometry motions with an inflated covariance "
                        f"after its gate refused them ({fc.get('odom_gated', 0)} gated): the odometry and the IMU "
                        f"disagreed (a moving object in the onboard view, or a wrong odometry scale?)")
+        if fc.get("graph_marginal_collapsed"):
+            out.append(f"the factor graph's pose marginal collapsed {fc['graph_marginal_collapsed']} times (a "
+                       f"near-singular covariance from iSAM2, e.g. the rig back after an outage): the previous "
+                       f"pose's covariance was carried there, the estimate kept")
         restarts = self.counts.get("odometry", {}).get("chain_restarts", 0)
         if restarts:
             od = self.counts.get("odometry", {})
