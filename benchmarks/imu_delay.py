@@ -1,7 +1,7 @@
 """The closed loop against an IMU whose samples are stamped late (a real IMU's filter delay, which
 the pipeline is not told: a scenario's ``[latency] imu_s``), seeded flights, JSON out.
 
-    python -m benchmarks.imu_delay [--seeds 1,2,3] [--delays 0,0.0025,0.005] [--jobs 2] [--out F.json]
+    python -m benchmarks.imu_delay [--seeds 1,2,3] [--delays 0,0.0025,0.005] [--jobs 2] [--rig R] [--kinds pad,car] [--out F.json]
 
 The pipeline estimates the onboard camera's offset from the IMU and takes it off once it is
 shown (the rig's ``onboard_imu_offset``, default "correct"); ``--onboard-imu-offset report``
@@ -22,7 +22,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 
-def flight(kind: str, seed: int, delay_s: float, folder: str, onboard: str = "correct") -> dict:
+def flight(kind: str, seed: int, delay_s: float, folder: str, onboard: str = "correct", rig_path: str | None = None) -> dict:
     """One seeded flight with the IMU's stamps ``delay_s`` late: ``kind`` "pad" or "car"."""
     from dataclasses import replace
 
@@ -34,7 +34,7 @@ def flight(kind: str, seed: int, delay_s: float, folder: str, onboard: str = "co
     sc = load_scenario("land_on_car" if kind == "car" else "landing")
     sc = replace(sc, latency=replace(sc.latency, imu_s=delay_s))
     out = Path(folder) / f"{kind}_{seed}_{delay_s:g}.mcap"
-    rig = replace(load_rig(DEFAULT_RIG), onboard_imu_offset=onboard)
+    rig = replace(load_rig(rig_path or DEFAULT_RIG), onboard_imu_offset=onboard)
     if kind == "car":
         r = fly(sc, rig, seed, out, mission="land_car", duration=22.0, progress=False)
     else:
@@ -56,15 +56,21 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--onboard-imu-offset", choices=("correct", "report"), default="correct",
                     help="the rig's onboard_imu_offset: take the estimated offset off, or only report it")
+    ap.add_argument("--rig", default=None, help="the rig file (default rigs/lab.toml)")
+    ap.add_argument("--kinds", default="pad,car", help="which flights: pad, car or both")
     ap.add_argument("--out", default=None, help="JSON file (default: stdout only)")
     args = ap.parse_args()
+    kinds = [k for k in args.kinds.split(",") if k]
+    if not kinds or any(k not in ("pad", "car") for k in kinds):
+        raise SystemExit(f"--kinds: pad and/or car, not {args.kinds!r}")
     seeds = [int(s) for s in args.seeds.split(",")]
     delays = [float(d) for d in args.delays.split(",")]
     with tempfile.TemporaryDirectory() as folder, ProcessPoolExecutor(args.jobs) as pool:
-        futs = [pool.submit(flight, k, s, d, folder, args.onboard_imu_offset) for k in ("pad", "car") for d in delays for s in seeds]
+        futs = [pool.submit(flight, k, s, d, folder, args.onboard_imu_offset, args.rig)
+                for k in kinds for d in delays for s in seeds]
         runs = [f.result() for f in futs]
     summary = {}
-    for k in ("pad", "car"):
+    for k in kinds:
         for d in delays:
             rs = [r for r in runs if r["kind"] == k and r["imu_delay_s"] == d]
             ok = [r for r in rs if r["final_state"] == "done"]
@@ -72,7 +78,7 @@ def main() -> None:
                                      "aborts": sum(r["aborts"] for r in rs),
                                      "fused_pos_rmse_m_max": max(r["fused_pos_rmse_m"] for r in rs),
                                      "touchdown_xy_error_m_max": max((r["touchdown_xy_error_m"] for r in ok), default=None)}
-    res = {"benchmark": "imu_delay", "onboard_imu_offset": args.onboard_imu_offset, "seeds": seeds, "delays_s": delays, "summary": summary, "runs": runs}
+    res = {"benchmark": "imu_delay", "rig": args.rig or "rigs/lab.toml", "onboard_imu_offset": args.onboard_imu_offset, "seeds": seeds, "delays_s": delays, "summary": summary, "runs": runs}
     text = json.dumps(res, indent=1)
     print(text)
     if args.out:
