@@ -155,6 +155,37 @@ def test_graph_resets_after_a_solver_failure() -> None:
     assert res and e.max() < 0.005  # carried on from the last good state
 
 
+def test_the_graph_restarts_once_on_imprecise_poses_not_at_every_node() -> None:
+    """After a failure the smoother restarts from the last state; the next nodes carry 33 ms IMU
+    factors (information ~1e11) beside that state's priors and one-camera PnP poses (0.4 rad,
+    5 cm). With iSAM2's Cholesky every one of them was declared indeterminate and reset again
+    (120 resets here; on the unsynchronised rig's fov_exit 219 and the fused pose 0.5 m off); QR
+    factorises them."""
+    rng = np.random.default_rng(3)
+    imu, meas, cov = synthetic(6.0, rng)
+    g = PoseGraph()
+    run_backend(g, imu, meas[:60], cov)
+
+    class Failing:  # the smoother, except that its next update fails
+        def __init__(self, inner):
+            self.inner = inner
+
+        def update(self, *a, **k):
+            raise RuntimeError("Indeterminant linear system detected")
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+    g.smoother = Failing(g.smoother)
+    g.P_pose = np.diag([3e-5, 3.5e-5, 1e-4, 1.5e-4, 1.9e-4, 1e-2])  # the state after a coast, as measured
+    pnp = np.diag([0.4**2] * 3 + [0.05**2] * 3)
+    run_backend(g, imu, meas[60:61], pnp)
+    out = run_backend(g, imu, meas[61:], pnp)
+    assert g.counts["graph_reset"] == 1, g.counts
+    e = np.array([np.linalg.norm(x.T_world_body[:3, 3] - Tt[:3, 3]) for x, Tt in out])
+    assert len(out) > 100 and all(x.valid for x, _ in out) and e.max() < 0.05, e.max()
+
+
 def test_a_collapsed_marginal_does_not_reach_the_estimate() -> None:
     """iSAM2 once returned a pose marginal of 4e-20 (lab_realistic's fov_exit, the rig back after
     3 s out of view): the estimate stands and the previous marginal stands in, so the fused

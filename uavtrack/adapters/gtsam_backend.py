@@ -29,10 +29,12 @@ Gating: before a prior or between factor is added, its Mahalanobis distance agai
 IMU-predicted state (covariance: the last node's marginal plus the preintegration's) is checked
 against the chi-square 99.9 % bound; NaN / non-positive-definite covariances are refused. An
 ``IndeterminantLinearSystemException`` (or any gtsam failure) resets the smoother from the last
-good state, with a diagnostic count. A marginal covariance of the newest pose that has collapsed
+good state, with a diagnostic count; iSAM2 factorises by QR (Cholesky squared the condition
+number of a few milliseconds' IMU factor beside a restart's priors, and failed on every node
+after a restart: see ``_init``). A marginal covariance of the newest pose that has collapsed
 (an eigenvalue under ``MIN_MARGINAL_VAR``: iSAM2 returned one of 4e-20 once, on the realistic
 rig's ``fov_exit`` as the rig came back after 3 s out of view, which made that estimate's NEES
-1e12) is replaced by the previous node's, the estimate kept (``graph_marginal_collapsed``;
+1e12, with Cholesky; not seen since QR) is replaced by the previous node's, the estimate kept (``graph_marginal_collapsed``;
 restarting the smoother there from the IMU's prediction left the attitude 3 deg off at 0.1 deg
 sigma for the rest of the run).
 
@@ -224,6 +226,13 @@ class PoseGraph:
         v_noise = (gtsam.noiseModel.Isotropic.Sigma(3, c.init_velocity_sigma) if P_v is None
                    else gtsam.noiseModel.Gaussian.Covariance(np.asarray(P_v) + np.eye(3) * 1e-8))
         params = gtsam.ISAM2Params()
+        # QR, not the default Cholesky: the IMU factors over a few milliseconds (unsynchronised
+        # cameras' frame sets 5 ms apart) carry information ~1e11 beside priors of ~1e4, and
+        # Cholesky on the normal equations (the condition number squared) declared such systems
+        # indeterminate: a restarted smoother failed at every node after (219 resets, fused 542 mm
+        # RMSE on the unsynchronised rig's fov_exit; 4.9 mm with QR, lab.toml's figures unchanged
+        # to the micrometre, the median update 0.9 -> 1.1 ms on fov_exit)
+        params.setFactorization("QR")
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, params)
         self.k = 0
         self.t_ns = t_ns
