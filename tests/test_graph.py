@@ -132,21 +132,24 @@ def test_bad_measurements_are_rejected_with_a_diagnostic() -> None:
         assert fu.counts["invalid"] == 2 and fu.counts["gated"] >= 1 and fu.counts["late"] == 1
 
 
+class Failing:
+    """A smoother whose updates fail as an indeterminate system does (its other calls pass through)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def update(self, *a, **k):
+        raise RuntimeError("Indeterminant linear system detected")
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
 def test_graph_resets_after_a_solver_failure() -> None:
     rng = np.random.default_rng(3)
     imu, meas, cov = synthetic(4.0, rng)
     g = PoseGraph()
     run_backend(g, imu, meas[:60], cov)
-    class Failing:  # the smoother, except that its next update fails as an indeterminate system does
-        def __init__(self, inner):
-            self.inner = inner
-
-        def update(self, *a, **k):
-            raise RuntimeError("Indeterminant linear system detected")
-
-        def __getattr__(self, name):
-            return getattr(self.inner, name)
-
     g.smoother = Failing(g.smoother)
     res = run_backend(g, imu, meas[60:62], cov)
     assert g.counts["graph_reset"] == 1
@@ -165,16 +168,6 @@ def test_the_graph_restarts_once_on_imprecise_poses_not_at_every_node() -> None:
     imu, meas, cov = synthetic(6.0, rng)
     g = PoseGraph()
     run_backend(g, imu, meas[:60], cov)
-
-    class Failing:  # the smoother, except that its next update fails
-        def __init__(self, inner):
-            self.inner = inner
-
-        def update(self, *a, **k):
-            raise RuntimeError("Indeterminant linear system detected")
-
-        def __getattr__(self, name):
-            return getattr(self.inner, name)
 
     g.smoother = Failing(g.smoother)
     g.P_pose = np.diag([3e-5, 3.5e-5, 1e-4, 1.5e-4, 1.9e-4, 1e-2])  # the state after a coast, as measured
