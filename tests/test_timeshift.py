@@ -110,3 +110,32 @@ def test_gyro_noise_on_a_smooth_flight_is_not_taken_for_an_offset(scenario: str)
         est = gyro_run(scenario, td_true)
         assert est.sigma > 1e-3, (scenario, td_true, est.td, est.sigma)
         assert not est.shown and est.correction == 0.0
+
+
+def test_motions_levelled_on_the_rigs_attitude_do_not_inform_the_onboard_offset(cruise_log) -> None:
+    """The odometry's tilt prior from the rig's attitude carries the rig's own timing into its
+    rotations, which the gyro would read as the onboard camera's offset (+2.2 ms found and taken
+    off, truth 0, on an aggressive flight whose cameras' stamps were 1.4 ms late on average): with
+    the rig in view every motion is levelled on it and none goes to the estimate; a motion levelled
+    on the fusion's attitude does."""
+    from uavtrack.odometry import RelativeMotion
+    from uavtrack.odometry_stage import OdometryStep
+    from uavtrack.pipeline import Pipeline, PipelineOutput, run_log
+    from uavtrack.rig import DEFAULT_RIG, load_rig
+
+    seen: dict = {}
+
+    def observe(pipe, t) -> None:  # noqa: ANN001
+        if t is None:
+            seen["updates"], seen["sigma"] = pipe.onboard_timeshift.updates, pipe.onboard_timeshift.sigma
+
+    res = run_log(cruise_log, fusion="ekf", observe=observe)
+    assert len(res.motions) > 50 and {m.diag["vertical_source"] for m in res.motions} == {"rig"}
+    assert seen["updates"] == 0 and seen["sigma"] > 1e-3
+    pipe = Pipeline(load_rig(DEFAULT_RIG), fusion="ekf")
+    got = []
+    pipe.onboard_timeshift.add_motion = lambda *a: got.append(a)  # type: ignore[method-assign]
+    for src in ("rig", "fused", "none"):
+        m = RelativeMotion(0, 33_000_000, np.eye(4), np.eye(6) * 1e-6, {"vertical_source": src})
+        pipe.fuse_odometry_step(PipelineOutput(motion=m), OdometryStep(None, m, 0, 0, 0.0))
+    assert len(got) == 2

@@ -96,5 +96,10 @@ class OdometryStage:
                 ref[:3, :3] = f.T_world_body[:3, :3]
             vertical_ok, tilt_sigma = True, FUSED_TILT_PRIOR_SIGMA
         est, motion = odo.process(t_ns, img, ref, src, vertical_ok, sig_z, tilt_sigma, mask)
+        if motion is not None:
+            # where the motion's tilt prior came from: the rig's attitude ("rig", which carries the
+            # rig's own timing), the fusion's, or none (the homography alone)
+            motion.diag["vertical_source"] = ("fused" if self.vertical == "fused" and f is not None and f.valid
+                                              else (src if vertical_ok else "none"))
         return OdometryStep(est, motion, kf_before, odo.kf.t_ns if odo.kf is not None else None,
                             (time.perf_counter() - t0) * 1e3)

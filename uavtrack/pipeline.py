@@ -269,7 +269,11 @@ class Pipeline:
         step is held until the next rig pose, then fused before or after it by time (at most
         ``MAX_DEFERRED`` are held, for when the rig has no poses)."""
         m = step.motion
-        if m is not None:
+        if m is not None and m.diag.get("vertical_source") != "rig":
+            # not a motion levelled on the rig's attitude: that tilt prior carries the rig's own
+            # timing (its cameras' offset from the IMU) into the rotation, which the gyro then reads
+            # as the onboard camera's (+2.2 ms found and taken off, truth 0, on benchmarks.clocks'
+            # unknown-stamp-error aggressive flight: fused 26 -> 60 mm)
             self.onboard_timeshift.add_motion(m.t0_ns * 1e-9, m.t1_ns * 1e-9, m.T_b0_b1[:3, :3], m.cov[:3, :3])
         if self.fusion is None or not self.fuse_odometry:
             return

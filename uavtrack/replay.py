@@ -189,6 +189,8 @@ class ReplayResult:
                    if len(set(c.get("rates_hz", {}).values())) > 1 else "")
         ob = c.get("onboard_imu_offset_ms", (0.0, float("nan"), 0.0, False))
         ob_use = "taken off" if ob[2] else "shown, not taken off" if ob[3] else "not shown"
+        if not c.get("onboard_imu_offset_updates", 1):
+            ob_use = "no odometry motion off the rig's attitude to read it from"
         return (f"clocks: camera-IMU offset {td:+.2f}+-{sd:.2f} ms; onboard camera-IMU offset "
                 f"{ob[0]:+.2f}+-{ob[1]:.2f} ms ({ob_use}); camera stamp errors (ms) {errs or 'none'}; "
                 f"IMU samples dropped {c.get('imu_dropped', 0)}; stamps backwards {c.get('stamps_backwards', 0)}, "
@@ -486,6 +488,7 @@ def _clock_summary(clocks: ClockReport, run: CompanionRun, res: ReplayResult, pi
             "rig_error_corr_frames": float(pipe.rig_state.error_corr_frames),
             "camera_imu_offset_ms": (pipe.timeshift.td * 1e3, pipe.timeshift.sigma * 1e3),
             "onboard_imu_offset_ms": onboard_imu_offset_ms(pipe),
+            "onboard_imu_offset_updates": pipe.onboard_timeshift.updates,
             "rates_hz": {cam.name: cam.rate_hz for cam in pipe.rig.cameras},
             "undeclared_offsets_ms": _undeclared(clocks.offsets_ms(), pipe.rig, clocks.period)}
 
