@@ -271,6 +271,11 @@ def test_landing_on_a_moving_car(tmp_path: Path, rig):
     # in the world through the fused vehicle pose, which the replay fuses in stamp order (the
     # flight as the images arrived): 1.8 mm at most, against the board's 13 cm RMSE over the run
     assert max(float(np.abs(np.subtract(a[t]["position"], b[t]["position"])).max()) for t in seen) < 5e-3
+    # the library's run over a log does the same (the mission from its metadata)
+    from uavtrack.pipeline import run_log
+
+    rl = run_log(tmp_path / "car.mcap", fusion="ekf")
+    assert rl.counts["target"]["detected"] > 400 and rl.counts["fusion"].get("odom_gated", 0) < 20, rl.counts
 
 
 def test_the_companion_hands_the_car_landing_to_the_autopilots_precision_landing(tmp_path: Path, rig):

@@ -18,17 +18,18 @@ from pathlib import Path
 
 import numpy as np
 
-from uavtrack.adapters.mcaplog import ReadReport, read_messages
+from uavtrack.adapters.mcaplog import ReadReport, read_messages, read_metadata
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionBackend, FusionPolicy, RigView, make_fusion
 from uavtrack.fusion.timeshift import CameraImuTimeshift, GyroTimeshift
 from uavtrack.logformat import image_from_message, image_topics, imu_from_message, in_stamp_order, is_imu, load_rig_from_log
+from uavtrack.logformat import topics as tp
 from uavtrack.model import FusedEstimate, PoseEstimate
 from uavtrack.odometry import RelativeMotion
 from uavtrack.odometry_stage import OdometryStage, OdometryStep, needs_fused
 from uavtrack.rig import Rig
-from uavtrack.target_stage import TargetObservation, TargetStage
+from uavtrack.target_stage import TARGET_MISSIONS, TargetObservation, TargetStage
 
 MAX_DEFERRED = 3  # odometry steps held for the fusion while no rig pose comes
 TIMESHIFT_USE_SIGMA_S = 0.5e-3  # the camera-IMU offset re-times the rig's poses once known this well
@@ -312,16 +313,19 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
             initial_pose: tuple[int, np.ndarray] | None = None, normal_prior: str = "level",
             fusion: bool | str | None = False, odometry_vertical: str = "rig", fuse_odometry: bool = True,
             observe: Callable[[Pipeline, int | None], None] | None = None,
-            policy: FusionPolicy | None = None) -> RunResult:
+            policy: FusionPolicy | None = None, target: bool | None = None) -> RunResult:
     """Run rig tracking and odometry (and, with ``fusion`` = "ekf"/"graph" or True for the EKF,
     the fusion back end over IMU, rig and odometry) over a recording and collect every estimate.
     ``odometry_vertical``, ``fuse_odometry``: as for :class:`Pipeline`. ``observe``: called with
     the pipeline before each image (with its stamp) and once at the end (with None), to read its
-    state as the log goes."""
+    state as the log goes. ``target``: run the target stage (the car masked out of the odometry);
+    None: when the log's metadata says a car mission was flown (as ``uavtrack replay`` does)."""
     rig = load_rig_from_log(path)
     fusion_name = "ekf" if fusion is True else (fusion or None)
+    if target is None:
+        target = read_metadata(path).get(tp.META, {}).get("mission") in TARGET_MISSIONS and rig.target is not None
     pipe = Pipeline(rig, roi_tracking, keyframes, normal_prior, fusion=fusion_name,
-                    odometry_vertical=odometry_vertical, fuse_odometry=fuse_odometry, policy=policy)
+                    odometry_vertical=odometry_vertical, fuse_odometry=fuse_odometry, policy=policy, target=target)
     pipe.initial_pose = initial_pose
     res = RunResult()
     for m in in_stamp_order(read_messages(path, None if fusion_name else image_topics(rig), res.report), res.counts):
@@ -345,6 +349,8 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
     res.counts.update({"rig": dict(pipe.tracker.counts), "odometry": dict(pipe.odometry_stage.odometry.counts)})
     if pipe.fusion is not None:
         res.counts["fusion"] = dict(pipe.fusion.counts)
+    if pipe.target_stage is not None:
+        res.counts["target"] = dict(pipe.target_stage.counts)
     return res
 
 

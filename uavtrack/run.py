@@ -20,10 +20,10 @@ from uavtrack.core.target_servo import TargetServo, TargetView
 from uavtrack.logformat import RunLogWriter
 from uavtrack.model import PoseEstimate
 from uavtrack.pipeline import PipelineOutput
+from uavtrack.target_stage import TARGET_MISSIONS
 
 START_AT_NS = 1_500_000_000  # the mission starts once the autopilot's estimator is ready [ns of log time]
-MISSIONS = ("land", "height", "follow", "land_car")
-TARGET_MISSIONS = ("follow", "land_car")  # relative to the [target] board (a car's roof)
+MISSIONS = ("land", "height", *TARGET_MISSIONS)
 
 
 @dataclass

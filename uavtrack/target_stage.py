@@ -26,6 +26,7 @@ from uavtrack.frames import invert_T, make_T
 from uavtrack.rig import Rig
 
 Array = NDArray[np.float64]
+TARGET_MISSIONS = ("follow", "land_car")  # the missions flown relative to the [target] board (a car's roof)
 MIN_CORNERS = 4  # one marker (the small centre one is all there is below ~0.3 m): IPPE's planar pose
 MASK_DILATE_PX = 12
 
