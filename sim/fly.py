@@ -47,7 +47,7 @@ from uavtrack.adapters.mcaplog import McapLogWriter
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController, servo_config
-from uavtrack.core.target_servo import LAWS, TargetServo, TargetServoConfig
+from uavtrack.core.target_servo import LANDINGS, LAWS, TargetServo, TargetServoConfig
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import make_T, rpy_from_R, so3_exp
 from uavtrack.logformat import RecordingWriter, RunLogWriter
@@ -426,11 +426,12 @@ def _degradations(pipe: Pipeline) -> list[str]:
     out = []
     ts = pipe.target_stage
     if ts is not None:
-        c, f = ts.counts, ts.filter
+        c = ts.summary
         if c["frames"] and c["detected"] < c["frames"]:
             out.append(f"target: detected in {c['detected']}/{c['frames']} onboard frames")
-        if c["rejected"] or f.jumps:
-            out.append(f"target: {c['rejected']} detections gated out, {f.jumps} jumps of the vehicle's estimate followed")
+        if c["rejected"] or c["jumps_followed"]:
+            out.append(f"target: {c['rejected']} detections gated out, {c['jumps_followed']} jumps of the vehicle's "
+                       f"estimate followed")
     fc = pipe.fusion.counts if pipe.fusion is not None else {}
     gate = rig_gate_warning(dict(fc), pipe.fusion is not None and pipe.fusion.policy.rig_error_model == "markov")
     if gate:
@@ -466,7 +467,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="land on the pad, hold heights, follow the scenario's car, or land on it")
     p.add_argument("--servo", choices=LAWS, default="pbvs",
                    help="follow / land_car: position-based or image-based visual servoing")
-    p.add_argument("--landing", choices=("companion", "autopilot"), default="companion",
+    p.add_argument("--landing", choices=LANDINGS, default="companion",
                    help="land_car: descend by the companion's servo, or hand over to the autopilot's precision "
                         "landing on LANDING_TARGET (PX4's PLD_* behaviour)")
     p.add_argument("--start", default=None, help="start position X,Y,Z in the world [m] (default: the scenario's)")

@@ -250,8 +250,7 @@ class Pipeline:
         out = PipelineOutput(odometry=step.odometry, motion=step.motion, timing={"odometry_ms": step.ms})
         if self.target_stage is not None:
             assert t_ns is not None, "a target run needs the onboard frame's stamp"
-            out.target = self.target_stage.update(t_ns, target, *(vehicle or (None, None)),
-                                                  detect_ms=target_ms)
+            out.target = self.target_stage.update(t_ns, target, *(vehicle or (None, None)), target_ms)
             out.timing["target_ms"] = out.target.ms
         self.fuse_odometry_step(out, step)
         return out
@@ -350,7 +349,7 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
     if pipe.fusion is not None:
         res.counts["fusion"] = dict(pipe.fusion.counts)
     if pipe.target_stage is not None:
-        res.counts["target"] = dict(pipe.target_stage.counts)
+        res.counts["target"] = pipe.target_stage.summary
     return res
 
 

@@ -32,7 +32,7 @@ from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
 from uavtrack.core.servo import PbvsController
-from uavtrack.core.target_servo import LAWS, TargetServo, TargetServoConfig
+from uavtrack.core.target_servo import LANDINGS, LAWS, TargetServo, TargetServoConfig
 from uavtrack.errors import LogError, UavtrackError
 from uavtrack.framesets import ClockReport, FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionPolicy, rig_gate_warning
@@ -418,7 +418,7 @@ def replay(in_path: str | Path | LogSource, out_path: str | Path, opts: ReplayOp
         res.counts.update({f"input_{k}": v for k, v in src.counts.items()})
         res.clocks = _clock_summary(clocks, run, res, pipe)
         if pipe.target_stage is not None:
-            res.counts["target"] = {**pipe.target_stage.counts, "jumps_followed": pipe.target_stage.filter.jumps}
+            res.counts["target"] = pipe.target_stage.summary
         res.counts.update({"rig": rig_counts, "odometry": odo_counts,
                            "fusion": dict(pipe.fusion.counts) if pipe.fusion is not None else {},
                            "mavlink": dict(bridge.ep.counts)})
@@ -463,7 +463,7 @@ def replay_mission(o: ReplayOptions, meta: dict, rig: Rig) -> tuple[str, str, st
     law = o.servo or (meta.get("servo") if meta.get("servo") in LAWS else "pbvs")
     if law not in LAWS:
         raise UavtrackError(f"--servo: expected one of {', '.join(LAWS)}, got {law!r}")
-    landing = meta.get("landing") if meta.get("landing") in ("companion", "autopilot") else "companion"
+    landing = meta.get("landing") if meta.get("landing") in LANDINGS else "companion"
     if mission in TARGET_MISSIONS and rig.target is None:
         raise UavtrackError(f"mission {mission}: rig {rig.name!r} has no [target] (the board the onboard camera "
                             f"tracks; rigs/README.md)")

@@ -75,26 +75,23 @@ class TargetStage:
         """One onboard frame (grey; None if it did not decode) with the vehicle's estimate at its
         time (``T_world_body``, ``cov_body`` 6x6 over [dtheta, dp]; None: no estimate, the pose stays
         camera-relative): :meth:`detect` then :meth:`update`."""
-        return self.update(t_ns, self.detect(t_ns, img), T_world_body, cov_body)
+        t0 = time.perf_counter()
+        obs = self.detect(t_ns, img)
+        return self.update(t_ns, obs, T_world_body, cov_body, (time.perf_counter() - t0) * 1e3)
 
     def detect(self, t_ns: int, img: NDArray[np.uint8] | None) -> TargetObservation | None:
         """The image's side (no state: it runs where the image is, e.g. the replay's odometry
         worker): the board's camera-relative pose and covariance, or None (not found, or no image)."""
-        t0 = time.perf_counter()
-        obs = self._detect(t_ns, img)
-        if obs is not None:
-            obs.ms = (time.perf_counter() - t0) * 1e3
-        return obs
+        return self._detect(t_ns, img)
 
     def update(self, t_ns: int, obs: TargetObservation | None, T_world_body: Array | None,
-               cov_body: Array | None, detect_ms: float | None = None) -> TargetObservation:
+               cov_body: Array | None, detect_ms: float = 0.0) -> TargetObservation:
         """The filter's side: a detection of the frame at ``t_ns`` (:meth:`detect`; None: not seen)
         carried into the world through the vehicle's estimate and fed to the target filter; the
-        filter's state after it in the returned observation. ``detect_ms``: the detection's time,
-        when it ran elsewhere (kept in ``ms``)."""
+        filter's state after it in the returned observation, whose ``ms`` is ``detect_ms`` (the
+        detection's time, wherever it ran) plus this update's."""
         t0 = time.perf_counter()
         self.counts["frames"] += 1
-        ms0 = obs.ms if obs is not None else (detect_ms or 0.0)
         if obs is not None and T_world_body is not None and np.all(np.isfinite(T_world_body)):
             cb = cov_body if cov_body is not None else np.zeros((6, 6))
             assert obs.T_cam_pad is not None and obs.cov_cam is not None
@@ -108,9 +105,15 @@ class TargetStage:
         else:
             self.counts["detected"] += 1
         obs.state = self.filter.predict(t_ns)
-        obs.ms = ms0 + (time.perf_counter() - t0) * 1e3
+        obs.ms = detect_ms + (time.perf_counter() - t0) * 1e3
         self.last = obs
         return obs
+
+    @property
+    def summary(self) -> dict:
+        """The stage's counters (frames, detected, rejected) and the jumps of the vehicle's
+        estimate the filter followed: what a run reports of it."""
+        return {**self.counts, "jumps_followed": self.filter.jumps}
 
     def _detect(self, t_ns: int, img: NDArray[np.uint8] | None) -> TargetObservation | None:
         if img is None or img.ndim != 2:

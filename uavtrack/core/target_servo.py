@@ -49,6 +49,7 @@ from uavtrack.frames import rot_z, rpy_from_R
 
 Array = NDArray[np.float64]
 LAWS = ("pbvs", "ibvs")
+LANDINGS = ("companion", "autopilot")  # who descends in land_car: this servo, or the autopilot's precision landing
 TARGET_STATES = ("idle", "search", "follow", "descend", "flare", "touchdown", "done", "abort", "lost", "failed",
                  "precland")
 TARGET_FLYING = ("search", "follow", "descend", "flare", "abort", "lost", "failed", "precland")
@@ -116,7 +117,7 @@ class TargetServo:
     def __post_init__(self) -> None:
         if self.cfg.law not in LAWS:
             raise ValueError(f"law must be one of {LAWS}")
-        if self.cfg.landing not in ("companion", "autopilot"):
+        if self.cfg.landing not in LANDINGS:
             raise ValueError("landing must be 'companion' or 'autopilot'")
         self.v = np.zeros(3)
         self.t_ns: int | None = None
