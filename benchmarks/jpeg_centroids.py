@@ -4,7 +4,8 @@ highlights of the rig's sun (``lighting.specular``).
 
 Renders frames of a scenario directly (no log), detects each visible, unoccluded marker near its
 projected centre with the tracker's detector (the camera's transfer curve undone when it has
-``gamma = "srgb"``; ``jpeg_not_linearised``: without that) and reports the RMS, the mean (bias) overall and per colour, and the p99.
+``gamma = "srgb"``; ``jpeg_not_linearised``: without that; a 4:2:0 JPEG's blobs with their fringes
+as the tracker takes them, ``jpeg_420_no_fringe``: without) and reports the RMS, the mean (bias) overall and per colour, and the p99.
 JSON out.
 
     python benchmarks/jpeg_centroids.py [--rig rigs/lab_realistic.toml] [--scenario cruise] [--step 7] [--seed 1] [--sphere]
@@ -29,13 +30,15 @@ from uavtrack.adapters.jpeg import encode_jpeg
 from uavtrack.core.detect import ColourSpec, detect_blobs, refine_spheres
 from uavtrack.frames import transform_points
 from uavtrack.rig import Rig, load_rig
+from uavtrack.tracking import CHROMA_420_GROW
 
 def measure(rig: Rig, scenario: str, step: int, seed: int, sphere: bool = False) -> dict:
     sc = load_scenario(scenario)
     world = build_world(rig, sc, seed)
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
-    variants = ["raw", "jpeg"] + (["jpeg_420"] if rig.cameras[0].jpeg_sampling != "420" else []) + \
-        (["jpeg_not_linearised"] if rig.cameras[0].gamma == "srgb" else [])
+    sub420 = rig.cameras[0].jpeg_sampling == "420"
+    variants = ["raw", "jpeg"] + (["jpeg_420"] if not sub420 else []) + \
+        (["jpeg_not_linearised"] if rig.cameras[0].gamma == "srgb" else []) + ["jpeg_420_no_fringe"]
     if sphere:  # each variant also through the sphere model (core/spherefit.py) over its coverage blob
         variants = variants + [v + "_sphere" for v in variants]
     errs: dict[str, list] = {k: [] for k in variants}
@@ -49,10 +52,13 @@ def measure(rig: Rig, scenario: str, step: int, seed: int, sphere: bool = False)
             cam = rig.cameras[ci]
             uv = cam.model.project_world(cam.T_cam_parent, transform_points(T, rig.vehicle.marker_positions_body))
             for name in [v for v in variants if not v.endswith("_sphere")]:
+                # the 4:2:0 JPEGs' fringes as the tracker takes them (tracking._grow), or without
+                c420 = name.startswith("jpeg_420") or (name.startswith("jpeg") and sub420)
+                grow = CHROMA_420_GROW if c420 and name != "jpeg_420_no_fringe" else 1.0
                 if name == "raw":
                     im = img
                 else:
-                    im = cv2.imdecode(np.frombuffer(encode_jpeg(img, cam.jpeg_quality, "420" if name == "jpeg_420"
+                    im = cv2.imdecode(np.frombuffer(encode_jpeg(img, cam.jpeg_quality, "420" if c420
                                                                 else cam.jpeg_sampling, cam.jpeg_restart), np.uint8),
                                       cv2.IMREAD_COLOR)
                 for i, mk in enumerate(rig.vehicle.markers):
@@ -61,7 +67,7 @@ def measure(rig: Rig, scenario: str, step: int, seed: int, sphere: bool = False)
                     x, y = np.round(uv[i]).astype(int)
                     bl = detect_blobs(im, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13),
                                       noise_sigma=cam.noise_sigma,
-                                      linear=None if name == "jpeg_not_linearised" else cam.linear_lut)
+                                      linear=None if name == "jpeg_not_linearised" else cam.linear_lut, grow=grow)
                     if not bl:
                         missed[name] += 1
                         continue
@@ -69,7 +75,6 @@ def measure(rig: Rig, scenario: str, step: int, seed: int, sphere: bool = False)
                     errs[name].append(e)
                     by_colour[name][mk.colour].append(e)
                     if sphere:
-                        c420 = name == "jpeg_420" or (name.startswith("jpeg") and cam.jpeg_sampling == "420")
                         lin = None if name == "jpeg_not_linearised" else cam.linear_lut
                         bs = refine_spheres([(im, (0, 0), bl)], cols, [lin], [c420])[0]
                         e = min((b.uv - uv[i] for b in bs), key=np.linalg.norm)

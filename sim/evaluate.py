@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uavtrack.adapters.opencv import decode_jpeg
+from uavtrack.adapters.jpeg import decoded_jpeg
 from uavtrack.logformat import frame_sets_of, load_rig_from_log, load_truth
 from uavtrack.tracking import RigTracker
 
@@ -30,7 +30,7 @@ def track_against_truth(log: str | Path, use_stamps: bool = True, skip: int = 5,
     errs, errs_true, nees, multi, n = [], [], [], 0, 0
     at_10s = None
     for t, imgs, stamps in frame_sets_of(log, rig):
-        e = tr.process(t, {c: decode_jpeg(j) for c, j in imgs.items()}, stamps if use_stamps else None)
+        e = tr.process(t, {c: decoded_jpeg(j) for c, j in imgs.items()}, stamps if use_stamps else None)
         if at_10s is None and t >= 10e9:
             at_10s = tr.stamp_errors.e.copy()
         n += 1

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uavtrack.adapters.jpeg import JpegImage, canonical_header, encode_jpeg
+from uavtrack.adapters.jpeg import JpegImage, canonical_header, decoded_jpeg, encode_jpeg
 from uavtrack.adapters.libjpeg import region_decoder
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.logformat import frame_sets_of, load_rig_from_log
@@ -127,7 +127,7 @@ def test_tracker_estimates_are_the_same_from_region_decoded_plain_jpegs(cruise_l
             break
         plain = {c: _plain(decode_jpeg(d), "420") for c, d in jpegs.items()}
         lazy = {c: JpegImage(d, DEC) for c, d in plain.items()}
-        ea = a.process(t, {c: decode_jpeg(d) for c, d in plain.items()}, stamps)
+        ea = a.process(t, {c: decoded_jpeg(d) for c, d in plain.items()}, stamps)  # whole, its sampling known
         eb = b.process(t, lazy, stamps)
         assert ea.valid == eb.valid and ea.mode == eb.mode
         assert np.array_equal(ea.T_world_body, eb.T_world_body) and np.array_equal(ea.cov, eb.cov)

@@ -5,7 +5,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uavtrack.core.detect import ColourSpec, Segments, refine_centroid, refine_segments, segment_blobs
+from uavtrack.adapters.jpeg import encode_jpeg
+from uavtrack.core.detect import ColourSpec, Segments, detect_blobs, refine_centroid, refine_segments, segment_blobs
 from uavtrack.core.rigidfit import Observation, fisher_information, kabsch, refine_pose, whitening_2x2, yaw_fit
 from uavtrack.core.triangulate import triangulate, triangulate_linear, triangulate_many
 from uavtrack.frames import R_from_rpy, make_T, rotation_angle, so3_exp, transform_points
@@ -134,6 +135,38 @@ def _blob_image(rng: np.random.Generator, h: int, w: int, colours: list[ColourSp
     return img
 
 
+def _jpeg_420(img: np.ndarray, quality: int = 85) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(encode_jpeg(img, quality, "420", False), np.uint8), cv2.IMREAD_COLOR)
+
+
+def test_a_subsampled_images_fringe_brings_its_centroids_closer_to_the_truth():
+    """Discs 2-4 px in radius under a 0.6 px optics blur through a 4:2:0 JPEG: the centroids with
+    the weak box's fringe (``grow``) are closer to the discs' centres than with the one-pixel
+    dilation alone (0.53 -> 0.36 px RMS here), the same discs found."""
+    rng = np.random.default_rng(11)
+    col = ColourSpec("green", np.array([60.0, 200.0, 60.0]), np.array([45, 120, 50]), np.array([80, 255, 255]))
+    s = 16
+    err: dict[float, list] = {1.0: [], 0.5: []}
+    for trial in range(30):
+        img = np.clip(rng.normal(90, 6, (64, 64, 3)), 0, 255).astype(np.uint8)
+        truth = []
+        for cx in (16, 48):
+            for cy in (16, 48):
+                x, y, r = cx + rng.uniform(-3, 3), cy + rng.uniform(-3, 3), rng.uniform(2.0, 4.0)
+                cv2.circle(img, (int(x * s), int(y * s)), int(r * s), (60, 200, 60), -1, cv2.LINE_AA, shift=4)
+                truth.append((x, y))
+        im = _jpeg_420(cv2.GaussianBlur(img, (5, 5), 0.6))
+        for g in err:
+            for x, y in truth:
+                bl = detect_blobs(im, [col], roi=(int(x) - 10, int(y) - 10, int(x) + 11, int(y) + 11), grow=g)
+                if bl:
+                    err[g].append(min((b.uv - (x, y) for b in bl), key=np.linalg.norm))
+    e1, e5 = np.array(err[1.0]), np.array(err[0.5])
+    assert len(e5) == len(e1) >= 100
+    rms1, rms5 = np.sqrt((e1 ** 2).sum(1).mean()), np.sqrt((e5 ** 2).sum(1).mean())
+    assert rms5 < 0.8 * rms1, (rms1, rms5)
+
+
 def test_batched_centroids_equal_one_by_one():
     """refine_segments (all candidates of several regions in one batch) gives what refine_centroid
     gives blob by blob: same blobs, same centroids and covariances, including blobs cut by the
@@ -143,14 +176,21 @@ def test_batched_centroids_equal_one_by_one():
         ("red", (40, 40, 220), (170, 90, 40), (8, 255, 255)), ("green", (60, 200, 60), (45, 90, 40), (75, 255, 255)),
         ("blue", (220, 90, 40), (100, 90, 40), (125, 255, 255))]]
     n_blobs = 0
-    for trial in range(6):
+    for trial in range(8):
         imgs = [_blob_image(rng, 120, 160, cols, 14) for _ in range(3)]
+        grow = 1.0 if trial < 6 else 0.5  # the last two: subsampled images' fringes (and a mix of both)
+        if grow < 1.0:
+            imgs = [_jpeg_420(im) for im in imgs]
         rois = [None, (20, 10, 130, 100), (-5, 30, 90, 140)]
-        segs = [segment_blobs(im, cols, roi=roi, noise_sigma=1.5 + k) for k, (im, roi) in enumerate(zip(imgs, rois))]
+        segs = [segment_blobs(im, cols, roi=roi, noise_sigma=1.5 + k, grow=grow if k else 1.0)
+                for k, (im, roi) in enumerate(zip(imgs, rois))]
         assert all(sg is not None for sg in segs)
         got = refine_segments(segs)
         for sg, blobs in zip(segs, got):
-            ref = [refine_centroid(sg.sub, m, X0, Y0, c, sg.noise_sigma) for m, (X0, Y0), c in zip(sg.masks, sg.corners, sg.colours)]
+            fr = sg.fringes if sg.fringes is not None else [None] * len(sg.masks)
+            assert grow == 1.0 or sg.fringes is None or any(f.any() for f in fr)
+            ref = [refine_centroid(sg.sub, m, X0, Y0, c, sg.noise_sigma, fringe=f)
+                   for m, (X0, Y0), c, f in zip(sg.masks, sg.corners, sg.colours, fr)]
             ref = [b for b in ref if b is not None]
             assert len(blobs) == len(ref)
             for a, b in zip(blobs, ref):
@@ -226,3 +266,16 @@ def test_a_rod_through_a_marker_no_longer_pulls_its_centroid():
             assert abs(plain) < 0.002 and abs(banded) < 0.003 and np.std(err[True]) < 0.015
         else:
             assert plain > 0.03 and abs(banded) < plain / 3
+
+
+def test_a_blob_filling_its_region_is_dropped_not_a_crash_in_linear_light():
+    """A region wholly inside a marker's colour leaves its blob no ring to take the background
+    from: with an sRGB camera's lookup table that indexed past it (IndexError); now it is dropped."""
+    col = ColourSpec("green", np.array([60.0, 200.0, 60.0]), np.array([45, 120, 50]), np.array([80, 255, 255]))
+    img = np.zeros((40, 40, 3), np.uint8)
+    img[:] = (60, 200, 60)
+    lut = (255.0 * (np.arange(256) / 255.0) ** 2.2)
+    sg = segment_blobs(img, [col], roi=(10, 10, 20, 20), linear=lut)
+    assert sg is not None and len(sg.masks) == 1
+    assert refine_segments([sg]) == [[]]
+    assert detect_blobs(img, [col], roi=(10, 10, 20, 20), linear=lut, grow=0.5) == []

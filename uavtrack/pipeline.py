@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from uavtrack.adapters.mcaplog import ReadReport, read_messages, read_metadata
+from uavtrack.adapters.jpeg import decoded_jpeg
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.framesets import FrameSet, FrameSetGrouper, grouper_for
 from uavtrack.fusion import FusionBackend, FusionPolicy, RigView, make_fusion
@@ -338,7 +339,7 @@ def run_log(path: str | Path, roi_tracking: bool = True, keyframes: bool = True,
         if observe is not None:
             observe(pipe, im.t_ns)
         t0 = time.perf_counter()
-        img = decode_jpeg(im.jpeg, grey=(im.camera == rig.onboard.name))
+        img = decode_jpeg(im.jpeg, grey=True) if im.camera == rig.onboard.name else decoded_jpeg(im.jpeg)
         res.decode_ms.append((time.perf_counter() - t0) * 1e3)
         _collect(res, pipe.on_image(im.camera, im.t_ns, img))
     _collect(res, pipe.flush())

@@ -28,6 +28,7 @@ import numpy as np
 from uavtrack import __version__
 from uavtrack.adapters.mavlink import Transport, UdpTransport, memory_pair, parse_endpoint, resolve_endpoint
 from uavtrack.adapters.mcaplog import LogMessage, McapLogWriter, ReadReport, is_complete, read_metadata
+from uavtrack.adapters.jpeg import decoded_jpeg
 from uavtrack.adapters.opencv import decode_jpeg
 from uavtrack.bridge import MavlinkBridge
 from uavtrack.companion import Companion
@@ -682,7 +683,7 @@ def _prefetch(src: LogSource, report: ReadReport, rig: Rig, stop: threading.Even
                     put(ReadItem("msg", m, m.log_time_ns))
                     continue
                 t0 = time.perf_counter()
-                img = decode_jpeg(im.jpeg, grey=(im.camera == onboard))
+                img = decode_jpeg(im.jpeg, grey=True) if im.camera == onboard else decoded_jpeg(im.jpeg)
                 put(ReadItem("msg", m, im.t_ns, img, (time.perf_counter() - t0) * 1e3))
             if workers is not None and not quit_.is_set():
                 hand_over(sets.flush())

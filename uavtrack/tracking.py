@@ -57,6 +57,16 @@ CARRY_MARGIN_S = 0.002  # a slower camera's last frame is carried while younger 
 Image = NDArray[np.uint8] | JpegImage  # a decoded BGR image, or a JPEG decoded by regions on demand
 
 
+def _grow(img: Image) -> float:
+    """The weak saturation floor of the marker colours' segmentation for this image
+    (:func:`uavtrack.core.detect.segment_blobs`): a JPEG with 4:2:0 chroma, read from its header,
+    spreads every colour edge over the chroma's 2-pixel sampling and its upsampling."""
+    return CHROMA_420_GROW if getattr(img, "chroma_420", False) else 1.0
+
+
+CHROMA_420_GROW = 0.5
+
+
 def _whole(img: Image) -> NDArray[np.uint8] | None:
     return img.array() if isinstance(img, JpegImage) else img
 
@@ -319,7 +329,7 @@ class RigTracker:
                         self.counts["corrupt_region"] += 1
                     else:
                         seg = segment_blobs(sub, self.colours, noise_sigma=cam.noise_sigma, min_area=area_min,
-                                            offset=(x0, y0), linear=self.linear[ci])
+                                            offset=(x0, y0), linear=self.linear[ci], grow=_grow(img))
                 return _Search("roi", uvp, depth, seg, None)
         return _Search("full", uvp, depth, None, self._full_search(ci, img))
 
@@ -378,7 +388,7 @@ class RigTracker:
             self.counts["corrupt_image"] += 1
             return []
         return detect_blobs_coarse_to_fine(whole, self.colours, noise_sigma=self.cams[ci].noise_sigma,
-                                           linear=self.linear[ci])
+                                           linear=self.linear[ci], grow=_grow(img))
 
     def _candidates(self, ci: int, img: Image | None, sr: _Search, blobs: list[Blob]) -> tuple[list[list[_Cand]], str]:
         """Candidates per marker in camera ci from its refined blobs, and the search mode used

@@ -281,3 +281,12 @@ class JpegImage:
         if band is None or band.ndim != 3 or band.shape[:2] != (bh, bw):
             return None
         return band[y0 - r0 * 8:y1 - r0 * 8, x0 - c0 * lay.interval_px:x1 - c0 * lay.interval_px]
+
+
+def decoded_jpeg(data: bytes) -> JpegImage | None:
+    """A JPEG decoded whole now, kept as a :class:`JpegImage` (None if it does not decode): the
+    tracker reads its chroma sampling from it (4:2:0 spreads colour edges,
+    :func:`uavtrack.core.detect.segment_blobs`), as it does from the workers' lazily decoded ones."""
+    img = JpegImage(data)
+    return img if img.array() is not None else None
+

@@ -118,7 +118,8 @@ def colour_coverage(patch_bgr: NDArray, albedo_bgr: Array, bg_bgr: Array,
 def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X0: int, Y0: int,
                     colour: ColourSpec, noise_sigma: float = 2.0, ring: int = 3,
                     linear: NDArray | None = None, band: tuple[Array, float] | None = None,
-                    background: NDArray[np.uint8] | None = None) -> Blob | None:
+                    background: NDArray[np.uint8] | None = None,
+                    fringe: NDArray[np.bool_] | None = None) -> Blob | None:
     """Coverage-weighted centroid of one blob.
 
     ``mask_local`` (h, w) marks the blob's segmented pixels in the box starting at (X0, Y0), which
@@ -144,6 +145,9 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     spherical harmonics, Ramamoorthi & Hanrahan 2001), at both ends. The fit needs six interior
     pixels: a marker under ~3 px in radius keeps its pull. On synthetic shaded markers 4-10 px in
     radius (tests) a rod's pull of 0.025-0.042 px falls to 0.005-0.010 px.
+
+    ``fringe`` (h, w): pixels beyond that one-pixel dilation that also take their coverage: the
+    weak colour box's pixels near the blob that :func:`segment_blobs` gives a subsampled image.
 
     ``background`` (H, W, 3), the image a static camera sees without the marker (a per-pixel
     median over many frames): the coverage model then mixes each pixel with its own background
@@ -178,6 +182,8 @@ def refine_centroid(img_bgr: NDArray[np.uint8], mask_local: NDArray[np.bool_], X
     filled = fill_holes(mask_local)
     inner = interior(filled)
     support = cv2.dilate(filled.view(np.uint8), _K3).astype(bool)
+    if fringe is not None:
+        support |= fringe
     alpha, bad, bright, k, a_s = colour_coverage(patch, albedo, bg, with_shade=True)
     if not np.isfinite(k):
         return None
@@ -257,6 +263,7 @@ class Segments:
     colours: list[ColourSpec]  # per blob
     noise_sigma: float  # image noise [grey levels]
     linear: NDArray | None = None  # (256,) the camera's transfer curve inverted (code -> linear), None: linear
+    fringes: list[NDArray[np.bool_]] | None = None  # per blob (h_i, w_i): its colour's weak box's pixels
 
 
 def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
@@ -311,7 +318,8 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
                          for sg in segs])
         base = (seg_of * 256)[:, None]
         flat = luts.ravel()
-        bg = flat[base + bg.astype(np.intp)]
+        # a blob whose box fills its region has no ring (cnt 0, bg 1024): dropped below (keep)
+        bg = flat[base + np.minimum(bg, 255).astype(np.intp)]
         patch = flat[base[:, :, None, None] + patch]
         a = np.stack([np.interp(a[i], np.arange(256), luts[seg_of[i]]) for i in range(n)])
     box = in_box[:, r:r + hm, r:r + wm]
@@ -327,6 +335,10 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
         for dx in range(3):
             support |= m[:, dy:dy + hm, dx:dx + wm]
             inner &= m[:, dy:dy + hm, dx:dx + wm]
+    fringes = [f for sg in segs for f in (sg.fringes if sg.fringes is not None else [None] * len(sg.masks))]
+    for i, f in enumerate(fringes):
+        if f is not None:
+            support[i, :f.shape[0], :f.shape[1]] |= f
     support &= box
     # coverage weights (colour_coverage, per blob)
     b = -bg
@@ -373,6 +385,11 @@ def refine_segments(segs: list[Segments], ring: int = 3) -> list[list[Blob]]:
 
 
 _K3 = np.ones((3, 3), np.uint8)
+# A subsampled image's fringe (``segment_blobs(grow=...)``): 4:2:0 chroma is one sample per 2x2
+# pixels, and the decoder's triangle upsampling spreads each sample over +-2 pixels, so a colour
+# edge reaches about 3 pixels past the pixel it lies in.
+FRINGE_PX = 3
+_KF = np.ones((2 * FRINGE_PX + 1, 2 * FRINGE_PX + 1), np.uint8)
 _S3 = np.ones((3, 3), bool)
 # Error the alpha-noise model does not see (JPEG, background structure under the fringe, lens):
 # the floor is set a little above the measured centroid error of whole markers on the default rig
@@ -383,23 +400,33 @@ FLOOR2 = CENTROID_FLOOR_PX**2
 
 def detect_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
                  min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
-                 noise_sigma: float = 2.0, linear: NDArray | None = None) -> list[Blob]:
+                 noise_sigma: float = 2.0, linear: NDArray | None = None, grow: float = 1.0) -> list[Blob]:
     """All blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)):
     :func:`segment_blobs` then :func:`refine_segments`."""
-    seg = segment_blobs(img_bgr, colours, roi, min_area, max_area, min_fill, max_aspect, noise_sigma, linear=linear)
+    seg = segment_blobs(img_bgr, colours, roi, min_area, max_area, min_fill, max_aspect, noise_sigma, linear=linear,
+                        grow=grow)
     return refine_segments([seg])[0] if seg is not None else []
 
 
 def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tuple[int, int, int, int] | None = None,
                   min_area: int = 3, max_area: int = 2500, min_fill: float = 0.35, max_aspect: float = 2.5,
                   noise_sigma: float = 2.0, offset: tuple[int, int] = (0, 0),
-                  linear: NDArray | None = None) -> Segments | None:
+                  linear: NDArray | None = None, grow: float = 1.0) -> Segments | None:
     """Candidate blobs of the given colours in the image (or inside ``roi`` = (x0, y0, x1, y1)),
     None when the region is empty. ``offset``: where ``img_bgr``'s top-left pixel lies in the whole
     image when it is itself a crop (the blobs come out in whole-image pixels).
 
     Shape filter: mask area in [min_area, max_area] px, fill ratio area / bbox area >= min_fill,
     bbox aspect <= max_aspect (a sphere images as a near-circle; tape and cables do not).
+
+    ``grow`` < 1: each blob's *fringe*, the pixels within :data:`FRINGE_PX` of its mask whose colour
+    is in its box with the saturation floor scaled by ``grow``, also takes its coverage weights
+    (:func:`refine_segments`), and each box is that much larger. For subsampled chroma (a 4:2:0
+    JPEG), whose colour edges spread past the one-pixel dilation that suffices at full chroma
+    resolution: the marker's light beyond it was left out, most of all beside a highlight, whose
+    white dilutes its neighbours' chroma (centroids 0.72 -> 0.58 px RMS on the realistic rig's
+    cruise after its 4:2:0 JPEG, the vertical bias 0.31 -> 0.21 px; on lab.toml's 4:4:4 JPEG it
+    would be 0.14 -> 0.16 px, so only subsampled images get it; ``benchmarks/jpeg_centroids.py``).
     """
     H, W = img_bgr.shape[:2]
     if roi is None:
@@ -415,6 +442,14 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
     cls = np.zeros(hsv.shape[:2], np.uint8)
     for i, c in enumerate(colours):
         cls[colour_mask(hsv, c) > 0] = i + 1
+    weak = None
+    if grow < 1.0:
+        weak = np.zeros(hsv.shape[:2], np.uint8)
+        for i, c in enumerate(colours):
+            wc = ColourSpec(c.name, c.albedo_bgr, np.array([c.hsv_min[0], np.floor(grow * c.hsv_min[1]), c.hsv_min[2]]),
+                            c.hsv_max)
+            weak[colour_mask(hsv, wc) > 0] = i + 1
+    P = 1 if weak is None else FRINGE_PX
     n, labels, stats, _ = cv2.connectedComponentsWithStats((cls > 0).view(np.uint8), connectivity=8)
     def shape_ok(area: int, bw: int, bh: int) -> bool:
         return (min_area <= area <= max_area and area / float(bw * bh) >= min_fill
@@ -423,12 +458,13 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
     todo_m: list[NDArray[np.bool_]] = []
     todo_xy: list[tuple[int, int]] = []
     todo_c: list[ColourSpec] = []
+    todo_f: list[NDArray[np.bool_]] = []
     for j in range(1, n):
         bx, by, bw, bh, area = stats[j]
         if area < min_area or area > max_area * len(colours):
             continue
-        X0, Y0 = max(bx - 1, 0), max(by - 1, 0)
-        X1, Y1 = min(bx + bw + 1, sub.shape[1]), min(by + bh + 1, sub.shape[0])
+        X0, Y0 = max(bx - P, 0), max(by - P, 0)
+        X1, Y1 = min(bx + bw + P, sub.shape[1]), min(by + bh + P, sub.shape[0])
         comp = labels[Y0:Y1, X0:X1] == j
         cl = cls[Y0:Y1, X0:X1]
         ids = np.bincount(cl[comp], minlength=len(colours) + 1)[1:]
@@ -446,7 +482,10 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
             todo_m.append(m)
             todo_xy.append((int(X0), int(Y0)))
             todo_c.append(colours[i])
-    return Segments(sub, (ox, oy), todo_m, todo_xy, todo_c, noise_sigma, linear)
+            if weak is not None:
+                near = cv2.dilate(m.view(np.uint8), _KF).astype(bool)
+                todo_f.append((weak[Y0:Y1, X0:X1] == i + 1) & near)
+    return Segments(sub, (ox, oy), todo_m, todo_xy, todo_c, noise_sigma, linear, None if weak is None else todo_f)
 
 
 def detect_blobs_coarse_to_fine(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], noise_sigma: float = 2.0,
