@@ -389,7 +389,6 @@ _K3 = np.ones((3, 3), np.uint8)
 # pixels, and the decoder's triangle upsampling spreads each sample over +-2 pixels, so a colour
 # edge reaches about 3 pixels past the pixel it lies in.
 FRINGE_PX = 3
-_KF = np.ones((2 * FRINGE_PX + 1, 2 * FRINGE_PX + 1), np.uint8)
 _S3 = np.ones((3, 3), bool)
 # Error the alpha-noise model does not see (JPEG, background structure under the fringe, lens):
 # the floor is set a little above the measured centroid error of whole markers on the default rig
@@ -419,14 +418,16 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
     Shape filter: mask area in [min_area, max_area] px, fill ratio area / bbox area >= min_fill,
     bbox aspect <= max_aspect (a sphere images as a near-circle; tape and cables do not).
 
-    ``grow`` < 1: each blob's *fringe*, the pixels within :data:`FRINGE_PX` of its mask whose colour
-    is in its box with the saturation floor scaled by ``grow``, also takes its coverage weights
+    ``grow`` < 1: each blob's *fringe*, the pixels whose colour is in its box with the saturation
+    floor scaled by ``grow`` and that are reached from its mask through such pixels in
+    :data:`FRINGE_PX` steps (8-connected), also takes its coverage weights
     (:func:`refine_segments`), and each box is that much larger. For subsampled chroma (a 4:2:0
     JPEG), whose colour edges spread past the one-pixel dilation that suffices at full chroma
     resolution: the marker's light beyond it was left out, most of all beside a highlight, whose
     white dilutes its neighbours' chroma (centroids 0.72 -> 0.58 px RMS on the realistic rig's
     cruise after its 4:2:0 JPEG, the vertical bias 0.31 -> 0.21 px; on lab.toml's 4:4:4 JPEG it
-    would be 0.14 -> 0.16 px, so only subsampled images get it; ``benchmarks/jpeg_centroids.py``).
+    would be 0.14 -> 0.16 px, so only subsampled images get it; ``benchmarks/jpeg_centroids.py``,
+    ``benchmarks/results/rig_tracking_fringe_420.json`` for the poses).
     """
     H, W = img_bgr.shape[:2]
     if roi is None:
@@ -483,8 +484,13 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
             todo_xy.append((int(X0), int(Y0)))
             todo_c.append(colours[i])
             if weak is not None:
-                near = cv2.dilate(m.view(np.uint8), _KF).astype(bool)
-                todo_f.append((weak[Y0:Y1, X0:X1] == i + 1) & near)
+                # the weak box's pixels reached from the mask through weak pixels in FRINGE_PX steps
+                # (a slightly coloured speck of the background nearby is not the marker's light)
+                wk = (weak[Y0:Y1, X0:X1] == i + 1).view(np.uint8)
+                f = m.view(np.uint8)
+                for _ in range(FRINGE_PX):
+                    f = cv2.dilate(f, _K3) & wk
+                todo_f.append(f.astype(bool))
     return Segments(sub, (ox, oy), todo_m, todo_xy, todo_c, noise_sigma, linear, None if weak is None else todo_f)
 
 
