@@ -279,3 +279,28 @@ def test_a_blob_filling_its_region_is_dropped_not_a_crash_in_linear_light():
     assert sg is not None and len(sg.masks) == 1
     assert refine_segments([sg]) == [[]]
     assert detect_blobs(img, [col], roi=(10, 10, 20, 20), linear=lut, grow=0.5) == []
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(20, 48), st.integers(20, 48), st.booleans(), st.sampled_from([1.0, 0.5]),
+       st.tuples(st.integers(-10, 40), st.integers(-10, 40), st.integers(-5, 60), st.integers(-5, 60)))
+def test_the_detector_never_raises_and_its_blobs_are_sane(seed, h, w, srgb, grow, roi):
+    """Any image (noise, flat colour, blobs cut by the border or filling the region), any region
+    (empty, outside, reversed), with or without an sRGB lookup table and the 4:2:0 fringe: blobs
+    with finite centroids inside the image and positive definite covariances, or none; never an
+    exception (a corrupt frame reaches the detector as pixels like any other)."""
+    rng = np.random.default_rng(seed)
+    cols = [ColourSpec("green", np.array([60.0, 200.0, 60.0]), np.array([45, 120, 50]), np.array([80, 255, 255])),
+            ColourSpec("red", np.array([40.0, 40.0, 220.0]), np.array([170, 120, 60]), np.array([8, 255, 255]))]
+    kind = seed % 3
+    if kind == 0:
+        img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    elif kind == 1:
+        img = np.full((h, w, 3), (60, 200, 60), np.uint8)
+    else:
+        img = _blob_image(rng, h, w, cols, 4)
+    lut = (255.0 * (np.arange(256) / 255.0) ** 2.2) if srgb else None
+    blobs = detect_blobs(img, cols, roi=roi, linear=lut, grow=grow)
+    for b in blobs:
+        assert np.all(np.isfinite(b.uv)) and -1.0 <= b.uv[0] <= w and -1.0 <= b.uv[1] <= h
+        assert np.all(np.linalg.eigvalsh(b.cov) > 0)
