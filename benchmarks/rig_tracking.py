@@ -34,7 +34,7 @@ from uavtrack.core.metrics import nees, pose_errors, summary
 from uavtrack.core.rigidfit import Observation, fisher_information
 from uavtrack.frames import transform_points
 from uavtrack.rig import load_rig
-from uavtrack.tracking import RigTracker
+from uavtrack.tracking import CHROMA_420_GROW, RigTracker
 
 OUT = Path(__file__).resolve().parent / "out"
 ROOT = Path(__file__).resolve().parent.parent
@@ -91,7 +91,8 @@ def run_tracker(log: Path, roi: bool, centroid: str | None = None):
 
 def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
     """Measured RMS [px] of blob centroids vs projected truth (visible, unoccluded markers), with
-    each camera's centroid (``centroid = "sphere"``: the sphere model over the coverage blob)."""
+    each camera's centroid (``centroid = "sphere"``: the sphere model over the coverage blob) and the
+    tracker's 4:2:0 fringes."""
     cols = {n: ColourSpec(n, c.rgb[::-1].astype(float), c.hsv_min, c.hsv_max) for n, c in rig.colours.items()}
     errs = []
     for k, (t, imgs, _) in enumerate(frame_sets_of(log, rig)):
@@ -101,6 +102,7 @@ def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
         for name, jpeg in imgs.items():
             cam = rig.camera(name)
             img = decode_jpeg(jpeg)
+            c420 = chroma_subsampled(jpeg)
             sphere = cam.centroid == "sphere"
             uv = cam.model.project_world(cam.T_cam_parent, transform_points(T, rig.vehicle.marker_positions_body))
             for i, mk in enumerate(rig.vehicle.markers):
@@ -109,9 +111,10 @@ def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
                     continue
                 x, y = np.round(uv[i]).astype(int)
                 bl = detect_blobs(img, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13),
-                                  noise_sigma=cam.noise_sigma, linear=cam.linear_lut)
+                                  noise_sigma=cam.noise_sigma, linear=cam.linear_lut,
+                                  grow=CHROMA_420_GROW if c420 else 1.0)  # the tracker's rule (tracking._grow)
                 if bl and sphere:
-                    bl = refine_spheres([(img, (0, 0), bl)], cols, [cam.linear_lut], [chroma_subsampled(jpeg)])[0]
+                    bl = refine_spheres([(img, (0, 0), bl)], cols, [cam.linear_lut], [c420])[0]
                 if bl:
                     errs.append(min((b.uv - uv[i] for b in bl), key=np.linalg.norm))
     e = np.array(errs)
