@@ -10,7 +10,7 @@ from hypothesis import given, strategies as st
 
 from test_graph import nees, run_backend, synthetic
 from uavtrack.fusion import FusionBackend, FusionPolicy, ImuBuffer, make_fusion
-from uavtrack.frames import make_T
+from uavtrack.frames import make_T, so3_exp, so3_log
 from uavtrack.model import FusedEstimate
 
 WHITE = FusionPolicy(rig_cov_inflation=1.0, rig_cov_inflation_rot=1.0)  # the synthetic noise is white
@@ -241,3 +241,59 @@ def test_rig_gate_warning_names_refused_rig_poses_and_reanchorings() -> None:
     assert w is not None and "15 of 450 rig poses" in w and "1 times" in w and "markov" not in w
     assert rig_gate_warning({"gated": 20, "updates": 580}) is not None  # 3.3 %, no re-anchoring
     assert "white share" in rig_gate_warning({"gated": 95, "updates": 655, "reanchored": 6}, markov=True)
+
+
+def test_inflate_observed_gives_an_unobserved_motion_no_information() -> None:
+    """A full-rank covariance is inflated as before; one with a null direction (a two-marker pose's
+    pseudo-inverse) keeps that motion unobserved after the per-block factors, with the
+    information of the other motions as the factors make it."""
+    from uavtrack.fusion.contract import UNOBSERVED_VAR, inflate, inflate_observed, unobserved_motions, valid_pose_cov
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    full = A @ A.T * 1e-6 + np.diag([1e-6] * 3 + [1e-7] * 3)
+    assert np.allclose(inflate_observed(full, 5.0, 100.0), inflate(full, 5.0, 100.0), rtol=1e-12, atol=0)
+    v0 = np.array([0.9, 0.1, 0.0, 0.0, 0.3, -0.2])
+    v0 /= np.linalg.norm(v0)
+    B = rng.normal(size=(6, 5))
+    B -= np.outer(v0, v0 @ B)  # information of rank 5, blind to v0
+    info = B @ B.T * 1e6
+    cov5 = np.linalg.pinv(info, hermitian=True)  # what the tracker reports: zero variance along v0
+    assert valid_pose_cov(cov5) and unobserved_motions(cov5).shape == (6, 1)
+    out = inflate_observed(cov5, 5.0, 100.0)
+    assert np.all(np.linalg.eigvalsh(out) > 0)
+    assert np.isclose(v0 @ out @ v0, UNOBSERVED_VAR, rtol=1e-6)
+    info_out = np.linalg.inv(out)
+    assert abs(v0 @ info_out @ v0) < 1.01 / UNOBSERVED_VAR  # no information about the unobserved motion
+    Q = np.eye(6) - np.outer(v0, v0)
+    d = 1.0 / np.sqrt(np.r_[[100.0] * 3, [5.0] * 3])
+    expect = Q @ (info * np.outer(d, d)) @ Q
+    assert np.allclose(Q @ info_out @ Q, expect, rtol=1e-6, atol=1e-6 * np.abs(expect).max())
+    assert not valid_pose_cov(-np.eye(6)) and not valid_pose_cov(np.full((6, 6), np.nan))
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_a_pose_blind_to_a_turn_does_not_set_it(name: str, data) -> None:
+    """Rig poses whose covariance has (almost) no variance along a turn about the world x axis,
+    as the tracker's two-marker poses have about the line through the markers, and which are 2 deg
+    off about that axis: the fused attitude keeps its own roll (the gyro's), and its roll variance
+    does not collapse onto the pose's."""
+    imu, meas, cov = data
+    fu = feed(make_fusion(name, WHITE), imu, meas, cov, 90)
+    j = next(k for k, s in enumerate(imu) if s[0] > meas[89][0] + 40_000_000)
+    P0 = fu.predict(meas[89][0]).cov[0, 0]
+    blind = cov.copy()
+    blind[0, :] = blind[:, 0] = 0.0
+    blind[0, 0] = 1e-20  # the pseudo-inverse's round-off: positive, far under the rest
+    turn = so3_exp(np.array([np.radians(2.0), 0.0, 0.0]))
+    for t, T, Tt in meas[90:120]:
+        while j < len(imu) and imu[j][0] <= t + 40_000_000:
+            fu.add_imu(*imu[j])
+            j += 1
+        T_off = T.copy()
+        T_off[:3, :3] = turn @ T[:3, :3]
+        assert fu.update_pose(t, T_off, blind) == "ok"
+        est = fu.predict(t)
+        err = so3_log(Tt[:3, :3] @ est.T_world_body[:3, :3].T)
+        assert abs(np.degrees(err[0])) < 0.3, np.degrees(err)
+    assert est.cov[0, 0] > 0.5 * P0

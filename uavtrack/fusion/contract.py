@@ -191,6 +191,52 @@ def inflate(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
     return np.asarray(cov) * np.outer(d, d)
 
 
+UNOBSERVED_REL = 1e-10  # a pose covariance's eigenvalue this far under its largest: a motion its fit did not observe
+UNOBSERVED_VAR = 1.0  # the variance such a motion is fused with [its mixed units, rad^2 where it is a turn]
+
+
+def unobserved_motions(cov: Array) -> Array:
+    """The motions ([dtheta, dp] unit vectors, (6, k)) a pose covariance gives (numerically) zero
+    variance: the rig's fit reports the pseudo-inverse of its information, which is rank 5 for a
+    pose on two markers (the turn about the line through them, with the position that turn moves,
+    is not observed; the tracker takes it from its prediction), so there the pseudo-inverse's zero
+    means *unknown*, not exact."""
+    c = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
+    w, V = np.linalg.eigh(c)
+    return V[:, w < UNOBSERVED_REL * max(float(w.max()), 1e-300)]
+
+
+def inflate_observed(cov: Array, k_pos: float, k_rot: float | None = None) -> Array:
+    """:func:`inflate` for a covariance with unobserved motions (:func:`unobserved_motions`): the
+    information of the observed ones inflated (scaled by the factors' inverse square roots), with
+    none along the unobserved motions themselves (the projection keeps the per-block factors from
+    turning them: a rotation x100 beside a position x5 turns a null vector [a, b] into [10 a,
+    sqrt(5) b]), which are fused with :data:`UNOBSERVED_VAR`. Without unobserved motions, exactly
+    :func:`inflate`."""
+    N = unobserved_motions(cov)
+    if N.shape[1] == 0:
+        return inflate(cov, k_pos, k_rot)
+    c = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
+    Q = np.eye(6) - N @ N.T
+    info = np.linalg.pinv(Q @ c @ Q, rcond=UNOBSERVED_REL, hermitian=True)
+    kr = k_pos if k_rot is None else k_rot
+    d = 1.0 / np.sqrt(np.r_[[kr] * 3, [k_pos] * 3])
+    info = Q @ (info * np.outer(d, d)) @ Q
+    out = np.linalg.pinv(info, rcond=UNOBSERVED_REL, hermitian=True) + UNOBSERVED_VAR * (N @ N.T)
+    return 0.5 * (out + out.T)
+
+
+def valid_pose_cov(cov: Array) -> bool:
+    """Finite, symmetric and positive semi-definite up to round-off, with some variance: a rig pose
+    covariance the fusion can take (:func:`inflate_observed` gives its unobserved motions their
+    variance)."""
+    c = np.asarray(cov, float)
+    if c.shape != (6, 6) or not np.all(np.isfinite(c)) or not np.allclose(c, c.T, rtol=1e-6, atol=1e-18):
+        return False
+    w = np.linalg.eigvalsh(0.5 * (c + c.T))
+    return bool(w.max() > 0 and w.min() >= -UNOBSERVED_REL * w.max())
+
+
 def is_precise(cov: Array, sigma_max: float) -> bool:
     """A pose covariance ([dtheta, dp]) whose worst position sigma is within ``sigma_max`` [m]."""
     return bool(np.sqrt(np.max(np.diag(cov)[3:])) <= sigma_max)
@@ -438,8 +484,8 @@ class PolicyState:
         policy's fixed factors when it sets them."""
         if self.policy.rig_cov_inflation is None:
             k = float(corr_frames) if np.isfinite(corr_frames) and corr_frames > 1.0 else 1.0
-            return inflate(cov, k)
-        return inflate(cov, self.policy.rig_cov_inflation, self.policy.rig_cov_inflation_rot)
+            return inflate_observed(cov, k)
+        return inflate_observed(cov, self.policy.rig_cov_inflation, self.policy.rig_cov_inflation_rot)
 
     def started(self, t_ns: int) -> None:
         """The state (re)started on a rig pose at ``t_ns``."""
