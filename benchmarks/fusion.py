@@ -19,6 +19,7 @@ rig's (``fused_over_rig``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -56,7 +57,8 @@ def error_structure(e_pos, cov, lags=(1, 10, 30, 300)) -> dict:
 
 def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_name: str = "lab",
              inflation: str = "fixed", bias_tau_s: float | str | None = None, markov_rotation: bool = False,
-             bias_length_m: float | None = None, white_share: float | None = None) -> dict:
+             bias_length_m: float | None = None, white_share: float | None = None,
+             rot_inflation: float | None = None) -> dict:
     truth = load_truth(log)
     sc = load_scenario(name)
     policy = {"measured": FusionPolicy(rig_cov_inflation=None, rig_cov_inflation_rot=None),
@@ -65,6 +67,9 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
                                      **({} if bias_tau_s is None else
                                         {"rig_bias_tau_s": None if bias_tau_s == "measured" else float(bias_tau_s)})),
               "white": FusionPolicy(rig_error_model="white")}.get(inflation)
+    if rot_inflation is not None:  # the fixed factors with another rotation factor
+        policy = FusionPolicy(rig_cov_inflation_rot=rot_inflation) if policy is None else \
+            dataclasses.replace(policy, rig_cov_inflation_rot=rot_inflation)
     res = run_log(log, fusion=backend, odometry_vertical=odometry_vertical, policy=policy)
     skip = 30  # the first second (filter start-up)
     rig = res.rig_estimates[skip:]
@@ -74,7 +79,7 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
     E = pose_errors(Tf, Tt)
     out: dict = {"rig": rig_name, "scenario": name, "backend": backend, "rig_inflation": inflation, "frames": len(fused),
                  "rig_bias_tau_s": bias_tau_s, "markov_rotation": markov_rotation, "rig_bias_length_m": bias_length_m,
-                 "rig_white_share": white_share,
+                 "rig_white_share": white_share, "rig_rot_inflation": rot_inflation,
                  "counts": res.counts.get("fusion", {})}
     out["availability_pct"] = 100.0 * np.mean([e.valid for e in fused])
     out["fused"] = summary(E)
@@ -96,6 +101,15 @@ def evaluate(name: str, log, backend: str, odometry_vertical: str = "rig", rig_n
         r_nr, r_np = nees(Trv, Ttv, np.array([e.cov for e in rv]))
         out["rig_only"]["nees_rot_test"], out["rig_only"]["nees_pos_test"] = nees_test(r_nr), nees_test(r_np)
         out["rig_only"]["error_structure"] = error_structure(Er["pos"], np.array([e.cov for e in rv]))
+        # the fused yaw against the rig's over each 10 s: where the fusion's attitude is its own
+        t_r, t_f = np.array([e.t_ns for e in rv]) * 1e-9, np.array([e.t_ns for e in fused]) * 1e-9
+        win = []
+        for a in np.arange(np.floor(t_f.min() / 10) * 10, t_f.max(), 10.0):
+            mr, mf = (t_r >= a) & (t_r < a + 10), (t_f >= a) & (t_f < a + 10)
+            if mr.any() and mf.any():
+                win.append({"t0_s": float(a), "rig_yaw_mean_deg": float(np.mean(Er["rpy"][mr, 2])),
+                            "fused_yaw_mean_deg": float(np.mean(E["rpy"][mf, 2]))})
+        out["yaw_error_by_10s"] = win
         # the fused estimate over the rig's frames (same stamps), against the rig
         by_t = {e.t_ns: e for e in fused}
         pairs = [(by_t[e.t_ns].T_world_body, truth.T_world_body[truth.index_at(e.t_ns)]) for e in rv if e.t_ns in by_t]
@@ -191,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
                          "policy's change of view angle, from each pose's distance to its cameras)")
     ap.add_argument("--rig-white-share", type=float, default=None,
                     help="markov: the white share of the rig's covariance fixed (default: estimated online)")
+    ap.add_argument("--rig-rot-inflation", type=float, default=None,
+                    help="the rotation block's fixed factor (default: the policy's, 100)")
     ap.add_argument("--markov-rotation", action="store_true",
                     help="markov: the rotation's correlated part in the state too (default: rotation white, inflated)")
     args = ap.parse_args(argv)
@@ -204,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             for b in args.backends.split(","):
                 results["scenarios"].append(evaluate(name, log, b, args.odometry_vertical, rig_name, args.rig_inflation,
                                                      args.rig_bias_tau, args.markov_rotation, args.rig_bias_length,
-                                                     args.rig_white_share))
+                                                     args.rig_white_share, args.rig_rot_inflation))
                 print(json.dumps(results["scenarios"][-1]), file=sys.stderr)
     if args.long_s > 0:
         for b in args.backends.split(","):

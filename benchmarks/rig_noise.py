@@ -6,8 +6,10 @@ position, normalised image) with the covariance the fit used: the whitened error
 and per quartile of the detector's own sigma (1 expected; a trend over the quartiles says the
 errors are not a multiple of the detector's model), the static part (each camera-marker pair's
 mean over the run) and the rest, the pose error those errors make through the fit's linearisation
-(checked against the tracker's: the two NEES agree) and each camera's share of it, and the
-variance components (factor, floor) the tracker ended with.
+(checked against the tracker's: the two NEES agree) and each camera's share of it, the
+variance components (factor, floor) the tracker ended with, and per camera how much of its true
+error variance its residuals show (under the redundancy numbers, and against the other cameras'
+pose: :func:`seen_variance`).
 
 The run's mean position error (a bias every pose shares, which no residual shows) and the NEES
 with it removed; ``--specular 0`` runs the same world without highlights on the spheres.
@@ -81,6 +83,39 @@ def _linearised(tr: RigTracker, T_true, obs, E) -> np.ndarray:
     return -np.linalg.solve(J.T @ J, J.T @ w)
 
 
+def seen_variance(tr: RigTracker, rows: list) -> dict[int, dict[str, float]]:
+    """Per camera, over the fits resting on three cameras: the variance of its true centroid errors
+    against its covariances (1: right), what its residuals show of it under the redundancy numbers
+    (the variance components' view), and what they show against the pose of the other two cameras
+    alone (leave one camera out; linearised at the true pose). An error that every camera's view
+    agrees with (a marker's apparent centre moved in 3-D) stays out of both."""
+    acc: dict[int, np.ndarray] = defaultdict(lambda: np.zeros(6))
+    for _, _, T_true, obs in rows:
+        cams = sorted({o[0] for o in obs})
+        if len(cams) < 3:
+            continue
+        ol = []
+        for cam in cams:
+            os_ = [o for o in obs if o[0] == cam]
+            ol.append(Observation(tr.T_cam_world[cam], np.array([o[1] for o in os_]), np.zeros((len(os_), 2)),
+                                  np.array([o[3] for o in os_])))
+        st = _stack(ol)
+        _, J = _residuals_jacobian(T_true[:3, :3], T_true[:3, 3], tr.X_body, st)
+        w = np.einsum("kab,kb->ka", st[4], np.array([o[2] for o in obs])).ravel()  # whitened true errors
+        row_cam = np.repeat([o[0] for o in obs], 2)
+        H = J @ np.linalg.solve(J.T @ J, J.T)
+        r = w - H @ w
+        for c in cams:
+            m = row_cam == c
+            Jo = J[~m]
+            Po = np.linalg.inv(Jo.T @ Jo)
+            r_loo = w[m] - J[m] @ (Po @ Jo.T @ w[~m])
+            acc[c] += [w[m] @ w[m], m.sum(), r[m] @ r[m], float(np.trace(np.eye(int(m.sum())) - H[np.ix_(m, m)])),
+                       r_loo @ r_loo, m.sum() + float(np.trace(J[m] @ Po @ J[m].T))]
+    return {c: {"true": float(a[0] / a[1]), "residuals_redundancy": float(a[2] / a[3]),
+                "residuals_leave_one_out": float(a[4] / a[5])} for c, a in sorted(acc.items())}
+
+
 def _nees(x: np.ndarray, covs: np.ndarray) -> list[float]:
     return [float(np.mean([a[:3] @ np.linalg.solve(c[:3, :3], a[:3]) for a, c in zip(x, covs)])),
             float(np.mean([a[3:] @ np.linalg.solve(c[3:, 3:], a[3:]) for a, c in zip(x, covs)]))]
@@ -143,6 +178,7 @@ def evaluate(rig_path: str, scenario: str, duration: float, seed: int) -> dict:
         "rmse_bias_removed_mm": float(1e3 * np.sqrt(np.mean(np.sum((e_pos - bias) ** 2, axis=1)))),
         "nees_pos_bias_removed": float(np.mean(np.einsum("ni,nij,nj->n", e_pos - bias, np.linalg.inv(C_pos),
                                                          e_pos - bias)))}
+    res["variance_seen_per_camera"] = {names[c]: v for c, v in seen_variance(tr, rows).items()}
     res["noise_at_end"] = {n: {"factor": float(f), "floor_px": float(np.sqrt(b))}
                            for n, f, b in zip(names, tr.noise.factor, tr.noise.floor_px2)}
     return res

@@ -34,7 +34,7 @@ from uavtrack.core.metrics import nees, pose_errors, summary
 from uavtrack.core.rigidfit import Observation, fisher_information
 from uavtrack.frames import transform_points
 from uavtrack.rig import load_rig
-from uavtrack.tracking import CHROMA_420_GROW, RigTracker
+from uavtrack.tracking import RigTracker, chroma_grow
 
 OUT = Path(__file__).resolve().parent / "out"
 ROOT = Path(__file__).resolve().parent.parent
@@ -112,7 +112,7 @@ def centroid_noise(log: Path, rig, truth, vis, step: int = 5) -> float:
                 x, y = np.round(uv[i]).astype(int)
                 bl = detect_blobs(img, [cols[mk.colour]], roi=(x - 12, y - 12, x + 13, y + 13),
                                   noise_sigma=cam.noise_sigma, linear=cam.linear_lut,
-                                  grow=CHROMA_420_GROW if c420 else 1.0)  # the tracker's rule (tracking._grow)
+                                  grow=chroma_grow(c420))  # the tracker's rule
                 if bl and sphere:
                     bl = refine_spheres([(img, (0, 0), bl)], cols, [cam.linear_lut], [c420])[0]
                 if bl:

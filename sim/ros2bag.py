@@ -56,12 +56,19 @@ def _raw_image(jpeg: bytes, enc: str) -> tuple[bytes, int, int, int]:
         return img[:, :, ::-1].tobytes(), h, w, 3 * w
     if enc == "bgr8":
         return img.tobytes(), h, w, 3 * w
-    mosaic = np.empty((h, w), np.uint8)  # RGGB: R at (even, even), B at (odd, odd)
-    mosaic[0::2, 0::2] = img[0::2, 0::2, 2]
-    mosaic[0::2, 1::2] = img[0::2, 1::2, 1]
-    mosaic[1::2, 0::2] = img[1::2, 0::2, 1]
-    mosaic[1::2, 1::2] = img[1::2, 1::2, 0]
-    return mosaic.tobytes(), h, w, w
+    return rggb_mosaic(img).tobytes(), h, w, w
+
+
+def rggb_mosaic(img_bgr: np.ndarray) -> np.ndarray:
+    """The (H, W) Bayer RGGB mosaic a colour camera's sensor records of a BGR image (H, W, 3):
+    R at (even, even), G at (even, odd) and (odd, even), B at (odd, odd)."""
+    h, w = img_bgr.shape[:2]
+    mosaic = np.empty((h, w), np.uint8)
+    mosaic[0::2, 0::2] = img_bgr[0::2, 0::2, 2]
+    mosaic[0::2, 1::2] = img_bgr[0::2, 1::2, 1]
+    mosaic[1::2, 0::2] = img_bgr[1::2, 0::2, 1]
+    mosaic[1::2, 1::2] = img_bgr[1::2, 1::2, 0]
+    return mosaic
 
 
 def recording_to_bag(rec: str | Path, out: str | Path, raw: str | None = None, latency_ns: int = 0,

@@ -57,14 +57,20 @@ CARRY_MARGIN_S = 0.002  # a slower camera's last frame is carried while younger 
 Image = NDArray[np.uint8] | JpegImage  # a decoded BGR image, or a JPEG decoded by regions on demand
 
 
-def _grow(img: Image) -> float:
-    """The weak saturation floor of the marker colours' segmentation for this image
-    (:func:`uavtrack.core.detect.segment_blobs`): a JPEG with 4:2:0 chroma, read from its header,
-    spreads every colour edge over the chroma's 2-pixel sampling and its upsampling."""
-    return CHROMA_420_GROW if getattr(img, "chroma_420", False) else 1.0
-
-
 CHROMA_420_GROW = 0.5
+
+
+def chroma_grow(chroma_420: bool) -> float:
+    """The weak saturation floor (``grow``) of the marker colours' segmentation
+    (:func:`uavtrack.core.detect.segment_blobs`) for an image whose chroma is, or is not, 4:2:0:
+    subsampled chroma spreads every colour edge over its 2-pixel sampling and its upsampling."""
+    return CHROMA_420_GROW if chroma_420 else 1.0
+
+
+def _grow(img: Image) -> float:
+    """:func:`chroma_grow` for this image (a JPEG's header says its sampling; an array is taken
+    as full chroma)."""
+    return chroma_grow(bool(getattr(img, "chroma_420", False)))
 
 
 def _whole(img: Image) -> NDArray[np.uint8] | None:

@@ -57,7 +57,7 @@ from uavtrack.frames import make_T
 from uavtrack.errors import UavtrackError
 from uavtrack.frames import so3_log
 from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, PolicyState, RigErrorSplit, RigErrorState, RigView,
-                                      inflation_to_pass, valid_cov, valid_pose_cov)
+                                      inflation_to_pass, valid_cov, valid_rig_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -349,12 +349,10 @@ class PoseGraph:
     def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0,
                     view: RigView | None = None) -> str:
         T, cov = np.asarray(T_world_body, float), np.asarray(cov, float)
-        # a pose with unobserved motions (two markers) is fused without them (contract.inflate_observed)
-        ok_cov = valid_cov(cov) if self.rig_errors.modelled(view) else valid_pose_cov(cov)
-        if not (np.all(np.isfinite(T)) and ok_cov):
+        modelled = self.rig_errors.modelled(view)
+        if not (np.all(np.isfinite(T)) and valid_rig_cov(cov, modelled)):
             self.counts["invalid"] += 1
             return "invalid"
-        modelled = self.rig_errors.modelled(view)
         Sigma_p: Array | None = None
         if modelled:
             m = self._motion_from

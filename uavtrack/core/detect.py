@@ -426,7 +426,7 @@ def segment_blobs(img_bgr: NDArray[np.uint8], colours: list[ColourSpec], roi: tu
     resolution: the marker's light beyond it was left out, most of all beside a highlight, whose
     white dilutes its neighbours' chroma (centroids 0.72 -> 0.58 px RMS on the realistic rig's
     cruise after its 4:2:0 JPEG, the vertical bias 0.31 -> 0.21 px; on lab.toml's 4:4:4 JPEG it
-    would be 0.14 -> 0.16 px, so only subsampled images get it; ``benchmarks/jpeg_centroids.py``,
+    would be 0.143 -> 0.150 px, so the tracker gives it only subsampled images; ``benchmarks/jpeg_centroids.py``,
     ``benchmarks/results/rig_tracking_fringe_420.json`` for the poses).
     """
     H, W = img_bgr.shape[:2]

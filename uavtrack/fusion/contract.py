@@ -237,6 +237,13 @@ def valid_pose_cov(cov: Array) -> bool:
     return bool(w.max() > 0 and w.min() >= -UNOBSERVED_REL * w.max())
 
 
+def valid_rig_cov(cov: Array, modelled: bool) -> bool:
+    """Whether a rig pose's covariance can be fused: with the correlated-error model
+    (``modelled``) only a full-rank one (:func:`valid_cov`); white, also one with unobserved
+    motions (:func:`valid_pose_cov`; :func:`inflate_observed` fuses it without them)."""
+    return valid_cov(cov) if modelled else valid_pose_cov(cov)
+
+
 def is_precise(cov: Array, sigma_max: float) -> bool:
     """A pose covariance ([dtheta, dp]) whose worst position sigma is within ``sigma_max`` [m]."""
     return bool(np.sqrt(np.max(np.diag(cov)[3:])) <= sigma_max)

@@ -44,7 +44,7 @@ from uavtrack.core import eskf
 from uavtrack.frames import make_T, skew, so3_exp, so3_log
 from uavtrack.fusion.contract import (FusionPolicy, ImuBuffer, ImuInterval, PolicyState, RigErrorSplit, RigErrorState,
                                      RigView,
-                                     inflation_to_pass, valid_cov, valid_pose_cov)
+                                     inflation_to_pass, valid_rig_cov)
 from uavtrack.model import FusedEstimate
 
 Array = NDArray[np.float64]
@@ -177,15 +177,12 @@ class PoseEkf:
 
     def update_pose(self, t_ns: int, T_world_body: Array, cov: Array, corr_frames: float = 1.0,
                     view: RigView | None = None) -> str:
-        # a pose with unobserved motions (two markers) is fused without them (contract.inflate_observed);
-        # the correlated-error model takes only full-rank covariances
-        ok_cov = valid_cov(cov) if self.rig_errors.modelled(view) else valid_pose_cov(cov)
-        if not (np.all(np.isfinite(T_world_body)) and ok_cov):
-            self.counts["invalid"] += 1
-            return "invalid"
         # the model is of multi-view poses' errors; a one-camera PnP pose (an outage's) is fused as
         # white with the fixed factors, and the next multi-view pose starts a new correlated error
         modelled = self.rig_errors.modelled(view)
+        if not (np.all(np.isfinite(T_world_body)) and valid_rig_cov(cov, modelled)):
+            self.counts["invalid"] += 1
+            return "invalid"
         if modelled:
             frame = self.t_ns is not None and 0 < t_ns - self.t_ns < 2e8 and self._motion_from is not None
             interval = (t_ns - self._motion_from[0]) * 1e-9 if frame and self._motion_from is not None else None
